@@ -1,6 +1,130 @@
 //! Strings the stages together: surface → RoI → octree → balance → transitions
-//! → fitting → quality, with progress and cancellation.
+//! → fitting → quality, with progress and cancellation; and the repair of a
+//! registered mesh. The service and the CLI call only this module.
 
 pub mod progress;
 
 pub use progress::{CancelToken, Cancelled, Progress};
+
+use crate::mesh::VolumeMesh;
+use crate::surface::TriangleSurface;
+use serde::{Deserialize, Serialize};
+
+/// A region of interest as a user gives it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum RoiSpec {
+    /// An axis-aligned box from `min` to `max`.
+    Box { min: [f64; 3], max: [f64; 3] },
+    /// A ball (a tumour).
+    Sphere { centre: [f64; 3], radius: f64 },
+    /// All points within `radius` of the segment `a`–`b` (a surgical trajectory).
+    Capsule {
+        a: [f64; 3],
+        b: [f64; 3],
+        radius: f64,
+    },
+    /// A closed triangle surface (the thesis' convex polyhedron, or any closed surface).
+    #[serde(skip)]
+    Surface(TriangleSurface),
+}
+
+/// Options of a meshing run; every field has a sensible default.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MeshOptions {
+    /// Octree level of the cells outside the RoI (root = 0); default: chosen from the budget.
+    pub background_level: Option<u32>,
+    /// Use the smallest enclosing cube as the octree root instead of the bounding box.
+    pub cube_root: bool,
+}
+
+/// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
+#[derive(Clone, Debug)]
+pub struct MeshRequest {
+    pub surface: TriangleSurface,
+    pub rois: Vec<RoiSpec>,
+    pub node_budget: usize,
+    pub options: MeshOptions,
+}
+
+/// Options of a repair run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RepairOptions {
+    /// Jacobian ratio at or above which a cell is poor (ANSYS: 30).
+    pub threshold: f64,
+    /// What boundary nodes may do.
+    pub boundary: BoundaryMode,
+}
+
+impl Default for RepairOptions {
+    fn default() -> Self {
+        RepairOptions {
+            threshold: 30.0,
+            boundary: BoundaryMode::Slide,
+        }
+    }
+}
+
+/// How repair treats nodes on the mesh boundary.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoundaryMode {
+    /// Boundary nodes never move.
+    Fixed,
+    /// Boundary nodes move only along the boundary surface.
+    #[default]
+    Slide,
+}
+
+/// A repair job: a volume mesh whose nodes a registration moved.
+#[derive(Clone, Debug)]
+pub struct RepairRequest {
+    pub mesh: VolumeMesh,
+    pub options: RepairOptions,
+}
+
+/// The result of a run: the mesh and a report that serialises to JSON.
+#[derive(Clone, Debug)]
+pub struct Outcome<R> {
+    pub mesh: VolumeMesh,
+    pub report: R,
+}
+
+/// Why a run failed. `code()` is stable and is what the service reports.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("invalid surface: {0}")]
+    InvalidSurface(String),
+    #[error("invalid region of interest {index}: {message}")]
+    InvalidRoi { index: usize, message: String },
+    #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
+    BudgetTooSmall { budget: usize, minimum: usize },
+    #[error("invalid mesh: {0}")]
+    InvalidMesh(String),
+    #[error("{0}")]
+    Failed(String),
+    #[error("the job was cancelled")]
+    Cancelled,
+}
+
+impl From<Cancelled> for PipelineError {
+    fn from(_: Cancelled) -> Self {
+        PipelineError::Cancelled
+    }
+}
+
+impl PipelineError {
+    /// A stable machine-readable code (`invalid_surface`, `budget_too_small`, ...).
+    pub fn code(&self) -> &'static str {
+        match self {
+            PipelineError::InvalidSurface(_) => "invalid_surface",
+            PipelineError::InvalidRoi { .. } => "invalid_roi",
+            PipelineError::BudgetTooSmall { .. } => "budget_too_small",
+            PipelineError::InvalidMesh(_) => "invalid_mesh",
+            PipelineError::Failed(_) => "meshing_failed",
+            PipelineError::Cancelled => "cancelled",
+        }
+    }
+}

@@ -2,3 +2,4 @@
 //! 3.3.6, table 4.1) and Verdict's scaled Jacobian.
 
 pub mod jacobian;
+pub mod warping;
