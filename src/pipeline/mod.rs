@@ -2,7 +2,9 @@
 //! → fitting → quality, with progress and cancellation; and the repair of a
 //! registered mesh. The service and the CLI call only this module.
 
+pub mod mesh;
 pub mod progress;
+pub mod repair;
 
 pub use progress::{CancelToken, Cancelled, Progress};
 

@@ -1,0 +1,2 @@
+//! The meshing run (thesis algorithm 4): surface → RoI → octree → balance →
+//! transitions → (fitting) → quality.
