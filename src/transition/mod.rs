@@ -1,1 +1,290 @@
-//! See the crate documentation for where this stage sits in the pipeline.
+//! Transition templates (thesis 3.3.5, figures 3.17 and 3.18): the conforming
+//! decomposition of an octant whose edges or faces carry hanging nodes into
+//! hexahedra, prisms, pyramids and tetrahedra.
+//!
+//! The octree hands over each octant as a [`HangingPattern`] on the 3×3×3
+//! sub-lattice of its corners, edge midpoints, face centres and centre, and
+//! [`decompose`] returns the cells as [`LocalCell`]s over that lattice.
+//!
+//! **Conformity.** Every octant has the global axes, so a face of one octant
+//! is a face of its neighbour with the same in-plane coordinates. The split
+//! of each face is a function of its axis and its in-plane pattern only
+//! ([`face_split`]; the rules are in [`face`]'s doc): one quadrilateral when
+//! nothing hangs on it, its four quarters when it has a centre (the finer
+//! neighbour's four faces), triangles and half quadrilaterals otherwise. Two
+//! octants sharing a face therefore split it identically, whatever the rest
+//! of their patterns, and a finer octant facing a coarser one sees a plain
+//! quadrilateral, one of the coarse face's quarters.
+//!
+//! **Templates.** The thesis has 26 hand-made templates without new nodes
+//! and splits any other configuration into eight hexahedra. Here every one
+//! of the 6210 valid patterns is handled: the general rules of [`build`]
+//! propose decompositions, [`verify`] proves each (exact tiling, positive
+//! corner Jacobians, the face contract), and the best passing one is kept;
+//! the cell centre is used only where no rule without it applies. The rules
+//! are evaluated once per orbit of the 48 cube symmetries and mapped onto the
+//! orbit, which keeps the contract because the face rules are themselves
+//! symmetric (see [`face`]).
+//!
+//! **Octree's side of the contract.** Nodes may exist only on the 27-point
+//! lattice: a coarse octant's face may carry its centre but nothing finer,
+//! i.e. the octree must keep faces as well as edges 2:1 balanced.
+
+pub mod build;
+pub mod face;
+pub mod symmetry;
+pub mod verify;
+
+#[cfg(test)]
+mod tests;
+
+pub use face::{face_split, Face, FacePattern};
+pub use verify::{scaled_jacobian, verify, TemplateDefect, TemplateQuality};
+
+use crate::mesh::CellKind;
+use std::collections::HashMap;
+use std::sync::OnceLock;
+use symmetry::Symmetry;
+
+/// The 27 points of the 3×3×3 sub-lattice of an octant, local coordinates (i,j,k) ∈ {0,1,2}³,
+/// index = i + 3j + 9k. Corners: all coordinates in {0,2}; edge midpoints: exactly one coordinate = 1;
+/// face centres: exactly two = 1; the cell centre (1,1,1) = index 13. Axes are the global axes
+/// (every octant has the same orientation), x = i, y = j, z = k.
+pub type LocalPoint = u8;
+
+/// The cell centre (1, 1, 1).
+pub const CENTRE: LocalPoint = 13;
+
+/// The local point at lattice coordinates `c` (each in 0..=2).
+#[inline]
+pub const fn local_point(c: [u8; 3]) -> LocalPoint {
+    c[0] + 3 * c[1] + 9 * c[2]
+}
+
+/// The lattice coordinates of a local point.
+#[inline]
+pub const fn local_coords(p: LocalPoint) -> [u8; 3] {
+    [p % 3, (p / 3) % 3, p / 9]
+}
+
+/// How many coordinates of `p` equal 1: 0 corner, 1 edge midpoint, 2 face centre, 3 cell centre.
+#[inline]
+pub const fn middle_coordinates(p: LocalPoint) -> usize {
+    let c = local_coords(p);
+    (c[0] == 1) as usize + (c[1] == 1) as usize + (c[2] == 1) as usize
+}
+
+/// Which non-corner points exist as mesh nodes on this octant (bit p set = point p exists).
+/// Valid (1-irregular) patterns: any set of edge midpoints and face centres where a face
+/// centre implies its face's four edge midpoints; never the cell centre.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct HangingPattern(pub u32);
+
+impl HangingPattern {
+    /// The eight corner bits (never part of a pattern; always nodes).
+    pub const CORNERS: u32 =
+        (1 << 0) | (1 << 2) | (1 << 6) | (1 << 8) | (1 << 18) | (1 << 20) | (1 << 24) | (1 << 26);
+
+    /// The number of valid patterns: Σ over sets S of face centres of 2^(12 − |edges of S|).
+    pub const VALID_COUNT: usize = 6210;
+
+    #[inline]
+    pub fn contains(self, p: LocalPoint) -> bool {
+        p < 27 && self.0 & (1 << p) != 0
+    }
+
+    /// The in-plane pattern of one face.
+    pub fn face_pattern(self, face: Face) -> FacePattern {
+        FacePattern {
+            midpoints: face.midpoints().map(|m| self.contains(m)),
+            centre: self.contains(face.centre()),
+        }
+    }
+
+    /// Checks that the pattern is 1-irregular; see [`TransitionError`].
+    pub fn validate(self) -> Result<(), TransitionError> {
+        if self.0 >> 27 != 0 {
+            return Err(TransitionError::OutOfRange { bits: self.0 });
+        }
+        if self.contains(CENTRE) {
+            return Err(TransitionError::CellCentre);
+        }
+        if let Some(p) = (0..27u8).find(|&p| self.contains(p) && middle_coordinates(p) == 0) {
+            return Err(TransitionError::Corner { point: p });
+        }
+        for face in Face::ALL {
+            if self.contains(face.centre()) {
+                if let Some(m) = face.midpoints().into_iter().find(|&m| !self.contains(m)) {
+                    return Err(TransitionError::FaceCentreWithoutMidpoint {
+                        face_centre: face.centre(),
+                        midpoint: m,
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Every valid pattern, in increasing bit order.
+    pub fn all_valid() -> Vec<HangingPattern> {
+        let midpoints: Vec<LocalPoint> =
+            (0..27u8).filter(|&p| middle_coordinates(p) == 1).collect();
+        let mut out = Vec::with_capacity(Self::VALID_COUNT);
+        for edge_set in 0u32..(1 << 12) {
+            let mut edges = 0u32;
+            for (i, &m) in midpoints.iter().enumerate() {
+                if edge_set & (1 << i) != 0 {
+                    edges |= 1 << m;
+                }
+            }
+            // The faces whose four midpoints all exist may or may not have their centre.
+            let eligible: Vec<Face> = Face::ALL
+                .into_iter()
+                .filter(|f| f.midpoints().iter().all(|&m| edges & (1 << m) != 0))
+                .collect();
+            for centre_set in 0u32..(1 << eligible.len()) {
+                let mut bits = edges;
+                for (i, f) in eligible.iter().enumerate() {
+                    if centre_set & (1 << i) != 0 {
+                        bits |= 1 << f.centre();
+                    }
+                }
+                out.push(HangingPattern(bits));
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}
+
+/// A pattern [`decompose`] refuses.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TransitionError {
+    #[error("hanging pattern {bits:#x} has bits beyond the 27 lattice points")]
+    OutOfRange { bits: u32 },
+    #[error("hanging pattern contains the cell centre (13): the octant should have been split")]
+    CellCentre,
+    #[error(
+        "hanging pattern contains corner point {point}; corners are always nodes, not hanging"
+    )]
+    Corner { point: LocalPoint },
+    #[error(
+        "face centre {face_centre} exists but edge midpoint {midpoint} of its face does not: not 1-irregular"
+    )]
+    FaceCentreWithoutMidpoint {
+        face_centre: LocalPoint,
+        midpoint: LocalPoint,
+    },
+}
+
+/// One sub-cell of a template, nodes as local points in VTK order, positively oriented.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LocalCell {
+    pub kind: CellKind,
+    /// The first `kind.node_count()` are used.
+    pub nodes: [LocalPoint; 8],
+}
+
+impl LocalCell {
+    #[inline]
+    pub fn nodes(&self) -> &[LocalPoint] {
+        &self.nodes[..self.kind.node_count()]
+    }
+}
+
+/// The conforming decomposition of an octant.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Decomposition {
+    pub cells: &'static [LocalCell],
+    /// The template needs a node at the cell centre (13).
+    pub uses_centre: bool,
+}
+
+/// The conforming decomposition of an octant with this pattern. An empty pattern gives the one hexahedron.
+/// May use the cell centre (13) as an extra node where no template without it exists.
+///
+/// O(1) after the first call, which builds the table of all 6210 valid
+/// patterns (a few milliseconds); thread-safe and deterministic.
+pub fn decompose(pattern: HangingPattern) -> Result<Decomposition, TransitionError> {
+    pattern.validate()?;
+    let table = table();
+    let &(start, len, uses_centre) = table
+        .index
+        .get(&pattern.0)
+        .expect("the table holds every valid pattern");
+    Ok(Decomposition {
+        cells: &table.cells[start as usize..(start + len) as usize],
+        uses_centre,
+    })
+}
+
+/// Per pattern: which rule gave its template and the template's quality.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TemplateInfo {
+    pub rule: build::Rule,
+    pub quality: TemplateQuality,
+}
+
+struct Table {
+    /// Pattern bits → (first cell, cell count, uses the centre).
+    index: HashMap<u32, (u32, u32, bool)>,
+    cells: Vec<LocalCell>,
+    info: HashMap<u32, TemplateInfo>,
+}
+
+fn table() -> &'static Table {
+    static TABLE: OnceLock<Table> = OnceLock::new();
+    TABLE.get_or_init(build_table)
+}
+
+/// Which rule produced the template for `pattern` and how good it is.
+pub fn template_info(pattern: HangingPattern) -> Result<TemplateInfo, TransitionError> {
+    pattern.validate()?;
+    Ok(table().info[&pattern.0])
+}
+
+fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality) {
+    build::candidates(pattern)
+        .into_iter()
+        .filter_map(|c| {
+            let q = verify(pattern, &c.cells, c.uses_centre).ok()?;
+            Some((c, q))
+        })
+        .min_by_key(|(c, q)| build::preference(c, q))
+        .expect("the centre star always verifies")
+}
+
+fn build_table() -> Table {
+    let symmetries: Vec<Symmetry> = Symmetry::all().collect();
+    let mut index = HashMap::with_capacity(HangingPattern::VALID_COUNT);
+    let mut info = HashMap::with_capacity(HangingPattern::VALID_COUNT);
+    let mut cells = Vec::new();
+    for pattern in HangingPattern::all_valid() {
+        if index.contains_key(&pattern.0) {
+            continue;
+        }
+        // The smallest pattern of each orbit is met first and gets the
+        // rules' best template; the rest of its orbit are its images.
+        let (candidate, quality) = best_template(pattern);
+        for s in &symmetries {
+            let image = s.pattern(pattern);
+            if index.contains_key(&image.0) {
+                continue;
+            }
+            let start = cells.len() as u32;
+            cells.extend(candidate.cells.iter().map(|c| s.cell(c)));
+            index.insert(
+                image.0,
+                (start, candidate.cells.len() as u32, candidate.uses_centre),
+            );
+            info.insert(
+                image.0,
+                TemplateInfo {
+                    rule: candidate.rule,
+                    quality,
+                },
+            );
+        }
+    }
+    Table { index, cells, info }
+}
