@@ -38,6 +38,8 @@ pub enum Rule {
     Extrusion,
     EdgeStar,
     RefinedFace,
+    /// Found by [`super::search`] (precomputed in `searched.rs`).
+    Search,
     CentreStar,
 }
 
@@ -216,15 +218,22 @@ pub fn candidates(pattern: HangingPattern) -> Vec<Candidate> {
     out
 }
 
-/// The order of preference among verified candidates: no centre node first,
-/// then the best worst cell (scaled Jacobian, to 1e-6), then fewer
-/// tetrahedra, then fewer cells, then the rule order (for determinism).
+/// A centre-free template whose worst cell is below this scaled Jacobian
+/// ranks with the centre star instead of before it: the star's worst cell
+/// over all patterns is 0.365, and a valid but poor cell costs more than a
+/// node.
+pub const QUALITY_FLOOR: f64 = 0.25;
+
+/// The order of preference among verified candidates: centre-free ones
+/// above [`QUALITY_FLOOR`] first, then the best worst cell (scaled Jacobian,
+/// to 1e-6), then fewer tetrahedra, then fewer cells, then the rule order
+/// (for determinism).
 pub fn preference(
     candidate: &Candidate,
     quality: &TemplateQuality,
 ) -> (bool, i64, usize, usize, Rule) {
     (
-        candidate.uses_centre,
+        candidate.uses_centre || quality.min_scaled_jacobian < QUALITY_FLOOR,
         -(quality.min_scaled_jacobian * 1e6).round() as i64,
         quality.kind_counts[0],
         candidate.cells.len(),

@@ -32,6 +32,8 @@
 
 pub mod build;
 pub mod face;
+pub mod search;
+mod searched;
 pub mod symmetry;
 pub mod verify;
 
@@ -243,7 +245,8 @@ pub fn template_info(pattern: HangingPattern) -> Result<TemplateInfo, Transition
     Ok(table().info[&pattern.0])
 }
 
-fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality) {
+/// The best verified template of the general rules alone (no search).
+pub fn rules_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality) {
     build::candidates(pattern)
         .into_iter()
         .filter_map(|c| {
@@ -252,6 +255,35 @@ fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality)
         })
         .min_by_key(|(c, q)| build::preference(c, q))
         .expect("the centre star always verifies")
+}
+
+/// The template for an orbit representative: the rules' best unless it
+/// needs the centre and the search found a centre-free one (re-verified here,
+/// so a stale table can cost quality but never conformity).
+fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality) {
+    let rules = rules_template(pattern);
+    if !rules.0.uses_centre {
+        return rules;
+    }
+    let Ok(i) = searched::SEARCHED.binary_search_by_key(&pattern.0, |e| e.0) else {
+        return rules;
+    };
+    let cells: Vec<LocalCell> = searched::SEARCHED[i]
+        .1
+        .iter()
+        .map(|&(kind, nodes)| LocalCell { kind, nodes })
+        .collect();
+    match verify(pattern, &cells, false) {
+        Ok(q) => (
+            build::Candidate {
+                rule: build::Rule::Search,
+                cells,
+                uses_centre: false,
+            },
+            q,
+        ),
+        Err(_) => rules,
+    }
 }
 
 fn build_table() -> Table {

@@ -193,8 +193,13 @@ fn every_valid_pattern_tiles_the_octant_conformingly() {
     // Every (axis, in-plane pattern) of the 17 valid face patterns occurs.
     assert_eq!(seen.len(), 3 * 17);
     eprintln!("transition census: {census:?}");
-    assert!(census.min_scaled_jacobian > 0.07, "{census:?}");
-    assert!(census.without_centre >= 390, "{census:?}");
+    // The quality floor holds everywhere (the centre star's worst is 0.365),
+    // and the search leaves the centre node to under a quarter of the patterns.
+    assert!(
+        census.min_scaled_jacobian >= build::QUALITY_FLOOR,
+        "{census:?}"
+    );
+    assert!(census.without_centre >= 4800, "{census:?}");
 }
 
 /// The volume of a cell with planar faces, split into tetrahedra from node 0
@@ -494,4 +499,10 @@ fn harmonise_fine_neighbours(fine: &mut [Placed], axis: usize) {
         // and the unions only copy points with the same coordinate along `axis`.
         assert_eq!(face_points(f.pattern, Face { axis, side: 0 }), 0);
     }
+}
+
+#[test]
+fn the_precomputed_search_table_is_what_the_search_gives() {
+    // Reproducibility of `searched.rs` (and the search's determinism).
+    assert_eq!(search::table_source(), include_str!("searched.rs"));
 }
