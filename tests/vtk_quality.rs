@@ -1,0 +1,169 @@
+//! Our quality measures against VTK's own, on meshes VTK built and wrote.
+//!
+//! `scripts/vtk_quality_fixtures.py` generated `tests/data/vtk_quality/*.{vtu,json}` with
+//! VTK 9.7: every cell type ideal, randomly perturbed, inverted and warped. The JSON holds
+//! the exact points and cells of the written .vtu and vtkMeshQuality's / vtkCellSizeFilter's
+//! numbers. Here we rebuild the mesh from the JSON and require the same scaled Jacobian
+//! per cell and the same minimum per type (to 1e-9; the issue asks 1e-6, we measure ~1e-15)
+//! and the same number of inverted cells.
+
+use roimesh::quality::aspect_ratio::tet_aspect_ratio;
+use roimesh::quality::{evaluate_cells, QualityReport, DEFAULT_POOR_THRESHOLD};
+use roimesh::{Cell, CellKind, Point, VolumeMesh};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+#[derive(Deserialize)]
+struct Fixture {
+    vtk_version: String,
+    points: Vec<[f64; 3]>,
+    cells: Vec<FixtureCell>,
+    scaled_jacobian: Vec<f64>,
+    volume: Vec<f64>,
+    tet_aspect_gamma: Vec<Option<f64>>,
+    summary: BTreeMap<String, TypeSummary>,
+}
+
+#[derive(Deserialize)]
+struct FixtureCell {
+    vtk_type: i64,
+    nodes: Vec<u32>,
+    label: String,
+}
+
+#[derive(Deserialize)]
+struct TypeSummary {
+    count: usize,
+    min_scaled_jacobian: f64,
+    inverted_by_volume: usize,
+    inverted_by_scaled_jacobian: usize,
+}
+
+const FIXTURES: [&str; 5] = ["hexahedron", "prism", "pyramid", "tetrahedron", "mixed"];
+
+fn load(name: &str) -> (Fixture, VolumeMesh) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/vtk_quality")
+        .join(format!("{name}.json"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
+    let fixture: Fixture = serde_json::from_str(&text).unwrap();
+    assert!(
+        fixture.vtk_version.starts_with('9'),
+        "{}",
+        fixture.vtk_version
+    );
+    let points = fixture
+        .points
+        .iter()
+        .map(|&[x, y, z]| Point::new(x, y, z))
+        .collect();
+    let cells = fixture
+        .cells
+        .iter()
+        .map(|c| {
+            let kind = CellKind::from_vtk_type(c.vtk_type).expect("a 3D cell type");
+            Cell::new(kind, &c.nodes).expect("node count")
+        })
+        .collect();
+    let mesh = VolumeMesh::new(points, cells);
+    mesh.check_topology().unwrap();
+    (fixture, mesh)
+}
+
+#[test]
+fn scaled_jacobian_of_every_cell_equals_vtk() {
+    for name in FIXTURES {
+        let (fixture, mesh) = load(name);
+        let cells = evaluate_cells(&mesh, DEFAULT_POOR_THRESHOLD);
+        let mut worst: f64 = 0.0;
+        for (i, (ours, vtk)) in cells.iter().zip(&fixture.scaled_jacobian).enumerate() {
+            let diff = (ours.scaled_jacobian - vtk).abs();
+            assert!(
+                diff <= 1e-9,
+                "{name} cell {i} ({:?}, {}): ours {} VTK {vtk}",
+                ours.kind,
+                fixture.cells[i].label,
+                ours.scaled_jacobian
+            );
+            worst = worst.max(diff);
+        }
+        eprintln!("{name}: largest scaled Jacobian difference to VTK {worst:.2e}");
+    }
+}
+
+#[test]
+fn volume_of_every_cell_equals_vtk_cell_size_filter() {
+    for name in FIXTURES {
+        let (fixture, mesh) = load(name);
+        let cells = evaluate_cells(&mesh, DEFAULT_POOR_THRESHOLD);
+        for (i, (ours, vtk)) in cells.iter().zip(&fixture.volume).enumerate() {
+            assert!(
+                (ours.volume - vtk).abs() <= 1e-9 * vtk.abs().max(1.0),
+                "{name} cell {i} ({:?}, {}): ours {} VTK {vtk}",
+                ours.kind,
+                fixture.cells[i].label,
+                ours.volume
+            );
+        }
+    }
+}
+
+#[test]
+fn report_gives_vtk_minimum_and_inverted_counts_per_type() {
+    for name in FIXTURES {
+        let (fixture, mesh) = load(name);
+        let report = QualityReport::evaluate(&mesh, DEFAULT_POOR_THRESHOLD);
+        assert_eq!(report.elements, fixture.cells.len());
+        assert_eq!(report.by_type.len(), fixture.summary.len(), "{name}");
+        for (type_name, vtk) in &fixture.summary {
+            let ours = report
+                .by_type
+                .iter()
+                .find(|(kind, _)| kind.name() == type_name)
+                .map(|(_, t)| t)
+                .unwrap_or_else(|| panic!("{name}: no {type_name} in our report"));
+            assert_eq!(ours.count, vtk.count, "{name} {type_name}");
+            assert!(
+                (ours.scaled_jacobian.min - vtk.min_scaled_jacobian).abs() <= 1e-9,
+                "{name} {type_name}: min scaled Jacobian ours {} VTK {}",
+                ours.scaled_jacobian.min,
+                vtk.min_scaled_jacobian
+            );
+            assert_eq!(
+                ours.inverted_by_scaled_jacobian, vtk.inverted_by_scaled_jacobian,
+                "{name} {type_name}: inverted by scaled Jacobian"
+            );
+            assert_eq!(
+                ours.nonpositive_volume, vtk.inverted_by_volume,
+                "{name} {type_name}: inverted by volume"
+            );
+            // Every cell VTK calls inverted is invalid by corner det J as well.
+            assert!(ours.invalid >= vtk.inverted_by_volume, "{name} {type_name}");
+        }
+        // The fixtures do contain inverted cells of every type.
+        assert!(report.inverted_by_scaled_jacobian > 0 && report.nonpositive_volume > 0);
+    }
+}
+
+#[test]
+fn tetrahedron_arc_equals_vtk_aspect_gamma_for_positive_volume() {
+    let (fixture, mesh) = load("tetrahedron");
+    let mut compared = 0;
+    for (i, cell) in mesh.cells.iter().enumerate() {
+        let corners = mesh.cell_points(cell);
+        let ours = tet_aspect_ratio(corners.points());
+        let gamma = fixture.tet_aspect_gamma[i].expect("a tetrahedron");
+        if fixture.volume[i] > 0.0 {
+            assert!(
+                (ours - gamma).abs() <= 1e-9 * gamma,
+                "cell {i}: {ours} vs {gamma}"
+            );
+            compared += 1;
+        } else {
+            // VTK takes |V|; 3.3.6's ARC uses the signed volume, so inverted is +∞.
+            assert_eq!(ours, f64::INFINITY);
+        }
+    }
+    assert!(compared > 20);
+}
