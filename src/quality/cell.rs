@@ -115,4 +115,39 @@ mod tests {
         assert_eq!(ok.class, CellClass::Good);
         assert_eq!(at_ratio(30.5).class, CellClass::Poor);
     }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Every measure but volume is invariant under rotation, uniform scaling and
+        /// translation; volume scales with s³ and det J with s³ too.
+        #[test]
+        fn measures_are_similarity_invariant(
+            kind_index in 0usize..4,
+            jitter in proptest::collection::vec(-0.2f64..0.2, 24),
+            axis in proptest::collection::vec(-1.0f64..1.0, 3),
+            angle in 0.0f64..std::f64::consts::TAU,
+            scale in 0.01f64..100.0,
+            shift in proptest::collection::vec(-1e3f64..1e3, 3),
+        ) {
+            let (kind, mut pts) = reference_cells()[kind_index].clone();
+            for (i, q) in pts.iter_mut().enumerate() {
+                q.coords += nalgebra::Vector3::new(jitter[3 * i], jitter[3 * i + 1], jitter[3 * i + 2]);
+            }
+            let axis = nalgebra::Vector3::new(axis[0], axis[1], axis[2] + 1e-3);
+            let rotation = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+            let shift = nalgebra::Vector3::new(shift[0], shift[1], shift[2]);
+            let moved: Vec<Point> = pts.iter().map(|q| Point::from(rotation * q.coords * scale + shift)).collect();
+            let a = evaluate_cell(kind, &pts, DEFAULT_POOR_THRESHOLD);
+            let b = evaluate_cell(kind, &moved, DEFAULT_POOR_THRESHOLD);
+            let close = |x: f64, y: f64| (x - y).abs() <= 1e-7 * x.abs().max(1.0);
+            prop_assert_eq!(a.class, b.class);
+            prop_assert!(close(a.scaled_jacobian, b.scaled_jacobian), "{} {}", a.scaled_jacobian, b.scaled_jacobian);
+            prop_assert!(close(a.jacobian_ratio, b.jacobian_ratio));
+            prop_assert!(close(a.aspect_ratio, b.aspect_ratio));
+            prop_assert!(close(a.worst_warping_factor, b.worst_warping_factor));
+            prop_assert!(close(a.volume * scale.powi(3), b.volume));
+            prop_assert!(close(a.min_det_j * scale.powi(3), b.min_det_j));
+        }
+    }
 }
