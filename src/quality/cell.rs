@@ -118,6 +118,21 @@ mod tests {
 
     use proptest::prelude::*;
 
+    #[test]
+    fn collapsed_cells_are_invalid_without_nan() {
+        for kind in CellKind::ALL {
+            let pts = vec![Point::new(1.0, 2.0, 3.0); kind.node_count()];
+            let q = evaluate_cell(kind, &pts, DEFAULT_POOR_THRESHOLD);
+            assert_eq!(q.class, CellClass::Invalid, "{kind:?}");
+            assert_eq!(q.volume, 0.0);
+            assert_eq!(q.jacobian_ratio, f64::NEG_INFINITY);
+            assert_eq!(q.aspect_ratio, f64::INFINITY);
+            for v in [q.scaled_jacobian, q.worst_warping_factor, q.min_det_j] {
+                assert!(!v.is_nan(), "{kind:?}: {q:?}");
+            }
+        }
+    }
+
     proptest! {
         /// Every measure but volume is invariant under rotation, uniform scaling and
         /// translation; volume scales with s³ and det J with s³ too.
