@@ -1,0 +1,337 @@
+//! Test shapes built in code: closed, 2-manifold, outward-oriented triangle
+//! surfaces with known volumes, for the tests of every stage (the project's
+//! tests never depend on files outside the repository).
+
+use super::TriangleSurface;
+use crate::mesh::Point;
+use nalgebra::Vector3;
+use std::collections::HashMap;
+use std::f64::consts::PI;
+
+/// A latitude–longitude sphere: `n_lat` bands (≥ 2) between the poles, `n_lon`
+/// meridians (≥ 3). Its triangles are uneven (slivers near the poles), unlike
+/// [`icosphere`].
+pub fn uv_sphere(centre: Point, radius: f64, n_lat: usize, n_lon: usize) -> TriangleSurface {
+    let n_lat = n_lat.max(2);
+    let n_lon = n_lon.max(3);
+    let mut vertices = vec![centre + Vector3::new(0.0, 0.0, radius)];
+    for i in 1..n_lat {
+        let theta = PI * i as f64 / n_lat as f64;
+        for j in 0..n_lon {
+            let phi = 2.0 * PI * j as f64 / n_lon as f64;
+            vertices.push(
+                centre
+                    + radius
+                        * Vector3::new(
+                            theta.sin() * phi.cos(),
+                            theta.sin() * phi.sin(),
+                            theta.cos(),
+                        ),
+            );
+        }
+    }
+    vertices.push(centre - Vector3::new(0.0, 0.0, radius));
+    let south = (vertices.len() - 1) as u32;
+    let ring = |i: usize, j: usize| (1 + (i - 1) * n_lon + j % n_lon) as u32;
+    let mut triangles = Vec::new();
+    for j in 0..n_lon {
+        triangles.push([0, ring(1, j), ring(1, j + 1)]);
+    }
+    for i in 1..n_lat - 1 {
+        for j in 0..n_lon {
+            let (a0, a1, b0, b1) = (
+                ring(i, j),
+                ring(i, j + 1),
+                ring(i + 1, j),
+                ring(i + 1, j + 1),
+            );
+            triangles.push([a0, b0, b1]);
+            triangles.push([a0, b1, a1]);
+        }
+    }
+    for j in 0..n_lon {
+        triangles.push([south, ring(n_lat - 1, j + 1), ring(n_lat - 1, j)]);
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
+/// A geodesic sphere: the icosahedron with every triangle split in four
+/// `subdivisions` times, vertices pushed onto the sphere. 20·4^s triangles,
+/// 10·4^s + 2 vertices, nearly equilateral everywhere.
+pub fn icosphere(centre: Point, radius: f64, subdivisions: u32) -> TriangleSurface {
+    let unit = unit_icosphere(subdivisions);
+    TriangleSurface::new(
+        unit.vertices
+            .iter()
+            .map(|p| centre + radius * p.coords)
+            .collect(),
+        unit.triangles,
+    )
+}
+
+fn unit_icosphere(subdivisions: u32) -> TriangleSurface {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut vertices: Vec<Point> = [
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
+    ]
+    .iter()
+    .map(|&[x, y, z]| Point::from(Vector3::new(x, y, z).normalize()))
+    .collect();
+    let mut triangles: Vec<[u32; 3]> = vec![
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ];
+    // Each face of a convex polyhedron around the origin faces outwards when
+    // its normal agrees with its centroid's direction.
+    for tri in &mut triangles {
+        let [a, b, c] = tri.map(|v| vertices[v as usize]);
+        if (b - a)
+            .cross(&(c - a))
+            .dot(&(a.coords + b.coords + c.coords))
+            < 0.0
+        {
+            tri.swap(1, 2);
+        }
+    }
+    for _ in 0..subdivisions {
+        let mut midpoint: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut mid = |a: u32, b: u32, vertices: &mut Vec<Point>| -> u32 {
+            *midpoint.entry((a.min(b), a.max(b))).or_insert_with(|| {
+                let m = (vertices[a as usize].coords + vertices[b as usize].coords).normalize();
+                vertices.push(Point::from(m));
+                (vertices.len() - 1) as u32
+            })
+        };
+        let mut next = Vec::with_capacity(triangles.len() * 4);
+        for &[a, b, c] in &triangles {
+            let ab = mid(a, b, &mut vertices);
+            let bc = mid(b, c, &mut vertices);
+            let ca = mid(c, a, &mut vertices);
+            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        triangles = next;
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
+/// A torus around the z axis through the origin: tube centre radius
+/// `major`, tube radius `minor`, `n` segments around z and `m` around the tube.
+/// Its enclosed volume tends to 2π²·major·minor².
+pub fn torus(major: f64, minor: f64, n: usize, m: usize) -> TriangleSurface {
+    let (n, m) = (n.max(3), m.max(3));
+    let mut vertices = Vec::with_capacity(n * m);
+    for i in 0..n {
+        let u = 2.0 * PI * i as f64 / n as f64;
+        for j in 0..m {
+            let v = 2.0 * PI * j as f64 / m as f64;
+            let ring = major + minor * v.cos();
+            vertices.push(Point::new(ring * u.cos(), ring * u.sin(), minor * v.sin()));
+        }
+    }
+    let id = |i: usize, j: usize| ((i % n) * m + j % m) as u32;
+    let mut triangles = Vec::with_capacity(2 * n * m);
+    for i in 0..n {
+        for j in 0..m {
+            // ∂P/∂u × ∂P/∂v points out of the tube, so triangles that turn
+            // from the u direction towards the v direction face outwards.
+            triangles.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+            triangles.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+        }
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
+/// The surface of an axis-aligned box: 8 vertices, 12 triangles.
+pub fn box_surface(min: Point, max: Point) -> TriangleSurface {
+    let corner = |i: usize| {
+        Point::new(
+            if i & 1 == 0 { min.x } else { max.x },
+            if i & 2 == 0 { min.y } else { max.y },
+            if i & 4 == 0 { min.z } else { max.z },
+        )
+    };
+    let vertices = (0..8).map(corner).collect();
+    // Corner i has bit 0 = x, bit 1 = y, bit 2 = z; each face counter-clockwise seen from outside.
+    let quads = [
+        [0, 2, 3, 1], // z = min
+        [4, 5, 7, 6], // z = max
+        [0, 1, 5, 4], // y = min
+        [2, 6, 7, 3], // y = max
+        [0, 4, 6, 2], // x = min
+        [1, 3, 7, 5], // x = max
+    ];
+    let mut triangles = Vec::with_capacity(12);
+    for [a, b, c, d] in quads {
+        triangles.push([a, b, c]);
+        triangles.push([a, c, d]);
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
+/// Two disjoint icospheres of the same radius (two components).
+pub fn two_spheres(
+    centre_a: Point,
+    centre_b: Point,
+    radius: f64,
+    subdivisions: u32,
+) -> TriangleSurface {
+    let mut s = icosphere(centre_a, radius, subdivisions);
+    let b = icosphere(centre_b, radius, subdivisions);
+    let offset = s.vertices.len() as u32;
+    s.vertices.extend(b.vertices);
+    s.triangles
+        .extend(b.triangles.iter().map(|t| t.map(|v| v + offset)));
+    s
+}
+
+/// A brain-like phantom with folds: an icosphere whose radius is modulated,
+/// r(θ, φ) = R·(1 + a·sin(kθ)·sin(kφ)) (θ from +z, φ around z). For a < 1 the
+/// surface is star-shaped around the centre, hence free of self-intersections;
+/// `folds` = k must be an integer so r is continuous across φ = ±π.
+pub fn folded_sphere(
+    centre: Point,
+    radius: f64,
+    amplitude: f64,
+    folds: u32,
+    subdivisions: u32,
+) -> TriangleSurface {
+    let unit = unit_icosphere(subdivisions);
+    let k = folds as f64;
+    let vertices = unit
+        .vertices
+        .iter()
+        .map(|d| {
+            let theta = d.z.clamp(-1.0, 1.0).acos();
+            let phi = d.y.atan2(d.x);
+            let r = radius * (1.0 + amplitude * (k * theta).sin() * (k * phi).sin());
+            centre + r * d.coords
+        })
+        .collect();
+    TriangleSurface::new(vertices, unit.triangles)
+}
+
+/// The exact volume inside [`folded_sphere`]'s analytic surface:
+/// V = R³/3 · (4π + 3a²π(1 + 1/(4k² − 1))) (the odd powers of the modulation integrate to zero).
+pub fn folded_sphere_volume(radius: f64, amplitude: f64, folds: u32) -> f64 {
+    let k = folds as f64;
+    radius.powi(3) / 3.0
+        * (4.0 * PI + 3.0 * amplitude * amplitude * PI * (1.0 + 1.0 / (4.0 * k * k - 1.0)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::surface::validate;
+
+    /// Closed, manifold, consistent, outward (validation neither fails nor flips), one component.
+    fn assert_solid(s: &TriangleSurface, components: usize) -> f64 {
+        let v = validate(s.clone()).expect("a valid closed surface");
+        assert!(!v.report.flipped, "must be outward");
+        assert_eq!(v.report.merged_vertices, 0, "no duplicate vertices");
+        assert_eq!(v.report.components, components);
+        assert_eq!(&v.surface, s, "validation must not change a clean shape");
+        v.report.enclosed_volume
+    }
+
+    fn close(got: f64, want: f64, rel: f64) {
+        assert!(
+            (got - want).abs() <= rel * want.abs(),
+            "got {got}, want {want} (±{rel})"
+        );
+    }
+
+    #[test]
+    fn uv_sphere_is_solid_with_the_ball_volume() {
+        let s = uv_sphere(Point::new(1., -1., 2.), 3.0, 40, 80);
+        assert_eq!(s.vertices.len(), 39 * 80 + 2);
+        assert_eq!(s.triangles.len(), 2 * 80 * 39);
+        close(assert_solid(&s, 1), 4.0 / 3.0 * PI * 27.0, 0.005);
+    }
+
+    #[test]
+    fn icosphere_is_solid_with_the_ball_volume_and_radius() {
+        let c = Point::new(0.5, 0.0, -2.0);
+        let s = icosphere(c, 2.0, 4);
+        assert_eq!(s.triangles.len(), 20 * 256);
+        assert_eq!(s.vertices.len(), 10 * 256 + 2);
+        for p in &s.vertices {
+            assert!(((p - c).norm() - 2.0).abs() < 1e-12);
+        }
+        close(assert_solid(&s, 1), 4.0 / 3.0 * PI * 8.0, 0.005);
+        // Euler characteristic of a sphere.
+        let v = s.vertices.len() as i64;
+        let f = s.triangles.len() as i64;
+        assert_eq!(v - 3 * f / 2 + f, 2);
+    }
+
+    #[test]
+    fn torus_is_solid_with_the_torus_volume() {
+        let s = torus(3.0, 1.0, 96, 48);
+        close(assert_solid(&s, 1), 2.0 * PI * PI * 3.0, 0.005);
+        // Genus 1: V − E + F = 0.
+        let v = s.vertices.len() as i64;
+        let f = s.triangles.len() as i64;
+        assert_eq!(v - 3 * f / 2 + f, 0);
+    }
+
+    #[test]
+    fn box_surface_is_solid_with_its_exact_volume() {
+        let s = box_surface(Point::new(-1., 0., 2.), Point::new(1., 3., 2.5));
+        close(assert_solid(&s, 1), 2.0 * 3.0 * 0.5, 1e-12);
+    }
+
+    #[test]
+    fn two_spheres_are_two_outward_components() {
+        let s = two_spheres(Point::new(-3., 0., 0.), Point::new(3., 0., 0.), 1.0, 3);
+        close(assert_solid(&s, 2), 2.0 * 4.0 / 3.0 * PI, 0.01);
+    }
+
+    #[test]
+    fn folded_sphere_is_solid_with_its_analytic_volume() {
+        let (r, a, k) = (60.0, 0.15, 5);
+        let s = folded_sphere(Point::new(10., 20., 30.), r, a, k, 6);
+        let v = assert_solid(&s, 1);
+        close(v, folded_sphere_volume(r, a, k), 0.005);
+        // The folds are real: the radius varies by ±a·R.
+        let radii: Vec<f64> = s
+            .vertices
+            .iter()
+            .map(|p| (p - Point::new(10., 20., 30.)).norm())
+            .collect();
+        let lo = radii.iter().cloned().fold(f64::MAX, f64::min);
+        let hi = radii.iter().cloned().fold(f64::MIN, f64::max);
+        assert!(
+            lo < r * (1.0 - 0.9 * a) && hi > r * (1.0 + 0.9 * a),
+            "{lo} {hi}"
+        );
+    }
+}
