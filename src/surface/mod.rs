@@ -33,3 +33,4 @@ impl TriangleSurface {
         ]
     }
 }
+pub mod bvh;

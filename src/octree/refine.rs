@@ -1,0 +1,259 @@
+//! Refinement under a node budget (thesis 3.3.4, first loop of algorithm 4).
+//!
+//! The thesis splits every RoI octant level by level until the node count
+//! passes the user's estimate, so it overshoots (any estimate from 703 to
+//! 2656 gave the same 2656-node mesh). Here the budget is a hard maximum on
+//! the nodes of the *final* mesh (after balancing, manifold repair,
+//! closure and template centre nodes) and is used up:
+//! 1. a background level L_bg: every leaf meeting Ω is refined to it, so the
+//!    shape survives outside the RoI. By default the deepest level whose
+//!    mesh takes at most [`BACKGROUND_SHARE`] of the budget, and never
+//!    coarser than [`DEFAULT_MIN_BACKGROUND_LEVEL`]; if even that level does
+//!    not fit, the budget is refused with that minimum;
+//! 2. the RoI octants (table 3.1: meeting a RoI and Ω) are split coarsest
+//!    level first, and within a level nearest to a RoI's core first; a whole
+//!    level is taken when it fits, otherwise the longest prefix of that
+//!    level's list that fits, found by a safeguarded interpolation/bisection
+//!    search where every trial balances and counts the final nodes exactly.
+
+use super::balance::balance;
+use super::finalize::{finalize, Finalized};
+use super::lattice::{Octant, MAX_LEVEL};
+use super::tree::{Domain, LeafInfo, Tree};
+use crate::pipeline::{PipelineError, Progress};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// The default share of the budget the background mesh may take.
+pub const BACKGROUND_SHARE: f64 = 0.3;
+/// The coarsest background level accepted as keeping the domain's shape
+/// (8 octants along each side of the root).
+pub const DEFAULT_MIN_BACKGROUND_LEVEL: u8 = 3;
+/// Leaves are never refined below this level, so that half a leaf is still
+/// a whole number of lattice units (the templates' local points).
+pub const FINEST_LEAF_LEVEL: u8 = MAX_LEVEL - 1;
+
+/// Decides which transition patterns need a centre node (from the templates).
+pub type CentreRule<'a> = &'a (dyn Fn(u32) -> bool + Sync);
+
+/// Timing and size of one stage.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StageFigures {
+    pub name: &'static str,
+    pub nodes: usize,
+    pub elements: usize,
+    pub seconds: f64,
+}
+
+/// The refined, balanced octree and what it took.
+#[derive(Debug)]
+pub struct Refined {
+    pub tree: Tree,
+    pub finalized: Finalized,
+    pub node_count: usize,
+    pub background_level: u8,
+    pub finest_level: u8,
+    /// The full RoI levels taken, and whether a last level was taken in part.
+    pub partial_level: bool,
+    pub trials: usize,
+    pub stages: Vec<StageFigures>,
+}
+
+struct State {
+    tree: Tree,
+    finalized: Finalized,
+    count: usize,
+}
+
+fn evaluate(
+    tree: Tree,
+    finalize_progress: &Progress,
+    centre: CentreRule,
+) -> Result<State, PipelineError> {
+    let finalized = finalize(&tree, finalize_progress)?;
+    let count = finalized.node_count(centre);
+    Ok(State {
+        tree,
+        finalized,
+        count,
+    })
+}
+
+/// Refines every leaf meeting Ω to `level`, then balances.
+fn uniform_to(
+    tree: &mut Tree,
+    domain: &Domain,
+    level: u8,
+    progress: &Progress,
+) -> Result<(), PipelineError> {
+    let mut created_all = Vec::new();
+    loop {
+        progress.checkpoint()?;
+        let todo: Vec<Octant> = tree
+            .leaves()
+            .into_iter()
+            .filter(|(o, i)| i.meets_domain() && o.level < level)
+            .map(|(o, _)| o)
+            .collect();
+        if todo.is_empty() {
+            break;
+        }
+        created_all.extend(tree.split_all(domain, &todo));
+    }
+    balance(tree, domain, created_all, progress)?;
+    Ok(())
+}
+
+/// Runs the budgeted refinement. `background` overrides the default L_bg.
+pub fn refine(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<Refined, PipelineError> {
+    let start = Instant::now();
+    let mut stages = Vec::new();
+    let mut trials = 0;
+    progress.report("background", 0.0)?;
+    let mut tree = Tree::new(domain.classify_root());
+    let first_level = background
+        .unwrap_or(DEFAULT_MIN_BACKGROUND_LEVEL)
+        .min(FINEST_LEAF_LEVEL);
+    uniform_to(&mut tree, domain, first_level, progress)?;
+    let mut state = evaluate(tree, progress, centre)?;
+    trials += 1;
+    if state.count > budget {
+        return Err(PipelineError::BudgetTooSmall {
+            budget,
+            minimum: state.count,
+        });
+    }
+    let mut background_level = first_level;
+    if background.is_none() {
+        while background_level < FINEST_LEAF_LEVEL {
+            progress.report("background", 0.5)?;
+            let mut next = state.tree.clone();
+            uniform_to(&mut next, domain, background_level + 1, progress)?;
+            let candidate = evaluate(next, progress, centre)?;
+            trials += 1;
+            if candidate.count as f64 > BACKGROUND_SHARE * budget as f64 {
+                break;
+            }
+            state = candidate;
+            background_level += 1;
+        }
+    }
+    stages.push(StageFigures {
+        name: "background",
+        nodes: state.count,
+        elements: state.finalized.leaves.len(),
+        seconds: start.elapsed().as_secs_f64(),
+    });
+
+    let start = Instant::now();
+    let mut finest_level = background_level;
+    let mut partial_level = false;
+    loop {
+        let leaves = state.tree.leaves();
+        let Some(level) = leaves
+            .iter()
+            .filter(|(o, i)| i.is_roi_candidate() && o.level < FINEST_LEAF_LEVEL)
+            .map(|(o, _)| o.level)
+            .min()
+        else {
+            break;
+        };
+        progress.report(
+            "refinement",
+            (state.count as f64 / budget as f64).clamp(0.0, 1.0),
+        )?;
+        let mut candidates: Vec<(f64, Octant, LeafInfo)> = leaves
+            .par_iter()
+            .filter(|(o, i)| i.is_roi_candidate() && o.level == level)
+            .map(|(o, i)| {
+                let c = domain.lattice.bounds(o).centre();
+                let d = domain
+                    .rois
+                    .iter()
+                    .enumerate()
+                    .filter(|(r, _)| i.roi & (1 << r) != 0)
+                    .map(|(_, roi)| roi.core_distance(&c))
+                    .fold(f64::INFINITY, f64::min);
+                (d, *o, *i)
+            })
+            .collect();
+        candidates.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.key().cmp(&b.1.key())));
+        let children: Vec<[LeafInfo; 8]> = candidates
+            .par_iter()
+            .map(|(_, o, i)| domain.classify_children(i, o))
+            .collect();
+        // The tree with the first `p` candidates split, grown from the accepted `base` (prefix `from`).
+        let grow = |base: &Tree, from: usize, p: usize| -> Result<State, PipelineError> {
+            let mut tree = base.clone();
+            let mut created = Vec::new();
+            for (k, (_, o, _)) in candidates.iter().enumerate().take(p).skip(from) {
+                if tree.leaf(o).is_some() {
+                    tree.split(o, children[k]);
+                    created.extend(o.children());
+                }
+            }
+            balance(&mut tree, domain, created, progress)?;
+            evaluate(tree, progress, centre)
+        };
+        let n = candidates.len();
+        let full = grow(&state.tree, 0, n)?;
+        trials += 1;
+        if full.count <= budget {
+            state = full;
+            finest_level = level + 1;
+            continue;
+        }
+        // Largest prefix that fits: lo fits, hi does not.
+        let (mut lo, mut hi) = (0usize, n);
+        let mut hi_count = full.count;
+        let tolerance = (budget / 200).max(8);
+        let mut round = 0;
+        while hi - lo > 1 && budget - state.count > tolerance {
+            progress.checkpoint()?;
+            let p = if round % 2 == 0 {
+                let frac = (budget - state.count) as f64 / (hi_count - state.count).max(1) as f64;
+                lo + ((hi - lo) as f64 * frac).floor() as usize
+            } else {
+                lo + (hi - lo) / 2
+            }
+            .clamp(lo + 1, hi - 1);
+            round += 1;
+            let trial = grow(&state.tree, lo, p)?;
+            trials += 1;
+            if trial.count <= budget {
+                lo = p;
+                state = trial;
+            } else {
+                hi = p;
+                hi_count = trial.count;
+            }
+        }
+        if lo > 0 {
+            finest_level = level + 1;
+            partial_level = true;
+        }
+        break;
+    }
+    stages.push(StageFigures {
+        name: "refinement",
+        nodes: state.count,
+        elements: state.finalized.leaves.len(),
+        seconds: start.elapsed().as_secs_f64(),
+    });
+    Ok(Refined {
+        node_count: state.count,
+        tree: state.tree,
+        finalized: state.finalized,
+        background_level,
+        finest_level,
+        partial_level,
+        trials,
+        stages,
+    })
+}

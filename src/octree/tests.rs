@@ -1,0 +1,129 @@
+//! Tests of the octree stages before the templates: balance, budget, determinism.
+
+use super::balance::is_balanced;
+use super::refine::{refine, Refined, DEFAULT_MIN_BACKGROUND_LEVEL};
+use super::test_shapes;
+use super::tree::Domain;
+use super::Lattice;
+use crate::pipeline::{PipelineError, Progress, RoiSpec};
+use crate::roi::Roi;
+use crate::surface::bvh::Bvh;
+use crate::surface::TriangleSurface;
+
+fn no_centres(_: u32) -> bool {
+    false
+}
+
+pub(crate) fn run(
+    surface: &TriangleSurface,
+    rois: &[RoiSpec],
+    budget: usize,
+    background: Option<u8>,
+) -> Result<Refined, PipelineError> {
+    let bvh = Bvh::build(surface);
+    let rois: Vec<Roi> = rois
+        .iter()
+        .enumerate()
+        .map(|(i, r)| Roi::from_spec(r, i).unwrap())
+        .collect();
+    let b = bvh.bounds();
+    let domain = Domain {
+        lattice: Lattice::new(b.min, b.max, false),
+        surface: &bvh,
+        rois: &rois,
+    };
+    refine(
+        &domain,
+        budget,
+        background,
+        &no_centres,
+        &Progress::silent(),
+    )
+}
+
+fn small_ball() -> RoiSpec {
+    RoiSpec::Sphere {
+        centre: [0.3, 0.2, 0.1],
+        radius: 0.35,
+    }
+}
+
+#[test]
+fn refined_tree_is_one_irregular_and_within_budget() {
+    let s = test_shapes::sphere([0.0; 3], 1.0);
+    for budget in [3_000, 12_000, 40_000] {
+        let r = run(&s, &[small_ball()], budget, None).unwrap();
+        assert!(is_balanced(&r.tree), "budget {budget}");
+        assert!(r.node_count <= budget, "{} > {budget}", r.node_count);
+        assert!(
+            r.node_count as f64 >= 0.85 * budget as f64,
+            "only {} of {budget}",
+            r.node_count
+        );
+        assert_eq!(r.node_count, r.finalized.nodes.len());
+    }
+}
+
+#[test]
+fn roi_leaves_are_the_finest() {
+    let s = test_shapes::torus(1.0, 0.35);
+    let roi = RoiSpec::Box {
+        min: [0.6, -0.3, -0.4],
+        max: [1.4, 0.3, 0.4],
+    };
+    let r = run(&s, &[roi], 20_000, None).unwrap();
+    let roi_min = r
+        .finalized
+        .leaves
+        .iter()
+        .filter(|(_, i)| i.roi != 0)
+        .map(|(o, _)| o.level)
+        .min()
+        .unwrap();
+    let rest_max = r
+        .finalized
+        .leaves
+        .iter()
+        .filter(|(_, i)| i.roi == 0)
+        .map(|(o, _)| o.level)
+        .max()
+        .unwrap();
+    assert!(roi_min >= rest_max, "RoI {roi_min} < rest {rest_max}");
+    assert!(r.finest_level > r.background_level + 1);
+}
+
+#[test]
+fn too_small_a_budget_is_refused_with_the_background_minimum() {
+    let s = test_shapes::sphere([0.0; 3], 1.0);
+    // The minimum is the node count of the coarsest faithful mesh: the
+    // default minimum background level alone, which a large budget reports.
+    let minimum = run(&s, &[], 1_000_000, Some(DEFAULT_MIN_BACKGROUND_LEVEL))
+        .unwrap()
+        .node_count;
+    assert!(minimum > 100, "{minimum}");
+    match run(&s, &[small_ball()], minimum - 1, None) {
+        Err(PipelineError::BudgetTooSmall { budget, minimum: m }) => {
+            assert_eq!(budget, minimum - 1);
+            assert_eq!(m, minimum);
+        }
+        other => panic!("expected BudgetTooSmall, got {other:?}"),
+    }
+    assert!(run(&s, &[small_ball()], minimum, None).is_ok());
+}
+
+#[test]
+fn same_tree_whatever_the_thread_count() {
+    let s = test_shapes::folded_phantom();
+    let go = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| run(&s, &[small_ball()], 15_000, None).unwrap())
+    };
+    let a = go(1);
+    let b = go(2);
+    assert_eq!(a.finalized.leaves, b.finalized.leaves);
+    assert_eq!(a.finalized.patterns, b.finalized.patterns);
+    assert_eq!(a.node_count, b.node_count);
+}

@@ -1,0 +1,728 @@
+//! A bounding-volume hierarchy over the triangles of a closed surface: the
+//! spatial index that replaces the thesis' per-octant face lists (3.3.3).
+//!
+//! The thesis' mesher tests every face of Ω_s (or of the parent's face list)
+//! against each new octant and casts its inside/outside ray against all faces,
+//! so its time grows with the input's triangle count (3.3.4). Here every query
+//! walks a BVH: an overlap query costs O(log n + k) for the k triangles whose
+//! boxes meet the query box, and the "does anything overlap" query stops at
+//! the first hit.
+//!
+//! Hand-written rather than parry3d-f64: we need an *exact* triangle–box
+//! overlap (separating axes, Akenine-Möller 2001) inside the traversal, ray
+//! parity with a degeneracy flag, and no conversion of the surface into
+//! another crate's types; the whole index is ~300 lines and tested below.
+
+use crate::mesh::Point;
+use crate::surface::TriangleSurface;
+use nalgebra::Vector3;
+
+type V3 = Vector3<f64>;
+
+/// An axis-aligned box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: V3,
+    pub max: V3,
+}
+
+impl Aabb {
+    pub fn empty() -> Aabb {
+        Aabb {
+            min: V3::repeat(f64::INFINITY),
+            max: V3::repeat(f64::NEG_INFINITY),
+        }
+    }
+    pub fn new(min: V3, max: V3) -> Aabb {
+        Aabb { min, max }
+    }
+    #[inline]
+    pub fn grow(&mut self, p: &V3) {
+        self.min = self.min.inf(p);
+        self.max = self.max.sup(p);
+    }
+    #[inline]
+    pub fn merge(&mut self, other: &Aabb) {
+        self.min = self.min.inf(&other.min);
+        self.max = self.max.sup(&other.max);
+    }
+    #[inline]
+    pub fn overlaps(&self, other: &Aabb) -> bool {
+        (0..3).all(|a| self.min[a] <= other.max[a] && other.min[a] <= self.max[a])
+    }
+    #[inline]
+    pub fn centre(&self) -> V3 {
+        (self.min + self.max) * 0.5
+    }
+    /// Squared distance from `p` to the box (0 inside).
+    #[inline]
+    pub fn distance_squared(&self, p: &V3) -> f64 {
+        let mut d = 0.0;
+        for a in 0..3 {
+            let v = if p[a] < self.min[a] {
+                self.min[a] - p[a]
+            } else if p[a] > self.max[a] {
+                p[a] - self.max[a]
+            } else {
+                0.0
+            };
+            d += v * v;
+        }
+        d
+    }
+    /// Parametric entry/exit of the ray `o + t d` (t ≥ 0); `None` when it misses.
+    #[inline]
+    fn ray_interval(&self, origin: &V3, inv_dir: &V3) -> Option<(f64, f64)> {
+        let mut t0 = 0.0f64;
+        let mut t1 = f64::INFINITY;
+        for a in 0..3 {
+            if !inv_dir[a].is_finite() {
+                // Parallel to this slab: inside it or a miss (avoids 0·∞ = NaN).
+                if origin[a] < self.min[a] || origin[a] > self.max[a] {
+                    return None;
+                }
+                continue;
+            }
+            let ta = (self.min[a] - origin[a]) * inv_dir[a];
+            let tb = (self.max[a] - origin[a]) * inv_dir[a];
+            let (lo, hi) = if ta <= tb { (ta, tb) } else { (tb, ta) };
+            t0 = t0.max(lo);
+            t1 = t1.min(hi);
+            if t0 > t1 {
+                return None;
+            }
+        }
+        Some((t0, t1))
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Node {
+    bounds: Aabb,
+    /// Leaf: first triangle slot; inner: index of the right child (the left is the next node).
+    first_or_right: u32,
+    /// Number of triangles for a leaf, 0 for an inner node.
+    count: u32,
+}
+
+/// The BVH: triangles reordered into leaf order, plus the node array.
+#[derive(Clone, Debug)]
+pub struct Bvh {
+    nodes: Vec<Node>,
+    /// Triangle corners in leaf order (a copy, so traversal touches contiguous memory).
+    corners: Vec<[V3; 3]>,
+    /// The input index of each stored triangle.
+    original: Vec<u32>,
+    bounds: Aabb,
+}
+
+const LEAF_SIZE: usize = 4;
+
+/// Ray directions for the inside test: fixed, irrational-looking, none parallel
+/// to an axis or to a lattice diagonal, so octree lattice points and the
+/// axis-aligned faces of test shapes never make every ray degenerate.
+const RAY_DIRECTIONS: [[f64; 3]; 7] = [
+    [0.5773, 0.6132, 0.5391],
+    [-0.7023, 0.3317, 0.6245],
+    [0.2113, -0.8421, 0.4961],
+    [0.6661, 0.1234, -0.7355],
+    [-0.3141, -0.5926, -0.7418],
+    [0.9013, -0.3111, 0.3013],
+    [-0.1618, 0.9732, -0.1635],
+];
+
+impl Bvh {
+    /// Builds the hierarchy in O(n log n): median split of the triangle
+    /// centroids along the longest axis of their bounds (`select_nth_unstable`).
+    pub fn build(surface: &TriangleSurface) -> Bvh {
+        let n = surface.triangles.len();
+        let tri_corners: Vec<[V3; 3]> = (0..n)
+            .map(|t| surface.triangle(t).map(|p| p.coords))
+            .collect();
+        let mut items: Vec<(u32, V3)> = tri_corners
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (i as u32, (c[0] + c[1] + c[2]) / 3.0))
+            .collect();
+        let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 2);
+        if n > 0 {
+            build_node(&mut nodes, &mut items, 0, &tri_corners);
+        } else {
+            nodes.push(Node {
+                bounds: Aabb::empty(),
+                first_or_right: 0,
+                count: 0,
+            });
+        }
+        let original: Vec<u32> = items.iter().map(|(i, _)| *i).collect();
+        let corners = original.iter().map(|&i| tri_corners[i as usize]).collect();
+        let bounds = nodes[0].bounds;
+        Bvh {
+            nodes,
+            corners,
+            original,
+            bounds,
+        }
+    }
+
+    /// The bounding box of all triangles.
+    pub fn bounds(&self) -> Aabb {
+        self.bounds
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.corners.len()
+    }
+
+    /// Walks the nodes whose box passes `enter`, calling `leaf` with each
+    /// stored triangle slot; stops as soon as `leaf` returns true.
+    #[inline]
+    fn walk(&self, enter: impl Fn(&Aabb) -> bool, mut leaf: impl FnMut(usize) -> bool) -> bool {
+        if self.corners.is_empty() {
+            return false;
+        }
+        let mut stack = [0u32; 64];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let index = stack[top];
+            let node = &self.nodes[index as usize];
+            if !enter(&node.bounds) {
+                continue;
+            }
+            if node.count > 0 {
+                let first = node.first_or_right as usize;
+                for slot in first..first + node.count as usize {
+                    if leaf(slot) {
+                        return true;
+                    }
+                }
+            } else {
+                // The left child is stored right after its parent.
+                stack[top] = node.first_or_right;
+                stack[top + 1] = index + 1;
+                top += 2;
+            }
+        }
+        false
+    }
+
+    /// Does any triangle overlap the closed box? (exact separating-axis test)
+    pub fn any_overlaps_box(&self, bx: &Aabb) -> bool {
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        self.walk(
+            |b| b.overlaps(bx),
+            |slot| triangle_box_overlap(&self.corners[slot], &centre, &half),
+        )
+    }
+
+    /// The input indices of the triangles overlapping the closed box, ascending.
+    pub fn triangles_overlapping_box(&self, bx: &Aabb) -> Vec<u32> {
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        let mut out = Vec::new();
+        self.walk(
+            |b| b.overlaps(bx),
+            |slot| {
+                if triangle_box_overlap(&self.corners[slot], &centre, &half) {
+                    out.push(self.original[slot]);
+                }
+                false
+            },
+        );
+        out.sort_unstable();
+        out
+    }
+
+    /// The closest point of the surface to `p`: (point, input triangle index, distance).
+    pub fn closest_point(&self, p: &Point) -> Option<(Point, u32, f64)> {
+        if self.corners.is_empty() {
+            return None;
+        }
+        let q = p.coords;
+        let mut best = (V3::zeros(), 0u32, f64::INFINITY);
+        // Depth-first, nearer child first, pruning boxes farther than the best so far.
+        let mut stack: Vec<u32> = vec![0];
+        while let Some(i) = stack.pop() {
+            let node = &self.nodes[i as usize];
+            if node.bounds.distance_squared(&q) >= best.2 {
+                continue;
+            }
+            if node.count > 0 {
+                let first = node.first_or_right as usize;
+                for slot in first..first + node.count as usize {
+                    let c = closest_on_triangle(&q, &self.corners[slot]);
+                    let d = (c - q).norm_squared();
+                    if d < best.2 {
+                        best = (c, self.original[slot], d);
+                    }
+                }
+            } else {
+                let left = i + 1;
+                let right = node.first_or_right;
+                let dl = self.nodes[left as usize].bounds.distance_squared(&q);
+                let dr = self.nodes[right as usize].bounds.distance_squared(&q);
+                if dl < dr {
+                    stack.push(right);
+                    stack.push(left);
+                } else {
+                    stack.push(left);
+                    stack.push(right);
+                }
+            }
+        }
+        Some((Point::from(best.0), best.1, best.2.sqrt()))
+    }
+
+    /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input triangle index).
+    pub fn first_hit(&self, origin: &Point, dir: &V3) -> Option<(f64, u32)> {
+        let o = origin.coords;
+        let inv = dir.map(|d| 1.0 / d);
+        let mut best: Option<(f64, u32)> = None;
+        let mut stack: Vec<u32> = vec![0];
+        if self.corners.is_empty() {
+            return None;
+        }
+        while let Some(i) = stack.pop() {
+            let node = &self.nodes[i as usize];
+            let Some((t0, _)) = node.bounds.ray_interval(&o, &inv) else {
+                continue;
+            };
+            if best.is_some_and(|(t, _)| t0 > t) {
+                continue;
+            }
+            if node.count > 0 {
+                let first = node.first_or_right as usize;
+                for slot in first..first + node.count as usize {
+                    if let Some(hit) = ray_triangle(&o, dir, &self.corners[slot]) {
+                        if hit.t > 0.0 && best.map_or(true, |(t, _)| hit.t < t) {
+                            best = Some((hit.t, self.original[slot]));
+                        }
+                    }
+                }
+            } else {
+                stack.push(node.first_or_right);
+                stack.push(i + 1);
+            }
+        }
+        best
+    }
+
+    /// Crossings of the ray `origin + t·dir` (t > 0) with the surface, and
+    /// whether any crossing was degenerate (through an edge or a vertex, or
+    /// grazing, within a relative tolerance) so that its parity cannot be trusted.
+    pub fn ray_crossings(&self, origin: &Point, dir: &V3) -> (usize, bool) {
+        let o = origin.coords;
+        let inv = dir.map(|d| 1.0 / d);
+        let mut count = 0usize;
+        let mut degenerate = false;
+        self.walk(
+            |b| b.ray_interval(&o, &inv).is_some(),
+            |slot| {
+                if let Some(hit) = ray_triangle(&o, dir, &self.corners[slot]) {
+                    if hit.t > 0.0 {
+                        count += 1;
+                        degenerate |= hit.near_edge;
+                    }
+                }
+                false
+            },
+        );
+        (count, degenerate)
+    }
+
+    /// Is `p` inside the closed surface?
+    ///
+    /// The thesis (3.3.3) casts one ray to a point outside the bounding box and
+    /// counts crossings; a ray through an edge or a vertex then counts a
+    /// crossing twice or not at all. We cast rays along fixed non-axis
+    /// directions, discard every ray that passes within a tolerance of an edge
+    /// or vertex, and take the majority parity of the first three clean rays
+    /// (of seven). Points outside the bounding box are outside without a ray.
+    pub fn contains(&self, p: &Point) -> bool {
+        let b = &self.bounds;
+        if (0..3).any(|a| p[a] < b.min[a] || p[a] > b.max[a]) {
+            return false;
+        }
+        let mut votes_inside = 0;
+        let mut clean = 0;
+        let mut fallback_inside = 0;
+        for d in RAY_DIRECTIONS {
+            let dir = V3::from(d).normalize();
+            let (crossings, degenerate) = self.ray_crossings(p, &dir);
+            let inside = crossings % 2 == 1;
+            if !degenerate {
+                clean += 1;
+                votes_inside += inside as usize;
+                if clean == 3 {
+                    break;
+                }
+            } else {
+                fallback_inside += inside as usize;
+            }
+        }
+        if clean > 0 {
+            2 * votes_inside > clean
+        } else {
+            2 * fallback_inside > RAY_DIRECTIONS.len()
+        }
+    }
+}
+
+fn build_node(
+    nodes: &mut Vec<Node>,
+    items: &mut [(u32, V3)],
+    first: usize,
+    tris: &[[V3; 3]],
+) -> u32 {
+    let index = nodes.len() as u32;
+    let mut bounds = Aabb::empty();
+    let mut centroid_bounds = Aabb::empty();
+    for (t, c) in items.iter() {
+        for p in &tris[*t as usize] {
+            bounds.grow(p);
+        }
+        centroid_bounds.grow(c);
+    }
+    nodes.push(Node {
+        bounds,
+        first_or_right: first as u32,
+        count: items.len() as u32,
+    });
+    if items.len() <= LEAF_SIZE {
+        return index;
+    }
+    let extent = centroid_bounds.max - centroid_bounds.min;
+    let axis = if extent.x >= extent.y && extent.x >= extent.z {
+        0
+    } else if extent.y >= extent.z {
+        1
+    } else {
+        2
+    };
+    let mid = items.len() / 2;
+    // Ties broken by triangle index so the tree is the same on every run.
+    items.select_nth_unstable_by(mid, |a, b| {
+        a.1[axis].total_cmp(&b.1[axis]).then(a.0.cmp(&b.0))
+    });
+    let (left, right) = items.split_at_mut(mid);
+    build_node(nodes, left, first, tris);
+    let right_index = build_node(nodes, right, first + mid, tris);
+    nodes[index as usize].first_or_right = right_index;
+    nodes[index as usize].count = 0;
+    index
+}
+
+struct RayHit {
+    t: f64,
+    near_edge: bool,
+}
+
+/// Möller–Trumbore ray/triangle intersection; also flags hits within a
+/// relative tolerance of an edge (barycentric coordinate near 0) or a ray
+/// nearly parallel to the triangle's plane.
+#[inline]
+fn ray_triangle(o: &V3, d: &V3, tri: &[V3; 3]) -> Option<RayHit> {
+    const EPS: f64 = 1e-9;
+    let e1 = tri[1] - tri[0];
+    let e2 = tri[2] - tri[0];
+    let p = d.cross(&e2);
+    let det = e1.dot(&p);
+    let scale = e1.norm() * e2.norm();
+    if det.abs() <= 1e-12 * scale {
+        // Parallel to the plane: a crossing is impossible unless the ray lies in it;
+        // treat an in-plane ray as degenerate so it is never trusted.
+        let n = e1.cross(&e2);
+        let dist = (o - tri[0]).dot(&n);
+        if dist.abs() <= 1e-12 * scale * (o - tri[0]).norm().max(1.0) {
+            return Some(RayHit {
+                t: 1.0,
+                near_edge: true,
+            });
+        }
+        return None;
+    }
+    let inv = 1.0 / det;
+    let s = o - tri[0];
+    let u = s.dot(&p) * inv;
+    if !(-EPS..=1.0 + EPS).contains(&u) {
+        return None;
+    }
+    let q = s.cross(&e1);
+    let v = d.dot(&q) * inv;
+    if v < -EPS || u + v > 1.0 + EPS {
+        return None;
+    }
+    let t = e2.dot(&q) * inv;
+    let w = 1.0 - u - v;
+    let near_edge = u.abs() <= EPS || v.abs() <= EPS || w.abs() <= EPS || det.abs() <= 1e-6 * scale;
+    Some(RayHit { t, near_edge })
+}
+
+/// Closest point of triangle `tri` to `p` (Ericson, Real-Time Collision Detection 5.1.5).
+pub fn closest_on_triangle(p: &V3, tri: &[V3; 3]) -> V3 {
+    let (a, b, c) = (tri[0], tri[1], tri[2]);
+    let ab = b - a;
+    let ac = c - a;
+    let ap = p - a;
+    let d1 = ab.dot(&ap);
+    let d2 = ac.dot(&ap);
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return a;
+    }
+    let bp = p - b;
+    let d3 = ab.dot(&bp);
+    let d4 = ac.dot(&bp);
+    if d3 >= 0.0 && d4 <= d3 {
+        return b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return a + ab * (d1 / (d1 - d3));
+    }
+    let cp = p - c;
+    let d5 = ab.dot(&cp);
+    let d6 = ac.dot(&cp);
+    if d6 >= 0.0 && d5 <= d6 {
+        return c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return a + ac * (d2 / (d2 - d6));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
+    }
+    let denom = 1.0 / (va + vb + vc);
+    a + ab * (vb * denom) + ac * (vc * denom)
+}
+
+/// Exact (closed) triangle–box overlap by the separating axis theorem
+/// (Akenine-Möller, "Fast 3D triangle-box overlap testing", 2001): the 3 box
+/// normals, the triangle normal and the 9 edge cross products.
+#[inline]
+pub fn triangle_box_overlap(tri: &[V3; 3], centre: &V3, half: &V3) -> bool {
+    let v = [tri[0] - centre, tri[1] - centre, tri[2] - centre];
+    // Box face normals: the triangle's bounds against the box.
+    for a in 0..3 {
+        let lo = v[0][a].min(v[1][a]).min(v[2][a]);
+        let hi = v[0][a].max(v[1][a]).max(v[2][a]);
+        if lo > half[a] || hi < -half[a] {
+            return false;
+        }
+    }
+    let e = [v[1] - v[0], v[2] - v[1], v[0] - v[2]];
+    // The nine cross products of box axes and triangle edges.
+    for edge in &e {
+        for a in 0..3 {
+            let mut axis = V3::zeros();
+            axis[(a + 1) % 3] = -edge[(a + 2) % 3];
+            axis[(a + 2) % 3] = edge[(a + 1) % 3];
+            if axis.norm_squared() == 0.0 {
+                continue;
+            }
+            let p0 = axis.dot(&v[0]);
+            let p1 = axis.dot(&v[1]);
+            let p2 = axis.dot(&v[2]);
+            let r = half[0] * axis[0].abs() + half[1] * axis[1].abs() + half[2] * axis[2].abs();
+            if p0.min(p1).min(p2) > r || p0.max(p1).max(p2) < -r {
+                return false;
+            }
+        }
+    }
+    // Triangle plane against the box.
+    let n = e[0].cross(&e[1]);
+    let d = n.dot(&v[0]);
+    let r = half[0] * n[0].abs() + half[1] * n[1].abs() + half[2] * n[2].abs();
+    d.abs() <= r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cube_surface(lo: f64, hi: f64) -> TriangleSurface {
+        let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
+        let v = vec![
+            p(lo, lo, lo),
+            p(hi, lo, lo),
+            p(hi, hi, lo),
+            p(lo, hi, lo),
+            p(lo, lo, hi),
+            p(hi, lo, hi),
+            p(hi, hi, hi),
+            p(lo, hi, hi),
+        ];
+        let t = vec![
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
+        ];
+        TriangleSurface::new(v, t)
+    }
+
+    /// An ico-like sphere by subdividing an octahedron and projecting.
+    fn sphere(radius: f64, levels: usize) -> TriangleSurface {
+        let mut v: Vec<V3> = vec![V3::x(), -V3::x(), V3::y(), -V3::y(), V3::z(), -V3::z()];
+        let mut t: Vec<[u32; 3]> = vec![
+            [0, 2, 4],
+            [2, 1, 4],
+            [1, 3, 4],
+            [3, 0, 4],
+            [2, 0, 5],
+            [1, 2, 5],
+            [3, 1, 5],
+            [0, 3, 5],
+        ];
+        for _ in 0..levels {
+            let mut mid = std::collections::HashMap::new();
+            let mut next = Vec::new();
+            for tri in &t {
+                let mut m = [0u32; 3];
+                for k in 0..3 {
+                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                    let key = (a.min(b), a.max(b));
+                    m[k] = *mid.entry(key).or_insert_with(|| {
+                        v.push(((v[a as usize] + v[b as usize]) * 0.5).normalize());
+                        (v.len() - 1) as u32
+                    });
+                }
+                next.push([tri[0], m[0], m[2]]);
+                next.push([m[0], tri[1], m[1]]);
+                next.push([m[2], m[1], tri[2]]);
+                next.push([m[0], m[1], m[2]]);
+            }
+            t = next;
+        }
+        TriangleSurface::new(v.into_iter().map(|p| Point::from(p * radius)).collect(), t)
+    }
+
+    #[test]
+    fn triangle_box_overlap_agrees_with_analytic_cases() {
+        let tri = [
+            V3::new(0., 0., 0.),
+            V3::new(1., 0., 0.),
+            V3::new(0., 1., 0.),
+        ];
+        let half = V3::repeat(0.1);
+        assert!(triangle_box_overlap(&tri, &V3::new(0.2, 0.2, 0.05), &half));
+        // Touching the plane exactly counts (closed boxes).
+        assert!(triangle_box_overlap(&tri, &V3::new(0.2, 0.2, 0.1), &half));
+        assert!(!triangle_box_overlap(
+            &tri,
+            &V3::new(0.2, 0.2, 0.1001),
+            &half
+        ));
+        // Beyond the hypotenuse: only the edge cross-product axis separates.
+        assert!(!triangle_box_overlap(
+            &tri,
+            &V3::new(0.62, 0.62, 0.0),
+            &half
+        ));
+        assert!(triangle_box_overlap(&tri, &V3::new(0.59, 0.59, 0.0), &half));
+        // A big triangle through a small box with no vertex inside.
+        let big = [
+            V3::new(-10., -10., 0.),
+            V3::new(10., -10., 0.),
+            V3::new(0., 10., 0.),
+        ];
+        assert!(triangle_box_overlap(&big, &V3::zeros(), &half));
+    }
+
+    #[test]
+    fn overlap_query_matches_a_brute_force_scan() {
+        let s = sphere(1.0, 3);
+        let bvh = Bvh::build(&s);
+        for k in 0..50 {
+            let c = V3::new(
+                ((k * 37) % 17) as f64 / 8.5 - 1.0,
+                ((k * 11) % 13) as f64 / 6.5 - 1.0,
+                ((k * 7) % 19) as f64 / 9.5 - 1.0,
+            );
+            let half = V3::repeat(0.05 + (k % 5) as f64 * 0.07);
+            let bx = Aabb::new(c - half, c + half);
+            let brute: Vec<u32> = (0..s.triangles.len() as u32)
+                .filter(|&t| {
+                    let tri = s.triangle(t as usize).map(|p| p.coords);
+                    triangle_box_overlap(&tri, &c, &half)
+                })
+                .collect();
+            assert_eq!(bvh.triangles_overlapping_box(&bx), brute, "box {k}");
+            assert_eq!(bvh.any_overlaps_box(&bx), !brute.is_empty());
+        }
+    }
+
+    #[test]
+    fn closest_point_and_first_hit_on_a_sphere() {
+        let s = sphere(2.0, 4);
+        let bvh = Bvh::build(&s);
+        let (c, _, d) = bvh.closest_point(&Point::new(5.0, 0.0, 0.0)).unwrap();
+        // (1,0,0)·2 is a vertex of the subdivided octahedron.
+        assert!((c - Point::new(2.0, 0.0, 0.0)).norm() < 1e-12);
+        assert!((d - 3.0).abs() < 1e-12);
+        let (t, _) = bvh
+            .first_hit(&Point::new(0.0, 0.0, -5.0), &V3::z())
+            .unwrap();
+        assert!((t - 3.0).abs() < 1e-12);
+        assert!(bvh
+            .first_hit(&Point::new(0.0, 3.0, -5.0), &V3::z())
+            .is_none());
+    }
+
+    #[test]
+    fn inside_test_is_right_on_vertex_and_edge_lines() {
+        let s = cube_surface(0.0, 1.0);
+        let bvh = Bvh::build(&s);
+        let first = V3::from(RAY_DIRECTIONS[0]).normalize();
+        let second = V3::from(RAY_DIRECTIONS[1]).normalize();
+        // Points whose first (and second) ray pass exactly through a vertex
+        // or along the diagonal edge (0,0,0)-(1,1,0) of the bottom face... from inside and outside.
+        let vertex = V3::new(1.0, 1.0, 1.0);
+        let inside_on_vertex_line = Point::from(vertex - first * 0.3);
+        let outside_on_vertex_line = Point::from(vertex + first * 0.3);
+        let diagonal_edge_point = V3::new(0.5, 0.5, 0.0);
+        let inside_on_edge_line = Point::from(diagonal_edge_point + second * 0.2);
+        let outside_on_edge_line = Point::from(diagonal_edge_point - second * 0.2);
+        assert!(bvh.contains(&inside_on_vertex_line));
+        assert!(!bvh.contains(&outside_on_vertex_line));
+        assert!(bvh.contains(&inside_on_edge_line));
+        assert!(!bvh.contains(&outside_on_edge_line));
+        // The flagged ray really was degenerate.
+        assert!(bvh.ray_crossings(&inside_on_vertex_line, &first).1);
+        // Lattice-aligned points and centres.
+        assert!(bvh.contains(&Point::new(0.5, 0.5, 0.5)));
+        assert!(bvh.contains(&Point::new(0.25, 0.75, 0.5)));
+        assert!(!bvh.contains(&Point::new(1.5, 0.5, 0.5)));
+        assert!(!bvh.contains(&Point::new(0.5, 0.5, -0.25)));
+    }
+
+    #[test]
+    fn inside_test_on_a_sphere_matches_the_radius() {
+        let s = sphere(1.0, 4);
+        let bvh = Bvh::build(&s);
+        let mut wrong = 0;
+        for i in 0..1000 {
+            let x = ((i * 7919) % 1000) as f64 / 500.0 - 1.0;
+            let y = ((i * 104729) % 997) as f64 / 498.5 - 1.0;
+            let z = ((i * 1299709) % 991) as f64 / 495.5 - 1.0;
+            let p = Point::new(x, y, z);
+            let r = p.coords.norm();
+            // The polyhedron lies between the inscribed and circumscribed radii.
+            if !(0.97..=1.0).contains(&r) && bvh.contains(&p) != (r < 0.97) {
+                wrong += 1;
+            }
+        }
+        assert_eq!(wrong, 0);
+    }
+}
