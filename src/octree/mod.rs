@@ -7,8 +7,10 @@
 //! - [`tree`]: the linear octree and the split rules of table 3.1;
 //! - [`balance`]: 1-irregular balancing with a worklist (algorithm 4);
 //! - [`finalize`]: kept leaves, manifold repair, hanging patterns;
-//! - [`refine`]: background level and budgeted RoI refinement (3.3.4).
+//! - [`refine`]: background level and budgeted RoI refinement (3.3.4);
+//! - [`assemble`]: transition templates per leaf, the [`crate::mesh::VolumeMesh`] (3.3.5).
 
+pub mod assemble;
 pub mod balance;
 pub mod finalize;
 pub mod lattice;
@@ -19,6 +21,8 @@ pub mod tree;
 pub(crate) mod test_shapes;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_mesh;
 
 pub use lattice::{Lattice, Octant, LATTICE, MAX_LEVEL};
 pub use refine::{refine, Refined, StageFigures};

@@ -1,0 +1,143 @@
+//! From the finalized octree to a conforming mixed-element [`VolumeMesh`]
+//! (thesis 3.3.5, last loop of algorithm 4).
+//!
+//! Each kept leaf hands its hanging pattern to the transition templates and
+//! gets back cells over its 3×3×3 local lattice; local point (i, j, k) of a
+//! leaf with origin o and side s is the lattice point o + (i, j, k)·s/2, found
+//! in O(1) in the node map (appendix A). Templates decide a face's split from
+//! that face's pattern alone, so neighbours agree on every shared face. A
+//! template that needs a centre node gets its own new node.
+
+use super::finalize::Finalized;
+use super::lattice::{node_key, node_of_key, KeyMap, Lattice, LatticePoint};
+use super::tree::Class;
+use crate::mesh::{Cell, CellTags, Point, Region, VolumeMesh};
+use crate::pipeline::{PipelineError, Progress};
+use crate::transition::{decompose, HangingPattern, CENTRE};
+use rayon::prelude::*;
+
+/// The mesh with, for each node, where it sits on the lattice (`None` for a
+/// template's centre node) — what the conformity checks need.
+#[derive(Clone, Debug)]
+pub struct Assembled {
+    pub mesh: VolumeMesh,
+    /// Lattice coordinates of node i, in units of the finest level.
+    pub lattice_points: Vec<Option<LatticePoint>>,
+    /// Per cell: the index of the kept leaf (in `Finalized::leaves`) it came from.
+    pub cell_leaf: Vec<u32>,
+}
+
+/// Does the template of this pattern need a centre node?
+pub fn uses_centre(pattern: u32) -> bool {
+    decompose(HangingPattern(pattern)).is_ok_and(|d| d.uses_centre)
+}
+
+const CENTRE_PLACEHOLDER: u32 = u32::MAX;
+
+/// Builds the mesh. Node ids follow the sorted node keys, then one centre
+/// node per template that uses it, in leaf order: deterministic.
+pub fn assemble(
+    lattice: &Lattice,
+    finalized: &Finalized,
+    progress: &Progress,
+) -> Result<Assembled, PipelineError> {
+    progress.report("transitions", 0.0)?;
+    let mut keys: Vec<u64> = finalized.nodes.iter().copied().collect();
+    keys.par_sort_unstable();
+    let mut ids: KeyMap<u32> = KeyMap::default();
+    ids.reserve(keys.len());
+    for (i, k) in keys.iter().enumerate() {
+        ids.insert(*k, i as u32);
+    }
+    progress.checkpoint()?;
+    let per_leaf: Vec<Result<(Vec<Cell>, bool), PipelineError>> = finalized
+        .leaves
+        .par_iter()
+        .zip(finalized.patterns.par_iter())
+        .map(|((o, info), &pattern)| {
+            let decomposition = decompose(HangingPattern(pattern)).map_err(|e| {
+                PipelineError::Failed(format!(
+                    "octant at {:?} level {}: transition refused: {e}",
+                    o.origin, o.level
+                ))
+            })?;
+            let tags = CellTags {
+                region: if info.roi != 0 {
+                    Region::Roi
+                } else {
+                    Region::Rest
+                },
+                on_boundary: false,
+            };
+            let mut cells = Vec::with_capacity(decomposition.cells.len());
+            for local in decomposition.cells {
+                let mut nodes = [0u32; 8];
+                for (slot, &p) in nodes.iter_mut().zip(local.nodes()) {
+                    *slot = if p == CENTRE {
+                        CENTRE_PLACEHOLDER
+                    } else {
+                        let (i, j, k) =
+                            (u32::from(p % 3), u32::from((p / 3) % 3), u32::from(p / 9));
+                        let key = node_key(o.local_point(i, j, k));
+                        *ids.get(&key).ok_or_else(|| {
+                            PipelineError::Failed(format!(
+                                "octant at {:?} level {}: local point {p} is not a node",
+                                o.origin, o.level
+                            ))
+                        })?
+                    };
+                }
+                let cell = Cell::new(local.kind, &nodes[..local.kind.node_count()])
+                    .expect("node count matches the kind")
+                    .with_tags(tags);
+                cells.push(cell);
+            }
+            Ok((cells, decomposition.uses_centre))
+        })
+        .collect();
+    progress.checkpoint()?;
+    let mut points: Vec<Point> = keys
+        .par_iter()
+        .map(|k| lattice.point(node_of_key(*k)))
+        .collect();
+    let mut lattice_points: Vec<Option<LatticePoint>> =
+        keys.iter().map(|k| Some(node_of_key(*k))).collect();
+    let mut cells = Vec::new();
+    let mut cell_leaf = Vec::new();
+    for (leaf, result) in per_leaf.into_iter().enumerate() {
+        let (mut leaf_cells, centre) = result?;
+        if centre {
+            let (o, _) = &finalized.leaves[leaf];
+            let c = o.local_point(1, 1, 1);
+            points.push(lattice.point(c));
+            lattice_points.push(None);
+            let id = (points.len() - 1) as u32;
+            for cell in &mut leaf_cells {
+                for n in cell.nodes_mut() {
+                    if *n == CENTRE_PLACEHOLDER {
+                        *n = id;
+                    }
+                }
+            }
+        }
+        cell_leaf.extend(std::iter::repeat(leaf as u32).take(leaf_cells.len()));
+        cells.extend(leaf_cells);
+    }
+    let mut mesh = VolumeMesh::new(points, cells);
+    mesh.mark_boundary();
+    progress.report("transitions", 1.0)?;
+    Ok(Assembled {
+        mesh,
+        lattice_points,
+        cell_leaf,
+    })
+}
+
+/// Leaves of `finalized` that touch Ω_s (the fitting stage moves their nodes).
+pub fn surface_leaf_count(finalized: &Finalized) -> usize {
+    finalized
+        .leaves
+        .iter()
+        .filter(|(_, i)| i.class == Class::Surface)
+        .count()
+}
