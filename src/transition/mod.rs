@@ -41,7 +41,7 @@ pub mod verify;
 mod tests;
 
 pub use face::{face_split, Face, FacePattern};
-pub use verify::{scaled_jacobian, verify, TemplateDefect, TemplateQuality};
+pub use verify::{verify, TemplateDefect, TemplateQuality};
 
 use crate::mesh::CellKind;
 use std::collections::HashMap;

@@ -25,10 +25,11 @@
 //! and a test regenerates them and compares.
 
 use super::face::{face_split, Face};
-use super::verify::{reference_position, scaled_jacobian, verify};
+use super::verify::{reference_position, verify};
 use super::{local_coords, HangingPattern, LocalCell, LocalPoint};
 use crate::mesh::{CellKind, Point};
 use crate::quality::jacobian::corner_determinants;
+use crate::quality::scaled_jacobian::scaled_jacobian;
 
 /// Cells below this scaled Jacobian are never proposed. The same floor as
 /// [`super::build::QUALITY_FLOOR`]; the centre star's worst cell over all

@@ -1,4 +1,4 @@
-//! The checks every template must pass, and Verdict's scaled Jacobian.
+//! The checks every template must pass.
 //!
 //! A template passes when, on the side-2 reference cube:
 //! 1. its nodes are the corners, the pattern's hanging points and (only if it
@@ -18,7 +18,8 @@
 use super::face::{face_split, Face};
 use super::{local_coords, HangingPattern, LocalCell, LocalPoint, CENTRE};
 use crate::mesh::{CellKind, Point};
-use crate::quality::jacobian::{corner_determinants, corner_neighbours};
+use crate::quality::jacobian::corner_determinants;
+use crate::quality::scaled_jacobian::scaled_jacobian;
 use nalgebra::Vector3;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -246,137 +247,5 @@ pub fn kind_index(kind: CellKind) -> usize {
         CellKind::Pyramid => 1,
         CellKind::Prism => 2,
         CellKind::Hexahedron => 3,
-    }
-}
-
-fn normalized_triple(a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>) -> f64 {
-    let scale = a.norm() * b.norm() * c.norm();
-    if scale == 0.0 {
-        0.0
-    } else {
-        a.dot(&b.cross(&c)) / scale
-    }
-}
-
-fn tet_scaled_jacobian(p: [Point; 4]) -> f64 {
-    let det = (p[1] - p[0]).dot(&(p[2] - p[0]).cross(&(p[3] - p[0])));
-    let len = |i: usize, j: usize| (p[i] - p[j]).norm();
-    let products = [
-        len(0, 1) * len(0, 2) * len(0, 3),
-        len(1, 0) * len(1, 2) * len(1, 3),
-        len(2, 0) * len(2, 1) * len(2, 3),
-        len(3, 0) * len(3, 1) * len(3, 2),
-    ];
-    let max = products.into_iter().fold(0.0, f64::max);
-    if max == 0.0 {
-        0.0
-    } else {
-        det * std::f64::consts::SQRT_2 / max
-    }
-}
-
-/// Verdict's scaled Jacobian (Knupp et al., *The Verdict geometric quality
-/// library*, SAND2007-1751), as VTK's vtkMeshQuality computes it; 1 for the
-/// regular tetrahedron, the cube, the right equilateral prism and the
-/// pyramid with equilateral sides:
-/// - tetrahedron: 6V·√2 over the largest product of the three edge lengths at a corner;
-/// - pyramid: the smallest tetrahedron value of the four corner tetrahedra
-///   (0,1,2,4), (0,2,3,4), (0,1,3,4), (1,2,3,4), times √2, reflected about 1
-///   when above it and 0 when not positive;
-/// - prism: the smallest normalized corner triple product times 2/√3;
-/// - hexahedron: the smallest normalized triple product over the eight corners
-///   and the centre's principal axes.
-///
-/// Written here because `crate::quality` has no scaled Jacobian yet; it
-/// belongs there once it has.
-pub fn scaled_jacobian(kind: CellKind, pts: &[Point]) -> f64 {
-    let corner_min = || {
-        corner_neighbours(kind)
-            .iter()
-            .enumerate()
-            .map(|(corner, [b, c, d])| {
-                let a = pts[corner];
-                normalized_triple(pts[*b] - a, pts[*c] - a, pts[*d] - a)
-            })
-            .fold(f64::INFINITY, f64::min)
-    };
-    match kind {
-        CellKind::Tetrahedron => tet_scaled_jacobian([pts[0], pts[1], pts[2], pts[3]]),
-        CellKind::Pyramid => {
-            let tets = [[0, 1, 2, 4], [0, 2, 3, 4], [0, 1, 3, 4], [1, 2, 3, 4]];
-            let min = tets
-                .iter()
-                .map(|t| tet_scaled_jacobian(t.map(|i| pts[i])))
-                .fold(f64::INFINITY, f64::min);
-            if min <= 0.0 {
-                return 0.0;
-            }
-            let scaled = min * std::f64::consts::SQRT_2;
-            if scaled < 1.0 {
-                scaled
-            } else {
-                2.0 - scaled
-            }
-        }
-        CellKind::Prism => corner_min() * 2.0 / 3f64.sqrt(),
-        CellKind::Hexahedron => {
-            let c = |i: usize| pts[i].coords;
-            let x = (c(1) - c(0)) + (c(2) - c(3)) + (c(5) - c(4)) + (c(6) - c(7));
-            let y = (c(3) - c(0)) + (c(2) - c(1)) + (c(7) - c(4)) + (c(6) - c(5));
-            let z = (c(4) - c(0)) + (c(5) - c(1)) + (c(6) - c(2)) + (c(7) - c(3));
-            corner_min().min(normalized_triple(x, y, z))
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn scaled_jacobian_matches_verdicts_reference_values() {
-        let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
-        let s3 = 3f64.sqrt();
-        let tet = [
-            p(0., 0., 0.),
-            p(1., 0., 0.),
-            p(0.5, s3 / 2., 0.),
-            p(0.5, s3 / 6., (2f64 / 3.).sqrt()),
-        ];
-        assert!((scaled_jacobian(CellKind::Tetrahedron, &tet) - 1.0).abs() < 1e-12);
-        let cube = [
-            p(0., 0., 0.),
-            p(1., 0., 0.),
-            p(1., 1., 0.),
-            p(0., 1., 0.),
-            p(0., 0., 1.),
-            p(1., 0., 1.),
-            p(1., 1., 1.),
-            p(0., 1., 1.),
-        ];
-        assert!((scaled_jacobian(CellKind::Hexahedron, &cube) - 1.0).abs() < 1e-12);
-        let prism = [
-            p(0., 0., 0.),
-            p(1., 0., 0.),
-            p(0.5, s3 / 2., 0.),
-            p(0., 0., 1.),
-            p(1., 0., 1.),
-            p(0.5, s3 / 2., 1.),
-        ];
-        assert!((scaled_jacobian(CellKind::Prism, &prism) - 1.0).abs() < 1e-12);
-        // The field notes' VTK figures: apex height 0.5 gives 0.816, 1/√2 gives 1.
-        let pyramid = |h: f64| {
-            [
-                p(0., 0., 0.),
-                p(1., 0., 0.),
-                p(1., 1., 0.),
-                p(0., 1., 0.),
-                p(0.5, 0.5, h),
-            ]
-        };
-        let low = scaled_jacobian(CellKind::Pyramid, &pyramid(0.5));
-        assert!((low - 0.8165).abs() < 1e-4, "{low}");
-        let regular = scaled_jacobian(CellKind::Pyramid, &pyramid(0.5f64.sqrt()));
-        assert!((regular - 1.0).abs() < 1e-12, "{regular}");
     }
 }
