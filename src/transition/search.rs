@@ -35,6 +35,8 @@ use crate::quality::scaled_jacobian::scaled_jacobian;
 /// [`super::build::QUALITY_FLOOR`]; the centre star's worst cell over all
 /// patterns is 0.365. (0.2 would add 6 orbits, 0.3 lose 62.)
 pub const MIN_CELL_QUALITY: f64 = super::build::QUALITY_FLOOR;
+/// The floors of the successive passes, down to [`MIN_CELL_QUALITY`].
+const QUALITY_PASSES: [f64; 4] = [0.5, 0.4, 0.3, MIN_CELL_QUALITY];
 /// Placements tried before the search gives up on a pattern.
 pub const STEP_LIMIT: usize = 4000;
 
@@ -46,7 +48,7 @@ const WORDS: usize = GRID * GRID * GRID / 64;
 type Samples = [u64; WORDS];
 
 /// A face as (sorted-vertex key, vertices in outward order, vertex count).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct OrientedFace {
     key: u32,
     nodes: [LocalPoint; 4],
@@ -88,6 +90,7 @@ fn reversed_face(f: &OrientedFace) -> OrientedFace {
 
 struct Candidate {
     cell: LocalCell,
+    quality: f64,
     faces: Vec<OrientedFace>,
     samples: Samples,
 }
@@ -158,7 +161,8 @@ fn qualify(
     if corner_determinants(kind, &positions).min() <= 1e-12 {
         return None;
     }
-    if scaled_jacobian(kind, &positions) < MIN_CELL_QUALITY {
+    let quality = scaled_jacobian(kind, &positions);
+    if quality < MIN_CELL_QUALITY {
         return None;
     }
     let mut faces = Vec::with_capacity(6);
@@ -220,6 +224,7 @@ fn qualify(
     }
     Some(Candidate {
         cell,
+        quality,
         faces,
         samples,
     })
@@ -508,25 +513,43 @@ pub fn search_with_stats(pattern: HangingPattern) -> (Option<Vec<LocalCell>>, us
             open.push(f);
         }
     }
-    let candidates = candidates(pattern, &boundary);
-    let mut by_face: std::collections::HashMap<u32, Vec<usize>> = std::collections::HashMap::new();
-    for (i, c) in candidates.iter().enumerate() {
-        for f in &c.faces {
-            by_face.entry(f.key).or_default().push(i);
+    let all = candidates(pattern, &boundary);
+    let mut steps = 0;
+    // The highest floor first: the first tiling found is then the one whose
+    // worst cell is best (to the floors' resolution).
+    for floor in QUALITY_PASSES {
+        let candidates: Vec<Candidate> = all
+            .iter()
+            .filter(|c| c.quality >= floor)
+            .map(|c| Candidate {
+                faces: c.faces.clone(),
+                ..*c
+            })
+            .collect();
+        let mut by_face: std::collections::HashMap<u32, Vec<usize>> =
+            std::collections::HashMap::new();
+        for (i, c) in candidates.iter().enumerate() {
+            for f in &c.faces {
+                by_face.entry(f.key).or_default().push(i);
+            }
+        }
+        let mut state = State {
+            candidates: &candidates,
+            by_face,
+            open: open.clone(),
+            closed: Vec::new(),
+            filled: [0; WORDS],
+            placed: Vec::new(),
+            steps: 0,
+        };
+        let found = state.solve(pattern);
+        steps += state.steps;
+        if found {
+            let cells = state.placed.iter().map(|&c| candidates[c].cell).collect();
+            return (Some(cells), steps, all.len());
         }
     }
-    let mut state = State {
-        candidates: &candidates,
-        by_face,
-        open,
-        closed: Vec::new(),
-        filled: [0; WORDS],
-        placed: Vec::new(),
-        steps: 0,
-    };
-    let found = state.solve(pattern);
-    let cells = found.then(|| state.placed.iter().map(|&c| candidates[c].cell).collect());
-    (cells, state.steps, candidates.len())
+    (None, steps, all.len())
 }
 
 /// The source of `searched.rs`: the search's template for every orbit

@@ -78,6 +78,10 @@ struct Census {
     min_scaled_jacobian: f64,
     worst_pattern: u32,
     by_rule: BTreeMap<String, usize>,
+    /// Templates whose worst cell is below 0.3, 0.4, 0.5.
+    worst_below: [usize; 3],
+    /// Mean scaled Jacobian over all cells of all templates.
+    mean_cell_scaled_jacobian: f64,
 }
 
 #[test]
@@ -184,12 +188,27 @@ fn every_valid_pattern_tiles_the_octant_conformingly() {
             census.min_scaled_jacobian = quality.min_scaled_jacobian;
             census.worst_pattern = pattern.0;
         }
+        for (slot, limit) in [0.3, 0.4, 0.5].into_iter().enumerate() {
+            if quality.min_scaled_jacobian < limit {
+                census.worst_below[slot] += 1;
+            }
+        }
+        for c in d.cells {
+            let pts: Vec<Point> = c
+                .nodes()
+                .iter()
+                .map(|&p| verify::reference_position(p))
+                .collect();
+            census.mean_cell_scaled_jacobian +=
+                crate::quality::scaled_jacobian::scaled_jacobian(c.kind, &pts);
+        }
         let info = template_info(pattern).unwrap();
         *census
             .by_rule
             .entry(format!("{:?}", info.rule))
             .or_default() += 1;
     }
+    census.mean_cell_scaled_jacobian /= census.kinds.iter().sum::<usize>() as f64;
     // Every (axis, in-plane pattern) of the 17 valid face patterns occurs.
     assert_eq!(seen.len(), 3 * 17);
     eprintln!("transition census: {census:?}");
