@@ -76,6 +76,32 @@ pub const fn middle_coordinates(p: LocalPoint) -> usize {
     (c[0] == 1) as usize + (c[1] == 1) as usize + (c[2] == 1) as usize
 }
 
+/// Per face, in [`Face::ALL`] order: (its centre's bit, its four midpoints' bits).
+const FACE_MASKS: [(u32, u32); 6] = {
+    let mut out = [(0u32, 0u32); 6];
+    let mut f = 0;
+    while f < 6 {
+        let (axis, side) = (f / 2, (f % 2) as u8 * 2);
+        let (ua, va) = ((axis + 1) % 3, (axis + 2) % 3);
+        let mut c = [1u8; 3];
+        c[axis] = side;
+        out[f].0 = 1 << local_point(c);
+        let mut m = 0;
+        while m < 4 {
+            let mut c = [1u8; 3];
+            c[axis] = side;
+            // (u, v) = (1, 0), (2, 1), (1, 2), (0, 1).
+            let (u, v) = [(1u8, 0u8), (2, 1), (1, 2), (0, 1)][m];
+            c[ua] = u;
+            c[va] = v;
+            out[f].1 |= 1 << local_point(c);
+            m += 1;
+        }
+        f += 1;
+    }
+    out
+};
+
 /// Which non-corner points exist as mesh nodes on this octant (bit p set = point p exists).
 /// Valid (1-irregular) patterns: any set of edge midpoints and face centres where a face
 /// centre implies its face's four edge midpoints; never the cell centre.
@@ -104,6 +130,7 @@ impl HangingPattern {
     }
 
     /// Checks that the pattern is 1-irregular; see [`TransitionError`].
+    #[inline]
     pub fn validate(self) -> Result<(), TransitionError> {
         if self.0 >> 27 != 0 {
             return Err(TransitionError::OutOfRange { bits: self.0 });
@@ -111,17 +138,21 @@ impl HangingPattern {
         if self.contains(CENTRE) {
             return Err(TransitionError::CellCentre);
         }
-        if let Some(p) = (0..27u8).find(|&p| self.contains(p) && middle_coordinates(p) == 0) {
-            return Err(TransitionError::Corner { point: p });
+        if self.0 & Self::CORNERS != 0 {
+            let point = (0..27u8)
+                .find(|&p| self.contains(p) && middle_coordinates(p) == 0)
+                .expect("a corner bit is set");
+            return Err(TransitionError::Corner { point });
         }
-        for face in Face::ALL {
-            if self.contains(face.centre()) {
-                if let Some(m) = face.midpoints().into_iter().find(|&m| !self.contains(m)) {
-                    return Err(TransitionError::FaceCentreWithoutMidpoint {
-                        face_centre: face.centre(),
-                        midpoint: m,
-                    });
-                }
+        for (centre, midpoints) in FACE_MASKS {
+            if self.0 & centre != 0 && self.0 & midpoints != midpoints {
+                let missing = (0..27u8)
+                    .find(|&m| midpoints & (1 << m) != 0 && !self.contains(m))
+                    .expect("a midpoint is missing");
+                return Err(TransitionError::FaceCentreWithoutMidpoint {
+                    face_centre: centre.trailing_zeros() as LocalPoint,
+                    midpoint: missing,
+                });
             }
         }
         Ok(())
@@ -210,13 +241,12 @@ pub struct Decomposition {
 pub fn decompose(pattern: HangingPattern) -> Result<Decomposition, TransitionError> {
     pattern.validate()?;
     let table = table();
-    let &(start, len, uses_centre) = table
-        .index
-        .get(&pattern.0)
-        .expect("the table holds every valid pattern");
+    let entry = table.entries[dense_index(pattern)];
+    debug_assert_ne!(entry, NO_ENTRY, "the table holds every valid pattern");
+    let (start, len) = ((entry >> 8) as usize, ((entry >> 1) & 0x7f) as usize);
     Ok(Decomposition {
-        cells: &table.cells[start as usize..(start + len) as usize],
-        uses_centre,
+        cells: &table.cells[start..start + len],
+        uses_centre: entry & 1 != 0,
     })
 }
 
@@ -227,9 +257,35 @@ pub struct TemplateInfo {
     pub quality: TemplateQuality,
 }
 
+/// The 18 points a valid pattern can hold (edge midpoints and face centres), in index order.
+const HANGABLE: [LocalPoint; 18] = {
+    let mut out = [0u8; 18];
+    let (mut p, mut n) = (0u8, 0usize);
+    while p < 27 {
+        if matches!(middle_coordinates(p), 1 | 2) {
+            out[n] = p;
+            n += 1;
+        }
+        p += 1;
+    }
+    out
+};
+
+/// A valid pattern's bits compressed to 18 (a dense table index).
+#[inline]
+fn dense_index(pattern: HangingPattern) -> usize {
+    let mut index = 0usize;
+    for (i, &p) in HANGABLE.iter().enumerate() {
+        index |= (((pattern.0 >> p) & 1) as usize) << i;
+    }
+    index
+}
+
+const NO_ENTRY: u32 = u32::MAX;
+
 struct Table {
-    /// Pattern bits → (first cell, cell count, uses the centre).
-    index: HashMap<u32, (u32, u32, bool)>,
+    /// Dense pattern index → first cell << 8 | cell count << 1 | uses the centre.
+    entries: Vec<u32>,
     cells: Vec<LocalCell>,
     info: HashMap<u32, TemplateInfo>,
 }
@@ -288,35 +344,50 @@ fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality)
 
 fn build_table() -> Table {
     let symmetries: Vec<Symmetry> = Symmetry::all().collect();
-    let mut index = HashMap::with_capacity(HangingPattern::VALID_COUNT);
-    let mut info = HashMap::with_capacity(HangingPattern::VALID_COUNT);
-    let mut cells = Vec::new();
+    // Orbit representatives: the smallest pattern of each orbit, met first
+    // in increasing order.
+    let mut covered = vec![false; 1 << HANGABLE.len()];
+    let mut representatives = Vec::new();
     for pattern in HangingPattern::all_valid() {
-        if index.contains_key(&pattern.0) {
+        if covered[dense_index(pattern)] {
             continue;
         }
-        // The smallest pattern of each orbit is met first and gets the
-        // rules' best template; the rest of its orbit are its images.
-        let (candidate, quality) = best_template(pattern);
+        representatives.push(pattern);
+        for s in &symmetries {
+            covered[dense_index(s.pattern(pattern))] = true;
+        }
+    }
+    // Sequential on purpose: this runs inside `OnceLock::get_or_init`, often
+    // on a rayon worker (the octree decomposes leaves in parallel); a
+    // parallel iterator here would wait for workers that are themselves
+    // blocked on this initialisation (a deadlock a test once hit).
+    let templates: Vec<(build::Candidate, TemplateQuality)> =
+        representatives.iter().map(|&p| best_template(p)).collect();
+    let mut entries = vec![NO_ENTRY; 1 << HANGABLE.len()];
+    let mut info = HashMap::with_capacity(HangingPattern::VALID_COUNT);
+    let mut cells = Vec::new();
+    for (&pattern, (candidate, quality)) in representatives.iter().zip(&templates) {
         for s in &symmetries {
             let image = s.pattern(pattern);
-            if index.contains_key(&image.0) {
+            let slot = &mut entries[dense_index(image)];
+            if *slot != NO_ENTRY {
                 continue;
             }
             let start = cells.len() as u32;
             cells.extend(candidate.cells.iter().map(|c| s.cell(c)));
-            index.insert(
-                image.0,
-                (start, candidate.cells.len() as u32, candidate.uses_centre),
-            );
+            *slot = start << 8 | (candidate.cells.len() as u32) << 1 | candidate.uses_centre as u32;
             info.insert(
                 image.0,
                 TemplateInfo {
                     rule: candidate.rule,
-                    quality,
+                    quality: *quality,
                 },
             );
         }
     }
-    Table { index, cells, info }
+    Table {
+        entries,
+        cells,
+        info,
+    }
 }

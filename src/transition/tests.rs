@@ -525,3 +525,14 @@ fn the_precomputed_search_table_is_what_the_search_gives() {
     // Reproducibility of `searched.rs` (and the search's determinism).
     assert_eq!(search::table_source(), include_str!("searched.rs"));
 }
+
+#[test]
+fn the_validation_masks_are_the_faces_points() {
+    for (face, (centre, midpoints)) in Face::ALL.into_iter().zip(FACE_MASKS) {
+        assert_eq!(centre, 1 << face.centre());
+        assert_eq!(
+            midpoints,
+            face.midpoints().iter().fold(0, |m, &p| m | (1 << p))
+        );
+    }
+}
