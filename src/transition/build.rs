@@ -1,5 +1,5 @@
 //! Candidate decompositions of one pattern, from general rules; the table
-//! builder keeps the best one that passes [`verify`].
+//! builder keeps the best one that passes [`super::verify()`].
 //!
 //! The rules, all built on the canonical face splits so that conformity is
 //! by construction (and checked anyway):

@@ -18,13 +18,20 @@
 //!
 //! **Templates.** The thesis has 26 hand-made templates without new nodes
 //! and splits any other configuration into eight hexahedra. Here every one
-//! of the 6210 valid patterns is handled: the general rules of [`build`]
-//! propose decompositions, [`verify`] proves each (exact tiling, positive
-//! corner Jacobians, the face contract), and the best passing one is kept;
-//! the cell centre is used only where no rule without it applies. The rules
-//! are evaluated once per orbit of the 48 cube symmetries and mapped onto the
-//! orbit, which keeps the contract because the face rules are themselves
-//! symmetric (see [`face`]).
+//! of the 6210 valid patterns (218 orbits under the 48 cube symmetries) gets
+//! a template, derived per orbit and mapped onto it; mapping keeps the
+//! contract because the face rules are themselves symmetric (see [`face`]):
+//! - the general rules of [`build`] (extrusion, star from an edge midpoint —
+//!   figures 3.17 and 3.18 —, the refined-face transition, the centre star);
+//! - where those need the cell centre, the exhaustive search of [`search`]
+//!   for a centre-free tiling with cells of scaled Jacobian ≥ 0.25
+//!   (precomputed into `searched.rs`);
+//! - the centre star (a cell-centre node) only where neither finds one:
+//!   1382 of the 6210 patterns (44 orbits), typically several refined faces.
+//!
+//! Every template is proved by [`verify()`] (exact tiling, positive corner
+//! Jacobians, the face contract) when the table is built and in the tests;
+//! the worst cell over all templates has a scaled Jacobian of 0.258.
 //!
 //! **Octree's side of the contract.** Nodes may exist only on the 27-point
 //! lattice: a coarse octant's face may carry its centre but nothing finer,
@@ -236,8 +243,8 @@ pub struct Decomposition {
 /// The conforming decomposition of an octant with this pattern. An empty pattern gives the one hexahedron.
 /// May use the cell centre (13) as an extra node where no template without it exists.
 ///
-/// O(1) after the first call, which builds the table of all 6210 valid
-/// patterns (a few milliseconds); thread-safe and deterministic.
+/// O(1) (about 20 ns) after the first call, which builds the table of all
+/// 6210 valid patterns (tens of milliseconds); thread-safe and deterministic.
 pub fn decompose(pattern: HangingPattern) -> Result<Decomposition, TransitionError> {
     pattern.validate()?;
     let table = table();
@@ -313,33 +320,27 @@ pub fn rules_template(pattern: HangingPattern) -> (build::Candidate, TemplateQua
         .expect("the centre star always verifies")
 }
 
-/// The template for an orbit representative: the rules' best unless it
-/// needs the centre and the search found a centre-free one (re-verified here,
-/// so a stale table can cost quality but never conformity).
+/// The template for an orbit representative: the search's where
+/// `searched.rs` has one (it holds exactly the orbits whose rules need the
+/// centre, which a test keeps true; re-verified here, so a stale entry
+/// costs quality, never conformity), else the rules' best.
 fn best_template(pattern: HangingPattern) -> (build::Candidate, TemplateQuality) {
-    let rules = rules_template(pattern);
-    if !rules.0.uses_centre {
-        return rules;
-    }
-    let Ok(i) = searched::SEARCHED.binary_search_by_key(&pattern.0, |e| e.0) else {
-        return rules;
-    };
-    let cells: Vec<LocalCell> = searched::SEARCHED[i]
-        .1
-        .iter()
-        .map(|&(kind, nodes)| LocalCell { kind, nodes })
-        .collect();
-    match verify(pattern, &cells, false) {
-        Ok(q) => (
-            build::Candidate {
+    if let Ok(i) = searched::SEARCHED.binary_search_by_key(&pattern.0, |e| e.0) {
+        let cells: Vec<LocalCell> = searched::SEARCHED[i]
+            .1
+            .iter()
+            .map(|&(kind, nodes)| LocalCell { kind, nodes })
+            .collect();
+        if let Ok(q) = verify(pattern, &cells, false) {
+            let candidate = build::Candidate {
                 rule: build::Rule::Search,
                 cells,
                 uses_centre: false,
-            },
-            q,
-        ),
-        Err(_) => rules,
+            };
+            return (candidate, q);
+        }
     }
+    rules_template(pattern)
 }
 
 fn build_table() -> Table {

@@ -15,7 +15,7 @@
 //!   (right side, no overlap, no face used a third time) and tries them in a
 //!   fixed order, so the result is deterministic;
 //! - overlaps are screened with a fixed set of sample points inside the
-//!   octant, and the finished tiling is proved by [`verify`] (exact), so a
+//!   octant, and the finished tiling is proved by [`verify()`] (exact), so a
 //!   screening miss can only cost a rejected leaf, never a wrong template;
 //! - the search gives up after [`STEP_LIMIT`] placements.
 //!
