@@ -1,1 +1,397 @@
-//! See the crate documentation for where this stage sits in the pipeline.
+//! Volume mesh formats: VTU (VTK XML), legacy VTK, Gmsh MSH, Abaqus INP.
+//!
+//! Writers export the cell tags (region, on_boundary) and the boundary node
+//! set in each format's own way; readers restore them when present and
+//! otherwise recompute the boundary with [`VolumeMesh::mark_boundary`]. Every
+//! reader returns typed errors with a line or byte offset, never panics, never
+//! allocates on the word of a header alone, and checks the topology
+//! ([`VolumeMesh::check_topology`]) before returning.
+
+mod inp;
+mod legacy;
+mod msh;
+pub mod samples;
+mod text;
+mod vtu;
+
+use crate::mesh::{Cell, CellKind, Region, TopologyError, VolumeMesh};
+use std::io::Write;
+use std::path::Path;
+
+pub use msh::write_msh22;
+pub use vtu::{write_vtu_with, VtuEncoding};
+
+/// The volume mesh formats we read and write.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VolumeFormat {
+    /// VTK XML unstructured grid (`.vtu`).
+    Vtu,
+    /// Legacy VTK (`.vtk`).
+    Vtk,
+    /// Gmsh MSH (`.msh`): 4.1 written, 4.1 and 2.2 read.
+    Msh,
+    /// Abaqus input deck (`.inp`).
+    Inp,
+}
+
+impl VolumeFormat {
+    pub const ALL: [VolumeFormat; 4] = [
+        VolumeFormat::Vtu,
+        VolumeFormat::Vtk,
+        VolumeFormat::Msh,
+        VolumeFormat::Inp,
+    ];
+
+    pub fn from_extension(ext: &str) -> Option<VolumeFormat> {
+        match ext.to_ascii_lowercase().as_str() {
+            "vtu" => Some(VolumeFormat::Vtu),
+            "vtk" => Some(VolumeFormat::Vtk),
+            "msh" => Some(VolumeFormat::Msh),
+            "inp" => Some(VolumeFormat::Inp),
+            _ => None,
+        }
+    }
+
+    pub fn from_path(path: &Path) -> Option<VolumeFormat> {
+        path.extension()
+            .and_then(|e| e.to_str())
+            .and_then(VolumeFormat::from_extension)
+    }
+
+    /// The lowercase name, also the file extension.
+    pub const fn name(self) -> &'static str {
+        match self {
+            VolumeFormat::Vtu => "vtu",
+            VolumeFormat::Vtk => "vtk",
+            VolumeFormat::Msh => "msh",
+            VolumeFormat::Inp => "inp",
+        }
+    }
+
+    pub const fn extension(self) -> &'static str {
+        self.name()
+    }
+
+    /// The media type served for downloads.
+    pub const fn mime_type(self) -> &'static str {
+        match self {
+            VolumeFormat::Vtu => "application/vnd.vtk.vtu",
+            VolumeFormat::Vtk => "application/vnd.vtk",
+            VolumeFormat::Msh => "model/x.gmsh-msh",
+            VolumeFormat::Inp => "text/x.abaqus-inp",
+        }
+    }
+
+    /// Guesses the format from the first bytes of a file.
+    pub fn sniff(bytes: &[u8]) -> Option<VolumeFormat> {
+        let head = &bytes[..bytes.len().min(4096)];
+        let start = head
+            .iter()
+            .position(|b| !b.is_ascii_whitespace())
+            .unwrap_or(head.len());
+        let head = &head[start..];
+        if head.starts_with(b"# vtk DataFile") {
+            Some(VolumeFormat::Vtk)
+        } else if head.starts_with(b"$MeshFormat") {
+            Some(VolumeFormat::Msh)
+        } else if head.starts_with(b"<") && contains(head, b"<VTKFile") {
+            Some(VolumeFormat::Vtu)
+        } else if head.starts_with(b"*") || head.starts_with(b"**") {
+            Some(VolumeFormat::Inp)
+        } else {
+            None
+        }
+    }
+}
+
+impl std::fmt::Display for VolumeFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            VolumeFormat::Vtu => "VTU",
+            VolumeFormat::Vtk => "legacy VTK",
+            VolumeFormat::Msh => "Gmsh MSH",
+            VolumeFormat::Inp => "Abaqus INP",
+        })
+    }
+}
+
+pub(crate) fn contains(hay: &[u8], needle: &[u8]) -> bool {
+    find(hay, needle).is_some()
+}
+
+pub(crate) fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    if needle.is_empty() || hay.len() < needle.len() {
+        return None;
+    }
+    hay.windows(needle.len()).position(|w| w == needle)
+}
+
+/// Why a volume mesh file was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MeshReadError {
+    #[error("cannot read {path}: {message}")]
+    Io { path: String, message: String },
+
+    #[error("cannot tell the format of {path}: use the extension .vtu, .vtk, .msh or .inp")]
+    UnknownFormat { path: String },
+
+    #[error("{format} error at {at}: {message}")]
+    Syntax {
+        format: VolumeFormat,
+        /// "line N" or "byte N".
+        at: String,
+        message: String,
+    },
+
+    #[error("{format}: cell {cell} (at {at}) is a {type_name}, a 3D cell type roimesh does not support (only linear tetrahedra, pyramids, prisms, hexahedra)")]
+    UnsupportedCell {
+        format: VolumeFormat,
+        at: String,
+        cell: usize,
+        type_name: String,
+    },
+
+    #[error("{format}: {source}")]
+    Topology {
+        format: VolumeFormat,
+        source: TopologyError,
+    },
+}
+
+/// Writes a mesh in a format.
+pub fn write_volume(
+    mesh: &VolumeMesh,
+    format: VolumeFormat,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
+    let mut buffered = std::io::BufWriter::with_capacity(1 << 16, out);
+    match format {
+        VolumeFormat::Vtu => vtu::write(mesh, VtuEncoding::AppendedRaw, &mut buffered)?,
+        VolumeFormat::Vtk => legacy::write(mesh, &mut buffered)?,
+        VolumeFormat::Msh => msh::write(mesh, &mut buffered)?,
+        VolumeFormat::Inp => inp::write(mesh, &mut buffered)?,
+    }
+    buffered.flush()
+}
+
+/// Writes a mesh to `path` (format from its extension) atomically: into a
+/// temporary file in the same directory, synced, then renamed over `path`, so
+/// a reader never sees half a file and a crash leaves the old one intact.
+pub fn write_volume_file(mesh: &VolumeMesh, path: &Path) -> std::io::Result<()> {
+    let format = VolumeFormat::from_path(path).ok_or_else(|| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!(
+                "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+                path.display()
+            ),
+        )
+    })?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(
+        ".{name}.{}.{}.tmp",
+        std::process::id(),
+        TMP_COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    let result = (|| {
+        let mut file = std::fs::File::create(&tmp)?;
+        write_volume(mesh, format, &mut file)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        // The rename is durable once the directory entry is synced.
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+static TMP_COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Reads a mesh held in memory.
+pub fn read_volume(bytes: &[u8], format: VolumeFormat) -> Result<VolumeMesh, MeshReadError> {
+    match format {
+        VolumeFormat::Vtu => vtu::read(bytes),
+        VolumeFormat::Vtk => legacy::read(bytes),
+        VolumeFormat::Msh => msh::read(bytes),
+        VolumeFormat::Inp => inp::read(bytes),
+    }
+}
+
+/// Reads a mesh file; the format comes from the extension or, failing that, the content.
+pub fn read_volume_file(path: &Path) -> Result<VolumeMesh, MeshReadError> {
+    let bytes = std::fs::read(path).map_err(|e| MeshReadError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let format = VolumeFormat::from_path(path)
+        .or_else(|| VolumeFormat::sniff(&bytes))
+        .ok_or_else(|| MeshReadError::UnknownFormat {
+            path: path.display().to_string(),
+        })?;
+    read_volume(&bytes, format)
+}
+
+/// The per-cell and per-node data a file may carry besides the cells.
+#[derive(Default)]
+pub(crate) struct Tags {
+    pub region: Option<Vec<Region>>,
+    pub on_boundary: Option<Vec<bool>>,
+    pub boundary_nodes: Option<Vec<bool>>,
+}
+
+/// Assembles what a reader decoded: checks the topology first (so that no
+/// later step indexes out of range), then applies the tags or recomputes the
+/// boundary when the file did not carry it.
+pub(crate) fn assemble(
+    format: VolumeFormat,
+    points: Vec<crate::mesh::Point>,
+    cells: Vec<Cell>,
+    tags: Tags,
+) -> Result<VolumeMesh, MeshReadError> {
+    let mut mesh = VolumeMesh::new(points, cells);
+    mesh.check_topology()
+        .map_err(|source| MeshReadError::Topology { format, source })?;
+    let n = mesh.cells.len();
+    let syntax = |what: &str, len: usize, want: usize| MeshReadError::Syntax {
+        format,
+        at: "cell/point data".into(),
+        message: format!("the {what} array has {len} values for {want} entries"),
+    };
+    if let Some(region) = &tags.region {
+        if region.len() != n {
+            return Err(syntax("region", region.len(), n));
+        }
+        for (c, r) in mesh.cells.iter_mut().zip(region) {
+            c.tags.region = *r;
+        }
+    }
+    match (&tags.on_boundary, &tags.boundary_nodes) {
+        (Some(on), Some(nodes)) => {
+            if on.len() != n {
+                return Err(syntax("on_boundary", on.len(), n));
+            }
+            if nodes.len() != mesh.points.len() {
+                return Err(syntax("boundary", nodes.len(), mesh.points.len()));
+            }
+            for (c, &b) in mesh.cells.iter_mut().zip(on) {
+                c.tags.on_boundary = b;
+            }
+            mesh.boundary_nodes = (0..nodes.len() as u32)
+                .filter(|&i| nodes[i as usize])
+                .collect();
+        }
+        _ => mesh.mark_boundary(),
+    }
+    Ok(mesh)
+}
+
+/// What a 0/1 tag value means as a region.
+pub(crate) fn region_of(value: f64) -> Region {
+    if value != 0.0 {
+        Region::Roi
+    } else {
+        Region::Rest
+    }
+}
+
+/// VTK cell types: Some(dimension) for every type VTK defines (vtkCellType.h),
+/// so readers can skip lower-dimensional cells and refuse unsupported 3D ones.
+pub(crate) fn vtk_cell_dimension(id: i64) -> Option<u8> {
+    Some(match id {
+        0..=2 => 0,
+        3 | 4 | 21 | 35 | 68 | 75 => 1,
+        5..=9 | 22 | 23 | 28 | 30 | 34 | 36 | 41 | 69 | 70 | 76 | 77 => 2,
+        10..=16 | 24..=27 | 29 | 31..=33 | 37..=39 | 42 | 71..=74 | 78..=81 => 3,
+        _ => return None,
+    })
+}
+
+pub(crate) fn vtk_type_name(id: i64) -> String {
+    match id {
+        11 => "VTK_VOXEL".into(),
+        15 => "VTK_PENTAGONAL_PRISM".into(),
+        16 => "VTK_HEXAGONAL_PRISM".into(),
+        24 => "VTK_QUADRATIC_TETRA".into(),
+        25 => "VTK_QUADRATIC_HEXAHEDRON".into(),
+        26 => "VTK_QUADRATIC_WEDGE".into(),
+        27 => "VTK_QUADRATIC_PYRAMID".into(),
+        29 => "VTK_TRIQUADRATIC_HEXAHEDRON".into(),
+        42 => "VTK_POLYHEDRON".into(),
+        _ => format!("VTK cell type {id}"),
+    }
+}
+
+/// A cell from VTK's type id and nodes: Ok(None) for lower-dimensional cells
+/// (skipped), a voxel converted to a hexahedron, an error for other 3D types.
+pub(crate) fn vtk_cell(
+    format: VolumeFormat,
+    at: impl Fn() -> String,
+    index: usize,
+    type_id: i64,
+    nodes: &[i64],
+) -> Result<Option<Cell>, MeshReadError> {
+    let to_u32 = |v: i64| {
+        u32::try_from(v).map_err(|_| MeshReadError::Syntax {
+            format,
+            at: at(),
+            message: format!("cell {index}: node id {v} is negative or beyond 2^32"),
+        })
+    };
+    let mut ids = [0u32; 8];
+    let (kind, order): (CellKind, &[usize]) = match type_id {
+        10 => (CellKind::Tetrahedron, &[0, 1, 2, 3]),
+        12 => (CellKind::Hexahedron, &[0, 1, 2, 3, 4, 5, 6, 7]),
+        13 => (CellKind::Prism, &[0, 1, 2, 3, 4, 5]),
+        14 => (CellKind::Pyramid, &[0, 1, 2, 3, 4]),
+        // A voxel's nodes run in x-fastest lattice order; as a hexahedron 2↔3 and 6↔7.
+        11 => (CellKind::Hexahedron, &[0, 1, 3, 2, 4, 5, 7, 6]),
+        t => {
+            return match vtk_cell_dimension(t) {
+                Some(d) if d < 3 => Ok(None),
+                Some(_) => Err(MeshReadError::UnsupportedCell {
+                    format,
+                    at: at(),
+                    cell: index,
+                    type_name: vtk_type_name(t),
+                }),
+                None => Err(MeshReadError::Syntax {
+                    format,
+                    at: at(),
+                    message: format!("cell {index} has the unknown VTK cell type {t}"),
+                }),
+            }
+        }
+    };
+    if nodes.len() != order.len() {
+        return Err(MeshReadError::Syntax {
+            format,
+            at: at(),
+            message: format!(
+                "cell {index} is a {} but has {} nodes, not {}",
+                kind.name(),
+                nodes.len(),
+                order.len()
+            ),
+        });
+    }
+    for (slot, &o) in ids.iter_mut().zip(order) {
+        *slot = to_u32(nodes[o])?;
+    }
+    Ok(Cell::new(kind, &ids[..order.len()]))
+}
+
+#[cfg(test)]
+mod tests;

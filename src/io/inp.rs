@@ -1,0 +1,457 @@
+//! Abaqus input deck (`.inp`): `*NODE`, `*ELEMENT` per type, `*ELSET` per
+//! type and region, `*NSET` of the boundary nodes.
+//!
+//! Node order: Abaqus numbers C3D4, C3D5, C3D6 and C3D8 with the first face
+//! (1-2-3 or 1-2-3-4) ordered so that its right-hand normal points into the
+//! element, towards node 4 / the apex 5 / face 4-5-6 / face 5-6-7-8 (Abaqus
+//! Analysis User's Guide, "Three-dimensional solid element library"); that
+//! is exactly VTK's convention for tetra, pyramid, wedge and hexahedron (and
+//! meshio converts between the two without permutation). The permutation
+//! tables below are therefore the identity, kept explicit so that the choice
+//! is visible and testable.
+//!
+//! Element ids are the cell index + 1 and node ids the node index + 1, so the
+//! reader restores the original order. Sets written: one per type
+//! (HEXAHEDRON, PRISM, PYRAMID, TETRAHEDRON, also given on `*ELEMENT`), ROI,
+//! REST, ON_BOUNDARY, one per type and region (e.g. HEXAHEDRON_ROI), and the
+//! node set BOUNDARY; empty sets are left out.
+
+use super::text::{parse_f64, Cursor};
+use super::{assemble, MeshReadError, Tags, VolumeFormat};
+use crate::mesh::{Cell, CellKind, Point, Region, VolumeMesh};
+use std::collections::HashMap;
+use std::io::Write;
+
+const F: VolumeFormat = VolumeFormat::Inp;
+
+fn abaqus_type(kind: CellKind) -> &'static str {
+    match kind {
+        CellKind::Tetrahedron => "C3D4",
+        CellKind::Pyramid => "C3D5",
+        CellKind::Prism => "C3D6",
+        CellKind::Hexahedron => "C3D8",
+    }
+}
+
+/// Abaqus node position k holds VTK node `ABAQUS_FROM_VTK[k]` (identity; see the module doc).
+fn abaqus_from_vtk(kind: CellKind) -> &'static [usize] {
+    match kind {
+        CellKind::Tetrahedron => &[0, 1, 2, 3],
+        CellKind::Pyramid => &[0, 1, 2, 3, 4],
+        CellKind::Prism => &[0, 1, 2, 3, 4, 5],
+        CellKind::Hexahedron => &[0, 1, 2, 3, 4, 5, 6, 7],
+    }
+}
+
+fn set_name(kind: CellKind) -> String {
+    kind.name().to_ascii_uppercase()
+}
+
+fn write_ids(out: &mut impl Write, ids: &[usize]) -> std::io::Result<()> {
+    // Abaqus reads at most 16 entries per data line.
+    for chunk in ids.chunks(16) {
+        let line: Vec<String> = chunk.iter().map(|i| i.to_string()).collect();
+        writeln!(out, "{}", line.join(", "))?;
+    }
+    Ok(())
+}
+
+pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+    writeln!(out, "*HEADING")?;
+    writeln!(out, "roimesh volume mesh")?;
+    writeln!(out, "*NODE")?;
+    for (i, p) in mesh.points.iter().enumerate() {
+        writeln!(out, "{}, {:?}, {:?}, {:?}", i + 1, p.x, p.y, p.z)?;
+    }
+    for kind in CellKind::ALL {
+        let of_kind: Vec<usize> = (0..mesh.cells.len())
+            .filter(|&i| mesh.cells[i].kind == kind)
+            .collect();
+        if of_kind.is_empty() {
+            continue;
+        }
+        writeln!(
+            out,
+            "*ELEMENT, TYPE={}, ELSET={}",
+            abaqus_type(kind),
+            set_name(kind)
+        )?;
+        for &i in &of_kind {
+            let nodes = mesh.cells[i].nodes();
+            write!(out, "{}", i + 1)?;
+            for &k in abaqus_from_vtk(kind) {
+                write!(out, ", {}", nodes[k] + 1)?;
+            }
+            writeln!(out)?;
+        }
+    }
+    let ids = |f: &dyn Fn(&Cell) -> bool| -> Vec<usize> {
+        (0..mesh.cells.len())
+            .filter(|&i| f(&mesh.cells[i]))
+            .map(|i| i + 1)
+            .collect()
+    };
+    let mut sets: Vec<(String, Vec<usize>)> = vec![
+        ("ROI".into(), ids(&|c| c.tags.region == Region::Roi)),
+        ("REST".into(), ids(&|c| c.tags.region == Region::Rest)),
+        ("ON_BOUNDARY".into(), ids(&|c| c.tags.on_boundary)),
+    ];
+    for kind in CellKind::ALL {
+        for (region, tag) in [(Region::Roi, "ROI"), (Region::Rest, "REST")] {
+            sets.push((
+                format!("{}_{tag}", set_name(kind)),
+                ids(&|c| c.kind == kind && c.tags.region == region),
+            ));
+        }
+    }
+    for (name, members) in sets.iter().filter(|(_, m)| !m.is_empty()) {
+        writeln!(out, "*ELSET, ELSET={name}")?;
+        write_ids(out, members)?;
+    }
+    if !mesh.boundary_nodes.is_empty() {
+        writeln!(out, "*NSET, NSET=BOUNDARY")?;
+        let ids: Vec<usize> = mesh
+            .boundary_nodes
+            .iter()
+            .map(|&n| n as usize + 1)
+            .collect();
+        write_ids(out, &ids)?;
+    }
+    Ok(())
+}
+
+/// The keyword of a `*KEYWORD, PARAM=VALUE, ...` line and its parameters (uppercase keys).
+fn keyword(text: &str) -> (String, HashMap<String, String>) {
+    let mut parts = text[1..].split(',');
+    let kw = parts.next().unwrap_or("").trim().to_ascii_uppercase();
+    let params = parts
+        .filter_map(|p| {
+            let mut kv = p.splitn(2, '=');
+            let k = kv.next()?.trim().to_ascii_uppercase();
+            let v = kv.next().unwrap_or("").trim().to_string();
+            (!k.is_empty()).then_some((k, v))
+        })
+        .collect();
+    (kw, params)
+}
+
+enum Block {
+    Skip,
+    Nodes,
+    Elements(Option<CellKind>, String),
+    Elset(String, bool),
+    Nset(String, bool),
+}
+
+pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
+    let mut cur = Cursor::new(bytes, F);
+    let mut nodes: Vec<(u64, Point)> = Vec::new();
+    let mut elements: Vec<(u64, CellKind, Vec<u64>)> = Vec::new();
+    let mut elsets: HashMap<String, Vec<u64>> = HashMap::new();
+    let mut nsets: HashMap<String, Vec<u64>> = HashMap::new();
+    let mut block = Block::Skip;
+    // Values of an element whose node list continues on the next line.
+    let mut pending: Vec<u64> = Vec::new();
+    let mut saw_keyword = false;
+    while let Some((line, text)) = cur.nonblank_line()? {
+        let err = |m: String| MeshReadError::Syntax {
+            format: F,
+            at: format!("line {line}"),
+            message: m,
+        };
+        if text.starts_with("**") {
+            continue;
+        }
+        if text.starts_with('*') {
+            if !pending.is_empty() {
+                return Err(err(
+                    "an element's node list is cut short by a keyword".into()
+                ));
+            }
+            saw_keyword = true;
+            let (kw, params) = keyword(text);
+            let generate = params.contains_key("GENERATE");
+            block = match kw.as_str() {
+                "NODE" => Block::Nodes,
+                "ELEMENT" => {
+                    let ty = params
+                        .get("TYPE")
+                        .cloned()
+                        .unwrap_or_default()
+                        .to_ascii_uppercase();
+                    let base = ty.strip_prefix("DC3D").or_else(|| ty.strip_prefix("C3D"));
+                    let kind = match base {
+                        Some(rest) => {
+                            let digits: String =
+                                rest.chars().take_while(|c| c.is_ascii_digit()).collect();
+                            match digits.as_str() {
+                                "4" => Some(CellKind::Tetrahedron),
+                                "5" => Some(CellKind::Pyramid),
+                                "6" => Some(CellKind::Prism),
+                                "8" => Some(CellKind::Hexahedron),
+                                _ => {
+                                    return Err(MeshReadError::UnsupportedCell {
+                                        format: F,
+                                        at: format!("line {line}"),
+                                        cell: elements.len(),
+                                        type_name: format!("Abaqus {ty}"),
+                                    })
+                                }
+                            }
+                        }
+                        None => None, // shells, beams, surfaces: lower-dimensional, skipped
+                    };
+                    Block::Elements(
+                        kind,
+                        params
+                            .get("ELSET")
+                            .cloned()
+                            .unwrap_or_default()
+                            .to_ascii_uppercase(),
+                    )
+                }
+                "ELSET" => Block::Elset(
+                    params
+                        .get("ELSET")
+                        .cloned()
+                        .unwrap_or_default()
+                        .to_ascii_uppercase(),
+                    generate,
+                ),
+                "NSET" => Block::Nset(
+                    params
+                        .get("NSET")
+                        .cloned()
+                        .unwrap_or_default()
+                        .to_ascii_uppercase(),
+                    generate,
+                ),
+                _ => Block::Skip,
+            };
+            continue;
+        }
+        if !saw_keyword {
+            return Err(err(
+                "data before any *KEYWORD: not an Abaqus input file".into()
+            ));
+        }
+        let fields: Vec<&str> = text.split(',').map(str::trim).collect();
+        let continued = text.trim_end().ends_with(',');
+        let fields: Vec<&str> = if continued {
+            fields[..fields.len() - 1].to_vec()
+        } else {
+            fields
+        };
+        let int = |s: &str| -> Result<u64, MeshReadError> {
+            s.parse::<u64>()
+                .map_err(|_| err(format!("{s:?} is not a positive integer id")))
+        };
+        match &block {
+            Block::Skip => {}
+            Block::Nodes => {
+                if fields.len() < 4 {
+                    return Err(err(format!(
+                        "a node line needs `id, x, y, z`, found {} fields",
+                        fields.len()
+                    )));
+                }
+                let id = int(fields[0])?;
+                let c: Vec<f64> = fields[1..4]
+                    .iter()
+                    .map(|s| parse_f64(s).ok_or_else(|| err(format!("{s:?} is not a coordinate"))))
+                    .collect::<Result<_, _>>()?;
+                nodes.push((id, Point::new(c[0], c[1], c[2])));
+            }
+            Block::Elements(kind, elset) => {
+                for f in &fields {
+                    if !f.is_empty() {
+                        pending.push(int(f)?);
+                    }
+                }
+                let Some(kind) = kind else {
+                    if !continued {
+                        pending.clear();
+                    }
+                    continue;
+                };
+                let want = 1 + kind.node_count();
+                if pending.len() > want {
+                    return Err(err(format!(
+                        "a {} needs {} node ids, found {}",
+                        abaqus_type(*kind),
+                        kind.node_count(),
+                        pending.len() - 1
+                    )));
+                }
+                if pending.len() == want {
+                    let id = pending[0];
+                    let abaqus = &pending[1..];
+                    let mut vtk = vec![0u64; kind.node_count()];
+                    for (k, &v) in abaqus_from_vtk(*kind).iter().enumerate() {
+                        vtk[v] = abaqus[k];
+                    }
+                    elements.push((id, *kind, vtk));
+                    if !elset.is_empty() {
+                        elsets.entry(elset.clone()).or_default().push(id);
+                    }
+                    pending.clear();
+                } else if !continued {
+                    return Err(err(format!(
+                        "a {} needs {} node ids, found {}",
+                        abaqus_type(*kind),
+                        kind.node_count(),
+                        pending.len().saturating_sub(1)
+                    )));
+                }
+            }
+            Block::Elset(name, generate) | Block::Nset(name, generate) => {
+                let ids: Vec<u64> = fields
+                    .iter()
+                    .filter(|f| !f.is_empty())
+                    .map(|f| int(f))
+                    .collect::<Result<_, _>>()?;
+                let target = if matches!(block, Block::Elset(..)) {
+                    &mut elsets
+                } else {
+                    &mut nsets
+                };
+                let set = target.entry(name.clone()).or_default();
+                if *generate {
+                    let (a, b, s) = match ids.as_slice() {
+                        [a, b] => (*a, *b, 1),
+                        [a, b, s] => (*a, *b, *s),
+                        _ => return Err(err("GENERATE needs `first, last[, step]`".into())),
+                    };
+                    if s == 0 || b < a {
+                        return Err(err("GENERATE needs first ≤ last and a positive step".into()));
+                    }
+                    // Generated members are only kept for ids that exist, so the range cannot blow up memory.
+                    let limit = (elements.len() + nodes.len()) as u64 + 1;
+                    if (b - a) / s > limit.saturating_mul(4) {
+                        return Err(err(format!(
+                            "GENERATE {a}..{b} is far larger than the model"
+                        )));
+                    }
+                    set.extend((a..=b).step_by(s as usize));
+                } else {
+                    set.extend(ids);
+                }
+            }
+        }
+    }
+    if !pending.is_empty() {
+        return Err(cur.err("the file ends inside an element's node list"));
+    }
+    if !saw_keyword {
+        return Err(cur.err("no *KEYWORD lines: not an Abaqus input file"));
+    }
+    nodes.sort_by_key(|&(t, _)| t);
+    if let Some(w) = nodes.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(cur.err(format!("node id {} is defined twice", w[0].0)));
+    }
+    let index: HashMap<u64, u32> = nodes
+        .iter()
+        .enumerate()
+        .map(|(i, &(t, _))| (t, i as u32))
+        .collect();
+    elements.sort_by_key(|e| e.0);
+    if let Some(w) = elements.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(cur.err(format!("element id {} is defined twice", w[0].0)));
+    }
+    let position: HashMap<u64, usize> =
+        elements.iter().enumerate().map(|(i, e)| (e.0, i)).collect();
+    let mut cells = Vec::with_capacity(elements.len());
+    for (id, kind, ns) in &elements {
+        let ids: Vec<u32> = ns
+            .iter()
+            .map(|t| {
+                index.get(t).copied().ok_or_else(|| {
+                    cur.err(format!(
+                        "element {id} refers to node {t}, which *NODE does not define"
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        cells.push(
+            Cell::new(*kind, &ids)
+                .ok_or_else(|| cur.err(format!("element {id}: wrong node count")))?,
+        );
+    }
+    let flags = |set: Option<&Vec<u64>>| {
+        set.map(|ids| {
+            let mut f = vec![false; elements.len()];
+            for id in ids {
+                if let Some(&p) = position.get(id) {
+                    f[p] = true;
+                }
+            }
+            f
+        })
+    };
+    let region = flags(elsets.get("ROI")).map(|f| {
+        f.into_iter()
+            .map(|r| if r { Region::Roi } else { Region::Rest })
+            .collect()
+    });
+    let on_boundary = flags(elsets.get("ON_BOUNDARY"));
+    let boundary = nsets.get("BOUNDARY").map(|ids| {
+        let mut mask = vec![false; nodes.len()];
+        for id in ids {
+            if let Some(&i) = index.get(id) {
+                mask[i as usize] = true;
+            }
+        }
+        mask
+    });
+    let (on_boundary, boundary) = match (on_boundary, boundary) {
+        (Some(a), Some(b)) => (Some(a), Some(b)),
+        _ => (None, None),
+    };
+    assemble(
+        F,
+        nodes.into_iter().map(|(_, p)| p).collect(),
+        cells,
+        Tags {
+            region: region.or_else(|| Some(vec![Region::Rest; elements.len()])),
+            on_boundary,
+            boundary_nodes: boundary,
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::samples::{hex_block, mixed_mesh};
+
+    #[test]
+    fn round_trip_with_sets() {
+        for mesh in [mixed_mesh(), hex_block(3)] {
+            let mut out = Vec::new();
+            write(&mesh, &mut out).unwrap();
+            let text = String::from_utf8(out.clone()).unwrap();
+            assert!(text.contains("*ELSET, ELSET=ROI"));
+            assert!(text.contains("*NSET, NSET=BOUNDARY"));
+            assert_eq!(read(&out).unwrap(), mesh);
+        }
+    }
+
+    #[test]
+    fn continuation_lines_generate_and_skipped_types() {
+        let text = "*HEADING\nx\n*NODE\n1, 0, 0, 0\n2, 1, 0, 0\n3, 1, 1, 0\n4, 0, 1, 0\n5, 0, 0, 1\n6, 1, 0, 1\n7, 1, 1, 1\n8, 0, 1, 1\n\
+                    *ELEMENT, TYPE=C3D8R\n1, 1, 2, 3, 4,\n5, 6, 7, 8\n*ELEMENT, TYPE=S4\n2, 1, 2, 3, 4\n*ELSET, ELSET=ROI, GENERATE\n1, 1, 1\n";
+        let m = read(text.as_bytes()).unwrap();
+        assert_eq!(m.cells.len(), 1);
+        assert_eq!(m.cells[0].tags.region, Region::Roi);
+        assert_eq!(m.boundary_nodes.len(), 8);
+        let bad = text.replace("C3D8R", "C3D20");
+        assert!(matches!(
+            read(bad.as_bytes()),
+            Err(MeshReadError::UnsupportedCell { .. })
+        ));
+        let e = read(b"*NODE\n1, 0, 0\n").unwrap_err();
+        assert!(e.to_string().contains("line 2"), "{e}");
+        let e = read(b"*ELSET, ELSET=A, GENERATE\n1, 1000000000000, 1\n").unwrap_err();
+        assert!(e.to_string().contains("far larger"), "{e}");
+    }
+}
