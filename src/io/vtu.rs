@@ -291,6 +291,8 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
     let mut section = Section::None;
     let mut arrays: Vec<ArrayDesc> = Vec::new();
     let mut in_array = false;
+    // Elements nested in a DataArray (VTK's InformationKey/Value) hold no array data.
+    let mut nested = 0usize;
     let mut appended: Option<(usize, bool)> = None; // (start of data, base64?)
     loop {
         let pos = reader.buffer_position();
@@ -301,6 +303,11 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
             Event::Eof => break,
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let is_empty = matches!(event, Event::Empty(_));
+                if in_array {
+                    nested += usize::from(!is_empty);
+                    buf.clear();
+                    continue;
+                }
                 match e.name().as_ref() {
                     "VTKFile" => {
                         let ty = attr(e, "type").unwrap_or_default();
@@ -354,12 +361,14 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                                         syntax(pos, "appended DataArray without a valid offset")
                                     })?,
                             ),
-                            other => return Err(syntax(
-                                pos,
-                                format!(
+                            other => {
+                                return Err(syntax(
+                                    pos,
+                                    format!(
                                     "DataArray format {other:?} is not ascii, binary or appended"
                                 ),
-                            )),
+                                ))
+                            }
                         };
                         if section != Section::None && !pieces.is_empty() {
                             arrays.push(ArrayDesc {
@@ -398,17 +407,18 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                     _ => {}
                 }
             }
+            Event::End(_) if in_array && nested > 0 => nested -= 1,
             Event::End(ref e) => match e.name().as_ref() {
                 "Points" | "Cells" | "PointData" | "CellData" => section = Section::None,
                 "DataArray" => in_array = false,
                 _ => {}
             },
-            Event::Text(ref t) if in_array => {
+            Event::Text(ref t) if in_array && nested == 0 => {
                 if let Some(a) = arrays.last_mut() {
                     a.text.extend_from_slice(t.as_bytes());
                 }
             }
-            Event::CData(ref t) if in_array => {
+            Event::CData(ref t) if in_array && nested == 0 => {
                 if let Some(a) = arrays.last_mut() {
                     a.text.extend_from_slice(AsRef::<str>::as_ref(t).as_bytes());
                 }
@@ -867,50 +877,97 @@ fn raw_blocks(
     inflate(&data[hb as usize..], &header, a)
 }
 
-/// Decodes base64 text holding a header and data. VTK encodes the header and
-/// the data as separate base64 runs (so padding may sit in the middle); some
-/// writers encode them as one. Both are accepted.
-fn split_base64(
-    chars: &[u8],
-    header_bytes: usize,
-    a: &ArrayDesc,
-) -> Result<(Vec<u8>, Vec<u8>), MeshReadError> {
-    let engine = &base64::engine::general_purpose::STANDARD;
-    let bad =
-        |e: base64::DecodeError| syntax(a.at, format!("DataArray {}: bad base64: {e}", a.name));
-    let hc = header_bytes.div_ceil(3) * 4;
-    if chars.len() < hc {
-        return Err(syntax(
-            a.at,
-            format!(
-                "DataArray {}: the base64 text ends inside the header",
-                a.name
-            ),
-        ));
-    }
-    let prefix = &chars[..hc];
-    let separate = header_bytes % 3 == 0 || prefix.ends_with(b"=");
-    if separate {
-        let header = engine.decode(prefix).map_err(bad)?;
-        let data = engine.decode(&chars[hc..]).map_err(bad)?;
-        Ok((header, data))
-    } else {
-        let mut all = engine.decode(chars).map_err(bad)?;
-        let data = all.split_off(header_bytes.min(all.len()));
-        Ok((all, data))
-    }
-}
-
+/// Decodes base64 text holding a header then data. VTK encodes the header
+/// and the data as separate base64 runs (so padding may sit in the middle),
+/// and appended arrays follow each other in one text, so exactly the needed
+/// characters are decoded. Inline arrays encoded as one run (some writers do)
+/// are accepted too.
 fn from_base64_blocks(
     chars: &[u8],
     a: &ArrayDesc,
     info: FileInfo,
 ) -> Result<Vec<u8>, MeshReadError> {
+    let engine = &base64::engine::general_purpose::STANDARD;
+    let bad =
+        |e: base64::DecodeError| syntax(a.at, format!("DataArray {}: bad base64: {e}", a.name));
+    let short = || {
+        syntax(
+            a.at,
+            format!("DataArray {}: the base64 text ends early", a.name),
+        )
+    };
     let w = if info.header_u64 { 8 } else { 4 };
-    if !info.compressed {
-        let (h, data) = split_base64(chars, w, a)?;
-        let n = header_word(&h, info);
-        // Appended base64 runs on into the next array: keep the declared bytes.
+    let chars_for = |bytes: u64| bytes.div_ceil(3).saturating_mul(4);
+    // The header's size: one word, or 3 + nblocks words when compressed.
+    let header_bytes = if info.compressed {
+        let first = chars_for(3 * w as u64) as usize;
+        if chars.len() < first {
+            return Err(short());
+        }
+        let head = engine.decode(&chars[..first]).map_err(bad)?;
+        let nblocks = header_word(&head, info);
+        if nblocks > chars.len() as u64 {
+            return Err(syntax(
+                a.at,
+                format!(
+                    "DataArray {} declares {nblocks} blocks, more than its text could hold",
+                    a.name
+                ),
+            ));
+        }
+        (3 + nblocks as usize) * w
+    } else {
+        w
+    };
+    let hc = chars_for(header_bytes as u64) as usize;
+    if chars.len() < hc {
+        return Err(short());
+    }
+    // Header and data encoded as separate runs (the header's run is padded
+    // or a whole number of base64 quanta) or as one run.
+    let separate = header_bytes % 3 == 0 || chars[..hc].ends_with(b"=");
+    let head = engine.decode(&chars[..hc]).map_err(bad)?;
+    if head.len() < header_bytes {
+        return Err(short());
+    }
+    let data_bytes = if info.compressed {
+        let n = header_word(&head, info) as usize;
+        (3..3 + n).fold(0u64, |s, i| {
+            s.saturating_add(header_word(&head[i * w..], info))
+        })
+    } else {
+        header_word(&head, info)
+    };
+    let too_short = || {
+        syntax(
+            a.at,
+            format!(
+                "DataArray {} declares {data_bytes} bytes but its base64 text is shorter",
+                a.name
+            ),
+        )
+    };
+    let (header, data) = if separate {
+        let dc = chars_for(data_bytes);
+        if dc > (chars.len() - hc) as u64 {
+            return Err(too_short());
+        }
+        let data = engine.decode(&chars[hc..hc + dc as usize]).map_err(bad)?;
+        (head, data)
+    } else {
+        let tc = chars_for(data_bytes.saturating_add(header_bytes as u64));
+        if tc > chars.len() as u64 {
+            return Err(too_short());
+        }
+        let mut all = engine.decode(&chars[..tc as usize]).map_err(bad)?;
+        let data = all.split_off(header_bytes);
+        (all, data)
+    };
+    if info.compressed {
+        let block_header = parse_block_header(&header, info, a, data.len())?;
+        inflate(&data, &block_header, a)
+    } else {
+        let n = header_word(&header, info);
         if n > data.len() as u64 {
             return Err(syntax(
                 a.at,
@@ -921,42 +978,8 @@ fn from_base64_blocks(
                 ),
             ));
         }
-        return Ok(data[..n as usize].to_vec());
+        Ok(data[..n as usize].to_vec())
     }
-    let engine = &base64::engine::general_purpose::STANDARD;
-    let first_chars = (3 * w).div_ceil(3) * 4;
-    if chars.len() < first_chars {
-        return Err(syntax(
-            a.at,
-            format!(
-                "DataArray {}: the base64 text ends inside the header",
-                a.name
-            ),
-        ));
-    }
-    let first = engine
-        .decode(&chars[..first_chars])
-        .map_err(|e| syntax(a.at, format!("DataArray {}: bad base64: {e}", a.name)))?;
-    let nblocks = header_word(&first, info);
-    if nblocks > chars.len() as u64 {
-        return Err(syntax(
-            a.at,
-            format!(
-                "DataArray {} declares {nblocks} blocks, more than its text could hold",
-                a.name
-            ),
-        ));
-    }
-    let hb = (3 + nblocks as usize) * w;
-    let (h, data) = split_base64(chars, hb, a)?;
-    if h.len() < hb {
-        return Err(syntax(
-            a.at,
-            format!("DataArray {}: truncated compression header", a.name),
-        ));
-    }
-    let header = parse_block_header(&h, info, a, data.len())?;
-    inflate(&data, &header, a)
 }
 
 #[cfg(test)]
