@@ -15,7 +15,8 @@
 //! 4. **Growth** (5.2.1): a region that cannot be solved with its bad nodes alone is
 //!    grown by one ring of neighbour nodes and solved again, at most
 //!    [`RepairSettings::max_growth_rings`] times; grown regions that now share cells
-//!    are merged first so that the parallel solve stays conflict-free. Every growth is
+//!    are merged first so that the parallel solve stays conflict-free. A grown
+//!    attempt that fails is discarded, so neighbours move only where it helped. Every growth is
 //!    reported with its place, and what still fails is reported, never looped on.
 //!
 //! Boundary nodes stay fixed or slide on the input surface ([`boundary`]).
@@ -442,18 +443,22 @@ impl Engine<'_> {
                 .map(|(i, _)| i)
                 .collect();
             for (k, (region, result)) in pending.into_iter().zip(results).enumerate() {
-                // Accepted moves never made a cell worse, so partial progress is kept.
                 let RegionResult {
                     moved,
                     stop,
                     sweeps,
                     failing,
                 } = result;
-                for (g, p) in moved {
-                    points[g as usize] = p;
+                let solved = stop == Stop::Solved;
+                // Accepted moves never make a cell worse, so a first attempt's partial
+                // progress is kept; a grown attempt that fails is dropped, so that
+                // neighbours move only when their moving repaired something.
+                if solved || ring == 0 {
+                    for (g, p) in moved {
+                        points[g as usize] = p;
+                    }
                 }
                 report.iterations += sweeps;
-                let solved = stop == Stop::Solved;
                 if let Some(&event) = growth_events_this_ring.get(k) {
                     report.growth[event].repaired = solved;
                 }

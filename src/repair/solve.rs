@@ -4,11 +4,12 @@
 //! For node i, F_i sums a term over every cell around i (all of its corners, so
 //! that good neighbours count) minus the warping factor of the quadrilateral faces
 //! around i:
-//! - validity stage: Σ_corners min(det J / L³, τ) − Σ WF, L the cell's mean edge
-//!   length when the stage started. Dividing by L³ makes det J dimensionless (1 at
-//!   every corner of a cube, whatever its size), so a small and a large cell weigh
-//!   the same; the cap τ = ½ stops F rewarding the inflation of already healthy
-//!   corners, so the ascent is driven by the deficient ones;
+//! - validity stage: Σ_corners φ(det J / L³) − Σ WF, L the cell's mean edge
+//!   length when the attempt started. Dividing by L³ makes det J dimensionless (1
+//!   at every corner of a cube, whatever its size), so a small and a large cell
+//!   weigh the same. φ(d) = min(d, τ) for d ≥ 0 and 10·d below: the cap τ = ½
+//!   stops F rewarding the inflation of already healthy corners, and the weight on
+//!   inverted corners makes them, not the merely compressed ones, drive the ascent;
 //! - quality stage: −Σ_corners Jac_ratio − Σ WF (scale-free already).
 //!
 //! The direction for each node is the finite-difference gradient of F_i (central
@@ -29,6 +30,11 @@ use nalgebra::Vector3;
 
 /// det J / L³ above which a corner adds nothing more to the validity objective.
 const DET_CAP: f64 = 0.5;
+/// How much more an inverted corner's det J counts than a positive one's, so the
+/// ascent un-inverts corners before it improves the compressed healthy ones.
+const INVERTED_WEIGHT: f64 = 10.0;
+/// A sweep whose accepted moves raise F by less than this fraction of |F| has stalled.
+const STALL_FRACTION: f64 = 1e-9;
 /// A corner with det J ≤ 0 in the quality stage: worse than any ratio.
 const INVALID_CORNER_PENALTY: f64 = 1e12;
 /// A warping factor above this counts as this much (degenerate faces give +∞).
@@ -163,7 +169,12 @@ impl LocalSystem {
         match stage {
             Stage::Validity => {
                 for &d in dets.as_slice() {
-                    term += (d * cell.inv_volume_scale).min(DET_CAP);
+                    let normalised = d * cell.inv_volume_scale;
+                    term += if normalised < 0.0 {
+                        INVERTED_WEIGHT * normalised
+                    } else {
+                        normalised.min(DET_CAP)
+                    };
                 }
             }
             Stage::Quality => {
@@ -282,13 +293,17 @@ impl LocalSystem {
         let mut current = Vec::new();
         let mut trial = Vec::new();
         for sweep in 1..=limits.max_sweeps {
-            let mut moved_any = false;
+            let mut gain = 0.0;
+            let mut magnitude = 0.0;
             for (index, scale) in step_scale.iter_mut().enumerate() {
                 if self.movable[index].constraint.is_fixed() {
                     continue;
                 }
-                if self.try_move(stage, index, threshold, scale, &mut current, &mut trial) {
-                    moved_any = true;
+                if let Some((before, after)) =
+                    self.try_move(stage, index, threshold, scale, &mut current, &mut trial)
+                {
+                    gain += after - before;
+                    magnitude += before.abs();
                     if self.satisfied(stage) {
                         return SolveOutcome {
                             stop: Stop::Solved,
@@ -297,7 +312,7 @@ impl LocalSystem {
                     }
                 }
             }
-            if !moved_any {
+            if !is_positive(gain - STALL_FRACTION * (1.0 + magnitude)) {
                 return SolveOutcome {
                     stop: Stop::Stalled,
                     sweeps: sweep,
@@ -310,7 +325,8 @@ impl LocalSystem {
         }
     }
 
-    /// One gradient step with backtracking for movable node `index`; true if it moved.
+    /// One gradient step with backtracking for movable node `index`; F_i before
+    /// and after when it moved.
     fn try_move(
         &mut self,
         stage: Stage,
@@ -319,13 +335,13 @@ impl LocalSystem {
         step_scale: &mut f64,
         current: &mut Vec<Category>,
         trial: &mut Vec<Category>,
-    ) -> bool {
+    ) -> Option<(f64, f64)> {
         let local = self.movable[index].local as usize;
         let origin = self.points[local];
         let f0 = self.node_objective(stage, &self.movable[index], threshold, current);
         let edge = self.mean_edge_length(&self.movable[index]);
         if !is_positive(edge) {
-            return false;
+            return None;
         }
         let h = edge * 1e-5;
         let mut gradient = Vector3::zeros();
@@ -342,7 +358,7 @@ impl LocalSystem {
         let direction = self.movable[index].constraint.project_direction(gradient);
         let norm = direction.norm();
         if !is_positive(norm) {
-            return false;
+            return None;
         }
         let direction = direction / norm;
         let base_step = STEP_FRACTION * edge;
@@ -361,12 +377,12 @@ impl LocalSystem {
                         self.cells[c as usize].category = cat;
                     }
                     *step_scale = (scale * 2.0).min(1.0);
-                    return true;
+                    return Some((f0, f1));
                 }
             }
             scale *= 0.5;
         }
         *step_scale = 1.0;
-        false
+        None
     }
 }

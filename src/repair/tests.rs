@@ -76,3 +76,142 @@ fn figure_3_7_is_valid_after_the_validity_stage_and_below_each_threshold() {
         }
     }
 }
+
+/// A registered atlas: a smooth random field over the whole grid plus `pinches`
+/// local folds in its interior, all seeded.
+fn register(mesh: &mut VolumeMesh, seed: u64, pinches: usize) {
+    let mut rng = SplitMix64::new(seed);
+    let (lo, hi) = bounds(mesh);
+    let extent = (hi - lo).norm();
+    SmoothField::random(&mut rng, 0.02 * extent, 0.3 * extent, 4).apply(mesh);
+    for _ in 0..pinches {
+        let centre = Point::new(
+            rng.range(lo.x + 3.0, hi.x - 3.0),
+            rng.range(lo.y + 3.0, hi.y - 3.0),
+            rng.range(lo.z + 3.0, hi.z - 3.0),
+        );
+        let shift = rng.direction() * rng.range(1.1, 1.4);
+        pinch(mesh, centre, 0.8, shift);
+    }
+}
+
+fn bounds(mesh: &VolumeMesh) -> (Point, Point) {
+    let mut lo = mesh.points[0];
+    let mut hi = mesh.points[0];
+    for p in &mesh.points {
+        lo = lo.inf(p);
+        hi = hi.sup(p);
+    }
+    (lo, hi)
+}
+
+/// The nodes of the cells that are invalid or poor in `mesh`.
+fn nodes_of_bad_cells(mesh: &VolumeMesh, threshold: f64) -> std::collections::BTreeSet<u32> {
+    let mut out = std::collections::BTreeSet::new();
+    for cell in &mesh.cells {
+        let cp = mesh.cell_points(cell);
+        if categorise(cell.kind, cp.points(), threshold) != Category::Good {
+            out.extend(cell.nodes().iter().copied());
+        }
+    }
+    out
+}
+
+/// Repairs a registered atlas and checks the claims on it.
+fn check_registered_atlas(mut mesh: VolumeMesh, boundary: BoundaryNodes) -> RepairReport {
+    let input = mesh.clone();
+    let allowed_without_growth = nodes_of_bad_cells(&input, 30.0);
+    let report = run(&mut mesh, 30.0, boundary);
+    eprintln!("{}", serde_json::to_string_pretty(&report).unwrap());
+    assert!(
+        report.before.invalid_cells > 0,
+        "the fixture must need repair"
+    );
+    assert_eq!(report.after.invalid_cells, 0, "{report:?}");
+    assert_eq!(report.after.poor_cells, 0, "{report:?}");
+    assert!(report.after.max_jacobian_ratio < 30.0);
+    assert_eq!(report.after, JacobianTable::of(&mesh, 30.0));
+    let grown: std::collections::BTreeSet<u32> = report
+        .validity
+        .growth
+        .iter()
+        .chain(&report.quality.growth)
+        .flat_map(|g| g.added_nodes.iter().copied())
+        .collect();
+    for &n in &report.moved_nodes {
+        assert!(
+            allowed_without_growth.contains(&n) || grown.contains(&n),
+            "node {n} moved although none of its cells was bad and no region grew onto it"
+        );
+    }
+    assert_eq!(
+        report.moved_nodes.len(),
+        (0..mesh.points.len())
+            .filter(|&n| mesh.points[n] != input.points[n])
+            .count()
+    );
+    report
+}
+
+#[test]
+fn registered_hexahedral_atlas_becomes_valid_and_good() {
+    let mut mesh = hex_grid(20, 20, 20, 1.0);
+    register(&mut mesh, 7, 12);
+    let report = check_registered_atlas(mesh, BoundaryNodes::Slide);
+    // The pinches moved nodes by up to 1.4 edge lengths; the repair moves few nodes, by a fraction of one.
+    assert!(
+        report.displacement.nodes_moved < 20,
+        "{:?}",
+        report.displacement
+    );
+    assert!(
+        report.displacement.max_relative < 0.3,
+        "{:?}",
+        report.displacement
+    );
+}
+
+#[test]
+fn registered_prism_band_atlas_becomes_valid_and_good() {
+    let mut mesh = hex_grid_with_prism_band(20, 20, 12, 1.0, 4..8);
+    register(&mut mesh, 11, 10);
+    let report = check_registered_atlas(mesh, BoundaryNodes::Fixed);
+    // One pinch needed a ring of neighbours (5.2.1), in both stages.
+    assert!(!report.validity.growth.is_empty());
+    assert!(
+        report.displacement.nodes_moved < 30,
+        "{:?}",
+        report.displacement
+    );
+    assert!(
+        report.displacement.max_relative < 0.7,
+        "{:?}",
+        report.displacement
+    );
+    assert!(
+        report.displacement.mean_relative < 0.15,
+        "{:?}",
+        report.displacement
+    );
+}
+
+#[test]
+fn results_do_not_depend_on_the_number_of_threads() {
+    let mut input = hex_grid_with_prism_band(12, 12, 12, 1.0, 5..7);
+    register(&mut input, 3, 8);
+    let mut one = input.clone();
+    let single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let report_one = single.install(|| run(&mut one, 30.0, BoundaryNodes::Slide));
+    let mut many = input.clone();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(4)
+        .build()
+        .unwrap();
+    let report_many = pool.install(|| run(&mut many, 30.0, BoundaryNodes::Slide));
+    assert!(report_one.validity.regions_found > 1);
+    assert_eq!(one.points, many.points);
+    assert_eq!(report_one, report_many);
+}
