@@ -26,3 +26,46 @@ pub fn run_repair(
     })?;
     Ok(Outcome { mesh, report })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::Point;
+    use crate::pipeline::RepairOptions;
+    use crate::repair::synthetic::{hex_grid, lattice_index};
+
+    #[test]
+    fn run_repair_maps_options_and_errors() {
+        let mut mesh = hex_grid(4, 4, 4, 1.0);
+        mesh.points[lattice_index(4, 4, 2, 2, 2) as usize] += nalgebra::Vector3::new(1.2, 0.0, 0.0);
+        let request = RepairRequest {
+            mesh: mesh.clone(),
+            options: RepairOptions {
+                threshold: 5.0,
+                boundary: BoundaryMode::Fixed,
+            },
+        };
+        let outcome = run_repair(&request, &Progress::silent()).unwrap();
+        assert_eq!(outcome.report.boundary, BoundaryNodes::Fixed);
+        assert_eq!(outcome.report.threshold, 5.0);
+        assert!(outcome.report.before.invalid_cells > 0);
+        assert_eq!(outcome.report.after.invalid_cells, 0);
+        assert!(outcome.report.after.max_jacobian_ratio < 5.0);
+        assert_ne!(outcome.mesh.points, mesh.points);
+        let json = serde_json::to_value(&outcome.report).unwrap();
+        assert_eq!(
+            json["before"]["invalid_cells"],
+            outcome.report.before.invalid_cells
+        );
+
+        let mut broken = mesh.clone();
+        broken.points[3] = Point::new(f64::NAN, 0.0, 0.0);
+        let request = RepairRequest {
+            mesh: broken,
+            options: RepairOptions::default(),
+        };
+        let err = run_repair(&request, &Progress::silent()).unwrap_err();
+        assert_eq!(err.code(), "invalid_mesh");
+        assert!(err.to_string().contains("node 3"), "{err}");
+    }
+}

@@ -215,3 +215,195 @@ fn results_do_not_depend_on_the_number_of_threads() {
     assert_eq!(one.points, many.points);
     assert_eq!(report_one, report_many);
 }
+
+/// Every boundary face of the input as triangles; a quadrilateral as both of its
+/// splits, since a warped one is not one surface and a node slides on the split
+/// through itself.
+fn boundary_triangles(mesh: &VolumeMesh) -> Vec<[Point; 3]> {
+    let mut out = Vec::new();
+    for face in mesh.boundary_faces() {
+        let p: Vec<Point> = face.iter().map(|&n| mesh.points[n as usize]).collect();
+        let n = p.len();
+        for start in 0..n {
+            out.push([p[start], p[(start + 1) % n], p[(start + 2) % n]]);
+        }
+    }
+    out
+}
+
+/// A curved block (smooth field) whose top face a registration pulled sideways at one node.
+fn surface_pinch() -> VolumeMesh {
+    let mut mesh = hex_grid(6, 6, 3, 1.0);
+    let mut rng = SplitMix64::new(5);
+    SmoothField::random(&mut rng, 0.3, 6.0, 3).apply(&mut mesh);
+    let top = lattice_index(6, 6, 3, 3, 3) as usize;
+    let neighbour = lattice_index(6, 6, 4, 3, 3) as usize;
+    let towards = mesh.points[neighbour] - mesh.points[top];
+    mesh.points[top] += towards * 1.3;
+    mesh
+}
+
+#[test]
+fn sliding_boundary_nodes_stay_on_the_input_surface() {
+    let input = surface_pinch();
+    let mut mesh = input.clone();
+    let report = run(&mut mesh, 30.0, BoundaryNodes::Slide);
+    assert!(report.before.invalid_cells > 0);
+    assert_eq!(report.after.invalid_cells, 0, "{report:?}");
+    assert_eq!(report.after.poor_cells, 0, "{report:?}");
+    let triangles = boundary_triangles(&input);
+    let mut mask = input.clone();
+    mask.mark_boundary();
+    let on_boundary = mask.boundary_mask();
+    let mut moved_on_boundary = 0;
+    for &n in &report.moved_nodes {
+        if on_boundary[n as usize] {
+            moved_on_boundary += 1;
+            let p = mesh.points[n as usize];
+            let q = boundary::closest_point_on_triangles(p, &triangles).unwrap();
+            assert!(
+                (p - q).norm() < 1e-9,
+                "node {n} left the surface by {}",
+                (p - q).norm()
+            );
+        }
+    }
+    assert!(
+        moved_on_boundary > 0,
+        "the pinched node is on the surface and must slide"
+    );
+}
+
+#[test]
+fn fixed_boundary_nodes_never_move() {
+    let input = surface_pinch();
+    let mut mesh = input.clone();
+    let report = run(&mut mesh, 30.0, BoundaryNodes::Fixed);
+    let mut marked = input.clone();
+    marked.mark_boundary();
+    for &n in &marked.boundary_nodes {
+        assert_eq!(
+            mesh.points[n as usize], input.points[n as usize],
+            "boundary node {n} moved"
+        );
+    }
+    // The pinched node cannot move, so its interior neighbours had to (5.2.1), or the
+    // region is reported; either way nothing got worse.
+    assert!(report.after.invalid_cells <= report.before.invalid_cells);
+    assert!(report.after.invalid_cells == 0 || !report.validity.unrepaired.is_empty());
+    assert!(!report.validity.growth.is_empty(), "{report:?}");
+}
+
+#[test]
+fn a_region_without_movable_nodes_is_reported_not_looped_on() {
+    // One inverted tetrahedron: every node is on the boundary and fixed.
+    let mut mesh = VolumeMesh::new(
+        vec![
+            Point::new(0., 0., 0.),
+            Point::new(1., 0., 0.),
+            Point::new(0., 1., 0.),
+            Point::new(0., 0., -1.),
+        ],
+        vec![crate::mesh::Cell::tet([0, 1, 2, 3])],
+    );
+    let input = mesh.clone();
+    let report = run(&mut mesh, 30.0, BoundaryNodes::Fixed);
+    assert_eq!(mesh.points, input.points);
+    assert_eq!(report.validity.regions_found, 1);
+    assert_eq!(report.validity.regions_repaired, 0);
+    let unrepaired = &report.validity.unrepaired[0];
+    assert_eq!(unrepaired.bad_nodes, vec![0, 1, 2, 3]);
+    assert_eq!(unrepaired.cells, vec![0]);
+    assert_eq!(unrepaired.rings_grown, 3);
+    assert!(
+        unrepaired.reason.contains("none of its nodes may move"),
+        "{}",
+        unrepaired.reason
+    );
+    assert!(unrepaired.worst_jacobian_ratio < 0.0);
+    assert_eq!(report.after.invalid_cells, 1);
+}
+
+#[test]
+fn locked_nodes_and_bad_settings() {
+    let mut mesh = surface_pinch();
+    let bad = RepairSettings {
+        threshold: 1.0,
+        ..RepairSettings::default()
+    };
+    assert_eq!(
+        repair(&mut mesh, &bad, &Progress::silent()),
+        Err(RepairError::InvalidThreshold(1.0))
+    );
+    let out_of_range = RepairSettings {
+        locked_nodes: vec![1_000_000],
+        ..RepairSettings::default()
+    };
+    assert!(matches!(
+        repair(&mut mesh, &out_of_range, &Progress::silent()),
+        Err(RepairError::LockedNodeOutOfRange {
+            node: 1_000_000,
+            ..
+        })
+    ));
+    let token = crate::pipeline::CancelToken::new();
+    token.cancel();
+    let cancelled = Progress::new(|_, _| {}, token);
+    assert_eq!(
+        repair(&mut mesh, &RepairSettings::default(), &cancelled),
+        Err(RepairError::Cancelled)
+    );
+    // Locking every node leaves the mesh as it was and says why.
+    let input = mesh.clone();
+    let all = RepairSettings {
+        locked_nodes: (0..mesh.points.len() as u32).collect(),
+        ..RepairSettings::default()
+    };
+    let report = repair(&mut mesh, &all, &Progress::silent()).unwrap();
+    assert_eq!(mesh.points, input.points);
+    assert!(!report.validity.unrepaired.is_empty());
+}
+
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+        /// Repair never makes a valid cell invalid, so never a valid mesh invalid
+        /// and never more invalid cells than it was given.
+        #[test]
+        fn repair_never_invalidates_a_valid_cell(
+            seed in any::<u64>(),
+            jitter in 0.0f64..0.75,
+            threshold in 1.5f64..40.0,
+            slide in any::<bool>(),
+            prisms in any::<bool>(),
+        ) {
+            let mut mesh = if prisms {
+                hex_grid_with_prism_band(3, 3, 3, 1.0, 1..2)
+            } else {
+                hex_grid(3, 3, 3, 1.0)
+            };
+            let mut rng = SplitMix64::new(seed);
+            for p in &mut mesh.points {
+                *p += rng.direction() * (jitter * rng.unit());
+            }
+            let input = mesh.clone();
+            let boundary = if slide { BoundaryNodes::Slide } else { BoundaryNodes::Fixed };
+            let report = run(&mut mesh, threshold, boundary);
+            prop_assert!(report.after.invalid_cells <= report.before.invalid_cells);
+            for (i, cell) in mesh.cells.iter().enumerate() {
+                let was = categorise(cell.kind, input.cell_points(cell).points(), threshold);
+                let now = categorise(cell.kind, mesh.cell_points(cell).points(), threshold);
+                if was != Category::Invalid {
+                    prop_assert!(now != Category::Invalid, "cell {} became invalid", i);
+                }
+                if was == Category::Good {
+                    prop_assert!(now == Category::Good, "good cell {} got worse", i);
+                }
+            }
+        }
+    }
+}
