@@ -1,0 +1,150 @@
+//! Octree mesher benchmark (issue 3, "Must show: performance and memory").
+//!
+//! Run: `cargo bench --bench mesher` (release profile). It reads
+//! `cortex.off` and `cortex_roi.off` from `$ROIMESH_DATA`, else from the
+//! first of `../shared/data`, `../../shared/data`, `/work/shared/data` that
+//! exists, and says so when it finds none. It prints, per budget, nodes,
+//! cells, wall time on all threads and on one thread (the peer C++ mesher:
+//! 0.15 s, 0.4 s, 2.8 s single-threaded for ~6k, 30k, 150k cells); the time
+//! for the same budget on the cortex subdivided to ~400k triangles (the
+//! peer: 9.5x slower); and the peak resident memory (VmHWM) after the ~150k
+//! cell mesh.
+
+use roimesh::pipeline::mesh::run_mesh;
+use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
+use roimesh::surface::{read_surface, validate, TriangleSurface};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+fn data_dir() -> Option<PathBuf> {
+    if let Ok(d) = std::env::var("ROIMESH_DATA") {
+        return Some(PathBuf::from(d));
+    }
+    ["../shared/data", "../../shared/data", "/work/shared/data"]
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.join("cortex.off").exists())
+}
+
+/// Midpoint subdivision: every triangle into four; the surface keeps its shape exactly.
+fn subdivide(s: &TriangleSurface) -> TriangleSurface {
+    let mut vertices = s.vertices.clone();
+    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
+    let mut triangles = Vec::with_capacity(s.triangles.len() * 4);
+    for t in &s.triangles {
+        let mut m = [0u32; 3];
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            m[k] = *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
+                let p = nalgebra::center(&vertices[a as usize], &vertices[b as usize]);
+                vertices.push(p);
+                (vertices.len() - 1) as u32
+            });
+        }
+        triangles.push([t[0], m[0], m[2]]);
+        triangles.push([m[0], t[1], m[1]]);
+        triangles.push([m[2], m[1], t[2]]);
+        triangles.push([m[0], m[1], m[2]]);
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+struct Run {
+    nodes: usize,
+    cells: usize,
+    seconds: f64,
+    roi_share: f64,
+}
+
+fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads: usize) -> Run {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
+    let request = MeshRequest {
+        surface: surface.clone(),
+        rois: vec![RoiSpec::Surface(roi.clone())],
+        node_budget: budget,
+        options: MeshOptions::default(),
+    };
+    // Best of three: the machine is shared, the minimum is the least disturbed.
+    let mut best: Option<Run> = None;
+    for _ in 0..3 {
+        let start = Instant::now();
+        let out = pool
+            .install(|| run_mesh(&request, &Progress::silent()))
+            .expect("meshing the cortex");
+        let seconds = start.elapsed().as_secs_f64();
+        if best.as_ref().map_or(true, |b| seconds < b.seconds) {
+            best = Some(Run {
+                nodes: out.report.nodes,
+                cells: out.report.elements,
+                seconds,
+                roi_share: out.report.roi_node_share,
+            });
+        }
+    }
+    best.expect("three runs")
+}
+
+fn main() {
+    let Some(dir) = data_dir() else {
+        println!("mesher bench: cortex.off not found (set ROIMESH_DATA or put the data at ../shared/data); nothing measured");
+        return;
+    };
+    let surface = read_surface(&dir.join("cortex.off"), None).expect("cortex.off");
+    let roi = read_surface(&dir.join("cortex_roi.off"), None).expect("cortex_roi.off");
+    let threads = rayon::current_num_threads();
+    println!(
+        "cortex: {} triangles, RoI {} triangles, data from {}, {threads} threads",
+        surface.triangles.len(),
+        roi.triangles.len(),
+        dir.display()
+    );
+    println!("| target cells | budget | nodes | cells | RoI node share | time {threads} threads | time 1 thread | peer 1 thread |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let cases = [(6_000, 3_000, 0.15), (30_000, 14_000, 0.4), (150_000, 70_000, 2.8)];
+    for (target, budget, peer) in cases {
+        let all = run(&surface, &roi, budget, threads);
+        let one = run(&surface, &roi, budget, 1);
+        println!(
+            "| ~{target} | {budget} | {} | {} | {:.1}% | {:.3} s | {:.3} s | {peer} s |",
+            all.nodes,
+            all.cells,
+            100.0 * all.roi_share,
+            all.seconds,
+            one.seconds
+        );
+    }
+    match peak_rss_mb() {
+        Some(mb) => println!("peak resident memory after the ~150k-cell mesh: {mb:.1} MB"),
+        None => println!("peak resident memory: /proc/self/status unavailable"),
+    }
+    let budget = cases[1].1;
+    let mut fine = validate(surface.clone()).expect("valid cortex").surface;
+    while fine.triangles.len() < 400_000 {
+        fine = subdivide(&fine);
+    }
+    let coarse = run(&surface, &roi, budget, threads);
+    let dense = run(&fine, &roi, budget, threads);
+    println!(
+        "input triangles {} -> {}: {:.3} s -> {:.3} s ({:.2}x; the peer: 9.5x), nodes {} -> {}, cells {} -> {}",
+        surface.triangles.len(),
+        fine.triangles.len(),
+        coarse.seconds,
+        dense.seconds,
+        dense.seconds / coarse.seconds,
+        coarse.nodes,
+        dense.nodes,
+        coarse.cells,
+        dense.cells
+    );
+}
