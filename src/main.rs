@@ -41,6 +41,16 @@ fn main() -> ExitCode {
     }
 }
 
-fn quality(_mesh: &std::path::Path, _threshold: f64) -> Result<(), String> {
-    Err("the quality report is not wired in yet".to_string())
+/// `roimesh quality MESH`: read the volume mesh, evaluate it, print the report as JSON.
+fn quality(path: &std::path::Path, threshold: f64) -> Result<(), String> {
+    let mesh = roimesh::io::read_volume_file(path).map_err(|e| match e {
+        // Already "cannot read PATH: why".
+        roimesh::io::MeshReadError::Io { .. } => e.to_string(),
+        _ => format!("cannot read {}: {e}", path.display()),
+    })?;
+    let report = roimesh::quality::QualityReport::try_evaluate(&mesh, threshold)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
+    println!("{json}");
+    Ok(())
 }

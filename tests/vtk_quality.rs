@@ -167,3 +167,85 @@ fn tetrahedron_arc_equals_vtk_aspect_gamma_for_positive_volume() {
     }
     assert!(compared > 20);
 }
+
+/// Runs `roimesh quality ARGS` and returns (success, stdout, stderr).
+fn roimesh_quality(args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
+        .arg("quality")
+        .args(args)
+        .output()
+        .expect("run roimesh");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn roimesh_quality_on_vtk_written_files_matches_vtk() {
+    // The .vtu files are VTK's own output at its default settings (appended, zlib,
+    // Float32 points, Int64 connectivity).
+    for name in FIXTURES {
+        let (fixture, _) = load(name);
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/vtk_quality")
+            .join(format!("{name}.vtu"));
+        let (ok, stdout, stderr) = roimesh_quality(&[path.to_str().unwrap()]);
+        assert!(ok, "{name}: {stderr}");
+        let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert_eq!(report["elements"], fixture.cells.len());
+        assert_eq!(report["nodes"], fixture.points.len());
+        for key in [
+            "invalid_elements",
+            "poor_elements",
+            "worst_warping_factor",
+            "by_type",
+            "histogram",
+        ] {
+            assert!(report.get(key).is_some(), "{name}: no {key}");
+        }
+        let by_type = report["by_type"].as_object().unwrap();
+        assert_eq!(by_type.len(), fixture.summary.len());
+        for (type_name, vtk) in &fixture.summary {
+            let ours = &by_type[type_name];
+            assert_eq!(ours["count"], vtk.count);
+            let min = ours["scaled_jacobian"]["min"].as_f64().unwrap();
+            assert!(
+                (min - vtk.min_scaled_jacobian).abs() <= 1e-9,
+                "{name} {type_name}: {min} vs VTK {}",
+                vtk.min_scaled_jacobian
+            );
+            assert_eq!(
+                ours["inverted_by_scaled_jacobian"],
+                vtk.inverted_by_scaled_jacobian
+            );
+            assert_eq!(ours["nonpositive_volume"], vtk.inverted_by_volume);
+            for key in ["volume_fraction", "jacobian_ratio", "aspect_ratio"] {
+                assert!(ours.get(key).is_some(), "{name} {type_name}: no {key}");
+            }
+        }
+    }
+}
+
+#[test]
+fn roimesh_quality_refuses_bad_input_with_a_message() {
+    let (ok, _, stderr) = roimesh_quality(&["/nonexistent/mesh.vtu"]);
+    assert!(!ok);
+    assert!(stderr.contains("/nonexistent/mesh.vtu"), "{stderr}");
+    let dir = tempfile::tempdir().unwrap();
+    let truncated = dir.path().join("truncated.vtu");
+    let vtu = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/vtk_quality/hexahedron.vtu"),
+    )
+    .unwrap();
+    std::fs::write(&truncated, &vtu[..vtu.len() / 2]).unwrap();
+    let (ok, stdout, stderr) = roimesh_quality(&[truncated.to_str().unwrap()]);
+    assert!(!ok && stdout.is_empty());
+    assert!(stderr.starts_with("roimesh: cannot read"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let good = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/vtk_quality/prism.vtu");
+    let (ok, _, stderr) = roimesh_quality(&[good.to_str().unwrap(), "--threshold", "0.5"]);
+    assert!(!ok);
+    assert!(stderr.contains("threshold"), "{stderr}");
+}
