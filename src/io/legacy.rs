@@ -2,7 +2,7 @@
 //!
 //! Written as ASCII version 3.0 (the layout every VTK, ParaView and meshio
 //! reads): POINTS double, CELLS with per-cell counts, CELL_TYPES, then
-//! CELL_DATA `region`/`on_boundary` and POINT_DATA `boundary` as int scalars.
+//! CELL_DATA `region`/`on_boundary` (FIELD arrays) and POINT_DATA `boundary` (int scalars).
 //!
 //! Read: ASCII and BINARY (big-endian, as the format prescribes), versions
 //! before 5 (`CELLS n size` with counts) and 5.x (`OFFSETS`/`CONNECTIVITY`),
@@ -38,12 +38,15 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     for c in &mesh.cells {
         writeln!(out, "{}", c.kind.vtk_type())?;
     }
+    // Two cell arrays go in a FIELD: VTK's legacy reader keeps only the first
+    // SCALARS of a section unless ReadAllScalars is set, but reads every FIELD array.
     writeln!(out, "CELL_DATA {}", mesh.cells.len())?;
-    writeln!(out, "SCALARS region int 1\nLOOKUP_TABLE default")?;
+    writeln!(out, "FIELD FieldData 2")?;
+    writeln!(out, "region 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
         writeln!(out, "{}", (c.tags.region == Region::Roi) as u8)?;
     }
-    writeln!(out, "SCALARS on_boundary int 1\nLOOKUP_TABLE default")?;
+    writeln!(out, "on_boundary 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
         writeln!(out, "{}", c.tags.on_boundary as u8)?;
     }
