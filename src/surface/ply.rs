@@ -3,11 +3,12 @@
 //! `vertex_index` list) matter; every other element and property is decoded
 //! and dropped, so files with normals, colours or extra elements still read.
 //!
-//! Hand-written rather than through `ply-rs`: that crate has had no release
-//! since 2020 and builds a generic property map per element (a hash map per
-//! vertex), which is slow for 10⁶ vertices; the part of PLY a triangle surface
-//! needs is small, and here every count from the header is checked against the
-//! bytes left before anything is allocated.
+//! Hand-written rather than through `ply-rs` (0.1.3, its latest release, is
+//! years old): it decodes every element into a `LinkedHashMap` keyed by
+//! property name, one map per vertex, which is slow and memory-hungry for 10⁶
+//! vertices. The part of PLY a triangle surface needs is small, and here every
+//! count from the header is checked against the bytes left before anything is
+//! allocated.
 
 use super::{capacity_hint, SurfaceError, SurfaceFormat, TriangleSurface};
 use crate::mesh::Point;

@@ -127,9 +127,12 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
 
     let component = label_components(triangles.len(), &adjacency);
     let components = component.iter().map(|&c| c as usize + 1).max().unwrap_or(0);
+    // Σ a·(b×c) is translation-invariant for a closed surface; taken about the
+    // box centre it does not cancel catastrophically for a small organ far from the origin.
+    let centre = Point::from((bbox_min.coords + bbox_max.coords) / 2.0);
     let mut volumes = vec![0.0f64; components];
     for (t, tri) in triangles.iter().enumerate() {
-        volumes[component[t] as usize] += triple(&vertices, tri);
+        volumes[component[t] as usize] += triple(&vertices, tri, centre);
     }
     let depth = nesting_depth(&vertices, &triangles, &component, components, &volumes);
     let mut flip = vec![false; components];
@@ -424,10 +427,10 @@ fn label_components(n: usize, adjacency: &[[u32; 2]]) -> Vec<u32> {
 }
 
 #[inline]
-fn triple(vertices: &[Point], t: &[u32; 3]) -> f64 {
-    let a = vertices[t[0] as usize].coords;
-    let b = vertices[t[1] as usize].coords;
-    let c = vertices[t[2] as usize].coords;
+fn triple(vertices: &[Point], t: &[u32; 3], centre: Point) -> f64 {
+    let a = vertices[t[0] as usize] - centre;
+    let b = vertices[t[1] as usize] - centre;
+    let c = vertices[t[2] as usize] - centre;
     a.dot(&b.cross(&c))
 }
 
@@ -766,6 +769,32 @@ mod tests {
         let v = validate(s).unwrap();
         assert_eq!(v.report.unused_vertices, 1);
         assert_eq!(v.report.vertices, 12);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+        /// Moved, rotated, scaled and split into STL-style copies, a closed surface
+        /// validates to the same vertices and a volume scaled by s³, in either orientation.
+        #[test]
+        fn validation_is_invariant_under_similarity_and_unsharing(
+            angle in 0.0..6.28f64, axis_z in -1.0..1.0f64, log_scale in -3.0..3.0f64,
+            shift in -1e3..1e3f64, inward: bool,
+        ) {
+            let scale = 10f64.powf(log_scale);
+            let base = shapes::folded_sphere(Point::origin(), 1.0, 0.2, 3, 2);
+            let axis = nalgebra::Unit::new_normalize(nalgebra::Vector3::new(0.3, 0.5, axis_z));
+            let rot = nalgebra::Rotation3::from_axis_angle(&axis, angle);
+            let mut moved = base.clone();
+            for p in &mut moved.vertices {
+                *p = Point::from(rot * p.coords * scale) + nalgebra::Vector3::repeat(shift);
+            }
+            let input = if inward { flipped(unshared(&moved)) } else { unshared(&moved) };
+            let v = validate(input).unwrap();
+            proptest::prop_assert_eq!(v.report.vertices, base.vertices.len());
+            proptest::prop_assert_eq!(v.report.flipped, inward);
+            let want = base.signed_volume() * scale.powi(3);
+            proptest::prop_assert!((v.report.enclosed_volume - want).abs() < 1e-9 * want);
+        }
     }
 
     #[test]
