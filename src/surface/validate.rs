@@ -777,7 +777,7 @@ mod tests {
         /// validates to the same vertices and a volume scaled by s³, in either orientation.
         #[test]
         fn validation_is_invariant_under_similarity_and_unsharing(
-            angle in 0.0..6.28f64, axis_z in -1.0..1.0f64, log_scale in -3.0..3.0f64,
+            angle in 0.0..std::f64::consts::TAU, axis_z in -1.0..1.0f64, log_scale in -3.0..3.0f64,
             shift in -1e3..1e3f64, inward: bool,
         ) {
             let scale = 10f64.powf(log_scale);
