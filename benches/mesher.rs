@@ -111,7 +111,11 @@ fn main() {
     );
     println!("| target cells | budget | nodes | cells | RoI node share | time {threads} threads | time 1 thread | peer 1 thread |");
     println!("|---|---|---|---|---|---|---|---|");
-    let cases = [(6_000, 3_000, 0.15), (30_000, 14_000, 0.4), (150_000, 70_000, 2.8)];
+    let cases = [
+        (6_000, 3_000, 0.15),
+        (30_000, 14_000, 0.4),
+        (150_000, 70_000, 2.8),
+    ];
     for (target, budget, peer) in cases {
         let all = run(&surface, &roi, budget, threads);
         let one = run(&surface, &roi, budget, 1);

@@ -212,7 +212,7 @@ impl<'a> Body<'a> {
     }
 
     /// ASCII: one element instance per line.
-    fn start_instance(&mut self, what: &str) -> Result<(), SurfaceError> {
+    fn start_instance(&mut self, what: &dyn Fn() -> String) -> Result<(), SurfaceError> {
         if let Body::Ascii {
             bytes,
             pos,
@@ -224,7 +224,7 @@ impl<'a> Body<'a> {
                 if *pos >= bytes.len() {
                     return Err(err(
                         format!("line {line}"),
-                        format!("the file ends before {what}"),
+                        format!("the file ends before {}", what()),
                     ));
                 }
                 let rest = &bytes[*pos..];
@@ -356,7 +356,7 @@ pub(super) fn parse(bytes: &[u8]) -> Result<TriangleSurface, SurfaceError> {
             triangles.reserve(cap);
         }
         for k in 0..element.count {
-            src.start_instance(&format!("{} {k} of {}", element.name, element.count))?;
+            src.start_instance(&|| format!("{} {k} of {}", element.name, element.count))?;
             let mut coords = [0.0f64; 3];
             for (pi, prop) in element.properties.iter().enumerate() {
                 let what = || format!("{} {k} property {}", element.name, prop.name);

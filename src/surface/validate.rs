@@ -213,6 +213,34 @@ fn bounding_box(vertices: &[Point]) -> (Point, Point) {
     (lo, hi)
 }
 
+/// A multiply-rotate hasher (the Fx hash of rustc) for the integer keys of
+/// vertex merging: std's SipHash is DoS-resistant but several times slower,
+/// and these keys come from coordinates, not from a network peer choosing
+/// collisions (a crafted file can at worst slow its own validation).
+#[derive(Default, Clone, Copy)]
+struct FxHasher(u64);
+
+impl std::hash::Hasher for FxHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            self.write_u64(u64::from_le_bytes(b));
+        }
+    }
+    fn write_u64(&mut self, word: u64) {
+        self.0 = (self.0.rotate_left(5) ^ word).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_i64(&mut self, word: i64) {
+        self.write_u64(word as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type FxMap<K, V> = HashMap<K, V, std::hash::BuildHasherDefault<FxHasher>>;
+
 /// For every vertex, the index of the first earlier vertex within `distance`
 /// (itself if none). Bucketing on a grid of cells 4× the distance means a
 /// vertex only looks into a neighbouring cell along an axis when it lies
@@ -221,7 +249,7 @@ fn merge_vertices(vertices: &[Point], distance: f64) -> Vec<u32> {
     let mut representative: Vec<u32> = Vec::with_capacity(vertices.len());
     if distance <= 0.0 || !distance.is_finite() {
         // All vertices coincide (or a single one): only exact copies merge.
-        let mut seen: HashMap<[u64; 3], u32> = HashMap::with_capacity(vertices.len());
+        let mut seen: FxMap<[u64; 3], u32> = FxMap::default();
         for (i, p) in vertices.iter().enumerate() {
             let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
             representative.push(*seen.entry(key).or_insert(i as u32));
@@ -231,7 +259,8 @@ fn merge_vertices(vertices: &[Point], distance: f64) -> Vec<u32> {
     let cell = 4.0 * distance;
     let d2 = distance * distance;
     // Cell → the most recent representative in it; `chain` links earlier ones.
-    let mut head: HashMap<[i64; 3], u32> = HashMap::with_capacity(vertices.len());
+    let mut head: FxMap<[i64; 3], u32> = FxMap::default();
+    head.reserve(vertices.len());
     let mut chain: Vec<u32> = vec![u32::MAX; vertices.len()];
     for (i, p) in vertices.iter().enumerate() {
         let scaled = [p.x / cell, p.y / cell, p.z / cell];
