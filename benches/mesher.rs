@@ -50,18 +50,26 @@ fn subdivide(s: &TriangleSurface) -> TriangleSurface {
     TriangleSurface::new(vertices, triangles)
 }
 
-fn peak_rss_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+/// CPU seconds (user + system) of this process so far, from /proc/self/stat:
+/// on a shared machine the wall time alone mixes in other jobs.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = [11, 12]
+        .iter()
+        .filter_map(|&i| fields.get(i).and_then(|f| f.parse::<f64>().ok()))
+        .sum();
+    ticks / 100.0
 }
 
 struct Run {
     nodes: usize,
     cells: usize,
     seconds: f64,
+    cpu_seconds: f64,
     roi_share: f64,
+    stages: String,
 }
 
 fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads: usize) -> Run {
@@ -79,20 +87,80 @@ fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads:
     let mut best: Option<Run> = None;
     for _ in 0..3 {
         let start = Instant::now();
+        let cpu = cpu_seconds();
         let out = pool
             .install(|| run_mesh(&request, &Progress::silent()))
             .expect("meshing the cortex");
         let seconds = start.elapsed().as_secs_f64();
+        let cpu = cpu_seconds() - cpu;
         if best.as_ref().map_or(true, |b| seconds < b.seconds) {
             best = Some(Run {
                 nodes: out.report.nodes,
                 cells: out.report.elements,
                 seconds,
+                cpu_seconds: cpu,
                 roi_share: out.report.roi_node_share,
+                stages: out
+                    .report
+                    .stages
+                    .iter()
+                    .map(|s| format!("{} {:.3}s", s.name, s.seconds))
+                    .chain(std::iter::once(format!(
+                        "{} trials",
+                        out.report.budget_trials
+                    )))
+                    .collect::<Vec<_>>()
+                    .join(", "),
             });
         }
     }
     best.expect("three runs")
+}
+
+fn rss_mb(field: &str) -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with(field))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// One run in a fresh process state, recording the resident memory at every progress report.
+fn memory_run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize) {
+    let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::<(String, f64)>::new()));
+    let sink = log.clone();
+    let progress = Progress::new(
+        move |stage, _| {
+            let mut l = sink.lock().unwrap();
+            if l.last().map_or(true, |(s, _)| s != stage) {
+                l.push((stage.to_string(), rss_mb("VmRSS:")));
+            }
+        },
+        roimesh::pipeline::CancelToken::new(),
+    );
+    let before = rss_mb("VmHWM:");
+    let request = MeshRequest {
+        surface: surface.clone(),
+        rois: vec![RoiSpec::Surface(roi.clone())],
+        node_budget: budget,
+        options: MeshOptions::default(),
+    };
+    let out = run_mesh(&request, &progress).expect("meshing the cortex");
+    let stages: Vec<String> = log
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(s, mb)| format!("{s} {mb:.0} MB"))
+        .collect();
+    println!(
+        "memory: {} cells, {} nodes: peak resident {:.1} MB (before the run {before:.1} MB); at stage starts: {}",
+        out.report.elements,
+        out.report.nodes,
+        rss_mb("VmHWM:"),
+        stages.join(", ")
+    );
 }
 
 fn main() {
@@ -103,30 +171,33 @@ fn main() {
     let surface = read_surface(&dir.join("cortex.off"), None).expect("cortex.off");
     let roi = read_surface(&dir.join("cortex_roi.off"), None).expect("cortex_roi.off");
     let threads = rayon::current_num_threads();
+    memory_run(&surface, &roi, 115_000);
     println!(
         "cortex: {} triangles, RoI {} triangles, data from {}, {threads} threads",
         surface.triangles.len(),
         roi.triangles.len(),
         dir.display()
     );
-    println!("| target cells | budget | nodes | cells | RoI node share | time {threads} threads | time 1 thread | peer 1 thread |");
+    println!("| target cells | budget | nodes | cells | RoI node share | wall {threads} threads | wall 1 thread (CPU) | peer 1 thread |");
     println!("|---|---|---|---|---|---|---|---|");
-    let cases = [(6_000, 3_000, 0.15), (30_000, 14_000, 0.4), (150_000, 70_000, 2.8)];
+    let cases = [
+        (6_000, 3_600, 0.15),
+        (30_000, 21_000, 0.4),
+        (150_000, 115_000, 2.8),
+    ];
     for (target, budget, peer) in cases {
         let all = run(&surface, &roi, budget, threads);
         let one = run(&surface, &roi, budget, 1);
         println!(
-            "| ~{target} | {budget} | {} | {} | {:.1}% | {:.3} s | {:.3} s | {peer} s |",
+            "| ~{target} | {budget} | {} | {} | {:.1}% | {:.3} s | {:.3} s ({:.2} s) | {peer} s |",
             all.nodes,
             all.cells,
             100.0 * all.roi_share,
             all.seconds,
-            one.seconds
+            one.seconds,
+            one.cpu_seconds
         );
-    }
-    match peak_rss_mb() {
-        Some(mb) => println!("peak resident memory after the ~150k-cell mesh: {mb:.1} MB"),
-        None => println!("peak resident memory: /proc/self/status unavailable"),
+        println!("  stages ({threads} threads): {}", all.stages);
     }
     let budget = cases[1].1;
     let mut fine = validate(surface.clone()).expect("valid cortex").surface;
@@ -135,6 +206,16 @@ fn main() {
     }
     let coarse = run(&surface, &roi, budget, threads);
     let dense = run(&fine, &roi, budget, threads);
+    println!(
+        "  stages, {} triangles: {}",
+        surface.triangles.len(),
+        coarse.stages
+    );
+    println!(
+        "  stages, {} triangles: {}",
+        fine.triangles.len(),
+        dense.stages
+    );
     println!(
         "input triangles {} -> {}: {:.3} s -> {:.3} s ({:.2}x; the peer: 9.5x), nodes {} -> {}, cells {} -> {}",
         surface.triangles.len(),

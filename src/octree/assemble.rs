@@ -33,6 +33,7 @@ pub fn uses_centre(pattern: u32) -> bool {
 }
 
 const CENTRE_PLACEHOLDER: u32 = u32::MAX;
+const MISSING_NODE: u32 = u32::MAX - 1;
 
 /// Builds the mesh. Node ids follow the sorted node keys, then one centre
 /// node per template that uses it, in leaf order: deterministic.
@@ -50,17 +51,26 @@ pub fn assemble(
         ids.insert(*k, i as u32);
     }
     progress.checkpoint()?;
-    let per_leaf: Vec<Result<(Vec<Cell>, bool), PipelineError>> = finalized
+    // Refuse a pattern the templates do not know before building anything.
+    if let Some(((o, _), e)) = finalized
         .leaves
         .par_iter()
         .zip(finalized.patterns.par_iter())
-        .map(|((o, info), &pattern)| {
-            let decomposition = decompose(HangingPattern(pattern)).map_err(|e| {
-                PipelineError::Failed(format!(
-                    "octant at {:?} level {}: transition refused: {e}",
-                    o.origin, o.level
-                ))
-            })?;
+        .find_map_first(|(leaf, &p)| decompose(HangingPattern(p)).err().map(|e| (leaf, e)))
+    {
+        return Err(PipelineError::Failed(format!(
+            "octant at {:?} level {}: transition refused: {e}",
+            o.origin, o.level
+        )));
+    }
+    // One flat, ordered collection of (cell, leaf): no per-leaf vectors.
+    let cells_and_leaves: Vec<(Cell, u32)> = finalized
+        .leaves
+        .par_iter()
+        .zip(finalized.patterns.par_iter())
+        .enumerate()
+        .flat_map_iter(|(leaf, ((o, info), &pattern))| {
+            let decomposition = decompose(HangingPattern(pattern)).expect("checked above");
             let tags = CellTags {
                 region: if info.roi != 0 {
                     Region::Roi
@@ -69,8 +79,8 @@ pub fn assemble(
                 },
                 on_boundary: false,
             };
-            let mut cells = Vec::with_capacity(decomposition.cells.len());
-            for local in decomposition.cells {
+            let ids = &ids;
+            decomposition.cells.iter().map(move |local| {
                 let mut nodes = [0u32; 8];
                 for (slot, &p) in nodes.iter_mut().zip(local.nodes()) {
                     *slot = if p == CENTRE {
@@ -78,59 +88,122 @@ pub fn assemble(
                     } else {
                         let (i, j, k) =
                             (u32::from(p % 3), u32::from((p / 3) % 3), u32::from(p / 9));
-                        let key = node_key(o.local_point(i, j, k));
-                        *ids.get(&key).ok_or_else(|| {
-                            PipelineError::Failed(format!(
-                                "octant at {:?} level {}: local point {p} is not a node",
-                                o.origin, o.level
-                            ))
-                        })?
+                        // A missing node is reported after the collection.
+                        ids.get(&node_key(o.local_point(i, j, k)))
+                            .copied()
+                            .unwrap_or(MISSING_NODE)
                     };
                 }
                 let cell = Cell::new(local.kind, &nodes[..local.kind.node_count()])
                     .expect("node count matches the kind")
                     .with_tags(tags);
-                cells.push(cell);
-            }
-            Ok((cells, decomposition.uses_centre))
+                (cell, leaf as u32)
+            })
         })
         .collect();
     progress.checkpoint()?;
+    if let Some((_, leaf)) = cells_and_leaves
+        .iter()
+        .find(|(c, _)| c.nodes().contains(&MISSING_NODE))
+    {
+        let (o, _) = &finalized.leaves[*leaf as usize];
+        return Err(PipelineError::Failed(format!(
+            "octant at {:?} level {}: a template point is not a node",
+            o.origin, o.level
+        )));
+    }
     let mut points: Vec<Point> = keys
         .par_iter()
         .map(|k| lattice.point(node_of_key(*k)))
         .collect();
     let mut lattice_points: Vec<Option<LatticePoint>> =
         keys.iter().map(|k| Some(node_of_key(*k))).collect();
-    let mut cells = Vec::new();
-    let mut cell_leaf = Vec::new();
-    for (leaf, result) in per_leaf.into_iter().enumerate() {
-        let (mut leaf_cells, centre) = result?;
-        if centre {
-            let (o, _) = &finalized.leaves[leaf];
-            let c = o.local_point(1, 1, 1);
-            points.push(lattice.point(c));
-            lattice_points.push(None);
-            let id = (points.len() - 1) as u32;
-            for cell in &mut leaf_cells {
-                for n in cell.nodes_mut() {
-                    if *n == CENTRE_PLACEHOLDER {
-                        *n = id;
-                    }
+    drop(ids);
+    drop(keys);
+    let mut cells = Vec::with_capacity(cells_and_leaves.len());
+    let mut cell_leaf = Vec::with_capacity(cells_and_leaves.len());
+    let mut centre_of: Option<(u32, u32)> = None;
+    for (mut cell, leaf) in cells_and_leaves {
+        if cell.nodes().contains(&CENTRE_PLACEHOLDER) {
+            let id = match centre_of {
+                Some((l, id)) if l == leaf => id,
+                _ => {
+                    let (o, _) = &finalized.leaves[leaf as usize];
+                    points.push(lattice.point(o.local_point(1, 1, 1)));
+                    lattice_points.push(None);
+                    let id = (points.len() - 1) as u32;
+                    centre_of = Some((leaf, id));
+                    id
+                }
+            };
+            for n in cell.nodes_mut() {
+                if *n == CENTRE_PLACEHOLDER {
+                    *n = id;
                 }
             }
         }
-        cell_leaf.extend(std::iter::repeat(leaf as u32).take(leaf_cells.len()));
-        cells.extend(leaf_cells);
+        cells.push(cell);
+        cell_leaf.push(leaf);
     }
     let mut mesh = VolumeMesh::new(points, cells);
-    mesh.mark_boundary();
+    mark_boundary(&mut mesh);
     progress.report("transitions", 1.0)?;
     Ok(Assembled {
         mesh,
         lattice_points,
         cell_leaf,
     })
+}
+
+/// The same result as [`VolumeMesh::mark_boundary`], by a parallel sort of
+/// packed face keys instead of a SipHash map of tuples: the mesher's largest
+/// single cost at 150k cells otherwise.
+pub fn mark_boundary(mesh: &mut VolumeMesh) {
+    let face_key = |cell: &Cell, f: &[usize]| -> u128 {
+        let mut k = [u32::MAX; 4];
+        for (slot, &l) in k.iter_mut().zip(f.iter()) {
+            *slot = cell.nodes()[l];
+        }
+        k[..f.len()].sort_unstable();
+        k.iter()
+            .enumerate()
+            .fold(0u128, |acc, (i, &n)| acc | (u128::from(n) << (32 * i)))
+    };
+    let mut faces: Vec<u128> = mesh
+        .cells
+        .par_iter()
+        .flat_map_iter(|cell| cell.kind.faces().iter().map(move |f| face_key(cell, f)))
+        .collect();
+    faces.par_sort_unstable();
+    // A face is on the boundary iff its key occurs once in the sorted list.
+    let once = |key: u128| -> bool {
+        let i = faces.partition_point(|&k| k < key);
+        faces.get(i + 1) != Some(&key)
+    };
+    let flags: Vec<bool> = mesh
+        .cells
+        .par_iter()
+        .map(|cell| cell.kind.faces().iter().any(|f| once(face_key(cell, f))))
+        .collect();
+    let mut node_on_boundary = vec![false; mesh.points.len()];
+    for (cell, &b) in mesh.cells.iter().zip(&flags) {
+        if b {
+            for f in cell.kind.faces() {
+                if once(face_key(cell, f)) {
+                    for &l in f.iter() {
+                        node_on_boundary[cell.nodes()[l] as usize] = true;
+                    }
+                }
+            }
+        }
+    }
+    drop(faces);
+    for (cell, b) in mesh.cells.iter_mut().zip(flags) {
+        cell.tags.on_boundary = b;
+    }
+    mesh.boundary_nodes = (0..mesh.points.len() as u32)
+        .filter(|&n| node_on_boundary[n as usize])
+        .collect();
 }
 
 /// Leaves of `finalized` that touch Ω_s (the fitting stage moves their nodes).

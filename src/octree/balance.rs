@@ -42,13 +42,45 @@ pub fn neighbour_samples(o: &Octant) -> impl Iterator<Item = [u32; 3]> + '_ {
 }
 
 /// The coarse leaves that violate 1-irregularity next to `o`.
+///
+/// Every neighbour sample of `o` outside its parent P lies in one of the (at
+/// most) seven level-(l−1) neighbours of P on the side of `o`'s corner, so
+/// seven lookups replace twenty-six: a missing neighbour means a leaf of
+/// level ≤ l−2 covers it.
 fn violations(tree: &Tree, o: &Octant, out: &mut Vec<Octant>) {
     if o.level < 2 {
         return;
     }
-    for q in neighbour_samples(o) {
-        let ancestor = Octant::containing(q, o.level - 1);
-        if tree.get(&ancestor).is_none() {
+    let parent = Octant::containing(o.origin, o.level - 1);
+    let ps = parent.size();
+    // Per axis: −1 when `o` is in the lower half of P, +1 in the upper half.
+    let side: [i64; 3] = std::array::from_fn(|a| {
+        if o.origin[a] == parent.origin[a] {
+            -1
+        } else {
+            1
+        }
+    });
+    for mask in 1..8u32 {
+        let mut q = [0u32; 3];
+        let mut inside = true;
+        for a in 0..3 {
+            let step = if mask & (1 << a) != 0 { side[a] } else { 0 };
+            let v = i64::from(parent.origin[a]) + step * i64::from(ps);
+            if v < 0 || v >= i64::from(LATTICE) {
+                inside = false;
+                break;
+            }
+            q[a] = v as u32;
+        }
+        if !inside {
+            continue;
+        }
+        let neighbour = Octant {
+            origin: q,
+            level: o.level - 1,
+        };
+        if tree.get(&neighbour).is_none() {
             if let Some((coarse, _)) = tree.leaf_containing(q, o.level - 2) {
                 out.push(coarse);
             }

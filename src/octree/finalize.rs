@@ -17,7 +17,7 @@
 //!   tree guarantees they are valid local points of every leaf touching them).
 
 use super::lattice::{node_key, node_of_key, KeyMap, KeySet, Octant, LATTICE};
-use super::tree::{LeafInfo, Tree};
+use super::tree::{Class, LeafInfo, Tree};
 use crate::pipeline::{Cancelled, Progress};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -170,24 +170,30 @@ fn repairs_at(tree: &Tree, restored: &KeySet, v: [u32; 3], guess: u8, out: &mut 
 
 /// Kept leaves, manifold repair, closure and patterns of a balanced tree.
 pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled> {
-    let all = tree.leaves();
+    let mut kept = tree.kept_leaves();
     progress.checkpoint()?;
     let mut restored = KeySet::default();
-    let mut kept: Vec<(Octant, LeafInfo)> = all
-        .iter()
-        .filter(|(_, i)| i.meets_domain())
-        .copied()
-        .collect();
-    // Node → the finest level of a kept leaf cornered there (a search hint).
-    let mut nodes: KeyMap<u8> = KeyMap::default();
+    // Node → (the finest level of a kept leaf cornered there, a search hint;
+    // whether a leaf inside Ω is cornered there). A corner of a leaf inside Ω
+    // never touches a removed leaf (that closed box would meet the open
+    // interior), so only the other nodes can be critical.
+    let mut nodes: KeyMap<(u8, bool)> = KeyMap::default();
     nodes.reserve(kept.len() * 2);
-    for (o, _) in &kept {
+    let mut add_corners = |nodes: &mut KeyMap<(u8, bool)>, o: &Octant, info: &LeafInfo| {
         for c in o.corners() {
-            let e = nodes.entry(node_key(c)).or_insert(0);
-            *e = (*e).max(o.level);
+            let e = nodes.entry(node_key(c)).or_insert((0, false));
+            e.0 = e.0.max(o.level);
+            e.1 |= info.class == Class::Inside;
         }
+    };
+    for (o, info) in &kept {
+        add_corners(&mut nodes, o, info);
     }
-    let mut check: Vec<(u64, u8)> = nodes.iter().map(|(k, l)| (*k, *l)).collect();
+    let mut check: Vec<(u64, u8)> = nodes
+        .iter()
+        .filter(|(_, (_, inside))| !inside)
+        .map(|(k, (l, _))| (*k, *l))
+        .collect();
     check.par_sort_unstable();
     while !check.is_empty() {
         progress.checkpoint()?;
@@ -207,10 +213,7 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
             restored.insert(o.key());
             let info = tree.leaf(o).expect("a leaf");
             kept.push((*o, info));
-            for c in o.corners() {
-                let e = nodes.entry(node_key(c)).or_insert(0);
-                *e = (*e).max(o.level);
-            }
+            add_corners(&mut nodes, o, &info);
         }
         // Occupancy changed on the closure of the restored leaves: recheck the nodes there.
         for o in &put_back {
@@ -218,7 +221,7 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
                 for j in 0..3 {
                     for i in 0..3 {
                         let key = node_key(o.local_point(i, j, k));
-                        if let Some(&l) = nodes.get(&key) {
+                        if let Some(&(l, _)) = nodes.get(&key) {
                             check.push((key, l));
                         }
                     }
@@ -228,7 +231,9 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
         check.par_sort_unstable();
         check.dedup();
     }
-    kept.par_sort_unstable_by_key(|(o, _)| o.key());
+    if !restored.is_empty() {
+        kept.par_sort_unstable_by_key(|(o, _)| o.key());
+    }
     let mut node_set: KeySet = nodes.keys().copied().collect();
     // Face-centre closure, to a fixpoint (one pass in practice).
     loop {

@@ -33,6 +33,10 @@ pub const DEFAULT_MIN_BACKGROUND_LEVEL: u8 = 3;
 /// a whole number of lattice units (the templates' local points).
 pub const FINEST_LEAF_LEVEL: u8 = MAX_LEVEL - 1;
 
+/// Fewest new nodes one RoI split brings (an octant's 19 new lattice points,
+/// each shared by at most four split octants of the same level ⇒ ≥ 19/4).
+const MIN_NEW_NODES_PER_SPLIT: usize = 4;
+
 /// Decides which transition patterns need a centre node (from the templates).
 pub type CentreRule<'a> = &'a (dyn Fn(u32) -> bool + Sync);
 
@@ -131,15 +135,23 @@ pub fn refine(
     }
     let mut background_level = first_level;
     if background.is_none() {
+        let mut growth: Option<f64> = None;
         while background_level < FINEST_LEAF_LEVEL {
             progress.report("background", 0.5)?;
+            // Skip building a level that the growth of the last one says cannot fit
+            // (with a 1.5x margin, so a misprediction only costs one build).
+            let share = BACKGROUND_SHARE * budget as f64;
+            if growth.is_some_and(|g| state.count as f64 * g > 1.5 * share) {
+                break;
+            }
             let mut next = state.tree.clone();
             uniform_to(&mut next, domain, background_level + 1, progress)?;
             let candidate = evaluate(next, progress, centre)?;
             trials += 1;
-            if candidate.count as f64 > BACKGROUND_SHARE * budget as f64 {
+            if candidate.count as f64 > share {
                 break;
             }
+            growth = Some(candidate.count as f64 / state.count.max(1) as f64);
             state = candidate;
             background_level += 1;
         }
@@ -202,17 +214,26 @@ pub fn refine(
             evaluate(tree, progress, centre)
         };
         let n = candidates.len();
-        let full = grow(&state.tree, 0, n)?;
-        trials += 1;
-        if full.count <= budget {
-            state = full;
-            finest_level = level + 1;
-            continue;
+        // A split adds at least MIN_NEW_NODES_PER_SPLIT nodes (its face centres and
+        // edge midpoints are shared with at most a few neighbours), so a level that
+        // cannot fit is not built: the whole level is the most expensive trial.
+        let lower_bound = state.count + MIN_NEW_NODES_PER_SPLIT * n;
+        // Interior splits bring 7 nodes each (1 centre + 6 face centres / 2 + 12 edge
+        // midpoints / 4): the estimate the search interpolates with until it knows better.
+        let mut hi_count = (state.count + 7 * n).max(budget + 1);
+        if lower_bound <= budget {
+            let full = grow(&state.tree, 0, n)?;
+            trials += 1;
+            if full.count <= budget {
+                state = full;
+                finest_level = level + 1;
+                continue;
+            }
+            hi_count = full.count;
         }
-        // Largest prefix that fits: lo fits, hi does not.
+        // Largest prefix that fits: lo fits, hi does not (or was not built).
         let (mut lo, mut hi) = (0usize, n);
-        let mut hi_count = full.count;
-        let tolerance = (budget / 200).max(8);
+        let tolerance = (budget / 100).max(8);
         let mut round = 0;
         while hi - lo > 1 && budget - state.count > tolerance {
             progress.checkpoint()?;

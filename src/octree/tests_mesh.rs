@@ -316,6 +316,10 @@ fn pipeline_reports_stages_types_roi_share_and_tags_roi_cells() {
         "{roi_hex_max} > {rest_hex_min}"
     );
     assert!(out.mesh.cells.iter().any(|c| c.tags.on_boundary));
+    // The fast boundary marking agrees with the mesh model's own.
+    let mut reference = out.mesh.clone();
+    reference.mark_boundary();
+    assert_eq!(reference, out.mesh);
     // The report round-trips through JSON.
     let json = serde_json::to_string(r).unwrap();
     let back: crate::pipeline::mesh::MeshReport = serde_json::from_str(&json).unwrap();

@@ -225,6 +225,22 @@ impl Tree {
         }
     }
 
+    /// The leaves meeting Ω, sorted by key (deterministic order).
+    pub fn kept_leaves(&self) -> Vec<(Octant, LeafInfo)> {
+        let mut out: Vec<(u64, LeafInfo)> = self
+            .map
+            .iter()
+            .filter_map(|(k, e)| match e {
+                Entry::Leaf(info) if info.meets_domain() => Some((*k, *info)),
+                _ => None,
+            })
+            .collect();
+        out.par_sort_unstable_by_key(|(k, _)| *k);
+        out.into_iter()
+            .map(|(k, info)| (Octant::from_key(k), info))
+            .collect()
+    }
+
     /// All leaves with their information, sorted by key (deterministic order).
     pub fn leaves(&self) -> Vec<(Octant, LeafInfo)> {
         let mut out: Vec<(u64, LeafInfo)> = self

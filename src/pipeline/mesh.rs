@@ -121,10 +121,20 @@ pub fn run_mesh(
         progress,
     )?;
     stages.extend(refined.stages.iter().map(stage));
+    let crate::octree::Refined {
+        tree,
+        finalized,
+        background_level,
+        finest_level,
+        partial_level,
+        trials,
+        ..
+    } = refined;
+    // The octree is not needed past this point; free it before the mesh is built.
+    drop(tree);
 
     let start = Instant::now();
-    let assembled = assemble(&domain.lattice, &refined.finalized, progress)?;
-    let mesh = assembled.mesh;
+    let mesh = assemble(&domain.lattice, &finalized, progress)?.mesh;
     stages.push(StageReport {
         name: "transitions".into(),
         nodes: mesh.points.len(),
@@ -140,8 +150,6 @@ pub fn run_mesh(
         )));
     }
 
-    progress.report("quality", 0.0)?;
-    let quality = QualityReport::evaluate(&mesh, 30.0);
     let mut in_roi = vec![false; mesh.points.len()];
     for cell in mesh.cells.iter().filter(|c| c.tags.region == Region::Roi) {
         for &n in cell.nodes() {
@@ -152,8 +160,7 @@ pub fn run_mesh(
     let mut warnings = Vec::new();
     for (i, spec) in request.rois.iter().enumerate() {
         let bit = 1u32 << i;
-        let meets = refined
-            .finalized
+        let meets = finalized
             .leaves
             .iter()
             .any(|(_, info)| info.meets_domain() && info.roi & bit != 0);
@@ -169,23 +176,27 @@ pub fn run_mesh(
             ));
         }
     }
-    if !rois.is_empty() && refined.finest_level == refined.background_level {
+    if !rois.is_empty() && finest_level == background_level {
         warnings.push(format!(
             "the node budget of {} left no room to refine the regions of interest beyond the background level {}",
-            request.node_budget, refined.background_level
+            request.node_budget, background_level
         ));
     }
+    let restored_leaves = finalized.restored.iter().filter(|&&r| r).count();
+    drop(finalized);
+    progress.report("quality", 0.0)?;
+    let quality = QualityReport::evaluate(&mesh, 30.0);
     let report = MeshReport {
         nodes: mesh.points.len(),
         elements: mesh.cells.len(),
         node_budget: request.node_budget,
         budget_used: mesh.points.len() as f64 / request.node_budget.max(1) as f64,
         roi_node_share: roi_nodes as f64 / mesh.points.len().max(1) as f64,
-        background_level: u32::from(refined.background_level),
-        finest_level: u32::from(refined.finest_level),
-        partial_level: refined.partial_level,
-        budget_trials: refined.trials,
-        restored_leaves: refined.finalized.restored.iter().filter(|&&r| r).count(),
+        background_level: u32::from(background_level),
+        finest_level: u32::from(finest_level),
+        partial_level,
+        budget_trials: trials,
+        restored_leaves,
         stages,
         by_type: quality.by_type,
         invalid_elements: quality.invalid_elements,

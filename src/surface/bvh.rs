@@ -337,36 +337,27 @@ impl Bvh {
     /// The thesis (3.3.3) casts one ray to a point outside the bounding box and
     /// counts crossings; a ray through an edge or a vertex then counts a
     /// crossing twice or not at all. We cast rays along fixed non-axis
-    /// directions, discard every ray that passes within a tolerance of an edge
-    /// or vertex, and take the majority parity of the first three clean rays
-    /// (of seven). Points outside the bounding box are outside without a ray.
+    /// directions and discard every ray that passes within a tolerance of an
+    /// edge or vertex (or grazes a face): the first clean ray's parity decides.
+    /// Only if all seven rays are degenerate (a point on the surface itself)
+    /// does the majority of their parities decide. Points outside the
+    /// bounding box are outside without a ray.
     pub fn contains(&self, p: &Point) -> bool {
         let b = &self.bounds;
         if (0..3).any(|a| p[a] < b.min[a] || p[a] > b.max[a]) {
             return false;
         }
-        let mut votes_inside = 0;
-        let mut clean = 0;
         let mut fallback_inside = 0;
         for d in RAY_DIRECTIONS {
             let dir = V3::from(d).normalize();
             let (crossings, degenerate) = self.ray_crossings(p, &dir);
             let inside = crossings % 2 == 1;
             if !degenerate {
-                clean += 1;
-                votes_inside += inside as usize;
-                if clean == 3 {
-                    break;
-                }
-            } else {
-                fallback_inside += inside as usize;
+                return inside;
             }
+            fallback_inside += inside as usize;
         }
-        if clean > 0 {
-            2 * votes_inside > clean
-        } else {
-            2 * fallback_inside > RAY_DIRECTIONS.len()
-        }
+        2 * fallback_inside > RAY_DIRECTIONS.len()
     }
 }
 
