@@ -179,7 +179,7 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
     // interior), so only the other nodes can be critical.
     let mut nodes: KeyMap<(u8, bool)> = KeyMap::default();
     nodes.reserve(kept.len() * 2);
-    let mut add_corners = |nodes: &mut KeyMap<(u8, bool)>, o: &Octant, info: &LeafInfo| {
+    let add_corners = |nodes: &mut KeyMap<(u8, bool)>, o: &Octant, info: &LeafInfo| {
         for c in o.corners() {
             let e = nodes.entry(node_key(c)).or_insert((0, false));
             e.0 = e.0.max(o.level);
