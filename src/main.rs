@@ -25,12 +25,57 @@ enum Command {
         #[arg(long, default_value_t = 30.0)]
         threshold: f64,
     },
+    /// Mesh a closed surface with an octree refined in regions of interest
+    /// under a hard node budget (thesis 3.3); writes the mesh and a JSON report.
+    Mesh {
+        /// The closed organ surface (OFF, STL, OBJ, PLY).
+        #[arg(long)]
+        surface: PathBuf,
+        /// A region of interest: a closed surface file, or `box:x0,y0,z0,x1,y1,z1`,
+        /// `sphere:x,y,z,r`, `capsule:x0,y0,z0,x1,y1,z1,r`. Repeat for several.
+        #[arg(long = "roi", required = true)]
+        rois: Vec<String>,
+        /// The most nodes the final mesh may have.
+        #[arg(long)]
+        node_budget: usize,
+        /// The volume mesh to write (.vtu, .vtk, .msh or .inp).
+        #[arg(long)]
+        output: PathBuf,
+        /// Where to write the JSON report (stages, cell types, RoI share, warnings).
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Octree level outside the RoI (default: chosen from the budget).
+        #[arg(long)]
+        background_level: Option<u32>,
+        /// Use the smallest enclosing cube as the octree root.
+        #[arg(long)]
+        cube_root: bool,
+    },
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Quality { mesh, threshold } => quality(&mesh, threshold),
+        Command::Mesh {
+            surface,
+            rois,
+            node_budget,
+            output,
+            report,
+            background_level,
+            cube_root,
+        } => mesh(MeshArgs {
+            surface,
+            rois,
+            node_budget,
+            output,
+            report,
+            options: roimesh::pipeline::MeshOptions {
+                background_level,
+                cube_root,
+            },
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -43,4 +88,69 @@ fn main() -> ExitCode {
 
 fn quality(_mesh: &std::path::Path, _threshold: f64) -> Result<(), String> {
     Err("the quality report is not wired in yet".to_string())
+}
+
+struct MeshArgs {
+    surface: PathBuf,
+    rois: Vec<String>,
+    node_budget: usize,
+    output: PathBuf,
+    report: Option<PathBuf>,
+    options: roimesh::pipeline::MeshOptions,
+}
+
+fn mesh(args: MeshArgs) -> Result<(), String> {
+    use roimesh::pipeline::{mesh::run_mesh, MeshRequest, Progress, RoiSpec};
+    use roimesh::surface::read_surface;
+    if roimesh::io::VolumeFormat::from_path(&args.output).is_none() {
+        return Err(format!(
+            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+            args.output.display()
+        ));
+    }
+    let surface = read_surface(&args.surface, None).map_err(|e| e.to_string())?;
+    let mut rois = Vec::new();
+    for (i, text) in args.rois.iter().enumerate() {
+        let spec = match roimesh::roi::parse_shape(text) {
+            Some(shape) => shape.map_err(|e| format!("--roi {text}: {e}"))?,
+            None => {
+                let s = read_surface(std::path::Path::new(text), None)
+                    .map_err(|e| format!("region of interest {i}: {e}"))?;
+                let valid = roimesh::surface::validate(s)
+                    .map_err(|e| format!("region of interest {i} ({text}): {e}"))?;
+                RoiSpec::Surface(valid.surface)
+            }
+        };
+        rois.push(spec);
+    }
+    let request = MeshRequest {
+        surface,
+        rois,
+        node_budget: args.node_budget,
+        options: args.options,
+    };
+    let outcome = run_mesh(&request, &Progress::silent()).map_err(|e| e.to_string())?;
+    roimesh::io::write_volume_file(&outcome.mesh, &args.output)
+        .map_err(|e| format!("{}: {e}", args.output.display()))?;
+    let json = serde_json::to_string_pretty(&outcome.report).map_err(|e| e.to_string())?;
+    match &args.report {
+        Some(path) => {
+            std::fs::write(path, json + "\n").map_err(|e| format!("{}: {e}", path.display()))?
+        }
+        None => println!("{json}"),
+    }
+    let r = &outcome.report;
+    for w in &r.warnings {
+        eprintln!("roimesh: warning: {w}");
+    }
+    eprintln!(
+        "roimesh: {} nodes ({:.1}% of the budget of {}), {} cells, {:.1}% of the nodes in the RoI -> {}",
+        r.nodes,
+        100.0 * r.budget_used,
+        r.node_budget,
+        r.elements,
+        100.0 * r.roi_node_share,
+        args.output.display()
+    );
+    Ok(())
 }

@@ -236,6 +236,53 @@ fn surface_roi(surface: &TriangleSurface) -> Result<SurfaceRoi, String> {
     })
 }
 
+/// Parses a command-line shape: `box:x0,y0,z0,x1,y1,z1`, `sphere:x,y,z,r` or
+/// `capsule:x0,y0,z0,x1,y1,z1,r`. `None` when `text` has none of these
+/// prefixes (it is then a surface file path).
+pub fn parse_shape(text: &str) -> Option<Result<RoiSpec, String>> {
+    let (kind, rest) = text.split_once(':')?;
+    let expected = match kind {
+        "box" => 6,
+        "sphere" => 4,
+        "capsule" => 7,
+        _ => return None,
+    };
+    let parse = || -> Result<RoiSpec, String> {
+        let values: Vec<f64> = rest
+            .split(',')
+            .enumerate()
+            .map(|(i, v)| {
+                v.trim()
+                    .parse::<f64>()
+                    .map_err(|_| format!("{kind} value {} ({v:?}) is not a number", i + 1))
+            })
+            .collect::<Result<_, _>>()?;
+        if values.len() != expected {
+            return Err(format!(
+                "{kind} takes {expected} comma-separated numbers, got {}",
+                values.len()
+            ));
+        }
+        let v3 = |i: usize| [values[i], values[i + 1], values[i + 2]];
+        Ok(match kind {
+            "box" => RoiSpec::Box {
+                min: v3(0),
+                max: v3(3),
+            },
+            "sphere" => RoiSpec::Sphere {
+                centre: v3(0),
+                radius: values[3],
+            },
+            _ => RoiSpec::Capsule {
+                a: v3(0),
+                b: v3(3),
+                radius: values[6],
+            },
+        })
+    };
+    Some(parse())
+}
+
 /// Squared distance from `p` to the segment `a`–`b`.
 pub fn segment_point_distance_squared(a: &V3, b: &V3, p: &V3) -> f64 {
     let d = b - a;
@@ -425,6 +472,29 @@ mod tests {
         assert!(sr.contains(&V3::new(3.1, 0.1, 0.1)));
         assert!(!sr.contains(&V3::new(1.5, 0.0, 0.0)));
         assert!(!roi.meets_box(&Aabb::new(V3::new(1.4, -0.1, -0.1), V3::new(1.6, 0.1, 0.1))));
+    }
+
+    #[test]
+    fn command_line_shapes_parse_and_paths_are_left_alone() {
+        assert_eq!(
+            parse_shape("sphere:1,2,3,0.5"),
+            Some(Ok(RoiSpec::Sphere {
+                centre: [1.0, 2.0, 3.0],
+                radius: 0.5
+            }))
+        );
+        assert_eq!(
+            parse_shape("capsule:0,0,0,1,1,1,0.25"),
+            Some(Ok(RoiSpec::Capsule {
+                a: [0.0; 3],
+                b: [1.0; 3],
+                radius: 0.25
+            }))
+        );
+        assert!(matches!(parse_shape("box:0,0,0,1,1"), Some(Err(e)) if e.contains("6")));
+        assert!(matches!(parse_shape("box:0,0,x,1,1,1"), Some(Err(e)) if e.contains("value 3")));
+        assert_eq!(parse_shape("data/roi.off"), None);
+        assert_eq!(parse_shape("C:/data/roi.off"), None);
     }
 
     #[test]
