@@ -204,6 +204,18 @@ fn main() {
     while fine.triangles.len() < 400_000 {
         fine = subdivide(&fine);
     }
+    let t = Instant::now();
+    let checked = validate(fine.clone()).expect("valid subdivided cortex");
+    let validate_seconds = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let index = roimesh::surface::bvh::Bvh::build(&checked.surface);
+    println!(
+        "  {} triangles: validation {:.3} s, BVH build {:.3} s ({} triangles indexed)",
+        fine.triangles.len(),
+        validate_seconds,
+        t.elapsed().as_secs_f64(),
+        index.triangle_count()
+    );
     let coarse = run(&surface, &roi, budget, threads);
     let dense = run(&fine, &roi, budget, threads);
     println!(

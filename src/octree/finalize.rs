@@ -25,7 +25,7 @@ use std::sync::OnceLock;
 /// The balanced tree reduced to what the mesh needs.
 #[derive(Clone, Debug)]
 pub struct Finalized {
-    /// Kept leaves in key order, with their information.
+    /// Kept leaves with their information (in key order after [`Finalized::into_sorted`]).
     pub leaves: Vec<(Octant, LeafInfo)>,
     /// Per kept leaf: put back outside Ω to keep the boundary manifold.
     pub restored: Vec<bool>,
@@ -37,6 +37,19 @@ pub struct Finalized {
 }
 
 impl Finalized {
+    /// The same, with the leaves (and their flags and patterns) in key order:
+    /// the deterministic order the mesh is built in.
+    pub fn into_sorted(self) -> Finalized {
+        let mut order: Vec<u32> = (0..self.leaves.len() as u32).collect();
+        order.par_sort_unstable_by_key(|&i| self.leaves[i as usize].0.key());
+        Finalized {
+            leaves: order.iter().map(|&i| self.leaves[i as usize]).collect(),
+            restored: order.iter().map(|&i| self.restored[i as usize]).collect(),
+            patterns: order.iter().map(|&i| self.patterns[i as usize]).collect(),
+            nodes: self.nodes,
+        }
+    }
+
     /// Nodes of the final mesh when the templates of patterns for which
     /// `uses_centre` holds add one centre node each.
     pub fn node_count(&self, uses_centre: &(dyn Fn(u32) -> bool + Sync)) -> usize {
@@ -170,7 +183,8 @@ fn repairs_at(tree: &Tree, restored: &KeySet, v: [u32; 3], guess: u8, out: &mut 
 
 /// Kept leaves, manifold repair, closure and patterns of a balanced tree.
 pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled> {
-    let mut kept = tree.kept_leaves();
+    // Counting needs no order; [`Finalized::into_sorted`] fixes one for the mesh.
+    let mut kept = tree.kept_leaves_unordered();
     progress.checkpoint()?;
     let mut restored = KeySet::default();
     // Node → (the finest level of a kept leaf cornered there, a search hint;
@@ -194,7 +208,6 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
         .filter(|(_, (_, inside))| !inside)
         .map(|(k, (l, _))| (*k, *l))
         .collect();
-    check.par_sort_unstable();
     while !check.is_empty() {
         progress.checkpoint()?;
         let mut put_back: Vec<Octant> = check
@@ -230,9 +243,6 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
         }
         check.par_sort_unstable();
         check.dedup();
-    }
-    if !restored.is_empty() {
-        kept.par_sort_unstable_by_key(|(o, _)| o.key());
     }
     let mut node_set: KeySet = nodes.keys().copied().collect();
     // Face-centre closure, to a fixpoint (one pass in practice).

@@ -270,7 +270,7 @@ pub fn refine(
     Ok(Refined {
         node_count: state.count,
         tree: state.tree,
-        finalized: state.finalized,
+        finalized: state.finalized.into_sorted(),
         background_level,
         finest_level,
         partial_level,

@@ -225,19 +225,15 @@ impl Tree {
         }
     }
 
-    /// The leaves meeting Ω, sorted by key (deterministic order).
-    pub fn kept_leaves(&self) -> Vec<(Octant, LeafInfo)> {
-        let mut out: Vec<(u64, LeafInfo)> = self
-            .map
+    /// The leaves meeting Ω, in the map's order (callers that need a
+    /// deterministic order sort by key).
+    pub fn kept_leaves_unordered(&self) -> Vec<(Octant, LeafInfo)> {
+        self.map
             .iter()
             .filter_map(|(k, e)| match e {
-                Entry::Leaf(info) if info.meets_domain() => Some((*k, *info)),
+                Entry::Leaf(info) if info.meets_domain() => Some((Octant::from_key(*k), *info)),
                 _ => None,
             })
-            .collect();
-        out.par_sort_unstable_by_key(|(k, _)| *k);
-        out.into_iter()
-            .map(|(k, info)| (Octant::from_key(k), info))
             .collect()
     }
 

@@ -16,6 +16,7 @@
 use crate::mesh::Point;
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
+use rayon::prelude::*;
 
 type V3 = Vector3<f64>;
 
@@ -136,26 +137,41 @@ impl Bvh {
     /// centroids along the longest axis of their bounds (`select_nth_unstable`).
     pub fn build(surface: &TriangleSurface) -> Bvh {
         let n = surface.triangles.len();
-        let tri_corners: Vec<[V3; 3]> = (0..n)
-            .map(|t| surface.triangle(t).map(|p| p.coords))
+        let tri_bounds: Vec<Aabb> = (0..n)
+            .into_par_iter()
+            .map(|t| {
+                let mut b = Aabb::empty();
+                for p in surface.triangle(t) {
+                    b.grow(&p.coords);
+                }
+                b
+            })
             .collect();
-        let mut items: Vec<(u32, V3)> = tri_corners
-            .iter()
+        let mut items: Vec<Item> = tri_bounds
+            .par_iter()
             .enumerate()
-            .map(|(i, c)| (i as u32, (c[0] + c[1] + c[2]) / 3.0))
+            .map(|(t, b)| {
+                let c = b.centre();
+                Item {
+                    triangle: t as u32,
+                    centroid: [c.x as f32, c.y as f32, c.z as f32],
+                }
+            })
             .collect();
-        let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 2);
-        if n > 0 {
-            build_node(&mut nodes, &mut items, 0, &tri_corners);
+        let nodes = if n > 0 {
+            build_subtree(&mut items, 0, &tri_bounds)
         } else {
-            nodes.push(Node {
+            vec![Node {
                 bounds: Aabb::empty(),
                 first_or_right: 0,
                 count: 0,
-            });
-        }
-        let original: Vec<u32> = items.iter().map(|(i, _)| *i).collect();
-        let corners = original.iter().map(|&i| tri_corners[i as usize]).collect();
+            }]
+        };
+        let original: Vec<u32> = items.iter().map(|i| i.triangle).collect();
+        let corners = original
+            .par_iter()
+            .map(|&i| surface.triangle(i as usize).map(|p| p.coords))
+            .collect();
         let bounds = nodes[0].bounds;
         Bvh {
             nodes,
@@ -361,33 +377,32 @@ impl Bvh {
     }
 }
 
-fn build_node(
-    nodes: &mut Vec<Node>,
-    items: &mut [(u32, V3)],
-    first: usize,
-    tris: &[[V3; 3]],
-) -> u32 {
-    let index = nodes.len() as u32;
-    let mut bounds = Aabb::empty();
-    let mut centroid_bounds = Aabb::empty();
-    for (t, c) in items.iter() {
-        for p in &tris[*t as usize] {
-            bounds.grow(p);
+/// A triangle while the tree is built: its index and the centre of its box
+/// (single precision: it only chooses the split, and small items move fast).
+#[derive(Clone, Copy)]
+struct Item {
+    triangle: u32,
+    centroid: [f32; 3],
+}
+
+/// Subtrees above this many triangles are built on two threads.
+const PARALLEL_BUILD: usize = 8192;
+
+/// Sorts `items` around their median along the longest axis of their
+/// centroids' bounds; returns the split position.
+fn split_items(items: &mut [Item]) -> usize {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for it in items.iter() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(it.centroid[a]);
+            hi[a] = hi[a].max(it.centroid[a]);
         }
-        centroid_bounds.grow(c);
     }
-    nodes.push(Node {
-        bounds,
-        first_or_right: first as u32,
-        count: items.len() as u32,
-    });
-    if items.len() <= LEAF_SIZE {
-        return index;
-    }
-    let extent = centroid_bounds.max - centroid_bounds.min;
-    let axis = if extent.x >= extent.y && extent.x >= extent.z {
+    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let axis = if extent[0] >= extent[1] && extent[0] >= extent[2] {
         0
-    } else if extent.y >= extent.z {
+    } else if extent[1] >= extent[2] {
         1
     } else {
         2
@@ -395,14 +410,93 @@ fn build_node(
     let mid = items.len() / 2;
     // Ties broken by triangle index so the tree is the same on every run.
     items.select_nth_unstable_by(mid, |a, b| {
-        a.1[axis].total_cmp(&b.1[axis]).then(a.0.cmp(&b.0))
+        a.centroid[axis]
+            .total_cmp(&b.centroid[axis])
+            .then(a.triangle.cmp(&b.triangle))
     });
+    mid
+}
+
+fn leaf_bounds(items: &[Item], tri_bounds: &[Aabb]) -> Aabb {
+    let mut b = Aabb::empty();
+    for it in items {
+        b.merge(&tri_bounds[it.triangle as usize]);
+    }
+    b
+}
+
+/// Appends the subtree over `items` (first stored slot `first`) to `nodes`
+/// in depth-first order, indices relative to the vector's start; node boxes
+/// are merged bottom-up. Returns the subtree's box.
+fn build_sequential(
+    nodes: &mut Vec<Node>,
+    items: &mut [Item],
+    first: usize,
+    tri_bounds: &[Aabb],
+) -> Aabb {
+    let index = nodes.len();
+    if items.len() <= LEAF_SIZE {
+        let bounds = leaf_bounds(items, tri_bounds);
+        nodes.push(Node {
+            bounds,
+            first_or_right: first as u32,
+            count: items.len() as u32,
+        });
+        return bounds;
+    }
+    nodes.push(Node {
+        bounds: Aabb::empty(),
+        first_or_right: 0,
+        count: 0,
+    });
+    let mid = split_items(items);
     let (left, right) = items.split_at_mut(mid);
-    build_node(nodes, left, first, tris);
-    let right_index = build_node(nodes, right, first + mid, tris);
-    nodes[index as usize].first_or_right = right_index;
-    nodes[index as usize].count = 0;
-    index
+    let mut bounds = build_sequential(nodes, left, first, tri_bounds);
+    nodes[index].first_or_right = nodes.len() as u32;
+    bounds.merge(&build_sequential(nodes, right, first + mid, tri_bounds));
+    nodes[index].bounds = bounds;
+    bounds
+}
+
+/// Builds the subtree over `items` (whose first stored slot is `first`):
+/// its nodes in depth-first order with indices relative to the subtree's
+/// root. Median split of the centroids along the longest axis of their
+/// bounds (`select_nth_unstable`, O(n) per level, O(n log n) in all); the
+/// two halves of large subtrees are built in parallel and concatenated, which
+/// gives the same array as a sequential build.
+fn build_subtree(items: &mut [Item], first: usize, tri_bounds: &[Aabb]) -> Vec<Node> {
+    if items.len() <= PARALLEL_BUILD {
+        let mut nodes = Vec::with_capacity(2 * items.len() / LEAF_SIZE + 2);
+        build_sequential(&mut nodes, items, first, tri_bounds);
+        return nodes;
+    }
+    let mid = split_items(items);
+    let (left, right) = items.split_at_mut(mid);
+    let (left_nodes, right_nodes) = rayon::join(
+        || build_subtree(left, first, tri_bounds),
+        || build_subtree(right, first + mid, tri_bounds),
+    );
+    let right_root = 1 + left_nodes.len();
+    let mut bounds = left_nodes[0].bounds;
+    bounds.merge(&right_nodes[0].bounds);
+    let mut nodes = Vec::with_capacity(right_root + right_nodes.len());
+    nodes.push(Node {
+        bounds,
+        first_or_right: right_root as u32,
+        count: 0,
+    });
+    // Child subtrees index their inner nodes from their own root: shift them.
+    let shift = |offset: usize| {
+        move |mut n: Node| {
+            if n.count == 0 {
+                n.first_or_right += offset as u32;
+            }
+            n
+        }
+    };
+    nodes.extend(left_nodes.into_iter().map(shift(1)));
+    nodes.extend(right_nodes.into_iter().map(shift(right_root)));
+    nodes
 }
 
 struct RayHit {
@@ -633,8 +727,10 @@ mod tests {
 
     #[test]
     fn overlap_query_matches_a_brute_force_scan() {
-        let s = sphere(1.0, 3);
+        // 32768 triangles: the parallel build path is taken at the top levels.
+        let s = sphere(1.0, 6);
         let bvh = Bvh::build(&s);
+        assert!(s.triangles.len() > 2 * PARALLEL_BUILD);
         for k in 0..50 {
             let c = V3::new(
                 ((k * 37) % 17) as f64 / 8.5 - 1.0,
