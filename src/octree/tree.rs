@@ -225,6 +225,18 @@ impl Tree {
         }
     }
 
+    /// The leaves meeting Ω, in the map's order (callers that need a
+    /// deterministic order sort by key).
+    pub fn kept_leaves_unordered(&self) -> Vec<(Octant, LeafInfo)> {
+        self.map
+            .iter()
+            .filter_map(|(k, e)| match e {
+                Entry::Leaf(info) if info.meets_domain() => Some((Octant::from_key(*k), *info)),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// All leaves with their information, sorted by key (deterministic order).
     pub fn leaves(&self) -> Vec<(Octant, LeafInfo)> {
         let mut out: Vec<(u64, LeafInfo)> = self
