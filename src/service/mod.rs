@@ -1,1 +1,292 @@
-//! See the crate documentation for where this stage sits in the pipeline.
+//! The HTTP meshing service (`roimesh serve`): meshing and repair as jobs.
+//!
+//! A client submits a job (`POST /v1/jobs`, `POST /v1/repair-jobs`); what is
+//! cheap to check is checked at once (422), the inputs are written to the data
+//! directory and the job is committed to the [`store`] before the `202`. A
+//! bounded pool of [`worker`]s runs the pipeline off the async runtime; results
+//! are written atomically beside the inputs. After a crash, start-up re-queues
+//! the interrupted runs. See `api/openapi.yaml` for the endpoints and
+//! [`config::ServiceConfig`] for the settings.
+//!
+//! Layout: [`routes`] (route table and handlers) → [`jobs`] (submission
+//! parsing, fast checks, views) → [`worker`] (pool, progress, events) →
+//! [`executor`] (the seam to the library) and [`store`] (the job database).
+
+pub mod auth;
+pub mod config;
+pub mod error;
+pub mod executor;
+pub mod files;
+pub mod jobs;
+pub mod metrics;
+pub mod routes;
+pub mod store;
+pub mod worker;
+
+pub use config::ServiceConfig;
+pub use executor::{JobExecutor, PipelineExecutor};
+pub use store::{JobStore, SqliteStore};
+
+use axum::extract::DefaultBodyLimit;
+use axum::http::StatusCode;
+use axum::Router;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::compression::CompressionLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+use worker::Shared;
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("data directory {path}: {source}")]
+    DataDir {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    #[error("auth configuration: {0}")]
+    Auth(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("server: {0}")]
+    Serve(std::io::Error),
+    #[error("start-up task failed: {0}")]
+    Startup(String),
+}
+
+/// What a running service keeps besides its router: the workers and the shared state.
+pub struct ServiceHandle {
+    shared: Arc<Shared>,
+    stop: watch::Sender<bool>,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl ServiceHandle {
+    pub fn shared(&self) -> &Arc<Shared> {
+        &self.shared
+    }
+
+    /// Stops the workers: running jobs are cancelled and go back to the queue
+    /// for the next start; waits until every worker has let go.
+    pub async fn shutdown(self) {
+        self.shared.begin_shutdown();
+        let _ = self.stop.send(true);
+        for worker in self.workers {
+            let _ = worker.await;
+        }
+    }
+}
+
+/// Opens the data directory and the store, recovers interrupted jobs, starts
+/// the workers, and returns the router. Must run inside a Tokio runtime.
+pub async fn build_app(config: ServiceConfig) -> Result<(Router, ServiceHandle), ServiceError> {
+    build_app_with(config, Arc::new(PipelineExecutor)).await
+}
+
+/// [`build_app`] with another executor (the seam for other back ends).
+pub async fn build_app_with(
+    config: ServiceConfig,
+    executor: Arc<dyn JobExecutor>,
+) -> Result<(Router, ServiceHandle), ServiceError> {
+    let tokens = auth::Tokens::load(config.auth_tokens_file.as_deref(), config.tokens.as_deref())
+        .map_err(ServiceError::Auth)?;
+    let data_dir = config.data_dir.clone();
+    let (data, store, queued) = worker::blocking(move || -> Result<_, ServiceError> {
+        let data = files::DataDir::create(&data_dir).map_err(|source| ServiceError::DataDir {
+            path: data_dir.display().to_string(),
+            source,
+        })?;
+        let store = SqliteStore::open(&data.database(), 4)?;
+        let recovery = store.recover(worker::MAX_ATTEMPTS, jobs::now_ms())?;
+        if recovery.requeued + recovery.abandoned > 0 {
+            tracing::warn!(
+                requeued = recovery.requeued,
+                abandoned = recovery.abandoned,
+                "recovered jobs interrupted by the last stop"
+            );
+        }
+        // Directories without a job row: inputs of a submission that never
+        // got its 202, or files of a deleted job whose removal was cut short.
+        let known: std::collections::HashSet<_> = store.all_ids()?.into_iter().collect();
+        for id in data
+            .job_ids_on_disk()
+            .map_err(|source| ServiceError::DataDir {
+                path: data.jobs().display().to_string(),
+                source,
+            })?
+        {
+            if !known.contains(&id) {
+                let _ = data.remove_job(id);
+            }
+        }
+        let queued = store
+            .counts()?
+            .into_iter()
+            .find(|(s, _)| *s == store::JobStatus::Queued)
+            .map_or(0, |(_, n)| n as usize);
+        Ok((data, store, queued))
+    })
+    .await
+    .map_err(ServiceError::Startup)??;
+
+    let shared = Arc::new(Shared::new(
+        config.clone(),
+        Arc::new(store),
+        executor,
+        data,
+        tokens,
+        queued,
+    ));
+    let (stop, stop_rx) = watch::channel(false);
+    let workers = (0..config.worker_count())
+        .map(|_| tokio::spawn(worker::worker_loop(shared.clone(), stop_rx.clone())))
+        .collect();
+    let router = router(shared.clone());
+    Ok((
+        router,
+        ServiceHandle {
+            shared,
+            stop,
+            workers,
+        },
+    ))
+}
+
+/// The router over the route table, with auth on `/v1`, limits, tracing,
+/// request ids, compression and panic catching.
+pub fn router(shared: Arc<Shared>) -> Router {
+    let config = &shared.config;
+    let timeout =
+        TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, config.request_timeout);
+    let (mut api, mut ops) = (Router::new(), Router::new());
+    for route in routes::route_table() {
+        let handler = if route.streaming {
+            route.handler
+        } else {
+            route.handler.layer(timeout.clone())
+        };
+        if route.path.starts_with("/v1/") {
+            api = api.route(route.path, handler);
+        } else {
+            ops = ops.route(route.path, handler);
+        }
+    }
+    let api = api.route_layer(axum::middleware::from_fn_with_state(
+        shared.clone(),
+        routes::authenticate,
+    ));
+    api.merge(ops)
+        .fallback(routes::not_found)
+        .method_not_allowed_fallback(routes::method_not_allowed)
+        .layer(DefaultBodyLimit::max(config.max_upload_bytes))
+        .layer(axum::middleware::from_fn_with_state(
+            shared.clone(),
+            routes::count_responses,
+        ))
+        .layer(CompressionLayer::new())
+        .layer(TraceLayer::new_for_http())
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .layer(CatchPanicLayer::custom(error::panic_response))
+        .with_state(shared)
+}
+
+/// Serves on an already bound listener until `shutdown` resolves, then stops the workers.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    router: Router,
+    handle: ServiceHandle,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    let served = axum::serve(listener, router)
+        .with_graceful_shutdown(shutdown)
+        .await
+        .map_err(ServiceError::Serve);
+    handle.shutdown().await;
+    served
+}
+
+/// `roimesh serve`: binds, prints the address, serves until Ctrl-C or SIGTERM.
+pub async fn run(config: ServiceConfig) -> Result<(), ServiceError> {
+    let addr = config.bind;
+    let (router, handle) = build_app(config).await?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|source| ServiceError::Bind { addr, source })?;
+    let local = listener.local_addr().map_err(ServiceError::Serve)?;
+    // The first line on stdout: scripts and tests read the port from it.
+    println!("roimesh: listening on http://{local}");
+    tracing::info!(%local, workers = handle.shared.config.worker_count(), "serving");
+    serve(listener, router, handle, shutdown_signal()).await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+    tracing::info!("shutting down");
+}
+
+/// `roimesh healthcheck`: GET /healthz over plain TCP (the image has no curl).
+pub fn healthcheck(addr: SocketAddr, timeout: std::time::Duration) -> Result<(), String> {
+    use std::io::{Read, Write};
+    // A wildcard bind address is reached through loopback.
+    let target = match addr.ip() {
+        ip if ip.is_unspecified() => {
+            let loopback = if addr.is_ipv4() {
+                std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST)
+            } else {
+                std::net::IpAddr::V6(std::net::Ipv6Addr::LOCALHOST)
+            };
+            SocketAddr::new(loopback, addr.port())
+        }
+        _ => addr,
+    };
+    let mut stream = std::net::TcpStream::connect_timeout(&target, timeout)
+        .map_err(|e| format!("cannot connect to {target}: {e}"))?;
+    stream
+        .set_read_timeout(Some(timeout))
+        .map_err(|e| e.to_string())?;
+    write!(
+        stream,
+        "GET /healthz HTTP/1.1\r\nHost: {target}\r\nConnection: close\r\n\r\n"
+    )
+    .map_err(|e| e.to_string())?;
+    let mut answer = Vec::new();
+    let _ = stream.take(4096).read_to_end(&mut answer);
+    let status_line = String::from_utf8_lossy(&answer)
+        .lines()
+        .next()
+        .unwrap_or("")
+        .to_string();
+    if status_line.starts_with("HTTP/1.1 200") {
+        Ok(())
+    } else {
+        Err(format!("unhealthy: `{status_line}`"))
+    }
+}

@@ -1,0 +1,165 @@
+//! The seam between the service and the meshing library: everything a job
+//! needs from the domain (reading inputs, running the pipeline, writing
+//! meshes) goes through [`JobExecutor`]. The service only ever builds
+//! [`PipelineExecutor`]; the trait keeps the worker independent of the
+//! library's internals and of the job store.
+
+use crate::mesh::VolumeMesh;
+use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
+use crate::surface::TriangleSurface;
+use std::io::Write;
+
+/// The volume mesh formats a job result can be downloaded in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MeshFormat {
+    Vtu,
+    Vtk,
+    Msh,
+    Inp,
+}
+
+impl MeshFormat {
+    pub const ALL: [MeshFormat; 4] = [
+        MeshFormat::Vtu,
+        MeshFormat::Vtk,
+        MeshFormat::Msh,
+        MeshFormat::Inp,
+    ];
+
+    pub const fn extension(self) -> &'static str {
+        match self {
+            MeshFormat::Vtu => "vtu",
+            MeshFormat::Vtk => "vtk",
+            MeshFormat::Msh => "msh",
+            MeshFormat::Inp => "inp",
+        }
+    }
+
+    /// The media type served and matched against `Accept` (vendor types: none are registered).
+    pub const fn media_type(self) -> &'static str {
+        match self {
+            MeshFormat::Vtu => "application/vnd.vtk.vtu+xml",
+            MeshFormat::Vtk => "application/vnd.vtk.legacy",
+            MeshFormat::Msh => "application/vnd.gmsh.msh",
+            MeshFormat::Inp => "application/vnd.abaqus.inp",
+        }
+    }
+
+    pub fn from_extension(ext: &str) -> Option<MeshFormat> {
+        let ext = ext.trim().trim_start_matches('.').to_ascii_lowercase();
+        MeshFormat::ALL.into_iter().find(|f| f.extension() == ext)
+    }
+
+    pub fn from_media_type(media_type: &str) -> Option<MeshFormat> {
+        let media_type = media_type.trim().to_ascii_lowercase();
+        MeshFormat::ALL
+            .into_iter()
+            .find(|f| f.media_type() == media_type)
+    }
+}
+
+/// A rejected input: a stable code and the validator's message.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct InputError {
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl InputError {
+    pub fn new(code: &'static str, message: impl Into<String>) -> InputError {
+        InputError {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// What a finished run hands back: the mesh and its report as JSON.
+#[derive(Clone, Debug)]
+pub struct JobResult {
+    pub mesh: VolumeMesh,
+    pub report: serde_json::Value,
+}
+
+/// The domain operations a job uses. Implementations are called from
+/// blocking threads and must not panic on bad input (a panic is still caught
+/// and turned into a failed job).
+pub trait JobExecutor: Send + Sync + 'static {
+    /// Parses a surface file (`format` is its extension: off, stl, obj, ...)
+    /// and validates it (closed, manifold, oriented).
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError>;
+    /// Validates a surface given as arrays.
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError>;
+    /// Parses a volume mesh file and checks its topology.
+    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError>;
+    /// Writes a volume mesh.
+    fn write_volume(
+        &self,
+        mesh: &VolumeMesh,
+        format: MeshFormat,
+        out: &mut dyn Write,
+    ) -> Result<(), String>;
+    fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
+    fn repair(
+        &self,
+        request: &RepairRequest,
+        progress: &Progress,
+    ) -> Result<JobResult, PipelineError>;
+}
+
+/// The production executor: the library's own readers, pipeline and writers.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PipelineExecutor;
+
+impl JobExecutor for PipelineExecutor {
+    fn read_surface(&self, _bytes: &[u8], _format: &str) -> Result<TriangleSurface, InputError> {
+        Err(InputError::new(
+            "not_available",
+            "surface reading is not wired in yet",
+        ))
+    }
+
+    fn validate_surface(&self, _surface: TriangleSurface) -> Result<TriangleSurface, InputError> {
+        Err(InputError::new(
+            "not_available",
+            "surface validation is not wired in yet",
+        ))
+    }
+
+    fn read_volume(&self, _bytes: &[u8], _format: MeshFormat) -> Result<VolumeMesh, InputError> {
+        Err(InputError::new(
+            "not_available",
+            "volume mesh reading is not wired in yet",
+        ))
+    }
+
+    fn write_volume(
+        &self,
+        _mesh: &VolumeMesh,
+        _format: MeshFormat,
+        _out: &mut dyn Write,
+    ) -> Result<(), String> {
+        Err("volume mesh writing is not wired in yet".to_string())
+    }
+
+    fn mesh(
+        &self,
+        _request: &MeshRequest,
+        _progress: &Progress,
+    ) -> Result<JobResult, PipelineError> {
+        Err(PipelineError::Failed(
+            "the mesher is not wired in yet".to_string(),
+        ))
+    }
+
+    fn repair(
+        &self,
+        _request: &RepairRequest,
+        _progress: &Progress,
+    ) -> Result<JobResult, PipelineError> {
+        Err(PipelineError::Failed(
+            "the repair is not wired in yet".to_string(),
+        ))
+    }
+}

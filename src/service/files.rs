@@ -1,0 +1,130 @@
+//! The job directory layout and atomic file writes.
+//!
+//! ```text
+//! data-dir/jobs.db                 the job store
+//! data-dir/jobs/{id}/input/...     the uploaded inputs, written before the 202
+//! data-dir/jobs/{id}/result/...    mesh.{vtu,vtk,msh,inp} and report.json
+//! ```
+//! Every file is written to a temporary name in the same directory, flushed
+//! to disk and renamed, so a reader (or a restart after kill -9) sees either
+//! the whole file or none.
+
+use std::fs::{self, File};
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use uuid::Uuid;
+
+#[derive(Clone, Debug)]
+pub struct DataDir {
+    root: PathBuf,
+}
+
+impl DataDir {
+    pub fn create(root: &Path) -> io::Result<DataDir> {
+        fs::create_dir_all(root.join("jobs"))?;
+        Ok(DataDir {
+            root: root.to_path_buf(),
+        })
+    }
+
+    pub fn database(&self) -> PathBuf {
+        self.root.join("jobs.db")
+    }
+
+    pub fn jobs(&self) -> PathBuf {
+        self.root.join("jobs")
+    }
+
+    pub fn job(&self, id: Uuid) -> PathBuf {
+        self.jobs().join(id.to_string())
+    }
+
+    pub fn input(&self, id: Uuid) -> PathBuf {
+        self.job(id).join("input")
+    }
+
+    pub fn result(&self, id: Uuid) -> PathBuf {
+        self.job(id).join("result")
+    }
+
+    /// Removes a job's files; a missing directory is not an error.
+    pub fn remove_job(&self, id: Uuid) -> io::Result<()> {
+        match fs::remove_dir_all(self.job(id)) {
+            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
+    }
+
+    /// The job directories on disk (names that are UUIDs).
+    pub fn job_ids_on_disk(&self) -> io::Result<Vec<Uuid>> {
+        let mut ids = Vec::new();
+        for entry in fs::read_dir(self.jobs())? {
+            let entry = entry?;
+            if let Some(id) = entry
+                .file_name()
+                .to_str()
+                .and_then(|n| Uuid::parse_str(n).ok())
+            {
+                ids.push(id);
+            }
+        }
+        Ok(ids)
+    }
+}
+
+/// Writes `path` atomically: temp file in the same directory, fsync, rename, fsync of the directory.
+pub fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> io::Result<()> {
+    let dir = path.parent().ok_or_else(|| {
+        io::Error::new(io::ErrorKind::InvalidInput, "a file path needs a directory")
+    })?;
+    fs::create_dir_all(dir)?;
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "a file path needs a name"))?;
+    let temp = dir.join(format!(".{name}.{}.tmp", Uuid::new_v4().simple()));
+    let result = (|| {
+        let mut out = BufWriter::new(File::create(&temp)?);
+        write(&mut out)?;
+        let file = out.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        fs::rename(&temp, path)?;
+        sync_dir(dir)
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&temp);
+    }
+    result
+}
+
+/// Makes a rename in `dir` durable (a no-op where directories cannot be opened).
+pub fn sync_dir(dir: &Path) -> io::Result<()> {
+    match File::open(dir) {
+        Ok(d) => d.sync_all().or(Ok(())),
+        Err(_) => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_atomic_write_leaves_the_whole_file_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a/b/mesh.vtu");
+        write_atomically(&path, |w| w.write_all(b"complete")).unwrap();
+        assert_eq!(fs::read(&path).unwrap(), b"complete");
+        let failed = write_atomically(&path, |w| {
+            w.write_all(b"partial")?;
+            Err(io::Error::other("writer failed"))
+        });
+        assert!(failed.is_err());
+        assert_eq!(fs::read(&path).unwrap(), b"complete");
+        let names: Vec<_> = fs::read_dir(path.parent().unwrap()).unwrap().collect();
+        assert_eq!(names.len(), 1, "no temporary file is left behind");
+    }
+}

@@ -1,0 +1,868 @@
+//! The HTTP surface: the one route table (the router and the OpenAPI test
+//! both read it) and the handlers.
+
+use super::auth::Tenant;
+use super::error::ApiError;
+use super::executor::MeshFormat;
+use super::jobs::{self, job_view, now_ms, JobSpec};
+use super::metrics::Snapshot;
+use super::store::{JobRecord, JobStatus, ListQuery, NewJob};
+use super::worker::{blocking, CancelReason, EventKind, JobEvent, Shared};
+use axum::body::{Body, Bytes};
+use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get, post, MethodRouter};
+use axum::{Extension, Json};
+use futures_util::stream::{self, Stream, StreamExt};
+use serde::Deserialize;
+use serde_json::{json, Value};
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::io::AsyncReadExt;
+use tokio::sync::broadcast;
+use uuid::Uuid;
+
+pub type AppState = Arc<Shared>;
+
+/// One served route.
+pub struct Route {
+    pub method: Method,
+    pub path: &'static str,
+    /// Long-lived (the event stream): no request time limit.
+    pub streaming: bool,
+    pub handler: MethodRouter<AppState>,
+}
+
+/// Every route the service serves. The router is built from this list and a
+/// test checks it against `api/openapi.yaml`, so neither can drift.
+pub fn route_table() -> Vec<Route> {
+    let r = |method: Method, path: &'static str, handler: MethodRouter<AppState>| Route {
+        method,
+        path,
+        streaming: false,
+        handler,
+    };
+    vec![
+        r(Method::POST, "/v1/jobs", post(submit_mesh)),
+        r(Method::GET, "/v1/jobs", get(list_jobs)),
+        r(Method::POST, "/v1/repair-jobs", post(submit_repair)),
+        r(Method::GET, "/v1/jobs/{id}", get(get_job)),
+        r(Method::DELETE, "/v1/jobs/{id}", delete(delete_job)),
+        Route {
+            streaming: true,
+            ..r(Method::GET, "/v1/jobs/{id}/events", get(job_events))
+        },
+        r(Method::GET, "/v1/jobs/{id}/mesh", get(download_mesh)),
+        r(Method::GET, "/v1/jobs/{id}/report", get(download_report)),
+        r(Method::GET, "/healthz", get(healthz)),
+        r(Method::GET, "/readyz", get(readyz)),
+        r(Method::GET, "/metrics", get(metrics)),
+    ]
+}
+
+/// (method, path) of every route, for the spec check.
+pub fn route_list() -> Vec<(Method, &'static str)> {
+    route_table()
+        .into_iter()
+        .map(|r| (r.method, r.path))
+        .collect()
+}
+
+// ---------------------------------------------------------------- middleware
+
+/// Resolves the tenant of a `/v1` request, or answers 401.
+pub async fn authenticate(
+    State(state): State<AppState>,
+    mut request: Request,
+    next: Next,
+) -> Response {
+    match state.tokens.authenticate(request.headers()) {
+        Ok(tenant) => {
+            request.extensions_mut().insert(tenant);
+            next.run(request).await
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+/// Counts answers by status for `/metrics`.
+pub async fn count_responses(
+    State(state): State<AppState>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let response = next.run(request).await;
+    state.metrics.count_http(response.status().as_u16());
+    response
+}
+
+pub async fn not_found() -> ApiError {
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        "no such endpoint; see api/openapi.yaml",
+    )
+}
+
+pub async fn method_not_allowed() -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        "this endpoint does not take this method",
+    )
+}
+
+pub async fn request_timeout() -> ApiError {
+    ApiError::new(
+        StatusCode::REQUEST_TIMEOUT,
+        "request_timeout",
+        "the request took longer than --request-timeout",
+    )
+}
+
+// ---------------------------------------------------------------- helpers
+
+async fn run_blocking<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ApiError> {
+    blocking(f)
+        .await
+        .map_err(|panic| ApiError::internal(format_args!("a blocking task panicked: {panic}")))
+}
+
+fn parse_id(text: &str) -> Result<Uuid, ApiError> {
+    // Not a UUID cannot name a job: the same 404 as an unknown id.
+    Uuid::parse_str(text).map_err(|_| ApiError::not_found("job"))
+}
+
+/// The job, if it exists and belongs to the tenant (another tenant's job is a 404, not a 403).
+async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobRecord, ApiError> {
+    let store = state.store.clone();
+    let record = run_blocking(move || store.get(id))
+        .await?
+        .map_err(ApiError::internal)?;
+    match record {
+        Some(r) if r.tenant == tenant.0 => Ok(r),
+        _ => Err(ApiError::not_found("job")),
+    }
+}
+
+fn view(state: &AppState, record: &JobRecord) -> Value {
+    let live = (record.status == JobStatus::Running)
+        .then(|| state.live_progress(record.id))
+        .flatten();
+    job_view(record, live)
+}
+
+fn check_content_length(headers: &HeaderMap, limit: usize) -> Result<(), ApiError> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    match declared {
+        Some(n) if n > limit as u64 => Err(ApiError::too_large(limit)),
+        _ => Ok(()),
+    }
+}
+
+fn queue_full() -> ApiError {
+    ApiError::new(
+        StatusCode::TOO_MANY_REQUESTS,
+        "queue_full",
+        "the job queue is full; retry later (--queue-capacity)",
+    )
+    .with_retry_after(5)
+}
+
+enum Body2 {
+    Multipart(Multipart),
+    Json(Bytes),
+}
+
+async fn read_submission(state: &AppState, request: Request) -> Result<Body2, ApiError> {
+    let limit = state.config.max_upload_bytes;
+    check_content_length(request.headers(), limit)?;
+    let content_type = request
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    if content_type.starts_with("multipart/form-data") {
+        Multipart::from_request(request, state)
+            .await
+            .map(Body2::Multipart)
+            .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))
+    } else if content_type.starts_with("application/json") {
+        Bytes::from_request(request, state)
+            .await
+            .map(Body2::Json)
+            .map_err(|e| {
+                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                    ApiError::too_large(limit)
+                } else {
+                    ApiError::bad_request("invalid_body", e.body_text())
+                }
+            })
+    } else {
+        Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("send multipart/form-data or application/json, not `{content_type}`"),
+        ))
+    }
+}
+
+/// Writes nothing more: takes a queue slot, commits the job row, wakes a worker, answers 202.
+async fn accept(
+    state: &AppState,
+    tenant: &Tenant,
+    id: Uuid,
+    spec: JobSpec,
+) -> Result<Response, ApiError> {
+    if !state.try_reserve() {
+        let _ = state.data.remove_job(id);
+        return Err(queue_full());
+    }
+    let record = JobRecord {
+        seq: 0,
+        id,
+        tenant: tenant.0.clone(),
+        kind: spec.kind(),
+        status: JobStatus::Queued,
+        spec: serde_json::to_string(&spec).map_err(ApiError::internal)?,
+        created_at: now_ms(),
+        started_at: None,
+        finished_at: None,
+        attempts: 0,
+        error_code: None,
+        error_message: None,
+        summary: None,
+    };
+    let new = NewJob {
+        id,
+        tenant: record.tenant.clone(),
+        kind: record.kind,
+        spec: record.spec.clone(),
+        created_at: record.created_at,
+    };
+    let store = state.store.clone();
+    let inserted = run_blocking(move || store.insert(&new))
+        .await
+        .and_then(|r| r.map_err(ApiError::internal));
+    if let Err(e) = inserted {
+        state.release_slot();
+        let _ = state.data.remove_job(id);
+        return Err(e);
+    }
+    state.wake_worker();
+    tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
+    let location = HeaderValue::from_str(&format!("/v1/jobs/{id}")).map_err(ApiError::internal)?;
+    let mut response = (StatusCode::ACCEPTED, Json(job_view(&record, None))).into_response();
+    response.headers_mut().insert(header::LOCATION, location);
+    Ok(response)
+}
+
+// ---------------------------------------------------------------- submissions
+
+async fn submit_mesh(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    // Refuse early when full; the slot itself is taken at commit time.
+    if state.queue_full() {
+        return Err(queue_full());
+    }
+    let max_budget = state.config.max_node_budget;
+    let submission = match read_submission(&state, request).await? {
+        Body2::Multipart(m) => {
+            jobs::mesh_from_multipart(m, max_budget, state.config.max_upload_bytes).await?
+        }
+        Body2::Json(bytes) => jobs::mesh_from_json(&bytes, max_budget)?,
+    };
+    let _permit = state
+        .check_permits
+        .acquire()
+        .await
+        .map_err(ApiError::internal)?;
+    let id = Uuid::new_v4();
+    let task_state = state.clone();
+    let spec = run_blocking(move || {
+        jobs::check_mesh(task_state.executor.as_ref(), &submission)?;
+        jobs::persist_mesh(&task_state.data, id, &submission).map_err(|e| {
+            let _ = task_state.data.remove_job(id);
+            ApiError::internal(format_args!("cannot persist the inputs of job {id}: {e}"))
+        })
+    })
+    .await??;
+    accept(&state, &tenant, id, spec).await
+}
+
+async fn submit_repair(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    if state.queue_full() {
+        return Err(queue_full());
+    }
+    let submission = match read_submission(&state, request).await? {
+        Body2::Multipart(m) => {
+            jobs::repair_from_multipart(m, state.config.max_upload_bytes).await?
+        }
+        Body2::Json(bytes) => jobs::repair_from_json(&bytes)?,
+    };
+    let _permit = state
+        .check_permits
+        .acquire()
+        .await
+        .map_err(ApiError::internal)?;
+    let id = Uuid::new_v4();
+    let task_state = state.clone();
+    let spec = run_blocking(move || {
+        jobs::check_repair(task_state.executor.as_ref(), &submission)?;
+        jobs::persist_repair(&task_state.data, id, &submission).map_err(|e| {
+            let _ = task_state.data.remove_job(id);
+            ApiError::internal(format_args!("cannot persist the inputs of job {id}: {e}"))
+        })
+    })
+    .await??;
+    accept(&state, &tenant, id, spec).await
+}
+
+// ---------------------------------------------------------------- reading jobs
+
+async fn get_job(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    let record = load_job(&state, &tenant, parse_id(&id)?).await?;
+    Ok(Json(view(&state, &record)))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListParams {
+    status: Option<String>,
+    limit: Option<String>,
+    cursor: Option<String>,
+}
+
+pub const DEFAULT_PAGE: usize = 20;
+pub const MAX_PAGE: usize = 100;
+
+async fn list_jobs(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    params: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<Value>, ApiError> {
+    let Query(params) =
+        params.map_err(|e| ApiError::bad_request("invalid_query", e.body_text()))?;
+    let status = params
+        .status
+        .as_deref()
+        .map(|s| {
+            JobStatus::parse(s).ok_or_else(|| {
+                ApiError::bad_request("invalid_query", format!("`status` is one of queued, running, succeeded, failed, cancelled, not `{s}`"))
+            })
+        })
+        .transpose()?;
+    let limit = match params.limit.as_deref() {
+        None => DEFAULT_PAGE,
+        Some(text) => text
+            .parse::<usize>()
+            .ok()
+            .filter(|n| (1..=MAX_PAGE).contains(n))
+            .ok_or_else(|| {
+                ApiError::bad_request(
+                    "invalid_query",
+                    format!("`limit` is a number from 1 to {MAX_PAGE}, not `{text}`"),
+                )
+            })?,
+    };
+    let before_seq = params
+        .cursor
+        .as_deref()
+        .map(|c| {
+            c.strip_prefix("s")
+                .and_then(|n| n.parse::<i64>().ok())
+                .ok_or_else(|| {
+                    ApiError::bad_request(
+                        "invalid_query",
+                        "`cursor` must be a `next_cursor` from a previous page",
+                    )
+                })
+        })
+        .transpose()?;
+    let query = ListQuery {
+        tenant: tenant.0.clone(),
+        status,
+        before_seq,
+        limit: limit + 1,
+    };
+    let store = state.store.clone();
+    let mut records = run_blocking(move || store.list(&query))
+        .await?
+        .map_err(ApiError::internal)?;
+    let next_cursor = if records.len() > limit {
+        records.truncate(limit);
+        records.last().map(|r| format!("s{}", r.seq))
+    } else {
+        None
+    };
+    let jobs: Vec<Value> = records.iter().map(|r| view(&state, r)).collect();
+    Ok(Json(json!({ "jobs": jobs, "next_cursor": next_cursor })))
+}
+
+/// Waits (briefly) for a job's terminal event.
+async fn wait_for_end(mut rx: broadcast::Receiver<JobEvent>, id: Uuid, within: Duration) -> bool {
+    let wait = async {
+        loop {
+            match rx.recv().await {
+                Ok(event) if event.id == id && event.is_terminal() => return true,
+                Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => return false,
+            }
+        }
+    };
+    tokio::time::timeout(within, wait).await.unwrap_or(false)
+}
+
+async fn delete_job(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let record = load_job(&state, &tenant, id).await?;
+    if record.status.is_terminal() {
+        let store = state.store.clone();
+        let deleted = run_blocking(move || store.delete_finished(id))
+            .await?
+            .map_err(ApiError::internal)?;
+        if !deleted {
+            return Err(ApiError::not_found("job"));
+        }
+        let data = state.data.clone();
+        run_blocking(move || data.remove_job(id))
+            .await?
+            .map_err(ApiError::internal)?;
+        tracing::info!(job = %id, "job deleted");
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    }
+    let rx = state.events.subscribe();
+    if record.status == JobStatus::Queued {
+        let store = state.store.clone();
+        let cancelled = run_blocking(move || store.cancel_queued(id, now_ms()))
+            .await?
+            .map_err(ApiError::internal)?;
+        if cancelled {
+            state.release_slot();
+            state.emit(
+                id,
+                EventKind::Status {
+                    status: JobStatus::Cancelled,
+                    error: Some(("cancelled".into(), "the job was cancelled".into())),
+                },
+            );
+            let record = load_job(&state, &tenant, id).await?;
+            return Ok((StatusCode::OK, Json(view(&state, &record))).into_response());
+        }
+        // A worker claimed it in the meantime: cancel the run instead.
+    }
+    state.request_cancel(id, CancelReason::Client);
+    let ended = wait_for_end(rx, id, Duration::from_secs(2)).await;
+    let record = load_job(&state, &tenant, id).await?;
+    if record.status.is_terminal() {
+        if !ended {
+            // The job had ended before the cancellation reached it.
+            state.forget_live(id);
+        }
+        Ok((StatusCode::OK, Json(view(&state, &record))).into_response())
+    } else {
+        // Still stopping: the client can follow it on /events.
+        Ok((StatusCode::ACCEPTED, Json(view(&state, &record))).into_response())
+    }
+}
+
+// ---------------------------------------------------------------- events
+
+fn status_event(id: Uuid, status: JobStatus, error: Option<(String, String)>) -> Event {
+    let error = error.map(|(code, message)| json!({"code": code, "message": message}));
+    Event::default()
+        .event("status")
+        .data(json!({"id": id, "status": status.as_str(), "error": error}).to_string())
+}
+
+fn to_sse(event: &JobEvent) -> Event {
+    match &event.kind {
+        EventKind::Progress(p) => Event::default()
+            .event("progress")
+            .data(json!({"id": event.id, "stage": p.stage, "fraction": p.fraction}).to_string()),
+        EventKind::Status { status, error } => status_event(event.id, *status, error.clone()),
+    }
+}
+
+fn record_status_event(record: &JobRecord) -> Event {
+    let error = record
+        .error_code
+        .clone()
+        .map(|code| (code, record.error_message.clone().unwrap_or_default()));
+    status_event(record.id, record.status, error)
+}
+
+async fn job_events(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    let id = parse_id(&id)?;
+    // Subscribe before reading the state, so no event between the two is lost.
+    let rx = state.events.subscribe();
+    let record = load_job(&state, &tenant, id).await?;
+    let mut first = vec![record_status_event(&record)];
+    if let Some(p) = (record.status == JobStatus::Running)
+        .then(|| state.live_progress(id))
+        .flatten()
+    {
+        first.push(to_sse(&JobEvent {
+            id,
+            kind: EventKind::Progress(p),
+        }));
+    }
+    let follow = (!record.status.is_terminal()).then_some((rx, state.clone()));
+    let rest = stream::unfold(follow, move |follow| async move {
+        let (mut rx, state) = follow?;
+        loop {
+            match rx.recv().await {
+                Ok(event) if event.id != id => continue,
+                Ok(event) => {
+                    let next = (!event.is_terminal()).then_some((rx, state));
+                    return Some((to_sse(&event), next));
+                }
+                Err(broadcast::error::RecvError::Lagged(_)) => {
+                    // Missed events: the store has the truth.
+                    let store = state.store.clone();
+                    let record = blocking(move || store.get(id)).await.ok()?.ok()??;
+                    if record.status.is_terminal() {
+                        return Some((record_status_event(&record), None));
+                    }
+                }
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    });
+    let events = stream::iter(first).chain(rest).map(Ok);
+    Ok(Sse::new(events).keep_alive(KeepAlive::default()))
+}
+
+// ---------------------------------------------------------------- results
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MeshParams {
+    format: Option<String>,
+}
+
+/// `?format=` wins; else the best `Accept` match; else VTU.
+pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshFormat, ApiError> {
+    if let Some(name) = format {
+        return MeshFormat::from_extension(name).ok_or_else(|| {
+            ApiError::bad_request(
+                "unknown_format",
+                format!("`format` is one of vtu, vtk, msh, inp, not `{name}`"),
+            )
+        });
+    }
+    let Some(accept) = accept.filter(|a| !a.trim().is_empty()) else {
+        return Ok(MeshFormat::Vtu);
+    };
+    let mut best: Option<(f64, MeshFormat)> = None;
+    for range in accept.split(',') {
+        let mut parts = range.split(';');
+        let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+        let q = parts
+            .filter_map(|p| p.trim().strip_prefix("q="))
+            .find_map(|q| q.parse::<f64>().ok())
+            .unwrap_or(1.0);
+        if q <= 0.0 {
+            continue;
+        }
+        let candidate = match media.as_str() {
+            "*/*" | "application/*" => Some(MeshFormat::Vtu),
+            other => MeshFormat::from_media_type(other),
+        };
+        if let Some(f) = candidate {
+            if best.map_or(true, |(bq, _)| q > bq) {
+                best = Some((q, f));
+            }
+        }
+    }
+    best.map(|(_, f)| f).ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_ACCEPTABLE,
+            "not_acceptable",
+            format!(
+                "no acceptable format in `{accept}`; the mesh is served as {}",
+                MeshFormat::ALL.map(|f| f.media_type()).join(", ")
+            ),
+        )
+    })
+}
+
+fn not_succeeded(record: &JobRecord, what: &str) -> ApiError {
+    let mut detail = format!(
+        "job {} is {}; its {what} exists once it has succeeded",
+        record.id,
+        record.status.as_str()
+    );
+    if let Some(message) = &record.error_message {
+        detail.push_str(&format!(" (it failed: {message})"));
+    }
+    ApiError::new(StatusCode::CONFLICT, "job_not_succeeded", detail)
+}
+
+/// Streams a result file in chunks.
+async fn file_response(
+    path: std::path::PathBuf,
+    content_type: &'static str,
+    filename: Option<String>,
+) -> Result<Response, ApiError> {
+    let file = tokio::fs::File::open(&path).await.map_err(|e| {
+        ApiError::internal(format_args!(
+            "result file {} of a succeeded job: {e}",
+            path.display()
+        ))
+    })?;
+    let length = file.metadata().await.map_err(ApiError::internal)?.len();
+    let chunks = stream::unfold(file, |mut file| async move {
+        let mut buffer = vec![0u8; 64 * 1024];
+        match file.read(&mut buffer).await {
+            Ok(0) => None,
+            Ok(n) => {
+                buffer.truncate(n);
+                Some((Ok::<_, std::io::Error>(Bytes::from(buffer)), file))
+            }
+            Err(e) => Some((Err(e), file)),
+        }
+    });
+    let mut response = Response::new(Body::from_stream(chunks));
+    let headers = response.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    headers.insert(header::CONTENT_LENGTH, HeaderValue::from(length));
+    if let Some(name) = filename {
+        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+            headers.insert(header::CONTENT_DISPOSITION, v);
+        }
+    }
+    headers.insert(header::VARY, HeaderValue::from_static("accept"));
+    Ok(response)
+}
+
+async fn download_mesh(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+    params: Result<Query<MeshParams>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let Query(params) =
+        params.map_err(|e| ApiError::bad_request("invalid_query", e.body_text()))?;
+    let record = load_job(&state, &tenant, id).await?;
+    let accept = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok());
+    let format = negotiate(params.format.as_deref(), accept)?;
+    if record.status != JobStatus::Succeeded {
+        return Err(not_succeeded(&record, "mesh"));
+    }
+    let path = state
+        .data
+        .result(id)
+        .join(format!("mesh.{}", format.extension()));
+    file_response(
+        path,
+        format.media_type(),
+        Some(format!("{id}.{}", format.extension())),
+    )
+    .await
+}
+
+async fn download_report(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let record = load_job(&state, &tenant, id).await?;
+    if record.status != JobStatus::Succeeded {
+        return Err(not_succeeded(&record, "report"));
+    }
+    file_response(
+        state.data.result(id).join("report.json"),
+        "application/json",
+        None,
+    )
+    .await
+}
+
+// ---------------------------------------------------------------- operations
+
+async fn healthz() -> Json<Value> {
+    Json(json!({"status": "ok"}))
+}
+
+async fn readyz(State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
+    let store = state.store.clone();
+    let ping = run_blocking(move || store.ping()).await?;
+    let workers = state.config.worker_count();
+    let alive = state.workers_alive();
+    let not_ready = |detail: String| {
+        ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", detail).with_retry_after(1)
+    };
+    if let Err(e) = ping {
+        return Err(not_ready(format!("the job store does not answer: {e}")));
+    }
+    if state.stopping() {
+        return Err(not_ready("the service is shutting down".into()));
+    }
+    if alive < workers {
+        return Err(not_ready(format!(
+            "{alive} of {workers} workers are running"
+        )));
+    }
+    Ok(Json(json!({
+        "status": "ready",
+        "workers": workers,
+        "running": state.running(),
+        "queue_depth": state.queue_depth(),
+        "queue_capacity": state.config.queue_capacity,
+    })))
+}
+
+async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
+    let store = state.store.clone();
+    let jobs_by_status = run_blocking(move || store.counts())
+        .await?
+        .map_err(ApiError::internal)?;
+    let text = state.metrics.render(&Snapshot {
+        jobs_by_status,
+        queue_depth: state.queue_depth(),
+        queue_capacity: state.config.queue_capacity,
+        running: state.running(),
+        workers: state.config.worker_count(),
+    });
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+
+    #[test]
+    fn the_openapi_document_lists_exactly_the_served_routes() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml");
+        let text = std::fs::read_to_string(&path).expect("api/openapi.yaml exists");
+        let doc: serde_yaml::Value = serde_yaml::from_str(&text).expect("api/openapi.yaml is YAML");
+        assert_eq!(
+            doc["openapi"].as_str().map(|v| v.starts_with("3.1")),
+            Some(true),
+            "OpenAPI 3.1"
+        );
+        let mut documented = BTreeSet::new();
+        for (path, item) in doc["paths"].as_mapping().expect("paths") {
+            let path = path.as_str().expect("path key").to_string();
+            for (method, operation) in item.as_mapping().expect("path item") {
+                let method = method.as_str().expect("method").to_ascii_uppercase();
+                if ["GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"]
+                    .contains(&method.as_str())
+                {
+                    assert!(
+                        operation["responses"].is_mapping(),
+                        "{method} {path} documents its responses"
+                    );
+                    assert!(
+                        operation["operationId"].is_string(),
+                        "{method} {path} has an operationId"
+                    );
+                    documented.insert((method, path.clone()));
+                }
+            }
+        }
+        let served: BTreeSet<(String, String)> = route_list()
+            .into_iter()
+            .map(|(m, p)| (m.as_str().to_string(), p.to_string()))
+            .collect();
+        let undocumented: Vec<_> = served.difference(&documented).collect();
+        let unserved: Vec<_> = documented.difference(&served).collect();
+        assert!(
+            undocumented.is_empty(),
+            "served but not in api/openapi.yaml: {undocumented:?}"
+        );
+        assert!(
+            unserved.is_empty(),
+            "in api/openapi.yaml but not served: {unserved:?}"
+        );
+        // Every problem code the handlers use is listed in the spec's enum.
+        let codes: BTreeSet<String> = doc["components"]["schemas"]["Problem"]["properties"]["code"]
+            ["enum"]
+            .as_sequence()
+            .expect("Problem.code enum")
+            .iter()
+            .filter_map(|v| v.as_str().map(str::to_string))
+            .collect();
+        for code in [
+            "not_found",
+            "job_not_succeeded",
+            "payload_too_large",
+            "queue_full",
+            "unauthorized",
+            "invalid_surface",
+            "node_budget_out_of_range",
+            "roi_outside_domain",
+            "timeout",
+            "internal_error",
+        ] {
+            assert!(codes.contains(code), "code {code} is documented");
+        }
+    }
+
+    #[test]
+    fn the_format_parameter_wins_then_the_best_accept_match() {
+        assert_eq!(
+            negotiate(Some("msh"), Some("application/vnd.abaqus.inp")).unwrap(),
+            MeshFormat::Msh
+        );
+        assert_eq!(negotiate(None, None).unwrap(), MeshFormat::Vtu);
+        assert_eq!(negotiate(None, Some("*/*")).unwrap(), MeshFormat::Vtu);
+        assert_eq!(
+            negotiate(
+                None,
+                Some("application/vnd.vtk.legacy;q=0.5, application/vnd.gmsh.msh")
+            )
+            .unwrap(),
+            MeshFormat::Msh
+        );
+        assert_eq!(
+            negotiate(None, Some("text/html")).unwrap_err().status,
+            StatusCode::NOT_ACCEPTABLE
+        );
+        assert_eq!(
+            negotiate(Some("stl"), None).unwrap_err().code,
+            "unknown_format"
+        );
+    }
+}

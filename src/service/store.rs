@@ -1,0 +1,610 @@
+//! The job store: job metadata and state transitions, behind [`JobStore`] so
+//! that a shared PostgreSQL queue for several machines is a new implementation,
+//! not a rewrite. [`SqliteStore`] is the embedded default.
+//!
+//! Every state change is one conditional `UPDATE` (`... WHERE status = 'queued'`),
+//! so two parties racing for a job (a worker claiming it, a client cancelling
+//! it) cannot both win; with PostgreSQL the claim becomes
+//! `SELECT ... FOR UPDATE SKIP LOCKED`. The methods block: async callers go
+//! through `tokio::task::spawn_blocking`.
+
+use rusqlite::{params, Connection, OpenFlags, OptionalExtension, Row};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use uuid::Uuid;
+
+/// The life of a job: queued → running → succeeded | failed | cancelled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<JobStatus> {
+        JobStatus::ALL.into_iter().find(|s| s.as_str() == text)
+    }
+
+    pub const fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
+    }
+}
+
+/// What a job does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobKind {
+    Mesh,
+    Repair,
+}
+
+impl JobKind {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Mesh => "mesh",
+            JobKind::Repair => "repair",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<JobKind> {
+        [JobKind::Mesh, JobKind::Repair]
+            .into_iter()
+            .find(|k| k.as_str() == text)
+    }
+}
+
+/// A job as stored. Times are milliseconds since the Unix epoch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobRecord {
+    /// Insertion order; the list cursor.
+    pub seq: i64,
+    pub id: Uuid,
+    pub tenant: String,
+    pub kind: JobKind,
+    pub status: JobStatus,
+    /// The job's inputs and parameters (JSON of `jobs::JobSpec`).
+    pub spec: String,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    /// How many times a worker has started the job (restarts re-run it).
+    pub attempts: u32,
+    pub error_code: Option<String>,
+    pub error_message: Option<String>,
+    /// JSON summary of a succeeded job.
+    pub summary: Option<String>,
+}
+
+/// A job to insert: queued, never started.
+#[derive(Clone, Debug)]
+pub struct NewJob {
+    pub id: Uuid,
+    pub tenant: String,
+    pub kind: JobKind,
+    pub spec: String,
+    pub created_at: i64,
+}
+
+/// How a run ended.
+#[derive(Clone, Debug)]
+pub enum Finish {
+    Succeeded { summary: String },
+    Failed { code: String, message: String },
+    Cancelled,
+}
+
+/// One page of a tenant's jobs, newest first.
+#[derive(Clone, Debug)]
+pub struct ListQuery {
+    pub tenant: String,
+    pub status: Option<JobStatus>,
+    /// Only jobs older than this `seq` (the previous page's cursor).
+    pub before_seq: Option<i64>,
+    pub limit: usize,
+}
+
+/// What start-up recovery did.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Recovery {
+    /// Interrupted runs put back in the queue.
+    pub requeued: usize,
+    /// Interrupted runs given up after too many attempts.
+    pub abandoned: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("job database: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("job database holds a malformed row: {0}")]
+    Corrupt(String),
+}
+
+/// Job metadata storage. Implementations must make each method atomic.
+pub trait JobStore: Send + Sync + 'static {
+    fn insert(&self, job: &NewJob) -> Result<(), StoreError>;
+    fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError>;
+    fn list(&self, query: &ListQuery) -> Result<Vec<JobRecord>, StoreError>;
+    /// Moves the oldest queued job to running and returns it.
+    fn claim_next(&self, now: i64) -> Result<Option<JobRecord>, StoreError>;
+    /// Ends a running job; false when it was no longer running.
+    fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError>;
+    /// Cancels a queued job; false when it was no longer queued.
+    fn cancel_queued(&self, id: Uuid, now: i64) -> Result<bool, StoreError>;
+    /// Puts a running job back in the queue (graceful shutdown); false when it was not running.
+    fn requeue(&self, id: Uuid) -> Result<bool, StoreError>;
+    /// After a crash: running jobs go back to the queue, or fail once they
+    /// have been started `max_attempts` times (a job that kills the server
+    /// must not kill it forever).
+    fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError>;
+    /// Deletes a finished job; false when it is missing or not finished.
+    fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError>;
+    /// The number of jobs in each state.
+    fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError>;
+    /// Every job id (to find job directories without a job).
+    fn all_ids(&self) -> Result<Vec<Uuid>, StoreError>;
+    /// Checks that the store answers.
+    fn ping(&self) -> Result<(), StoreError>;
+}
+
+/// SQLite in WAL mode: one writer connection and a few readers, so status
+/// polls never wait behind a write.
+pub struct SqliteStore {
+    writer: Mutex<Connection>,
+    readers: Vec<Mutex<Connection>>,
+    next_reader: AtomicUsize,
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    tenant TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    status TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    created_at INTEGER NOT NULL,
+    started_at INTEGER,
+    finished_at INTEGER,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    error_code TEXT,
+    error_message TEXT,
+    summary TEXT
+);
+CREATE INDEX IF NOT EXISTS jobs_by_tenant ON jobs (tenant, seq);
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
+";
+
+const COLUMNS: &str = "seq, id, tenant, kind, status, spec, created_at, started_at, finished_at, \
+                       attempts, error_code, error_message, summary";
+
+impl SqliteStore {
+    /// Opens (creating if needed) the database file.
+    pub fn open(path: &Path, readers: usize) -> Result<SqliteStore, StoreError> {
+        let writer = Connection::open(path)?;
+        // WAL lets readers run beside the writer; synchronous=FULL makes a
+        // committed insert survive a power cut, which is what the 202 promises.
+        writer.pragma_update(None, "journal_mode", "WAL")?;
+        writer.pragma_update(None, "synchronous", "FULL")?;
+        writer.busy_timeout(std::time::Duration::from_secs(5))?;
+        writer.execute_batch(SCHEMA)?;
+        let readers = (0..readers.max(1))
+            .map(|_| {
+                let conn = Connection::open_with_flags(
+                    path,
+                    OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+                )?;
+                conn.busy_timeout(std::time::Duration::from_secs(5))?;
+                Ok(Mutex::new(conn))
+            })
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(SqliteStore {
+            writer: Mutex::new(writer),
+            readers,
+            next_reader: AtomicUsize::new(0),
+        })
+    }
+
+    fn write<T>(
+        &self,
+        f: impl FnOnce(&mut Connection) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        // A poisoned lock means a panic mid-call; SQLite rolled the statement
+        // back, so the connection is still consistent.
+        let mut conn = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        f(&mut conn)
+    }
+
+    fn read<T>(
+        &self,
+        f: impl FnOnce(&Connection) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        // Prefer an idle reader; otherwise wait on the next one in turn.
+        for conn in &self.readers {
+            if let Ok(conn) = conn.try_lock() {
+                return f(&conn);
+            }
+        }
+        let i = self.next_reader.fetch_add(1, Ordering::Relaxed) % self.readers.len();
+        let conn = self.readers[i].lock().unwrap_or_else(|e| e.into_inner());
+        f(&conn)
+    }
+}
+
+fn record_from_row(row: &Row<'_>) -> rusqlite::Result<Result<JobRecord, StoreError>> {
+    let id: String = row.get(1)?;
+    let kind: String = row.get(3)?;
+    let status: String = row.get(4)?;
+    let attempts: i64 = row.get(9)?;
+    let parsed = (|| {
+        Ok(JobRecord {
+            seq: row.get(0)?,
+            id: Uuid::parse_str(&id).map_err(|_| StoreError::Corrupt(format!("job id `{id}`")))?,
+            tenant: row.get(2)?,
+            kind: JobKind::parse(&kind)
+                .ok_or_else(|| StoreError::Corrupt(format!("job kind `{kind}`")))?,
+            status: JobStatus::parse(&status)
+                .ok_or_else(|| StoreError::Corrupt(format!("job status `{status}`")))?,
+            spec: row.get(5)?,
+            created_at: row.get(6)?,
+            started_at: row.get(7)?,
+            finished_at: row.get(8)?,
+            attempts: u32::try_from(attempts).unwrap_or(u32::MAX),
+            error_code: row.get(10)?,
+            error_message: row.get(11)?,
+            summary: row.get(12)?,
+        })
+    })();
+    Ok(parsed)
+}
+
+fn query_records(
+    conn: &Connection,
+    sql: &str,
+    params: impl rusqlite::Params,
+) -> Result<Vec<JobRecord>, StoreError> {
+    let mut stmt = conn.prepare_cached(sql)?;
+    let rows = stmt.query_map(params, record_from_row)?;
+    let mut out = Vec::new();
+    for row in rows {
+        out.push(row??);
+    }
+    Ok(out)
+}
+
+impl JobStore for SqliteStore {
+    fn insert(&self, job: &NewJob) -> Result<(), StoreError> {
+        self.write(|conn| {
+            conn.execute(
+                "INSERT INTO jobs (id, tenant, kind, status, spec, created_at) VALUES (?1, ?2, ?3, 'queued', ?4, ?5)",
+                params![job.id.to_string(), job.tenant, job.kind.as_str(), job.spec, job.created_at],
+            )?;
+            Ok(())
+        })
+    }
+
+    fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError> {
+        self.read(|conn| {
+            let sql = format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1");
+            let mut stmt = conn.prepare_cached(&sql)?;
+            match stmt
+                .query_row(params![id.to_string()], record_from_row)
+                .optional()?
+            {
+                Some(record) => Ok(Some(record?)),
+                None => Ok(None),
+            }
+        })
+    }
+
+    fn list(&self, query: &ListQuery) -> Result<Vec<JobRecord>, StoreError> {
+        let before = query.before_seq.unwrap_or(i64::MAX);
+        let limit = i64::try_from(query.limit).unwrap_or(i64::MAX);
+        self.read(|conn| match query.status {
+            Some(status) => query_records(
+                conn,
+                &format!(
+                    "SELECT {COLUMNS} FROM jobs WHERE tenant = ?1 AND status = ?2 AND seq < ?3 ORDER BY seq DESC LIMIT ?4"
+                ),
+                params![query.tenant, status.as_str(), before, limit],
+            ),
+            None => query_records(
+                conn,
+                &format!(
+                    "SELECT {COLUMNS} FROM jobs WHERE tenant = ?1 AND seq < ?2 ORDER BY seq DESC LIMIT ?3"
+                ),
+                params![query.tenant, before, limit],
+            ),
+        })
+    }
+
+    fn claim_next(&self, now: i64) -> Result<Option<JobRecord>, StoreError> {
+        self.write(|conn| {
+            let sql = format!(
+                "UPDATE jobs SET status = 'running', started_at = ?1, attempts = attempts + 1 \
+                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
+                 RETURNING {COLUMNS}"
+            );
+            let mut records = query_records(conn, &sql, params![now])?;
+            Ok(records.pop())
+        })
+    }
+
+    fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError> {
+        let (status, code, message, summary) = match finish {
+            Finish::Succeeded { summary } => ("succeeded", None, None, Some(summary.as_str())),
+            Finish::Failed { code, message } => {
+                ("failed", Some(code.as_str()), Some(message.as_str()), None)
+            }
+            Finish::Cancelled => (
+                "cancelled",
+                Some("cancelled"),
+                Some("the job was cancelled"),
+                None,
+            ),
+        };
+        self.write(|conn| {
+            let changed = conn.execute(
+                "UPDATE jobs SET status = ?2, finished_at = ?3, error_code = ?4, error_message = ?5, summary = ?6 \
+                 WHERE id = ?1 AND status = 'running'",
+                params![id.to_string(), status, now, code, message, summary],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
+    fn cancel_queued(&self, id: Uuid, now: i64) -> Result<bool, StoreError> {
+        self.write(|conn| {
+            let changed = conn.execute(
+                "UPDATE jobs SET status = 'cancelled', finished_at = ?2, error_code = 'cancelled', \
+                 error_message = 'the job was cancelled' WHERE id = ?1 AND status = 'queued'",
+                params![id.to_string(), now],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
+    fn requeue(&self, id: Uuid) -> Result<bool, StoreError> {
+        self.write(|conn| {
+            let changed = conn.execute(
+                "UPDATE jobs SET status = 'queued', started_at = NULL, attempts = MAX(attempts - 1, 0) \
+                 WHERE id = ?1 AND status = 'running'",
+                params![id.to_string()],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
+    fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError> {
+        self.write(|conn| {
+            let tx = conn.transaction()?;
+            let abandoned = tx.execute(
+                "UPDATE jobs SET status = 'failed', finished_at = ?2, error_code = 'interrupted', \
+                 error_message = 'the server stopped during each of the ' || attempts || ' runs of this job' \
+                 WHERE status = 'running' AND attempts >= ?1",
+                params![max_attempts, now],
+            )?;
+            let requeued = tx.execute(
+                "UPDATE jobs SET status = 'queued', started_at = NULL WHERE status = 'running'",
+                [],
+            )?;
+            tx.commit()?;
+            Ok(Recovery {
+                requeued,
+                abandoned,
+            })
+        })
+    }
+
+    fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError> {
+        self.write(|conn| {
+            let changed = conn.execute(
+                "DELETE FROM jobs WHERE id = ?1 AND status IN ('succeeded', 'failed', 'cancelled')",
+                params![id.to_string()],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
+    fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
+        self.read(|conn| {
+            let mut stmt =
+                conn.prepare_cached("SELECT status, COUNT(*) FROM jobs GROUP BY status")?;
+            let rows = stmt.query_map([], |row| {
+                Ok((row.get::<_, String>(0)?, row.get::<_, i64>(1)?))
+            })?;
+            let mut counts: Vec<(JobStatus, u64)> =
+                JobStatus::ALL.iter().map(|&s| (s, 0)).collect();
+            for row in rows {
+                let (status, n) = row?;
+                let status = JobStatus::parse(&status)
+                    .ok_or_else(|| StoreError::Corrupt(format!("job status `{status}`")))?;
+                if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == status) {
+                    slot.1 = u64::try_from(n).unwrap_or(0);
+                }
+            }
+            Ok(counts)
+        })
+    }
+
+    fn all_ids(&self) -> Result<Vec<Uuid>, StoreError> {
+        self.read(|conn| {
+            let mut stmt = conn.prepare_cached("SELECT id FROM jobs")?;
+            let rows = stmt.query_map([], |row| row.get::<_, String>(0))?;
+            let mut ids = Vec::new();
+            for row in rows {
+                let id = row?;
+                ids.push(
+                    Uuid::parse_str(&id)
+                        .map_err(|_| StoreError::Corrupt(format!("job id `{id}`")))?,
+                );
+            }
+            Ok(ids)
+        })
+    }
+
+    fn ping(&self) -> Result<(), StoreError> {
+        self.read(|conn| {
+            conn.query_row("SELECT 1", [], |_| Ok(()))?;
+            Ok(())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(tenant: &str, created_at: i64) -> NewJob {
+        NewJob {
+            id: Uuid::new_v4(),
+            tenant: tenant.to_string(),
+            kind: JobKind::Mesh,
+            spec: "{}".to_string(),
+            created_at,
+        }
+    }
+
+    #[test]
+    fn jobs_move_through_their_states_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(&dir.path().join("jobs.db"), 2).unwrap();
+        let a = job("t1", 1);
+        let b = job("t1", 2);
+        store.insert(&a).unwrap();
+        store.insert(&b).unwrap();
+
+        // Oldest first; a claimed job cannot be cancelled as queued.
+        let claimed = store.claim_next(10).unwrap().unwrap();
+        assert_eq!(claimed.id, a.id);
+        assert_eq!(claimed.status, JobStatus::Running);
+        assert_eq!(claimed.attempts, 1);
+        assert!(!store.cancel_queued(a.id, 11).unwrap());
+        assert!(store.cancel_queued(b.id, 11).unwrap());
+        assert!(store.claim_next(12).unwrap().is_none());
+
+        // Only a running job finishes, and only once.
+        let done = Finish::Succeeded {
+            summary: "{\"nodes\":8}".into(),
+        };
+        assert!(store.finish(a.id, &done, 20).unwrap());
+        assert!(!store.finish(a.id, &Finish::Cancelled, 21).unwrap());
+        let a_now = store.get(a.id).unwrap().unwrap();
+        assert_eq!(a_now.status, JobStatus::Succeeded);
+        assert_eq!(a_now.finished_at, Some(20));
+        assert_eq!(a_now.summary.as_deref(), Some("{\"nodes\":8}"));
+
+        let counts = store.counts().unwrap();
+        assert!(counts.contains(&(JobStatus::Succeeded, 1)));
+        assert!(counts.contains(&(JobStatus::Cancelled, 1)));
+        assert!(counts.contains(&(JobStatus::Queued, 0)));
+
+        assert!(store.delete_finished(a.id).unwrap());
+        assert!(store.get(a.id).unwrap().is_none());
+    }
+
+    #[test]
+    fn lists_are_newest_first_per_tenant_with_a_cursor_and_a_filter() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(&dir.path().join("jobs.db"), 1).unwrap();
+        let jobs: Vec<NewJob> = (0..5).map(|i| job("t1", i)).collect();
+        for j in &jobs {
+            store.insert(j).unwrap();
+        }
+        store.insert(&job("t2", 9)).unwrap();
+        let first = store
+            .list(&ListQuery {
+                tenant: "t1".into(),
+                status: None,
+                before_seq: None,
+                limit: 2,
+            })
+            .unwrap();
+        assert_eq!(
+            first.iter().map(|r| r.id).collect::<Vec<_>>(),
+            vec![jobs[4].id, jobs[3].id]
+        );
+        let second = store
+            .list(&ListQuery {
+                tenant: "t1".into(),
+                status: None,
+                before_seq: Some(first[1].seq),
+                limit: 10,
+            })
+            .unwrap();
+        assert_eq!(
+            second.iter().map(|r| r.id).collect::<Vec<_>>(),
+            vec![jobs[2].id, jobs[1].id, jobs[0].id]
+        );
+        store.claim_next(5).unwrap();
+        let running = store
+            .list(&ListQuery {
+                tenant: "t1".into(),
+                status: Some(JobStatus::Running),
+                before_seq: None,
+                limit: 10,
+            })
+            .unwrap();
+        assert_eq!(running.len(), 1);
+        assert_eq!(running[0].id, jobs[0].id);
+    }
+
+    #[test]
+    fn recovery_requeues_interrupted_runs_and_gives_up_on_repeat_offenders() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("jobs.db");
+        let (a, b) = (job("t", 1), job("t", 2));
+        {
+            let store = SqliteStore::open(&path, 1).unwrap();
+            store.insert(&a).unwrap();
+            store.insert(&b).unwrap();
+            store.claim_next(3).unwrap();
+            // The store is dropped mid-run, as a kill -9 would leave it.
+        }
+        let store = SqliteStore::open(&path, 1).unwrap();
+        assert_eq!(
+            store.recover(3, 4).unwrap(),
+            Recovery {
+                requeued: 1,
+                abandoned: 0
+            }
+        );
+        assert_eq!(store.get(a.id).unwrap().unwrap().status, JobStatus::Queued);
+        // a was started once; two more interrupted starts exhaust its three attempts.
+        for _ in 0..2 {
+            assert_eq!(store.claim_next(5).unwrap().unwrap().id, a.id);
+            store.recover(3, 6).unwrap();
+        }
+        let a_now = store.get(a.id).unwrap().unwrap();
+        assert_eq!(a_now.status, JobStatus::Failed);
+        assert_eq!(a_now.error_code.as_deref(), Some("interrupted"));
+        assert_eq!(store.get(b.id).unwrap().unwrap().status, JobStatus::Queued);
+    }
+}

@@ -1,0 +1,570 @@
+//! The worker pool: a fixed number of tasks, each claiming the oldest queued
+//! job from the store and running it on a blocking thread (the pipeline is
+//! CPU-bound and must never stall request handling), under a time limit and
+//! cancellable through the job's [`CancelToken`].
+//!
+//! Progress reports update the job's live state (what `GET /v1/jobs/{id}`
+//! shows while it runs), feed the stage-duration metrics, and go out on a
+//! broadcast channel that the event streams listen to.
+
+use super::config::ServiceConfig;
+use super::executor::{InputError, JobExecutor, MeshFormat};
+use super::files::{write_atomically, DataDir};
+use super::jobs::{mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
+use super::metrics::Metrics;
+use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore};
+use crate::pipeline::{CancelToken, MeshRequest, PipelineError, Progress, RepairRequest, RoiSpec};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{broadcast, watch, Notify, Semaphore};
+use uuid::Uuid;
+
+/// A job started this many times without finishing (the server died each
+/// time) is failed instead of being run again.
+pub const MAX_ATTEMPTS: u32 = 3;
+
+/// Why a running job's token was cancelled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CancelReason {
+    /// `DELETE /v1/jobs/{id}`.
+    Client,
+    /// Its time limit passed.
+    Timeout,
+    /// The server is stopping; the job goes back to the queue.
+    Shutdown,
+}
+
+/// The in-memory state of a running job.
+#[derive(Debug)]
+pub struct LiveJob {
+    pub cancel: CancelToken,
+    pub reason: Option<CancelReason>,
+    pub stage: Option<String>,
+    pub fraction: f64,
+    stage_started: Instant,
+    sent_fraction: f64,
+}
+
+impl LiveJob {
+    fn new() -> LiveJob {
+        LiveJob {
+            cancel: CancelToken::new(),
+            reason: None,
+            stage: None,
+            fraction: 0.0,
+            stage_started: Instant::now(),
+            sent_fraction: -1.0,
+        }
+    }
+}
+
+/// What the event streams receive.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobEvent {
+    pub id: Uuid,
+    pub kind: EventKind,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum EventKind {
+    Progress(ProgressView),
+    Status {
+        status: JobStatus,
+        error: Option<(String, String)>,
+    },
+}
+
+impl JobEvent {
+    pub fn is_terminal(&self) -> bool {
+        matches!(&self.kind, EventKind::Status { status, .. } if status.is_terminal())
+    }
+}
+
+/// Everything the handlers and the workers share.
+pub struct Shared {
+    pub config: ServiceConfig,
+    pub store: Arc<dyn JobStore>,
+    pub executor: Arc<dyn JobExecutor>,
+    pub data: DataDir,
+    pub metrics: Metrics,
+    pub tokens: super::auth::Tokens,
+    pub events: broadcast::Sender<JobEvent>,
+    live: Mutex<HashMap<Uuid, Arc<Mutex<LiveJob>>>>,
+    queued: AtomicUsize,
+    wake: Notify,
+    stopping: AtomicBool,
+    workers_alive: AtomicUsize,
+    /// Bounds the blocking threads that check submissions (parsing can be heavy).
+    pub check_permits: Semaphore,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // The data behind these locks stays consistent across a panic (plain field updates).
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Shared {
+    pub fn new(
+        config: ServiceConfig,
+        store: Arc<dyn JobStore>,
+        executor: Arc<dyn JobExecutor>,
+        data: DataDir,
+        tokens: super::auth::Tokens,
+        queued: usize,
+    ) -> Shared {
+        let permits = config.worker_count() * 2;
+        Shared {
+            config,
+            store,
+            executor,
+            data,
+            metrics: Metrics::default(),
+            tokens,
+            events: broadcast::channel(1024).0,
+            live: Mutex::new(HashMap::new()),
+            queued: AtomicUsize::new(queued),
+            wake: Notify::new(),
+            stopping: AtomicBool::new(false),
+            workers_alive: AtomicUsize::new(0),
+            check_permits: Semaphore::new(permits),
+        }
+    }
+
+    pub fn queue_depth(&self) -> usize {
+        self.queued.load(Ordering::SeqCst)
+    }
+
+    pub fn queue_full(&self) -> bool {
+        self.queue_depth() >= self.config.queue_capacity
+    }
+
+    /// Takes a queue slot for a new job; false when the queue is full.
+    pub fn try_reserve(&self) -> bool {
+        self.queued
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |q| {
+                (q < self.config.queue_capacity).then_some(q + 1)
+            })
+            .is_ok()
+    }
+
+    /// Gives a slot back (the job was claimed, cancelled, or never inserted).
+    pub fn release_slot(&self) {
+        let _ = self
+            .queued
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |q| {
+                Some(q.saturating_sub(1))
+            });
+    }
+
+    /// Wakes one idle worker.
+    pub fn wake_worker(&self) {
+        self.wake.notify_one();
+    }
+
+    pub fn stopping(&self) -> bool {
+        self.stopping.load(Ordering::SeqCst)
+    }
+
+    pub fn workers_alive(&self) -> usize {
+        self.workers_alive.load(Ordering::SeqCst)
+    }
+
+    pub fn running(&self) -> usize {
+        lock(&self.live).len()
+    }
+
+    pub fn emit(&self, id: Uuid, kind: EventKind) {
+        // No subscriber is not an error.
+        let _ = self.events.send(JobEvent { id, kind });
+    }
+
+    /// The live progress of a running job.
+    pub fn live_progress(&self, id: Uuid) -> Option<ProgressView> {
+        let entry = lock(&self.live).get(&id).cloned()?;
+        let job = lock(&entry);
+        Some(ProgressView {
+            stage: job.stage.clone(),
+            fraction: job.fraction,
+        })
+    }
+
+    /// Cancels a running job. The entry is created if the worker has claimed
+    /// the job but not registered it yet, so the cancellation is not lost.
+    pub fn request_cancel(&self, id: Uuid, reason: CancelReason) {
+        let entry = lock(&self.live)
+            .entry(id)
+            .or_insert_with(|| Arc::new(Mutex::new(LiveJob::new())))
+            .clone();
+        let mut job = lock(&entry);
+        job.reason.get_or_insert(reason);
+        job.cancel.cancel();
+    }
+
+    /// Drops a live entry left by [`Shared::request_cancel`] for a job that had already ended.
+    pub fn forget_live(&self, id: Uuid) {
+        lock(&self.live).remove(&id);
+    }
+
+    fn register_live(&self, id: Uuid) -> Arc<Mutex<LiveJob>> {
+        lock(&self.live)
+            .entry(id)
+            .or_insert_with(|| Arc::new(Mutex::new(LiveJob::new())))
+            .clone()
+    }
+
+    /// Stops claiming jobs and cancels the running ones (they return to the queue).
+    pub fn begin_shutdown(&self) {
+        self.stopping.store(true, Ordering::SeqCst);
+        let ids: Vec<Uuid> = lock(&self.live).keys().copied().collect();
+        for id in ids {
+            self.request_cancel(id, CancelReason::Shutdown);
+        }
+        self.wake.notify_waiters();
+    }
+}
+
+/// Runs `f` on a blocking thread.
+pub async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, String> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| {
+        if e.is_panic() {
+            panic_message(e.into_panic())
+        } else {
+            "a blocking task was cancelled".to_string()
+        }
+    })
+}
+
+pub fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "(no message)".to_string())
+}
+
+/// One worker: claim, run, repeat, until shutdown.
+pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    shared.workers_alive.fetch_add(1, Ordering::SeqCst);
+    loop {
+        if shared.stopping() || *stop.borrow() {
+            break;
+        }
+        let store = shared.store.clone();
+        match blocking(move || store.claim_next(now_ms())).await {
+            Ok(Ok(Some(job))) => {
+                shared.release_slot();
+                run_job(&shared, job).await;
+            }
+            Ok(Ok(None)) => {
+                // The timer is a safety net: a wake-up can only be missed if
+                // another process (a future shared store) queued the job.
+                tokio::select! {
+                    _ = shared.wake.notified() => {}
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = stop.changed() => {}
+                }
+            }
+            Ok(Err(e)) => {
+                tracing::error!("cannot claim a job: {e}");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            Err(e) => {
+                tracing::error!("claiming a job panicked: {e}");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+    shared.workers_alive.fetch_sub(1, Ordering::SeqCst);
+}
+
+/// Why a run did not succeed.
+#[derive(Debug)]
+enum Failure {
+    Cancelled,
+    Failed { code: String, message: String },
+}
+
+impl From<PipelineError> for Failure {
+    fn from(e: PipelineError) -> Failure {
+        match e {
+            PipelineError::Cancelled => Failure::Cancelled,
+            other => Failure::Failed {
+                code: other.code().to_string(),
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+impl From<crate::pipeline::Cancelled> for Failure {
+    fn from(_: crate::pipeline::Cancelled) -> Failure {
+        Failure::Cancelled
+    }
+}
+
+impl From<InputError> for Failure {
+    fn from(e: InputError) -> Failure {
+        Failure::Failed {
+            code: e.code.to_string(),
+            message: e.message,
+        }
+    }
+}
+
+fn internal_failure(what: &str, cause: impl std::fmt::Display) -> Failure {
+    let error_id = Uuid::new_v4();
+    tracing::error!(error_id = %error_id, "{what}: {cause}");
+    Failure::Failed {
+        code: "internal_error".to_string(),
+        message: format!("an internal error occurred; it was logged with error id {error_id}"),
+    }
+}
+
+async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
+    let id = job.id;
+    let kind = job.kind;
+    let live = shared.register_live(id);
+    let token = lock(&live).cancel.clone();
+    shared.emit(
+        id,
+        EventKind::Status {
+            status: JobStatus::Running,
+            error: None,
+        },
+    );
+    tracing::info!(job = %id, kind = kind.as_str(), attempt = job.attempts, "job started");
+    let started = Instant::now();
+    let progress = progress_for(shared.clone(), id, kind, live.clone(), token.clone());
+    let task_shared = shared.clone();
+    let mut handle = tokio::task::spawn_blocking(move || execute(&task_shared, &job, &progress));
+
+    let joined = tokio::select! {
+        joined = &mut handle => Some(joined),
+        _ = tokio::time::sleep(shared.config.job_timeout) => None,
+    };
+    let (finish, requeue) = match joined {
+        Some(joined) => {
+            let reason = lock(&live).reason;
+            match joined {
+                Ok(Ok(summary)) => (Finish::Succeeded { summary }, false),
+                Ok(Err(Failure::Cancelled)) if reason == Some(CancelReason::Shutdown) => {
+                    (Finish::Cancelled, true)
+                }
+                Ok(Err(Failure::Cancelled)) => (Finish::Cancelled, false),
+                Ok(Err(Failure::Failed { code, message })) => {
+                    (Finish::Failed { code, message }, false)
+                }
+                Err(e) => {
+                    let cause = if e.is_panic() {
+                        panic_message(e.into_panic())
+                    } else {
+                        "the task was aborted".to_string()
+                    };
+                    match internal_failure(&format!("job {id} panicked"), cause) {
+                        Failure::Failed { code, message } => {
+                            (Finish::Failed { code, message }, false)
+                        }
+                        Failure::Cancelled => (Finish::Cancelled, false),
+                    }
+                }
+            }
+        }
+        None => {
+            // Over time: fail the job now so the client hears at once, then
+            // wait for the pipeline to reach a checkpoint and free the worker.
+            shared.request_cancel(id, CancelReason::Timeout);
+            let limit = shared.config.job_timeout;
+            let finish = Finish::Failed {
+                code: "timeout".to_string(),
+                message: format!(
+                    "the job ran longer than its time limit of {:.3} s (--job-timeout)",
+                    limit.as_secs_f64()
+                ),
+            };
+            record_finish(shared, id, kind, &finish, started, &live).await;
+            let _ = handle.await;
+            shared.forget_live(id);
+            return;
+        }
+    };
+    if requeue {
+        let store = shared.store.clone();
+        match blocking(move || store.requeue(id)).await {
+            Ok(Ok(true)) => {
+                shared.queued.fetch_add(1, Ordering::SeqCst);
+                tracing::info!(job = %id, "job returned to the queue for the next start");
+            }
+            other => tracing::error!(job = %id, "cannot return the job to the queue: {other:?}"),
+        }
+        shared.forget_live(id);
+        return;
+    }
+    record_finish(shared, id, kind, &finish, started, &live).await;
+    shared.forget_live(id);
+}
+
+async fn record_finish(
+    shared: &Arc<Shared>,
+    id: Uuid,
+    kind: JobKind,
+    finish: &Finish,
+    started: Instant,
+    live: &Arc<Mutex<LiveJob>>,
+) {
+    let status = match finish {
+        Finish::Succeeded { .. } => JobStatus::Succeeded,
+        Finish::Failed { .. } => JobStatus::Failed,
+        Finish::Cancelled => JobStatus::Cancelled,
+    };
+    {
+        let job = lock(live);
+        if let Some(stage) = &job.stage {
+            shared
+                .metrics
+                .observe_stage(kind.as_str(), stage, job.stage_started.elapsed());
+        }
+    }
+    shared
+        .metrics
+        .observe_job(kind.as_str(), status.as_str(), started.elapsed());
+    let store = shared.store.clone();
+    let stored = finish.clone();
+    match blocking(move || store.finish(id, &stored, now_ms())).await {
+        Ok(Ok(true)) => {}
+        Ok(Ok(false)) => {
+            tracing::warn!(job = %id, "the job was no longer running when it finished")
+        }
+        other => tracing::error!(job = %id, "cannot record the end of the job: {other:?}"),
+    }
+    let error = match finish {
+        Finish::Failed { code, message } => Some((code.clone(), message.clone())),
+        Finish::Cancelled => Some(("cancelled".to_string(), "the job was cancelled".to_string())),
+        Finish::Succeeded { .. } => None,
+    };
+    tracing::info!(job = %id, status = status.as_str(), seconds = started.elapsed().as_secs_f64(), "job ended");
+    shared.emit(id, EventKind::Status { status, error });
+}
+
+/// The progress sink of one run: live state, stage timings, throttled events.
+fn progress_for(
+    shared: Arc<Shared>,
+    id: Uuid,
+    kind: JobKind,
+    live: Arc<Mutex<LiveJob>>,
+    token: CancelToken,
+) -> Progress {
+    Progress::new(
+        move |stage: &str, fraction: f64| {
+            let mut job = lock(&live);
+            let new_stage = job.stage.as_deref() != Some(stage);
+            if new_stage {
+                if let Some(previous) = job.stage.take() {
+                    shared.metrics.observe_stage(
+                        kind.as_str(),
+                        &previous,
+                        job.stage_started.elapsed(),
+                    );
+                }
+                job.stage = Some(stage.to_string());
+                job.stage_started = Instant::now();
+            }
+            job.fraction = fraction;
+            // One event per stage change or per percent: enough for a progress
+            // bar, without flooding the channel from an inner loop.
+            if new_stage || (fraction - job.sent_fraction).abs() >= 0.01 {
+                job.sent_fraction = fraction;
+                let view = ProgressView {
+                    stage: Some(stage.to_string()),
+                    fraction,
+                };
+                drop(job);
+                shared.emit(id, EventKind::Progress(view));
+            }
+        },
+        token,
+    )
+}
+
+/// Reads the inputs, runs the pipeline, writes the results; on a blocking thread.
+fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<String, Failure> {
+    let spec: JobSpec = serde_json::from_str(&job.spec)
+        .map_err(|e| internal_failure(&format!("job {} has a malformed spec", job.id), e))?;
+    let input = shared.data.input(job.id);
+    let result = shared.data.result(job.id);
+    // A re-run starts clean: files of an interrupted attempt are never served.
+    if let Err(e) = std::fs::remove_dir_all(&result) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            return Err(internal_failure("cannot clear a result directory", e));
+        }
+    }
+    let read = |file: &str| {
+        std::fs::read(input.join(file)).map_err(|e| {
+            internal_failure(&format!("cannot read input {file} of job {}", job.id), e)
+        })
+    };
+    let executor = &shared.executor;
+    let started = Instant::now();
+    let outcome = match spec {
+        JobSpec::Mesh(spec) => {
+            progress.report("reading", 0.0)?;
+            let surface =
+                executor.read_surface(&read(&spec.surface.file)?, &spec.surface.format)?;
+            let mut rois = Vec::with_capacity(spec.rois.len());
+            for roi in &spec.rois {
+                rois.push(match roi {
+                    StoredRoi::Shape { shape } => shape.clone(),
+                    StoredRoi::File(file) => {
+                        RoiSpec::Surface(executor.read_surface(&read(&file.file)?, &file.format)?)
+                    }
+                });
+            }
+            let request = MeshRequest {
+                surface,
+                rois,
+                node_budget: spec.node_budget,
+                options: spec.options,
+            };
+            executor.mesh(&request, progress)?
+        }
+        JobSpec::Repair(spec) => {
+            progress.report("reading", 0.0)?;
+            let format = MeshFormat::from_extension(&spec.mesh.format).ok_or_else(|| {
+                internal_failure(
+                    "a stored repair job has an unknown format",
+                    &spec.mesh.format,
+                )
+            })?;
+            let mesh = executor.read_volume(&read(&spec.mesh.file)?, format)?;
+            executor.repair(
+                &RepairRequest {
+                    mesh,
+                    options: spec.options,
+                },
+                progress,
+            )?
+        }
+    };
+    let run_seconds = started.elapsed().as_secs_f64();
+    let steps = MeshFormat::ALL.len() + 1;
+    for (i, format) in MeshFormat::ALL.into_iter().enumerate() {
+        progress.report("writing", i as f64 / steps as f64)?;
+        let path = result.join(format!("mesh.{}", format.extension()));
+        write_atomically(&path, |out| {
+            executor
+                .write_volume(&outcome.mesh, format, out)
+                .map_err(std::io::Error::other)
+        })
+        .map_err(|e| internal_failure(&format!("cannot write {}", path.display()), e))?;
+    }
+    progress.report("writing", (steps - 1) as f64 / steps as f64)?;
+    write_atomically(&result.join("report.json"), |out| {
+        serde_json::to_writer_pretty(&mut *out, &outcome.report).map_err(std::io::Error::other)
+    })
+    .map_err(|e| internal_failure("cannot write report.json", e))?;
+    progress.report("writing", 1.0)?;
+    Ok(mesh_summary(&outcome.mesh, run_seconds).to_string())
+}
