@@ -1,0 +1,672 @@
+openapi: 3.1.0
+info:
+  title: roimesh
+  version: 0.1.0
+  summary: Region-of-interest octree meshing and registration repair as jobs.
+  description: |
+    Submit a meshing job (an organ surface, regions of interest, a node budget) or a repair
+    job (a volume mesh moved by a registration), follow it, download the mesh and its quality
+    report. Inputs are checked at submission (422 with the validator's message); an accepted
+    job (202) is persisted and survives a restart of the server.
+
+    Errors are RFC 9457 problem details (`application/problem+json`) with a stable `code`.
+    When the server runs with bearer tokens, every `/v1` request needs
+    `Authorization: Bearer <token>`; a tenant sees only its own jobs (another tenant's job is 404).
+  license:
+    name: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - {}
+  - bearer: []
+paths:
+  /v1/jobs:
+    post:
+      operationId: submitMeshJob
+      summary: Submit a meshing job
+      description: |
+        `multipart/form-data` as curl sends it
+        (`curl -F surface=@brain.stl -F roi=@tumour.off -F node_budget=2000 -F 'options={"cube_root":true}'`)
+        or `application/json` with the surface inline. The surface format comes from the file
+        name's extension (`off`, `stl`, `obj`, ...) or from `surface_format`.
+      tags: [jobs]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [surface, node_budget]
+              properties:
+                surface:
+                  type: string
+                  contentMediaType: application/octet-stream
+                  description: The closed organ surface (a file; its extension names its format).
+                surface_format:
+                  type: string
+                  description: The surface format when the file name has no extension.
+                roi:
+                  type: array
+                  description: |
+                    Regions of interest, repeatable: a closed surface file, or a JSON RoiSpec
+                    (or a JSON array of them) as a text field.
+                  items:
+                    type: string
+                node_budget:
+                  type: integer
+                  minimum: 1
+                options:
+                  type: string
+                  description: JSON of MeshOptions.
+            encoding:
+              roi:
+                style: form
+                explode: true
+          application/json:
+            schema:
+              $ref: '#/components/schemas/MeshSubmission'
+      responses:
+        '202':
+          $ref: '#/components/responses/Accepted'
+        '400':
+          $ref: '#/components/responses/Problem'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '413':
+          $ref: '#/components/responses/Problem'
+        '415':
+          $ref: '#/components/responses/Problem'
+        '422':
+          $ref: '#/components/responses/Problem'
+        '429':
+          $ref: '#/components/responses/Busy'
+    get:
+      operationId: listJobs
+      summary: The tenant's jobs, newest first
+      tags: [jobs]
+      parameters:
+        - name: status
+          in: query
+          schema:
+            $ref: '#/components/schemas/JobStatus'
+        - name: limit
+          in: query
+          schema:
+            type: integer
+            minimum: 1
+            maximum: 100
+            default: 20
+        - name: cursor
+          in: query
+          description: The `next_cursor` of the previous page (opaque).
+          schema:
+            type: string
+      responses:
+        '200':
+          description: One page of jobs.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [jobs, next_cursor]
+                properties:
+                  jobs:
+                    type: array
+                    items:
+                      $ref: '#/components/schemas/Job'
+                  next_cursor:
+                    type: [string, 'null']
+                    description: Pass as `cursor` for the next page; null on the last page.
+        '400':
+          $ref: '#/components/responses/Problem'
+        '401':
+          $ref: '#/components/responses/Problem'
+  /v1/repair-jobs:
+    post:
+      operationId: submitRepairJob
+      summary: Submit a repair job
+      description: |
+        Upload a volume mesh whose nodes a registration moved
+        (`curl -F mesh=@registered.vtu -F 'options={"threshold":30,"boundary":"slide"}'`) or send
+        JSON `{"mesh": {"format": "vtk", "content": "..."}}` (`content_base64` for binary files).
+        The result is the repaired mesh and the before/after report.
+      tags: [jobs]
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [mesh]
+              properties:
+                mesh:
+                  type: string
+                  contentMediaType: application/octet-stream
+                mesh_format:
+                  type: string
+                  enum: [vtu, vtk, msh, inp]
+                options:
+                  type: string
+                  description: JSON of RepairOptions.
+          application/json:
+            schema:
+              $ref: '#/components/schemas/RepairSubmission'
+      responses:
+        '202':
+          $ref: '#/components/responses/Accepted'
+        '400':
+          $ref: '#/components/responses/Problem'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '413':
+          $ref: '#/components/responses/Problem'
+        '415':
+          $ref: '#/components/responses/Problem'
+        '422':
+          $ref: '#/components/responses/Problem'
+        '429':
+          $ref: '#/components/responses/Busy'
+  /v1/jobs/{id}:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: getJob
+      summary: A job's state, progress, error or summary
+      tags: [jobs]
+      responses:
+        '200':
+          description: The job.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+    delete:
+      operationId: deleteJob
+      summary: Cancel a queued or running job, or delete a finished one and its files
+      tags: [jobs]
+      responses:
+        '200':
+          description: The job was cancelled (it is now `cancelled`).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '202':
+          description: Cancellation requested; the run stops at its next checkpoint.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '204':
+          description: The finished job and its files were deleted.
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/events:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: jobEvents
+      summary: Server-Sent Events of the job until it ends
+      description: |
+        First a `status` event with the current state, then `progress` events
+        (`{"id", "stage", "fraction"}`) and `status` events (`{"id", "status", "error"}`);
+        the stream closes after the terminal status.
+      tags: [jobs]
+      responses:
+        '200':
+          description: The event stream.
+          content:
+            text/event-stream:
+              schema:
+                type: string
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/mesh:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: downloadMesh
+      summary: The resulting volume mesh
+      description: |
+        `?format=` wins, else the best match of `Accept` among the media types below, else VTU.
+      tags: [results]
+      parameters:
+        - name: format
+          in: query
+          schema:
+            type: string
+            enum: [vtu, vtk, msh, inp]
+      responses:
+        '200':
+          description: The mesh file.
+          content:
+            application/vnd.vtk.vtu+xml:
+              schema:
+                type: string
+            application/vnd.vtk.legacy:
+              schema:
+                type: string
+            application/vnd.gmsh.msh:
+              schema:
+                type: string
+            application/vnd.abaqus.inp:
+              schema:
+                type: string
+        '400':
+          $ref: '#/components/responses/Problem'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+        '406':
+          $ref: '#/components/responses/Problem'
+        '409':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/report:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: downloadReport
+      summary: The quality report of the run, with its stage statistics
+      tags: [results]
+      responses:
+        '200':
+          description: The report (the library's report type as JSON).
+          content:
+            application/json:
+              schema:
+                type: object
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+        '409':
+          $ref: '#/components/responses/Problem'
+  /healthz:
+    get:
+      operationId: healthz
+      summary: Liveness
+      security: []
+      tags: [operations]
+      responses:
+        '200':
+          description: The process answers.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  status:
+                    const: ok
+  /readyz:
+    get:
+      operationId: readyz
+      summary: Readiness (the store answers, every worker runs)
+      security: []
+      tags: [operations]
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  status:
+                    const: ready
+                  workers:
+                    type: integer
+                  running:
+                    type: integer
+                  queue_depth:
+                    type: integer
+                  queue_capacity:
+                    type: integer
+        '503':
+          $ref: '#/components/responses/Busy'
+  /metrics:
+    get:
+      operationId: metrics
+      summary: Prometheus metrics (jobs by state, queue depth, stage and job durations, responses)
+      security: []
+      tags: [operations]
+      responses:
+        '200':
+          description: Prometheus text format 0.0.4.
+          content:
+            text/plain:
+              schema:
+                type: string
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+  parameters:
+    JobId:
+      name: id
+      in: path
+      required: true
+      schema:
+        type: string
+        format: uuid
+  responses:
+    Accepted:
+      description: The job is persisted and queued.
+      headers:
+        Location:
+          description: /v1/jobs/{id}
+          schema:
+            type: string
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Job'
+    Problem:
+      description: An error.
+      content:
+        application/problem+json:
+          schema:
+            $ref: '#/components/schemas/Problem'
+    Busy:
+      description: Too busy (queue full) or not ready; retry after the given seconds.
+      headers:
+        Retry-After:
+          schema:
+            type: integer
+      content:
+        application/problem+json:
+          schema:
+            $ref: '#/components/schemas/Problem'
+  schemas:
+    JobStatus:
+      type: string
+      enum: [queued, running, succeeded, failed, cancelled]
+    Job:
+      type: object
+      required: [id, kind, status, progress, created_at, started_at, finished_at, error, summary, links]
+      properties:
+        id:
+          type: string
+          format: uuid
+        kind:
+          type: string
+          enum: [mesh, repair]
+        status:
+          $ref: '#/components/schemas/JobStatus'
+        progress:
+          type: object
+          properties:
+            stage:
+              type: [string, 'null']
+              description: The pipeline stage (reading, octree, ..., writing; done when succeeded).
+            fraction:
+              type: number
+              minimum: 0
+              maximum: 1
+        created_at:
+          type: string
+          format: date-time
+        started_at:
+          type: [string, 'null']
+          format: date-time
+        finished_at:
+          type: [string, 'null']
+          format: date-time
+        attempts:
+          type: integer
+          description: Runs started (a restart re-runs an interrupted job).
+        error:
+          oneOf:
+            - type: 'null'
+            - type: object
+              required: [code, message]
+              properties:
+                code:
+                  type: string
+                message:
+                  type: string
+        summary:
+          description: For a succeeded job; node and cell counts, bounds, run time.
+          oneOf:
+            - type: 'null'
+            - type: object
+              properties:
+                nodes:
+                  type: integer
+                cells:
+                  type: integer
+                cells_by_kind:
+                  type: object
+                  additionalProperties:
+                    type: integer
+                boundary_nodes:
+                  type: integer
+                bounds:
+                  type: object
+                run_seconds:
+                  type: number
+        links:
+          type: object
+          properties:
+            self:
+              type: string
+            events:
+              type: string
+            mesh:
+              type: string
+            report:
+              type: string
+    InlineSurface:
+      description: A surface as arrays, or a file's content with its format.
+      oneOf:
+        - type: object
+          required: [vertices, triangles]
+          additionalProperties: false
+          properties:
+            vertices:
+              type: array
+              items:
+                type: array
+                items:
+                  type: number
+                minItems: 3
+                maxItems: 3
+            triangles:
+              type: array
+              items:
+                type: array
+                items:
+                  type: integer
+                  minimum: 0
+                minItems: 3
+                maxItems: 3
+        - type: object
+          required: [format]
+          additionalProperties: false
+          properties:
+            format:
+              type: string
+              examples: [off, stl, obj]
+            content:
+              type: string
+            content_base64:
+              type: string
+              contentEncoding: base64
+    RoiSpec:
+      oneOf:
+        - type: object
+          required: [type, min, max]
+          properties:
+            type:
+              const: box
+            min:
+              $ref: '#/components/schemas/Vec3'
+            max:
+              $ref: '#/components/schemas/Vec3'
+        - type: object
+          required: [type, centre, radius]
+          properties:
+            type:
+              const: sphere
+            centre:
+              $ref: '#/components/schemas/Vec3'
+            radius:
+              type: number
+              exclusiveMinimum: 0
+        - type: object
+          required: [type, a, b, radius]
+          properties:
+            type:
+              const: capsule
+            a:
+              $ref: '#/components/schemas/Vec3'
+            b:
+              $ref: '#/components/schemas/Vec3'
+            radius:
+              type: number
+              exclusiveMinimum: 0
+        - description: A closed surface RoI, inline.
+          allOf:
+            - type: object
+              required: [type]
+              properties:
+                type:
+                  const: surface
+            - $ref: '#/components/schemas/InlineSurface'
+    Vec3:
+      type: array
+      items:
+        type: number
+      minItems: 3
+      maxItems: 3
+    MeshOptions:
+      type: object
+      additionalProperties: false
+      properties:
+        background_level:
+          type: [integer, 'null']
+          minimum: 0
+          description: Octree level outside the RoIs (root = 0); default chosen from the budget.
+        cube_root:
+          type: boolean
+          default: false
+          description: Use the smallest enclosing cube as the octree root.
+    MeshSubmission:
+      type: object
+      required: [surface, node_budget]
+      additionalProperties: false
+      properties:
+        surface:
+          $ref: '#/components/schemas/InlineSurface'
+        rois:
+          type: array
+          maxItems: 64
+          items:
+            $ref: '#/components/schemas/RoiSpec'
+        roi:
+          description: One RoI or an array (same as `rois`).
+        node_budget:
+          type: integer
+          minimum: 1
+          description: The hard maximum of mesh nodes (at most --max-node-budget).
+        options:
+          $ref: '#/components/schemas/MeshOptions'
+    RepairOptions:
+      type: object
+      additionalProperties: false
+      properties:
+        threshold:
+          type: number
+          minimum: 1
+          default: 30
+          description: Jacobian ratio at or above which a cell is poor (ANSYS uses 30).
+        boundary:
+          type: string
+          enum: [fixed, slide]
+          default: slide
+    RepairSubmission:
+      type: object
+      required: [mesh]
+      additionalProperties: false
+      properties:
+        mesh:
+          type: object
+          required: [format]
+          properties:
+            format:
+              type: string
+              enum: [vtu, vtk, msh, inp]
+            content:
+              type: string
+            content_base64:
+              type: string
+              contentEncoding: base64
+        options:
+          $ref: '#/components/schemas/RepairOptions'
+    Problem:
+      description: RFC 9457 problem details.
+      type: object
+      required: [type, title, status, detail, code]
+      properties:
+        type:
+          type: string
+          format: uri
+          examples: ['urn:roimesh:problem:invalid_surface']
+        title:
+          type: string
+        status:
+          type: integer
+        detail:
+          type: string
+          description: The human message (for 422, the validator's).
+        code:
+          type: string
+          description: Stable, machine-readable. Failed jobs carry these codes in `error.code` too.
+          enum:
+            - bad_request
+            - invalid_json
+            - invalid_body
+            - invalid_multipart
+            - invalid_query
+            - invalid_request
+            - unknown_field
+            - missing_field
+            - unknown_format
+            - invalid_options
+            - invalid_surface
+            - invalid_roi
+            - roi_outside_domain
+            - invalid_mesh
+            - node_budget_out_of_range
+            - budget_too_small
+            - meshing_failed
+            - unauthorized
+            - not_found
+            - method_not_allowed
+            - not_acceptable
+            - request_timeout
+            - job_not_succeeded
+            - payload_too_large
+            - unsupported_media_type
+            - queue_full
+            - not_ready
+            - cancelled
+            - timeout
+            - interrupted
+            - internal_error
+        error_id:
+          type: string
+          description: For 500s, the id under which the cause was logged.
+tags:
+  - name: jobs
+  - name: results
+  - name: operations

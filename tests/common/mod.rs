@@ -1,0 +1,273 @@
+//! Shared by the service tests: the one helper that starts the real app on an
+//! ephemeral port, and inputs built in code (no files from outside).
+#![allow(dead_code)] // each test binary uses a different part of this module
+
+use roimesh::service::{build_app, ServiceConfig, ServiceHandle};
+use serde_json::Value;
+use std::time::{Duration, Instant};
+use tempfile::TempDir;
+
+/// A running service: its base URL, a client, and the data directory it owns.
+pub struct TestApp {
+    pub base: String,
+    pub client: reqwest::Client,
+    pub data: TempDir,
+    pub handle: Option<ServiceHandle>,
+    server: tokio::task::JoinHandle<()>,
+}
+
+/// Starts the real service (real store, real pipeline) on 127.0.0.1:0 with a
+/// fresh data directory; `configure` adjusts the defaults.
+pub async fn spawn_app(configure: impl FnOnce(&mut ServiceConfig)) -> TestApp {
+    let data = tempfile::tempdir().expect("temp dir");
+    let mut config = ServiceConfig::new(data.path());
+    config.workers = Some(2);
+    configure(&mut config);
+    let (router, handle) = build_app(config).await.expect("service starts");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let addr = listener.local_addr().expect("address");
+    let server = tokio::spawn(async move {
+        axum::serve(listener, router).await.expect("server runs");
+    });
+    TestApp {
+        base: format!("http://{addr}"),
+        client: reqwest::Client::new(),
+        data,
+        handle: Some(handle),
+        server,
+    }
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub async fn get_json(&self, path: &str) -> (u16, Value) {
+        let r = self.client.get(self.url(path)).send().await.expect("request");
+        let status = r.status().as_u16();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    /// Polls a job until it has ended (or panics after `within`).
+    pub async fn wait_until_done(&self, id: &str, within: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            let (status, job) = self.get_json(&format!("/v1/jobs/{id}")).await;
+            assert_eq!(status, 200, "{job}");
+            if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
+                return job;
+            }
+            assert!(start.elapsed() < within, "job {id} did not end within {within:?}: {job}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Polls a job until it runs.
+    pub async fn wait_until_running(&self, id: &str, within: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            let (_, job) = self.get_json(&format!("/v1/jobs/{id}")).await;
+            if job["status"] != "queued" {
+                return job;
+            }
+            assert!(start.elapsed() < within, "job {id} did not start within {within:?}");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+
+    pub async fn stop(mut self) {
+        if let Some(handle) = self.handle.take() {
+            handle.shutdown().await;
+        }
+        self.server.abort();
+    }
+}
+
+/// A multipart body byte for byte as `curl -F` (7.88) sends it: file parts
+/// with `filename` and `application/octet-stream`, text parts bare.
+pub fn curl_form(parts: &[(&str, Part)]) -> (String, Vec<u8>) {
+    let boundary = "------------------------7054f7e034e81de7";
+    let mut body = Vec::new();
+    for (name, part) in parts {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        match part {
+            Part::File { file_name, bytes } => {
+                body.extend_from_slice(
+                    format!(
+                        "Content-Disposition: form-data; name=\"{name}\"; filename=\"{file_name}\"\r\nContent-Type: application/octet-stream\r\n\r\n"
+                    )
+                    .as_bytes(),
+                );
+                body.extend_from_slice(bytes);
+            }
+            Part::Text(text) => {
+                body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes());
+                body.extend_from_slice(text.as_bytes());
+            }
+        }
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+pub enum Part {
+    File { file_name: String, bytes: Vec<u8> },
+    Text(String),
+}
+
+pub fn file(name: &str, bytes: impl Into<Vec<u8>>) -> Part {
+    Part::File {
+        file_name: name.to_string(),
+        bytes: bytes.into(),
+    }
+}
+
+pub fn text(value: impl Into<String>) -> Part {
+    Part::Text(value.into())
+}
+
+/// An icosphere: the icosahedron subdivided `levels` times, projected on the
+/// sphere; closed, manifold, triangles counter-clockwise seen from outside.
+pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut vertices: Vec<[f64; 3]> = vec![
+        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0],
+        [0.0, -1.0, t], [0.0, 1.0, t], [0.0, -1.0, -t], [0.0, 1.0, -t],
+        [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+    ];
+    let mut triangles: Vec<[u32; 3]> = vec![
+        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
+        [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+        [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+    ];
+    let normalise = |v: [f64; 3]| {
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        [v[0] / n, v[1] / n, v[2] / n]
+    };
+    for v in &mut vertices {
+        *v = normalise(*v);
+    }
+    for _ in 0..levels {
+        let mut midpoints = std::collections::HashMap::new();
+        let mut next = Vec::with_capacity(triangles.len() * 4);
+        for [a, b, c] in triangles {
+            let mut mid = |i: u32, j: u32| -> u32 {
+                *midpoints.entry((i.min(j), i.max(j))).or_insert_with(|| {
+                    let (p, q) = (vertices[i as usize], vertices[j as usize]);
+                    vertices.push(normalise([(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0, (p[2] + q[2]) / 2.0]));
+                    (vertices.len() - 1) as u32
+                })
+            };
+            let (ab, bc, ca) = (mid(a, b), mid(b, c), mid(c, a));
+            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        triangles = next;
+    }
+    // Orientation check: the enclosed signed volume is positive when every
+    // triangle winds counter-clockwise seen from outside.
+    let volume: f64 = triangles
+        .iter()
+        .map(|&[a, b, c]| {
+            let (p, q, r) = (vertices[a as usize], vertices[b as usize], vertices[c as usize]);
+            p[0] * (q[1] * r[2] - q[2] * r[1]) - p[1] * (q[0] * r[2] - q[2] * r[0]) + p[2] * (q[0] * r[1] - q[1] * r[0])
+        })
+        .sum();
+    if volume < 0.0 {
+        for t in &mut triangles {
+            t.swap(1, 2);
+        }
+    }
+    let vertices = vertices
+        .into_iter()
+        .map(|v| [centre[0] + radius * v[0], centre[1] + radius * v[1], centre[2] + radius * v[2]])
+        .collect();
+    (vertices, triangles)
+}
+
+/// A surface as OFF text.
+pub fn off_text(vertices: &[[f64; 3]], triangles: &[[u32; 3]]) -> String {
+    let mut out = format!("OFF\n{} {} 0\n", vertices.len(), triangles.len());
+    for v in vertices {
+        out.push_str(&format!("{} {} {}\n", v[0], v[1], v[2]));
+    }
+    for t in triangles {
+        out.push_str(&format!("3 {} {} {}\n", t[0], t[1], t[2]));
+    }
+    out
+}
+
+/// The organ of the tests: a sphere of radius 10 around the origin (320 triangles).
+pub fn sphere_off() -> String {
+    let (v, t) = icosphere([0.0; 3], 10.0, 2);
+    off_text(&v, &t)
+}
+
+/// The same sphere with one triangle removed: an open surface.
+pub fn open_sphere_off() -> String {
+    let (v, mut t) = icosphere([0.0; 3], 10.0, 2);
+    t.pop();
+    off_text(&v, &t)
+}
+
+/// A RoI inside the sphere, as JSON.
+pub const ROI_SPHERE: &str = r#"{"type":"sphere","centre":[4,0,0],"radius":3}"#;
+
+/// A small meshing job that finishes quickly.
+pub const SMALL_BUDGET: usize = 3000;
+
+/// A 2×2×2 block of unit hexahedra as legacy VTK text (a repair input), with
+/// the centre node moved by `shift` (a registration that folded it).
+pub fn hex_block_vtk(shift: [f64; 3]) -> String {
+    let n = 3usize;
+    let id = |i: usize, j: usize, k: usize| i + n * (j + n * k);
+    let mut points = Vec::new();
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let mut p = [i as f64, j as f64, k as f64];
+                if (i, j, k) == (1, 1, 1) {
+                    for a in 0..3 {
+                        p[a] += shift[a];
+                    }
+                }
+                points.push(p);
+            }
+        }
+    }
+    let mut cells = Vec::new();
+    for k in 0..n - 1 {
+        for j in 0..n - 1 {
+            for i in 0..n - 1 {
+                cells.push([
+                    id(i, j, k), id(i + 1, j, k), id(i + 1, j + 1, k), id(i, j + 1, k),
+                    id(i, j, k + 1), id(i + 1, j, k + 1), id(i + 1, j + 1, k + 1), id(i, j + 1, k + 1),
+                ]);
+            }
+        }
+    }
+    let mut out = format!("# vtk DataFile Version 3.0\nhex block\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS {} double\n", points.len());
+    for p in &points {
+        out.push_str(&format!("{} {} {}\n", p[0], p[1], p[2]));
+    }
+    out.push_str(&format!("CELLS {} {}\n", cells.len(), cells.len() * 9));
+    for c in &cells {
+        out.push_str(&format!("8 {}\n", c.map(|x| x.to_string()).join(" ")));
+    }
+    out.push_str(&format!("CELL_TYPES {}\n", cells.len()));
+    for _ in &cells {
+        out.push_str("12\n");
+    }
+    out
+}
+
+/// A finer sphere for jobs that must still be running a moment later (cancel, full queue, restart).
+pub fn big_sphere_off() -> String {
+    let (v, t) = icosphere([0.0; 3], 10.0, 4);
+    off_text(&v, &t)
+}
+
+/// A budget large enough that a job on [`big_sphere_off`] runs for a while.
+pub const LONG_BUDGET: usize = 400_000;
