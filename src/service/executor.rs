@@ -6,7 +6,7 @@
 
 use crate::mesh::VolumeMesh;
 use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
-use crate::surface::TriangleSurface;
+use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface};
 use std::io::Write;
 
 /// The volume mesh formats a job result can be downloaded in.
@@ -113,18 +113,22 @@ pub trait JobExecutor: Send + Sync + 'static {
 pub struct PipelineExecutor;
 
 impl JobExecutor for PipelineExecutor {
-    fn read_surface(&self, _bytes: &[u8], _format: &str) -> Result<TriangleSurface, InputError> {
-        Err(InputError::new(
-            "not_available",
-            "surface reading is not wired in yet",
-        ))
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError> {
+        let format = SurfaceFormat::from_extension(format).ok_or_else(|| {
+            InputError::new(
+                "unknown_format",
+                format!("`{format}` is not a surface format; use off, stl, obj or ply"),
+            )
+        })?;
+        let surface = parse_surface(bytes, format)
+            .map_err(|e| InputError::new("invalid_surface", format!("{format} surface: {e}")))?;
+        self.validate_surface(surface)
     }
 
-    fn validate_surface(&self, _surface: TriangleSurface) -> Result<TriangleSurface, InputError> {
-        Err(InputError::new(
-            "not_available",
-            "surface validation is not wired in yet",
-        ))
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError> {
+        validate(surface)
+            .map(|valid| valid.surface)
+            .map_err(|e| InputError::new("invalid_surface", e.to_string()))
     }
 
     fn read_volume(&self, _bytes: &[u8], _format: MeshFormat) -> Result<VolumeMesh, InputError> {
