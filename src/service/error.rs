@@ -17,12 +17,18 @@ pub struct ApiError {
     pub status: StatusCode,
     pub code: Cow<'static, str>,
     pub detail: String,
+    /// The rare parts, boxed to keep `Result<_, ApiError>` small.
+    pub extras: Option<Box<Extras>>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Extras {
     /// Seconds for a `Retry-After` header (429, 503).
     pub retry_after: Option<u64>,
     /// The id under which a 500 was logged.
     pub error_id: Option<String>,
-    /// Extra headers such as `WWW-Authenticate`.
-    pub extra_header: Option<(header::HeaderName, HeaderValue)>,
+    /// An extra header such as `WWW-Authenticate`.
+    pub header: Option<(header::HeaderName, HeaderValue)>,
 }
 
 #[derive(Serialize)]
@@ -47,9 +53,7 @@ impl ApiError {
             status,
             code: code.into(),
             detail: detail.into(),
-            retry_after: None,
-            error_id: None,
-            extra_header: None,
+            extras: None,
         }
     }
 
@@ -85,23 +89,26 @@ impl ApiError {
     pub fn internal(cause: impl std::fmt::Display) -> ApiError {
         let error_id = uuid::Uuid::new_v4().to_string();
         tracing::error!(error_id = %error_id, "internal error: {cause}");
-        ApiError {
-            error_id: Some(error_id.clone()),
-            ..ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "internal_error",
-                format!("an internal error occurred; it was logged with error id {error_id}"),
-            )
-        }
+        let mut error = ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal_error",
+            format!("an internal error occurred; it was logged with error id {error_id}"),
+        );
+        error.extras_mut().error_id = Some(error_id);
+        error
+    }
+
+    fn extras_mut(&mut self) -> &mut Extras {
+        self.extras.get_or_insert_with(Default::default)
     }
 
     pub fn with_retry_after(mut self, seconds: u64) -> ApiError {
-        self.retry_after = Some(seconds);
+        self.extras_mut().retry_after = Some(seconds);
         self
     }
 
     pub fn with_header(mut self, name: header::HeaderName, value: HeaderValue) -> ApiError {
-        self.extra_header = Some((name, value));
+        self.extras_mut().header = Some((name, value));
         self
     }
 }
@@ -114,22 +121,23 @@ impl std::fmt::Display for ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
+        let extras = self.extras.map(|e| *e).unwrap_or_default();
         let body = ProblemBody {
             kind: format!("urn:roimesh:problem:{}", self.code),
             title: self.status.canonical_reason().unwrap_or("Error"),
             status: self.status.as_u16(),
             detail: &self.detail,
             code: &self.code,
-            error_id: self.error_id.as_deref(),
+            error_id: extras.error_id.as_deref(),
         };
         let json = serde_json::to_vec(&body).unwrap_or_else(|_| b"{}".to_vec());
         let mut response = (self.status, json).into_response();
         let headers = response.headers_mut();
         headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
-        if let Some(seconds) = self.retry_after {
+        if let Some(seconds) = extras.retry_after {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(seconds));
         }
-        if let Some((name, value)) = self.extra_header {
+        if let Some((name, value)) = extras.header {
             headers.insert(name, value);
         }
         response
@@ -144,4 +152,42 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
         .or_else(|| panic.downcast_ref::<&str>().copied())
         .unwrap_or("(no message)");
     ApiError::internal(format_args!("a request handler panicked: {message}")).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::body::Body;
+    use axum::http::Request;
+    use tower::ServiceExt;
+
+    #[tokio::test]
+    async fn a_panicking_handler_becomes_a_500_problem_with_an_error_id() {
+        async fn boom() -> &'static str {
+            panic!("the handler fell over")
+        }
+        let app = axum::Router::new()
+            .route("/boom", axum::routing::get(boom))
+            .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+                panic_response,
+            ));
+        let response = app
+            .oneshot(Request::get("/boom").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(response.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(response.headers()[header::CONTENT_TYPE], PROBLEM_JSON);
+        let body = axum::body::to_bytes(response.into_body(), 4096)
+            .await
+            .unwrap();
+        let problem: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(problem["code"], "internal_error");
+        let id = problem["error_id"].as_str().unwrap();
+        assert!(uuid::Uuid::parse_str(id).is_ok());
+        assert!(problem["detail"].as_str().unwrap().contains(id));
+        assert!(
+            !problem["detail"].as_str().unwrap().contains("fell over"),
+            "the cause stays in the log"
+        );
+    }
 }

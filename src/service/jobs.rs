@@ -586,7 +586,7 @@ pub fn shape_bounds(index: usize, shape: &RoiSpec) -> Result<Bounds, ApiError> {
             })
         }
         RoiSpec::Sphere { centre, radius } => {
-            if !finite(centre) || !(radius.is_finite() && *radius > 0.0) {
+            if !(finite(centre) && radius.is_finite() && *radius > 0.0) {
                 return Err(bad(format!(
                     "a sphere needs a finite centre and a positive radius, got radius {radius}"
                 )));
@@ -597,7 +597,7 @@ pub fn shape_bounds(index: usize, shape: &RoiSpec) -> Result<Bounds, ApiError> {
             })
         }
         RoiSpec::Capsule { a, b, radius } => {
-            if !finite(a) || !finite(b) || !(radius.is_finite() && *radius > 0.0) {
+            if !(finite(a) && finite(b) && radius.is_finite() && *radius > 0.0) {
                 return Err(bad(format!(
                     "a capsule needs finite end points and a positive radius, got radius {radius}"
                 )));

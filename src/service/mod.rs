@@ -173,7 +173,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         let handler = if route.streaming {
             route.handler
         } else {
-            route.handler.layer(timeout.clone())
+            route.handler.layer(timeout)
         };
         if route.path.starts_with("/v1/") {
             api = api.route(route.path, handler);
