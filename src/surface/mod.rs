@@ -218,3 +218,4 @@ mod tests {
         assert_eq!(capacity_hint(3, 600, 0), 3);
     }
 }
+pub mod bvh;
