@@ -30,7 +30,11 @@ async fn submit_curl(app: &TestApp, parts: &[(&str, Part)]) -> reqwest::Response
 async fn submit_small(app: &TestApp) -> String {
     let r = submit_curl(
         app,
-        &[("surface", file("sphere.off", sphere_off())), ("roi", text(ROI_SPHERE)), ("node_budget", text(SMALL_BUDGET.to_string()))],
+        &[
+            ("surface", file("sphere.off", sphere_off())),
+            ("roi", text(ROI_SPHERE)),
+            ("node_budget", text(SMALL_BUDGET.to_string())),
+        ],
     )
     .await;
     assert_eq!(r.status(), 202);
@@ -89,32 +93,75 @@ async fn a_curl_upload_runs_to_success_and_every_format_downloads() {
         ("msh", "application/vnd.gmsh.msh", "$MeshFormat"),
         ("inp", "application/vnd.abaqus.inp", "*NODE"),
     ] {
-        let by_query = app.client.get(app.url(&format!("/v1/jobs/{id}/mesh?format={format}"))).send().await.unwrap();
+        let by_query = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}/mesh?format={format}")))
+            .send()
+            .await
+            .unwrap();
         assert_eq!(by_query.status(), 200);
         assert_eq!(by_query.headers()["content-type"], media);
         let bytes = by_query.bytes().await.unwrap();
         let text = String::from_utf8_lossy(&bytes);
-        assert!(text.to_ascii_uppercase().contains(&marker.to_ascii_uppercase()), "{format}: {}", &text[..text.len().min(200)]);
-        let by_accept = app.client.get(app.url(&format!("/v1/jobs/{id}/mesh"))).header("accept", media).send().await.unwrap();
+        assert!(
+            text.to_ascii_uppercase()
+                .contains(&marker.to_ascii_uppercase()),
+            "{format}: {}",
+            &text[..text.len().min(200)]
+        );
+        let by_accept = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}/mesh")))
+            .header("accept", media)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(by_accept.headers()["content-type"], media);
-        assert_eq!(by_accept.bytes().await.unwrap(), bytes, "{format}: the same file either way");
+        assert_eq!(
+            by_accept.bytes().await.unwrap(),
+            bytes,
+            "{format}: the same file either way"
+        );
         if format == "vtu" {
-            let mesh = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu).expect("the VTU reads back");
+            let mesh = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu)
+                .expect("the VTU reads back");
             assert_eq!(mesh.points.len() as u64, nodes);
             assert_eq!(mesh.cells.len() as u64, cells);
             assert!(mesh.check_topology().is_ok());
         }
     }
-    let default = app.client.get(app.url(&format!("/v1/jobs/{id}/mesh"))).send().await.unwrap();
-    assert_eq!(default.headers()["content-type"], "application/vnd.vtk.vtu+xml");
-    let unacceptable = app.client.get(app.url(&format!("/v1/jobs/{id}/mesh"))).header("accept", "image/png").send().await.unwrap();
+    let default = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/mesh")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        default.headers()["content-type"],
+        "application/vnd.vtk.vtu+xml"
+    );
+    let unacceptable = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/mesh")))
+        .header("accept", "image/png")
+        .send()
+        .await
+        .unwrap();
     expect_problem(unacceptable, 406, "not_acceptable").await;
 
-    let report = app.client.get(app.url(&format!("/v1/jobs/{id}/report"))).send().await.unwrap();
+    let report = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/report")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(report.status(), 200);
     assert_eq!(report.headers()["content-type"], "application/json");
     let report: Value = report.json().await.unwrap();
-    assert!(report.as_object().is_some_and(|o| !o.is_empty()), "{report}");
+    assert!(
+        report.as_object().is_some_and(|o| !o.is_empty()),
+        "{report}"
+    );
     app.stop().await;
 }
 
@@ -160,9 +207,17 @@ async fn json_submissions_take_arrays_or_file_content() {
 async fn the_event_stream_follows_the_job_to_its_end() {
     let app = spawn_app(|_| {}).await;
     let id = submit_small(&app).await;
-    let r = app.client.get(app.url(&format!("/v1/jobs/{id}/events"))).send().await.unwrap();
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/events")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
-    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/event-stream"));
     let mut body = String::new();
     let mut stream = r.bytes_stream();
     // The stream closes by itself after the terminal status.
@@ -198,7 +253,15 @@ async fn the_event_stream_follows_the_job_to_its_end() {
     }
     assert!(seen.contains_key("writing"), "{body}");
     // A finished job's stream is its final status only.
-    let again = app.client.get(app.url(&format!("/v1/jobs/{id}/events"))).send().await.unwrap().text().await.unwrap();
+    let again = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/events")))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert_eq!(again.matches("event: status").count(), 1, "{again}");
     assert!(again.contains("\"succeeded\""));
     app.stop().await;
@@ -211,16 +274,34 @@ async fn jobs_cancel_while_queued_or_running_and_finished_ones_delete() {
     let long: Vec<String> = {
         let mut ids = Vec::new();
         for _ in 0..2 {
-            let r = submit_curl(&app, &[("surface", file("sphere.off", big_sphere_off())), ("roi", text(ROI_SPHERE)), ("node_budget", text(LONG_BUDGET.to_string()))]).await;
+            let r = submit_curl(
+                &app,
+                &[
+                    ("surface", file("sphere.off", big_sphere_off())),
+                    ("roi", text(ROI_SPHERE)),
+                    ("node_budget", text(LONG_BUDGET.to_string())),
+                ],
+            )
+            .await;
             assert_eq!(r.status(), 202);
-            ids.push(r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+            ids.push(
+                r.json::<Value>().await.unwrap()["id"]
+                    .as_str()
+                    .unwrap()
+                    .to_string(),
+            );
         }
         ids
     };
     let queued = &long[1];
     let (_, before) = app.get_json(&format!("/v1/jobs/{queued}")).await;
     assert_eq!(before["status"], "queued");
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{queued}"))).send().await.unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{queued}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let cancelled: Value = r.json().await.unwrap();
     assert_eq!(cancelled["status"], "cancelled");
@@ -228,23 +309,49 @@ async fn jobs_cancel_while_queued_or_running_and_finished_ones_delete() {
 
     let running = &long[0];
     let job = app.wait_until_running(running, DONE).await;
-    assert_eq!(job["status"], "running", "the long job is still running: {job}");
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{running}"))).send().await.unwrap();
+    assert_eq!(
+        job["status"], "running",
+        "the long job is still running: {job}"
+    );
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{running}")))
+        .send()
+        .await
+        .unwrap();
     assert!([200, 202].contains(&r.status().as_u16()));
     let done = app.wait_until_done(running, DONE).await;
     assert_eq!(done["status"], "cancelled", "{done}");
-    let mesh = app.client.get(app.url(&format!("/v1/jobs/{running}/mesh"))).send().await.unwrap();
+    let mesh = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{running}/mesh")))
+        .send()
+        .await
+        .unwrap();
     expect_problem(mesh, 409, "job_not_succeeded").await;
 
     // A finished job deletes with its files; then it is gone.
     let small = submit_small(&app).await;
-    assert_eq!(app.wait_until_done(&small, DONE).await["status"], "succeeded");
+    assert_eq!(
+        app.wait_until_done(&small, DONE).await["status"],
+        "succeeded"
+    );
     let dir = app.data.path().join("jobs").join(&small);
     assert!(dir.join("result/mesh.vtu").exists());
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{small}"))).send().await.unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{small}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 204);
     assert!(!dir.exists());
-    let gone = app.client.get(app.url(&format!("/v1/jobs/{small}"))).send().await.unwrap();
+    let gone = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{small}")))
+        .send()
+        .await
+        .unwrap();
     expect_problem(gone, 404, "not_found").await;
     app.stop().await;
 }
@@ -285,7 +392,13 @@ async fn the_list_is_newest_first_paginated_and_filtered() {
     assert_eq!(succeeded["jobs"].as_array().unwrap().len(), 5);
     let (_, queued) = app.get_json("/v1/jobs?status=queued").await;
     assert_eq!(queued["jobs"].as_array().unwrap().len(), 0);
-    for bad in ["/v1/jobs?status=done", "/v1/jobs?limit=0", "/v1/jobs?limit=101", "/v1/jobs?cursor=xyz", "/v1/jobs?colour=red"] {
+    for bad in [
+        "/v1/jobs?status=done",
+        "/v1/jobs?limit=0",
+        "/v1/jobs?limit=101",
+        "/v1/jobs?cursor=xyz",
+        "/v1/jobs?colour=red",
+    ] {
         let r = app.client.get(app.url(bad)).send().await.unwrap();
         expect_problem(r, 400, "invalid_query").await;
     }
@@ -299,11 +412,26 @@ async fn unknown_jobs_early_downloads_and_large_bodies_get_their_status() {
         c.job_timeout = Duration::from_millis(1);
     })
     .await;
-    let r = app.client.get(app.url(&format!("/v1/jobs/{}", uuid::Uuid::new_v4()))).send().await.unwrap();
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{}", uuid::Uuid::new_v4())))
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 404, "not_found").await;
-    let r = app.client.get(app.url("/v1/jobs/not-a-uuid/report")).send().await.unwrap();
+    let r = app
+        .client
+        .get(app.url("/v1/jobs/not-a-uuid/report"))
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 404, "not_found").await;
-    let r = app.client.get(app.url("/v2/anything")).send().await.unwrap();
+    let r = app
+        .client
+        .get(app.url("/v2/anything"))
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 404, "not_found").await;
     let r = app.client.put(app.url("/v1/jobs")).send().await.unwrap();
     expect_problem(r, 405, "method_not_allowed").await;
@@ -314,25 +442,49 @@ async fn unknown_jobs_early_downloads_and_large_bodies_get_their_status() {
     assert_eq!(job["status"], "failed");
     assert_eq!(job["error"]["code"], "timeout", "{job}");
     for what in ["mesh", "report"] {
-        let r = app.client.get(app.url(&format!("/v1/jobs/{id}/{what}"))).send().await.unwrap();
+        let r = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}/{what}")))
+            .send()
+            .await
+            .unwrap();
         let body = expect_problem(r, 409, "job_not_succeeded").await;
-        assert!(body["detail"].as_str().unwrap().contains("time limit"), "{body}");
+        assert!(
+            body["detail"].as_str().unwrap().contains("time limit"),
+            "{body}"
+        );
     }
 
     // 413 for a body over --max-upload-bytes, declared or streamed.
     let big = "x".repeat(100 * 1024);
-    let r = submit_curl(&app, &[("surface", file("sphere.off", big.clone())), ("node_budget", text("100"))]).await;
+    let r = submit_curl(
+        &app,
+        &[
+            ("surface", file("sphere.off", big.clone())),
+            ("node_budget", text("100")),
+        ],
+    )
+    .await;
     expect_problem(r, 413, "payload_too_large").await;
     let r = app
         .client
         .post(app.url("/v1/jobs"))
         .header("content-type", "application/json")
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(vec![Ok::<_, std::io::Error>(big.into_bytes())])))
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            vec![Ok::<_, std::io::Error>(big.into_bytes())],
+        )))
         .send()
         .await
         .unwrap();
     expect_problem(r, 413, "payload_too_large").await;
-    let r = app.client.post(app.url("/v1/jobs")).header("content-type", "text/plain").body("hello").send().await.unwrap();
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "text/plain")
+        .body("hello")
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 415, "unsupported_media_type").await;
     app.stop().await;
 }
@@ -344,20 +496,43 @@ async fn a_full_queue_answers_429_with_retry_after() {
         c.queue_capacity = 1;
     })
     .await;
-    let parts = || [("surface", file("sphere.off", big_sphere_off())), ("roi", text(ROI_SPHERE)), ("node_budget", text(LONG_BUDGET.to_string()))];
+    let parts = || {
+        [
+            ("surface", file("sphere.off", big_sphere_off())),
+            ("roi", text(ROI_SPHERE)),
+            ("node_budget", text(LONG_BUDGET.to_string())),
+        ]
+    };
     let first = submit_curl(&app, &parts()).await;
     assert_eq!(first.status(), 202);
-    let first = first.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let first = first.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     app.wait_until_running(&first, DONE).await;
     let second = submit_curl(&app, &parts()).await;
     assert_eq!(second.status(), 202, "one slot in the queue");
     let third = submit_curl(&app, &parts()).await;
     assert_eq!(third.headers()["retry-after"], "5");
     expect_problem(third, 429, "queue_full").await;
-    let metrics = app.client.get(app.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let metrics = app
+        .client
+        .get(app.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(metrics.contains("roimesh_queue_depth 1\n"), "{metrics}");
-    assert!(metrics.contains("roimesh_jobs{state=\"running\"} 1\n"), "{metrics}");
-    assert!(metrics.contains("roimesh_http_responses_total{code=\"429\"} 1\n"), "{metrics}");
+    assert!(
+        metrics.contains("roimesh_jobs{state=\"running\"} 1\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("roimesh_http_responses_total{code=\"429\"} 1\n"),
+        "{metrics}"
+    );
     app.stop().await;
 }
 
@@ -366,20 +541,120 @@ async fn bad_inputs_get_the_validators_message_and_the_server_keeps_serving() {
     let app = spawn_app(|c| c.max_node_budget = 1_000_000).await;
     let sphere = sphere_off();
     let truncated = sphere[..sphere.len() / 2].to_string();
-    let cases: Vec<(&str, Vec<(&str, Part)>, &str)> = vec![
-        ("open surface", vec![("surface", file("open.off", open_sphere_off())), ("node_budget", text("2000"))], "invalid_surface"),
-        ("garbage bytes", vec![("surface", file("brain.stl", vec![0xde, 0xad, 0xbe, 0xef, 0x00, 0x13, 0x37])), ("node_budget", text("2000"))], "invalid_surface"),
-        ("truncated file", vec![("surface", file("sphere.off", truncated)), ("node_budget", text("2000"))], "invalid_surface"),
-        ("absurd budget", vec![("surface", file("sphere.off", sphere.clone())), ("node_budget", text("1000000000000000"))], "node_budget_out_of_range"),
-        ("zero budget", vec![("surface", file("sphere.off", sphere.clone())), ("node_budget", text("0"))], "node_budget_out_of_range"),
-        ("RoI outside", vec![("surface", file("sphere.off", sphere.clone())), ("roi", text(r#"{"type":"sphere","centre":[500,0,0],"radius":1}"#)), ("node_budget", text("2000"))], "roi_outside_domain"),
-        ("inside-out box", vec![("surface", file("sphere.off", sphere.clone())), ("roi", text(r#"{"type":"box","min":[1,1,1],"max":[0,2,2]}"#)), ("node_budget", text("2000"))], "invalid_roi"),
-        ("unknown RoI", vec![("surface", file("sphere.off", sphere.clone())), ("roi", text(r#"{"type":"cube"}"#)), ("node_budget", text("2000"))], "invalid_roi"),
-        ("open RoI surface", vec![("surface", file("sphere.off", sphere.clone())), ("roi", file("roi.off", open_sphere_off())), ("node_budget", text("2000"))], "invalid_roi"),
-        ("no extension", vec![("surface", file("surface", sphere.clone())), ("node_budget", text("2000"))], "unknown_format"),
-        ("missing budget", vec![("surface", file("sphere.off", sphere.clone()))], "missing_field"),
-        ("unknown option", vec![("surface", file("sphere.off", sphere.clone())), ("node_budget", text("2000")), ("options", text(r#"{"colour": 1}"#))], "invalid_options"),
-        ("typo field", vec![("surface", file("sphere.off", sphere.clone())), ("node_budgt", text("2000"))], "unknown_field"),
+    type Case<'a> = (&'a str, Vec<(&'a str, Part)>, &'a str);
+    let cases: Vec<Case> = vec![
+        (
+            "open surface",
+            vec![
+                ("surface", file("open.off", open_sphere_off())),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_surface",
+        ),
+        (
+            "garbage bytes",
+            vec![
+                (
+                    "surface",
+                    file("brain.stl", vec![0xde, 0xad, 0xbe, 0xef, 0x00, 0x13, 0x37]),
+                ),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_surface",
+        ),
+        (
+            "truncated file",
+            vec![
+                ("surface", file("sphere.off", truncated)),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_surface",
+        ),
+        (
+            "absurd budget",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("node_budget", text("1000000000000000")),
+            ],
+            "node_budget_out_of_range",
+        ),
+        (
+            "zero budget",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("node_budget", text("0")),
+            ],
+            "node_budget_out_of_range",
+        ),
+        (
+            "RoI outside",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                (
+                    "roi",
+                    text(r#"{"type":"sphere","centre":[500,0,0],"radius":1}"#),
+                ),
+                ("node_budget", text("2000")),
+            ],
+            "roi_outside_domain",
+        ),
+        (
+            "inside-out box",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("roi", text(r#"{"type":"box","min":[1,1,1],"max":[0,2,2]}"#)),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_roi",
+        ),
+        (
+            "unknown RoI",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("roi", text(r#"{"type":"cube"}"#)),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_roi",
+        ),
+        (
+            "open RoI surface",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("roi", file("roi.off", open_sphere_off())),
+                ("node_budget", text("2000")),
+            ],
+            "invalid_roi",
+        ),
+        (
+            "no extension",
+            vec![
+                ("surface", file("surface", sphere.clone())),
+                ("node_budget", text("2000")),
+            ],
+            "unknown_format",
+        ),
+        (
+            "missing budget",
+            vec![("surface", file("sphere.off", sphere.clone()))],
+            "missing_field",
+        ),
+        (
+            "unknown option",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("node_budget", text("2000")),
+                ("options", text(r#"{"colour": 1}"#)),
+            ],
+            "invalid_options",
+        ),
+        (
+            "typo field",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("node_budgt", text("2000")),
+            ],
+            "unknown_field",
+        ),
     ];
     for (what, parts, code) in cases {
         let r = submit_curl(&app, &parts).await;
@@ -388,7 +663,14 @@ async fn bad_inputs_get_the_validators_message_and_the_server_keeps_serving() {
         let (status, _) = app.get_json("/healthz").await;
         assert_eq!(status, 200, "still serving after {what}");
     }
-    let r = app.client.post(app.url("/v1/jobs")).header("content-type", "application/json").body("{not json").send().await.unwrap();
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "application/json")
+        .body("{not json")
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 400, "invalid_json").await;
     // No job was created by any of them, and a good job still runs.
     let (_, list) = app.get_json("/v1/jobs").await;
@@ -401,9 +683,17 @@ async fn bad_inputs_get_the_validators_message_and_the_server_keeps_serving() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_separate_tenants_and_open_endpoints_stay_open() {
     let app = spawn_app(|c| c.tokens = Some("token-alice-1:alice,token-bob-22:bob".into())).await;
-    let (content_type, body) = curl_form(&[("surface", file("sphere.off", sphere_off())), ("roi", text(ROI_SPHERE)), ("node_budget", text(SMALL_BUDGET.to_string()))]);
+    let (content_type, body) = curl_form(&[
+        ("surface", file("sphere.off", sphere_off())),
+        ("roi", text(ROI_SPHERE)),
+        ("node_budget", text(SMALL_BUDGET.to_string())),
+    ]);
     let post = |token: Option<&str>| {
-        let mut r = app.client.post(app.url("/v1/jobs")).header("content-type", content_type.clone()).body(body.clone());
+        let mut r = app
+            .client
+            .post(app.url("/v1/jobs"))
+            .header("content-type", content_type.clone())
+            .body(body.clone());
         if let Some(t) = token {
             r = r.bearer_auth(t);
         }
@@ -412,24 +702,65 @@ async fn tokens_separate_tenants_and_open_endpoints_stay_open() {
     let r = post(None).await.unwrap();
     assert_eq!(r.headers()["www-authenticate"], "Bearer realm=\"roimesh\"");
     expect_problem(r, 401, "unauthorized").await;
-    expect_problem(post(Some("token-mallory")).await.unwrap(), 401, "unauthorized").await;
+    expect_problem(
+        post(Some("token-mallory")).await.unwrap(),
+        401,
+        "unauthorized",
+    )
+    .await;
     let r = post(Some("token-alice-1")).await.unwrap();
     assert_eq!(r.status(), 202);
-    let id = r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
 
-    let get = |path: String, token: &'static str| app.client.get(app.url(&path)).bearer_auth(token).send();
-    assert_eq!(get(format!("/v1/jobs/{id}"), "token-alice-1").await.unwrap().status(), 200);
-    for path in [format!("/v1/jobs/{id}"), format!("/v1/jobs/{id}/report"), format!("/v1/jobs/{id}/mesh"), format!("/v1/jobs/{id}/events")] {
+    let get = |path: String, token: &'static str| {
+        app.client.get(app.url(&path)).bearer_auth(token).send()
+    };
+    assert_eq!(
+        get(format!("/v1/jobs/{id}"), "token-alice-1")
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    for path in [
+        format!("/v1/jobs/{id}"),
+        format!("/v1/jobs/{id}/report"),
+        format!("/v1/jobs/{id}/mesh"),
+        format!("/v1/jobs/{id}/events"),
+    ] {
         expect_problem(get(path, "token-bob-22").await.unwrap(), 404, "not_found").await;
     }
-    let r = app.client.delete(app.url(&format!("/v1/jobs/{id}"))).bearer_auth("token-bob-22").send().await.unwrap();
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{id}")))
+        .bearer_auth("token-bob-22")
+        .send()
+        .await
+        .unwrap();
     expect_problem(r, 404, "not_found").await;
-    let bobs: Value = get("/v1/jobs".into(), "token-bob-22").await.unwrap().json().await.unwrap();
+    let bobs: Value = get("/v1/jobs".into(), "token-bob-22")
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(bobs["jobs"].as_array().unwrap().len(), 0);
-    let alices: Value = get("/v1/jobs".into(), "token-alice-1").await.unwrap().json().await.unwrap();
+    let alices: Value = get("/v1/jobs".into(), "token-alice-1")
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(alices["jobs"][0]["id"], id.as_str());
     for open in ["/healthz", "/readyz", "/metrics"] {
-        assert_eq!(app.client.get(app.url(open)).send().await.unwrap().status(), 200, "{open}");
+        assert_eq!(
+            app.client.get(app.url(open)).send().await.unwrap().status(),
+            200,
+            "{open}"
+        );
     }
     app.stop().await;
 
@@ -451,12 +782,23 @@ async fn operations_endpoints_report_health_readiness_and_metrics() {
     let id = submit_small(&app).await;
     assert_eq!(app.wait_until_done(&id, DONE).await["status"], "succeeded");
     let r = app.client.get(app.url("/metrics")).send().await.unwrap();
-    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/plain; version=0.0.4"));
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/plain; version=0.0.4"));
     let text = r.text().await.unwrap();
-    assert!(text.contains("roimesh_jobs{state=\"succeeded\"} 1\n"), "{text}");
+    assert!(
+        text.contains("roimesh_jobs{state=\"succeeded\"} 1\n"),
+        "{text}"
+    );
     assert!(text.contains("roimesh_queue_depth 0\n"));
-    assert!(text.contains("roimesh_stage_duration_seconds_count{kind=\"mesh\",stage=\"writing\"} 1\n"), "{text}");
-    assert!(text.contains("roimesh_job_duration_seconds_count{kind=\"mesh\",status=\"succeeded\"} 1\n"));
+    assert!(
+        text.contains("roimesh_stage_duration_seconds_count{kind=\"mesh\",stage=\"writing\"} 1\n"),
+        "{text}"
+    );
+    assert!(
+        text.contains("roimesh_job_duration_seconds_count{kind=\"mesh\",status=\"succeeded\"} 1\n")
+    );
     let r = app.client.get(app.url("/healthz")).send().await.unwrap();
     assert!(r.headers().contains_key("x-request-id"));
     app.stop().await;

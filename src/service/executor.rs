@@ -131,39 +131,56 @@ impl JobExecutor for PipelineExecutor {
             .map_err(|e| InputError::new("invalid_surface", e.to_string()))
     }
 
-    fn read_volume(&self, _bytes: &[u8], _format: MeshFormat) -> Result<VolumeMesh, InputError> {
-        Err(InputError::new(
-            "not_available",
-            "volume mesh reading is not wired in yet",
-        ))
+    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError> {
+        let mesh = crate::io::read_volume(bytes, format.into())
+            .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
+        mesh.check_topology()
+            .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
+        Ok(mesh)
     }
 
     fn write_volume(
         &self,
-        _mesh: &VolumeMesh,
-        _format: MeshFormat,
-        _out: &mut dyn Write,
+        mesh: &VolumeMesh,
+        format: MeshFormat,
+        mut out: &mut dyn Write,
     ) -> Result<(), String> {
-        Err("volume mesh writing is not wired in yet".to_string())
+        crate::io::write_volume(mesh, format.into(), &mut out).map_err(|e| e.to_string())
     }
 
-    fn mesh(
-        &self,
-        _request: &MeshRequest,
-        _progress: &Progress,
-    ) -> Result<JobResult, PipelineError> {
-        Err(PipelineError::Failed(
-            "the mesher is not wired in yet".to_string(),
-        ))
+    fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {
+        let outcome = crate::pipeline::mesh::run_mesh(request, progress)?;
+        Ok(JobResult {
+            report: report_json(&outcome.report)?,
+            mesh: outcome.mesh,
+        })
     }
 
     fn repair(
         &self,
-        _request: &RepairRequest,
-        _progress: &Progress,
+        request: &RepairRequest,
+        progress: &Progress,
     ) -> Result<JobResult, PipelineError> {
-        Err(PipelineError::Failed(
-            "the repair is not wired in yet".to_string(),
-        ))
+        let outcome = crate::pipeline::repair::run_repair(request, progress)?;
+        Ok(JobResult {
+            report: report_json(&outcome.report)?,
+            mesh: outcome.mesh,
+        })
+    }
+}
+
+fn report_json(report: &impl serde::Serialize) -> Result<serde_json::Value, PipelineError> {
+    serde_json::to_value(report)
+        .map_err(|e| PipelineError::Failed(format!("the report does not serialise: {e}")))
+}
+
+impl From<MeshFormat> for crate::io::VolumeFormat {
+    fn from(format: MeshFormat) -> crate::io::VolumeFormat {
+        match format {
+            MeshFormat::Vtu => crate::io::VolumeFormat::Vtu,
+            MeshFormat::Vtk => crate::io::VolumeFormat::Vtk,
+            MeshFormat::Msh => crate::io::VolumeFormat::Msh,
+            MeshFormat::Inp => crate::io::VolumeFormat::Inp,
+        }
     }
 }

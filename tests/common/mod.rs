@@ -24,7 +24,9 @@ pub async fn spawn_app(configure: impl FnOnce(&mut ServiceConfig)) -> TestApp {
     config.workers = Some(2);
     configure(&mut config);
     let (router, handle) = build_app(config).await.expect("service starts");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
     let addr = listener.local_addr().expect("address");
     let server = tokio::spawn(async move {
         axum::serve(listener, router).await.expect("server runs");
@@ -44,7 +46,12 @@ impl TestApp {
     }
 
     pub async fn get_json(&self, path: &str) -> (u16, Value) {
-        let r = self.client.get(self.url(path)).send().await.expect("request");
+        let r = self
+            .client
+            .get(self.url(path))
+            .send()
+            .await
+            .expect("request");
         let status = r.status().as_u16();
         (status, r.json().await.unwrap_or(Value::Null))
     }
@@ -55,10 +62,14 @@ impl TestApp {
         loop {
             let (status, job) = self.get_json(&format!("/v1/jobs/{id}")).await;
             assert_eq!(status, 200, "{job}");
-            if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
+            if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or(""))
+            {
                 return job;
             }
-            assert!(start.elapsed() < within, "job {id} did not end within {within:?}: {job}");
+            assert!(
+                start.elapsed() < within,
+                "job {id} did not end within {within:?}: {job}"
+            );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
@@ -71,7 +82,10 @@ impl TestApp {
             if job["status"] != "queued" {
                 return job;
             }
-            assert!(start.elapsed() < within, "job {id} did not start within {within:?}");
+            assert!(
+                start.elapsed() < within,
+                "job {id} did not start within {within:?}"
+            );
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     }
@@ -102,7 +116,9 @@ pub fn curl_form(parts: &[(&str, Part)]) -> (String, Vec<u8>) {
                 body.extend_from_slice(bytes);
             }
             Part::Text(text) => {
-                body.extend_from_slice(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes());
+                body.extend_from_slice(
+                    format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes(),
+                );
                 body.extend_from_slice(text.as_bytes());
             }
         }
@@ -133,15 +149,40 @@ pub fn text(value: impl Into<String>) -> Part {
 pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
     let t = (1.0 + 5f64.sqrt()) / 2.0;
     let mut vertices: Vec<[f64; 3]> = vec![
-        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0],
-        [0.0, -1.0, t], [0.0, 1.0, t], [0.0, -1.0, -t], [0.0, 1.0, -t],
-        [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
     ];
     let mut triangles: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
-        [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
-        [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
     ];
     let normalise = |v: [f64; 3]| {
         let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
@@ -157,7 +198,11 @@ pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, 
             let mut mid = |i: u32, j: u32| -> u32 {
                 *midpoints.entry((i.min(j), i.max(j))).or_insert_with(|| {
                     let (p, q) = (vertices[i as usize], vertices[j as usize]);
-                    vertices.push(normalise([(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0, (p[2] + q[2]) / 2.0]));
+                    vertices.push(normalise([
+                        (p[0] + q[0]) / 2.0,
+                        (p[1] + q[1]) / 2.0,
+                        (p[2] + q[2]) / 2.0,
+                    ]));
                     (vertices.len() - 1) as u32
                 })
             };
@@ -171,8 +216,13 @@ pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, 
     let volume: f64 = triangles
         .iter()
         .map(|&[a, b, c]| {
-            let (p, q, r) = (vertices[a as usize], vertices[b as usize], vertices[c as usize]);
-            p[0] * (q[1] * r[2] - q[2] * r[1]) - p[1] * (q[0] * r[2] - q[2] * r[0]) + p[2] * (q[0] * r[1] - q[1] * r[0])
+            let (p, q, r) = (
+                vertices[a as usize],
+                vertices[b as usize],
+                vertices[c as usize],
+            );
+            p[0] * (q[1] * r[2] - q[2] * r[1]) - p[1] * (q[0] * r[2] - q[2] * r[0])
+                + p[2] * (q[0] * r[1] - q[1] * r[0])
         })
         .sum();
     if volume < 0.0 {
@@ -182,7 +232,13 @@ pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, 
     }
     let vertices = vertices
         .into_iter()
-        .map(|v| [centre[0] + radius * v[0], centre[1] + radius * v[1], centre[2] + radius * v[2]])
+        .map(|v| {
+            [
+                centre[0] + radius * v[0],
+                centre[1] + radius * v[1],
+                centre[2] + radius * v[2],
+            ]
+        })
         .collect();
     (vertices, triangles)
 }
@@ -242,8 +298,14 @@ pub fn hex_block_vtk(shift: [f64; 3]) -> String {
         for j in 0..n - 1 {
             for i in 0..n - 1 {
                 cells.push([
-                    id(i, j, k), id(i + 1, j, k), id(i + 1, j + 1, k), id(i, j + 1, k),
-                    id(i, j, k + 1), id(i + 1, j, k + 1), id(i + 1, j + 1, k + 1), id(i, j + 1, k + 1),
+                    id(i, j, k),
+                    id(i + 1, j, k),
+                    id(i + 1, j + 1, k),
+                    id(i, j + 1, k),
+                    id(i, j, k + 1),
+                    id(i + 1, j, k + 1),
+                    id(i + 1, j + 1, k + 1),
+                    id(i, j + 1, k + 1),
                 ]);
             }
         }

@@ -1,0 +1,139 @@
+//! Durability: the `roimesh serve` binary is killed with SIGKILL while a job
+//! runs and started again on the same data directory; the acknowledged jobs
+//! complete and the mesh is valid.
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+
+/// Starts `roimesh serve` on a free port; returns the child and its base URL.
+async fn start_server(data_dir: &std::path::Path) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_roimesh"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--workers", "1", "--data-dir"])
+        .arg(data_dir)
+        .env_remove("ROIMESH_TOKENS")
+        .env_remove("ROIMESH_AUTH_TOKENS_FILE")
+        .env("ROIMESH_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("the roimesh binary starts");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut lines = BufReader::new(stdout).lines();
+    let first = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
+        .await
+        .expect("the server prints its address")
+        .expect("stdout readable")
+        .expect("a first line");
+    let base = first
+        .strip_prefix("roimesh: listening on ")
+        .unwrap_or_else(|| panic!("unexpected first line `{first}`"))
+        .to_string();
+    (child, base)
+}
+
+async fn job(client: &reqwest::Client, base: &str, id: &str) -> Value {
+    client
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+async fn submit(client: &reqwest::Client, base: &str, surface: String, budget: usize) -> String {
+    let (content_type, body) = curl_form(&[
+        ("surface", file("sphere.off", surface)),
+        ("roi", text(ROI_SPHERE)),
+        ("node_budget", text(budget.to_string())),
+    ]);
+    let r = client
+        .post(format!("{base}/v1/jobs"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_killed_mid_run_completes_after_a_restart() {
+    let data = tempfile::tempdir().unwrap();
+    let client = reqwest::Client::new();
+    let (mut server, base) = start_server(data.path()).await;
+
+    // One worker: the long job runs, the small one waits in the queue.
+    let long = submit(&client, &base, big_sphere_off(), LONG_BUDGET).await;
+    let queued = submit(&client, &base, sphere_off(), SMALL_BUDGET).await;
+    let start = Instant::now();
+    loop {
+        let state = job(&client, &base, &long).await;
+        if state["status"] == "running" {
+            break;
+        }
+        assert_eq!(state["status"], "queued", "{state}");
+        assert!(start.elapsed() < Duration::from_secs(60));
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    server.kill().await.expect("SIGKILL");
+    let _ = server.wait().await;
+
+    // On disk: the long job was mid-run and has no complete result.
+    let result_dir = data.path().join("jobs").join(&long).join("result");
+    assert!(!result_dir.join("report.json").exists());
+
+    let (mut server, base) = start_server(data.path()).await;
+    for id in [&long, &queued] {
+        let start = Instant::now();
+        let done = loop {
+            let state = job(&client, &base, id).await;
+            if ["succeeded", "failed", "cancelled"].contains(&state["status"].as_str().unwrap()) {
+                break state;
+            }
+            assert!(start.elapsed() < Duration::from_secs(300), "{state}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        assert_eq!(done["status"], "succeeded", "{done}");
+    }
+    let long_job = job(&client, &base, &long).await;
+    assert_eq!(long_job["attempts"], 2, "the interrupted run was re-run: {long_job}");
+    assert_eq!(job(&client, &base, &queued).await["attempts"], 1);
+
+    let bytes = client
+        .get(format!("{base}/v1/jobs/{long}/mesh?format=vtu"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let mesh = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu)
+        .expect("the mesh after the restart reads back");
+    mesh.check_topology().expect("a valid mesh");
+    assert_eq!(
+        mesh.points.len() as u64,
+        long_job["summary"]["nodes"].as_u64().unwrap()
+    );
+    assert!(mesh.points.len() <= LONG_BUDGET);
+    // No temporary file survived either run.
+    let leftovers: Vec<_> = std::fs::read_dir(&result_dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    server.kill().await.unwrap();
+}
