@@ -48,13 +48,26 @@ async fn main() {
         "rois": [{"type": "sphere", "centre": [4.0, 0.0, 0.0], "radius": 3.0}],
         "node_budget": budget,
     });
-    let client = reqwest::Client::builder().pool_max_idle_per_host(clients).build().unwrap();
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(clients)
+        .build()
+        .unwrap();
     // Enough jobs to keep every worker busy for the whole run.
     let mut ids = Vec::new();
     for _ in 0..(workers * 4).max(4) {
-        let r = client.post(format!("{base}/v1/jobs")).json(&job_body).send().await.unwrap();
+        let r = client
+            .post(format!("{base}/v1/jobs"))
+            .json(&job_body)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status(), 202, "{}", r.text().await.unwrap_or_default());
-        ids.push(r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string());
+        ids.push(
+            r.json::<Value>().await.unwrap()["id"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
     }
 
     let deadline = Instant::now() + Duration::from_secs(seconds);
@@ -88,8 +101,17 @@ async fn main() {
     all.sort();
     let mut states = std::collections::BTreeMap::<String, usize>::new();
     for id in &ids {
-        let job: Value = client.get(format!("{base}/v1/jobs/{id}")).send().await.unwrap().json().await.unwrap();
-        *states.entry(job["status"].as_str().unwrap_or("?").to_string()).or_default() += 1;
+        let job: Value = client
+            .get(format!("{base}/v1/jobs/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        *states
+            .entry(job["status"].as_str().unwrap_or("?").to_string())
+            .or_default() += 1;
     }
     println!(
         "service_load: {clients} clients, {seconds} s, {workers} workers meshing (budget {budget}); jobs now {states:?}"

@@ -803,3 +803,83 @@ async fn operations_endpoints_report_health_readiness_and_metrics() {
     assert!(r.headers().contains_key("x-request-id"));
     app.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repair_job_untangles_a_registered_mesh_and_reports_before_and_after() {
+    let app = spawn_app(|_| {}).await;
+    let folded = hex_block_vtk([0.7, 0.7, 0.7]);
+    let (content_type, body) = curl_form(&[
+        ("mesh", file("registered.vtk", folded.clone())),
+        ("options", text(r#"{"threshold": 30, "boundary": "fixed"}"#)),
+    ]);
+    let r = app
+        .client
+        .post(app.url("/v1/repair-jobs"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let accepted: Value = r.json().await.unwrap();
+    assert_eq!(accepted["kind"], "repair");
+    let id = accepted["id"].as_str().unwrap();
+    let job = app.wait_until_done(id, DONE).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["summary"]["nodes"], 27);
+    assert_eq!(job["summary"]["cells"], 8);
+    let report: Value = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/report")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(
+        report["before"]["invalid_cells"].as_u64().unwrap() > 0,
+        "{report}"
+    );
+    assert_eq!(report["after"]["invalid_cells"], 0, "{report}");
+    let bytes = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/mesh?format=vtu")))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let repaired = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu).unwrap();
+    let table = roimesh::repair::JacobianTable::of(&repaired, 30.0);
+    assert_eq!(table.invalid_cells, 0);
+
+    // JSON with the file content; a broken mesh is refused with the reader's message.
+    let r = app
+        .client
+        .post(app.url("/v1/repair-jobs"))
+        .json(&json!({"mesh": {"format": "vtk", "content": folded}}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let r = app
+        .client
+        .post(app.url("/v1/repair-jobs"))
+        .json(&json!({"mesh": {"format": "vtk", "content": "# vtk DataFile Version 3.0\nbroken\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 99999999 double\n0 0 0\n"}}))
+        .send()
+        .await
+        .unwrap();
+    let body = expect_problem(r, 422, "invalid_mesh").await;
+    println!("broken mesh: {}", body["detail"]);
+    let r = app
+        .client
+        .post(app.url("/v1/repair-jobs"))
+        .json(&json!({"mesh": {"format": "stl", "content": "solid x"}}))
+        .send()
+        .await
+        .unwrap();
+    expect_problem(r, 422, "unknown_format").await;
+    app.stop().await;
+}

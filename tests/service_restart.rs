@@ -14,7 +14,14 @@ use tokio::process::{Child, Command};
 /// Starts `roimesh serve` on a free port; returns the child and its base URL.
 async fn start_server(data_dir: &std::path::Path) -> (Child, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_roimesh"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--workers", "1", "--data-dir"])
+        .args([
+            "serve",
+            "--bind",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+            "--data-dir",
+        ])
         .arg(data_dir)
         .env_remove("ROIMESH_TOKENS")
         .env_remove("ROIMESH_AUTH_TOKENS_FILE")
@@ -109,7 +116,11 @@ async fn a_job_killed_mid_run_completes_after_a_restart() {
         assert_eq!(done["status"], "succeeded", "{done}");
     }
     let long_job = job(&client, &base, &long).await;
-    assert_eq!(long_job["attempts"], 2, "the interrupted run was re-run: {long_job}");
+    assert_eq!(
+        long_job["attempts"], 2,
+        "the interrupted run was re-run: {long_job}"
+    );
+    println!("the re-run job: {}", long_job["summary"]);
     assert_eq!(job(&client, &base, &queued).await["attempts"], 1);
 
     let bytes = client

@@ -332,4 +332,4 @@ pub fn big_sphere_off() -> String {
 }
 
 /// A budget large enough that a job on [`big_sphere_off`] runs for a while.
-pub const LONG_BUDGET: usize = 400_000;
+pub const LONG_BUDGET: usize = 40_000;
