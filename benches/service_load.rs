@@ -1,7 +1,10 @@
 //! Load benchmark of the service: 100 concurrent clients poll job status over
 //! HTTP while meshing jobs run on the workers; prints p50/p99/max latency.
 //!
-//! `cargo bench --bench service_load` (options: `-- --clients 100 --seconds 10`).
+//! `cargo bench --bench service_load` (options: `-- --clients 100 --seconds 10
+//! --interval-ms 0 --budget 60000`). With `--interval-ms 0` every client polls
+//! in a tight loop (a saturation test: by Little's law the mean latency is then
+//! clients / throughput); a positive interval is a poller that waits between polls.
 //! The server is the real app (`service::build_app`) on 127.0.0.1:0 in this
 //! process, with the real pipeline, so clients, server and jobs share the cores.
 
@@ -30,6 +33,7 @@ async fn main() {
     let clients = arg("--clients", 100) as usize;
     let seconds = arg("--seconds", 10);
     let budget = arg("--budget", 60_000) as usize;
+    let interval = Duration::from_millis(arg("--interval-ms", 0));
     let data = tempfile::tempdir().expect("temp dir");
     let mut config = ServiceConfig::new(data.path());
     config.queue_capacity = 1000;
@@ -87,6 +91,9 @@ async fn main() {
                     }
                     _ => errors += 1,
                 }
+                if !interval.is_zero() {
+                    tokio::time::sleep(interval).await;
+                }
             }
             (latencies, errors)
         }));
@@ -114,7 +121,8 @@ async fn main() {
             .or_default() += 1;
     }
     println!(
-        "service_load: {clients} clients, {seconds} s, {workers} workers meshing (budget {budget}); jobs now {states:?}"
+        "service_load: {clients} clients polling every {} ms, {seconds} s, {workers} workers meshing (budget {budget}); jobs now {states:?}",
+        interval.as_millis()
     );
     println!(
         "GET /v1/jobs/{{id}}: {} requests ({:.0}/s), {errors} errors, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",

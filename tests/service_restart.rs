@@ -148,3 +148,66 @@ async fn a_job_killed_mid_run_completes_after_a_restart() {
     assert!(leftovers.is_empty(), "{leftovers:?}");
     server.kill().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_puts_the_running_job_back_and_healthcheck_follows_the_server() {
+    let data = tempfile::tempdir().unwrap();
+    let client = reqwest::Client::new();
+    let (mut server, base) = start_server(data.path()).await;
+    let addr = base.trim_start_matches("http://").to_string();
+    let healthcheck = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
+            .args(["healthcheck", "--bind", &addr])
+            .env_remove("ROIMESH_BIND")
+            .status()
+            .expect("roimesh healthcheck runs")
+    };
+    assert!(healthcheck().success());
+
+    let long = submit(&client, &base, big_sphere_off(), LONG_BUDGET).await;
+    // Someone follows the job: the stream must not hold the shutdown up.
+    let events = client
+        .get(format!("{base}/v1/jobs/{long}/events"))
+        .send()
+        .await
+        .unwrap();
+    let start = Instant::now();
+    while job(&client, &base, &long).await["status"] != "running" {
+        assert!(start.elapsed() < Duration::from_secs(60));
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let pid = server.id().expect("pid").to_string();
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let exit = tokio::time::timeout(Duration::from_secs(60), server.wait())
+        .await
+        .expect("the server stops after SIGTERM")
+        .unwrap();
+    assert!(exit.success(), "{exit:?}");
+    let stream = tokio::time::timeout(Duration::from_secs(10), events.text())
+        .await
+        .expect("the event stream ended");
+    let stream = stream.unwrap_or_default();
+    let running = stream.find("\"status\":\"running\"").expect("a running event");
+    let requeued = stream.rfind("\"status\":\"queued\"").expect("a queued event");
+    assert!(requeued > running, "the stream ends with the job back in the queue: {stream}");
+    assert!(!healthcheck().success(), "nothing answers on {addr} now");
+
+    let (mut server, base) = start_server(data.path()).await;
+    let start = Instant::now();
+    let done = loop {
+        let state = job(&client, &base, &long).await;
+        if state["status"] != "queued" && state["status"] != "running" {
+            break state;
+        }
+        assert!(start.elapsed() < Duration::from_secs(300), "{state}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(done["status"], "succeeded", "{done}");
+    // A graceful stop does not count as a failed attempt.
+    assert_eq!(done["attempts"], 1, "{done}");
+    server.kill().await.unwrap();
+}

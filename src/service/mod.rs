@@ -208,8 +208,15 @@ pub async fn serve(
     handle: ServiceHandle,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
+    // The workers stop as soon as the signal comes: running jobs return to
+    // the queue and their event streams end, so open connections drain.
+    let shared = handle.shared.clone();
+    let signal = async move {
+        shutdown.await;
+        shared.begin_shutdown();
+    };
     let served = axum::serve(listener, router)
-        .with_graceful_shutdown(shutdown)
+        .with_graceful_shutdown(signal)
         .await
         .map_err(ServiceError::Serve);
     handle.shutdown().await;

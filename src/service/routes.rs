@@ -543,7 +543,17 @@ async fn job_events(
             match rx.recv().await {
                 Ok(event) if event.id != id => continue,
                 Ok(event) => {
-                    let next = (!event.is_terminal()).then_some((rx, state));
+                    // A job put back in the queue by a stopping server ends
+                    // the stream too, so the graceful shutdown can finish.
+                    let requeued = state.stopping()
+                        && matches!(
+                            event.kind,
+                            EventKind::Status {
+                                status: JobStatus::Queued,
+                                ..
+                            }
+                        );
+                    let next = (!event.is_terminal() && !requeued).then_some((rx, state));
                     return Some((to_sse(&event), next));
                 }
                 Err(broadcast::error::RecvError::Lagged(_)) => {

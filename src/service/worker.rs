@@ -328,6 +328,10 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let id = job.id;
     let kind = job.kind;
     let live = shared.register_live(id);
+    if shared.stopping() {
+        // Claimed while the shutdown began: straight back to the queue.
+        shared.request_cancel(id, CancelReason::Shutdown);
+    }
     let token = lock(&live).cancel.clone();
     shared.emit(
         id,
@@ -397,6 +401,13 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
             Ok(Ok(true)) => {
                 shared.queued.fetch_add(1, Ordering::SeqCst);
                 tracing::info!(job = %id, "job returned to the queue for the next start");
+                shared.emit(
+                    id,
+                    EventKind::Status {
+                        status: JobStatus::Queued,
+                        error: None,
+                    },
+                );
             }
             other => tracing::error!(job = %id, "cannot return the job to the queue: {other:?}"),
         }
