@@ -1,0 +1,186 @@
+//! The seam between the service and the meshing library: everything a job
+//! needs from the domain (reading inputs, running the pipeline, writing
+//! meshes) goes through [`JobExecutor`]. The service only ever builds
+//! [`PipelineExecutor`]; the trait keeps the worker independent of the
+//! library's internals and of the job store.
+
+use crate::mesh::VolumeMesh;
+use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
+use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface};
+use std::io::Write;
+
+/// The volume mesh formats a job result can be downloaded in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MeshFormat {
+    Vtu,
+    Vtk,
+    Msh,
+    Inp,
+}
+
+impl MeshFormat {
+    pub const ALL: [MeshFormat; 4] = [
+        MeshFormat::Vtu,
+        MeshFormat::Vtk,
+        MeshFormat::Msh,
+        MeshFormat::Inp,
+    ];
+
+    pub const fn extension(self) -> &'static str {
+        match self {
+            MeshFormat::Vtu => "vtu",
+            MeshFormat::Vtk => "vtk",
+            MeshFormat::Msh => "msh",
+            MeshFormat::Inp => "inp",
+        }
+    }
+
+    /// The media type served and matched against `Accept` (vendor types: none are registered).
+    pub const fn media_type(self) -> &'static str {
+        match self {
+            MeshFormat::Vtu => "application/vnd.vtk.vtu+xml",
+            MeshFormat::Vtk => "application/vnd.vtk.legacy",
+            MeshFormat::Msh => "application/vnd.gmsh.msh",
+            MeshFormat::Inp => "application/vnd.abaqus.inp",
+        }
+    }
+
+    pub fn from_extension(ext: &str) -> Option<MeshFormat> {
+        let ext = ext.trim().trim_start_matches('.').to_ascii_lowercase();
+        MeshFormat::ALL.into_iter().find(|f| f.extension() == ext)
+    }
+
+    pub fn from_media_type(media_type: &str) -> Option<MeshFormat> {
+        let media_type = media_type.trim().to_ascii_lowercase();
+        MeshFormat::ALL
+            .into_iter()
+            .find(|f| f.media_type() == media_type)
+    }
+}
+
+/// A rejected input: a stable code and the validator's message.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct InputError {
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl InputError {
+    pub fn new(code: &'static str, message: impl Into<String>) -> InputError {
+        InputError {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// What a finished run hands back: the mesh and its report as JSON.
+#[derive(Clone, Debug)]
+pub struct JobResult {
+    pub mesh: VolumeMesh,
+    pub report: serde_json::Value,
+}
+
+/// The domain operations a job uses. Implementations are called from
+/// blocking threads and must not panic on bad input (a panic is still caught
+/// and turned into a failed job).
+pub trait JobExecutor: Send + Sync + 'static {
+    /// Parses a surface file (`format` is its extension: off, stl, obj, ...)
+    /// and validates it (closed, manifold, oriented).
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError>;
+    /// Validates a surface given as arrays.
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError>;
+    /// Parses a volume mesh file and checks its topology.
+    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError>;
+    /// Writes a volume mesh.
+    fn write_volume(
+        &self,
+        mesh: &VolumeMesh,
+        format: MeshFormat,
+        out: &mut dyn Write,
+    ) -> Result<(), String>;
+    fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
+    fn repair(
+        &self,
+        request: &RepairRequest,
+        progress: &Progress,
+    ) -> Result<JobResult, PipelineError>;
+}
+
+/// The production executor: the library's own readers, pipeline and writers.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PipelineExecutor;
+
+impl JobExecutor for PipelineExecutor {
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError> {
+        let format = SurfaceFormat::from_extension(format).ok_or_else(|| {
+            InputError::new(
+                "unknown_format",
+                format!("`{format}` is not a surface format; use off, stl, obj or ply"),
+            )
+        })?;
+        let surface = parse_surface(bytes, format)
+            .map_err(|e| InputError::new("invalid_surface", format!("{format} surface: {e}")))?;
+        self.validate_surface(surface)
+    }
+
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError> {
+        validate(surface)
+            .map(|valid| valid.surface)
+            .map_err(|e| InputError::new("invalid_surface", e.to_string()))
+    }
+
+    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError> {
+        let mesh = crate::io::read_volume(bytes, format.into())
+            .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
+        mesh.check_topology()
+            .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
+        Ok(mesh)
+    }
+
+    fn write_volume(
+        &self,
+        mesh: &VolumeMesh,
+        format: MeshFormat,
+        mut out: &mut dyn Write,
+    ) -> Result<(), String> {
+        crate::io::write_volume(mesh, format.into(), &mut out).map_err(|e| e.to_string())
+    }
+
+    fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {
+        let outcome = crate::pipeline::mesh::run_mesh(request, progress)?;
+        Ok(JobResult {
+            report: report_json(&outcome.report)?,
+            mesh: outcome.mesh,
+        })
+    }
+
+    fn repair(
+        &self,
+        request: &RepairRequest,
+        progress: &Progress,
+    ) -> Result<JobResult, PipelineError> {
+        let outcome = crate::pipeline::repair::run_repair(request, progress)?;
+        Ok(JobResult {
+            report: report_json(&outcome.report)?,
+            mesh: outcome.mesh,
+        })
+    }
+}
+
+fn report_json(report: &impl serde::Serialize) -> Result<serde_json::Value, PipelineError> {
+    serde_json::to_value(report)
+        .map_err(|e| PipelineError::Failed(format!("the report does not serialise: {e}")))
+}
+
+impl From<MeshFormat> for crate::io::VolumeFormat {
+    fn from(format: MeshFormat) -> crate::io::VolumeFormat {
+        match format {
+            MeshFormat::Vtu => crate::io::VolumeFormat::Vtu,
+            MeshFormat::Vtk => crate::io::VolumeFormat::Vtk,
+            MeshFormat::Msh => crate::io::VolumeFormat::Msh,
+            MeshFormat::Inp => crate::io::VolumeFormat::Inp,
+        }
+    }
+}
