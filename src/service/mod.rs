@@ -147,6 +147,12 @@ pub async fn build_app_with(
         tokens,
         queued,
     ));
+    // The pipeline's rayon threads run at the job priority too. Fails
+    // harmlessly when the global pool already exists (another app in this process).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("roimesh-rayon-{i}"))
+        .start_handler(|_| worker::lower_thread_priority())
+        .build_global();
     let (stop, stop_rx) = watch::channel(false);
     let workers = (0..config.worker_count())
         .map(|_| tokio::spawn(worker::worker_loop(shared.clone(), stop_rx.clone())))

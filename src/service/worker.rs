@@ -225,6 +225,42 @@ impl Shared {
     }
 }
 
+/// Nice value of the threads that run jobs: the CPU-heavy pipeline yields
+/// to request handling, so status polls stay fast while meshes are built.
+pub const JOB_NICENESS: i32 = 10;
+
+/// Lowers the scheduling priority of the calling thread (Linux nice values
+/// are per thread). Failure only costs latency, so it is ignored.
+pub fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain system calls on the calling thread's id; no memory is passed.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, JOB_NICENESS);
+    }
+}
+
+/// Runs a job on a thread of its own at a lower priority (not on Tokio's
+/// blocking pool, whose threads also serve the store reads of requests).
+/// The result or the panic message arrives on the returned receiver.
+fn spawn_job_thread<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> tokio::sync::oneshot::Receiver<Result<T, String>> {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let spawned = std::thread::Builder::new()
+        .name("roimesh-job".into())
+        .spawn(move || {
+            lower_thread_priority();
+            let result =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(panic_message);
+            let _ = tx.send(result);
+        });
+    if let Err(e) = spawned {
+        tracing::error!("cannot start a job thread: {e}");
+    }
+    rx
+}
+
 /// Runs `f` on a blocking thread.
 pub async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> T + Send + 'static,
@@ -344,10 +380,10 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let started = Instant::now();
     let progress = progress_for(shared.clone(), id, kind, live.clone(), token.clone());
     let task_shared = shared.clone();
-    let mut handle = tokio::task::spawn_blocking(move || execute(&task_shared, &job, &progress));
+    let mut handle = spawn_job_thread(move || execute(&task_shared, &job, &progress));
 
     let joined = tokio::select! {
-        joined = &mut handle => Some(joined),
+        joined = &mut handle => Some(joined.unwrap_or_else(|_| Err("the job thread ended without an answer".to_string()))),
         _ = tokio::time::sleep(shared.config.job_timeout) => None,
     };
     let (finish, requeue) = match joined {
@@ -362,19 +398,10 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                 Ok(Err(Failure::Failed { code, message })) => {
                     (Finish::Failed { code, message }, false)
                 }
-                Err(e) => {
-                    let cause = if e.is_panic() {
-                        panic_message(e.into_panic())
-                    } else {
-                        "the task was aborted".to_string()
-                    };
-                    match internal_failure(&format!("job {id} panicked"), cause) {
-                        Failure::Failed { code, message } => {
-                            (Finish::Failed { code, message }, false)
-                        }
-                        Failure::Cancelled => (Finish::Cancelled, false),
-                    }
-                }
+                Err(cause) => match internal_failure(&format!("job {id} panicked"), cause) {
+                    Failure::Failed { code, message } => (Finish::Failed { code, message }, false),
+                    Failure::Cancelled => (Finish::Cancelled, false),
+                },
             }
         }
         None => {
