@@ -34,6 +34,8 @@ async fn main() {
     let seconds = arg("--seconds", 10);
     let budget = arg("--budget", 60_000) as usize;
     let interval = Duration::from_millis(arg("--interval-ms", 0));
+    // `--jobs 0` measures the polls alone, for comparison.
+    let jobs = arg("--jobs", 8) as usize;
     let data = tempfile::tempdir().expect("temp dir");
     let mut config = ServiceConfig::new(data.path());
     config.queue_capacity = 1000;
@@ -58,7 +60,7 @@ async fn main() {
         .unwrap();
     // Enough jobs to keep every worker busy for the whole run.
     let mut ids = Vec::new();
-    for _ in 0..(workers * 4).max(4) {
+    for _ in 0..jobs.max(1) {
         let r = client
             .post(format!("{base}/v1/jobs"))
             .json(&job_body)
@@ -74,6 +76,21 @@ async fn main() {
         );
     }
 
+    if jobs == 0 {
+        // One job to poll, finished before the clients start.
+        while client
+            .get(format!("{base}/v1/jobs/{}", ids[0]))
+            .send()
+            .await
+            .unwrap()
+            .json::<Value>()
+            .await
+            .unwrap()["status"]
+            != "succeeded"
+        {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
     let deadline = Instant::now() + Duration::from_secs(seconds);
     let mut tasks = Vec::new();
     for c in 0..clients {
