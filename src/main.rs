@@ -181,7 +181,8 @@ fn serve(config: roimesh::service::ServiceConfig) -> Result<(), String> {
     let filter = EnvFilter::try_from_env("ROIMESH_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
     let logs = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
     if std::env::var("ROIMESH_LOG_FORMAT").as_deref() == Ok("json") {
         logs.json().init();
     } else {

@@ -136,10 +136,14 @@ fn format_of(
 }
 
 fn parse_budget(value: &Value, max: usize) -> Result<usize, ApiError> {
+    let shown = match value {
+        Value::String(s) => s.clone(),
+        other => other.to_string(),
+    };
     let out_of_range = || {
         ApiError::unprocessable(
             "node_budget_out_of_range",
-            format!("`node_budget` must be a whole number from 1 to {max} (--max-node-budget), got {value}"),
+            format!("`node_budget` must be a whole number from 1 to {max} (--max-node-budget), got {shown}"),
         )
     };
     match value {
