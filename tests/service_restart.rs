@@ -191,9 +191,16 @@ async fn sigterm_puts_the_running_job_back_and_healthcheck_follows_the_server() 
         .await
         .expect("the event stream ended");
     let stream = stream.unwrap_or_default();
-    let running = stream.find("\"status\":\"running\"").expect("a running event");
-    let requeued = stream.rfind("\"status\":\"queued\"").expect("a queued event");
-    assert!(requeued > running, "the stream ends with the job back in the queue: {stream}");
+    let running = stream
+        .find("\"status\":\"running\"")
+        .expect("a running event");
+    let requeued = stream
+        .rfind("\"status\":\"queued\"")
+        .expect("a queued event");
+    assert!(
+        requeued > running,
+        "the stream ends with the job back in the queue: {stream}"
+    );
     assert!(!healthcheck().success(), "nothing answers on {addr} now");
 
     let (mut server, base) = start_server(data.path()).await;
