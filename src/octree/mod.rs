@@ -8,13 +8,15 @@
 //! - [`balance`]: 1-irregular balancing with a worklist (algorithm 4);
 //! - [`finalize`]: kept leaves, manifold repair, hanging patterns;
 //! - [`refine`]: background level and budgeted RoI refinement (3.3.4);
-//! - [`assemble`]: transition templates per leaf, the [`crate::mesh::VolumeMesh`] (3.3.5).
+//! - [`assemble`]: transition templates per leaf, the [`crate::mesh::VolumeMesh`] (3.3.5);
+//! - [`removal`]: template cells entirely outside Ω removed, boundary kept manifold.
 
 pub mod assemble;
 pub mod balance;
 pub mod finalize;
 pub mod lattice;
 pub mod refine;
+pub mod removal;
 pub mod tree;
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 use super::assemble::{assemble, uses_centre, Assembled};
 use super::lattice::{LatticePoint, LATTICE};
 use super::refine::refine;
+use super::removal::{convex_cell_meets_triangle, remove_outside_cells};
 use super::test_shapes;
 use super::tree::Domain;
 use super::Lattice;
@@ -32,7 +33,13 @@ fn mesh(surface: &TriangleSurface, rois: &[RoiSpec], budget: usize) -> (Assemble
     };
     let progress = Progress::silent();
     let refined = refine(&domain, budget, None, &uses_centre, &progress).unwrap();
-    let assembled = assemble(&domain.lattice, &refined.finalized, &progress).unwrap();
+    let mut assembled = assemble(&domain.lattice, &refined.finalized, &progress).unwrap();
+    assert_eq!(assembled.mesh.points.len(), refined.node_count);
+    let removed =
+        remove_outside_cells(&mut assembled, &refined.finalized, &bvh, &progress).unwrap();
+    assert!(assembled.mesh.points.len() <= refined.node_count);
+    // Removal never drops a node unless it drops a cell.
+    assert!(removed > 0 || assembled.mesh.points.len() == refined.node_count);
     (assembled, refined.node_count)
 }
 
@@ -152,8 +159,7 @@ fn sphere_with_a_ball_roi_is_conforming_and_uses_the_budget() {
         let (a, planned) = mesh(&s, &[ball_roi()], budget);
         let (boundary, interior) = check_conforming(&a, "sphere");
         assert!(boundary > 100 && interior > 1000);
-        assert_eq!(a.mesh.points.len(), planned);
-        assert!(a.mesh.points.len() <= budget);
+        assert!(a.mesh.points.len() <= planned && planned <= budget);
         assert!(
             a.mesh.points.len() as f64 >= 0.85 * budget as f64,
             "{}",
@@ -276,8 +282,17 @@ fn pipeline_reports_stages_types_roi_share_and_tags_roi_cells() {
     let names: Vec<&str> = r.stages.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(
         names,
-        ["surface", "background", "refinement", "transitions"]
+        [
+            "surface",
+            "background",
+            "refinement",
+            "transitions",
+            "removal"
+        ]
     );
+    // Like the thesis (3111 → 3046 nodes), removal takes a few nodes off.
+    assert!(r.removed_cells > 0);
+    assert!(r.stages[4].nodes < r.stages[3].nodes);
     assert_eq!(
         r.by_type.values().map(|t| t.count).sum::<usize>(),
         r.elements
@@ -408,4 +423,30 @@ fn same_mesh_whatever_the_thread_count() {
     let a = go(1);
     let b = go(2);
     assert_eq!(a.mesh, b.mesh);
+}
+
+#[test]
+fn convex_cell_triangle_test_agrees_with_simple_cases() {
+    use nalgebra::Vector3;
+    let p = |x: f64, y: f64, z: f64| crate::mesh::Point::new(x, y, z);
+    let tet = [p(0., 0., 0.), p(1., 0., 0.), p(0., 1., 0.), p(0., 0., 1.)];
+    let v = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
+    // Through the tetrahedron.
+    assert!(convex_cell_meets_triangle(
+        CellKind::Tetrahedron,
+        &tet,
+        &[v(0.1, 0.1, -1.), v(0.1, 0.1, 2.), v(2., 2., 0.1)]
+    ));
+    // Beyond the slanted face x + y + z = 1: only that face's normal separates.
+    assert!(!convex_cell_meets_triangle(
+        CellKind::Tetrahedron,
+        &tet,
+        &[v(0.5, 0.5, 0.1), v(0.9, 0.3, 0.1), v(0.4, 0.4, 0.4)]
+    ));
+    // Inside the bounding box of the tetrahedron but outside it: the AABB test alone would keep it.
+    assert!(!convex_cell_meets_triangle(
+        CellKind::Tetrahedron,
+        &tet,
+        &[v(0.9, 0.9, 0.9), v(0.8, 0.9, 0.9), v(0.9, 0.8, 0.9)]
+    ));
 }

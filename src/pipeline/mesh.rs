@@ -5,6 +5,7 @@ use super::{MeshRequest, Outcome, PipelineError, Progress};
 use crate::mesh::{CellKind, Region};
 use crate::octree::assemble::{assemble, uses_centre};
 use crate::octree::refine::{refine, StageFigures};
+use crate::octree::removal::remove_outside_cells;
 use crate::octree::{Domain, Lattice};
 use crate::quality::report::{QualityReport, TypeReport};
 use crate::roi::Roi;
@@ -21,7 +22,7 @@ pub const MAX_ROIS: usize = 32;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StageReport {
     /// `surface`, `background`, `refinement` (RoI splits with 1-irregular
-    /// balancing), `transitions`.
+    /// balancing), `transitions`, `removal` (cells outside Ω).
     pub name: String,
     pub nodes: usize,
     /// Octree leaves for the octree stages, cells after the transitions.
@@ -52,6 +53,8 @@ pub struct MeshReport {
     pub budget_trials: usize,
     /// Leaves put back outside Ω so that the boundary stays a closed 2-manifold.
     pub restored_leaves: usize,
+    /// Template cells removed as entirely outside Ω (thesis 3.3.5).
+    pub removed_cells: usize,
     /// Per stage, as table 4.9.
     pub stages: Vec<StageReport>,
     /// Per cell type, as table 4.8 (count, volume share, mean and worst aspect ratio).
@@ -134,9 +137,18 @@ pub fn run_mesh(
     drop(tree);
 
     let start = Instant::now();
-    let mesh = assemble(&domain.lattice, &finalized, progress)?.mesh;
+    let mut assembled = assemble(&domain.lattice, &finalized, progress)?;
     stages.push(StageReport {
         name: "transitions".into(),
+        nodes: assembled.mesh.points.len(),
+        elements: assembled.mesh.cells.len(),
+        seconds: start.elapsed().as_secs_f64(),
+    });
+    let start = Instant::now();
+    let removed_cells = remove_outside_cells(&mut assembled, &finalized, &bvh, progress)?;
+    let mesh = assembled.mesh;
+    stages.push(StageReport {
+        name: "removal".into(),
         nodes: mesh.points.len(),
         elements: mesh.cells.len(),
         seconds: start.elapsed().as_secs_f64(),
@@ -197,6 +209,7 @@ pub fn run_mesh(
         partial_level,
         budget_trials: trials,
         restored_leaves,
+        removed_cells,
         stages,
         by_type: quality.by_type,
         invalid_elements: quality.invalid_elements,

@@ -233,6 +233,20 @@ impl Bvh {
         )
     }
 
+    /// Does any triangle overlapping the closed box satisfy `test` (given its
+    /// corners)? Stops at the first that does.
+    pub fn any_in_box(&self, bx: &Aabb, mut test: impl FnMut(&[V3; 3]) -> bool) -> bool {
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        self.walk(
+            |b| b.overlaps(bx),
+            |slot| {
+                let tri = &self.corners[slot];
+                triangle_box_overlap(tri, &centre, &half) && test(tri)
+            },
+        )
+    }
+
     /// The input indices of the triangles overlapping the closed box, ascending.
     pub fn triangles_overlapping_box(&self, bx: &Aabb) -> Vec<u32> {
         let centre = bx.centre();

@@ -1,0 +1,268 @@
+//! Removal of template cells that lie entirely outside Ω (thesis 3.3.5: "as
+//! they are split into simpler geometries, some of these new elements are
+//! completely outside Ω and in consequence they are removed").
+//!
+//! Only cells of leaves that meet Ω_s can be outside. A cell is removed when
+//! no triangle of Ω_s meets it (exact separating-axis test between the convex
+//! cell and each triangle the BVH returns for the cell's box) and its
+//! centroid is outside Ω. A removal must keep the boundary a closed
+//! 2-manifold: while some boundary edge is not in exactly two boundary faces,
+//! the removed cells around it are put back. Nodes no cell uses any more are
+//! dropped.
+
+use super::assemble::{mark_boundary, Assembled};
+use super::finalize::Finalized;
+use super::tree::Class;
+use crate::mesh::{Cell, CellKind, Point};
+use crate::pipeline::{Cancelled, Progress};
+use crate::surface::bvh::{Aabb, Bvh};
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+type V3 = Vector3<f64>;
+
+/// Does the convex cell with corners `pts` meet the triangle (closed sets)?
+/// Separating axes: the cell's face normals, the triangle's normal and the
+/// cross products of cell edges with triangle edges.
+pub fn convex_cell_meets_triangle(kind: CellKind, pts: &[Point], tri: &[V3; 3]) -> bool {
+    let mut corners = [V3::zeros(); 8];
+    for (c, q) in corners.iter_mut().zip(pts) {
+        *c = q.coords;
+    }
+    let p = &corners[..pts.len()];
+    let separated = |axis: V3| -> bool {
+        let len = axis.norm();
+        if len < 1e-300 {
+            return false;
+        }
+        let (mut a0, mut a1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for v in p {
+            let d = axis.dot(v);
+            a0 = a0.min(d);
+            a1 = a1.max(d);
+        }
+        let (mut b0, mut b1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for v in tri {
+            let d = axis.dot(v);
+            b0 = b0.min(d);
+            b1 = b1.max(d);
+        }
+        // A relative tolerance keeps touching configurations "meeting".
+        let eps = 1e-12 * len * (a1 - a0 + b1 - b0).abs().max(1e-300);
+        a1 < b0 - eps || b1 < a0 - eps
+    };
+    for face in kind.faces() {
+        let n = (p[face[1]] - p[face[0]]).cross(&(p[face[2]] - p[face[0]]));
+        if separated(n) {
+            return false;
+        }
+    }
+    let te = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
+    if separated(te[0].cross(&te[1])) {
+        return false;
+    }
+    for e in kind.edges() {
+        let ce = p[e[1]] - p[e[0]];
+        for t in &te {
+            if separated(ce.cross(t)) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
+    let mut bx = Aabb::empty();
+    for q in pts {
+        bx.grow(&q.coords);
+    }
+    // Most candidate cells touch Ω_s: the overlap test with early exit comes first.
+    if surface.any_in_box(&bx, |tri| convex_cell_meets_triangle(kind, pts, tri)) {
+        return false;
+    }
+    let centroid = pts.iter().fold(V3::zeros(), |a, q| a + q.coords) / pts.len() as f64;
+    !surface.contains(&Point::from(centroid))
+}
+
+fn face_key(cell: &Cell, f: &[usize]) -> u128 {
+    let mut k = [u32::MAX; 4];
+    for (slot, &l) in k.iter_mut().zip(f.iter()) {
+        *slot = cell.nodes()[l];
+    }
+    k[..f.len()].sort_unstable();
+    k.iter()
+        .enumerate()
+        .fold(0u128, |acc, (i, &n)| acc | (u128::from(n) << (32 * i)))
+}
+
+/// Boundary edges (as `min << 32 | max`) near a removed cell that are not in
+/// exactly two boundary faces.
+///
+/// Only an edge with both ends on removed cells can change: every face and
+/// every cell around such an edge holds both its ends, so counting over the
+/// kept cells that touch a removed cell's node is exact for those edges.
+fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u64> {
+    let mut near = vec![false; node_count];
+    for (c, _) in cells.iter().zip(keep).filter(|(_, &k)| !k) {
+        for &n in c.nodes() {
+            near[n as usize] = true;
+        }
+    }
+    let near = &near;
+    let touched: Vec<bool> = cells
+        .par_iter()
+        .zip(keep.par_iter())
+        .map(|(c, &k)| k && c.nodes().iter().any(|&n| near[n as usize]))
+        .collect();
+    let keep = &touched[..];
+    let edge_near = |e: u64| near[(e >> 32) as usize] && near[(e & 0xffff_ffff) as usize];
+    let mut faces: Vec<u128> = cells
+        .par_iter()
+        .zip(keep.par_iter())
+        .filter(|(_, &k)| k)
+        .flat_map_iter(|(c, _)| c.kind.faces().iter().map(move |f| face_key(c, f)))
+        .collect();
+    faces.par_sort_unstable();
+    let mut edges: Vec<u64> = Vec::new();
+    let mut i = 0;
+    while i < faces.len() {
+        let mut j = i + 1;
+        while j < faces.len() && faces[j] == faces[i] {
+            j += 1;
+        }
+        if j - i == 1 {
+            let nodes: Vec<u32> = (0..4)
+                .map(|s| (faces[i] >> (32 * s)) as u32)
+                .filter(|&n| n != u32::MAX)
+                .collect();
+            // Sorted ids do not give the face's cycle; the cycle's edges are
+            // what count. Recover them: a triangle has all three pairs; a quad's
+            // cycle is found from its cell below, so keep the key for that pass.
+            if nodes.len() == 3 {
+                for (a, b) in [(0, 1), (1, 2), (0, 2)] {
+                    edges.push((u64::from(nodes[a]) << 32) | u64::from(nodes[b]));
+                }
+            }
+        }
+        i = j;
+    }
+    // Quads: walk the kept cells' quad faces that are on the boundary, in cycle order.
+    let quad_edges: Vec<u64> = cells
+        .par_iter()
+        .zip(keep.par_iter())
+        .filter(|(_, &k)| k)
+        .flat_map_iter(|(c, _)| {
+            let mut v = Vec::new();
+            for f in c.kind.faces().iter().filter(|f| f.len() == 4) {
+                let key = face_key(c, f);
+                let at = faces.partition_point(|&k| k < key);
+                if faces.get(at + 1) != Some(&key) {
+                    for k in 0..4 {
+                        let (a, b) = (c.nodes()[f[k]], c.nodes()[f[(k + 1) % 4]]);
+                        v.push((u64::from(a.min(b)) << 32) | u64::from(a.max(b)));
+                    }
+                }
+            }
+            v
+        })
+        .collect();
+    edges.extend(quad_edges);
+    edges.retain(|&e| edge_near(e));
+    edges.par_sort_unstable();
+    let mut bad = Vec::new();
+    let mut i = 0;
+    while i < edges.len() {
+        let mut j = i + 1;
+        while j < edges.len() && edges[j] == edges[i] {
+            j += 1;
+        }
+        if j - i != 2 {
+            bad.push(edges[i]);
+        }
+        i = j;
+    }
+    bad
+}
+
+/// Removes the cells entirely outside Ω where the boundary stays a closed
+/// 2-manifold; returns how many were removed.
+pub fn remove_outside_cells(
+    assembled: &mut Assembled,
+    finalized: &Finalized,
+    surface: &Bvh,
+    progress: &Progress,
+) -> Result<usize, Cancelled> {
+    progress.report("removal", 0.0)?;
+    let mesh = &assembled.mesh;
+    // A leaf without hanging nodes is one hexahedron, which meets Ω_s like its leaf.
+    let candidate = |c: usize| {
+        let leaf = assembled.cell_leaf[c] as usize;
+        finalized.leaves[leaf].1.class == Class::Surface
+            && !finalized.restored[leaf]
+            && finalized.patterns[leaf] != 0
+    };
+    let outside: Vec<bool> = (0..mesh.cells.len())
+        .into_par_iter()
+        .map(|c| {
+            candidate(c) && {
+                let cell = &mesh.cells[c];
+                cell_outside(cell.kind, mesh.cell_points(cell).points(), surface)
+            }
+        })
+        .collect();
+    progress.checkpoint()?;
+    let mut keep: Vec<bool> = outside.iter().map(|&o| !o).collect();
+    if keep.iter().all(|&k| k) {
+        return Ok(0);
+    }
+    // The mesh before removal is manifold (finalize repaired it), so every bad
+    // edge comes from a removal and is fixed by putting cells back.
+    loop {
+        progress.checkpoint()?;
+        let bad: Vec<u64> = bad_boundary_edges(&mesh.cells, &keep, mesh.points.len());
+        if bad.is_empty() {
+            break;
+        }
+        let restore: Vec<usize> = (0..mesh.cells.len())
+            .into_par_iter()
+            .filter(|&c| !keep[c])
+            .filter(|&c| {
+                let cell = &mesh.cells[c];
+                cell.kind.edges().iter().any(|e| {
+                    let (a, b) = (cell.nodes()[e[0]], cell.nodes()[e[1]]);
+                    let key = (u64::from(a.min(b)) << 32) | u64::from(a.max(b));
+                    bad.binary_search(&key).is_ok()
+                })
+            })
+            .collect();
+        if restore.is_empty() {
+            break;
+        }
+        for c in restore {
+            keep[c] = true;
+        }
+    }
+    let removed = keep.iter().filter(|&&k| !k).count();
+    if removed == 0 {
+        return Ok(0);
+    }
+    let mesh = &mut assembled.mesh;
+    let mut k = keep.iter();
+    mesh.cells.retain(|_| *k.next().expect("one flag per cell"));
+    let mut k = keep.iter();
+    assembled
+        .cell_leaf
+        .retain(|_| *k.next().expect("one flag per cell"));
+    let map = mesh.remove_orphan_nodes();
+    let mut lattice = vec![None; mesh.points.len()];
+    for (old, new) in map.iter().enumerate() {
+        if let Some(new) = new {
+            lattice[*new as usize] = assembled.lattice_points[old];
+        }
+    }
+    assembled.lattice_points = lattice;
+    mark_boundary(mesh);
+    progress.report("removal", 1.0)?;
+    Ok(removed)
+}
