@@ -51,6 +51,13 @@ enum Command {
         #[arg(long)]
         cube_root: bool,
     },
+    /// Run the HTTP meshing service (see api/openapi.yaml).
+    Serve(roimesh::service::ServiceConfig),
+    /// Exit 0 when the service at ROIMESH_BIND (or --bind) answers /healthz (the Docker HEALTHCHECK).
+    Healthcheck {
+        #[arg(long, env = "ROIMESH_BIND", default_value = roimesh::service::config::DEFAULT_BIND)]
+        bind: std::net::SocketAddr,
+    },
 }
 
 fn main() -> ExitCode {
@@ -76,6 +83,10 @@ fn main() -> ExitCode {
                 cube_root,
             },
         }),
+        Command::Serve(config) => serve(config),
+        Command::Healthcheck { bind } => {
+            roimesh::service::healthcheck(bind, std::time::Duration::from_secs(3))
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -86,8 +97,18 @@ fn main() -> ExitCode {
     }
 }
 
-fn quality(_mesh: &std::path::Path, _threshold: f64) -> Result<(), String> {
-    Err("the quality report is not wired in yet".to_string())
+/// `roimesh quality MESH`: read the volume mesh, evaluate it, print the report as JSON.
+fn quality(path: &std::path::Path, threshold: f64) -> Result<(), String> {
+    let mesh = roimesh::io::read_volume_file(path).map_err(|e| match e {
+        // Already "cannot read PATH: why".
+        roimesh::io::MeshReadError::Io { .. } => e.to_string(),
+        _ => format!("cannot read {}: {e}", path.display()),
+    })?;
+    let report = roimesh::quality::QualityReport::try_evaluate(&mesh, threshold)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
+    println!("{json}");
+    Ok(())
 }
 
 struct MeshArgs {
@@ -153,4 +174,22 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         args.output.display()
     );
     Ok(())
+}
+
+fn serve(config: roimesh::service::ServiceConfig) -> Result<(), String> {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_env("ROIMESH_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if std::env::var("ROIMESH_LOG_FORMAT").as_deref() == Ok("json") {
+        logs.json().init();
+    } else {
+        logs.init();
+    }
+    let runtime =
+        tokio::runtime::Runtime::new().map_err(|e| format!("cannot start the runtime: {e}"))?;
+    runtime
+        .block_on(roimesh::service::run(config))
+        .map_err(|e| e.to_string())
 }
