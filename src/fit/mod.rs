@@ -1,1 +1,267 @@
-//! See the crate documentation for where this stage sits in the pipeline.
+//! Surface representation (thesis 3.3.7, 4.3.2 and 5.2.2): moves the mesh
+//! boundary onto Ω_s, then repairs whatever that broke.
+//!
+//! [`fit_to_surface`] runs, in order:
+//! 1. boundary preparation ([`split`]): every cell with a boundary node is cut
+//!    into tetrahedra conformingly (4.3.2), so projected cells degrade into
+//!    tetrahedra the quality stage can mend instead of warped hexahedra;
+//! 2. the targets: every boundary node's closest point on Ω_s (figure 3.22),
+//!    outside nodes moving in and nodes of cells that fall short moving out;
+//! 3. one of three strategies ([`FitStrategy`]) moving the nodes;
+//! 4. the quality stage ([`untangle`]): node relocation on the cells that are
+//!    inverted or poor, boundary nodes sliding on Ω_s;
+//! 5. the [`FitReport`]. A mesh with an inverted cell is never returned.
+
+pub mod damped;
+pub mod measure;
+pub mod query;
+pub mod relax;
+pub mod report;
+pub mod split;
+pub mod untangle;
+
+#[cfg(test)]
+pub(crate) mod testing;
+#[cfg(test)]
+mod tests;
+
+pub use query::{closest_point_on_triangle, ClosestPoint, SurfaceQuery, TriangleScan};
+pub use report::{FitReport, KindStats, SurfaceDistance};
+
+use crate::mesh::{Region, VolumeMesh};
+use crate::pipeline::{PipelineError, Progress};
+use crate::surface::TriangleSurface;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// How the boundary nodes reach Ω_s and what the inner nodes do meanwhile.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FitStrategy {
+    /// Boundary nodes jump to their closest point; inner nodes stay (figure 3.22).
+    Projection,
+    /// Algorithm 3: boundary nodes driven in steps, inner nodes relaxed by a
+    /// linear elastic model whose degrading elements are stiffened.
+    Relaxation,
+    /// 5.2.2: projection, with each ring of inner nodes following a fraction
+    /// of the mean displacement of the ring outside it.
+    #[default]
+    DampedProjection,
+}
+
+/// Options of the fitting stage; every field has a default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FitOptions {
+    pub strategy: FitStrategy,
+    /// Inner nodes whose cells are all in the RoI do not follow the boundary
+    /// (damped projection and relaxation), so the RoI keeps its nodes.
+    pub keep_roi_nodes_in_roi: bool,
+    /// Relaxation: MAX_STEP, the number of steps the boundary takes to reach Ω_s.
+    pub max_steps: usize,
+    /// Relaxation: the cap on an element's stiffness, as a multiple of the initial one.
+    pub max_stiffness_factor: f64,
+    /// Damped projection: the share of the outer ring's displacement a ring follows.
+    pub damping: f64,
+    /// Damped projection: how many rings of inner nodes follow.
+    pub damping_rings: usize,
+    /// The quality stage works until every cell reaches this scaled Jacobian...
+    pub min_scaled_jacobian: f64,
+    /// ... and every tetrahedron this aspect ratio coefficient (3.3.6) at most.
+    pub max_aspect_ratio: f64,
+    /// The quality stage's budget of optimisation sweeps.
+    pub max_quality_sweeps: usize,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            strategy: FitStrategy::default(),
+            keep_roi_nodes_in_roi: false,
+            max_steps: 5,
+            max_stiffness_factor: 64.0,
+            damping: 0.5,
+            damping_rings: 3,
+            min_scaled_jacobian: 0.25,
+            max_aspect_ratio: 16.0,
+            max_quality_sweeps: 60,
+        }
+    }
+}
+
+/// Fits `mesh` to `surface` with a closest-point index built here; see
+/// [`fit_to_surface_with`] to pass one (the pipeline passes the surface BVH).
+pub fn fit_to_surface(
+    mesh: VolumeMesh,
+    surface: &TriangleSurface,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<(VolumeMesh, FitReport), PipelineError> {
+    let index = TriangleScan::new(surface);
+    fit_to_surface_with(mesh, surface, &index, options, progress)
+}
+
+/// The fitting stage (module comment) with the caller's closest-point index
+/// over `surface`.
+pub fn fit_to_surface_with(
+    mut mesh: VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<(VolumeMesh, FitReport), PipelineError> {
+    let started = Instant::now();
+    mesh.check_topology()
+        .map_err(|e| PipelineError::InvalidMesh(e.to_string()))?;
+    if surface.triangles.is_empty() {
+        return Err(PipelineError::InvalidSurface(
+            "the surface to fit has no triangles".into(),
+        ));
+    }
+    check_options(options)?;
+    progress.report("fit", 0.0)?;
+    let before = report::kind_stats(&mesh);
+    mesh.mark_boundary();
+    let to_split = split::cells_on_boundary(&mesh);
+    let split_counts = split::split_cells(&mut mesh, &to_split);
+    progress.report("fit", 0.1)?;
+
+    let targets = project_boundary(&mesh, query)?;
+    progress.report("fit", 0.2)?;
+    let pinned = if options.keep_roi_nodes_in_roi {
+        roi_interior_nodes(&mesh)
+    } else {
+        vec![false; mesh.points.len()]
+    };
+    let strategy_stats = match options.strategy {
+        FitStrategy::Projection => {
+            for &(node, target) in &targets {
+                mesh.points[node as usize] = target;
+            }
+            None
+        }
+        FitStrategy::DampedProjection => {
+            damped::damped_projection(&mut mesh, &targets, &pinned, options);
+            None
+        }
+        FitStrategy::Relaxation => Some(relax::relax(
+            &mut mesh, &targets, &pinned, options, progress,
+        )?),
+    };
+    progress.report("fit", 0.6)?;
+    let after_strategy = report::kind_stats(&mesh);
+
+    let t_strategy = started.elapsed().as_secs_f64();
+    let quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
+    if std::env::var_os("ROIMESH_FIT_DEBUG").is_some() {
+        eprintln!(
+            "fit: strategy done at {t_strategy:.2}s, quality stage at {:.2}s: {quality:?}\nafter strategy: {after_strategy:?}",
+            started.elapsed().as_secs_f64()
+        );
+    }
+    let inverted = report::inverted_cells(&mesh);
+    if let Some(&first) = inverted.first() {
+        return Err(PipelineError::Failed(format!(
+            "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that node relocation could not untangle",
+            inverted.len(),
+            mesh.cells[first].kind.name()
+        )));
+    }
+    progress.report("fit", 0.9)?;
+    let fit_report = report::build(
+        &mesh,
+        surface,
+        query,
+        report::Inputs {
+            strategy: options.strategy,
+            split: split_counts,
+            before,
+            after_strategy,
+            quality,
+            relaxation: strategy_stats,
+            seconds: started.elapsed().as_secs_f64(),
+            options,
+        },
+    );
+    progress.report("fit", 1.0)?;
+    Ok((mesh, fit_report))
+}
+
+fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
+    let bad = |field: &str, why: &str| {
+        Err(PipelineError::Failed(format!(
+            "invalid fitting option {field}: {why}"
+        )))
+    };
+    if options.max_steps == 0 || options.max_steps > 1000 {
+        return bad("max_steps", "must be in 1..=1000");
+    }
+    if !(options.damping >= 0.0 && options.damping <= 1.0) {
+        return bad("damping", "must be in [0, 1]");
+    }
+    if !(options.max_stiffness_factor >= 1.0 && options.max_stiffness_factor.is_finite()) {
+        return bad("max_stiffness_factor", "must be a finite number ≥ 1");
+    }
+    if !(options.min_scaled_jacobian > -1.0 && options.min_scaled_jacobian < 1.0) {
+        return bad("min_scaled_jacobian", "must be in (-1, 1)");
+    }
+    if options.max_aspect_ratio.is_nan() || options.max_aspect_ratio < 1.0 {
+        return bad("max_aspect_ratio", "must be ≥ 1");
+    }
+    if options.damping_rings > 64 || options.max_quality_sweeps > 10_000 {
+        return bad("damping_rings / max_quality_sweeps", "too large");
+    }
+    Ok(())
+}
+
+/// Every boundary node with its closest point on Ω_s, in node order.
+pub fn project_boundary(
+    mesh: &VolumeMesh,
+    query: &dyn SurfaceQuery,
+) -> Result<Vec<(u32, crate::mesh::Point)>, PipelineError> {
+    mesh.boundary_nodes
+        .par_iter()
+        .map(|&n| {
+            query
+                .closest_point(&mesh.points[n as usize])
+                .map(|c| (n, c.point))
+                .ok_or_else(|| PipelineError::InvalidSurface("the surface is empty".into()))
+        })
+        .collect()
+}
+
+/// Inner nodes all of whose cells are RoI cells.
+fn roi_interior_nodes(mesh: &VolumeMesh) -> Vec<bool> {
+    let boundary = mesh.boundary_mask();
+    let mut all_roi = vec![true; mesh.points.len()];
+    let mut used = vec![false; mesh.points.len()];
+    for cell in &mesh.cells {
+        for &n in cell.nodes() {
+            used[n as usize] = true;
+            if cell.tags.region != Region::Roi {
+                all_roi[n as usize] = false;
+            }
+        }
+    }
+    (0..mesh.points.len())
+        .map(|n| used[n] && all_roi[n] && !boundary[n])
+        .collect()
+}
+
+/// The nodes joined to each node by a cell edge, sorted.
+pub(crate) fn node_neighbours(mesh: &VolumeMesh) -> Vec<Vec<u32>> {
+    let mut out = vec![Vec::new(); mesh.points.len()];
+    for cell in &mesh.cells {
+        let nodes = cell.nodes();
+        for &[a, b] in cell.kind.edges() {
+            out[nodes[a] as usize].push(nodes[b]);
+            out[nodes[b] as usize].push(nodes[a]);
+        }
+    }
+    for list in &mut out {
+        list.sort_unstable();
+        list.dedup();
+    }
+    out
+}

@@ -1,0 +1,267 @@
+//! What the fitting stage reports (issue 4, item 5; thesis tables 4.10–4.13).
+
+use super::measure::{aspect_ratio, cell_volume, scaled_jacobian};
+use super::query::{SurfaceQuery, TriangleScan};
+use super::relax::RelaxationStats;
+use super::split::{cut_quad, SplitCounts};
+use super::untangle::QualityOutcome;
+use super::{FitOptions, FitStrategy};
+use crate::mesh::{CellKind, Point, VolumeMesh};
+use crate::quality::jacobian::is_inverted;
+use crate::surface::TriangleSurface;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// One row of the per-type table (thesis tables 4.10–4.13).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct KindStats {
+    pub kind: CellKind,
+    pub count: usize,
+    /// Share of the mesh volume, in percent.
+    pub volume_percent: f64,
+    pub inverted: usize,
+    pub min_scaled_jacobian: f64,
+    pub mean_aspect_ratio: f64,
+    pub worst_aspect_ratio: f64,
+}
+
+/// One direction of the surface distance.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SurfaceDistance {
+    pub max: f64,
+    pub mean: f64,
+    /// `max` and `mean` over the bounding-box diagonal of Ω_s.
+    pub max_relative: f64,
+    pub mean_relative: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FitReport {
+    pub strategy: FitStrategy,
+    pub split: SplitCounts,
+    pub nodes: usize,
+    pub cells: usize,
+    pub boundary_nodes: usize,
+    /// The bounding-box diagonal of Ω_s, the unit of the relative figures.
+    pub surface_diagonal: f64,
+    /// Mesh boundary nodes → Ω_s.
+    pub boundary_to_surface: SurfaceDistance,
+    /// Ω_s (its vertices and triangle centroids) → the mesh boundary faces.
+    pub surface_to_boundary: SurfaceDistance,
+    /// The two-sided (Hausdorff) distance, over the diagonal.
+    pub hausdorff_relative: f64,
+    pub mesh_volume: f64,
+    pub enclosed_volume: f64,
+    /// (mesh − enclosed) / enclosed.
+    pub volume_error: f64,
+    /// Per type: the input, after the strategy moved the nodes, and the output.
+    pub before: Vec<KindStats>,
+    pub after_strategy: Vec<KindStats>,
+    pub after: Vec<KindStats>,
+    pub quality_stage: QualityOutcome,
+    pub relaxation: Option<RelaxationStats>,
+    /// The targets of the quality stage and whether every cell reached them.
+    pub target_min_scaled_jacobian: f64,
+    pub target_max_aspect_ratio: f64,
+    pub targets_met: bool,
+    pub seconds: f64,
+}
+
+pub(crate) struct Inputs<'a> {
+    pub strategy: FitStrategy,
+    pub split: SplitCounts,
+    pub before: Vec<KindStats>,
+    pub after_strategy: Vec<KindStats>,
+    pub quality: QualityOutcome,
+    pub relaxation: Option<RelaxationStats>,
+    pub seconds: f64,
+    pub options: &'a FitOptions,
+}
+
+/// The per-type table of a mesh; kinds it does not have are left out.
+pub fn kind_stats(mesh: &VolumeMesh) -> Vec<KindStats> {
+    let per_cell: Vec<(CellKind, f64, bool, f64, f64)> = mesh
+        .cells
+        .par_iter()
+        .map(|c| {
+            let cp = mesh.cell_points(c);
+            let pts = cp.points();
+            (
+                c.kind,
+                cell_volume(c.kind, pts),
+                is_inverted(c.kind, pts),
+                scaled_jacobian(c.kind, pts),
+                aspect_ratio(c.kind, pts),
+            )
+        })
+        .collect();
+    let total: f64 = per_cell.iter().map(|c| c.1).sum();
+    CellKind::ALL
+        .iter()
+        .filter_map(|&kind| {
+            let rows: Vec<_> = per_cell.iter().filter(|c| c.0 == kind).collect();
+            if rows.is_empty() {
+                return None;
+            }
+            let volume: f64 = rows.iter().map(|c| c.1).sum();
+            Some(KindStats {
+                kind,
+                count: rows.len(),
+                volume_percent: if total != 0.0 {
+                    100.0 * volume / total
+                } else {
+                    0.0
+                },
+                inverted: rows.iter().filter(|c| c.2).count(),
+                min_scaled_jacobian: rows.iter().map(|c| c.3).fold(f64::INFINITY, f64::min),
+                mean_aspect_ratio: rows.iter().map(|c| c.4).sum::<f64>() / rows.len() as f64,
+                worst_aspect_ratio: rows.iter().map(|c| c.4).fold(0.0, f64::max),
+            })
+        })
+        .collect()
+}
+
+/// The cells with det J ≤ 0 at a corner.
+pub fn inverted_cells(mesh: &VolumeMesh) -> Vec<usize> {
+    (0..mesh.cells.len())
+        .into_par_iter()
+        .filter(|&c| {
+            let cell = &mesh.cells[c];
+            is_inverted(cell.kind, mesh.cell_points(cell).points())
+        })
+        .collect()
+}
+
+/// The bounding-box diagonal of a point set.
+pub fn diagonal(points: &[Point]) -> f64 {
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for p in points {
+        lo = lo.inf(&p.coords);
+        hi = hi.sup(&p.coords);
+    }
+    if points.is_empty() {
+        0.0
+    } else {
+        (hi - lo).norm()
+    }
+}
+
+/// The volume Ω_s encloses, whatever its orientation (divergence theorem).
+pub fn enclosed_volume(surface: &TriangleSurface) -> f64 {
+    let n = surface.vertices.len().max(1) as f64;
+    let origin = Point::from(
+        surface
+            .vertices
+            .iter()
+            .fold(Vector3::zeros(), |s, p| s + p.coords)
+            / n,
+    );
+    let signed: f64 = (0..surface.triangles.len())
+        .map(|t| {
+            let [a, b, c] = surface.triangle(t);
+            (a - origin).dot(&(b - origin).cross(&(c - origin))) / 6.0
+        })
+        .sum();
+    signed.abs()
+}
+
+/// The mesh boundary as a triangle surface (quadrilaterals cut by the global rule).
+pub fn boundary_surface(mesh: &VolumeMesh) -> TriangleSurface {
+    let mut triangles = Vec::new();
+    for face in mesh.boundary_faces() {
+        if face.len() == 3 {
+            triangles.push([face[0], face[1], face[2]]);
+        } else {
+            triangles.extend(cut_quad([face[0], face[1], face[2], face[3]]));
+        }
+    }
+    TriangleSurface::new(mesh.points.clone(), triangles)
+}
+
+fn distance_stats(distances: &[f64], diagonal: f64) -> SurfaceDistance {
+    let max = distances.iter().copied().fold(0.0, f64::max);
+    let mean = distances.iter().sum::<f64>() / distances.len().max(1) as f64;
+    SurfaceDistance {
+        max,
+        mean,
+        max_relative: max / diagonal,
+        mean_relative: mean / diagonal,
+    }
+}
+
+/// The two-sided distance between the mesh boundary and Ω_s.
+pub fn surface_distances(
+    mesh: &VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+) -> (SurfaceDistance, SurfaceDistance) {
+    let diag = diagonal(&surface.vertices);
+    let to_surface: Vec<f64> = mesh
+        .boundary_nodes
+        .par_iter()
+        .map(|&n| {
+            query
+                .closest_point(&mesh.points[n as usize])
+                .map_or(f64::INFINITY, |c| c.distance)
+        })
+        .collect();
+    let boundary = boundary_surface(mesh);
+    let index = TriangleScan::new(&boundary);
+    let mut samples: Vec<Point> = surface.vertices.clone();
+    samples.extend((0..surface.triangles.len()).map(|t| {
+        let [a, b, c] = surface.triangle(t);
+        Point::from((a.coords + b.coords + c.coords) / 3.0)
+    }));
+    let to_boundary: Vec<f64> = samples
+        .par_iter()
+        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.distance))
+        .collect();
+    (
+        distance_stats(&to_surface, diag),
+        distance_stats(&to_boundary, diag),
+    )
+}
+
+pub(crate) fn build(
+    mesh: &VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    inputs: Inputs,
+) -> FitReport {
+    let (boundary_to_surface, surface_to_boundary) = surface_distances(mesh, surface, query);
+    let after = kind_stats(mesh);
+    let mesh_volume: f64 = mesh
+        .cells
+        .par_iter()
+        .map(|c| cell_volume(c.kind, mesh.cell_points(c).points()))
+        .sum();
+    let enclosed = enclosed_volume(surface);
+    let options = inputs.options;
+    FitReport {
+        strategy: inputs.strategy,
+        split: inputs.split,
+        nodes: mesh.points.len(),
+        cells: mesh.cells.len(),
+        boundary_nodes: mesh.boundary_nodes.len(),
+        surface_diagonal: diagonal(&surface.vertices),
+        boundary_to_surface,
+        surface_to_boundary,
+        hausdorff_relative: boundary_to_surface
+            .max_relative
+            .max(surface_to_boundary.max_relative),
+        mesh_volume,
+        enclosed_volume: enclosed,
+        volume_error: (mesh_volume - enclosed) / enclosed,
+        targets_met: inputs.quality.poor_after == 0,
+        before: inputs.before,
+        after_strategy: inputs.after_strategy,
+        after,
+        quality_stage: inputs.quality,
+        relaxation: inputs.relaxation,
+        target_min_scaled_jacobian: options.min_scaled_jacobian,
+        target_max_aspect_ratio: options.max_aspect_ratio,
+        seconds: inputs.seconds,
+    }
+}

@@ -1,0 +1,317 @@
+//! The quality stage after fitting (issue 4, item 4; thesis 5.2.2 proposes
+//! exactly this: repair the poor surface cells by node relocation).
+//!
+//! Optimisation-based smoothing: each node of a cell below the target is moved
+//! to raise the minimum quality of the cells around it (Freitag's max-min
+//! smoothing). Candidates are the centroid of its neighbours and a line search
+//! along the finite-difference gradient of that minimum; the best one that
+//! improves it is taken. The minimum is of the scaled Jacobian, so an inverted
+//! cell (negative) is untangled first and then improved; for tetrahedra the
+//! aspect ratio coefficient enters as well. Boundary nodes slide: every
+//! candidate is put back onto Ω_s by its closest point, so the boundary stays
+//! on the surface. Nodes are visited one after the other (Gauss-Seidel), worst
+//! first, so the result does not depend on the thread count.
+
+use super::measure::{scaled_jacobian, tet_scaled_jacobian_and_aspect_ratio};
+use super::query::{triangle_normal, SurfaceQuery};
+use super::{node_neighbours, FitOptions};
+use crate::mesh::{CellKind, NodeCells, Point, VolumeMesh};
+use crate::pipeline::{PipelineError, Progress};
+use crate::surface::TriangleSurface;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Laplacian passes over the inner nodes near poor cells before optimising.
+const LAPLACIAN_PASSES: usize = 4;
+
+/// What the quality stage did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct QualityOutcome {
+    pub sweeps: usize,
+    /// Node moves accepted.
+    pub relocations: usize,
+    /// Cells below the target before and after.
+    pub poor_before: usize,
+    pub poor_after: usize,
+    /// The lowest cell quality (scaled Jacobian, or the tetrahedron's ARC
+    /// expressed on the same scale) before and after.
+    pub worst_before: f64,
+    pub worst_after: f64,
+}
+
+/// The quality the stage maximises: the scaled Jacobian, and for a
+/// tetrahedron also `target · max_aspect_ratio / ARC`, so that a cell meets
+/// the target exactly when it has both the scaled Jacobian and the ARC asked for.
+pub fn cell_quality(kind: CellKind, pts: &[Point], options: &FitOptions) -> f64 {
+    if kind == CellKind::Tetrahedron {
+        let (sj, arc) = tet_scaled_jacobian_and_aspect_ratio(pts);
+        if arc.is_finite() {
+            return sj.min(options.min_scaled_jacobian * options.max_aspect_ratio / arc);
+        }
+        return sj.min(0.0);
+    }
+    scaled_jacobian(kind, pts)
+}
+
+struct Context<'a> {
+    node_cells: NodeCells,
+    neighbours: Vec<Vec<u32>>,
+    boundary_neighbours: Vec<Vec<u32>>,
+    on_boundary: Vec<bool>,
+    query: &'a dyn SurfaceQuery,
+    surface: &'a TriangleSurface,
+    options: &'a FitOptions,
+}
+
+/// Raises every cell to the target of `options` as far as node relocation can.
+pub fn improve(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<QualityOutcome, PipelineError> {
+    mesh.mark_boundary();
+    let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
+    for face in mesh.boundary_faces() {
+        for i in 0..face.len() {
+            let (a, b) = (face[i], face[(i + 1) % face.len()]);
+            boundary_neighbours[a as usize].push(b);
+            boundary_neighbours[b as usize].push(a);
+        }
+    }
+    for list in &mut boundary_neighbours {
+        list.sort_unstable();
+        list.dedup();
+    }
+    let ctx = Context {
+        node_cells: mesh.node_cells(),
+        neighbours: node_neighbours(mesh),
+        boundary_neighbours,
+        on_boundary: mesh.boundary_mask(),
+        query,
+        surface,
+        options,
+    };
+    let target = options.min_scaled_jacobian;
+    let compute = |mesh: &VolumeMesh| -> Vec<f64> {
+        mesh.cells
+            .par_iter()
+            .map(|c| cell_quality(c.kind, mesh.cell_points(c).points(), options))
+            .collect()
+    };
+    let mut quality = compute(mesh);
+    let worst = |q: &[f64]| q.iter().copied().fold(f64::INFINITY, f64::min);
+    let mut outcome = QualityOutcome {
+        poor_before: quality.iter().filter(|&&q| q < target).count(),
+        worst_before: worst(&quality),
+        ..QualityOutcome::default()
+    };
+    // The boundary moved and the inner nodes behind it mostly did not: a few
+    // plain Laplacian passes over the inner nodes of the poor cells and their
+    // neighbours spread the move before the per-node optimisation, which is
+    // local and slow to carry a displacement over several layers.
+    let mut region = vec![false; mesh.points.len()];
+    for (c, &q) in quality.iter().enumerate() {
+        if q < target {
+            for &v in mesh.cells[c].nodes() {
+                region[v as usize] = true;
+                for &w in &ctx.neighbours[v as usize] {
+                    region[w as usize] = true;
+                }
+            }
+        }
+    }
+    let inner: Vec<usize> = (0..mesh.points.len())
+        .filter(|&v| region[v] && !ctx.on_boundary[v] && !ctx.neighbours[v].is_empty())
+        .collect();
+    for _ in 0..LAPLACIAN_PASSES {
+        let moved: Vec<Point> = inner
+            .par_iter()
+            .map(|&v| {
+                let nb = &ctx.neighbours[v];
+                Point::from(
+                    nb.iter()
+                        .fold(Vector3::zeros(), |s, &w| s + mesh.points[w as usize].coords)
+                        / nb.len() as f64,
+                )
+            })
+            .collect();
+        for (&v, p) in inner.iter().zip(moved) {
+            mesh.points[v] = p;
+        }
+    }
+    quality = compute(mesh);
+    let mut best_state = (outcome.poor_before, outcome.worst_before);
+    let mut stalled = 0usize;
+    for sweep in 0..options.max_quality_sweeps {
+        progress.checkpoint()?;
+        let poor: Vec<usize> = (0..quality.len())
+            .filter(|&c| quality[c] < target)
+            .collect();
+        if poor.is_empty() {
+            break;
+        }
+        outcome.sweeps = sweep + 1;
+        // The nodes of poor cells, and when that stalls their neighbours too,
+        // to make room; worst first.
+        let mut active: Vec<u32> = poor
+            .iter()
+            .flat_map(|&c| mesh.cells[c].nodes().iter().copied())
+            .collect();
+        for _ in 0..stalled.min(2) {
+            let ring: Vec<u32> = active
+                .iter()
+                .flat_map(|&v| ctx.neighbours[v as usize].iter().copied())
+                .collect();
+            active.extend(ring);
+        }
+        active.sort_unstable();
+        active.dedup();
+        let local_worst = |v: u32, q: &[f64]| {
+            ctx.node_cells
+                .of(v)
+                .iter()
+                .map(|&c| q[c as usize])
+                .fold(f64::INFINITY, f64::min)
+        };
+        active.sort_by(|&a, &b| {
+            local_worst(a, &quality)
+                .total_cmp(&local_worst(b, &quality))
+                .then(a.cmp(&b))
+        });
+        for &v in &active {
+            if relocate(mesh, &ctx, v, &mut quality) {
+                outcome.relocations += 1;
+            }
+        }
+        let state = (
+            quality.iter().filter(|&&q| q < target).count(),
+            worst(&quality),
+        );
+        // Progress is fewer poor cells by 1% or a better worst cell by 1e-3.
+        if (state.0 as f64) < best_state.0 as f64 * 0.99 || state.1 > best_state.1 + 1e-3 {
+            best_state = (best_state.0.min(state.0), best_state.1.max(state.1));
+            stalled = 0;
+        } else {
+            stalled += 1;
+            if stalled > 3 {
+                break;
+            }
+        }
+    }
+    outcome.poor_after = quality.iter().filter(|&&q| q < target).count();
+    outcome.worst_after = worst(&quality);
+    Ok(outcome)
+}
+
+/// Moves node `v` to the best candidate position, if one raises the minimum
+/// quality of its cells; updates `quality` for those cells.
+fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -> bool {
+    let cells = ctx.node_cells.of(v);
+    let vi = v as usize;
+    let options = ctx.options;
+    let evaluate = |mesh: &mut VolumeMesh, pos: Point| -> f64 {
+        let saved = mesh.points[vi];
+        mesh.points[vi] = pos;
+        let q = cells
+            .iter()
+            .map(|&c| {
+                let cell = &mesh.cells[c as usize];
+                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+            })
+            .fold(f64::INFINITY, f64::min);
+        mesh.points[vi] = saved;
+        q
+    };
+    let start = mesh.points[vi];
+    let neighbours = &ctx.neighbours[vi];
+    if neighbours.is_empty() {
+        return false;
+    }
+    let scale = neighbours
+        .iter()
+        .map(|&w| (mesh.points[w as usize] - start).norm())
+        .sum::<f64>()
+        / neighbours.len() as f64;
+    if scale <= 0.0 {
+        return false;
+    }
+    let sliding = ctx.on_boundary[vi];
+    // A boundary candidate goes back onto Ω_s; one that lands far away has
+    // jumped across a thin part and is dropped.
+    let place = |p: Point| -> Option<Point> {
+        if !sliding {
+            return Some(p);
+        }
+        let c = ctx.query.closest_point(&p)?;
+        ((c.point - start).norm() <= 2.0 * scale).then_some(c.point)
+    };
+    let mut current = start;
+    let mut current_q = evaluate(mesh, current);
+    let mut moved = false;
+    for _ in 0..2 {
+        let mut candidates: Vec<Point> = Vec::with_capacity(12);
+        let ring = if sliding {
+            &ctx.boundary_neighbours[vi]
+        } else {
+            neighbours
+        };
+        if !ring.is_empty() {
+            let centroid = ring
+                .iter()
+                .fold(Vector3::zeros(), |s, &w| s + mesh.points[w as usize].coords)
+                / ring.len() as f64;
+            candidates.push(Point::from(centroid));
+            candidates.push(Point::from((centroid + current.coords) * 0.5));
+        }
+        let eps = 1e-4 * scale;
+        let mut gradient = Vector3::zeros();
+        for axis in 0..3 {
+            let mut step = Vector3::zeros();
+            step[axis] = eps;
+            gradient[axis] =
+                (evaluate(mesh, current + step) - evaluate(mesh, current - step)) / (2.0 * eps);
+        }
+        if sliding {
+            if let Some(c) = ctx.query.closest_point(&current) {
+                let n = triangle_normal(&ctx.surface.triangle(c.triangle));
+                gradient -= n * n.dot(&gradient);
+            }
+        }
+        let norm = gradient.norm();
+        if norm > 0.0 && norm.is_finite() {
+            let direction = gradient / norm;
+            let mut step = scale;
+            for _ in 0..7 {
+                candidates.push(current + direction * step);
+                step *= 0.5;
+            }
+        }
+        let mut best: Option<(Point, f64)> = None;
+        for candidate in candidates {
+            let Some(p) = place(candidate) else { continue };
+            let q = evaluate(mesh, p);
+            if q > current_q + 1e-12 && best.map_or(true, |(_, bq)| q > bq) {
+                best = Some((p, q));
+            }
+        }
+        match best {
+            Some((p, q)) => {
+                current = p;
+                current_q = q;
+                moved = true;
+            }
+            None => break,
+        }
+    }
+    if moved {
+        mesh.points[vi] = current;
+        for &c in cells {
+            let cell = &mesh.cells[c as usize];
+            quality[c as usize] = cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
+        }
+    }
+    moved
+}
