@@ -25,11 +25,12 @@ pub(crate) mod testing;
 #[cfg(test)]
 mod tests;
 
-pub use query::{closest_point_on_triangle, ClosestPoint, SurfaceQuery, TriangleScan};
+pub use query::{ClosestPoint, SurfaceQuery};
 pub use report::{FitReport, KindStats, SurfaceDistance};
 
 use crate::mesh::{Region, VolumeMesh};
 use crate::pipeline::{PipelineError, Progress};
+use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -42,11 +43,14 @@ pub enum FitStrategy {
     /// Boundary nodes jump to their closest point; inner nodes stay (figure 3.22).
     Projection,
     /// Algorithm 3: boundary nodes driven in steps, inner nodes relaxed by a
-    /// linear elastic model whose degrading elements are stiffened.
+    /// linear elastic model whose degrading elements are stiffened. The
+    /// default: measured, it leaves the quality stage the least to repair
+    /// (no inverted cell on the test sphere where the other two leave
+    /// thousands) and ends with the best minimum scaled Jacobian.
+    #[default]
     Relaxation,
     /// 5.2.2: projection, with each ring of inner nodes following a fraction
     /// of the mean displacement of the ring outside it.
-    #[default]
     DampedProjection,
 }
 
@@ -98,7 +102,7 @@ pub fn fit_to_surface(
     options: &FitOptions,
     progress: &Progress,
 ) -> Result<(VolumeMesh, FitReport), PipelineError> {
-    let index = TriangleScan::new(surface);
+    let index = Bvh::build(surface);
     fit_to_surface_with(mesh, surface, &index, options, progress)
 }
 
@@ -154,11 +158,29 @@ pub fn fit_to_surface_with(
 
     let t_strategy = started.elapsed().as_secs_f64();
     let quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
-    if std::env::var_os("ROIMESH_FIT_DEBUG").is_some() {
-        eprintln!(
-            "fit: strategy done at {t_strategy:.2}s, quality stage at {:.2}s: {quality:?}\nafter strategy: {after_strategy:?}",
-            started.elapsed().as_secs_f64()
-        );
+    tracing::debug!(
+        strategy_seconds = t_strategy,
+        quality_seconds = started.elapsed().as_secs_f64() - t_strategy,
+        ?quality,
+        "fit: strategy and quality stage done"
+    );
+    let mut repair_report = None;
+    let mut quality = quality;
+    if !report::inverted_cells(&mesh).is_empty() {
+        // The repair engine (thesis algorithm 2 with region growth) as a second
+        // line: it may move more nodes, boundary nodes sliding on the mesh
+        // boundary, which lies on Ω_s by now.
+        let settings = crate::repair::RepairSettings {
+            boundary: crate::repair::BoundaryNodes::Slide,
+            ..crate::repair::RepairSettings::default()
+        };
+        let repaired =
+            crate::repair::repair(&mut mesh, &settings, progress).map_err(|e| match e {
+                crate::repair::RepairError::Cancelled => PipelineError::Cancelled,
+                other => PipelineError::Failed(format!("repair after fitting: {other}")),
+            })?;
+        repair_report = Some(repaired);
+        quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
@@ -180,6 +202,7 @@ pub fn fit_to_surface_with(
             after_strategy,
             quality,
             relaxation: strategy_stats,
+            repair: repair_report,
             seconds: started.elapsed().as_secs_f64(),
             options,
         },

@@ -1,13 +1,14 @@
 //! What the fitting stage reports (issue 4, item 5; thesis tables 4.10–4.13).
 
 use super::measure::{aspect_ratio, cell_volume, scaled_jacobian};
-use super::query::{SurfaceQuery, TriangleScan};
+use super::query::SurfaceQuery;
 use super::relax::RelaxationStats;
 use super::split::{cut_quad, SplitCounts};
 use super::untangle::QualityOutcome;
 use super::{FitOptions, FitStrategy};
 use crate::mesh::{CellKind, Point, VolumeMesh};
 use crate::quality::jacobian::is_inverted;
+use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -61,6 +62,8 @@ pub struct FitReport {
     pub after: Vec<KindStats>,
     pub quality_stage: QualityOutcome,
     pub relaxation: Option<RelaxationStats>,
+    /// When the quality stage left inverted cells: what `crate::repair` did with them.
+    pub repair: Option<crate::repair::RepairReport>,
     /// The targets of the quality stage and whether every cell reached them.
     pub target_min_scaled_jacobian: f64,
     pub target_max_aspect_ratio: f64,
@@ -75,6 +78,7 @@ pub(crate) struct Inputs<'a> {
     pub after_strategy: Vec<KindStats>,
     pub quality: QualityOutcome,
     pub relaxation: Option<RelaxationStats>,
+    pub repair: Option<crate::repair::RepairReport>,
     pub seconds: f64,
     pub options: &'a FitOptions,
 }
@@ -208,7 +212,7 @@ pub fn surface_distances(
         })
         .collect();
     let boundary = boundary_surface(mesh);
-    let index = TriangleScan::new(&boundary);
+    let index = Bvh::build(&boundary);
     let mut samples: Vec<Point> = surface.vertices.clone();
     samples.extend((0..surface.triangles.len()).map(|t| {
         let [a, b, c] = surface.triangle(t);
@@ -216,7 +220,7 @@ pub fn surface_distances(
     }));
     let to_boundary: Vec<f64> = samples
         .par_iter()
-        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.distance))
+        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.2))
         .collect();
     (
         distance_stats(&to_surface, diag),
@@ -260,6 +264,7 @@ pub(crate) fn build(
         after,
         quality_stage: inputs.quality,
         relaxation: inputs.relaxation,
+        repair: inputs.repair,
         target_min_scaled_jacobian: options.min_scaled_jacobian,
         target_max_aspect_ratio: options.max_aspect_ratio,
         seconds: inputs.seconds,

@@ -145,7 +145,6 @@ pub fn sphere(centre: Point, r: f64) -> Shape {
 
 /// A sphere with six deep grooves around its axis and two around its waist:
 /// concave folds a coarse lattice cannot follow by projection alone.
-#[allow(dead_code)] // its test comes back with the next commit
 pub fn folded_phantom(centre: Point, r: f64) -> Shape {
     star_shape(centre, move |d| {
         let phi = d.y.atan2(d.x);
@@ -188,7 +187,6 @@ pub fn torus(centre: Point, major: f64, minor: f64, segments: usize) -> Shape {
 
 /// A box of half sizes `half`, rotated about z by `angle` and about x by
 /// `tilt`, its faces cut into `divisions`² squares.
-#[allow(dead_code)] // its test comes back with the next commit
 pub fn plate(centre: Point, half: Vector3<f64>, angle: f64, tilt: f64, divisions: usize) -> Shape {
     let rot = nalgebra::Rotation3::from_euler_angles(tilt, 0.0, angle);
     let mut vertices = Vec::new();

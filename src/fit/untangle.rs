@@ -12,7 +12,9 @@
 //! on the surface. Nodes are visited one after the other (Gauss-Seidel), worst
 //! first, so the result does not depend on the thread count.
 
-use super::measure::{scaled_jacobian, tet_scaled_jacobian_and_aspect_ratio};
+use super::measure::{
+    pyramid_signed_scaled_jacobian, scaled_jacobian, tet_scaled_jacobian_and_aspect_ratio,
+};
 use super::query::{triangle_normal, SurfaceQuery};
 use super::{node_neighbours, FitOptions};
 use crate::mesh::{CellKind, NodeCells, Point, VolumeMesh};
@@ -50,6 +52,9 @@ pub fn cell_quality(kind: CellKind, pts: &[Point], options: &FitOptions) -> f64 
             return sj.min(options.min_scaled_jacobian * options.max_aspect_ratio / arc);
         }
         return sj.min(0.0);
+    }
+    if kind == CellKind::Pyramid {
+        return pyramid_signed_scaled_jacobian(pts);
     }
     scaled_jacobian(kind, pts)
 }
@@ -196,7 +201,7 @@ pub fn improve(
             stalled = 0;
         } else {
             stalled += 1;
-            if stalled > 3 {
+            if stalled > 5 {
                 break;
             }
         }
