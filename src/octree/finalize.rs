@@ -17,7 +17,7 @@
 //!   tree guarantees they are valid local points of every leaf touching them).
 
 use super::lattice::{node_key, node_of_key, KeyMap, KeySet, Octant, LATTICE};
-use super::tree::{LeafInfo, Tree};
+use super::tree::{Class, LeafInfo, Tree};
 use crate::pipeline::{Cancelled, Progress};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -25,7 +25,7 @@ use std::sync::OnceLock;
 /// The balanced tree reduced to what the mesh needs.
 #[derive(Clone, Debug)]
 pub struct Finalized {
-    /// Kept leaves in key order, with their information.
+    /// Kept leaves with their information (in key order after [`Finalized::into_sorted`]).
     pub leaves: Vec<(Octant, LeafInfo)>,
     /// Per kept leaf: put back outside Ω to keep the boundary manifold.
     pub restored: Vec<bool>,
@@ -37,6 +37,19 @@ pub struct Finalized {
 }
 
 impl Finalized {
+    /// The same, with the leaves (and their flags and patterns) in key order:
+    /// the deterministic order the mesh is built in.
+    pub fn into_sorted(self) -> Finalized {
+        let mut order: Vec<u32> = (0..self.leaves.len() as u32).collect();
+        order.par_sort_unstable_by_key(|&i| self.leaves[i as usize].0.key());
+        Finalized {
+            leaves: order.iter().map(|&i| self.leaves[i as usize]).collect(),
+            restored: order.iter().map(|&i| self.restored[i as usize]).collect(),
+            patterns: order.iter().map(|&i| self.patterns[i as usize]).collect(),
+            nodes: self.nodes,
+        }
+    }
+
     /// Nodes of the final mesh when the templates of patterns for which
     /// `uses_centre` holds add one centre node each.
     pub fn node_count(&self, uses_centre: &(dyn Fn(u32) -> bool + Sync)) -> usize {
@@ -170,25 +183,31 @@ fn repairs_at(tree: &Tree, restored: &KeySet, v: [u32; 3], guess: u8, out: &mut 
 
 /// Kept leaves, manifold repair, closure and patterns of a balanced tree.
 pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled> {
-    let all = tree.leaves();
+    // Counting needs no order; [`Finalized::into_sorted`] fixes one for the mesh.
+    let mut kept = tree.kept_leaves_unordered();
     progress.checkpoint()?;
     let mut restored = KeySet::default();
-    let mut kept: Vec<(Octant, LeafInfo)> = all
-        .iter()
-        .filter(|(_, i)| i.meets_domain())
-        .copied()
-        .collect();
-    // Node → the finest level of a kept leaf cornered there (a search hint).
-    let mut nodes: KeyMap<u8> = KeyMap::default();
+    // Node → (the finest level of a kept leaf cornered there, a search hint;
+    // whether a leaf inside Ω is cornered there). A corner of a leaf inside Ω
+    // never touches a removed leaf (that closed box would meet the open
+    // interior), so only the other nodes can be critical.
+    let mut nodes: KeyMap<(u8, bool)> = KeyMap::default();
     nodes.reserve(kept.len() * 2);
-    for (o, _) in &kept {
+    let add_corners = |nodes: &mut KeyMap<(u8, bool)>, o: &Octant, info: &LeafInfo| {
         for c in o.corners() {
-            let e = nodes.entry(node_key(c)).or_insert(0);
-            *e = (*e).max(o.level);
+            let e = nodes.entry(node_key(c)).or_insert((0, false));
+            e.0 = e.0.max(o.level);
+            e.1 |= info.class == Class::Inside;
         }
+    };
+    for (o, info) in &kept {
+        add_corners(&mut nodes, o, info);
     }
-    let mut check: Vec<(u64, u8)> = nodes.iter().map(|(k, l)| (*k, *l)).collect();
-    check.par_sort_unstable();
+    let mut check: Vec<(u64, u8)> = nodes
+        .iter()
+        .filter(|(_, (_, inside))| !inside)
+        .map(|(k, (l, _))| (*k, *l))
+        .collect();
     while !check.is_empty() {
         progress.checkpoint()?;
         let mut put_back: Vec<Octant> = check
@@ -207,10 +226,7 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
             restored.insert(o.key());
             let info = tree.leaf(o).expect("a leaf");
             kept.push((*o, info));
-            for c in o.corners() {
-                let e = nodes.entry(node_key(c)).or_insert(0);
-                *e = (*e).max(o.level);
-            }
+            add_corners(&mut nodes, o, &info);
         }
         // Occupancy changed on the closure of the restored leaves: recheck the nodes there.
         for o in &put_back {
@@ -218,7 +234,7 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
                 for j in 0..3 {
                     for i in 0..3 {
                         let key = node_key(o.local_point(i, j, k));
-                        if let Some(&l) = nodes.get(&key) {
+                        if let Some(&(l, _)) = nodes.get(&key) {
                             check.push((key, l));
                         }
                     }
@@ -228,7 +244,6 @@ pub fn finalize(tree: &Tree, progress: &Progress) -> Result<Finalized, Cancelled
         check.par_sort_unstable();
         check.dedup();
     }
-    kept.par_sort_unstable_by_key(|(o, _)| o.key());
     let mut node_set: KeySet = nodes.keys().copied().collect();
     // Face-centre closure, to a fixpoint (one pass in practice).
     loop {

@@ -3,11 +3,12 @@
 //! `vertex_index` list) matter; every other element and property is decoded
 //! and dropped, so files with normals, colours or extra elements still read.
 //!
-//! Hand-written rather than through `ply-rs`: that crate has had no release
-//! since 2020 and builds a generic property map per element (a hash map per
-//! vertex), which is slow for 10⁶ vertices; the part of PLY a triangle surface
-//! needs is small, and here every count from the header is checked against the
-//! bytes left before anything is allocated.
+//! Hand-written rather than through `ply-rs` (0.1.3, its latest release, is
+//! years old): it decodes every element into a `LinkedHashMap` keyed by
+//! property name, one map per vertex, which is slow and memory-hungry for 10⁶
+//! vertices. The part of PLY a triangle surface needs is small, and here every
+//! count from the header is checked against the bytes left before anything is
+//! allocated.
 
 use super::{capacity_hint, SurfaceError, SurfaceFormat, TriangleSurface};
 use crate::mesh::Point;
@@ -211,7 +212,7 @@ impl<'a> Body<'a> {
     }
 
     /// ASCII: one element instance per line.
-    fn start_instance(&mut self, what: &str) -> Result<(), SurfaceError> {
+    fn start_instance(&mut self, what: &dyn Fn() -> String) -> Result<(), SurfaceError> {
         if let Body::Ascii {
             bytes,
             pos,
@@ -223,7 +224,7 @@ impl<'a> Body<'a> {
                 if *pos >= bytes.len() {
                     return Err(err(
                         format!("line {line}"),
-                        format!("the file ends before {what}"),
+                        format!("the file ends before {}", what()),
                     ));
                 }
                 let rest = &bytes[*pos..];
@@ -355,7 +356,7 @@ pub(super) fn parse(bytes: &[u8]) -> Result<TriangleSurface, SurfaceError> {
             triangles.reserve(cap);
         }
         for k in 0..element.count {
-            src.start_instance(&format!("{} {k} of {}", element.name, element.count))?;
+            src.start_instance(&|| format!("{} {k} of {}", element.name, element.count))?;
             let mut coords = [0.0f64; 3];
             for (pi, prop) in element.properties.iter().enumerate() {
                 let what = || format!("{} {k} property {}", element.name, prop.name);

@@ -127,9 +127,12 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
 
     let component = label_components(triangles.len(), &adjacency);
     let components = component.iter().map(|&c| c as usize + 1).max().unwrap_or(0);
+    // Σ a·(b×c) is translation-invariant for a closed surface; taken about the
+    // box centre it does not cancel catastrophically for a small organ far from the origin.
+    let centre = Point::from((bbox_min.coords + bbox_max.coords) / 2.0);
     let mut volumes = vec![0.0f64; components];
     for (t, tri) in triangles.iter().enumerate() {
-        volumes[component[t] as usize] += triple(&vertices, tri);
+        volumes[component[t] as usize] += triple(&vertices, tri, centre);
     }
     let depth = nesting_depth(&vertices, &triangles, &component, components, &volumes);
     let mut flip = vec![false; components];
@@ -210,6 +213,34 @@ fn bounding_box(vertices: &[Point]) -> (Point, Point) {
     (lo, hi)
 }
 
+/// A multiply-rotate hasher (the Fx hash of rustc) for the integer keys of
+/// vertex merging: std's SipHash is DoS-resistant but several times slower,
+/// and these keys come from coordinates, not from a network peer choosing
+/// collisions (a crafted file can at worst slow its own validation).
+#[derive(Default, Clone, Copy)]
+struct FxHasher(u64);
+
+impl std::hash::Hasher for FxHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            self.write_u64(u64::from_le_bytes(b));
+        }
+    }
+    fn write_u64(&mut self, word: u64) {
+        self.0 = (self.0.rotate_left(5) ^ word).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_i64(&mut self, word: i64) {
+        self.write_u64(word as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type FxMap<K, V> = HashMap<K, V, std::hash::BuildHasherDefault<FxHasher>>;
+
 /// For every vertex, the index of the first earlier vertex within `distance`
 /// (itself if none). Bucketing on a grid of cells 4× the distance means a
 /// vertex only looks into a neighbouring cell along an axis when it lies
@@ -218,7 +249,7 @@ fn merge_vertices(vertices: &[Point], distance: f64) -> Vec<u32> {
     let mut representative: Vec<u32> = Vec::with_capacity(vertices.len());
     if distance <= 0.0 || !distance.is_finite() {
         // All vertices coincide (or a single one): only exact copies merge.
-        let mut seen: HashMap<[u64; 3], u32> = HashMap::with_capacity(vertices.len());
+        let mut seen: FxMap<[u64; 3], u32> = FxMap::default();
         for (i, p) in vertices.iter().enumerate() {
             let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
             representative.push(*seen.entry(key).or_insert(i as u32));
@@ -228,7 +259,8 @@ fn merge_vertices(vertices: &[Point], distance: f64) -> Vec<u32> {
     let cell = 4.0 * distance;
     let d2 = distance * distance;
     // Cell → the most recent representative in it; `chain` links earlier ones.
-    let mut head: HashMap<[i64; 3], u32> = HashMap::with_capacity(vertices.len());
+    let mut head: FxMap<[i64; 3], u32> = FxMap::default();
+    head.reserve(vertices.len());
     let mut chain: Vec<u32> = vec![u32::MAX; vertices.len()];
     for (i, p) in vertices.iter().enumerate() {
         let scaled = [p.x / cell, p.y / cell, p.z / cell];
@@ -424,10 +456,10 @@ fn label_components(n: usize, adjacency: &[[u32; 2]]) -> Vec<u32> {
 }
 
 #[inline]
-fn triple(vertices: &[Point], t: &[u32; 3]) -> f64 {
-    let a = vertices[t[0] as usize].coords;
-    let b = vertices[t[1] as usize].coords;
-    let c = vertices[t[2] as usize].coords;
+fn triple(vertices: &[Point], t: &[u32; 3], centre: Point) -> f64 {
+    let a = vertices[t[0] as usize] - centre;
+    let b = vertices[t[1] as usize] - centre;
+    let c = vertices[t[2] as usize] - centre;
     a.dot(&b.cross(&c))
 }
 
@@ -766,6 +798,32 @@ mod tests {
         let v = validate(s).unwrap();
         assert_eq!(v.report.unused_vertices, 1);
         assert_eq!(v.report.vertices, 12);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+        /// Moved, rotated, scaled and split into STL-style copies, a closed surface
+        /// validates to the same vertices and a volume scaled by s³, in either orientation.
+        #[test]
+        fn validation_is_invariant_under_similarity_and_unsharing(
+            angle in 0.0..std::f64::consts::TAU, axis_z in -1.0..1.0f64, log_scale in -3.0..3.0f64,
+            shift in -1e3..1e3f64, inward: bool,
+        ) {
+            let scale = 10f64.powf(log_scale);
+            let base = shapes::folded_sphere(Point::origin(), 1.0, 0.2, 3, 2);
+            let axis = nalgebra::Unit::new_normalize(nalgebra::Vector3::new(0.3, 0.5, axis_z));
+            let rot = nalgebra::Rotation3::from_axis_angle(&axis, angle);
+            let mut moved = base.clone();
+            for p in &mut moved.vertices {
+                *p = Point::from(rot * p.coords * scale) + nalgebra::Vector3::repeat(shift);
+            }
+            let input = if inward { flipped(unshared(&moved)) } else { unshared(&moved) };
+            let v = validate(input).unwrap();
+            proptest::prop_assert_eq!(v.report.vertices, base.vertices.len());
+            proptest::prop_assert_eq!(v.report.flipped, inward);
+            let want = base.signed_volume() * scale.powi(3);
+            proptest::prop_assert!((v.report.enclosed_volume - want).abs() < 1e-9 * want);
+        }
     }
 
     #[test]
