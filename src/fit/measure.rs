@@ -1,0 +1,124 @@
+//! The cell measures the fitting stage steers by and reports. The reported
+//! ones are `crate::quality`'s (Verdict's scaled Jacobian, the thesis' ARC of
+//! 3.3.6, cell volume); the two here are what the quality stage evaluates
+//! thousands of times per node, so they are computed from one set of edge
+//! vectors, and the pyramid's keeps its sign where Verdict reports 0.
+
+pub use crate::quality::aspect_ratio::aspect_ratio;
+pub use crate::quality::scaled_jacobian::scaled_jacobian;
+pub use crate::quality::volume::cell_volume;
+
+use crate::mesh::Point;
+use crate::quality::aspect_ratio::TET_ARC_NORMALISER;
+use crate::quality::scaled_jacobian::tet_scaled_jacobian;
+
+const SQRT_2: f64 = std::f64::consts::SQRT_2;
+
+/// The signed volume of a tetrahedron in VTK order.
+#[inline]
+pub fn tet_volume(p: &[Point]) -> f64 {
+    (p[1] - p[0]).dot(&(p[2] - p[0]).cross(&(p[3] - p[0]))) / 6.0
+}
+
+/// Verdict's pyramid scaled Jacobian (the worst of its four corner
+/// tetrahedra, times √2) without the clamp to 0 of inverted pyramids, so that
+/// untangling sees how inverted a pyramid is.
+pub fn pyramid_signed_scaled_jacobian(pts: &[Point]) -> f64 {
+    [[0, 1, 2, 4], [0, 2, 3, 4], [0, 1, 3, 4], [1, 2, 3, 4]]
+        .iter()
+        .map(|t| tet_scaled_jacobian(t.map(|i| pts[i])) * SQRT_2)
+        .fold(f64::INFINITY, f64::min)
+        .min(1.0)
+}
+
+/// The scaled Jacobian and ARC of a tetrahedron from one set of edge
+/// vectors: what the quality stage evaluates thousands of times per node.
+#[inline]
+pub fn tet_scaled_jacobian_and_aspect_ratio(p: &[Point]) -> (f64, f64) {
+    let e01 = p[1] - p[0];
+    let e02 = p[2] - p[0];
+    let e03 = p[3] - p[0];
+    let e12 = p[2] - p[1];
+    let e13 = p[3] - p[1];
+    let e23 = p[3] - p[2];
+    let det = e01.dot(&e02.cross(&e03));
+    let sq = [
+        e01.norm_squared(),
+        e02.norm_squared(),
+        e03.norm_squared(),
+        e12.norm_squared(),
+        e13.norm_squared(),
+        e23.norm_squared(),
+    ];
+    // Products of the squared lengths of the three edges at each corner.
+    let corner = [
+        sq[0] * sq[1] * sq[2],
+        sq[0] * sq[3] * sq[4],
+        sq[1] * sq[3] * sq[5],
+        sq[2] * sq[4] * sq[5],
+    ];
+    // Verdict divides by the largest corner product whatever the sign of det.
+    let product = corner.iter().copied().fold(0.0, f64::max).sqrt();
+    let sj = if product <= f64::MIN_POSITIVE {
+        -1.0
+    } else {
+        (det * SQRT_2 / product).min(1.0)
+    };
+    let arc = if det <= 0.0 {
+        f64::INFINITY
+    } else {
+        let mean = sq.iter().sum::<f64>() / 6.0;
+        mean * mean.sqrt() / (TET_ARC_NORMALISER * det / 6.0)
+    };
+    (sj, arc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::CellKind;
+
+    fn p(x: f64, y: f64, z: f64) -> Point {
+        Point::new(x, y, z)
+    }
+
+    #[test]
+    fn the_fast_tetrahedron_path_agrees_with_crate_quality() {
+        let tets = [
+            [p(0., 0., 0.), p(1., 0., 0.), p(0., 1., 0.), p(0., 0., 1.)],
+            [
+                p(0.1, 0., 0.),
+                p(1., 0.2, 0.),
+                p(0.3, 1., 0.),
+                p(0.2, 0.1, 0.05),
+            ],
+            [p(0., 0., 0.), p(0., 1., 0.), p(1., 0., 0.), p(0., 0., 1.)],
+        ];
+        for t in tets {
+            let (sj, arc) = tet_scaled_jacobian_and_aspect_ratio(&t);
+            let reference = scaled_jacobian(CellKind::Tetrahedron, &t);
+            assert!((sj - reference).abs() < 1e-12, "{sj} vs {reference}");
+            let general = aspect_ratio(CellKind::Tetrahedron, &t);
+            assert!(arc == general || (arc - general).abs() < 1e-9 * general);
+        }
+    }
+
+    #[test]
+    fn pyramid_measure_matches_verdict_when_valid_and_keeps_its_sign_when_not() {
+        let pyramid = |h: f64| {
+            [
+                p(0., 0., 0.),
+                p(1., 0., 0.),
+                p(1., 1., 0.),
+                p(0., 1., 0.),
+                p(0.5, 0.5, h),
+            ]
+        };
+        for h in [0.3, 0.5, 0.7] {
+            let v = pyramid_signed_scaled_jacobian(&pyramid(h));
+            assert!((v - scaled_jacobian(CellKind::Pyramid, &pyramid(h))).abs() < 1e-12);
+        }
+        assert_eq!(scaled_jacobian(CellKind::Pyramid, &pyramid(-0.5)), 0.0);
+        assert!(pyramid_signed_scaled_jacobian(&pyramid(-0.5)) < 0.0);
+    }
+}

@@ -1,0 +1,47 @@
+//! Closest-point queries on Ω_s (thesis 3.3.7, figure 3.22).
+//!
+//! The fitting stage only needs "where is the closest point of the surface to
+//! this point"; it takes that as a trait, implemented by the surface BVH, so a
+//! caller that already has an index over Ω_s hands it in.
+
+use crate::mesh::Point;
+use crate::surface::bvh::Bvh;
+use nalgebra::Vector3;
+
+/// The closest point of Ω_s to a query point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClosestPoint {
+    pub point: Point,
+    /// The index of the triangle it lies on.
+    pub triangle: usize,
+    pub distance: f64,
+}
+
+/// A spatial index over a triangle surface answering closest-point queries.
+pub trait SurfaceQuery: Sync {
+    /// The closest point of the surface to `p`; `None` only for an empty surface.
+    fn closest_point(&self, p: &Point) -> Option<ClosestPoint>;
+}
+
+impl SurfaceQuery for Bvh {
+    /// Figure 3.22: the projection onto the nearest triangle's plane when it
+    /// falls inside the triangle, else the nearest point of its edges.
+    fn closest_point(&self, p: &Point) -> Option<ClosestPoint> {
+        Bvh::closest_point(self, p).map(|(point, triangle, distance)| ClosestPoint {
+            point,
+            triangle: triangle as usize,
+            distance,
+        })
+    }
+}
+
+/// The unit normal of triangle `t` (zero for a degenerate one).
+pub fn triangle_normal(tri: &[Point; 3]) -> Vector3<f64> {
+    let n = (tri[1] - tri[0]).cross(&(tri[2] - tri[0]));
+    let len = n.norm();
+    if len > 0.0 {
+        n / len
+    } else {
+        Vector3::zeros()
+    }
+}
