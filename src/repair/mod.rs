@@ -71,7 +71,7 @@ impl Default for RepairSettings {
             threshold: 30.0,
             boundary: BoundaryNodes::Slide,
             max_growth_rings: 3,
-            max_sweeps: 400,
+            max_sweeps: 200,
             locked_nodes: Vec::new(),
         }
     }
@@ -406,6 +406,7 @@ impl Engine<'_> {
         loop {
             progress.checkpoint()?;
             let snapshot: &[Point] = points;
+            let started = std::time::Instant::now();
             let results: Vec<RegionResult> = pending
                 .par_iter()
                 .map(|region| {
@@ -434,6 +435,16 @@ impl Engine<'_> {
                     }
                 })
                 .collect();
+            tracing::debug!(
+                stage = Self::stage_name(stage),
+                ring,
+                regions = pending.len(),
+                nodes = pending.iter().map(|r| r.nodes.len()).sum::<usize>(),
+                sweeps = results.iter().map(|r| r.sweeps).sum::<usize>(),
+                failed = results.iter().filter(|r| r.stop != Stop::Solved).count(),
+                seconds = started.elapsed().as_secs_f64(),
+                "repair round"
+            );
             let mut failed = Vec::new();
             let growth_events_this_ring: Vec<usize> = report
                 .growth
@@ -765,7 +776,6 @@ impl Engine<'_> {
             points: local_nodes.iter().map(|&g| points[g as usize]).collect(),
             cells,
             movable,
-            target_cells: (0..cell_ids.len() as u32).collect(),
         };
         (system, region.nodes.clone(), cell_ids)
     }

@@ -33,6 +33,8 @@ const DET_CAP: f64 = 0.5;
 /// How much more an inverted corner's det J counts than a positive one's, so the
 /// ascent un-inverts corners before it improves the compressed healthy ones.
 const INVERTED_WEIGHT: f64 = 10.0;
+/// Sweeps without the failing cells getting closer to the goal before an attempt stalls.
+const STALL_WINDOW: usize = 20;
 /// A sweep whose accepted moves raise F by less than this fraction of |F| has stalled.
 const STALL_FRACTION: f64 = 1e-9;
 /// A corner with det J ≤ 0 in the quality stage: worse than any ratio.
@@ -115,8 +117,13 @@ pub(crate) struct LocalSystem {
     pub points: Vec<Point>,
     pub cells: Vec<LocalCell>,
     pub movable: Vec<MovableNode>,
-    /// Local indices of the cells that decide success.
-    pub target_cells: Vec<u32>,
+}
+
+/// Categories of a node's cells now and at a trial position, kept between moves.
+#[derive(Default)]
+pub(crate) struct Scratch {
+    current: Vec<Category>,
+    trial: Vec<Category>,
 }
 
 /// Why an attempt stopped without success.
@@ -258,26 +265,60 @@ impl LocalSystem {
         }
     }
 
-    /// Are all target cells acceptable for this stage?
-    pub(crate) fn satisfied(&self, stage: Stage) -> bool {
-        self.target_cells.iter().all(|&c| {
-            let cat = self.cells[c as usize].category;
-            match stage {
-                Stage::Validity => cat != Category::Invalid,
-                // A cell the validity stage could not repair is reported there, not here.
-                Stage::Quality => cat != Category::Poor,
+    /// Does a cell of this category fail the stage's goal?
+    fn fails(stage: Stage, category: Category) -> bool {
+        match stage {
+            Stage::Validity => category == Category::Invalid,
+            // A cell the validity stage could not repair is reported there, not here.
+            Stage::Quality => category == Category::Poor,
+        }
+    }
+
+    /// How far the failing cells are from the goal: their number plus, per failing
+    /// cell, the inverted det J / L³ (validity) or the excess ratio over the
+    /// threshold (quality). Zero when the region is solved.
+    fn deficit(&self, stage: Stage, threshold: f64) -> f64 {
+        let mut total = 0.0;
+        for cell in &self.cells {
+            if !Self::fails(stage, cell.category) {
+                continue;
             }
-        })
+            let pts = self.cell_points(cell);
+            let dets = corner_determinants(cell.kind, &pts[..cell.kind.node_count()]);
+            total += 1.0;
+            total += match stage {
+                Stage::Validity => dets
+                    .as_slice()
+                    .iter()
+                    .map(|&d| (-d * cell.inv_volume_scale).max(0.0))
+                    .sum::<f64>(),
+                Stage::Quality => (dets.max() / dets.min() / threshold - 1.0).max(0.0),
+            };
+        }
+        total
+    }
+
+    fn failing_cells(&self, stage: Stage) -> usize {
+        self.cells
+            .iter()
+            .filter(|c| Self::fails(stage, c.category))
+            .count()
     }
 
     /// Runs the ascent until the stage's goal holds, the nodes stall, or the sweep limit.
+    ///
+    /// Two stall tests: a sweep that raises F by almost nothing, and
+    /// [`STALL_WINDOW`] sweeps in which the failing cells got no closer to the
+    /// goal (F can keep creeping up by improving healthy cells of a grown region
+    /// without ever repairing the bad one).
     pub(crate) fn solve(
         &mut self,
         stage: Stage,
         threshold: f64,
         limits: SolveLimits,
     ) -> SolveOutcome {
-        if self.satisfied(stage) {
+        let mut failing = self.failing_cells(stage);
+        if failing == 0 {
             return SolveOutcome {
                 stop: Stop::Solved,
                 sweeps: 0,
@@ -290,8 +331,9 @@ impl LocalSystem {
             };
         }
         let mut step_scale = vec![1.0f64; self.movable.len()];
-        let mut current = Vec::new();
-        let mut trial = Vec::new();
+        let mut scratch = Scratch::default();
+        let mut best_deficit = self.deficit(stage, threshold);
+        let mut best_sweep = 0;
         for sweep in 1..=limits.max_sweeps {
             let mut gain = 0.0;
             let mut magnitude = 0.0;
@@ -300,11 +342,11 @@ impl LocalSystem {
                     continue;
                 }
                 if let Some((before, after)) =
-                    self.try_move(stage, index, threshold, scale, &mut current, &mut trial)
+                    self.try_move(stage, index, threshold, scale, &mut scratch, &mut failing)
                 {
                     gain += after - before;
                     magnitude += before.abs();
-                    if self.satisfied(stage) {
+                    if failing == 0 {
                         return SolveOutcome {
                             stop: Stop::Solved,
                             sweeps: sweep,
@@ -313,6 +355,16 @@ impl LocalSystem {
                 }
             }
             if !is_positive(gain - STALL_FRACTION * (1.0 + magnitude)) {
+                return SolveOutcome {
+                    stop: Stop::Stalled,
+                    sweeps: sweep,
+                };
+            }
+            let deficit = self.deficit(stage, threshold);
+            if deficit < best_deficit * (1.0 - 1e-3) {
+                best_deficit = deficit;
+                best_sweep = sweep;
+            } else if sweep - best_sweep >= STALL_WINDOW {
                 return SolveOutcome {
                     stop: Stop::Stalled,
                     sweeps: sweep,
@@ -333,9 +385,10 @@ impl LocalSystem {
         index: usize,
         threshold: f64,
         step_scale: &mut f64,
-        current: &mut Vec<Category>,
-        trial: &mut Vec<Category>,
+        scratch: &mut Scratch,
+        failing: &mut usize,
     ) -> Option<(f64, f64)> {
+        let Scratch { current, trial } = scratch;
         let local = self.movable[index].local as usize;
         let origin = self.points[local];
         let f0 = self.node_objective(stage, &self.movable[index], threshold, current);
@@ -374,7 +427,14 @@ impl LocalSystem {
                     self.points[local] = candidate;
                     let node = &self.movable[index];
                     for (&c, &cat) in node.cells.iter().zip(trial.iter()) {
-                        self.cells[c as usize].category = cat;
+                        let cell = &mut self.cells[c as usize];
+                        if Self::fails(stage, cell.category) {
+                            *failing -= 1;
+                        }
+                        if Self::fails(stage, cat) {
+                            *failing += 1;
+                        }
+                        cell.category = cat;
                     }
                     *step_scale = (scale * 2.0).min(1.0);
                     return Some((f0, f1));

@@ -87,8 +87,11 @@ pub fn hex_grid(nx: usize, ny: usize, nz: usize, spacing: f64) -> VolumeMesh {
     hex_grid_with_prism_band(nx, ny, nz, spacing, 0..0)
 }
 
-/// Like [`hex_grid`], but the cell layers `k ∈ band` are each split into two
-/// prisms along the diagonal 0–2 of their bottom face (VTK wedge order).
+/// Like [`hex_grid`], but the cell columns `i ∈ band` are each split into two
+/// prisms along the diagonal 0–2 of their bottom face (VTK wedge order). The
+/// triangles face ±z, so a band runs through the whole height: a prism's
+/// triangle then always meets another prism's or the boundary, and its
+/// quadrilaterals meet hexahedra, and the mesh is conforming.
 pub fn hex_grid_with_prism_band(
     nx: usize,
     ny: usize,
@@ -102,7 +105,7 @@ pub fn hex_grid_with_prism_band(
         for j in 0..ny {
             for i in 0..nx {
                 let h = hex_nodes(nx, ny, i, j, k);
-                if band.contains(&k) {
+                if band.contains(&i) {
                     cells.push(Cell::prism([h[0], h[1], h[2], h[4], h[5], h[6]]));
                     cells.push(Cell::prism([h[0], h[2], h[3], h[4], h[6], h[7]]));
                 } else {

@@ -79,7 +79,7 @@ fn figure_3_7_is_valid_after_the_validity_stage_and_below_each_threshold() {
 
 /// A registered atlas: a smooth random field over the whole grid plus `pinches`
 /// local folds in its interior, all seeded.
-fn register(mesh: &mut VolumeMesh, seed: u64, pinches: usize) {
+fn register(mesh: &mut VolumeMesh, seed: u64, pinches: usize, shift: (f64, f64)) {
     let mut rng = SplitMix64::new(seed);
     let (lo, hi) = bounds(mesh);
     let extent = (hi - lo).norm();
@@ -90,7 +90,7 @@ fn register(mesh: &mut VolumeMesh, seed: u64, pinches: usize) {
             rng.range(lo.y + 3.0, hi.y - 3.0),
             rng.range(lo.z + 3.0, hi.z - 3.0),
         );
-        let shift = rng.direction() * rng.range(1.1, 1.4);
+        let shift = rng.direction() * rng.range(shift.0, shift.1);
         pinch(mesh, centre, 0.8, shift);
     }
 }
@@ -156,49 +156,60 @@ fn check_registered_atlas(mut mesh: VolumeMesh, boundary: BoundaryNodes) -> Repa
 #[test]
 fn registered_hexahedral_atlas_becomes_valid_and_good() {
     let mut mesh = hex_grid(20, 20, 20, 1.0);
-    register(&mut mesh, 7, 12);
+    register(&mut mesh, 7, 60, (1.3, 1.7));
     let report = check_registered_atlas(mesh, BoundaryNodes::Slide);
-    // The pinches moved nodes by up to 1.4 edge lengths; the repair moves few nodes, by a fraction of one.
-    assert!(
-        report.displacement.nodes_moved < 20,
-        "{:?}",
-        report.displacement
-    );
-    assert!(
-        report.displacement.max_relative < 0.3,
-        "{:?}",
-        report.displacement
-    );
+    // Some folds left their bad nodes no room: regions grew (5.2.1) and still succeeded.
+    assert!(!report.validity.growth.is_empty());
+    assert!(report.validity.growth.iter().all(|g| g.repaired));
+    // The pinches moved nodes by up to 1.7 edge lengths; the repair moves few
+    // nodes (of 9261), by a fraction of one.
+    let d = &report.displacement;
+    assert!(d.nodes_moved < 200, "{d:?}");
+    assert!(d.max_relative < 0.6 && d.mean_relative < 0.2, "{d:?}");
+}
+
+#[test]
+fn the_prism_band_grid_is_conforming() {
+    let (nx, ny, nz) = (6, 5, 4);
+    let mut mesh = hex_grid_with_prism_band(nx, ny, nz, 1.0, 2..4);
+    assert_eq!(mesh.cells.len(), 6 * 5 * 4 + 2 * 5 * 4);
+    assert!(mesh.face_use().values().all(|&u| u <= 2));
+    mesh.mark_boundary();
+    let surface = (nx + 1) * (ny + 1) * (nz + 1) - (nx - 1) * (ny - 1) * (nz - 1);
+    assert_eq!(mesh.boundary_nodes.len(), surface);
+    assert_eq!(JacobianTable::of(&mesh, 30.0).max_jacobian_ratio, 1.0);
 }
 
 #[test]
 fn registered_prism_band_atlas_becomes_valid_and_good() {
     let mut mesh = hex_grid_with_prism_band(20, 20, 12, 1.0, 4..8);
-    register(&mut mesh, 11, 10);
+    register(&mut mesh, 11, 40, (1.3, 1.7));
+    // And one fold inside the band, so that prisms are among the invalid cells.
+    pinch(
+        &mut mesh,
+        Point::new(6.0, 10.0, 6.0),
+        0.8,
+        nalgebra::Vector3::new(1.2, 0.5, 0.3),
+    );
+    let invalid_prisms = mesh
+        .cells
+        .iter()
+        .filter(|c| {
+            c.kind == crate::mesh::CellKind::Prism
+                && categorise(c.kind, mesh.cell_points(c).points(), 30.0) == Category::Invalid
+        })
+        .count();
+    assert!(invalid_prisms > 0);
     let report = check_registered_atlas(mesh, BoundaryNodes::Fixed);
-    // One pinch needed a ring of neighbours (5.2.1), in both stages.
-    assert!(!report.validity.growth.is_empty());
-    assert!(
-        report.displacement.nodes_moved < 30,
-        "{:?}",
-        report.displacement
-    );
-    assert!(
-        report.displacement.max_relative < 0.7,
-        "{:?}",
-        report.displacement
-    );
-    assert!(
-        report.displacement.mean_relative < 0.15,
-        "{:?}",
-        report.displacement
-    );
+    let d = &report.displacement;
+    assert!(d.nodes_moved < 60, "{d:?}");
+    assert!(d.max_relative < 0.6 && d.mean_relative < 0.25, "{d:?}");
 }
 
 #[test]
 fn results_do_not_depend_on_the_number_of_threads() {
     let mut input = hex_grid_with_prism_band(12, 12, 12, 1.0, 5..7);
-    register(&mut input, 3, 8);
+    register(&mut input, 3, 12, (1.1, 1.4));
     let mut one = input.clone();
     let single = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
