@@ -51,7 +51,7 @@ fn summary(label: &str, mesh: &VolumeMesh, seconds: f64) {
     )
     .unwrap();
     println!(
-        "{label}: {} cells, before: {} invalid, {} poor (Jac_ratio {:.3} .. {:.1}); after: {} invalid, {} poor (max {:.2}); \
+        "{label}: {} cells, before: {} invalid, {} poor (Jac_ratio {:.3} .. {:.1}); after: {} invalid, {} poor (max {:.3}); \
          regions {}+{} (unrepaired {}+{}, grown {}+{}), nodes moved {}, max displacement {:.4} ({:.3} of the local edge), one run {:.3} s",
         mesh.cells.len(),
         report.before.invalid_cells,
