@@ -51,6 +51,28 @@ enum Command {
         #[arg(long)]
         cube_root: bool,
     },
+    /// Repair a registered volume mesh (thesis 3.2): every cell valid, then every
+    /// Jacobian ratio below the threshold; writes the mesh and a JSON report.
+    Repair {
+        /// The volume mesh to repair (.vtu, .vtk, .msh or .inp).
+        #[arg(long)]
+        input: PathBuf,
+        /// The repaired mesh to write (.vtu, .vtk, .msh or .inp).
+        #[arg(long)]
+        output: PathBuf,
+        /// Jacobian ratio at or above which a cell is poor (ANSYS: 30; down to 1.5).
+        #[arg(long, default_value_t = 30.0)]
+        threshold: f64,
+        /// Boundary nodes never move.
+        #[arg(long, conflicts_with = "slide_boundary")]
+        fix_boundary: bool,
+        /// Boundary nodes slide on the input boundary surface (the default).
+        #[arg(long)]
+        slide_boundary: bool,
+        /// Where to write the JSON report (tables before/after, regions, displacement).
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
     /// Run the HTTP meshing service (see api/openapi.yaml).
     Serve(roimesh::service::ServiceConfig),
     /// Exit 0 when the service at ROIMESH_BIND (or --bind) answers /healthz (the Docker HEALTHCHECK).
@@ -83,6 +105,14 @@ fn main() -> ExitCode {
                 cube_root,
             },
         }),
+        Command::Repair {
+            input,
+            output,
+            threshold,
+            fix_boundary,
+            slide_boundary: _,
+            report,
+        } => repair(&input, &output, threshold, fix_boundary, report.as_deref()),
         Command::Serve(config) => serve(config),
         Command::Healthcheck { bind } => {
             roimesh::service::healthcheck(bind, std::time::Duration::from_secs(3))
@@ -172,6 +202,65 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         r.elements,
         100.0 * r.roi_node_share,
         args.output.display()
+    );
+    Ok(())
+}
+
+/// `roimesh repair`: read, repair (validity, then quality), write the mesh and the report.
+fn repair(
+    input: &std::path::Path,
+    output: &std::path::Path,
+    threshold: f64,
+    fix_boundary: bool,
+    report: Option<&std::path::Path>,
+) -> Result<(), String> {
+    use roimesh::pipeline::{
+        repair::run_repair, BoundaryMode, Progress, RepairOptions, RepairRequest,
+    };
+    if roimesh::io::VolumeFormat::from_path(output).is_none() {
+        return Err(format!(
+            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+            output.display()
+        ));
+    }
+    let mesh = roimesh::io::read_volume_file(input).map_err(|e| match e {
+        roimesh::io::MeshReadError::Io { .. } => e.to_string(),
+        _ => format!("cannot read {}: {e}", input.display()),
+    })?;
+    let request = RepairRequest {
+        mesh,
+        options: RepairOptions {
+            threshold,
+            boundary: if fix_boundary {
+                BoundaryMode::Fixed
+            } else {
+                BoundaryMode::Slide
+            },
+        },
+    };
+    let outcome = run_repair(&request, &Progress::silent()).map_err(|e| e.to_string())?;
+    roimesh::io::write_volume_file(&outcome.mesh, output)
+        .map_err(|e| format!("{}: {e}", output.display()))?;
+    let json = serde_json::to_string_pretty(&outcome.report).map_err(|e| e.to_string())?;
+    match report {
+        Some(path) => {
+            std::fs::write(path, json + "\n").map_err(|e| format!("{}: {e}", path.display()))?
+        }
+        None => println!("{json}"),
+    }
+    let r = &outcome.report;
+    eprintln!(
+        "roimesh: {} invalid / {} poor cells before, {} / {} after; {} nodes moved (max {:.4}, {:.3} of the local edge); {} + {} regions not repaired -> {}",
+        r.before.invalid_cells,
+        r.before.poor_cells,
+        r.after.invalid_cells,
+        r.after.poor_cells,
+        r.displacement.nodes_moved,
+        r.displacement.max,
+        r.displacement.max_relative,
+        r.validity.unrepaired.len(),
+        r.quality.unrepaired.len(),
+        output.display()
     );
     Ok(())
 }
