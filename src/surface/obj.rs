@@ -12,7 +12,8 @@ pub(super) fn parse(bytes: &[u8]) -> Result<TriangleSurface, SurfaceError> {
         ignore_points: true,
         ignore_lines: true,
     };
-    let mut reader = std::io::BufReader::new(bytes);
+    let cleaned = positions_and_faces_only(bytes);
+    let mut reader = std::io::BufReader::new(&cleaned[..]);
     // Materials never matter for meshing; a missing .mtl must not fail the read.
     let (models, _materials) = tobj::load_obj_buf(&mut reader, &options, |_| {
         Ok((Vec::new(), Default::default()))
@@ -52,6 +53,43 @@ pub(super) fn parse(bytes: &[u8]) -> Result<TriangleSurface, SurfaceError> {
     Ok(surface)
 }
 
+/// The OBJ with texture coordinates and normals removed (`vt`/`vn`/`vp`
+/// records, and the `/t/n` parts of face corners). Meshing needs neither, and
+/// tobj 4.0.5 panics on some out-of-range texture indices (an unchecked
+/// `vt * 2` that overflows; found by the `obj` fuzz target), so they never
+/// reach it.
+fn positions_and_faces_only(bytes: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(bytes.len() + 1);
+    for line in bytes.split_inclusive(|&b| b == b'\n') {
+        let line = line.strip_suffix(b"\n").unwrap_or(line);
+        let text = line.trim_ascii_start();
+        let record = text
+            .iter()
+            .position(|b| b.is_ascii_whitespace())
+            .map_or(text, |e| &text[..e]);
+        match record {
+            b"vt" | b"vn" | b"vp" => continue,
+            b"f" => {
+                out.push(b'f');
+                for corner in text[1..]
+                    .split(|b| b.is_ascii_whitespace())
+                    .filter(|t| !t.is_empty())
+                {
+                    let end = corner
+                        .iter()
+                        .position(|&b| b == b'/')
+                        .unwrap_or(corner.len());
+                    out.push(b' ');
+                    out.extend_from_slice(&corner[..end]);
+                }
+            }
+            _ => out.extend_from_slice(line),
+        }
+        out.push(b'\n');
+    }
+    out
+}
+
 fn obj_error(e: &tobj::LoadError) -> String {
     format!("{e} (tobj reports no line number; check the v/f records)")
 }
@@ -72,6 +110,20 @@ mod tests {
 
         let quad = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
         assert_eq!(parse(quad.as_bytes()).unwrap().triangles.len(), 2);
+    }
+
+    /// The `obj` fuzz target's first crash: texture indices that made tobj's
+    /// `vt * 2` overflow (a panic). Texture data is now stripped before tobj.
+    #[test]
+    fn fuzz_regression_texture_index_overflow() {
+        let crash = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\no a 0 0 0\nf 1 3 2\n\
+                      f 3/1 1/0 4/1\nvt 0 0\nf 1/9223372036854775807 2/-9223372036854775807 3\n\
+                      f 1/4611686018427387904/1 2//3 4\n";
+        let s = parse(crash).unwrap();
+        assert_eq!(s.vertices.len(), 4);
+        assert_eq!(s.triangles.len(), 4);
+        let stripped = positions_and_faces_only(b"vt 1 2\nvn 0 0 1\nf 1/2/3 4//5 6\n");
+        assert_eq!(stripped, b"f 1 4 6\n");
     }
 
     #[test]
