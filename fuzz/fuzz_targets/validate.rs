@@ -7,7 +7,9 @@ use roimesh::mesh::Point;
 use roimesh::surface::{validate, TriangleSurface};
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&n, rest)) = data.split_first() else { return };
+    let Some((&n, rest)) = data.split_first() else {
+        return;
+    };
     let n = (n % 32) as usize;
     if rest.len() < 3 * n {
         return;
