@@ -380,10 +380,9 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 }
             }
             other => {
-                return Err(r.cur.err(format!(
-                    "unexpected keyword {:?}",
-                    &other[..other.len().min(40)]
-                )))
+                return Err(r
+                    .cur
+                    .err(format!("unexpected keyword {:?}", super::text::clip(other))))
             }
         }
     }
@@ -485,6 +484,18 @@ mod tests {
         let text = "# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 1000000000000 double\n0 0 0\n";
         let e = read(text.as_bytes()).unwrap_err();
         assert!(e.to_string().contains("ends where POINTS"), "{e}");
+    }
+
+    /// Fuzz-found (`vtk` target): an unknown keyword cut at byte 40 inside a
+    /// multi-byte character panicked while building the error message.
+    #[test]
+    fn fuzz_regression_error_message_cut_inside_a_character() {
+        let mut text =
+            b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\n".to_vec();
+        text.extend(vec![b'A'; 39]);
+        text.extend("ٳٳ\n".as_bytes());
+        let e = read(&text).unwrap_err();
+        assert!(e.to_string().contains("unexpected keyword"), "{e}");
     }
 
     #[test]

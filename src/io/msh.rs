@@ -367,7 +367,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 return Err(MeshReadError::Syntax {
                     format: F,
                     at: format!("line {line}"),
-                    message: format!("expected a $Section, found {:?}", &t[..t.len().min(40)]),
+                    message: format!("expected a $Section, found {:?}", super::text::clip(t)),
                 })
             }
         }
@@ -381,7 +381,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
 fn expect_end(cur: &mut Cursor, end: &str) -> Result<(), MeshReadError> {
     match cur.nonblank_line()? {
         Some((_, t)) if t == end => Ok(()),
-        Some((_, t)) => Err(cur.err(format!("expected {end}, found {:?}", &t[..t.len().min(40)]))),
+        Some((_, t)) => Err(cur.err(format!("expected {end}, found {:?}", super::text::clip(t)))),
         None => Err(cur.err(format!("the file ends before {end}"))),
     }
 }
@@ -657,6 +657,17 @@ mod tests {
             read(text.as_bytes()),
             Err(MeshReadError::UnsupportedCell { .. })
         ));
+    }
+
+    /// Fuzz-found (`msh` target): a section line cut at byte 40 inside a
+    /// multi-byte character panicked while building the error message.
+    #[test]
+    fn fuzz_regression_error_message_cut_inside_a_character() {
+        let mut text = "$MeshFormat\n2.2 0 8\n$EndMeshFormat\nx".to_string();
+        text.push_str(&"A".repeat(38));
+        text.push_str("ٳٳ\n");
+        let e = read(text.as_bytes()).unwrap_err();
+        assert!(e.to_string().contains("expected a $Section"), "{e}");
     }
 
     #[test]

@@ -138,3 +138,12 @@ pub(crate) fn parse_f64(tok: &str) -> Option<f64> {
         }
     })
 }
+
+/// At most 40 bytes of `s` for an error message, cut at a character boundary.
+pub(crate) fn clip(s: &str) -> &str {
+    let mut end = s.len().min(40);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    &s[..end]
+}
