@@ -170,51 +170,13 @@ pub(crate) fn closest_point_on_triangles(p: Point, triangles: &[[Point; 3]]) -> 
         .min_by(|a, b| (a - p).norm_squared().total_cmp(&(b - p).norm_squared()))
 }
 
-/// The closest point of triangle abc to p, by the Voronoi regions of its
-/// vertices, edges and face (Ericson, *Real-Time Collision Detection*, 5.1.5).
-/// Hand-written: no dependency of ours offers it, and it is twenty lines.
+/// The closest point of triangle abc to p (Ericson, *Real-Time Collision
+/// Detection*, 5.1.5), through the surface module's implementation.
 pub(crate) fn closest_point_on_triangle(p: Point, a: Point, b: Point, c: Point) -> Point {
-    let ab = b - a;
-    let ac = c - a;
-    let ap = p - a;
-    let d1 = ab.dot(&ap);
-    let d2 = ac.dot(&ap);
-    if d1 <= 0.0 && d2 <= 0.0 {
-        return a;
-    }
-    let bp = p - b;
-    let d3 = ab.dot(&bp);
-    let d4 = ac.dot(&bp);
-    if d3 >= 0.0 && d4 <= d3 {
-        return b;
-    }
-    let vc = d1 * d4 - d3 * d2;
-    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
-        return a + ab * (d1 / (d1 - d3));
-    }
-    let cp = p - c;
-    let d5 = ab.dot(&cp);
-    let d6 = ac.dot(&cp);
-    if d6 >= 0.0 && d5 <= d6 {
-        return c;
-    }
-    let vb = d5 * d2 - d1 * d6;
-    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
-        return a + ac * (d2 / (d2 - d6));
-    }
-    let va = d3 * d6 - d5 * d4;
-    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
-        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
-    }
-    let sum = va + vb + vc;
-    if !is_positive(sum.abs()) {
-        // A degenerate triangle: its closest vertex is as good as any point.
-        return [a, b, c]
-            .into_iter()
-            .min_by(|x, y| (x - p).norm_squared().total_cmp(&(y - p).norm_squared()))
-            .expect("three vertices");
-    }
-    a + ab * (vb / sum) + ac * (vc / sum)
+    Point::from(crate::surface::bvh::closest_on_triangle(
+        &p.coords,
+        &[a.coords, b.coords, c.coords],
+    ))
 }
 
 #[cfg(test)]

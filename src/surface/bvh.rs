@@ -594,8 +594,16 @@ pub fn closest_on_triangle(p: &V3, tri: &[V3; 3]) -> V3 {
     if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
         return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
     }
-    let denom = 1.0 / (va + vb + vc);
-    a + ab * (vb * denom) + ac * (vc * denom)
+    let sum = va + vb + vc;
+    if sum.abs() <= f64::MIN_POSITIVE {
+        // A degenerate triangle (validated surfaces have none, a registered
+        // mesh's boundary may): its closest vertex is as good as any point.
+        return [a, b, c]
+            .into_iter()
+            .min_by(|x, y| (x - p).norm_squared().total_cmp(&(y - p).norm_squared()))
+            .expect("three vertices");
+    }
+    a + ab * (vb / sum) + ac * (vc / sum)
 }
 
 /// Exact (closed) triangle–box overlap by the separating axis theorem

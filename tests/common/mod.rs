@@ -147,100 +147,13 @@ pub fn text(value: impl Into<String>) -> Part {
 /// An icosphere: the icosahedron subdivided `levels` times, projected on the
 /// sphere; closed, manifold, triangles counter-clockwise seen from outside.
 pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut vertices: Vec<[f64; 3]> = vec![
-        [-1.0, t, 0.0],
-        [1.0, t, 0.0],
-        [-1.0, -t, 0.0],
-        [1.0, -t, 0.0],
-        [0.0, -1.0, t],
-        [0.0, 1.0, t],
-        [0.0, -1.0, -t],
-        [0.0, 1.0, -t],
-        [t, 0.0, -1.0],
-        [t, 0.0, 1.0],
-        [-t, 0.0, -1.0],
-        [-t, 0.0, 1.0],
-    ];
-    let mut triangles: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    let normalise = |v: [f64; 3]| {
-        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        [v[0] / n, v[1] / n, v[2] / n]
-    };
-    for v in &mut vertices {
-        *v = normalise(*v);
-    }
-    for _ in 0..levels {
-        let mut midpoints = std::collections::HashMap::new();
-        let mut next = Vec::with_capacity(triangles.len() * 4);
-        for [a, b, c] in triangles {
-            let mut mid = |i: u32, j: u32| -> u32 {
-                *midpoints.entry((i.min(j), i.max(j))).or_insert_with(|| {
-                    let (p, q) = (vertices[i as usize], vertices[j as usize]);
-                    vertices.push(normalise([
-                        (p[0] + q[0]) / 2.0,
-                        (p[1] + q[1]) / 2.0,
-                        (p[2] + q[2]) / 2.0,
-                    ]));
-                    (vertices.len() - 1) as u32
-                })
-            };
-            let (ab, bc, ca) = (mid(a, b), mid(b, c), mid(c, a));
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        triangles = next;
-    }
-    // Orientation check: the enclosed signed volume is positive when every
-    // triangle winds counter-clockwise seen from outside.
-    let volume: f64 = triangles
-        .iter()
-        .map(|&[a, b, c]| {
-            let (p, q, r) = (
-                vertices[a as usize],
-                vertices[b as usize],
-                vertices[c as usize],
-            );
-            p[0] * (q[1] * r[2] - q[2] * r[1]) - p[1] * (q[0] * r[2] - q[2] * r[0])
-                + p[2] * (q[0] * r[1] - q[1] * r[0])
-        })
-        .sum();
-    if volume < 0.0 {
-        for t in &mut triangles {
-            t.swap(1, 2);
-        }
-    }
-    let vertices = vertices
-        .into_iter()
-        .map(|v| {
-            [
-                centre[0] + radius * v[0],
-                centre[1] + radius * v[1],
-                centre[2] + radius * v[2],
-            ]
-        })
-        .collect();
-    (vertices, triangles)
+    let surface = roimesh::surface::shapes::icosphere(
+        roimesh::Point::new(centre[0], centre[1], centre[2]),
+        radius,
+        levels,
+    );
+    let vertices = surface.vertices.iter().map(|p| [p.x, p.y, p.z]).collect();
+    (vertices, surface.triangles)
 }
 
 /// A surface as OFF text.
