@@ -93,7 +93,7 @@ fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads:
             .expect("meshing the cortex");
         let seconds = start.elapsed().as_secs_f64();
         let cpu = cpu_seconds() - cpu;
-        if best.as_ref().map_or(true, |b| seconds < b.seconds) {
+        if best.as_ref().is_none_or(|b| seconds < b.seconds) {
             best = Some(Run {
                 nodes: out.report.nodes,
                 cells: out.report.elements,
@@ -134,7 +134,7 @@ fn memory_run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize) {
     let progress = Progress::new(
         move |stage, _| {
             let mut l = sink.lock().unwrap();
-            if l.last().map_or(true, |(s, _)| s != stage) {
+            if l.last().is_none_or(|(s, _)| s != stage) {
                 l.push((stage.to_string(), rss_mb("VmRSS:")));
             }
         },

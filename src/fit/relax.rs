@@ -209,7 +209,7 @@ pub fn relax(
     for (c, cell) in mesh.cells.iter().enumerate() {
         let before = tets.len();
         model_tets(cell, &mut tets);
-        tet_cell.extend(std::iter::repeat(c as u32).take(tets.len() - before));
+        tet_cell.extend(std::iter::repeat_n(c as u32, tets.len() - before));
     }
     // Node → model tetrahedra, in tetrahedron order.
     let mut node_tets: Vec<Vec<u32>> = vec![Vec::new(); n];

@@ -298,7 +298,7 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
         for candidate in candidates {
             let Some(p) = place(candidate) else { continue };
             let q = evaluate(mesh, p);
-            if q > current_q + 1e-12 && best.map_or(true, |(_, bq)| q > bq) {
+            if q > current_q + 1e-12 && best.is_none_or(|(_, bq)| q > bq) {
                 best = Some((p, q));
             }
         }

@@ -441,7 +441,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         let find = |sec: Section, name: Option<&str>| {
             arrays
                 .iter()
-                .find(|a| a.piece == p && a.section == sec && name.map_or(true, |n| a.name == n))
+                .find(|a| a.piece == p && a.section == sec && name.is_none_or(|n| a.name == n))
         };
         let decode = |a: &ArrayDesc| decode_array(a, bytes, appended, info);
         let base = points.len() as u64;
@@ -658,7 +658,7 @@ fn decode_array(
             }
         }
     };
-    if raw.len() % size != 0 {
+    if !raw.len().is_multiple_of(size) {
         return Err(syntax(
             a.at,
             format!(

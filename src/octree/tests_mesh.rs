@@ -88,7 +88,7 @@ fn check_conforming(a: &Assembled, name: &str) -> (usize, usize) {
                 .zip(weights)
                 .map(|(p, w)| u64::from(p[axis]) * w)
                 .sum();
-            if s % denom != 0 {
+            if !s.is_multiple_of(denom) {
                 return None;
             }
             q[axis] = (s / denom) as u32;

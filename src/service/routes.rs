@@ -3,7 +3,8 @@
 
 use super::auth::Tenant;
 use super::error::ApiError;
-use super::executor::MeshFormat;
+use super::executor::{JobExecutor, MeshFormat};
+use super::files::DataDir;
 use super::jobs::{self, job_view, now_ms, JobSpec};
 use super::metrics::Snapshot;
 use super::store::{JobRecord, JobStatus, ListQuery, NewJob};
@@ -285,22 +286,14 @@ async fn submit_mesh(
         }
         Body2::Json(bytes) => jobs::mesh_from_json(&bytes, max_budget)?,
     };
-    let _permit = state
-        .check_permits
-        .acquire()
-        .await
-        .map_err(ApiError::internal)?;
-    let id = Uuid::new_v4();
-    let task_state = state.clone();
-    let spec = run_blocking(move || {
-        jobs::check_mesh(task_state.executor.as_ref(), &submission)?;
-        jobs::persist_mesh(&task_state.data, id, &submission).map_err(|e| {
-            let _ = task_state.data.remove_job(id);
-            ApiError::internal(format_args!("cannot persist the inputs of job {id}: {e}"))
-        })
-    })
-    .await??;
-    accept(&state, &tenant, id, spec).await
+    check_and_accept(
+        state,
+        &tenant,
+        submission,
+        |executor, submission| jobs::check_mesh(executor, submission).map(drop),
+        jobs::persist_mesh,
+    )
+    .await
 }
 
 async fn submit_repair(
@@ -317,6 +310,26 @@ async fn submit_repair(
         }
         Body2::Json(bytes) => jobs::repair_from_json(&bytes)?,
     };
+    check_and_accept(
+        state,
+        &tenant,
+        submission,
+        |executor, submission| jobs::check_repair(executor, submission).map(drop),
+        jobs::persist_repair,
+    )
+    .await
+}
+
+/// What every submission does once parsed: the fast checks and the writing of
+/// its inputs, both off the async threads and bounded by the check permits,
+/// then the 202. Inputs that could not be written leave no job behind.
+async fn check_and_accept<S: Send + 'static>(
+    state: AppState,
+    tenant: &Tenant,
+    submission: S,
+    check: fn(&dyn JobExecutor, &S) -> Result<(), ApiError>,
+    persist: fn(&DataDir, Uuid, &S) -> std::io::Result<JobSpec>,
+) -> Result<Response, ApiError> {
     let _permit = state
         .check_permits
         .acquire()
@@ -325,14 +338,14 @@ async fn submit_repair(
     let id = Uuid::new_v4();
     let task_state = state.clone();
     let spec = run_blocking(move || {
-        jobs::check_repair(task_state.executor.as_ref(), &submission)?;
-        jobs::persist_repair(&task_state.data, id, &submission).map_err(|e| {
+        check(task_state.executor.as_ref(), &submission)?;
+        persist(&task_state.data, id, &submission).map_err(|e| {
             let _ = task_state.data.remove_job(id);
             ApiError::internal(format_args!("cannot persist the inputs of job {id}: {e}"))
         })
     })
     .await??;
-    accept(&state, &tenant, id, spec).await
+    accept(&state, tenant, id, spec).await
 }
 
 // ---------------------------------------------------------------- reading jobs
@@ -609,7 +622,7 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshForma
             other => MeshFormat::from_media_type(other),
         };
         if let Some(f) = candidate {
-            if best.map_or(true, |(bq, _)| q > bq) {
+            if best.is_none_or(|(bq, _)| q > bq) {
                 best = Some((q, f));
             }
         }

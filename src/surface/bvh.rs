@@ -326,7 +326,7 @@ impl Bvh {
                 let first = node.first_or_right as usize;
                 for slot in first..first + node.count as usize {
                     if let Some(hit) = ray_triangle(&o, dir, &self.corners[slot]) {
-                        if hit.t > 0.0 && best.map_or(true, |(t, _)| hit.t < t) {
+                        if hit.t > 0.0 && best.is_none_or(|(t, _)| hit.t < t) {
                             best = Some((hit.t, self.original[slot]));
                         }
                     }

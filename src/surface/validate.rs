@@ -137,7 +137,7 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
     let depth = nesting_depth(&vertices, &triangles, &component, components, &volumes);
     let mut flip = vec![false; components];
     for c in 0..components {
-        let want_positive = depth[c] % 2 == 0;
+        let want_positive = depth[c].is_multiple_of(2);
         flip[c] = (volumes[c] > 0.0) != want_positive;
     }
     for (t, tri) in triangles.iter_mut().enumerate() {

@@ -464,7 +464,7 @@ impl State<'_> {
                         .collect()
                 })
                 .unwrap_or_default();
-            if best.as_ref().map_or(true, |b| fitting.len() < b.len()) {
+            if best.as_ref().is_none_or(|b| fitting.len() < b.len()) {
                 let empty = fitting.is_empty();
                 best = Some(fitting);
                 if empty {
