@@ -19,13 +19,6 @@ struct Floor {
     max_tet_aspect_ratio: f64,
 }
 
-fn floor_of(f: &Floor) -> Floor {
-    Floor {
-        min_scaled_jacobian: f.min_scaled_jacobian,
-        max_tet_aspect_ratio: f.max_tet_aspect_ratio,
-    }
-}
-
 const TARGET: Floor = Floor {
     min_scaled_jacobian: 0.2,
     max_tet_aspect_ratio: 20.0,
@@ -54,6 +47,22 @@ fn fit_and_check(
     let (mesh, report) = fit_to_surface(mesh, &shape.surface, &options, &Progress::silent())
         .unwrap_or_else(|e| panic!("{strategy:?} on {nodes} nodes failed: {e}"));
     let summary = serde_json::to_string(&report).unwrap();
+    let min_sj = report
+        .after
+        .iter()
+        .map(|k| k.min_scaled_jacobian)
+        .fold(f64::INFINITY, f64::min);
+    let worst_tet_arc = report
+        .after
+        .iter()
+        .filter(|k| k.kind == crate::mesh::CellKind::Tetrahedron)
+        .map(|k| k.worst_aspect_ratio)
+        .fold(1.0, f64::max);
+    // Shown with --nocapture: the figures the floors below were set from.
+    eprintln!(
+        "fit {strategy:?}: {} nodes, min scaled Jacobian {min_sj:.4}, worst tet ARC {worst_tet_arc:.2}, Hausdorff {:.4}, volume {:+.4}, {:.2} s",
+        report.nodes, report.hausdorff_relative, report.volume_error, report.seconds
+    );
     // Conforming: no face used more than twice, the boundary closed.
     let uses = mesh.face_use();
     assert!(uses.values().all(|&u| u <= 2), "a face is used three times");
@@ -111,12 +120,8 @@ fn damped_projection_fits_a_sphere_grid() {
         1.0 / 13.0,
         FitStrategy::DampedProjection,
         Some(SMOOTH),
-        // Measured 0.199 with the current surface BVH (0.207 with the
-        // previous one): at the target's edge, not safely above it.
-        Floor {
-            min_scaled_jacobian: 0.19,
-            ..TARGET
-        },
+        // Measured 0.242.
+        TARGET,
     );
     assert!(report.nodes > 10_000);
 }
@@ -124,17 +129,13 @@ fn damped_projection_fits_a_sphere_grid() {
 #[test]
 fn damped_projection_fits_a_torus() {
     let shape = testing::torus(centre(), 1.0, 0.4, 96);
-    // Measured 0.1997: just short of the target.
-    let floor = Floor {
-        min_scaled_jacobian: 0.19,
-        ..TARGET
-    };
+    // Measured 0.224.
     fit_and_check(
         &shape,
         0.07,
         FitStrategy::DampedProjection,
         Some(SMOOTH),
-        floor,
+        TARGET,
     );
 }
 
@@ -205,12 +206,8 @@ fn damped_projection_fits_a_thin_tilted_plate() {
     // 2.7 cells thick; sharp edges, so no smooth-shape limits, but every
     // boundary node on it and the mesh valid.
     let shape = testing::plate(centre(), Vector3::new(1.0, 0.7, 0.06), 0.3, 0.2, 8);
-    // Measured 0.158: tetrahedra along the sharp edges stay below the target.
-    let floor = Floor {
-        min_scaled_jacobian: 0.15,
-        ..TARGET
-    };
-    let report = fit_and_check(&shape, 0.045, FitStrategy::DampedProjection, None, floor);
+    // Measured 0.210.
+    let report = fit_and_check(&shape, 0.045, FitStrategy::DampedProjection, None, TARGET);
     assert!(report.hausdorff_relative <= 0.03, "{report:?}");
     assert!(report.volume_error.abs() <= 0.06, "{report:?}");
 }
@@ -219,10 +216,10 @@ fn damped_projection_fits_a_thin_tilted_plate() {
 fn damped_projection_fits_a_folded_phantom() {
     let shape = testing::folded_phantom(centre(), 1.0);
     // Valid, on the surface, within 1% / 3%, but the folds leave slivers the
-    // quality stage does not lift yet (measured: scaled Jacobian 0.006, ARC 98).
+    // quality stage does not lift yet (measured: scaled Jacobian 0.014, ARC 48.7).
     let floor = Floor {
-        min_scaled_jacobian: 0.005,
-        max_tet_aspect_ratio: 100.0,
+        min_scaled_jacobian: 0.01,
+        max_tet_aspect_ratio: 60.0,
     };
     fit_and_check(
         &shape,
@@ -236,13 +233,9 @@ fn damped_projection_fits_a_folded_phantom() {
 #[test]
 fn projection_and_relaxation_give_valid_meshes_too() {
     let shape = testing::sphere(centre(), 1.0);
-    // Measured 0.185 after direct projection: short of the target.
-    let floor = Floor {
-        min_scaled_jacobian: 0.18,
-        ..TARGET
-    };
+    // Measured 0.241 (relaxation) and 0.231 (projection).
     for strategy in [FitStrategy::Relaxation, FitStrategy::Projection] {
-        let report = fit_and_check(&shape, 0.1, strategy, Some(SMOOTH), floor_of(&floor));
+        let report = fit_and_check(&shape, 0.1, strategy, Some(SMOOTH), TARGET);
         if strategy == FitStrategy::Relaxation {
             let stats = report.relaxation.expect("relaxation statistics");
             assert_eq!(stats.steps, FitOptions::default().max_steps);

@@ -9,8 +9,10 @@
 //! cell (negative) is untangled first and then improved; for tetrahedra the
 //! aspect ratio coefficient enters as well. Boundary nodes slide: every
 //! candidate is put back onto Ω_s by its closest point, so the boundary stays
-//! on the surface. Nodes are visited one after the other (Gauss-Seidel), worst
-//! first, so the result does not depend on the thread count.
+//! on the surface. Each sweep colours the nodes to move so that no two of one
+//! colour share a cell (greedy, worst first, in a fixed order); the nodes of a
+//! colour are independent, so they are relocated in parallel from the same
+//! positions and the result does not depend on the thread count.
 
 use super::measure::{
     pyramid_signed_scaled_jacobian, scaled_jacobian, tet_scaled_jacobian_and_aspect_ratio,
@@ -26,6 +28,10 @@ use serde::Serialize;
 
 /// Laplacian passes over the inner nodes near poor cells before optimising.
 const LAPLACIAN_PASSES: usize = 4;
+
+/// How sharply the soft minimum of the relocation follows the minimum: cells
+/// more than about 1/SHARPNESS above the worst hardly count.
+const SOFT_MIN_SHARPNESS: f64 = 30.0;
 
 /// What the quality stage did.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -181,14 +187,39 @@ pub fn improve(
                 .map(|&c| q[c as usize])
                 .fold(f64::INFINITY, f64::min)
         };
-        active.sort_by(|&a, &b| {
-            local_worst(a, &quality)
-                .total_cmp(&local_worst(b, &quality))
-                .then(a.cmp(&b))
-        });
-        for &v in &active {
-            if relocate(mesh, &ctx, v, &mut quality) {
-                outcome.relocations += 1;
+        let mut keyed: Vec<(f64, u32)> = active
+            .iter()
+            .map(|&v| (local_worst(v, &quality), v))
+            .collect();
+        keyed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let ordered: Vec<u32> = keyed.into_iter().map(|(_, v)| v).collect();
+        for class in independent_classes(mesh, &ctx.node_cells, &ordered) {
+            let moves: Vec<(u32, Point)> = class
+                .par_iter()
+                .filter_map(|&v| relocation(mesh, &ctx, v).map(|p| (v, p)))
+                .collect();
+            for &(v, p) in &moves {
+                mesh.points[v as usize] = p;
+            }
+            outcome.relocations += moves.len();
+            let touched: Vec<u32> = {
+                let mut t: Vec<u32> = moves
+                    .iter()
+                    .flat_map(|&(v, _)| ctx.node_cells.of(v).iter().copied())
+                    .collect();
+                t.sort_unstable();
+                t.dedup();
+                t
+            };
+            let updated: Vec<f64> = touched
+                .par_iter()
+                .map(|&c| {
+                    let cell = &mesh.cells[c as usize];
+                    cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+                })
+                .collect();
+            for (&c, q) in touched.iter().zip(updated) {
+                quality[c as usize] = q;
             }
         }
         let state = (
@@ -211,29 +242,81 @@ pub fn improve(
     Ok(outcome)
 }
 
-/// Moves node `v` to the best candidate position, if one raises the minimum
-/// quality of its cells; updates `quality` for those cells.
-fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -> bool {
+/// Splits `ordered` into classes of nodes no two of which share a cell,
+/// greedily in the given order (each node takes the first class none of its
+/// cell-mates is in), so the classes are the same for any thread count.
+fn independent_classes(
+    mesh: &VolumeMesh,
+    node_cells: &NodeCells,
+    ordered: &[u32],
+) -> Vec<Vec<u32>> {
+    let mut colour = vec![u32::MAX; mesh.points.len()];
+    let mut classes: Vec<Vec<u32>> = Vec::new();
+    let mut taken: Vec<bool> = Vec::new();
+    for &v in ordered {
+        taken.clear();
+        taken.resize(classes.len() + 1, false);
+        for &c in node_cells.of(v) {
+            for &w in mesh.cells[c as usize].nodes() {
+                let k = colour[w as usize];
+                if k != u32::MAX {
+                    taken[k as usize] = true;
+                }
+            }
+        }
+        let k = taken
+            .iter()
+            .position(|&t| !t)
+            .expect("one class more than exist is free");
+        if k == classes.len() {
+            classes.push(Vec::new());
+        }
+        colour[v as usize] = k as u32;
+        classes[k].push(v);
+    }
+    classes
+}
+
+/// The best candidate position for node `v`, if one raises the minimum
+/// quality of its cells. Reads the mesh only, so independent nodes can be
+/// relocated at the same time.
+fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
     let cells = ctx.node_cells.of(v);
     let vi = v as usize;
     let options = ctx.options;
-    let evaluate = |mesh: &mut VolumeMesh, pos: Point| -> f64 {
-        let saved = mesh.points[vi];
-        mesh.points[vi] = pos;
-        let q = cells
+    // (the minimum quality of the cells, its soft minimum): the line search
+    // follows the gradient of the soft minimum, which blends every nearly
+    // worst cell, because the gradient of the minimum itself sees only the
+    // worst one and zig-zags between two cells that are worst by turns.
+    let evaluate = |pos: Point| -> (f64, f64) {
+        let mut q = [0.0f64; 64];
+        let mut n = 0;
+        let mut min = f64::INFINITY;
+        for &c in cells {
+            let cell = &mesh.cells[c as usize];
+            let mut cp = mesh.cell_points(cell);
+            for (slot, &node) in cp.points_mut().iter_mut().zip(cell.nodes()) {
+                if node == v {
+                    *slot = pos;
+                }
+            }
+            let value = cell_quality(cell.kind, cp.points(), options);
+            min = min.min(value);
+            if n < q.len() {
+                q[n] = value;
+                n += 1;
+            }
+        }
+        let sum: f64 = q[..n]
             .iter()
-            .map(|&c| {
-                let cell = &mesh.cells[c as usize];
-                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            })
-            .fold(f64::INFINITY, f64::min);
-        mesh.points[vi] = saved;
-        q
+            .map(|&x| (-SOFT_MIN_SHARPNESS * (x - min)).exp())
+            .sum();
+        (min, min - sum.ln() / SOFT_MIN_SHARPNESS)
     };
     let start = mesh.points[vi];
     let neighbours = &ctx.neighbours[vi];
     if neighbours.is_empty() {
-        return false;
+        return None;
     }
     let scale = neighbours
         .iter()
@@ -241,7 +324,7 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
         .sum::<f64>()
         / neighbours.len() as f64;
     if scale <= 0.0 {
-        return false;
+        return None;
     }
     let sliding = ctx.on_boundary[vi];
     // A boundary candidate goes back onto Ω_s; one that lands far away has
@@ -254,7 +337,7 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
         ((c.point - start).norm() <= 2.0 * scale).then_some(c.point)
     };
     let mut current = start;
-    let mut current_q = evaluate(mesh, current);
+    let mut current_q = evaluate(current);
     let mut moved = false;
     for _ in 0..2 {
         let mut candidates: Vec<Point> = Vec::with_capacity(12);
@@ -277,7 +360,7 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
             let mut step = Vector3::zeros();
             step[axis] = eps;
             gradient[axis] =
-                (evaluate(mesh, current + step) - evaluate(mesh, current - step)) / (2.0 * eps);
+                (evaluate(current + step).1 - evaluate(current - step).1) / (2.0 * eps);
         }
         if sliding {
             if let Some(c) = ctx.query.closest_point(&current) {
@@ -294,11 +377,16 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
                 step *= 0.5;
             }
         }
-        let mut best: Option<(Point, f64)> = None;
+        // A move never lowers the minimum of the cells around the node (so
+        // the mesh minimum never falls) and must raise the soft minimum.
+        let mut best: Option<(Point, (f64, f64))> = None;
         for candidate in candidates {
             let Some(p) = place(candidate) else { continue };
-            let q = evaluate(mesh, p);
-            if q > current_q + 1e-12 && best.is_none_or(|(_, bq)| q > bq) {
+            let q = evaluate(p);
+            if q.0 >= current_q.0
+                && q.1 > current_q.1 + 1e-9
+                && best.is_none_or(|(_, bq)| q.1 > bq.1)
+            {
                 best = Some((p, q));
             }
         }
@@ -311,12 +399,5 @@ fn relocate(mesh: &mut VolumeMesh, ctx: &Context, v: u32, quality: &mut [f64]) -
             None => break,
         }
     }
-    if moved {
-        mesh.points[vi] = current;
-        for &c in cells {
-            let cell = &mesh.cells[c as usize];
-            quality[c as usize] = cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
-        }
-    }
-    moved
+    moved.then_some(current)
 }
