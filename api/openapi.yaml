@@ -560,6 +560,68 @@ components:
           type: boolean
           default: false
           description: Use the smallest enclosing cube as the octree root.
+        fit:
+          description: >-
+            The surface fitting after the transitions (thesis 3.3.7); `{}` for the defaults.
+            Omitted or `null`: not fitted (the octree mesh, its boundary a staircase around the
+            surface). The node budget holds for the fitted mesh. A fit that would leave an
+            inverted cell fails the job (code meshing_failed).
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/FitOptions'
+    FitOptions:
+      type: object
+      additionalProperties: false
+      properties:
+        strategy:
+          type: string
+          enum: [relaxation, projection, damped_projection]
+          default: relaxation
+          description: >-
+            relaxation: algorithm 3 (linear elastic tetrahedra, boundary driven in steps);
+            projection: boundary nodes to their closest point (figure 3.22); damped_projection:
+            5.2.2, inner rings follow part of the outer ring's displacement.
+        keep_roi_nodes_in_roi:
+          type: boolean
+          default: false
+          description: Inner nodes whose cells are all RoI cells do not follow the boundary.
+        max_steps:
+          type: integer
+          minimum: 1
+          maximum: 1000
+          default: 5
+          description: Relaxation, MAX_STEP.
+        max_stiffness_factor:
+          type: number
+          minimum: 1
+          default: 64
+          description: Relaxation, the cap on an element's stiffness as a multiple of the initial one.
+        damping:
+          type: number
+          minimum: 0
+          maximum: 1
+          default: 0.5
+        damping_rings:
+          type: integer
+          minimum: 0
+          maximum: 64
+          default: 3
+        min_scaled_jacobian:
+          type: number
+          exclusiveMinimum: -1
+          exclusiveMaximum: 1
+          default: 0.25
+          description: The quality stage's target scaled Jacobian.
+        max_aspect_ratio:
+          type: number
+          minimum: 1
+          default: 16
+          description: The quality stage's target tetrahedron aspect ratio coefficient.
+        max_quality_sweeps:
+          type: integer
+          minimum: 0
+          maximum: 10000
+          default: 60
     MeshSubmission:
       type: object
       required: [surface, node_budget]

@@ -50,6 +50,14 @@ enum Command {
         /// Use the smallest enclosing cube as the octree root.
         #[arg(long)]
         cube_root: bool,
+        /// Fit the boundary to the surface (thesis 3.3.7) with this strategy:
+        /// relaxation, projection or damped_projection. Without it the octree
+        /// mesh is written as the templates leave it.
+        #[arg(long)]
+        fit_strategy: Option<String>,
+        /// With --fit-strategy: keep the nodes of the RoI inside it (double registration).
+        #[arg(long, requires = "fit_strategy")]
+        keep_roi_nodes_in_roi: bool,
     },
     /// Repair a registered volume mesh (thesis 3.2): every cell valid, then every
     /// Jacobian ratio below the threshold; writes the mesh and a JSON report.
@@ -94,16 +102,21 @@ fn main() -> ExitCode {
             report,
             background_level,
             cube_root,
-        } => mesh(MeshArgs {
-            surface,
-            rois,
-            node_budget,
-            output,
-            report,
-            options: roimesh::pipeline::MeshOptions {
-                background_level,
-                cube_root,
-            },
+            fit_strategy,
+            keep_roi_nodes_in_roi,
+        } => fit_options(fit_strategy.as_deref(), keep_roi_nodes_in_roi).and_then(|fit| {
+            mesh(MeshArgs {
+                surface,
+                rois,
+                node_budget,
+                output,
+                report,
+                options: roimesh::pipeline::MeshOptions {
+                    background_level,
+                    cube_root,
+                    fit,
+                },
+            })
         }),
         Command::Repair {
             input,
@@ -139,6 +152,24 @@ fn quality(path: &std::path::Path, threshold: f64) -> Result<(), String> {
     let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
     println!("{json}");
     Ok(())
+}
+
+/// The fitting options of `roimesh mesh` (`None`: no fitting).
+fn fit_options(
+    strategy: Option<&str>,
+    keep_roi_nodes_in_roi: bool,
+) -> Result<Option<roimesh::fit::FitOptions>, String> {
+    let Some(strategy) = strategy else {
+        return Ok(None);
+    };
+    let strategy = roimesh::fit::FitStrategy::from_name(strategy).ok_or_else(|| {
+        format!("--fit-strategy {strategy}: use relaxation, projection or damped_projection")
+    })?;
+    Ok(Some(roimesh::fit::FitOptions {
+        strategy,
+        keep_roi_nodes_in_roi,
+        ..roimesh::fit::FitOptions::default()
+    }))
 }
 
 struct MeshArgs {

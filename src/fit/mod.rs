@@ -38,7 +38,7 @@ use std::time::Instant;
 
 /// How the boundary nodes reach Ω_s and what the inner nodes do meanwhile.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum FitStrategy {
     /// Boundary nodes jump to their closest point; inner nodes stay (figure 3.22).
     Projection,
@@ -52,6 +52,28 @@ pub enum FitStrategy {
     /// 5.2.2: projection, with each ring of inner nodes following a fraction
     /// of the mean displacement of the ring outside it.
     DampedProjection,
+}
+
+impl FitStrategy {
+    /// The name used in JSON and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            FitStrategy::Projection => "projection",
+            FitStrategy::Relaxation => "relaxation",
+            FitStrategy::DampedProjection => "damped_projection",
+        }
+    }
+
+    /// The strategy of a name given by [`FitStrategy::name`].
+    pub fn from_name(name: &str) -> Option<FitStrategy> {
+        [
+            FitStrategy::Projection,
+            FitStrategy::Relaxation,
+            FitStrategy::DampedProjection,
+        ]
+        .into_iter()
+        .find(|s| s.name() == name)
+    }
 }
 
 /// Options of the fitting stage; every field has a default.
@@ -109,26 +131,79 @@ pub fn fit_to_surface(
 /// The fitting stage (module comment) with the caller's closest-point index
 /// over `surface`.
 pub fn fit_to_surface_with(
-    mut mesh: VolumeMesh,
+    mesh: VolumeMesh,
     surface: &TriangleSurface,
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
 ) -> Result<(VolumeMesh, FitReport), PipelineError> {
     let started = Instant::now();
+    let prepared = prepare(mesh)?;
+    fit_prepared(prepared, surface, query, options, progress, started)
+}
+
+/// A mesh after the boundary preparation (step 1), ready to be fitted.
+///
+/// The preparation is the only step that adds nodes, so a caller with a node
+/// budget prepares, counts [`Prepared::nodes`], and fits only a mesh that keeps
+/// the budget.
+#[derive(Clone, Debug)]
+pub struct Prepared {
+    mesh: VolumeMesh,
+    before: Vec<KindStats>,
+    split: split::SplitCounts,
+}
+
+impl Prepared {
+    /// The nodes of the fitted mesh: fitting moves nodes but adds none after
+    /// the preparation.
+    pub fn nodes(&self) -> usize {
+        self.mesh.points.len()
+    }
+
+    /// The nodes the preparation added (cell and face centres).
+    pub fn added_nodes(&self) -> usize {
+        self.split.centre_nodes + self.split.face_centre_nodes
+    }
+}
+
+/// Step 1 of the stage: checks the mesh and splits the cells that will move
+/// into tetrahedra (see [`split`]).
+pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, PipelineError> {
     mesh.check_topology()
         .map_err(|e| PipelineError::InvalidMesh(e.to_string()))?;
+    let before = report::kind_stats(&mesh);
+    mesh.mark_boundary();
+    let to_split = split::cells_on_boundary(&mesh);
+    let split = split::split_cells(&mut mesh, &to_split);
+    Ok(Prepared {
+        mesh,
+        before,
+        split,
+    })
+}
+
+/// Steps 2–5 of the stage on a prepared mesh; `started` is when the stage
+/// began (the report's time includes the preparation).
+pub fn fit_prepared(
+    prepared: Prepared,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    started: Instant,
+) -> Result<(VolumeMesh, FitReport), PipelineError> {
+    let Prepared {
+        mut mesh,
+        before,
+        split: split_counts,
+    } = prepared;
     if surface.triangles.is_empty() {
         return Err(PipelineError::InvalidSurface(
             "the surface to fit has no triangles".into(),
         ));
     }
     check_options(options)?;
-    progress.report("fit", 0.0)?;
-    let before = report::kind_stats(&mesh);
-    mesh.mark_boundary();
-    let to_split = split::cells_on_boundary(&mesh);
-    let split_counts = split::split_cells(&mut mesh, &to_split);
     progress.report("fit", 0.1)?;
 
     let targets = project_boundary(&mesh, query)?;
@@ -154,6 +229,7 @@ pub fn fit_to_surface_with(
         )?),
     };
     progress.report("fit", 0.6)?;
+    let cleared_inner_nodes = clear_inner_nodes(&mut mesh, surface, query);
     let after_strategy = report::kind_stats(&mesh);
 
     let t_strategy = started.elapsed().as_secs_f64();
@@ -203,6 +279,7 @@ pub fn fit_to_surface_with(
             quality,
             relaxation: strategy_stats,
             repair: repair_report,
+            cleared_inner_nodes,
             seconds: started.elapsed().as_secs_f64(),
             options,
         },
@@ -211,7 +288,8 @@ pub fn fit_to_surface_with(
     Ok((mesh, fit_report))
 }
 
-fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
+/// Refuses options out of range, naming the field.
+pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
     let bad = |field: &str, why: &str| {
         Err(PipelineError::Failed(format!(
             "invalid fitting option {field}: {why}"
@@ -252,6 +330,61 @@ pub fn project_boundary(
                 .ok_or_else(|| PipelineError::InvalidSurface("the surface is empty".into()))
         })
         .collect()
+}
+
+/// How deep inside Ω_s an inner node must lie after the strategy, as a share
+/// of its mean edge length.
+const INNER_CLEARANCE: f64 = 0.25;
+
+/// Moves every inner node that the boundary's move left outside Ω_s, or
+/// closer to it than [`INNER_CLEARANCE`] of its edges, to that depth along
+/// the inward normal at its closest point; returns how many moved.
+///
+/// The octree keeps every cell that meets Ω_s, so an inner node can lie
+/// anywhere in the boundary layer: a hair inside Ω_s, or outside it where the
+/// layer is two cells thick. Once the boundary lies on Ω_s such a node is
+/// flush with the boundary faces of its cells, or beyond them, and those
+/// cells are flat or inverted in a way moving the node by its neighbours
+/// (the quality stage) undoes only slowly, if at all. All moves are computed
+/// from the same positions, so the result does not depend on the thread count.
+pub fn clear_inner_nodes(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+) -> usize {
+    mesh.mark_boundary();
+    let boundary = mesh.boundary_mask();
+    let neighbours = node_neighbours(mesh);
+    let moves: Vec<(usize, crate::mesh::Point)> = (0..mesh.points.len())
+        .into_par_iter()
+        .filter(|&v| !boundary[v] && !neighbours[v].is_empty())
+        .filter_map(|v| {
+            let p = mesh.points[v];
+            let edge = neighbours[v]
+                .iter()
+                .map(|&w| (mesh.points[w as usize] - p).norm())
+                .sum::<f64>()
+                / neighbours[v].len() as f64;
+            let depth = INNER_CLEARANCE * edge;
+            let closest = query.closest_point(&p)?;
+            let inside = query.contains(&p);
+            if inside && closest.distance >= depth {
+                return None;
+            }
+            // Inward: away from the closest point when clearly inside, else
+            // against the outward normal of the closest triangle.
+            let inward = if inside && closest.distance > 1e-3 * edge {
+                (p - closest.point) / closest.distance
+            } else {
+                -query::triangle_normal(&surface.triangle(closest.triangle))
+            };
+            (inward.norm() > 0.5).then(|| (v, closest.point + inward * depth))
+        })
+        .collect();
+    for &(v, p) in &moves {
+        mesh.points[v] = p;
+    }
+    moves.len()
 }
 
 /// Inner nodes all of whose cells are RoI cells.

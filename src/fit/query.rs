@@ -21,6 +21,8 @@ pub struct ClosestPoint {
 pub trait SurfaceQuery: Sync {
     /// The closest point of the surface to `p`; `None` only for an empty surface.
     fn closest_point(&self, p: &Point) -> Option<ClosestPoint>;
+    /// Whether `p` lies inside the closed surface.
+    fn contains(&self, p: &Point) -> bool;
 }
 
 impl SurfaceQuery for Bvh {
@@ -32,6 +34,10 @@ impl SurfaceQuery for Bvh {
             triangle: triangle as usize,
             distance,
         })
+    }
+
+    fn contains(&self, p: &Point) -> bool {
+        Bvh::contains(self, p)
     }
 }
 

@@ -27,7 +27,7 @@ use crate::mesh::{Cell, CellKind, Point, VolumeMesh};
 use crate::pipeline::{PipelineError, Progress};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 const POISSON: f64 = 0.3;
 /// Redos allowed per step before the stiffness changes are accepted as they are.
@@ -36,7 +36,7 @@ const CG_TOLERANCE: f64 = 1e-8;
 const CG_MAX_ITERATIONS: usize = 5000;
 
 /// What the relaxation did.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RelaxationStats {
     pub steps: usize,
     pub redone_steps: usize,

@@ -12,10 +12,10 @@ use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// One row of the per-type table (thesis tables 4.10–4.13).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct KindStats {
     pub kind: CellKind,
     pub count: usize,
@@ -28,7 +28,7 @@ pub struct KindStats {
 }
 
 /// One direction of the surface distance.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SurfaceDistance {
     pub max: f64,
     pub mean: f64,
@@ -37,7 +37,7 @@ pub struct SurfaceDistance {
     pub mean_relative: f64,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FitReport {
     pub strategy: FitStrategy,
     pub split: SplitCounts,
@@ -64,6 +64,9 @@ pub struct FitReport {
     pub relaxation: Option<RelaxationStats>,
     /// When the quality stage left inverted cells: what `crate::repair` did with them.
     pub repair: Option<crate::repair::RepairReport>,
+    /// Inner nodes moved inwards because the boundary's move left them
+    /// outside Ω_s or flush with it.
+    pub cleared_inner_nodes: usize,
     /// The targets of the quality stage and whether every cell reached them.
     pub target_min_scaled_jacobian: f64,
     pub target_max_aspect_ratio: f64,
@@ -79,6 +82,7 @@ pub(crate) struct Inputs<'a> {
     pub quality: QualityOutcome,
     pub relaxation: Option<RelaxationStats>,
     pub repair: Option<crate::repair::RepairReport>,
+    pub cleared_inner_nodes: usize,
     pub seconds: f64,
     pub options: &'a FitOptions,
 }
@@ -265,6 +269,7 @@ pub(crate) fn build(
         quality_stage: inputs.quality,
         relaxation: inputs.relaxation,
         repair: inputs.repair,
+        cleared_inner_nodes: inputs.cleared_inner_nodes,
         target_min_scaled_jacobian: options.min_scaled_jacobian,
         target_max_aspect_ratio: options.max_aspect_ratio,
         seconds: inputs.seconds,

@@ -23,7 +23,7 @@ use nalgebra::Vector3;
 use std::collections::{HashMap, HashSet};
 
 /// What the preparation did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct SplitCounts {
     /// Cells cut into tetrahedra because they will move.
     pub split: usize,

@@ -24,7 +24,7 @@ use crate::pipeline::{PipelineError, Progress};
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Laplacian passes over the inner nodes near poor cells before optimising.
 const LAPLACIAN_PASSES: usize = 4;
@@ -34,7 +34,7 @@ const LAPLACIAN_PASSES: usize = 4;
 const SOFT_MIN_SHARPNESS: f64 = 30.0;
 
 /// What the quality stage did.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct QualityOutcome {
     pub sweeps: usize,
     /// Node moves accepted.

@@ -263,12 +263,17 @@ fn mesh_volume_is_the_volume_of_the_kept_octants() {
     let _ = LATTICE;
 }
 
+/// A request for the octree stages alone (the fitted pipeline is tested in
+/// `pipeline::mesh`).
 fn request(surface: TriangleSurface, rois: Vec<RoiSpec>, budget: usize) -> MeshRequest {
     MeshRequest {
         surface,
         rois,
         node_budget: budget,
-        options: MeshOptions::default(),
+        options: MeshOptions {
+            fit: None,
+            ..MeshOptions::default()
+        },
     }
 }
 

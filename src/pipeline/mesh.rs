@@ -1,5 +1,5 @@
 //! The meshing run (thesis algorithm 4): surface → RoI → octree → balance →
-//! transitions → (fitting) → quality.
+//! transitions → fitting → quality.
 
 use super::{MeshRequest, Outcome, PipelineError, Progress};
 use crate::mesh::{CellKind, Region};
@@ -22,7 +22,7 @@ pub const MAX_ROIS: usize = 32;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StageReport {
     /// `surface`, `background`, `refinement` (RoI splits with 1-irregular
-    /// balancing), `transitions`, `removal` (cells outside Ω).
+    /// balancing), `transitions`, `removal` (cells outside Ω), `fit`.
     pub name: String,
     pub nodes: usize,
     /// Octree leaves for the octree stages, cells after the transitions.
@@ -49,8 +49,10 @@ pub struct MeshReport {
     pub finest_level: u32,
     /// Whether the finest level covers only part of the RoI (the budget ran out within it).
     pub partial_level: bool,
-    /// Balanced trees evaluated while fitting the budget.
+    /// Balanced trees evaluated while fitting the budget (in the octree mesh kept).
     pub budget_trials: usize,
+    /// Octree meshes built to keep the budget once fitting adds its nodes.
+    pub octree_attempts: usize,
     /// Leaves put back outside Ω so that the boundary stays a closed 2-manifold.
     pub restored_leaves: usize,
     /// Template cells removed as entirely outside Ω (thesis 3.3.5).
@@ -61,6 +63,8 @@ pub struct MeshReport {
     pub by_type: BTreeMap<CellKind, TypeReport>,
     /// Cells with det J ≤ 0 at a corner (0 for a mesh straight from the templates).
     pub invalid_elements: usize,
+    /// The surface fitting (absent when the request skipped it).
+    pub fit: Option<crate::fit::FitReport>,
     /// Problems that did not stop the run (a RoI that misses the domain, ...).
     pub warnings: Vec<String>,
 }
@@ -74,56 +78,36 @@ fn stage(s: &StageFigures) -> StageReport {
     }
 }
 
-/// Runs the octree mesher on a request.
-pub fn run_mesh(
-    request: &MeshRequest,
+/// The most octree meshes one run builds while fitting the node budget (the
+/// fitting adds nodes, see [`run_mesh`]).
+const MAX_FIT_BUDGET_TRIALS: usize = 8;
+
+/// A fitted mesh may use this share of the budget and stop looking for a larger one.
+const GOOD_BUDGET_USE: f64 = 0.95;
+
+/// The octree part of a run (octree, balancing, transitions, removal) at one
+/// node budget for the octree mesh.
+struct OctreeMesh {
+    mesh: crate::mesh::VolumeMesh,
+    stages: Vec<StageReport>,
+    background_level: u8,
+    finest_level: u8,
+    partial_level: bool,
+    trials: usize,
+    restored_leaves: usize,
+    removed_cells: usize,
+    /// RoIs (by index) that meet the domain in no volume.
+    rois_missing: Vec<usize>,
+}
+
+fn octree_mesh(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
     progress: &Progress,
-) -> Result<Outcome<MeshReport>, PipelineError> {
-    let start = Instant::now();
-    progress.report("surface", 0.0)?;
-    if request.rois.len() > MAX_ROIS {
-        return Err(PipelineError::InvalidRoi {
-            index: MAX_ROIS,
-            message: format!(
-                "at most {MAX_ROIS} regions of interest per request, got {}",
-                request.rois.len()
-            ),
-        });
-    }
-    let valid = crate::surface::validate(request.surface.clone())
-        .map_err(|e| PipelineError::InvalidSurface(e.to_string()))?;
-    let surface = valid.surface;
-    let rois: Vec<Roi> = request
-        .rois
-        .iter()
-        .enumerate()
-        .map(|(i, spec)| Roi::from_spec(spec, i))
-        .collect::<Result<_, _>>()?;
-    let bvh = Bvh::build(&surface);
-    let bounds = bvh.bounds();
-    let domain = Domain {
-        lattice: Lattice::new(bounds.min, bounds.max, request.options.cube_root),
-        surface: &bvh,
-        rois: &rois,
-    };
-    let mut stages = vec![StageReport {
-        name: "surface".into(),
-        nodes: surface.vertices.len(),
-        elements: surface.triangles.len(),
-        seconds: start.elapsed().as_secs_f64(),
-    }];
-    let background = request
-        .options
-        .background_level
-        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
-    let refined = refine(
-        &domain,
-        request.node_budget,
-        background,
-        &uses_centre,
-        progress,
-    )?;
-    stages.extend(refined.stages.iter().map(stage));
+) -> Result<OctreeMesh, PipelineError> {
+    let refined = refine(domain, budget, background, &uses_centre, progress)?;
+    let mut stages: Vec<StageReport> = refined.stages.iter().map(stage).collect();
     let crate::octree::Refined {
         tree,
         finalized,
@@ -145,7 +129,7 @@ pub fn run_mesh(
         seconds: start.elapsed().as_secs_f64(),
     });
     let start = Instant::now();
-    let removed_cells = remove_outside_cells(&mut assembled, &finalized, &bvh, progress)?;
+    let removed_cells = remove_outside_cells(&mut assembled, &finalized, domain.surface, progress)?;
     let mesh = assembled.mesh;
     stages.push(StageReport {
         name: "removal".into(),
@@ -153,12 +137,124 @@ pub fn run_mesh(
         elements: mesh.cells.len(),
         seconds: start.elapsed().as_secs_f64(),
     });
-    if mesh.points.len() > request.node_budget {
+    if mesh.points.len() > budget {
         // The refinement counted exactly these nodes; this is a bug guard, not a fallback.
         return Err(PipelineError::Failed(format!(
-            "the mesh has {} nodes, above the budget of {} the refinement planned for",
+            "the mesh has {} nodes, above the budget of {budget} the refinement planned for",
             mesh.points.len(),
-            request.node_budget
+        )));
+    }
+    let rois_missing = (0..domain.rois.len())
+        .filter(|&i| {
+            let bit = 1u32 << i;
+            !finalized
+                .leaves
+                .iter()
+                .any(|(_, info)| info.meets_domain() && info.roi & bit != 0)
+        })
+        .collect();
+    Ok(OctreeMesh {
+        mesh,
+        stages,
+        background_level,
+        finest_level,
+        partial_level,
+        trials,
+        restored_leaves: finalized.restored.iter().filter(|&&r| r).count(),
+        removed_cells,
+        rois_missing,
+    })
+}
+
+/// Runs the mesher on a request: the octree stages, then the surface fitting.
+///
+/// The budget is a hard maximum on the nodes of the *fitted* mesh. Fitting
+/// adds the centre nodes of the boundary cells it splits (a number known only
+/// once the octree mesh exists), so the octree is built for a smaller budget:
+/// first scaled by the ratio the last attempt overshot by, then bisected, until
+/// the fitted count is within the budget and uses at least 95% of it (or the
+/// attempts run out, keeping the largest mesh that fits).
+pub fn run_mesh(
+    request: &MeshRequest,
+    progress: &Progress,
+) -> Result<Outcome<MeshReport>, PipelineError> {
+    let start = Instant::now();
+    progress.report("surface", 0.0)?;
+    if request.rois.len() > MAX_ROIS {
+        return Err(PipelineError::InvalidRoi {
+            index: MAX_ROIS,
+            message: format!(
+                "at most {MAX_ROIS} regions of interest per request, got {}",
+                request.rois.len()
+            ),
+        });
+    }
+    if let Some(fit_options) = &request.options.fit {
+        crate::fit::check_options(fit_options)?;
+    }
+    let valid = crate::surface::validate(request.surface.clone())
+        .map_err(|e| PipelineError::InvalidSurface(e.to_string()))?;
+    let surface = valid.surface;
+    let rois: Vec<Roi> = request
+        .rois
+        .iter()
+        .enumerate()
+        .map(|(i, spec)| Roi::from_spec(spec, i))
+        .collect::<Result<_, _>>()?;
+    let bvh = Bvh::build(&surface);
+    let bounds = bvh.bounds();
+    let domain = Domain {
+        lattice: Lattice::new(bounds.min, bounds.max, request.options.cube_root),
+        surface: &bvh,
+        rois: &rois,
+    };
+    let surface_stage = StageReport {
+        name: "surface".into(),
+        nodes: surface.vertices.len(),
+        elements: surface.triangles.len(),
+        seconds: start.elapsed().as_secs_f64(),
+    };
+    let background = request
+        .options
+        .background_level
+        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
+    let budget = request.node_budget;
+
+    let (octree, prepared, attempts) = match &request.options.fit {
+        None => (octree_mesh(&domain, budget, background, progress)?, None, 1),
+        Some(_) => fit_budget(&domain, budget, background, progress)?,
+    };
+    let OctreeMesh {
+        mesh,
+        mut stages,
+        background_level,
+        finest_level,
+        partial_level,
+        trials,
+        restored_leaves,
+        removed_cells,
+        rois_missing,
+    } = octree;
+    stages.insert(0, surface_stage);
+    let (mesh, fit_report) = match (prepared, &request.options.fit) {
+        (Some((prepared, prepared_at)), Some(fit_options)) => {
+            let started = Instant::now() - prepared_at;
+            let (fitted, report) =
+                crate::fit::fit_prepared(prepared, &surface, &bvh, fit_options, progress, started)?;
+            stages.push(StageReport {
+                name: "fit".into(),
+                nodes: fitted.points.len(),
+                elements: fitted.cells.len(),
+                seconds: report.seconds,
+            });
+            (fitted, Some(report))
+        }
+        _ => (mesh, None),
+    };
+    if mesh.points.len() > budget {
+        return Err(PipelineError::Failed(format!(
+            "the fitted mesh has {} nodes, above the budget of {budget}",
+            mesh.points.len()
         )));
     }
 
@@ -170,23 +266,16 @@ pub fn run_mesh(
     }
     let roi_nodes = in_roi.iter().filter(|&&b| b).count();
     let mut warnings = Vec::new();
-    for (i, spec) in request.rois.iter().enumerate() {
-        let bit = 1u32 << i;
-        let meets = finalized
-            .leaves
-            .iter()
-            .any(|(_, info)| info.meets_domain() && info.roi & bit != 0);
-        if !meets {
-            warnings.push(format!(
-                "region of interest {i} ({}) meets the domain in no volume: nothing was refined for it",
-                match spec {
-                    super::RoiSpec::Box { .. } => "box",
-                    super::RoiSpec::Sphere { .. } => "sphere",
-                    super::RoiSpec::Capsule { .. } => "capsule",
-                    super::RoiSpec::Surface(_) => "surface",
-                }
-            ));
-        }
+    for i in rois_missing {
+        warnings.push(format!(
+            "region of interest {i} ({}) meets the domain in no volume: nothing was refined for it",
+            match &request.rois[i] {
+                super::RoiSpec::Box { .. } => "box",
+                super::RoiSpec::Sphere { .. } => "sphere",
+                super::RoiSpec::Capsule { .. } => "capsule",
+                super::RoiSpec::Surface(_) => "surface",
+            }
+        ));
     }
     if !rois.is_empty() && finest_level == background_level {
         warnings.push(format!(
@@ -194,8 +283,14 @@ pub fn run_mesh(
             request.node_budget, background_level
         ));
     }
-    let restored_leaves = finalized.restored.iter().filter(|&&r| r).count();
-    drop(finalized);
+    if let Some(report) = &fit_report {
+        if !report.targets_met {
+            warnings.push(format!(
+                "after fitting, some cells stay below the quality targets (scaled Jacobian {}, tetrahedron aspect ratio {}); none is inverted",
+                report.target_min_scaled_jacobian, report.target_max_aspect_ratio
+            ));
+        }
+    }
     progress.report("quality", 0.0)?;
     let quality = QualityReport::evaluate(&mesh, 30.0);
     let report = MeshReport {
@@ -208,13 +303,302 @@ pub fn run_mesh(
         finest_level: u32::from(finest_level),
         partial_level,
         budget_trials: trials,
+        octree_attempts: attempts,
         restored_leaves,
         removed_cells,
         stages,
         by_type: quality.by_type,
         invalid_elements: quality.invalid_elements,
+        fit: fit_report,
         warnings,
     };
     progress.report("quality", 1.0)?;
     Ok(Outcome { mesh, report })
+}
+
+/// The octree meshes of [`run_mesh`]'s budget search for a fitted run: the
+/// largest one whose prepared (split) mesh keeps `budget`, its preparation and
+/// when that began, and how many octree meshes were built.
+#[allow(clippy::type_complexity)]
+fn fit_budget(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    progress: &Progress,
+) -> Result<
+    (
+        OctreeMesh,
+        Option<(crate::fit::Prepared, std::time::Duration)>,
+        usize,
+    ),
+    PipelineError,
+> {
+    let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
+    // Octree budgets known to give a fitted mesh within / above the budget.
+    let mut fits: Option<usize> = None;
+    let mut overshoots: Option<usize> = None;
+    let mut octree_budget = budget;
+    let mut attempts = 0;
+    while attempts < MAX_FIT_BUDGET_TRIALS {
+        attempts += 1;
+        let octree = match octree_mesh(domain, octree_budget, background, progress) {
+            Ok(o) => o,
+            Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
+                if best.is_some() {
+                    break;
+                }
+                // Below the coarsest octree mesh: that one is the last to try;
+                // if it does not keep the budget once prepared, its prepared
+                // count is the minimum a user must ask for.
+                let coarsest = octree_mesh(domain, minimum, background, progress)?;
+                let prepared = crate::fit::prepare(coarsest.mesh.clone())?;
+                if prepared.nodes() <= budget {
+                    best = Some((coarsest, prepared, std::time::Duration::ZERO));
+                    break;
+                }
+                return Err(PipelineError::BudgetTooSmall {
+                    budget,
+                    minimum: prepared.nodes(),
+                });
+            }
+            Err(e) => return Err(e),
+        };
+        let prepare_start = Instant::now();
+        let prepared = crate::fit::prepare(octree.mesh.clone())?;
+        let prepare_time = prepare_start.elapsed();
+        let total = prepared.nodes();
+        if total <= budget {
+            fits = Some(fits.map_or(octree_budget, |f| f.max(octree_budget)));
+            if best.as_ref().is_none_or(|(_, p, _)| total > p.nodes()) {
+                best = Some((octree, prepared, prepare_time));
+            }
+            if total as f64 >= GOOD_BUDGET_USE * budget as f64 {
+                break;
+            }
+        } else {
+            overshoots = Some(overshoots.map_or(octree_budget, |o| o.min(octree_budget)));
+            if octree.mesh.points.len() < 8 {
+                break;
+            }
+        }
+        let next = match (fits, overshoots) {
+            (Some(lo), Some(hi)) => lo + (hi - lo) / 2,
+            // Nodes added scale with the boundary, roughly with the mesh: aim
+            // at the budget by the ratio, a little low to land inside it.
+            (None, Some(hi)) => ((hi as f64 * budget as f64 / total as f64) * 0.98) as usize,
+            (Some(lo), None) => ((lo as f64 * budget as f64 / total as f64) as usize).min(budget),
+            (None, None) => unreachable!("every attempt either fits or overshoots"),
+        };
+        let settled = match (fits, overshoots) {
+            (Some(lo), Some(hi)) => hi - lo <= (budget / 200).max(1),
+            (Some(lo), None) => next <= lo,
+            _ => false,
+        };
+        if settled || next == octree_budget || next == 0 {
+            break;
+        }
+        octree_budget = next;
+    }
+    match best {
+        Some((octree, prepared, at)) => Ok((octree, Some((prepared, at)), attempts)),
+        None => Err(PipelineError::Failed(format!(
+            "no octree mesh within {attempts} attempts keeps the budget of {budget} nodes once the boundary cells are split for fitting"
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{face_key, Point};
+    use crate::pipeline::{MeshOptions, RoiSpec};
+    use crate::quality::jacobian::corner_determinants;
+    use crate::quality::scaled_jacobian::scaled_jacobian;
+    use crate::surface::shapes;
+    use crate::surface::TriangleSurface;
+    use std::collections::HashMap;
+
+    /// A unit-sphere-sized request; fitted ones with a background of level 4
+    /// (boundary cells an eighth of the radius: see `MeshOptions::fit`).
+    fn request(surface: TriangleSurface, budget: usize, fit: bool) -> MeshRequest {
+        MeshRequest {
+            surface,
+            rois: vec![RoiSpec::Sphere {
+                centre: [0.3, 0.2, 0.1],
+                radius: 0.35,
+            }],
+            node_budget: budget,
+            options: MeshOptions {
+                fit: fit.then(|| crate::fit::FitOptions {
+                    strategy: crate::fit::FitStrategy::DampedProjection,
+                    ..crate::fit::FitOptions::default()
+                }),
+                background_level: fit.then_some(4),
+                ..MeshOptions::default()
+            },
+        }
+    }
+
+    /// Conforming (no face used three times, no hanging node: every face of
+    /// a cell is a whole face of its neighbour or on the boundary), the
+    /// boundary a closed 2-manifold, every cell positive at every corner.
+    fn check_valid_and_conforming(mesh: &crate::mesh::VolumeMesh) {
+        let uses = mesh.face_use();
+        assert!(uses.values().all(|&u| u <= 2));
+        let mut edge_uses: HashMap<(u32, u32), u32> = HashMap::new();
+        for f in mesh.boundary_faces() {
+            for i in 0..f.len() {
+                let (a, b) = (f[i], f[(i + 1) % f.len()]);
+                *edge_uses.entry((a.min(b), a.max(b))).or_default() += 1;
+            }
+        }
+        assert!(
+            edge_uses.values().all(|&u| u == 2),
+            "boundary not closed 2-manifold"
+        );
+        // A boundary face whose nodes all lie on one inner face of another
+        // cell would be a hanging face: every boundary face must lie on Ω's
+        // boundary, so its key is used once.
+        for cell in &mesh.cells {
+            for face in cell.kind.faces() {
+                let ids: Vec<u32> = face.iter().map(|&l| cell.nodes()[l]).collect();
+                assert!(uses[&face_key(&ids)] >= 1);
+            }
+            let cp = mesh.cell_points(cell);
+            assert!(corner_determinants(cell.kind, cp.points()).min() > 0.0);
+            assert!(scaled_jacobian(cell.kind, cp.points()) > 0.0);
+        }
+    }
+
+    #[test]
+    fn a_fitted_sphere_keeps_the_budget_and_lies_on_the_surface() {
+        let surface = shapes::icosphere(Point::origin(), 1.0, 4);
+        let budget = 9_000;
+        let out = run_mesh(&request(surface, budget, true), &Progress::silent()).unwrap();
+        let r = &out.report;
+        assert_eq!(r.nodes, out.mesh.points.len());
+        assert!(r.nodes <= budget, "{} > {budget}", r.nodes);
+        assert!(
+            r.nodes as f64 >= 0.85 * budget as f64,
+            "{} of {budget}",
+            r.nodes
+        );
+        assert!(
+            r.octree_attempts >= 2,
+            "the split nodes must have been accounted for"
+        );
+        let fit = r.fit.as_ref().expect("fitted");
+        eprintln!(
+            "fitted sphere: {} of {budget} nodes after {} octree meshes, min scaled Jacobian {:.3}, Hausdorff {:.4}, volume {:+.4}, fit {:.2} s",
+            r.nodes,
+            r.octree_attempts,
+            fit.after.iter().map(|k| k.min_scaled_jacobian).fold(1.0, f64::min),
+            fit.hausdorff_relative,
+            fit.volume_error,
+            fit.seconds
+        );
+        assert!(fit.split.centre_nodes > 0);
+        assert_eq!(r.stages.last().unwrap().name, "fit");
+        assert_eq!(r.invalid_elements, 0);
+        assert!(
+            fit.boundary_to_surface.max_relative <= 1e-3,
+            "{:?}",
+            fit.boundary_to_surface
+        );
+        assert!(fit.hausdorff_relative <= 0.02, "{}", fit.hausdorff_relative);
+        assert!(fit.volume_error.abs() <= 0.03, "{}", fit.volume_error);
+        check_valid_and_conforming(&out.mesh);
+        // Every boundary node on the sphere.
+        let mut mesh = out.mesh.clone();
+        mesh.mark_boundary();
+        for &n in &mesh.boundary_nodes {
+            let d = mesh.points[n as usize].coords.norm();
+            assert!((d - 1.0).abs() < 0.01, "boundary node {n} at radius {d}");
+        }
+        assert!(r.roi_node_share > 0.2);
+        // The report round-trips through JSON.
+        let json = serde_json::to_string(r).unwrap();
+        let back: MeshReport = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.fit.map(|f| f.nodes), Some(r.nodes));
+    }
+
+    #[test]
+    fn skipping_the_fit_returns_the_octree_mesh() {
+        let surface = shapes::icosphere(Point::origin(), 1.0, 3);
+        let out = run_mesh(&request(surface, 3_000, false), &Progress::silent()).unwrap();
+        assert!(out.report.fit.is_none());
+        assert_eq!(out.report.octree_attempts, 1);
+        assert!(out.report.stages.iter().all(|s| s.name != "fit"));
+        // Octree cells only: the staircase boundary is not on the sphere.
+        let mut mesh = out.mesh;
+        mesh.mark_boundary();
+        let off = mesh
+            .boundary_nodes
+            .iter()
+            .filter(|&&n| (mesh.points[n as usize].coords.norm() - 1.0).abs() > 0.01)
+            .count();
+        assert!(off > 0);
+    }
+
+    #[test]
+    fn a_fitted_budget_too_small_names_the_minimum_of_the_fitted_mesh() {
+        let surface = shapes::icosphere(Point::origin(), 1.0, 3);
+        let err = run_mesh(&request(surface.clone(), 50, true), &Progress::silent()).unwrap_err();
+        let PipelineError::BudgetTooSmall { budget, minimum } = err else {
+            panic!("{err:?}")
+        };
+        assert_eq!(budget, 50);
+        let unfitted =
+            run_mesh(&request(surface.clone(), 50, false), &Progress::silent()).unwrap_err();
+        let PipelineError::BudgetTooSmall {
+            minimum: octree_minimum,
+            ..
+        } = unfitted
+        else {
+            panic!("{unfitted:?}")
+        };
+        assert!(minimum > octree_minimum, "{minimum} vs {octree_minimum}");
+        // The minimum itself is accepted.
+        let out = run_mesh(&request(surface, minimum, true), &Progress::silent()).unwrap();
+        assert!(out.report.nodes <= minimum);
+        assert_eq!(out.report.invalid_elements, 0);
+    }
+
+    #[test]
+    fn a_fitted_mesh_is_the_same_whatever_the_thread_count() {
+        let surface = shapes::folded_sphere(Point::origin(), 1.0, 0.15, 4, 4);
+        let go = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| run_mesh(&request(surface.clone(), 6_000, true), &Progress::silent()))
+                .unwrap()
+        };
+        let a = go(1);
+        let b = go(2);
+        assert_eq!(a.mesh, b.mesh);
+        check_valid_and_conforming(&a.mesh);
+    }
+
+    #[test]
+    fn bad_fit_options_are_refused_before_any_work() {
+        let surface = shapes::icosphere(Point::origin(), 1.0, 2);
+        let mut req = request(surface, 3_000, true);
+        req.options.fit.as_mut().unwrap().damping = 2.0;
+        let err = run_mesh(&req, &Progress::silent()).unwrap_err();
+        assert!(err.to_string().contains("damping"), "{err}");
+        let parsed: MeshOptions = serde_json::from_str(r#"{"fit": null}"#).unwrap();
+        assert!(parsed.fit.is_none());
+        let parsed: MeshOptions =
+            serde_json::from_str(r#"{"fit": {"strategy": "damped_projection"}}"#).unwrap();
+        assert_eq!(
+            parsed.fit.unwrap().strategy,
+            crate::fit::FitStrategy::DampedProjection
+        );
+        let parsed: MeshOptions = serde_json::from_str(r#"{"fit": {}}"#).unwrap();
+        assert_eq!(parsed.fit, Some(crate::fit::FitOptions::default()));
+        let parsed: MeshOptions = serde_json::from_str("{}").unwrap();
+        assert!(parsed.fit.is_none());
+    }
 }

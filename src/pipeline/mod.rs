@@ -39,6 +39,14 @@ pub struct MeshOptions {
     pub background_level: Option<u32>,
     /// Use the smallest enclosing cube as the octree root instead of the bounding box.
     pub cube_root: bool,
+    /// The surface fitting after the transitions (thesis 3.3.7, issue 4):
+    /// `{}` for the defaults. Absent or `null`: not fitted, the octree mesh as
+    /// the templates leave it (its boundary a staircase around Ω_s). Not yet
+    /// the default: on boundaries coarse against the surface's curvature
+    /// (measured: boundary cells a quarter of a sphere's radius) the quality
+    /// stage cannot always untangle every cell, and the run then fails rather
+    /// than return an inverted cell.
+    pub fit: Option<crate::fit::FitOptions>,
 }
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).

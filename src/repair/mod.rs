@@ -34,7 +34,7 @@ use crate::quality::jacobian::{cell_jacobian_ratio, corner_determinants};
 use crate::quality::warping::warping_factor;
 use boundary::{constraint_for, Constraint};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use solve::{
     categorise, is_positive, Category, LocalCell, LocalSystem, MovableNode, SolveLimits, Stage,
     Stop,
@@ -42,7 +42,7 @@ use solve::{
 use std::collections::HashMap;
 
 /// What boundary nodes may do during repair.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BoundaryNodes {
     /// Never move.
@@ -97,7 +97,7 @@ impl From<Cancelled> for RepairError {
 }
 
 /// The rows of the thesis' tables 4.2–4.7 for one state of the mesh.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JacobianTable {
     pub cells: usize,
     /// Cells with Jac_ratio < 0 (det J ≤ 0 at some corner).
@@ -168,7 +168,7 @@ impl JacobianTable {
 }
 
 /// A region that was grown by a ring of neighbours (5.2.1).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GrowthEvent {
     /// The regions (numbered in the order they were found) this grown region contains.
     pub regions: Vec<usize>,
@@ -185,7 +185,7 @@ pub struct GrowthEvent {
 }
 
 /// A region left unrepaired, with why.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct UnrepairedRegion {
     pub regions: Vec<usize>,
     pub bad_nodes: Vec<u32>,
@@ -198,7 +198,7 @@ pub struct UnrepairedRegion {
 }
 
 /// What one stage (validity or quality) did.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StageReport {
     pub bad_nodes: usize,
     pub regions_found: usize,
@@ -210,7 +210,7 @@ pub struct StageReport {
 }
 
 /// Node displacement between the input and the repaired mesh (thesis 4.1.2).
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Displacement {
     pub nodes_moved: usize,
     pub max: f64,
@@ -224,7 +224,7 @@ pub struct Displacement {
 }
 
 /// The report of a repair: tables as thesis 4.2–4.7 and what each stage did.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RepairReport {
     pub threshold: f64,
     pub boundary: BoundaryNodes,
