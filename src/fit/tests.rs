@@ -120,7 +120,7 @@ fn damped_projection_fits_a_sphere_grid() {
         1.0 / 13.0,
         FitStrategy::DampedProjection,
         Some(SMOOTH),
-        // Measured 0.242.
+        // Measured 0.226.
         TARGET,
     );
     assert!(report.nodes > 10_000);
@@ -129,7 +129,7 @@ fn damped_projection_fits_a_sphere_grid() {
 #[test]
 fn damped_projection_fits_a_torus() {
     let shape = testing::torus(centre(), 1.0, 0.4, 96);
-    // Measured 0.224.
+    // Measured 0.226.
     fit_and_check(
         &shape,
         0.07,
@@ -206,7 +206,7 @@ fn damped_projection_fits_a_thin_tilted_plate() {
     // 2.7 cells thick; sharp edges, so no smooth-shape limits, but every
     // boundary node on it and the mesh valid.
     let shape = testing::plate(centre(), Vector3::new(1.0, 0.7, 0.06), 0.3, 0.2, 8);
-    // Measured 0.210.
+    // Measured 0.203.
     let report = fit_and_check(&shape, 0.045, FitStrategy::DampedProjection, None, TARGET);
     assert!(report.hausdorff_relative <= 0.03, "{report:?}");
     assert!(report.volume_error.abs() <= 0.06, "{report:?}");
@@ -216,10 +216,10 @@ fn damped_projection_fits_a_thin_tilted_plate() {
 fn damped_projection_fits_a_folded_phantom() {
     let shape = testing::folded_phantom(centre(), 1.0);
     // Valid, on the surface, within 1% / 3%, but the folds leave slivers the
-    // quality stage does not lift yet (measured: scaled Jacobian 0.014, ARC 48.7).
+    // quality stage does not lift yet (measured: scaled Jacobian 0.033, ARC 32.8).
     let floor = Floor {
-        min_scaled_jacobian: 0.01,
-        max_tet_aspect_ratio: 60.0,
+        min_scaled_jacobian: 0.03,
+        max_tet_aspect_ratio: 40.0,
     };
     fit_and_check(
         &shape,
@@ -233,7 +233,7 @@ fn damped_projection_fits_a_folded_phantom() {
 #[test]
 fn projection_and_relaxation_give_valid_meshes_too() {
     let shape = testing::sphere(centre(), 1.0);
-    // Measured 0.241 (relaxation) and 0.231 (projection).
+    // Measured 0.241 (relaxation) and 0.230 (projection).
     for strategy in [FitStrategy::Relaxation, FitStrategy::Projection] {
         let report = fit_and_check(&shape, 0.1, strategy, Some(SMOOTH), TARGET);
         if strategy == FitStrategy::Relaxation {
