@@ -206,6 +206,9 @@ pub fn fit_prepared(
     check_options(options)?;
     progress.report("fit", 0.1)?;
 
+    // Every cell is valid here (the octree mesh, split into positive
+    // tetrahedra): the fallback of `hold_back` returns to these positions.
+    let prepared_points = mesh.points.clone();
     let targets = project_boundary(&mesh, query)?;
     progress.report("fit", 0.2)?;
     let pinned = if options.keep_roi_nodes_in_roi {
@@ -258,6 +261,11 @@ pub fn fit_prepared(
         repair_report = Some(repaired);
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
+    let mut held_back = HeldBack::default();
+    if !report::inverted_cells(&mesh).is_empty() {
+        held_back = hold_back(&mut mesh, &prepared_points, progress)?;
+        quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
+    }
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
         return Err(PipelineError::Failed(format!(
@@ -280,6 +288,7 @@ pub fn fit_prepared(
             relaxation: strategy_stats,
             repair: repair_report,
             cleared_inner_nodes,
+            held_back,
             seconds: started.elapsed().as_secs_f64(),
             options,
         },
@@ -385,6 +394,182 @@ pub fn clear_inner_nodes(
         mesh.points[v] = p;
     }
     moves.len()
+}
+
+/// What [`hold_back`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HeldBack {
+    /// Nodes returned part of the way to where the octree put them.
+    pub nodes: usize,
+    /// Of those, nodes of the mesh boundary: no longer on Ω_s.
+    pub boundary_nodes: usize,
+    /// The share of its fitted displacement each of them kept (the smallest over the regions).
+    pub min_fraction_kept: f64,
+}
+
+/// The fractions of their fitted displacement the core of a held-back region
+/// tries, largest first.
+const HOLD_BACK_FRACTIONS: [f64; 6] = [0.8, 0.6, 0.4, 0.2, 0.1, 0.0];
+
+/// The most rings a held-back region grows by before the whole mesh is held back.
+const HOLD_BACK_MAX_RINGS: usize = 6;
+
+/// The last line of the stage, for cells the quality stage and the repair
+/// engine could not untangle (typically a boundary coarse against the
+/// surface's curvature). One tangle (inverted cells sharing nodes) at a time,
+/// its nodes (the core) and `k` rings of nodes around them return part of
+/// the way to their positions in the (valid) prepared mesh: the core keeps a
+/// fraction `f` of its fitted displacement and ring `i` keeps
+/// `f + (1 − f)·i/(k + 1)`, so the cells around the region change gradually
+/// (or, failing that, every node keeps `f`); the largest `f` that leaves no
+/// cell of the region inverted is taken.
+/// When even `f = 0` is not enough, the region grows by a ring; after
+/// [`HOLD_BACK_MAX_RINGS`] the whole mesh returns, which is the prepared mesh,
+/// valid by construction, so the stage never has to return an inverted cell.
+/// The price is boundary nodes off Ω_s, which the report counts and the
+/// distance figures show. Deterministic: the same tangles, regions and
+/// fractions whatever the thread count.
+fn hold_back(
+    mesh: &mut VolumeMesh,
+    prepared: &[crate::mesh::Point],
+    progress: &Progress,
+) -> Result<HeldBack, PipelineError> {
+    use crate::quality::jacobian::is_inverted;
+    let neighbours = node_neighbours(mesh);
+    let node_cells = mesh.node_cells();
+    let n = mesh.points.len();
+    let mut out = HeldBack {
+        min_fraction_kept: 1.0,
+        ..HeldBack::default()
+    };
+    let mut held = vec![false; n];
+    let inverted_at = |mesh: &VolumeMesh, c: u32| {
+        let cell = &mesh.cells[c as usize];
+        is_inverted(cell.kind, mesh.cell_points(cell).points())
+    };
+    loop {
+        progress.checkpoint()?;
+        let inverted = report::inverted_cells(mesh);
+        let Some(&seed) = inverted.first() else {
+            break;
+        };
+        // The tangle of the first inverted cell: inverted cells reached
+        // through shared nodes.
+        let mut is_bad = vec![false; mesh.cells.len()];
+        for &c in &inverted {
+            is_bad[c] = true;
+        }
+        let mut core_cells = vec![seed as u32];
+        let mut seen_cell = vec![false; mesh.cells.len()];
+        seen_cell[seed] = true;
+        let mut i = 0;
+        while i < core_cells.len() {
+            let c = core_cells[i] as usize;
+            i += 1;
+            for &v in mesh.cells[c].nodes() {
+                for &d in node_cells.of(v) {
+                    if is_bad[d as usize] && !seen_cell[d as usize] {
+                        seen_cell[d as usize] = true;
+                        core_cells.push(d);
+                    }
+                }
+            }
+        }
+        // Ring distance of every node from the core (0 = a node of the tangle).
+        let mut ring = vec![usize::MAX; n];
+        let mut front: Vec<u32> = Vec::new();
+        for &c in &core_cells {
+            for &v in mesh.cells[c as usize].nodes() {
+                if ring[v as usize] == usize::MAX {
+                    ring[v as usize] = 0;
+                    front.push(v);
+                }
+            }
+        }
+        let mut region = front.clone();
+        let fitted = mesh.points.clone();
+        let mut accepted = None;
+        for rings in 1..=HOLD_BACK_MAX_RINGS + 1 {
+            let whole = rings > HOLD_BACK_MAX_RINGS;
+            let mut next = Vec::new();
+            for &v in &front {
+                for &w in &neighbours[v as usize] {
+                    if ring[w as usize] == usize::MAX {
+                        ring[w as usize] = rings;
+                        next.push(w);
+                    }
+                }
+            }
+            region.extend(next.iter().copied());
+            front = next;
+            let members: Vec<u32> = if whole {
+                (0..n as u32).collect()
+            } else {
+                region.clone()
+            };
+            let mut cells: Vec<u32> = members
+                .iter()
+                .flat_map(|&v| node_cells.of(v).iter().copied())
+                .collect();
+            cells.sort_unstable();
+            cells.dedup();
+            // A try succeeds when the tangle is valid and no cell that was
+            // valid became inverted; the cells of other tangles the region
+            // reaches may stay inverted, their own turn comes.
+            let may_stay_inverted: Vec<bool> = cells
+                .iter()
+                .map(|&c| is_bad[c as usize] && !seen_cell[c as usize])
+                .collect();
+            'fractions: for &fraction in &HOLD_BACK_FRACTIONS {
+                // Graded by ring first (keeps more of the fit), then uniform.
+                for graded in [true, false] {
+                    if graded && whole {
+                        continue;
+                    }
+                    for &v in &members {
+                        let kept = if graded {
+                            let r = ring[v as usize] as f64;
+                            fraction + (1.0 - fraction) * r / (rings as f64 + 1.0)
+                        } else {
+                            fraction
+                        };
+                        let (a, b) = (prepared[v as usize], fitted[v as usize]);
+                        mesh.points[v as usize] = a + (b - a) * kept;
+                    }
+                    if !cells
+                        .par_iter()
+                        .zip(&may_stay_inverted)
+                        .any(|(&c, &may)| !may && inverted_at(mesh, c))
+                    {
+                        accepted = Some((fraction, members.clone()));
+                        break 'fractions;
+                    }
+                }
+            }
+            if accepted.is_some() {
+                break;
+            }
+            for &v in &members {
+                mesh.points[v as usize] = fitted[v as usize];
+            }
+        }
+        let Some((fraction, members)) = accepted else {
+            // Every node at its prepared position and still inverted: the
+            // preparation itself made an inverted cell (a bug, not the input).
+            return Err(PipelineError::Failed(
+                "surface fitting: the prepared mesh has an inverted cell".into(),
+            ));
+        };
+        out.min_fraction_kept = out.min_fraction_kept.min(fraction);
+        for v in members {
+            held[v as usize] = true;
+        }
+    }
+    mesh.mark_boundary();
+    let boundary = mesh.boundary_mask();
+    out.nodes = held.iter().filter(|&&h| h).count();
+    out.boundary_nodes = (0..n).filter(|&v| held[v] && boundary[v]).count();
+    Ok(out)
 }
 
 /// Inner nodes all of whose cells are RoI cells.

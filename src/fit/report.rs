@@ -67,6 +67,9 @@ pub struct FitReport {
     /// Inner nodes moved inwards because the boundary's move left them
     /// outside Ω_s or flush with it.
     pub cleared_inner_nodes: usize,
+    /// Nodes the stage returned part of the way to keep every cell valid
+    /// when nothing else untangled them (boundary ones are then off Ω_s).
+    pub held_back: super::HeldBack,
     /// The targets of the quality stage and whether every cell reached them.
     pub target_min_scaled_jacobian: f64,
     pub target_max_aspect_ratio: f64,
@@ -83,6 +86,7 @@ pub(crate) struct Inputs<'a> {
     pub relaxation: Option<RelaxationStats>,
     pub repair: Option<crate::repair::RepairReport>,
     pub cleared_inner_nodes: usize,
+    pub held_back: super::HeldBack,
     pub seconds: f64,
     pub options: &'a FitOptions,
 }
@@ -270,6 +274,7 @@ pub(crate) fn build(
         relaxation: inputs.relaxation,
         repair: inputs.repair,
         cleared_inner_nodes: inputs.cleared_inner_nodes,
+        held_back: inputs.held_back,
         target_min_scaled_jacobian: options.min_scaled_jacobian,
         target_max_aspect_ratio: options.max_aspect_ratio,
         seconds: inputs.seconds,

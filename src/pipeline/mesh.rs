@@ -284,6 +284,14 @@ pub fn run_mesh(
         ));
     }
     if let Some(report) = &fit_report {
+        if report.held_back.boundary_nodes > 0 {
+            warnings.push(format!(
+                "{} boundary node(s) were held back from the surface (keeping {:.0}% or more of their move) because no cell around them could be untangled on it: the boundary misses the surface by up to {:.2}% of its diagonal; a finer background level (options.background_level) avoids this",
+                report.held_back.boundary_nodes,
+                100.0 * report.held_back.min_fraction_kept,
+                100.0 * report.boundary_to_surface.max_relative
+            ));
+        }
         if !report.targets_met {
             warnings.push(format!(
                 "after fitting, some cells stay below the quality targets (scaled Jacobian {}, tetrahedron aspect ratio {}); none is inverted",
@@ -520,6 +528,28 @@ mod tests {
         let json = serde_json::to_string(r).unwrap();
         let back: MeshReport = serde_json::from_str(&json).unwrap();
         assert_eq!(back.fit.map(|f| f.nodes), Some(r.nodes));
+    }
+
+    #[test]
+    fn a_boundary_too_coarse_to_fit_is_held_back_rather_than_inverted() {
+        // Boundary cells a quarter of the radius: projected, 40 cells stay
+        // inverted after the quality stage and the repair engine (measured).
+        let surface = shapes::icosphere(Point::origin(), 1.0, 4);
+        let mut req = request(surface, 6_000, true);
+        req.options.background_level = Some(3);
+        req.options.fit.as_mut().unwrap().strategy = crate::fit::FitStrategy::Projection;
+        let out = run_mesh(&req, &Progress::silent()).unwrap();
+        let fit = out.report.fit.as_ref().unwrap();
+        assert!(fit.held_back.boundary_nodes > 0, "{:?}", fit.held_back);
+        assert!(fit.held_back.min_fraction_kept < 1.0);
+        assert!(fit.boundary_to_surface.max_relative > 1e-3);
+        assert!(
+            out.report.warnings.iter().any(|w| w.contains("held back")),
+            "{:?}",
+            out.report.warnings
+        );
+        assert_eq!(out.report.invalid_elements, 0);
+        check_valid_and_conforming(&out.mesh);
     }
 
     #[test]
