@@ -94,36 +94,43 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
     let (bbox_min, bbox_max) = bounding_box(&vertices);
     let diagonal = (bbox_max - bbox_min).norm();
     let merge_distance = MERGE_TOLERANCE * diagonal;
-    let representative = merge_vertices(&vertices, merge_distance);
+    let representative = merge_vertices(&vertices, merge_distance, (bbox_min, bbox_max));
 
-    // Compact: keep the representatives some triangle uses, in order of first use by index.
-    let mut new_id = vec![u32::MAX; vertices.len()];
-    let mut used = vec![false; vertices.len()];
-    for t in &triangles {
-        for &v in t {
-            used[representative[v as usize] as usize] = true;
-        }
-    }
-    let mut kept = Vec::new();
-    for (i, p) in vertices.iter().enumerate() {
-        if used[i] {
-            new_id[i] = kept.len() as u32;
-            kept.push(*p);
-        }
-    }
-    let representatives = (0..vertices.len())
-        .filter(|&i| representative[i] as usize == i)
+    // Compact: keep the representatives some triangle uses, in index order.
+    let used = used_vertices(&triangles, &representative, vertices.len());
+    let representatives = representative
+        .par_iter()
+        .enumerate()
+        .filter(|&(i, &r)| r as usize == i)
         .count();
     let merged_vertices = vertices.len() - representatives;
-    let unused_vertices = representatives - kept.len();
-    let mut triangles: Vec<[u32; 3]> = triangles
-        .into_iter()
-        .map(|t| t.map(|v| new_id[representative[v as usize] as usize]))
-        .collect();
-    let vertices = kept;
+    let kept_count = used.iter().filter(|&&u| u).count();
+    let unused_vertices = representatives - kept_count;
+    let (vertices, mut triangles) = if kept_count == vertices.len() {
+        // Nothing merged, nothing unused (every clean OFF/PLY/OBJ file): the ids stand.
+        (vertices, triangles)
+    } else {
+        let mut new_id = vec![u32::MAX; vertices.len()];
+        let mut kept = Vec::with_capacity(kept_count);
+        for (i, p) in vertices.iter().enumerate() {
+            if used[i] {
+                new_id[i] = kept.len() as u32;
+                kept.push(*p);
+            }
+        }
+        let triangles = triangles
+            .into_par_iter()
+            .map(|t| t.map(|v| new_id[representative[v as usize] as usize]))
+            .collect();
+        (kept, triangles)
+    };
 
     check_degenerate(&vertices, &triangles)?;
-    let adjacency = check_edges(&vertices, &triangles)?;
+    // The fast matching only answers "valid or not"; the sorting check names the problem.
+    let adjacency = match matched_edges(&triangles, vertices.len()) {
+        Some(adjacency) => adjacency,
+        None => check_edges(&vertices, &triangles)?,
+    };
 
     let component = label_components(triangles.len(), &adjacency);
     let components = component.iter().map(|&c| c as usize + 1).max().unwrap_or(0);
@@ -131,8 +138,14 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
     // box centre it does not cancel catastrophically for a small organ far from the origin.
     let centre = Point::from((bbox_min.coords + bbox_max.coords) / 2.0);
     let mut volumes = vec![0.0f64; components];
-    for (t, tri) in triangles.iter().enumerate() {
-        volumes[component[t] as usize] += triple(&vertices, tri, centre);
+    if components == 1 {
+        volumes[0] = chunked_sum(triangles.len(), |t| {
+            triple(&vertices, &triangles[t], centre)
+        });
+    } else {
+        for (t, tri) in triangles.iter().enumerate() {
+            volumes[component[t] as usize] += triple(&vertices, tri, centre);
+        }
     }
     let depth = nesting_depth(&vertices, &triangles, &component, components, &volumes);
     let mut flip = vec![false; components];
@@ -163,7 +176,10 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
         flipped: flipped_components > 0,
         flipped_components,
         enclosed_volume,
-        area: surface.area(),
+        area: chunked_sum(surface.triangles.len(), |t| {
+            let [a, b, c] = surface.triangle(t);
+            (b - a).cross(&(c - a)).norm() * 0.5
+        }),
         bbox_min: bbox_min.coords.into(),
         bbox_max: bbox_max.coords.into(),
         bbox_diagonal: diagonal,
@@ -174,6 +190,9 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
 
 fn check_finite(vertices: &[Point]) -> Result<(), SurfaceError> {
     let bad = |p: &Point| !p.iter().all(|c| c.is_finite());
+    if !vertices.par_iter().any(bad) {
+        return Ok(());
+    }
     if let Some(vertex) = vertices.iter().position(bad) {
         return Err(SurfaceError::NonFiniteCoordinate {
             vertex,
@@ -186,6 +205,9 @@ fn check_finite(vertices: &[Point]) -> Result<(), SurfaceError> {
 
 fn check_indices(triangles: &[[u32; 3]], n: usize) -> Result<(), SurfaceError> {
     let bad = |t: &[u32; 3]| t.iter().any(|&v| v as usize >= n);
+    if !triangles.par_iter().any(bad) {
+        return Ok(());
+    }
     if let Some(triangle) = triangles.iter().position(bad) {
         let index = *triangles[triangle]
             .iter()
@@ -202,15 +224,22 @@ fn check_indices(triangles: &[[u32; 3]], n: usize) -> Result<(), SurfaceError> {
 }
 
 fn bounding_box(vertices: &[Point]) -> (Point, Point) {
-    let mut lo = vertices[0];
-    let mut hi = vertices[0];
-    for p in vertices {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    (lo, hi)
+    // Minima and maxima are exact, so the parallel reduction is deterministic.
+    vertices.par_iter().map(|p| (*p, *p)).reduce(
+        || (vertices[0], vertices[0]),
+        |(lo, hi), (a, b)| (lo.inf(&a), hi.sup(&b)),
+    )
+}
+
+/// Σ f(t) for t in 0..n, in fixed chunks added in order: parallel, yet the
+/// same bits whatever the number of threads.
+fn chunked_sum(n: usize, f: impl Fn(usize) -> f64 + Sync) -> f64 {
+    const CHUNK: usize = 1 << 14;
+    let partial: Vec<f64> = (0..n.div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| (c * CHUNK..((c + 1) * CHUNK).min(n)).map(&f).sum())
+        .collect();
+    partial.iter().sum()
 }
 
 /// A multiply-rotate hasher (the Fx hash of rustc) for the integer keys of
@@ -242,20 +271,31 @@ impl std::hash::Hasher for FxHasher {
 type FxMap<K, V> = HashMap<K, V, std::hash::BuildHasherDefault<FxHasher>>;
 
 /// For every vertex, the index of the first earlier vertex within `distance`
-/// (itself if none). Bucketing on a grid of cells 4× the distance means a
-/// vertex only looks into a neighbouring cell along an axis when it lies
-/// within `distance` of that side, so almost every lookup touches one cell.
-fn merge_vertices(vertices: &[Point], distance: f64) -> Vec<u32> {
-    let mut representative: Vec<u32> = Vec::with_capacity(vertices.len());
+/// that is itself a representative (itself if none): the result of merging
+/// the vertices one by one in index order.
+fn merge_vertices(vertices: &[Point], distance: f64, bounds: (Point, Point)) -> Vec<u32> {
     if distance <= 0.0 || !distance.is_finite() {
         // All vertices coincide (or a single one): only exact copies merge.
         let mut seen: FxMap<[u64; 3], u32> = FxMap::default();
-        for (i, p) in vertices.iter().enumerate() {
-            let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
-            representative.push(*seen.entry(key).or_insert(i as u32));
-        }
-        return representative;
+        return vertices
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+                *seen.entry(key).or_insert(i as u32)
+            })
+            .collect();
     }
+    merge_exact_copies(vertices, distance, bounds)
+        .unwrap_or_else(|| merge_sequential(vertices, distance))
+}
+
+/// [`merge_vertices`] one vertex after the other. Bucketing on a grid of
+/// cells 4× the distance bounds the representatives per cell (they are more
+/// than `distance` apart), and a vertex looks into a neighbouring cell along
+/// an axis only when it lies within `distance` of that side.
+fn merge_sequential(vertices: &[Point], distance: f64) -> Vec<u32> {
+    let mut representative: Vec<u32> = Vec::with_capacity(vertices.len());
     let cell = 4.0 * distance;
     let d2 = distance * distance;
     // Cell → the most recent representative in it; `chain` links earlier ones.
@@ -351,6 +391,219 @@ fn check_degenerate(vertices: &[Point], triangles: &[[u32; 3]]) -> Result<(), Su
         });
     }
     Ok(())
+}
+
+/// Whether some triangle uses each vertex's representative.
+fn used_vertices(triangles: &[[u32; 3]], representative: &[u32], n: usize) -> Vec<bool> {
+    // Per-chunk flags OR-ed together: no atomics, and the same result on any thread count.
+    let chunk = triangles
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1))
+        .max(1 << 16);
+    triangles
+        .par_chunks(chunk)
+        .map(|part| {
+            let mut used = vec![false; n];
+            for t in part {
+                for &v in t {
+                    used[representative[v as usize] as usize] = true;
+                }
+            }
+            used
+        })
+        .reduce_with(|mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(x, &y)| *x |= y);
+            a
+        })
+        .unwrap_or_else(|| vec![false; n])
+}
+
+/// The merge of [`merge_vertices`] in the common case where the only vertices
+/// within `distance` of each other are exact copies (a clean OFF file: none;
+/// an STL file: the copies of each corner). Then every vertex's representative
+/// is the first copy of its position, which a parallel sort finds without the
+/// sequential walk. Returns `None` when two distinct positions lie within
+/// `distance` (or a grid cell is crowded, or the grid would not fit 32 bits
+/// per axis): the sequential merge then decides, with the same meaning.
+fn merge_exact_copies(
+    vertices: &[Point],
+    distance: f64,
+    (lo, hi): (Point, Point),
+) -> Option<Vec<u32>> {
+    // Cells of 1024 distances: a vertex looks into a neighbouring cell only
+    // when within 2 distances of its side (twice the need, for the rounding of
+    // the scaled coordinates), i.e. for about 1 in 256 vertices per axis.
+    const CELL_IN_DISTANCES: f64 = 1024.0;
+    const MAX_RUN: usize = 64;
+    let cell = CELL_IN_DISTANCES * distance;
+    let cells = (hi - lo) / cell;
+    if vertices.len() >= u32::MAX as usize
+        || cells
+            .iter()
+            .any(|&c| c.is_nan() || c >= f64::from(u32::MAX - 2))
+    {
+        return None;
+    }
+    let scaled = |p: &Point| (p - lo) / cell;
+    let key = |c: [u32; 3]| (u128::from(c[0]) << 64) | (u128::from(c[1]) << 32) | u128::from(c[2]);
+    let mut sorted: Vec<u128> = vertices
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let s = scaled(p);
+            (key([s.x as u32, s.y as u32, s.z as u32]) << 32) | i as u128
+        })
+        .collect();
+    sorted.par_sort_unstable();
+    let d2 = distance * distance;
+    let near_other_cell = |p: &Point, i: u32| -> bool {
+        let s = scaled(p);
+        let base = [s.x as u32, s.y as u32, s.z as u32];
+        let margin = 2.0 / CELL_IN_DISTANCES;
+        let mut ranges = [(0i64, 0i64); 3];
+        for k in 0..3 {
+            let frac = s[k] - f64::from(base[k]);
+            ranges[k] = (
+                -i64::from(frac < margin && base[k] > 0),
+                i64::from(1.0 - frac < margin),
+            );
+        }
+        for dx in ranges[0].0..=ranges[0].1 {
+            for dy in ranges[1].0..=ranges[1].1 {
+                for dz in ranges[2].0..=ranges[2].1 {
+                    if (dx, dy, dz) == (0, 0, 0) {
+                        continue;
+                    }
+                    let c = [
+                        (i64::from(base[0]) + dx) as u32,
+                        (i64::from(base[1]) + dy) as u32,
+                        (i64::from(base[2]) + dz) as u32,
+                    ];
+                    let k = key(c);
+                    let from = sorted.partition_point(|&e| (e >> 32) < k);
+                    let hit = sorted[from..]
+                        .iter()
+                        .take_while(|&&e| (e >> 32) == k)
+                        .any(|&e| {
+                            (vertices[e as u32 as usize] - p).norm_squared() <= d2 && e as u32 != i
+                        });
+                    if hit {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    };
+    let copies: Vec<(u32, u32)> = sorted
+        .par_chunk_by(|a, b| a >> 32 == b >> 32)
+        .try_fold(Vec::new, |mut copies, run| {
+            if run.len() > MAX_RUN {
+                return None;
+            }
+            // Within a cell the entries are in index order: the first copy comes first.
+            for (m, &e) in run.iter().enumerate() {
+                let i = e as u32;
+                let p = &vertices[i as usize];
+                let mut first_copy = None;
+                for &earlier in &run[..m] {
+                    let j = earlier as u32;
+                    let q = &vertices[j as usize];
+                    if q == p {
+                        first_copy = Some(j);
+                        break;
+                    }
+                    if (q - p).norm_squared() <= d2 {
+                        return None;
+                    }
+                }
+                match first_copy {
+                    Some(j) => copies.push((i, j)),
+                    // The first copy alone checks the neighbouring cells (its copies share them).
+                    None if near_other_cell(p, i) => return None,
+                    None => {}
+                }
+            }
+            Some(copies)
+        })
+        .try_reduce(Vec::new, |mut a, b| {
+            a.extend(b);
+            Some(a)
+        })?;
+    let mut representative: Vec<u32> = (0..vertices.len() as u32).collect();
+    for (copy, first) in copies {
+        representative[copy as usize] = first;
+    }
+    Some(representative)
+}
+
+/// For a closed, 2-manifold, consistently oriented surface: the pairs of
+/// triangles across every edge (each edge once). `None` when some edge is not
+/// traversed exactly once in each direction; [`check_edges`] then says how.
+///
+/// Both half-edges of an edge {a, b} are bucketed under min(a, b) (a counting
+/// sort), so each edge is matched within one small bucket read in order: the
+/// linear alternative to sorting all 3T half-edges by their edge.
+fn matched_edges(triangles: &[[u32; 3]], vertex_count: usize) -> Option<Vec<[u32; 2]>> {
+    const FORWARD: u32 = 1 << 31;
+    if vertex_count >= FORWARD as usize {
+        return None;
+    }
+    let mut start = vec![0u32; vertex_count + 1];
+    for t in triangles {
+        for k in 0..3 {
+            start[t[k].min(t[(k + 1) % 3]) as usize + 1] += 1;
+        }
+    }
+    for v in 0..vertex_count {
+        start[v + 1] += start[v];
+    }
+    // (other vertex | FORWARD if this half-edge runs from the lower id, triangle).
+    let mut bucketed = vec![(0u32, 0u32); triangles.len() * 3];
+    let mut fill = start.clone();
+    for (t, tri) in triangles.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (tri[k], tri[(k + 1) % 3]);
+            let (low, other) = if a < b { (a, b | FORWARD) } else { (b, a) };
+            let slot = &mut fill[low as usize];
+            bucketed[*slot as usize] = (other, t as u32);
+            *slot += 1;
+        }
+    }
+    drop(fill);
+    let chunk = 1 << 14;
+    let pairs: Option<Vec<Vec<[u32; 2]>>> = (0..vertex_count.div_ceil(chunk))
+        .into_par_iter()
+        .map(|c| {
+            let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(vertex_count));
+            let mut pairs = Vec::with_capacity((start[hi] - start[lo]) as usize / 2);
+            for v in lo..hi {
+                let bucket = &bucketed[start[v] as usize..start[v + 1] as usize];
+                for &(other, triangle) in bucket.iter().filter(|e| e.0 & FORWARD != 0) {
+                    // Exactly one more half-edge on this edge, running the other way.
+                    let mut same_edge =
+                        bucket.iter().filter(|e| e.0 & !FORWARD == other & !FORWARD);
+                    let (first, second) = (same_edge.next()?, same_edge.next()?);
+                    if same_edge.next().is_some() || (first.0 ^ second.0) != FORWARD {
+                        return None;
+                    }
+                    let twin = if first.0 & FORWARD != 0 {
+                        second
+                    } else {
+                        first
+                    };
+                    pairs.push([triangle, twin.1]);
+                }
+                // Every backward half-edge needs its forward partner: equal counts.
+                let forward = bucket.iter().filter(|e| e.0 & FORWARD != 0).count();
+                if 2 * forward != bucket.len() {
+                    return None;
+                }
+            }
+            Some(pairs)
+        })
+        .collect();
+    Some(pairs?.into_iter().flatten().collect())
 }
 
 /// An undirected edge key with the traversal direction of one triangle.
@@ -823,6 +1076,131 @@ mod tests {
             proptest::prop_assert_eq!(v.report.flipped, inward);
             let want = base.signed_volume() * scale.powi(3);
             proptest::prop_assert!((v.report.enclosed_volume - want).abs() < 1e-9 * want);
+        }
+    }
+
+    /// Sorted, each pair low-high: adjacency lists compared as sets.
+    fn normalised(mut pairs: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
+        for p in &mut pairs {
+            p.sort_unstable();
+        }
+        pairs.sort_unstable();
+        pairs
+    }
+
+    #[test]
+    fn edge_matching_agrees_with_the_sorting_check() {
+        let surfaces = [
+            shapes::icosphere(Point::origin(), 1.0, 3),
+            shapes::torus(2.0, 0.5, 24, 12),
+            shapes::two_spheres(Point::new(-2., 0., 0.), Point::new(2., 0., 0.), 1.0, 2),
+            shapes::box_surface(Point::new(0., 0., 0.), Point::new(1., 2., 3.)),
+        ];
+        for s in &surfaces {
+            let fast = matched_edges(&s.triangles, s.vertices.len()).expect("a closed surface");
+            let sorted = check_edges(&s.vertices, &s.triangles).unwrap();
+            assert_eq!(fast.len(), 3 * s.triangles.len() / 2);
+            assert_eq!(normalised(fast), normalised(sorted));
+        }
+        // Every way to be invalid is refused by both.
+        let sphere = shapes::icosphere(Point::origin(), 1.0, 1);
+        let mut open = sphere.clone();
+        open.triangles.remove(10);
+        let mut inconsistent = sphere.clone();
+        inconsistent.triangles[17].swap(0, 1);
+        // All three half-edges of one triangle reversed twice over: a doubled,
+        // inward copy of a triangle makes three edges shared four times.
+        let mut doubled = sphere.clone();
+        let mut copy = doubled.triangles[5];
+        doubled.triangles.push(copy);
+        copy.swap(1, 2);
+        doubled.triangles.push(copy);
+        let mut two_flipped = sphere.clone();
+        for t in [3usize, 4] {
+            two_flipped.triangles[t].swap(0, 2);
+        }
+        for (name, s) in [
+            ("open", &open),
+            ("inconsistent", &inconsistent),
+            ("doubled", &doubled),
+            ("two flipped", &two_flipped),
+        ] {
+            assert!(
+                matched_edges(&s.triangles, s.vertices.len()).is_none(),
+                "{name}"
+            );
+            assert!(check_edges(&s.vertices, &s.triangles).is_err(), "{name}");
+        }
+    }
+
+    #[test]
+    fn the_parallel_merge_gives_way_when_distinct_vertices_are_close() {
+        let s = shapes::icosphere(Point::origin(), 1.0, 2);
+        let bounds = bounding_box(&s.vertices);
+        let distance = MERGE_TOLERANCE * (bounds.1 - bounds.0).norm();
+        // Clean vertices: every vertex its own representative.
+        let clean = merge_exact_copies(&s.vertices, distance, bounds).unwrap();
+        assert_eq!(clean, (0..s.vertices.len() as u32).collect::<Vec<_>>());
+        // Exact copies: the first copy represents them, as one by one.
+        let copies = unshared(&s);
+        let cb = bounding_box(&copies.vertices);
+        let fast = merge_exact_copies(&copies.vertices, distance, cb).unwrap();
+        assert_eq!(fast, merge_sequential(&copies.vertices, distance));
+        // A copy moved by half the distance, within one grid cell or across a
+        // cell side: the fast merge declines and the sequential one decides.
+        let cell = 1024.0 * distance;
+        let mut near = s.clone();
+        near.vertices
+            .push(near.vertices[3] + nalgebra::Vector3::new(0.5 * distance, 0.0, 0.0));
+        let nb = bounding_box(&near.vertices);
+        assert!(merge_exact_copies(&near.vertices, distance, nb).is_none());
+        let merged = merge_vertices(&near.vertices, distance, nb);
+        assert_eq!(merged[near.vertices.len() - 1], 3);
+        let mut across = s.clone();
+        // A vertex inside the box on every axis, so moving it keeps the grid.
+        let v = (0..s.vertices.len())
+            .find(|&i| {
+                (0..3).all(|k| s.vertices[i][k] > bounds.0[k] && s.vertices[i][k] < bounds.1[k])
+            })
+            .unwrap();
+        let side = bounds.0.x + cell * ((s.vertices[v].x - bounds.0.x) / cell).round();
+        across.vertices[v].x = side - 0.4 * distance;
+        let mut twin = across.vertices[v];
+        twin.x = side + 0.4 * distance;
+        across.vertices.push(twin);
+        let ab = bounding_box(&across.vertices);
+        assert_eq!(ab, bounds, "the box (and so the grid) is unchanged");
+        assert!(merge_exact_copies(&across.vertices, distance, ab).is_none());
+        assert_eq!(
+            merge_vertices(&across.vertices, distance, ab)[across.vertices.len() - 1],
+            v as u32
+        );
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        /// Random points with exact copies and with copies moved by up to two
+        /// merge distances: the merge equals the one-by-one merge.
+        #[test]
+        fn the_merge_equals_the_one_by_one_merge(
+            seeds in proptest::collection::vec((0.0..1.0f64, 0.0..1.0f64, 0.0..1.0f64), 2..40),
+            copies in proptest::collection::vec((0usize..40, -2.0..2.0f64, proptest::bool::ANY), 0..60),
+        ) {
+            let mut vertices: Vec<Point> = seeds.iter().map(|&(x, y, z)| Point::new(x, y, z)).collect();
+            let bounds = bounding_box(&vertices);
+            let distance = MERGE_TOLERANCE * (bounds.1 - bounds.0).norm();
+            for &(of, shift, exact) in &copies {
+                let mut p = vertices[of % seeds.len()];
+                if !exact {
+                    p.y += shift * distance;
+                }
+                vertices.push(p);
+            }
+            let bounds = bounding_box(&vertices);
+            proptest::prop_assert_eq!(
+                merge_vertices(&vertices, distance, bounds),
+                merge_sequential(&vertices, distance)
+            );
         }
     }
 
