@@ -97,7 +97,7 @@ impl Aabb {
     }
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct Node {
     bounds: Aabb,
     /// Leaf: first triangle slot; inner: index of the right child (the left is the next node).
@@ -107,7 +107,7 @@ struct Node {
 }
 
 /// The BVH: triangles reordered into leaf order, plus the node array.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Bvh {
     nodes: Vec<Node>,
     /// Triangle corners in leaf order (a copy, so traversal touches contiguous memory).
@@ -133,45 +133,65 @@ const RAY_DIRECTIONS: [[f64; 3]; 7] = [
 ];
 
 impl Bvh {
-    /// Builds the hierarchy in O(n log n): median split of the triangle
-    /// centroids along the longest axis of their bounds (`select_nth_unstable`).
+    /// Builds the hierarchy as a linear BVH (Karras 2012): every triangle
+    /// gets a key, the Morton code of its box centre on a grid over the
+    /// bounding cube of the vertices followed by its index; the keys are
+    /// sorted once (in parallel), and every node splits its range where the
+    /// highest bit differing within it turns to 1 (a binary search). In the
+    /// code bits that is an octree-like spatial split; among equal codes it
+    /// halves the range by index. After the O(n log n) sort the tree costs
+    /// O(n), and it is the same on every run and thread count.
     pub fn build(surface: &TriangleSurface) -> Bvh {
         let n = surface.triangles.len();
-        let tri_bounds: Vec<Aabb> = (0..n)
-            .into_par_iter()
-            .map(|t| {
-                let mut b = Aabb::empty();
-                for p in surface.triangle(t) {
-                    b.grow(&p.coords);
-                }
-                b
-            })
-            .collect();
-        let mut items: Vec<Item> = tri_bounds
+        if n == 0 {
+            return Bvh {
+                nodes: vec![Node {
+                    bounds: Aabb::empty(),
+                    first_or_right: 0,
+                    count: 0,
+                }],
+                corners: Vec::new(),
+                original: Vec::new(),
+                bounds: Aabb::empty(),
+            };
+        }
+        let (lo, hi) = surface
+            .vertices
+            .par_iter()
+            .map(|p| (p.coords, p.coords))
+            .reduce(
+                || (V3::repeat(f64::INFINITY), V3::repeat(f64::NEG_INFINITY)),
+                |a, b| (a.0.inf(&b.0), a.1.sup(&b.1)),
+            );
+        let index_bits = u64::BITS - (n as u64 - 1).leading_zeros();
+        let axis_bits = ((u64::BITS - index_bits) / 3).min(21);
+        let cells = f64::from(1u32 << axis_bits);
+        let extent = (hi - lo).max();
+        let scale = if extent > 0.0 { cells / extent } else { 0.0 };
+        let top = (1u64 << axis_bits) - 1;
+        let mut keys: Vec<u64> = surface
+            .triangles
             .par_iter()
             .enumerate()
-            .map(|(t, b)| {
-                let c = b.centre();
-                Item {
-                    triangle: t as u32,
-                    centroid: [c.x as f32, c.y as f32, c.z as f32],
-                }
+            .map(|(t, &[a, b, c])| {
+                let (a, b, c) = (
+                    surface.vertices[a as usize].coords,
+                    surface.vertices[b as usize].coords,
+                    surface.vertices[c as usize].coords,
+                );
+                let centre = (a.inf(&b).inf(&c) + a.sup(&b).sup(&c)) * 0.5;
+                let q = ((centre - lo) * scale).map(|x| (x as u64).min(top));
+                (morton(q.x, q.y, q.z) << index_bits) | t as u64
             })
             .collect();
-        let nodes = if n > 0 {
-            build_subtree(&mut items, 0, &tri_bounds)
-        } else {
-            vec![Node {
-                bounds: Aabb::empty(),
-                first_or_right: 0,
-                count: 0,
-            }]
-        };
-        let original: Vec<u32> = items.iter().map(|i| i.triangle).collect();
-        let corners = original
+        keys.par_sort_unstable();
+        let index_mask = (1u64 << index_bits) - 1;
+        let original: Vec<u32> = keys.par_iter().map(|&k| (k & index_mask) as u32).collect();
+        let corners: Vec<[V3; 3]> = original
             .par_iter()
             .map(|&i| surface.triangle(i as usize).map(|p| p.coords))
             .collect();
+        let nodes = build_nodes(&keys, &corners);
         let bounds = nodes[0].bounds;
         Bvh {
             nodes,
@@ -197,7 +217,8 @@ impl Bvh {
         if self.corners.is_empty() {
             return false;
         }
-        let mut stack = [0u32; 64];
+        // Every level of the tree consumes a bit of the 64-bit keys.
+        let mut stack = [0u32; 66];
         let mut top = 1;
         while top > 0 {
             top -= 1;
@@ -391,70 +412,56 @@ impl Bvh {
     }
 }
 
-/// A triangle while the tree is built: its index and the centre of its box
-/// (single precision: it only chooses the split, and small items move fast).
-#[derive(Clone, Copy)]
-struct Item {
-    triangle: u32,
-    centroid: [f32; 3],
+/// Interleaves the low 21 bits of x, y, z into a 63-bit Morton code.
+fn morton(x: u64, y: u64, z: u64) -> u64 {
+    fn spread(v: u64) -> u64 {
+        let mut v = v & 0x1f_ffff;
+        v = (v | (v << 32)) & 0x001f_0000_0000_ffff;
+        v = (v | (v << 16)) & 0x001f_0000_ff00_00ff;
+        v = (v | (v << 8)) & 0x100f_00f0_0f00_f00f;
+        v = (v | (v << 4)) & 0x10c3_0c30_c30c_30c3;
+        (v | (v << 2)) & 0x1249_2492_4924_9249
+    }
+    (spread(x) << 2) | (spread(y) << 1) | spread(z)
+}
+
+/// Where to split a sorted range of keys: the first key with the highest
+/// bit that differs between its ends (all keys share the bits above it).
+fn split_point(keys: &[u64]) -> usize {
+    let (first, last) = (keys[0], keys[keys.len() - 1]);
+    let bit = 1u64 << (63 - (first ^ last).leading_zeros());
+    keys.partition_point(|k| k & bit == 0)
 }
 
 /// Subtrees above this many triangles are built on two threads.
 const PARALLEL_BUILD: usize = 8192;
 
-/// Sorts `items` around their median along the longest axis of their
-/// centroids' bounds; returns the split position.
-fn split_items(items: &mut [Item]) -> usize {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for it in items.iter() {
-        for a in 0..3 {
-            lo[a] = lo[a].min(it.centroid[a]);
-            hi[a] = hi[a].max(it.centroid[a]);
-        }
-    }
-    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    let axis = if extent[0] >= extent[1] && extent[0] >= extent[2] {
-        0
-    } else if extent[1] >= extent[2] {
-        1
-    } else {
-        2
-    };
-    let mid = items.len() / 2;
-    // Ties broken by triangle index so the tree is the same on every run.
-    items.select_nth_unstable_by(mid, |a, b| {
-        a.centroid[axis]
-            .total_cmp(&b.centroid[axis])
-            .then(a.triangle.cmp(&b.triangle))
-    });
-    mid
-}
-
-fn leaf_bounds(items: &[Item], tri_bounds: &[Aabb]) -> Aabb {
+fn leaf_bounds(corners: &[[V3; 3]]) -> Aabb {
     let mut b = Aabb::empty();
-    for it in items {
-        b.merge(&tri_bounds[it.triangle as usize]);
+    for tri in corners {
+        for p in tri {
+            b.grow(p);
+        }
     }
     b
 }
 
-/// Appends the subtree over `items` (first stored slot `first`) to `nodes`
+/// Appends the subtree over `keys` (first stored slot `first`) to `nodes`
 /// in depth-first order, indices relative to the vector's start; node boxes
 /// are merged bottom-up. Returns the subtree's box.
 fn build_sequential(
     nodes: &mut Vec<Node>,
-    items: &mut [Item],
+    keys: &[u64],
     first: usize,
-    tri_bounds: &[Aabb],
+    corners: &[[V3; 3]],
 ) -> Aabb {
     let index = nodes.len();
-    if items.len() <= LEAF_SIZE {
-        let bounds = leaf_bounds(items, tri_bounds);
+    if keys.len() <= LEAF_SIZE {
+        let bounds = leaf_bounds(&corners[first..first + keys.len()]);
         nodes.push(Node {
             bounds,
             first_or_right: first as u32,
-            count: items.len() as u32,
+            count: keys.len() as u32,
         });
         return bounds;
     }
@@ -463,54 +470,98 @@ fn build_sequential(
         first_or_right: 0,
         count: 0,
     });
-    let mid = split_items(items);
-    let (left, right) = items.split_at_mut(mid);
-    let mut bounds = build_sequential(nodes, left, first, tri_bounds);
+    let mid = split_point(keys);
+    let (left, right) = keys.split_at(mid);
+    let mut bounds = build_sequential(nodes, left, first, corners);
     nodes[index].first_or_right = nodes.len() as u32;
-    bounds.merge(&build_sequential(nodes, right, first + mid, tri_bounds));
+    bounds.merge(&build_sequential(nodes, right, first + mid, corners));
     nodes[index].bounds = bounds;
     bounds
 }
 
-/// Builds the subtree over `items` (whose first stored slot is `first`):
-/// its nodes in depth-first order with indices relative to the subtree's
-/// root. Median split of the centroids along the longest axis of their
-/// bounds (`select_nth_unstable`, O(n) per level, O(n log n) in all); the
-/// two halves of large subtrees are built in parallel and concatenated, which
-/// gives the same array as a sequential build.
-fn build_subtree(items: &mut [Item], first: usize, tri_bounds: &[Aabb]) -> Vec<Node> {
-    if items.len() <= PARALLEL_BUILD {
-        let mut nodes = Vec::with_capacity(2 * items.len() / LEAF_SIZE + 2);
-        build_sequential(&mut nodes, items, first, tri_bounds);
-        return nodes;
+/// A piece of the top of the tree, in depth-first order: an inner node, or a
+/// subtree small enough for one thread (its first slot and triangle count).
+enum Piece {
+    Inner,
+    Subtree { first: usize, len: usize },
+}
+
+/// Splits the top of the tree until every piece has at most `grain` triangles.
+fn plan(keys: &[u64], first: usize, grain: usize, pieces: &mut Vec<Piece>) {
+    if keys.len() <= grain {
+        pieces.push(Piece::Subtree {
+            first,
+            len: keys.len(),
+        });
+        return;
     }
-    let mid = split_items(items);
-    let (left, right) = items.split_at_mut(mid);
-    let (left_nodes, right_nodes) = rayon::join(
-        || build_subtree(left, first, tri_bounds),
-        || build_subtree(right, first + mid, tri_bounds),
-    );
-    let right_root = 1 + left_nodes.len();
-    let mut bounds = left_nodes[0].bounds;
-    bounds.merge(&right_nodes[0].bounds);
-    let mut nodes = Vec::with_capacity(right_root + right_nodes.len());
-    nodes.push(Node {
-        bounds,
-        first_or_right: right_root as u32,
-        count: 0,
-    });
-    // Child subtrees index their inner nodes from their own root: shift them.
-    let shift = |offset: usize| {
-        move |mut n: Node| {
-            if n.count == 0 {
-                n.first_or_right += offset as u32;
+    pieces.push(Piece::Inner);
+    let mid = split_point(keys);
+    plan(&keys[..mid], first, grain, pieces);
+    plan(&keys[mid..], first + mid, grain, pieces);
+}
+
+/// All nodes over the sorted `keys`, in depth-first order (the left child
+/// right after its parent). The small subtrees at the bottom are built in
+/// parallel and copied once into place below the inner nodes above them, so
+/// the array is the same as a sequential build's.
+fn build_nodes(keys: &[u64], corners: &[[V3; 3]]) -> Vec<Node> {
+    let mut pieces = Vec::new();
+    plan(keys, 0, PARALLEL_BUILD, &mut pieces);
+    let subtrees: Vec<Vec<Node>> = pieces
+        .par_iter()
+        .filter_map(|piece| match *piece {
+            Piece::Inner => None,
+            Piece::Subtree { first, len } => {
+                let mut nodes = Vec::with_capacity(2 * len / LEAF_SIZE + 2);
+                build_sequential(&mut nodes, &keys[first..first + len], first, corners);
+                Some(nodes)
             }
-            n
-        }
-    };
-    nodes.extend(left_nodes.into_iter().map(shift(1)));
-    nodes.extend(right_nodes.into_iter().map(shift(right_root)));
+        })
+        .collect();
+    let total = subtrees.iter().map(Vec::len).sum::<usize>() + pieces.len() - subtrees.len();
+    let mut nodes = Vec::with_capacity(total);
+    let mut subtrees = subtrees.into_iter();
+    let mut pieces = pieces.iter();
+    assemble(&mut pieces, &mut subtrees, &mut nodes);
     nodes
+}
+
+/// Appends the next piece (recursively, for an inner one) to `nodes`;
+/// returns its box.
+fn assemble<'a>(
+    pieces: &mut impl Iterator<Item = &'a Piece>,
+    subtrees: &mut impl Iterator<Item = Vec<Node>>,
+    nodes: &mut Vec<Node>,
+) -> Aabb {
+    match pieces.next().expect("a piece per subtree") {
+        Piece::Inner => {
+            let index = nodes.len();
+            nodes.push(Node {
+                bounds: Aabb::empty(),
+                first_or_right: 0,
+                count: 0,
+            });
+            let mut bounds = assemble(pieces, subtrees, nodes);
+            nodes[index].first_or_right = nodes.len() as u32;
+            bounds.merge(&assemble(pieces, subtrees, nodes));
+            nodes[index].bounds = bounds;
+            bounds
+        }
+        Piece::Subtree { .. } => {
+            let subtree = subtrees.next().expect("a subtree per piece");
+            let bounds = subtree[0].bounds;
+            // A subtree indexes its inner nodes from its own root: shift them.
+            let offset = nodes.len() as u32;
+            nodes.extend(subtree.into_iter().map(|mut n| {
+                if n.count == 0 {
+                    n.first_or_right += offset;
+                }
+                n
+            }));
+            bounds
+        }
+    }
 }
 
 struct RayHit {
@@ -769,6 +820,111 @@ mod tests {
                 .collect();
             assert_eq!(bvh.triangles_overlapping_box(&bx), brute, "box {k}");
             assert_eq!(bvh.any_overlaps_box(&bx), !brute.is_empty());
+        }
+    }
+
+    #[test]
+    fn morton_codes_interleave_the_bits() {
+        let slow = |x: u64, y: u64, z: u64| {
+            (0..21).fold(0u64, |code, bit| {
+                code | ((x >> bit) & 1) << (3 * bit + 2)
+                    | ((y >> bit) & 1) << (3 * bit + 1)
+                    | ((z >> bit) & 1) << (3 * bit)
+            })
+        };
+        for (x, y, z) in [
+            (0, 0, 0),
+            (1, 0, 0),
+            (0, 1, 0),
+            (0, 0, 1),
+            (0x1f_ffff, 0, 0x15_5555),
+            (123_456, 654_321, 1_048_575),
+        ] {
+            assert_eq!(morton(x, y, z), slow(x, y, z), "{x} {y} {z}");
+        }
+        assert_eq!(morton(0x1f_ffff, 0x1f_ffff, 0x1f_ffff), (1u64 << 63) - 1);
+    }
+
+    /// Every stored triangle once, every node's box holding its children's, depth within the stack.
+    fn assert_well_formed(bvh: &Bvh, triangles: usize) {
+        let mut seen = vec![false; triangles];
+        let mut stack = vec![(0u32, 1usize)];
+        let mut deepest = 0;
+        while let Some((i, depth)) = stack.pop() {
+            deepest = deepest.max(depth);
+            let node = &bvh.nodes[i as usize];
+            let inside = |b: &Aabb| {
+                (0..3).all(|a| node.bounds.min[a] <= b.min[a] && b.max[a] <= node.bounds.max[a])
+            };
+            if node.count > 0 {
+                for slot in
+                    node.first_or_right as usize..(node.first_or_right + node.count) as usize
+                {
+                    assert!(!std::mem::replace(
+                        &mut seen[bvh.original[slot] as usize],
+                        true
+                    ));
+                    let mut b = Aabb::empty();
+                    bvh.corners[slot].iter().for_each(|p| b.grow(p));
+                    assert!(inside(&b));
+                }
+            } else {
+                for child in [i + 1, node.first_or_right] {
+                    assert!(inside(&bvh.nodes[child as usize].bounds));
+                    stack.push((child, depth + 1));
+                }
+            }
+        }
+        assert!(seen.iter().all(|&s| s));
+        assert!(deepest < 64, "depth {deepest}");
+    }
+
+    #[test]
+    fn the_tree_is_the_same_on_any_thread_count_and_well_formed() {
+        let s = sphere(1.0, 6);
+        let build = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| Bvh::build(&s))
+        };
+        let one = build(1);
+        assert_eq!(one, build(2));
+        assert_eq!(one, build(3));
+        assert_well_formed(&one, s.triangles.len());
+    }
+
+    #[test]
+    fn clusters_far_below_the_morton_grid_still_answer_exactly() {
+        // A big sphere plus 3000 tiny triangles within 1e-9 of one point: they
+        // share one Morton code and are split by index alone.
+        let mut s = sphere(1.0, 3);
+        for k in 0..3000u32 {
+            let base = s.vertices.len() as u32;
+            let o = 0.5 + f64::from(k) * 1e-13;
+            s.vertices.push(Point::new(o, 0.1, 0.2));
+            s.vertices.push(Point::new(o + 1e-12, 0.1, 0.2));
+            s.vertices.push(Point::new(o, 0.1 + 1e-12, 0.2));
+            s.triangles.push([base, base + 1, base + 2]);
+        }
+        let bvh = Bvh::build(&s);
+        assert_well_formed(&bvh, s.triangles.len());
+        for (c, h) in [
+            (V3::new(0.5, 0.1, 0.2), 1e-10),
+            (V3::new(0.5 + 1.5e-10, 0.1, 0.2), 1e-11),
+            (V3::new(0.9, 0.0, 0.3), 0.1),
+        ] {
+            let bx = Aabb::new(c - V3::repeat(h), c + V3::repeat(h));
+            // The centre and half size exactly as the query derives them.
+            let (centre, half) = (bx.centre(), (bx.max - bx.min) * 0.5);
+            let brute: Vec<u32> = (0..s.triangles.len() as u32)
+                .filter(|&t| {
+                    triangle_box_overlap(&s.triangle(t as usize).map(|p| p.coords), &centre, &half)
+                })
+                .collect();
+            assert!(!brute.is_empty());
+            assert_eq!(bvh.triangles_overlapping_box(&bx), brute);
         }
     }
 
