@@ -81,7 +81,8 @@ fn main() {
         return;
     };
     let surface = read_surface(&dir.join("cortex.off"), None).expect("cortex.off");
-    let surface = validate(surface).expect("valid cortex").surface;
+    let valid = validate(surface).expect("valid cortex");
+    let surface = valid.surface().clone();
     let roi = read_surface(&dir.join("cortex_roi.off"), None).expect("cortex_roi.off");
     let budgets: Vec<usize> = std::env::var("ROIMESH_FIT_BUDGETS")
         .ok()
@@ -95,7 +96,7 @@ fn main() {
     );
     for budget in budgets {
         let request = MeshRequest {
-            surface: surface.clone(),
+            surface: valid.clone(),
             rois: vec![RoiSpec::Surface(roi.clone())],
             node_budget: budget,
             options: MeshOptions::default(),

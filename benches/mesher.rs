@@ -4,11 +4,13 @@
 //! `cortex.off` and `cortex_roi.off` from `$ROIMESH_DATA`, else from the
 //! first of `../shared/data`, `../../shared/data`, `/work/shared/data` that
 //! exists, and says so when it finds none. It prints, per budget, nodes,
-//! cells, wall time on all threads and on one thread (the peer C++ mesher:
-//! 0.15 s, 0.4 s, 2.8 s single-threaded for ~6k, 30k, 150k cells); the time
-//! for the same budget on the cortex subdivided to ~400k triangles (the
-//! peer: 9.5x slower); and the peak resident memory (VmHWM) after the ~150k
-//! cell mesh.
+//! cells, the wall time of `run_mesh` on all threads and on one thread (the
+//! peer C++ mesher: 0.15 s, 0.4 s, 2.8 s single-threaded for ~6k, 30k, 150k
+//! cells) and, apart, of validating the surface as read (a job validates
+//! once, when it reads its input; `run_mesh` takes the validated surface);
+//! both times for the same budget on the cortex subdivided to ~400k
+//! triangles (the peer: 9.5x slower); and the peak resident memory (VmHWM)
+//! after the ~150k cell mesh.
 
 use roimesh::pipeline::mesh::run_mesh;
 use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
@@ -66,10 +68,20 @@ fn cpu_seconds() -> f64 {
 struct Run {
     nodes: usize,
     cells: usize,
-    seconds: f64,
+    /// `run_mesh` on the validated surface.
+    mesh_seconds: f64,
+    /// `validate` of the surface as read (a job validates what it reads once).
+    validation_seconds: f64,
+    /// CPU seconds of validation and meshing.
     cpu_seconds: f64,
     roi_share: f64,
     stages: String,
+}
+
+impl Run {
+    fn seconds(&self) -> f64 {
+        self.validation_seconds + self.mesh_seconds
+    }
 }
 
 fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads: usize) -> Run {
@@ -77,41 +89,47 @@ fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads:
         .num_threads(threads)
         .build()
         .expect("thread pool");
-    let request = MeshRequest {
-        surface: surface.clone(),
-        rois: vec![RoiSpec::Surface(roi.clone())],
-        node_budget: budget,
-        options: MeshOptions::default(),
-    };
     // Best of three: the machine is shared, the minimum is the least disturbed.
     let mut best: Option<Run> = None;
     for _ in 0..3 {
-        let start = Instant::now();
+        let input = surface.clone();
         let cpu = cpu_seconds();
+        let start = Instant::now();
+        let valid = pool.install(|| validate(input)).expect("a valid surface");
+        let validation_seconds = start.elapsed().as_secs_f64();
+        let request = MeshRequest {
+            surface: valid,
+            rois: vec![RoiSpec::Surface(roi.clone())],
+            node_budget: budget,
+            options: MeshOptions::default(),
+        };
+        let start = Instant::now();
         let out = pool
             .install(|| run_mesh(&request, &Progress::silent()))
             .expect("meshing the cortex");
-        let seconds = start.elapsed().as_secs_f64();
+        let mesh_seconds = start.elapsed().as_secs_f64();
         let cpu = cpu_seconds() - cpu;
-        if best.as_ref().is_none_or(|b| seconds < b.seconds) {
-            best = Some(Run {
-                nodes: out.report.nodes,
-                cells: out.report.elements,
-                seconds,
-                cpu_seconds: cpu,
-                roi_share: out.report.roi_node_share,
-                stages: out
-                    .report
-                    .stages
-                    .iter()
-                    .map(|s| format!("{} {:.3}s", s.name, s.seconds))
-                    .chain(std::iter::once(format!(
-                        "{} trials",
-                        out.report.budget_trials
-                    )))
-                    .collect::<Vec<_>>()
-                    .join(", "),
-            });
+        let trial = Run {
+            nodes: out.report.nodes,
+            cells: out.report.elements,
+            mesh_seconds,
+            validation_seconds,
+            cpu_seconds: cpu,
+            roi_share: out.report.roi_node_share,
+            stages: out
+                .report
+                .stages
+                .iter()
+                .map(|s| format!("{} {:.3}s", s.name, s.seconds))
+                .chain(std::iter::once(format!(
+                    "{} trials",
+                    out.report.budget_trials
+                )))
+                .collect::<Vec<_>>()
+                .join(", "),
+        };
+        if best.as_ref().is_none_or(|b| trial.seconds() < b.seconds()) {
+            best = Some(trial);
         }
     }
     best.expect("three runs")
@@ -142,7 +160,7 @@ fn memory_run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize) {
     );
     let before = rss_mb("VmHWM:");
     let request = MeshRequest {
-        surface: surface.clone(),
+        surface: validate(surface.clone()).expect("a valid surface"),
         rois: vec![RoiSpec::Surface(roi.clone())],
         node_budget: budget,
         options: MeshOptions::default(),
@@ -178,7 +196,8 @@ fn main() {
         roi.triangles.len(),
         dir.display()
     );
-    println!("| target cells | budget | nodes | cells | RoI node share | wall {threads} threads | wall 1 thread (CPU) | peer 1 thread |");
+    println!("Times: `run_mesh` on the validated surface (its `surface` stage is the BVH build); validation of the surface as read is timed apart (a job does it once, when it reads the file).");
+    println!("| target cells | budget | nodes | cells | RoI node share | mesh {threads} threads (+ validation) | mesh 1 thread (CPU incl. validation) | peer 1 thread |");
     println!("|---|---|---|---|---|---|---|---|");
     let cases = [
         (6_000, 3_600, 0.15),
@@ -189,18 +208,21 @@ fn main() {
         let all = run(&surface, &roi, budget, threads);
         let one = run(&surface, &roi, budget, 1);
         println!(
-            "| ~{target} | {budget} | {} | {} | {:.1}% | {:.3} s | {:.3} s ({:.2} s) | {peer} s |",
+            "| ~{target} | {budget} | {} | {} | {:.1}% | {:.3} s (+{:.3} s) | {:.3} s ({:.2} s) | {peer} s |",
             all.nodes,
             all.cells,
             100.0 * all.roi_share,
-            all.seconds,
-            one.seconds,
+            all.mesh_seconds,
+            all.validation_seconds,
+            one.mesh_seconds,
             one.cpu_seconds
         );
         println!("  stages ({threads} threads): {}", all.stages);
     }
     let budget = cases[1].1;
-    let mut fine = validate(surface.clone()).expect("valid cortex").surface;
+    let mut fine = validate(surface.clone())
+        .expect("valid cortex")
+        .into_surface();
     while fine.triangles.len() < 400_000 {
         fine = subdivide(&fine);
     }
@@ -208,7 +230,7 @@ fn main() {
     let checked = validate(fine.clone()).expect("valid subdivided cortex");
     let validate_seconds = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let index = roimesh::surface::bvh::Bvh::build(&checked.surface);
+    let index = roimesh::surface::bvh::Bvh::build(checked.surface());
     println!(
         "  {} triangles: validation {:.3} s, BVH build {:.3} s ({} triangles indexed)",
         fine.triangles.len(),
@@ -218,23 +240,25 @@ fn main() {
     );
     let coarse = run(&surface, &roi, budget, threads);
     let dense = run(&fine, &roi, budget, threads);
+    for (r, n) in [
+        (&coarse, surface.triangles.len()),
+        (&dense, fine.triangles.len()),
+    ] {
+        println!(
+            "  {n} triangles: validation {:.3} s; stages: {}",
+            r.validation_seconds, r.stages
+        );
+    }
     println!(
-        "  stages, {} triangles: {}",
+        "input triangles {} -> {}: mesh {:.3} s -> {:.3} s ({:.2}x); validation + mesh {:.3} s -> {:.3} s ({:.2}x); the peer: 9.5x; nodes {} -> {}, cells {} -> {}",
         surface.triangles.len(),
-        coarse.stages
-    );
-    println!(
-        "  stages, {} triangles: {}",
         fine.triangles.len(),
-        dense.stages
-    );
-    println!(
-        "input triangles {} -> {}: {:.3} s -> {:.3} s ({:.2}x; the peer: 9.5x), nodes {} -> {}, cells {} -> {}",
-        surface.triangles.len(),
-        fine.triangles.len(),
-        coarse.seconds,
-        dense.seconds,
-        dense.seconds / coarse.seconds,
+        coarse.mesh_seconds,
+        dense.mesh_seconds,
+        dense.mesh_seconds / coarse.mesh_seconds,
+        coarse.seconds(),
+        dense.seconds(),
+        dense.seconds() / coarse.seconds(),
         coarse.nodes,
         dense.nodes,
         coarse.cells,

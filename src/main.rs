@@ -160,6 +160,8 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         ));
     }
     let surface = read_surface(&args.surface, None).map_err(|e| e.to_string())?;
+    let surface = roimesh::surface::validate(surface)
+        .map_err(|e| format!("invalid surface {}: {e}", args.surface.display()))?;
     let mut rois = Vec::new();
     for (i, text) in args.rois.iter().enumerate() {
         let spec = match roimesh::roi::parse_shape(text) {
@@ -169,7 +171,7 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
                     .map_err(|e| format!("region of interest {i}: {e}"))?;
                 let valid = roimesh::surface::validate(s)
                     .map_err(|e| format!("region of interest {i} ({text}): {e}"))?;
-                RoiSpec::Surface(valid.surface)
+                RoiSpec::Surface(valid.into_surface())
             }
         };
         rois.push(spec);

@@ -265,7 +265,7 @@ fn mesh_volume_is_the_volume_of_the_kept_octants() {
 
 fn request(surface: TriangleSurface, rois: Vec<RoiSpec>, budget: usize) -> MeshRequest {
     MeshRequest {
-        surface,
+        surface: crate::surface::validate(surface).expect("a valid test surface"),
         rois,
         node_budget: budget,
         options: MeshOptions::default(),

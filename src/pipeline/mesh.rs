@@ -90,16 +90,14 @@ pub fn run_mesh(
             ),
         });
     }
-    let valid = crate::surface::validate(request.surface.clone())
-        .map_err(|e| PipelineError::InvalidSurface(e.to_string()))?;
-    let surface = valid.surface;
+    let surface = request.surface.surface();
     let rois: Vec<Roi> = request
         .rois
         .iter()
         .enumerate()
         .map(|(i, spec)| Roi::from_spec(spec, i))
         .collect::<Result<_, _>>()?;
-    let bvh = Bvh::build(&surface);
+    let bvh = Bvh::build(surface);
     let bounds = bvh.bounds();
     let domain = Domain {
         lattice: Lattice::new(bounds.min, bounds.max, request.options.cube_root),

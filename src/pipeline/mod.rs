@@ -9,7 +9,7 @@ pub mod repair;
 pub use progress::{CancelToken, Cancelled, Progress};
 
 use crate::mesh::VolumeMesh;
-use crate::surface::TriangleSurface;
+use crate::surface::{TriangleSurface, ValidSurface};
 use serde::{Deserialize, Serialize};
 
 /// A region of interest as a user gives it.
@@ -42,9 +42,12 @@ pub struct MeshOptions {
 }
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
+///
+/// The surface is already validated (the CLI and the service validate what
+/// they read), so the run does not check it a second time.
 #[derive(Clone, Debug)]
 pub struct MeshRequest {
-    pub surface: TriangleSurface,
+    pub surface: ValidSurface,
     pub rois: Vec<RoiSpec>,
     pub node_budget: usize,
     pub options: MeshOptions,

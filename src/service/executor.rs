@@ -6,7 +6,7 @@
 
 use crate::mesh::VolumeMesh;
 use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
-use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface};
+use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface, ValidSurface};
 use std::io::Write;
 
 /// The volume mesh formats a job result can be downloaded in.
@@ -88,9 +88,9 @@ pub struct JobResult {
 pub trait JobExecutor: Send + Sync + 'static {
     /// Parses a surface file (`format` is its extension: off, stl, obj, ...)
     /// and validates it (closed, manifold, oriented).
-    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError>;
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<ValidSurface, InputError>;
     /// Validates a surface given as arrays.
-    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError>;
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError>;
     /// Parses a volume mesh file and checks its topology.
     fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError>;
     /// Writes a volume mesh.
@@ -113,7 +113,7 @@ pub trait JobExecutor: Send + Sync + 'static {
 pub struct PipelineExecutor;
 
 impl JobExecutor for PipelineExecutor {
-    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<TriangleSurface, InputError> {
+    fn read_surface(&self, bytes: &[u8], format: &str) -> Result<ValidSurface, InputError> {
         let format = SurfaceFormat::from_extension(format).ok_or_else(|| {
             InputError::new(
                 "unknown_format",
@@ -125,10 +125,8 @@ impl JobExecutor for PipelineExecutor {
         self.validate_surface(surface)
     }
 
-    fn validate_surface(&self, surface: TriangleSurface) -> Result<TriangleSurface, InputError> {
-        validate(surface)
-            .map(|valid| valid.surface)
-            .map_err(|e| InputError::new("invalid_surface", e.to_string()))
+    fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError> {
+        validate(surface).map_err(|e| InputError::new("invalid_surface", e.to_string()))
     }
 
     fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError> {

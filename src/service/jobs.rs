@@ -13,7 +13,7 @@ use super::files::{write_atomically, DataDir};
 use super::store::{JobKind, JobRecord, JobStatus};
 use crate::mesh::{Point, VolumeMesh};
 use crate::pipeline::{MeshOptions, RepairOptions, RoiSpec};
-use crate::surface::TriangleSurface;
+use crate::surface::ValidSurface;
 use axum::body::Bytes;
 use axum::extract::multipart::{Multipart, MultipartError};
 use axum::http::StatusCode;
@@ -620,7 +620,7 @@ pub fn shape_bounds(index: usize, shape: &RoiSpec) -> Result<Bounds, ApiError> {
 pub fn check_mesh(
     executor: &dyn JobExecutor,
     submission: &MeshSubmission,
-) -> Result<(TriangleSurface, Vec<RoiSpec>), ApiError> {
+) -> Result<(ValidSurface, Vec<RoiSpec>), ApiError> {
     if submission.rois.len() > MAX_ROIS {
         return Err(ApiError::unprocessable(
             "invalid_roi",
@@ -633,7 +633,7 @@ pub fn check_mesh(
     let surface = executor
         .read_surface(&submission.surface.bytes, &submission.surface.format)
         .map_err(input_error)?;
-    let domain = Bounds::of_points(&surface.vertices)
+    let domain = Bounds::of_points(&surface.surface().vertices)
         .ok_or_else(|| ApiError::unprocessable("invalid_surface", "the surface has no vertices"))?;
     let mut rois = Vec::with_capacity(submission.rois.len());
     for (index, roi) in submission.rois.iter().enumerate() {
@@ -642,6 +642,7 @@ pub fn check_mesh(
             RawRoi::File(file) => RoiSpec::Surface(
                 executor
                     .read_surface(&file.bytes, &file.format)
+                    .map(ValidSurface::into_surface)
                     .map_err(|e| {
                         ApiError::unprocessable(
                             if e.code == "invalid_surface" {

@@ -555,9 +555,11 @@ fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<Stri
             for roi in &spec.rois {
                 rois.push(match roi {
                     StoredRoi::Shape { shape } => shape.clone(),
-                    StoredRoi::File(file) => {
-                        RoiSpec::Surface(executor.read_surface(&read(&file.file)?, &file.format)?)
-                    }
+                    StoredRoi::File(file) => RoiSpec::Surface(
+                        executor
+                            .read_surface(&read(&file.file)?, &file.format)?
+                            .into_surface(),
+                    ),
                 });
             }
             let request = MeshRequest {

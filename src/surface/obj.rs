@@ -106,7 +106,7 @@ mod tests {
         let s = parse(text.as_bytes()).unwrap();
         assert_eq!(s.triangles.len(), 4);
         let v = validate(s).unwrap();
-        assert!((v.report.enclosed_volume - 1.0 / 6.0).abs() < 1e-7);
+        assert!((v.report().enclosed_volume - 1.0 / 6.0).abs() < 1e-7);
 
         let quad = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
         assert_eq!(parse(quad.as_bytes()).unwrap().triangles.len(), 2);

@@ -217,7 +217,7 @@ mod tests {
         assert_eq!(s.triangles[0], [0, 3, 2]);
         assert_eq!(s.triangles[1], [0, 2, 1]);
         let v = validate(s).unwrap();
-        assert!((v.report.enclosed_volume - 1.0).abs() < 1e-12);
+        assert!((v.report().enclosed_volume - 1.0).abs() < 1e-12);
     }
 
     #[test]
@@ -226,7 +226,7 @@ mod tests {
                     3 0 2 1 255 0 0\n3 0 1 3\n3 1 2 3\n3 2 0 3\n";
         let s = parse(text.as_bytes()).unwrap();
         assert_eq!(s.triangles.len(), 4);
-        assert!((validate(s).unwrap().report.enclosed_volume - 1.0 / 6.0).abs() < 1e-12);
+        assert!((validate(s).unwrap().report().enclosed_volume - 1.0 / 6.0).abs() < 1e-12);
     }
 
     #[test]

@@ -477,7 +477,7 @@ mod tests {
             s.triangles,
             vec![[0, 2, 1], [0, 1, 3], [1, 2, 3], [2, 0, 3]]
         );
-        assert!((validate(s).unwrap().report.enclosed_volume - 1.0 / 6.0).abs() < 1e-12);
+        assert!((validate(s).unwrap().report().enclosed_volume - 1.0 / 6.0).abs() < 1e-12);
     }
 
     #[test]

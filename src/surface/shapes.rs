@@ -255,11 +255,11 @@ mod tests {
     /// Closed, manifold, consistent, outward (validation neither fails nor flips), one component.
     fn assert_solid(s: &TriangleSurface, components: usize) -> f64 {
         let v = validate(s.clone()).expect("a valid closed surface");
-        assert!(!v.report.flipped, "must be outward");
-        assert_eq!(v.report.merged_vertices, 0, "no duplicate vertices");
-        assert_eq!(v.report.components, components);
-        assert_eq!(&v.surface, s, "validation must not change a clean shape");
-        v.report.enclosed_volume
+        assert!(!v.report().flipped, "must be outward");
+        assert_eq!(v.report().merged_vertices, 0, "no duplicate vertices");
+        assert_eq!(v.report().components, components);
+        assert_eq!(v.surface(), s, "validation must not change a clean shape");
+        v.report().enclosed_volume
     }
 
     fn close(got: f64, want: f64, rel: f64) {

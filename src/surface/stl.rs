@@ -130,8 +130,8 @@ mod tests {
         assert_eq!(read.triangles.len(), s.triangles.len());
         assert_eq!(read.vertices.len(), 3 * s.triangles.len());
         let v = validate(read).unwrap();
-        assert_eq!(v.report.vertices, s.vertices.len());
-        assert!(!v.report.flipped);
+        assert_eq!(v.report().vertices, s.vertices.len());
+        assert!(!v.report().flipped);
     }
 
     #[test]

@@ -53,10 +53,27 @@ pub struct SurfaceReport {
 
 /// A surface that passed [`validate`]: closed, 2-manifold, every edge shared by
 /// exactly two triangles traversing it in opposite directions, normals outward.
+///
+/// Only [`validate`] makes one (the fields are private), so a function taking
+/// a `ValidSurface` needs no check of its own: the guarantee is in the type.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ValidSurface {
-    pub surface: TriangleSurface,
-    pub report: SurfaceReport,
+    surface: TriangleSurface,
+    report: SurfaceReport,
+}
+
+impl ValidSurface {
+    /// The validated (merged, compacted, outward-oriented) surface.
+    pub fn surface(&self) -> &TriangleSurface {
+        &self.surface
+    }
+    /// What validation found and did.
+    pub fn report(&self) -> &SurfaceReport {
+        &self.report
+    }
+    pub fn into_surface(self) -> TriangleSurface {
+        self.surface
+    }
 }
 
 /// Checks and normalises a surface read from a file.
