@@ -72,13 +72,59 @@ pub fn convex_cell_meets_triangle(kind: CellKind, pts: &[Point], tri: &[V3; 3]) 
     true
 }
 
+/// The cell's face planes as (normal, min, max of the cell's projection),
+/// relative to `origin`.
+fn face_slabs(kind: CellKind, pts: &[Point], origin: &V3) -> ([(V3, f64, f64); 6], usize) {
+    let mut slabs = [(V3::zeros(), 0.0, 0.0); 6];
+    let mut count = 0;
+    for face in kind.faces() {
+        let n = (pts[face[1]] - pts[face[0]]).cross(&(pts[face[2]] - pts[face[0]]));
+        let (lo, hi) = pts
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
+                let d = n.dot(&(q.coords - origin));
+                (lo.min(d), hi.max(d))
+            });
+        if count < slabs.len() {
+            slabs[count] = (n, lo, hi);
+            count += 1;
+        }
+    }
+    (slabs, count)
+}
+
+/// Is the box clearly beyond one of the cell's face planes, so that no
+/// triangle in it can meet the cell? "Clearly": by a margin a thousand times
+/// the tolerance of [`convex_cell_meets_triangle`] plus the round-off of
+/// absolute coordinates of size `magnitude`, so that this pruning never
+/// drops a triangle that test would accept.
+fn box_beyond_a_face(slabs: &[(V3, f64, f64)], origin: &V3, magnitude: f64, b: &Aabb) -> bool {
+    let centre = b.centre() - origin;
+    let half = (b.max - b.min) * 0.5;
+    slabs.iter().any(|&(n, lo, hi)| {
+        let c = n.dot(&centre);
+        let r = n.x.abs() * half.x + n.y.abs() * half.y + n.z.abs() * half.z;
+        let margin = n.norm() * (1e-9 * (hi - lo + 2.0 * r) + 1e-12 * magnitude);
+        c + r < lo - margin || c - r > hi + margin
+    })
+}
+
 fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
     let mut bx = Aabb::empty();
     for q in pts {
         bx.grow(&q.coords);
     }
-    // Most candidate cells touch Ω_s: the overlap test with early exit comes first.
-    if surface.any_in_box(&bx, |tri| convex_cell_meets_triangle(kind, pts, tri)) {
+    // Most candidate cells touch Ω_s: the overlap test with early exit comes
+    // first. Nodes beyond a face plane of the cell are skipped, so a cell in a
+    // corner of its box does not test every triangle of a dense surface there.
+    let origin = pts[0].coords;
+    let (slabs, count) = face_slabs(kind, pts, &origin);
+    let magnitude = bx.min.abs().max().max(bx.max.abs().max());
+    if surface.any_in_box_pruned(
+        &bx,
+        |b| box_beyond_a_face(&slabs[..count], &origin, magnitude, b),
+        |tri| convex_cell_meets_triangle(kind, pts, tri),
+    ) {
         return false;
     }
     let centroid = pts.iter().fold(V3::zeros(), |a, q| a + q.coords) / pts.len() as f64;
@@ -265,4 +311,58 @@ pub fn remove_outside_cells(
     mark_boundary(mesh);
     progress.report("removal", 1.0)?;
     Ok(removed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tri_box(tri: &[V3; 3]) -> Aabb {
+        let mut b = Aabb::empty();
+        tri.iter().for_each(|p| b.grow(p));
+        b
+    }
+
+    #[test]
+    fn a_box_beyond_the_slanted_face_is_pruned_one_across_it_is_not() {
+        let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
+        let tet = [p(0., 0., 0.), p(1., 0., 0.), p(0., 1., 0.), p(0., 0., 1.)];
+        let origin = tet[0].coords;
+        let (slabs, n) = face_slabs(CellKind::Tetrahedron, &tet, &origin);
+        assert_eq!(n, 4);
+        let beyond = Aabb::new(V3::new(0.8, 0.8, 0.8), V3::new(0.9, 0.9, 0.9));
+        assert!(box_beyond_a_face(&slabs[..n], &origin, 1.0, &beyond));
+        let across = Aabb::new(V3::new(0.2, 0.2, 0.2), V3::new(0.5, 0.5, 0.5));
+        assert!(!box_beyond_a_face(&slabs[..n], &origin, 1.0, &across));
+        // Touching the face plane x + y + z = 1 from outside: never pruned.
+        let touching = Aabb::new(V3::new(1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0), V3::repeat(0.9));
+        assert!(!box_beyond_a_face(&slabs[..n], &origin, 1.0, &touching));
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(256))]
+        /// Whatever meets the cell (in the exact test) is never in a pruned box,
+        /// far from the origin too.
+        #[test]
+        fn pruning_never_drops_a_triangle_that_meets_the_cell(
+            corner in proptest::array::uniform3(-0.2..0.2f64),
+            a in proptest::array::uniform3(-0.5..1.5f64),
+            b in proptest::array::uniform3(-0.5..1.5f64),
+            c in proptest::array::uniform3(-0.5..1.5f64),
+            shift in -1e4..1e4f64, scale in 1e-3..1e2f64,
+        ) {
+            let s = |v: [f64; 3]| V3::new(v[0], v[1], v[2]) * scale + V3::repeat(shift);
+            let tet: Vec<Point> = [[corner[0], corner[1], corner[2]], [1., 0., 0.], [0., 1., 0.], [0., 0., 1.]]
+                .iter()
+                .map(|&v| Point::from(s(v)))
+                .collect();
+            let tri = [s(a), s(b), s(c)];
+            let origin = tet[0].coords;
+            let (slabs, n) = face_slabs(CellKind::Tetrahedron, &tet, &origin);
+            let magnitude = shift.abs() + 2.0 * scale;
+            if convex_cell_meets_triangle(CellKind::Tetrahedron, &tet, &tri) {
+                proptest::prop_assert!(!box_beyond_a_face(&slabs[..n], &origin, magnitude, &tri_box(&tri)));
+            }
+        }
+    }
 }

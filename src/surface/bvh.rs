@@ -268,6 +268,26 @@ impl Bvh {
         )
     }
 
+    /// [`Bvh::any_in_box`], skipping the nodes whose box `prune` says hold
+    /// no triangle `test` could accept (so `prune` must be conservative: the
+    /// answer is then the same, found sooner).
+    pub fn any_in_box_pruned(
+        &self,
+        bx: &Aabb,
+        prune: impl Fn(&Aabb) -> bool,
+        mut test: impl FnMut(&[V3; 3]) -> bool,
+    ) -> bool {
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        self.walk(
+            |b| b.overlaps(bx) && !prune(b),
+            |slot| {
+                let tri = &self.corners[slot];
+                triangle_box_overlap(tri, &centre, &half) && test(tri)
+            },
+        )
+    }
+
     /// The input indices of the triangles overlapping the closed box, ascending.
     pub fn triangles_overlapping_box(&self, bx: &Aabb) -> Vec<u32> {
         let centre = bx.centre();
