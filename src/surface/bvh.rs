@@ -466,36 +466,48 @@ fn leaf_bounds(corners: &[[V3; 3]]) -> Aabb {
     b
 }
 
-/// Appends the subtree over `keys` (first stored slot `first`) to `nodes`
-/// in depth-first order, indices relative to the vector's start; node boxes
-/// are merged bottom-up. Returns the subtree's box.
-fn build_sequential(
-    nodes: &mut Vec<Node>,
+/// How many nodes the subtree over `keys` has (the splits alone, no boxes).
+fn count_nodes(keys: &[u64]) -> usize {
+    if keys.len() <= LEAF_SIZE {
+        return 1;
+    }
+    let mid = split_point(keys);
+    1 + count_nodes(&keys[..mid]) + count_nodes(&keys[mid..])
+}
+
+/// Writes the subtree over `keys` (first stored slot `first`) into `out`
+/// from `*cursor` on, in depth-first order; `base` is the index of `out[0]`
+/// in the whole node array. Node boxes are merged bottom-up. Returns the
+/// subtree's box.
+fn build_into(
+    out: &mut [Node],
+    base: usize,
+    cursor: &mut usize,
     keys: &[u64],
     first: usize,
     corners: &[[V3; 3]],
 ) -> Aabb {
-    let index = nodes.len();
+    let index = *cursor;
+    *cursor += 1;
     if keys.len() <= LEAF_SIZE {
         let bounds = leaf_bounds(&corners[first..first + keys.len()]);
-        nodes.push(Node {
+        out[index] = Node {
             bounds,
             first_or_right: first as u32,
             count: keys.len() as u32,
-        });
+        };
         return bounds;
     }
-    nodes.push(Node {
-        bounds: Aabb::empty(),
-        first_or_right: 0,
-        count: 0,
-    });
     let mid = split_point(keys);
     let (left, right) = keys.split_at(mid);
-    let mut bounds = build_sequential(nodes, left, first, corners);
-    nodes[index].first_or_right = nodes.len() as u32;
-    bounds.merge(&build_sequential(nodes, right, first + mid, corners));
-    nodes[index].bounds = bounds;
+    let mut bounds = build_into(out, base, cursor, left, first, corners);
+    let right_index = base + *cursor;
+    bounds.merge(&build_into(out, base, cursor, right, first + mid, corners));
+    out[index] = Node {
+        bounds,
+        first_or_right: right_index as u32,
+        count: 0,
+    };
     bounds
 }
 
@@ -522,63 +534,77 @@ fn plan(keys: &[u64], first: usize, grain: usize, pieces: &mut Vec<Piece>) {
 }
 
 /// All nodes over the sorted `keys`, in depth-first order (the left child
-/// right after its parent). The small subtrees at the bottom are built in
-/// parallel and copied once into place below the inner nodes above them, so
-/// the array is the same as a sequential build's.
+/// right after its parent). The top of the tree is cut into pieces; each
+/// small subtree's node count is known from its splits, so every subtree is
+/// built in parallel straight into its place in the one node array, and the
+/// few inner nodes above them are linked last. The array is the same as a
+/// sequential build's.
 fn build_nodes(keys: &[u64], corners: &[[V3; 3]]) -> Vec<Node> {
     let mut pieces = Vec::new();
     plan(keys, 0, PARALLEL_BUILD, &mut pieces);
-    let subtrees: Vec<Vec<Node>> = pieces
+    let sizes: Vec<usize> = pieces
         .par_iter()
-        .filter_map(|piece| match *piece {
-            Piece::Inner => None,
-            Piece::Subtree { first, len } => {
-                let mut nodes = Vec::with_capacity(2 * len / LEAF_SIZE + 2);
-                build_sequential(&mut nodes, &keys[first..first + len], first, corners);
-                Some(nodes)
-            }
+        .map(|piece| match *piece {
+            Piece::Inner => 1,
+            Piece::Subtree { first, len } => count_nodes(&keys[first..first + len]),
         })
         .collect();
-    let total = subtrees.iter().map(Vec::len).sum::<usize>() + pieces.len() - subtrees.len();
-    let mut nodes = Vec::with_capacity(total);
-    let mut subtrees = subtrees.into_iter();
-    let mut pieces = pieces.iter();
-    assemble(&mut pieces, &mut subtrees, &mut nodes);
+    let empty = Node {
+        bounds: Aabb::empty(),
+        first_or_right: 0,
+        count: 0,
+    };
+    let mut nodes = vec![empty; sizes.iter().sum()];
+    let mut offsets = Vec::with_capacity(pieces.len());
+    let mut slices = Vec::with_capacity(pieces.len());
+    let mut rest = nodes.as_mut_slice();
+    let mut offset = 0;
+    for &size in &sizes {
+        let (head, tail) = rest.split_at_mut(size);
+        offsets.push(offset);
+        slices.push(head);
+        offset += size;
+        rest = tail;
+    }
+    pieces
+        .par_iter()
+        .zip(slices)
+        .zip(&offsets)
+        .for_each(|((piece, out), &base)| {
+            if let Piece::Subtree { first, len } = *piece {
+                let mut cursor = 0;
+                build_into(
+                    out,
+                    base,
+                    &mut cursor,
+                    &keys[first..first + len],
+                    first,
+                    corners,
+                );
+                debug_assert_eq!(cursor, out.len());
+            }
+        });
+    let mut next = 0;
+    link(&pieces, &offsets, &mut nodes, &mut next);
     nodes
 }
 
-/// Appends the next piece (recursively, for an inner one) to `nodes`;
-/// returns its box.
-fn assemble<'a>(
-    pieces: &mut impl Iterator<Item = &'a Piece>,
-    subtrees: &mut impl Iterator<Item = Vec<Node>>,
-    nodes: &mut Vec<Node>,
-) -> Aabb {
-    match pieces.next().expect("a piece per subtree") {
+/// Fills in the inner nodes of the top of the tree (piece `*next` and the
+/// pieces below it); returns the box of that piece.
+fn link(pieces: &[Piece], offsets: &[usize], nodes: &mut [Node], next: &mut usize) -> Aabb {
+    let here = *next;
+    *next += 1;
+    match pieces[here] {
+        Piece::Subtree { .. } => nodes[offsets[here]].bounds,
         Piece::Inner => {
-            let index = nodes.len();
-            nodes.push(Node {
-                bounds: Aabb::empty(),
-                first_or_right: 0,
+            let mut bounds = link(pieces, offsets, nodes, next);
+            let right = offsets[*next];
+            bounds.merge(&link(pieces, offsets, nodes, next));
+            nodes[offsets[here]] = Node {
+                bounds,
+                first_or_right: right as u32,
                 count: 0,
-            });
-            let mut bounds = assemble(pieces, subtrees, nodes);
-            nodes[index].first_or_right = nodes.len() as u32;
-            bounds.merge(&assemble(pieces, subtrees, nodes));
-            nodes[index].bounds = bounds;
-            bounds
-        }
-        Piece::Subtree { .. } => {
-            let subtree = subtrees.next().expect("a subtree per piece");
-            let bounds = subtree[0].bounds;
-            // A subtree indexes its inner nodes from its own root: shift them.
-            let offset = nodes.len() as u32;
-            nodes.extend(subtree.into_iter().map(|mut n| {
-                if n.count == 0 {
-                    n.first_or_right += offset;
-                }
-                n
-            }));
+            };
             bounds
         }
     }
