@@ -560,67 +560,85 @@ fn merge_exact_copies(
 ///
 /// Both half-edges of an edge {a, b} are bucketed under min(a, b) (a counting
 /// sort), so each edge is matched within one small bucket read in order: the
-/// linear alternative to sorting all 3T half-edges by their edge.
+/// linear alternative to sorting all 3T half-edges by their edge. The vertex
+/// ids are cut into a few ranges handled in parallel, each reading all the
+/// triangles and keeping the edges whose lower vertex is its own (the pairs
+/// come out in another order for another cut, which nothing depends on).
 fn matched_edges(triangles: &[[u32; 3]], vertex_count: usize) -> Option<Vec<[u32; 2]>> {
     const FORWARD: u32 = 1 << 31;
     if vertex_count >= FORWARD as usize {
         return None;
     }
-    let mut start = vec![0u32; vertex_count + 1];
+    let parts = if triangles.len() < 1 << 16 { 1 } else { 4 };
+    let part = vertex_count.div_ceil(parts).max(1);
+    let pairs: Option<Vec<Vec<[u32; 2]>>> = (0..parts)
+        .into_par_iter()
+        .map(|p| {
+            let (lo, hi) = (
+                (p * part).min(vertex_count),
+                ((p + 1) * part).min(vertex_count),
+            );
+            matched_edges_from(triangles, lo as u32, hi as u32)
+        })
+        .collect();
+    Some(pairs?.into_iter().flatten().collect())
+}
+
+/// [`matched_edges`] for the edges whose lower vertex is in `lo..hi`.
+fn matched_edges_from(triangles: &[[u32; 3]], lo: u32, hi: u32) -> Option<Vec<[u32; 2]>> {
+    const FORWARD: u32 = 1 << 31;
+    let span = (hi - lo) as usize;
+    let mut start = vec![0u32; span + 1];
     for t in triangles {
         for k in 0..3 {
-            start[t[k].min(t[(k + 1) % 3]) as usize + 1] += 1;
+            let low = t[k].min(t[(k + 1) % 3]);
+            if (lo..hi).contains(&low) {
+                start[(low - lo) as usize + 1] += 1;
+            }
         }
     }
-    for v in 0..vertex_count {
+    for v in 0..span {
         start[v + 1] += start[v];
     }
     // (other vertex | FORWARD if this half-edge runs from the lower id, triangle).
-    let mut bucketed = vec![(0u32, 0u32); triangles.len() * 3];
+    let mut bucketed = vec![(0u32, 0u32); start[span] as usize];
     let mut fill = start.clone();
     for (t, tri) in triangles.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (tri[k], tri[(k + 1) % 3]);
             let (low, other) = if a < b { (a, b | FORWARD) } else { (b, a) };
-            let slot = &mut fill[low as usize];
-            bucketed[*slot as usize] = (other, t as u32);
-            *slot += 1;
+            if (lo..hi).contains(&low) {
+                let slot = &mut fill[(low - lo) as usize];
+                bucketed[*slot as usize] = (other, t as u32);
+                *slot += 1;
+            }
         }
     }
     drop(fill);
-    let chunk = 1 << 14;
-    let pairs: Option<Vec<Vec<[u32; 2]>>> = (0..vertex_count.div_ceil(chunk))
-        .into_par_iter()
-        .map(|c| {
-            let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(vertex_count));
-            let mut pairs = Vec::with_capacity((start[hi] - start[lo]) as usize / 2);
-            for v in lo..hi {
-                let bucket = &bucketed[start[v] as usize..start[v + 1] as usize];
-                for &(other, triangle) in bucket.iter().filter(|e| e.0 & FORWARD != 0) {
-                    // Exactly one more half-edge on this edge, running the other way.
-                    let mut same_edge =
-                        bucket.iter().filter(|e| e.0 & !FORWARD == other & !FORWARD);
-                    let (first, second) = (same_edge.next()?, same_edge.next()?);
-                    if same_edge.next().is_some() || (first.0 ^ second.0) != FORWARD {
-                        return None;
-                    }
-                    let twin = if first.0 & FORWARD != 0 {
-                        second
-                    } else {
-                        first
-                    };
-                    pairs.push([triangle, twin.1]);
-                }
-                // Every backward half-edge needs its forward partner: equal counts.
-                let forward = bucket.iter().filter(|e| e.0 & FORWARD != 0).count();
-                if 2 * forward != bucket.len() {
-                    return None;
-                }
+    let mut pairs = Vec::with_capacity(bucketed.len() / 2);
+    for v in 0..span {
+        let bucket = &bucketed[start[v] as usize..start[v + 1] as usize];
+        for &(other, triangle) in bucket.iter().filter(|e| e.0 & FORWARD != 0) {
+            // Exactly one more half-edge on this edge, running the other way.
+            let mut same_edge = bucket.iter().filter(|e| e.0 & !FORWARD == other & !FORWARD);
+            let (first, second) = (same_edge.next()?, same_edge.next()?);
+            if same_edge.next().is_some() || (first.0 ^ second.0) != FORWARD {
+                return None;
             }
-            Some(pairs)
-        })
-        .collect();
-    Some(pairs?.into_iter().flatten().collect())
+            let twin = if first.0 & FORWARD != 0 {
+                second
+            } else {
+                first
+            };
+            pairs.push([triangle, twin.1]);
+        }
+        // Every backward half-edge needs its forward partner: equal counts.
+        let forward = bucket.iter().filter(|e| e.0 & FORWARD != 0).count();
+        if 2 * forward != bucket.len() {
+            return None;
+        }
+    }
+    Some(pairs)
 }
 
 /// An undirected edge key with the traversal direction of one triangle.
@@ -1112,6 +1130,8 @@ mod tests {
             shapes::torus(2.0, 0.5, 24, 12),
             shapes::two_spheres(Point::new(-2., 0., 0.), Point::new(2., 0., 0.), 1.0, 2),
             shapes::box_surface(Point::new(0., 0., 0.), Point::new(1., 2., 3.)),
+            // 81920 triangles: matched in four vertex ranges.
+            shapes::icosphere(Point::origin(), 1.0, 6),
         ];
         for s in &surfaces {
             let fast = matched_edges(&s.triangles, s.vertices.len()).expect("a closed surface");
@@ -1136,7 +1156,13 @@ mod tests {
         for t in [3usize, 4] {
             two_flipped.triangles[t].swap(0, 2);
         }
+        let mut large_open = surfaces[4].clone();
+        large_open.triangles.remove(70_000);
+        let mut large_inconsistent = surfaces[4].clone();
+        large_inconsistent.triangles[100].swap(0, 1);
         for (name, s) in [
+            ("large open", &large_open),
+            ("large inconsistent", &large_inconsistent),
             ("open", &open),
             ("inconsistent", &inconsistent),
             ("doubled", &doubled),
