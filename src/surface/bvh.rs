@@ -136,7 +136,7 @@ impl Bvh {
     /// Builds the hierarchy as a linear BVH (Karras 2012): every triangle
     /// gets a key, the Morton code of its box centre on a grid over the
     /// bounding cube of the vertices followed by its index; the keys are
-    /// sorted once (in parallel), and every node splits its range where the
+    /// sorted once (a radix sort on the code bits), and every node splits its range where the
     /// highest bit differing within it turns to 1 (a binary search). In the
     /// code bits that is an octree-like spatial split; among equal codes it
     /// halves the range by index. After the O(n log n) sort the tree costs
@@ -164,7 +164,7 @@ impl Bvh {
                 |a, b| (a.0.inf(&b.0), a.1.sup(&b.1)),
             );
         let index_bits = u64::BITS - (n as u64 - 1).leading_zeros();
-        let axis_bits = ((u64::BITS - index_bits) / 3).min(21);
+        let axis_bits = ((u64::BITS - index_bits) / 3).min(RADIX_DIGIT_BITS);
         let cells = f64::from(1u32 << axis_bits);
         let extent = (hi - lo).max();
         let scale = if extent > 0.0 { cells / extent } else { 0.0 };
@@ -184,7 +184,7 @@ impl Bvh {
                 (morton(q.x, q.y, q.z) << index_bits) | t as u64
             })
             .collect();
-        keys.par_sort_unstable();
+        radix_sort_codes(&mut keys, index_bits, 3 * axis_bits);
         let index_mask = (1u64 << index_bits) - 1;
         let original: Vec<u32> = keys.par_iter().map(|&k| (k & index_mask) as u32).collect();
         let corners: Vec<[V3; 3]> = original
@@ -443,6 +443,40 @@ fn morton(x: u64, y: u64, z: u64) -> u64 {
         (v | (v << 2)) & 0x1249_2492_4924_9249
     }
     (spread(x) << 2) | (spread(y) << 1) | spread(z)
+}
+
+/// Bits per radix digit, and at most per axis of the Morton code: three
+/// passes sort a 4096³ grid, finer than any leaf needs.
+const RADIX_DIGIT_BITS: u32 = 12;
+
+/// Sorts keys built as `code << index_bits | index` in index order, by their
+/// `code_bits` code bits: an LSD radix sort, stable, so equal codes stay in
+/// index order and the result is that of sorting the whole keys. Linear, where
+/// a comparison sort of 400k keys costs several times more on one core.
+fn radix_sort_codes(keys: &mut Vec<u64>, index_bits: u32, code_bits: u32) {
+    let mask = (1u64 << RADIX_DIGIT_BITS) - 1;
+    let mut buffer = vec![0u64; keys.len()];
+    let mut shift = index_bits;
+    while shift < index_bits + code_bits {
+        let digit = |k: u64| ((k >> shift) & mask) as usize;
+        let mut offset = vec![0usize; 1 << RADIX_DIGIT_BITS];
+        for &k in keys.iter() {
+            offset[digit(k)] += 1;
+        }
+        let mut sum = 0;
+        for o in offset.iter_mut() {
+            let count = *o;
+            *o = sum;
+            sum += count;
+        }
+        for &k in keys.iter() {
+            let slot = &mut offset[digit(k)];
+            buffer[*slot] = k;
+            *slot += 1;
+        }
+        std::mem::swap(keys, &mut buffer);
+        shift += RADIX_DIGIT_BITS;
+    }
 }
 
 /// Where to split a sorted range of keys: the first key with the highest
@@ -889,6 +923,28 @@ mod tests {
             assert_eq!(morton(x, y, z), slow(x, y, z), "{x} {y} {z}");
         }
         assert_eq!(morton(0x1f_ffff, 0x1f_ffff, 0x1f_ffff), (1u64 << 63) - 1);
+    }
+
+    #[test]
+    fn the_radix_sort_equals_sorting_the_whole_keys() {
+        for (n, index_bits) in [(0usize, 1u32), (1, 1), (1000, 10), (70_000, 17)] {
+            let axis_bits = ((64 - index_bits) / 3).min(RADIX_DIGIT_BITS);
+            let mut state = 0x9e37_79b9_7f4a_7c15u64;
+            let mut keys: Vec<u64> = (0..n as u64)
+                .map(|i| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    // Few distinct codes, so ties are frequent.
+                    let code = (state % 5000) & ((1u64 << (3 * axis_bits)) - 1);
+                    (code << index_bits) | i
+                })
+                .collect();
+            let mut want = keys.clone();
+            want.sort_unstable();
+            radix_sort_codes(&mut keys, index_bits, 3 * axis_bits);
+            assert_eq!(keys, want, "{n}");
+        }
     }
 
     /// Every stored triangle once, every node's box holding its children's, depth within the stack.
