@@ -306,7 +306,10 @@ impl Bvh {
         out
     }
 
-    /// The closest point of the surface to `p`: (point, input triangle index, distance).
+    /// The closest point of the surface to `p`: (point, input triangle index,
+    /// distance). Among triangles at the same distance (a point nearest to an
+    /// edge or a vertex) the lowest index wins, so the answer does not depend
+    /// on the shape of the tree.
     pub fn closest_point(&self, p: &Point) -> Option<(Point, u32, f64)> {
         if self.corners.is_empty() {
             return None;
@@ -317,7 +320,8 @@ impl Bvh {
         let mut stack: Vec<u32> = vec![0];
         while let Some(i) = stack.pop() {
             let node = &self.nodes[i as usize];
-            if node.bounds.distance_squared(&q) >= best.2 {
+            // `>`, not `>=`: a box at the best distance may hold a tie with a lower index.
+            if node.bounds.distance_squared(&q) > best.2 {
                 continue;
             }
             if node.count > 0 {
@@ -325,7 +329,7 @@ impl Bvh {
                 for slot in first..first + node.count as usize {
                     let c = closest_on_triangle(&q, &self.corners[slot]);
                     let d = (c - q).norm_squared();
-                    if d < best.2 {
+                    if d < best.2 || (d == best.2 && self.original[slot] < best.1) {
                         best = (c, self.original[slot], d);
                     }
                 }
@@ -346,7 +350,8 @@ impl Bvh {
         Some((Point::from(best.0), best.1, best.2.sqrt()))
     }
 
-    /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input triangle index).
+    /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input
+    /// triangle index; the lowest among hits at the same t).
     pub fn first_hit(&self, origin: &Point, dir: &V3) -> Option<(f64, u32)> {
         let o = origin.coords;
         let inv = dir.map(|d| 1.0 / d);
@@ -367,7 +372,10 @@ impl Bvh {
                 let first = node.first_or_right as usize;
                 for slot in first..first + node.count as usize {
                     if let Some(hit) = ray_triangle(&o, dir, &self.corners[slot]) {
-                        if hit.t > 0.0 && best.is_none_or(|(t, _)| hit.t < t) {
+                        let better = |(t, i): (f64, u32)| {
+                            hit.t < t || (hit.t == t && self.original[slot] < i)
+                        };
+                        if hit.t > 0.0 && best.is_none_or(better) {
                             best = Some((hit.t, self.original[slot]));
                         }
                     }
@@ -1028,6 +1036,20 @@ mod tests {
             assert!(!brute.is_empty());
             assert_eq!(bvh.triangles_overlapping_box(&bx), brute);
         }
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_triangle_index() {
+        let s = cube_surface(0.0, 1.0);
+        let bvh = Bvh::build(&s);
+        // Nearest to the corner (1,1,1), which triangles 2, 3, 6, 7, 8 and 9 share.
+        let (c, t, _) = bvh.closest_point(&Point::new(2.0, 2.0, 2.0)).unwrap();
+        assert_eq!((c, t), (V3::repeat(1.0).into(), 2));
+        // A ray through the middle of the diagonal edge of the top face (triangles 2 and 3).
+        let (hit, t) = bvh
+            .first_hit(&Point::new(0.5, 0.5, 3.0), &-V3::z())
+            .unwrap();
+        assert_eq!((hit, t), (2.0, 2));
     }
 
     #[test]
