@@ -192,16 +192,14 @@ pub fn run_mesh(
     if let Some(fit_options) = &request.options.fit {
         crate::fit::check_options(fit_options)?;
     }
-    let valid = crate::surface::validate(request.surface.clone())
-        .map_err(|e| PipelineError::InvalidSurface(e.to_string()))?;
-    let surface = valid.surface;
+    let surface = request.surface.surface();
     let rois: Vec<Roi> = request
         .rois
         .iter()
         .enumerate()
         .map(|(i, spec)| Roi::from_spec(spec, i))
         .collect::<Result<_, _>>()?;
-    let bvh = Bvh::build(&surface);
+    let bvh = Bvh::build(surface);
     let bounds = bvh.bounds();
     let domain = Domain {
         lattice: Lattice::new(bounds.min, bounds.max, request.options.cube_root),
@@ -240,7 +238,7 @@ pub fn run_mesh(
         (Some((prepared, prepared_at)), Some(fit_options)) => {
             let started = Instant::now() - prepared_at;
             let (fitted, report) =
-                crate::fit::fit_prepared(prepared, &surface, &bvh, fit_options, progress, started)?;
+                crate::fit::fit_prepared(prepared, surface, &bvh, fit_options, progress, started)?;
             stages.push(StageReport {
                 name: "fit".into(),
                 nodes: fitted.points.len(),
@@ -430,7 +428,7 @@ mod tests {
     /// (boundary cells an eighth of the radius: see `MeshOptions::fit`).
     fn request(surface: TriangleSurface, budget: usize, fit: bool) -> MeshRequest {
         MeshRequest {
-            surface,
+            surface: crate::surface::validate(surface).expect("a valid test surface"),
             rois: vec![RoiSpec::Sphere {
                 centre: [0.3, 0.2, 0.1],
                 radius: 0.35,
