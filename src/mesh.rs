@@ -340,6 +340,19 @@ impl VolumeMesh {
         out
     }
 
+    /// Boundary edges not shared by exactly two boundary faces: 0 when the
+    /// boundary is a closed 2-manifold (as a conforming mesh of a solid needs).
+    pub fn non_manifold_boundary_edges(&self) -> usize {
+        let mut edge_uses: HashMap<(u32, u32), u32> = HashMap::new();
+        for f in self.boundary_faces() {
+            for i in 0..f.len() {
+                let (a, b) = (f[i], f[(i + 1) % f.len()]);
+                *edge_uses.entry((a.min(b), a.max(b))).or_default() += 1;
+            }
+        }
+        edge_uses.values().filter(|&&u| u != 2).count()
+    }
+
     /// Recomputes `boundary_nodes` and every cell's `on_boundary` tag from the faces used once.
     pub fn mark_boundary(&mut self) {
         let uses = self.face_use();

@@ -66,15 +66,9 @@ fn fit_and_check(
     // Conforming: no face used more than twice, the boundary closed.
     let uses = mesh.face_use();
     assert!(uses.values().all(|&u| u <= 2), "a face is used three times");
-    let mut edge_uses: std::collections::HashMap<(u32, u32), u32> = Default::default();
-    for f in mesh.boundary_faces() {
-        for i in 0..f.len() {
-            let (a, b) = (f[i], f[(i + 1) % f.len()]);
-            *edge_uses.entry((a.min(b), a.max(b))).or_default() += 1;
-        }
-    }
-    assert!(
-        edge_uses.values().all(|&u| u == 2),
+    assert_eq!(
+        mesh.non_manifold_boundary_edges(),
+        0,
         "the boundary is not closed 2-manifold"
     );
     // No inverted cell by corner det J, scaled Jacobian and ARC targets.

@@ -416,13 +416,12 @@ fn fit_budget(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::{face_key, Point};
+    use crate::mesh::Point;
     use crate::pipeline::{MeshOptions, RoiSpec};
     use crate::quality::jacobian::corner_determinants;
     use crate::quality::scaled_jacobian::scaled_jacobian;
     use crate::surface::shapes;
     use crate::surface::TriangleSurface;
-    use std::collections::HashMap;
 
     /// A unit-sphere-sized request; fitted ones with a background of level 4
     /// (boundary cells an eighth of the radius: see `MeshOptions::fit`).
@@ -445,31 +444,17 @@ mod tests {
         }
     }
 
-    /// Conforming (no face used three times, no hanging node: every face of
-    /// a cell is a whole face of its neighbour or on the boundary), the
-    /// boundary a closed 2-manifold, every cell positive at every corner.
+    /// Conforming (no face used three times), the boundary a closed
+    /// 2-manifold, every cell positive at every corner.
     fn check_valid_and_conforming(mesh: &crate::mesh::VolumeMesh) {
         let uses = mesh.face_use();
         assert!(uses.values().all(|&u| u <= 2));
-        let mut edge_uses: HashMap<(u32, u32), u32> = HashMap::new();
-        for f in mesh.boundary_faces() {
-            for i in 0..f.len() {
-                let (a, b) = (f[i], f[(i + 1) % f.len()]);
-                *edge_uses.entry((a.min(b), a.max(b))).or_default() += 1;
-            }
-        }
-        assert!(
-            edge_uses.values().all(|&u| u == 2),
+        assert_eq!(
+            mesh.non_manifold_boundary_edges(),
+            0,
             "boundary not closed 2-manifold"
         );
-        // A boundary face whose nodes all lie on one inner face of another
-        // cell would be a hanging face: every boundary face must lie on Ω's
-        // boundary, so its key is used once.
         for cell in &mesh.cells {
-            for face in cell.kind.faces() {
-                let ids: Vec<u32> = face.iter().map(|&l| cell.nodes()[l]).collect();
-                assert!(uses[&face_key(&ids)] >= 1);
-            }
             let cp = mesh.cell_points(cell);
             assert!(corner_determinants(cell.kind, cp.points()).min() > 0.0);
             assert!(scaled_jacobian(cell.kind, cp.points()) > 0.0);
