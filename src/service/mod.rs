@@ -108,10 +108,11 @@ pub async fn build_app_with(
         })?;
         let store = SqliteStore::open(&data.database(), 4)?;
         let recovery = store.recover(worker::MAX_ATTEMPTS, jobs::now_ms())?;
-        if recovery.requeued + recovery.abandoned > 0 {
+        if recovery.requeued + recovery.abandoned + recovery.cancelled > 0 {
             tracing::warn!(
                 requeued = recovery.requeued,
                 abandoned = recovery.abandoned,
+                cancelled = recovery.cancelled,
                 "recovered jobs interrupted by the last stop"
             );
         }

@@ -243,6 +243,7 @@ async fn accept(
         error_code: None,
         error_message: None,
         summary: None,
+        cancel_requested: false,
     };
     let new = NewJob {
         id,
@@ -489,6 +490,12 @@ async fn delete_job(
         }
         // A worker claimed it in the meantime: cancel the run instead.
     }
+    // Durable before it is acted on: a restart then cancels the job instead
+    // of running it again. False when the run ended meanwhile (nothing to cancel).
+    let store = state.store.clone();
+    run_blocking(move || store.request_cancel(id))
+        .await?
+        .map_err(ApiError::internal)?;
     state.request_cancel(id, CancelReason::Client);
     let ended = wait_for_end(rx, id, Duration::from_secs(2)).await;
     let record = load_job(&state, &tenant, id).await?;

@@ -100,6 +100,9 @@ pub struct JobRecord {
     pub error_message: Option<String>,
     /// JSON summary of a succeeded job.
     pub summary: Option<String>,
+    /// A client asked to cancel the job while it ran. Persisted so that a
+    /// restart cancels the job instead of running it again.
+    pub cancel_requested: bool,
 }
 
 /// A job to insert: queued, never started.
@@ -137,6 +140,8 @@ pub struct Recovery {
     pub requeued: usize,
     /// Interrupted runs given up after too many attempts.
     pub abandoned: usize,
+    /// Interrupted runs whose cancellation had been requested.
+    pub cancelled: usize,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -158,11 +163,14 @@ pub trait JobStore: Send + Sync + 'static {
     fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError>;
     /// Cancels a queued job; false when it was no longer queued.
     fn cancel_queued(&self, id: Uuid, now: i64) -> Result<bool, StoreError>;
+    /// Records that a client asked to cancel a running job; false when it was not running.
+    fn request_cancel(&self, id: Uuid) -> Result<bool, StoreError>;
     /// Puts a running job back in the queue (graceful shutdown); false when it was not running.
     fn requeue(&self, id: Uuid) -> Result<bool, StoreError>;
-    /// After a crash: running jobs go back to the queue, or fail once they
-    /// have been started `max_attempts` times (a job that kills the server
-    /// must not kill it forever).
+    /// After a crash: jobs whose cancellation was requested are cancelled;
+    /// other running jobs go back to the queue, or fail once they have been
+    /// started `max_attempts` times (a job that kills the server must not
+    /// kill it forever).
     fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError>;
     /// Deletes a finished job; false when it is missing or not finished.
     fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError>;
@@ -172,6 +180,12 @@ pub trait JobStore: Send + Sync + 'static {
     fn all_ids(&self) -> Result<Vec<Uuid>, StoreError>;
     /// Checks that the store answers.
     fn ping(&self) -> Result<(), StoreError>;
+    /// The job as [`JobStore::get`] would return it, if the store can answer
+    /// at once from memory, without I/O; `None` means "ask `get`". Async
+    /// callers use it to skip the blocking thread on the hot path.
+    fn peek(&self, _id: Uuid) -> Option<JobRecord> {
+        None
+    }
 }
 
 /// SQLite in WAL mode: one writer connection and a few readers, so status
@@ -196,14 +210,29 @@ CREATE TABLE IF NOT EXISTS jobs (
     attempts INTEGER NOT NULL DEFAULT 0,
     error_code TEXT,
     error_message TEXT,
-    summary TEXT
+    summary TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_by_tenant ON jobs (tenant, seq);
 CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
 ";
 
 const COLUMNS: &str = "seq, id, tenant, kind, status, spec, created_at, started_at, finished_at, \
-                       attempts, error_code, error_message, summary";
+                       attempts, error_code, error_message, summary, cancel_requested";
+
+/// Brings a database created by an earlier version up to [`SCHEMA`].
+fn migrate(conn: &Connection) -> Result<(), StoreError> {
+    let mut stmt = conn.prepare("SELECT name FROM pragma_table_info('jobs')")?;
+    let columns = stmt
+        .query_map([], |row| row.get::<_, String>(0))?
+        .collect::<Result<Vec<_>, _>>()?;
+    if !columns.iter().any(|c| c == "cancel_requested") {
+        conn.execute_batch(
+            "ALTER TABLE jobs ADD COLUMN cancel_requested INTEGER NOT NULL DEFAULT 0",
+        )?;
+    }
+    Ok(())
+}
 
 impl SqliteStore {
     /// Opens (creating if needed) the database file.
@@ -215,6 +244,7 @@ impl SqliteStore {
         writer.pragma_update(None, "synchronous", "FULL")?;
         writer.busy_timeout(std::time::Duration::from_secs(5))?;
         writer.execute_batch(SCHEMA)?;
+        migrate(&writer)?;
         let readers = (0..readers.max(1))
             .map(|_| {
                 let conn = Connection::open_with_flags(
@@ -280,6 +310,7 @@ fn record_from_row(row: &Row<'_>) -> rusqlite::Result<Result<JobRecord, StoreErr
             error_code: row.get(10)?,
             error_message: row.get(11)?,
             summary: row.get(12)?,
+            cancel_requested: row.get(13)?,
         })
     })();
     Ok(parsed)
@@ -391,6 +422,16 @@ impl JobStore for SqliteStore {
         })
     }
 
+    fn request_cancel(&self, id: Uuid) -> Result<bool, StoreError> {
+        self.write(|conn| {
+            let changed = conn.execute(
+                "UPDATE jobs SET cancel_requested = 1 WHERE id = ?1 AND status = 'running'",
+                params![id.to_string()],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
     fn requeue(&self, id: Uuid) -> Result<bool, StoreError> {
         self.write(|conn| {
             let changed = conn.execute(
@@ -405,6 +446,14 @@ impl JobStore for SqliteStore {
     fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError> {
         self.write(|conn| {
             let tx = conn.transaction()?;
+            // `queued` too: a graceful stop may have put a job back in the
+            // queue just as its cancellation was recorded.
+            let cancelled = tx.execute(
+                "UPDATE jobs SET status = 'cancelled', finished_at = ?1, error_code = 'cancelled', \
+                 error_message = 'the job was cancelled' \
+                 WHERE status IN ('running', 'queued') AND cancel_requested = 1",
+                params![now],
+            )?;
             let abandoned = tx.execute(
                 "UPDATE jobs SET status = 'failed', finished_at = ?2, error_code = 'interrupted', \
                  error_message = 'the server stopped during each of the ' || attempts || ' runs of this job' \
@@ -419,6 +468,7 @@ impl JobStore for SqliteStore {
             Ok(Recovery {
                 requeued,
                 abandoned,
+                cancelled,
             })
         })
     }
@@ -577,6 +627,71 @@ mod tests {
     }
 
     #[test]
+    fn a_cancel_requested_during_a_run_survives_a_crash() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("jobs.db");
+        let (a, b) = (job("t", 1), job("t", 2));
+        {
+            let store = SqliteStore::open(&path, 1).unwrap();
+            store.insert(&a).unwrap();
+            store.insert(&b).unwrap();
+            assert!(!store.request_cancel(a.id).unwrap(), "a is not running yet");
+            store.claim_next(3).unwrap();
+            store.claim_next(3).unwrap();
+            assert!(store.request_cancel(a.id).unwrap());
+            assert!(store.get(a.id).unwrap().unwrap().cancel_requested);
+            // Killed before the run reached a checkpoint.
+        }
+        let store = SqliteStore::open(&path, 1).unwrap();
+        assert_eq!(
+            store.recover(3, 4).unwrap(),
+            Recovery {
+                requeued: 1,
+                abandoned: 0,
+                cancelled: 1,
+            }
+        );
+        let a_now = store.get(a.id).unwrap().unwrap();
+        assert_eq!(a_now.status, JobStatus::Cancelled);
+        assert_eq!(a_now.finished_at, Some(4));
+        assert_eq!(a_now.error_code.as_deref(), Some("cancelled"));
+        assert_eq!(store.get(b.id).unwrap().unwrap().status, JobStatus::Queued);
+        assert_eq!(store.claim_next(5).unwrap().unwrap().id, b.id);
+        assert!(
+            store.claim_next(5).unwrap().is_none(),
+            "a is never run again"
+        );
+    }
+
+    #[test]
+    fn a_database_of_the_previous_schema_is_migrated() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("jobs.db");
+        let id = Uuid::new_v4();
+        {
+            let conn = Connection::open(&path).unwrap();
+            conn.execute_batch(
+                "CREATE TABLE jobs (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE, \
+                 tenant TEXT NOT NULL, kind TEXT NOT NULL, status TEXT NOT NULL, spec TEXT NOT NULL, \
+                 created_at INTEGER NOT NULL, started_at INTEGER, finished_at INTEGER, \
+                 attempts INTEGER NOT NULL DEFAULT 0, error_code TEXT, error_message TEXT, summary TEXT);",
+            )
+            .unwrap();
+            conn.execute(
+                "INSERT INTO jobs (id, tenant, kind, status, spec, created_at, started_at, attempts) \
+                 VALUES (?1, 't', 'mesh', 'running', '{}', 1, 2, 1)",
+                params![id.to_string()],
+            )
+            .unwrap();
+        }
+        let store = SqliteStore::open(&path, 1).unwrap();
+        let record = store.get(id).unwrap().unwrap();
+        assert!(!record.cancel_requested);
+        assert!(store.request_cancel(id).unwrap());
+        assert_eq!(store.recover(3, 5).unwrap().cancelled, 1);
+    }
+
+    #[test]
     fn recovery_requeues_interrupted_runs_and_gives_up_on_repeat_offenders() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("jobs.db");
@@ -593,7 +708,8 @@ mod tests {
             store.recover(3, 4).unwrap(),
             Recovery {
                 requeued: 1,
-                abandoned: 0
+                abandoned: 0,
+                cancelled: 0,
             }
         );
         assert_eq!(store.get(a.id).unwrap().unwrap().status, JobStatus::Queued);

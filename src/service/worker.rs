@@ -364,7 +364,10 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let id = job.id;
     let kind = job.kind;
     let live = shared.register_live(id);
-    if shared.stopping() {
+    if job.cancel_requested {
+        // Put back in the queue by a stop just as a client cancelled it.
+        shared.request_cancel(id, CancelReason::Client);
+    } else if shared.stopping() {
         // Claimed while the shutdown began: straight back to the queue.
         shared.request_cancel(id, CancelReason::Shutdown);
     }
