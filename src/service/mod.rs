@@ -10,9 +10,11 @@
 //!
 //! Layout: [`routes`] (route table and handlers) → [`jobs`] (submission
 //! parsing, fast checks, views) → [`worker`] (pool, progress, events) →
-//! [`executor`] (the seam to the library) and [`store`] (the job database).
+//! [`executor`] (the seam to the library) and [`store`] (the job database,
+//! mirrored in memory by [`cached`] so that status polls never touch it).
 
 pub mod auth;
+pub mod cached;
 pub mod config;
 pub mod error;
 pub mod executor;
@@ -23,6 +25,7 @@ pub mod routes;
 pub mod store;
 pub mod worker;
 
+pub use cached::CachedStore;
 pub use config::ServiceConfig;
 pub use executor::{JobExecutor, PipelineExecutor};
 pub use store::{JobStore, SqliteStore};
@@ -140,6 +143,8 @@ pub async fn build_app_with(
     .await
     .map_err(ServiceError::Startup)??;
 
+    // Status polls are answered from memory; SQLite stays the durable record.
+    let store = CachedStore::new(store, cached::DEFAULT_FINISHED_CAPACITY);
     let shared = Arc::new(Shared::new(
         config.clone(),
         Arc::new(store),

@@ -142,10 +142,17 @@ fn parse_id(text: &str) -> Result<Uuid, ApiError> {
 
 /// The job, if it exists and belongs to the tenant (another tenant's job is a 404, not a 403).
 async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobRecord, ApiError> {
-    let store = state.store.clone();
-    let record = run_blocking(move || store.get(id))
-        .await?
-        .map_err(ApiError::internal)?;
+    // The hot path (status polls) is a memory lookup on this thread; only a
+    // job not in memory costs a blocking read.
+    let record = match state.store.peek(id) {
+        Some(record) => Some(record),
+        None => {
+            let store = state.store.clone();
+            run_blocking(move || store.get(id))
+                .await?
+                .map_err(ApiError::internal)?
+        }
+    };
     match record {
         Some(r) if r.tenant == tenant.0 => Ok(r),
         _ => Err(ApiError::not_found("job")),
