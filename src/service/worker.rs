@@ -500,29 +500,41 @@ fn progress_for(
 ) -> Progress {
     Progress::new(
         move |stage: &str, fraction: f64| {
-            let mut job = lock(&live);
-            let new_stage = job.stage.as_deref() != Some(stage);
-            if new_stage {
-                if let Some(previous) = job.stage.take() {
-                    shared.metrics.observe_stage(
-                        kind.as_str(),
-                        &previous,
-                        job.stage_started.elapsed(),
-                    );
+            // This runs on a low-priority job thread and the status polls
+            // read the same entry: hold its lock for plain field updates only
+            // (no allocation-heavy metrics, no channel send), so a poll never
+            // waits long behind a preempted job thread.
+            let (ended_stage, send) = {
+                let mut job = lock(&live);
+                let new_stage = job.stage.as_deref() != Some(stage);
+                let mut ended_stage = None;
+                if new_stage {
+                    let now = Instant::now();
+                    ended_stage = job
+                        .stage
+                        .replace(stage.to_string())
+                        .map(|previous| (previous, now - job.stage_started));
+                    job.stage_started = now;
                 }
-                job.stage = Some(stage.to_string());
-                job.stage_started = Instant::now();
+                job.fraction = fraction;
+                // One event per stage change or per percent: enough for a
+                // progress bar, without flooding the channel from an inner loop.
+                let send = new_stage || (fraction - job.sent_fraction).abs() >= 0.01;
+                if send {
+                    job.sent_fraction = fraction;
+                }
+                (ended_stage, send)
+            };
+            if let Some((previous, elapsed)) = ended_stage {
+                shared
+                    .metrics
+                    .observe_stage(kind.as_str(), &previous, elapsed);
             }
-            job.fraction = fraction;
-            // One event per stage change or per percent: enough for a progress
-            // bar, without flooding the channel from an inner loop.
-            if new_stage || (fraction - job.sent_fraction).abs() >= 0.01 {
-                job.sent_fraction = fraction;
+            if send {
                 let view = ProgressView {
                     stage: Some(stage.to_string()),
                     fraction,
                 };
-                drop(job);
                 shared.emit(id, EventKind::Progress(view));
             }
         },
