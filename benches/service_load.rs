@@ -1,12 +1,23 @@
-//! Load benchmark of the service: 100 concurrent clients poll job status over
-//! HTTP while meshing jobs run on the workers; prints p50/p99/max latency.
+//! Load benchmark of the service: 100 concurrent clients poll job status
+//! (`GET /v1/jobs/{id}`) over HTTP while meshing jobs run on every worker;
+//! prints the latency percentiles.
 //!
-//! `cargo bench --bench service_load` (options: `-- --clients 100 --seconds 10
-//! --interval-ms 0 --budget 60000`). With `--interval-ms 0` every client polls
-//! in a tight loop (a saturation test: by Little's law the mean latency is then
-//! clients / throughput); a positive interval is a poller that waits between polls.
-//! The server is the real app (`service::build_app`) on 127.0.0.1:0 in this
-//! process, with the real pipeline, so clients, server and jobs share the cores.
+//! `cargo bench --bench service_load -- --clients 100 --seconds 10
+//! --interval-ms 20` (also `--budget 60000`, `--jobs 0`). A positive interval
+//! is a poller that waits that long between polls; the clients' phases are
+//! spread evenly over one interval, as independent pollers are (started in
+//! step they would arrive as one burst of 100 requests per interval). With
+//! `--interval-ms 0` every client polls in a tight loop: a saturation test,
+//! where by Little's law the mean latency is clients / throughput, so it
+//! measures throughput more than responsiveness.
+//!
+//! Intended setup: the real app (`service::build_app`, the production store
+//! and pipeline, info-level logging formatted as `roimesh serve` does and
+//! discarded) on 127.0.0.1:0 in this process, so clients, server and jobs
+//! share the same cores, and the client's own work counts against the
+//! figures. A monitor keeps every worker busy for the whole run (it submits
+//! a job whenever the queue runs dry) and reports how much of the run they
+//! were; the figures are only "while jobs run" if that is near 100 %.
 
 use roimesh::service::{build_app, ServiceConfig};
 use roimesh::surface::shapes::icosphere;
@@ -36,6 +47,10 @@ async fn main() {
     let interval = Duration::from_millis(arg("--interval-ms", 0));
     // `--jobs 0` measures the polls alone, for comparison.
     let jobs = arg("--jobs", 8) as usize;
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new("info"))
+        .with_writer(std::io::sink)
+        .init();
     let data = tempfile::tempdir().expect("temp dir");
     let mut config = ServiceConfig::new(data.path());
     config.queue_capacity = 1000;
@@ -55,25 +70,29 @@ async fn main() {
         "node_budget": budget,
     });
     let client = reqwest::Client::builder()
-        .pool_max_idle_per_host(clients)
+        .pool_max_idle_per_host(clients + 4)
         .build()
         .unwrap();
-    // Enough jobs to keep every worker busy for the whole run.
+    let submit = {
+        let client = client.clone();
+        let base = base.clone();
+        move || {
+            let client = client.clone();
+            let url = format!("{base}/v1/jobs");
+            let body = job_body.clone();
+            async move {
+                let r = client.post(url).json(&body).send().await.unwrap();
+                assert_eq!(r.status(), 202, "{}", r.text().await.unwrap_or_default());
+                r.json::<Value>().await.unwrap()["id"]
+                    .as_str()
+                    .unwrap()
+                    .to_string()
+            }
+        }
+    };
     let mut ids = Vec::new();
     for _ in 0..jobs.max(1) {
-        let r = client
-            .post(format!("{base}/v1/jobs"))
-            .json(&job_body)
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), 202, "{}", r.text().await.unwrap_or_default());
-        ids.push(
-            r.json::<Value>().await.unwrap()["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
-        );
+        ids.push(submit().await);
     }
 
     if jobs == 0 {
@@ -91,21 +110,47 @@ async fn main() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
-    let deadline = Instant::now() + Duration::from_secs(seconds);
+    let start = Instant::now();
+    let deadline = start + Duration::from_secs(seconds);
+
+    // Keeps the workers busy and samples whether they are.
+    let monitor = (jobs > 0).then(|| {
+        let client = client.clone();
+        let url = format!("{base}/readyz");
+        tokio::spawn(async move {
+            let (mut busy, mut samples, mut submitted) = (0usize, 0usize, 0usize);
+            while Instant::now() < deadline {
+                let ready: Value = client.get(&url).send().await.unwrap().json().await.unwrap();
+                samples += 1;
+                if ready["running"].as_u64() == Some(workers as u64) {
+                    busy += 1;
+                }
+                if ready["queue_depth"].as_u64().unwrap_or(0) < workers as u64 {
+                    submit().await;
+                    submitted += 1;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            (busy, samples, submitted)
+        })
+    });
+
     let mut tasks = Vec::new();
     for c in 0..clients {
         let client = client.clone();
-        let url = format!("{base}/v1/jobs/{}", ids[c % ids.len()]);
+        let url = reqwest::Url::parse(&format!("{base}/v1/jobs/{}", ids[c % ids.len()])).unwrap();
+        let phase = interval.mul_f64(c as f64 / clients as f64);
         tasks.push(tokio::spawn(async move {
+            tokio::time::sleep(phase).await;
             let mut latencies = Vec::new();
             let mut errors = 0usize;
             while Instant::now() < deadline {
                 let t = Instant::now();
-                match client.get(&url).send().await {
-                    Ok(r) if r.status() == 200 => {
-                        let _ = r.bytes().await;
-                        latencies.push(t.elapsed());
-                    }
+                match client.get(url.clone()).send().await {
+                    Ok(r) if r.status() == 200 => match r.bytes().await {
+                        Ok(_) => latencies.push(t.elapsed()),
+                        Err(_) => errors += 1,
+                    },
                     _ => errors += 1,
                 }
                 if !interval.is_zero() {
@@ -122,32 +167,37 @@ async fn main() {
         all.extend(l);
         errors += e;
     }
+    let elapsed = start.elapsed().as_secs_f64();
     all.sort();
-    let mut states = std::collections::BTreeMap::<String, usize>::new();
-    for id in &ids {
-        let job: Value = client
-            .get(format!("{base}/v1/jobs/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        *states
-            .entry(job["status"].as_str().unwrap_or("?").to_string())
-            .or_default() += 1;
-    }
+    let busy = match monitor {
+        Some(m) => {
+            let (busy, samples, submitted) = m.await.unwrap();
+            format!(
+                "all {workers} workers meshing in {busy} of {samples} samples ({:.0} %), {submitted} jobs submitted during the run",
+                100.0 * busy as f64 / samples.max(1) as f64
+            )
+        }
+        None => "no job running".to_string(),
+    };
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let load: Vec<&str> = load.split_whitespace().take(3).collect();
     println!(
-        "service_load: {clients} clients polling every {} ms, {seconds} s, {workers} workers meshing (budget {budget}); jobs now {states:?}",
-        interval.as_millis()
+        "service_load: {clients} clients polling every {} ms for {seconds} s (budget {budget}); {busy}; load average {}",
+        interval.as_millis(),
+        load.join(" ")
     );
+    let mean = all.iter().sum::<Duration>().as_secs_f64() / all.len().max(1) as f64;
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
     println!(
-        "GET /v1/jobs/{{id}}: {} requests ({:.0}/s), {errors} errors, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        "GET /v1/jobs/{{id}}: {} requests ({:.0}/s), {errors} errors, mean {:.2} ms, p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, p99.9 {:.2} ms, max {:.2} ms",
         all.len(),
-        all.len() as f64 / seconds as f64,
-        percentile(&all, 0.50).as_secs_f64() * 1e3,
-        percentile(&all, 0.99).as_secs_f64() * 1e3,
-        all.last().copied().unwrap_or_default().as_secs_f64() * 1e3,
+        all.len() as f64 / elapsed,
+        mean * 1e3,
+        ms(percentile(&all, 0.50)),
+        ms(percentile(&all, 0.90)),
+        ms(percentile(&all, 0.99)),
+        ms(percentile(&all, 0.999)),
+        ms(all.last().copied().unwrap_or_default()),
     );
     handle.shutdown().await;
     server.abort();
