@@ -225,6 +225,13 @@ async fn read_submission(state: &AppState, request: Request) -> Result<Body2, Ap
     }
 }
 
+/// Removes the inputs of a submission that gets no job (an upload can be
+/// large: not on an async thread).
+async fn discard_inputs(state: &AppState, id: Uuid) {
+    let data = state.data.clone();
+    let _ = run_blocking(move || data.remove_job(id)).await;
+}
+
 /// Writes nothing more: takes a queue slot, commits the job row, wakes a worker, answers 202.
 async fn accept(
     state: &AppState,
@@ -233,7 +240,7 @@ async fn accept(
     spec: JobSpec,
 ) -> Result<Response, ApiError> {
     if !state.try_reserve() {
-        let _ = state.data.remove_job(id);
+        discard_inputs(state, id).await;
         return Err(queue_full());
     }
     let record = JobRecord {
@@ -265,7 +272,7 @@ async fn accept(
         .and_then(|r| r.map_err(ApiError::internal));
     if let Err(e) = inserted {
         state.release_slot();
-        let _ = state.data.remove_job(id);
+        discard_inputs(state, id).await;
         return Err(e);
     }
     state.wake_worker();
