@@ -13,9 +13,10 @@
 //!
 //! Intended setup: the real app (`service::build_app`, the production store
 //! and pipeline, info-level logging formatted as `roimesh serve` does and
-//! discarded) on 127.0.0.1:0 in this process, so clients, server and jobs
-//! share the same cores, and the client's own work counts against the
-//! figures. A monitor keeps every worker busy for the whole run (it submits
+//! discarded) on 127.0.0.1:0 in this process, on a runtime of its own as in
+//! `roimesh serve`; the clients run on a second runtime. So clients, server
+//! and jobs share the same cores, and the clients' own work counts against
+//! the figures. A monitor keeps every worker busy for the whole run (it submits
 //! a job whenever the queue runs dry) and reports how much of the run they
 //! were; the figures are only "while jobs run" if that is near 100 %.
 
@@ -55,10 +56,25 @@ async fn main() {
     let mut config = ServiceConfig::new(data.path());
     config.queue_capacity = 1000;
     let workers = config.worker_count();
-    let (router, handle) = build_app(config).await.expect("service starts");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    // The server gets a runtime of its own, as `roimesh serve` has: sharing
+    // the clients' runtime would queue its tasks behind theirs.
+    let server_runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("roimesh-server")
+        .build()
+        .expect("server runtime");
+    let (router, handle) = server_runtime
+        .spawn(build_app(config))
+        .await
+        .unwrap()
+        .expect("service starts");
+    let listener = server_runtime
+        .spawn(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .await
+        .unwrap()
+        .unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
-    let server = tokio::spawn(async move { axum::serve(listener, router).await.unwrap() });
+    server_runtime.spawn(async move { axum::serve(listener, router).await.unwrap() });
 
     let sphere = icosphere(Point::origin(), 10.0, 4);
     let job_body = json!({
@@ -199,6 +215,6 @@ async fn main() {
         ms(percentile(&all, 0.999)),
         ms(all.last().copied().unwrap_or_default()),
     );
-    handle.shutdown().await;
-    server.abort();
+    server_runtime.spawn(handle.shutdown()).await.unwrap();
+    server_runtime.shutdown_background();
 }
