@@ -18,7 +18,9 @@
 //! and jobs share the same cores, and the clients' own work counts against
 //! the figures. A monitor keeps every worker busy for the whole run (it submits
 //! a job whenever the queue runs dry) and reports how much of the run they
-//! were; the figures are only "while jobs run" if that is near 100 %.
+//! were; the figures are only "while jobs run" if that is near 100 %. It
+//! also reports the share of the cores other programs took meanwhile (from
+//! /proc/stat): the figures are only as quiet as the machine was.
 
 use roimesh::service::{build_app, ServiceConfig};
 use roimesh::surface::shapes::icosphere;
@@ -33,6 +35,42 @@ fn arg(name: &str, default: u64) -> u64 {
         .and_then(|i| args.get(i + 1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
+}
+
+/// (CPU time of the whole machine, CPU time of this process, wall time), in
+/// clock ticks, to tell how much of the cores other programs took during the
+/// run (the figures are only as quiet as the machine was). Zeros off Linux.
+fn cpu_ticks() -> (u64, u64, u64) {
+    let machine = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let fields: Vec<u64> = machine
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|f| f.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal
+    let busy = [0, 1, 2, 5, 6, 7]
+        .iter()
+        .filter_map(|&i| fields.get(i))
+        .sum();
+    let total = fields.iter().take(8).sum();
+    let own = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields 14 and 15 of the line (utime, stime); the 3rd is the first after the name.
+    let after_name: Vec<&str> = own
+        .rsplit_once(')')
+        .map_or("", |(_, rest)| rest)
+        .split_whitespace()
+        .collect();
+    let field = |n: usize| {
+        after_name
+            .get(n - 3)
+            .and_then(|f| f.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    let own_ticks = field(14) + field(15);
+    (busy, own_ticks, total)
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -126,6 +164,7 @@ async fn main() {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
+    let ticks_before = cpu_ticks();
     let start = Instant::now();
     let deadline = start + Duration::from_secs(seconds);
 
@@ -195,11 +234,18 @@ async fn main() {
         }
         None => "no job running".to_string(),
     };
+    let ticks_after = cpu_ticks();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let load: Vec<&str> = load.split_whitespace().take(3).collect();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let machine_total = ticks_after.2.saturating_sub(ticks_before.2).max(1) as f64;
+    let others = ticks_after.0.saturating_sub(ticks_before.0) as f64
+        - ticks_after.1.saturating_sub(ticks_before.1) as f64;
     println!(
-        "service_load: {clients} clients polling every {} ms for {seconds} s (budget {budget}); {busy}; load average {}",
+        "service_load: {clients} clients polling every {} ms for {seconds} s (budget {budget}); {busy}; \
+         other programs took {:.0} % of the {cores} cores; load average {}",
         interval.as_millis(),
+        100.0 * others.max(0.0) / machine_total,
         load.join(" ")
     );
     let mean = all.iter().sum::<Duration>().as_secs_f64() / all.len().max(1) as f64;
