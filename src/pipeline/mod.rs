@@ -9,7 +9,7 @@ pub mod repair;
 pub use progress::{CancelToken, Cancelled, Progress};
 
 use crate::mesh::VolumeMesh;
-use crate::surface::TriangleSurface;
+use crate::surface::{TriangleSurface, ValidSurface};
 use serde::{Deserialize, Serialize};
 
 /// A region of interest as a user gives it.
@@ -39,12 +39,23 @@ pub struct MeshOptions {
     pub background_level: Option<u32>,
     /// Use the smallest enclosing cube as the octree root instead of the bounding box.
     pub cube_root: bool,
+    /// The surface fitting after the transitions (thesis 3.3.7, issue 4):
+    /// `{}` for the defaults. Absent or `null`: not fitted, the octree mesh as
+    /// the templates leave it (its boundary a staircase around Ω_s). Not yet
+    /// the default: on boundaries coarse against the surface's curvature
+    /// (measured: boundary cells a quarter of a sphere's radius) the quality
+    /// stage cannot always untangle every cell, and the run then fails rather
+    /// than return an inverted cell.
+    pub fit: Option<crate::fit::FitOptions>,
 }
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
+///
+/// The surface is already validated (the CLI and the service validate what
+/// they read), so the run does not check it a second time.
 #[derive(Clone, Debug)]
 pub struct MeshRequest {
-    pub surface: TriangleSurface,
+    pub surface: ValidSurface,
     pub rois: Vec<RoiSpec>,
     pub node_budget: usize,
     pub options: MeshOptions,

@@ -97,7 +97,7 @@ impl Aabb {
     }
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct Node {
     bounds: Aabb,
     /// Leaf: first triangle slot; inner: index of the right child (the left is the next node).
@@ -107,7 +107,7 @@ struct Node {
 }
 
 /// The BVH: triangles reordered into leaf order, plus the node array.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Bvh {
     nodes: Vec<Node>,
     /// Triangle corners in leaf order (a copy, so traversal touches contiguous memory).
@@ -133,45 +133,65 @@ const RAY_DIRECTIONS: [[f64; 3]; 7] = [
 ];
 
 impl Bvh {
-    /// Builds the hierarchy in O(n log n): median split of the triangle
-    /// centroids along the longest axis of their bounds (`select_nth_unstable`).
+    /// Builds the hierarchy as a linear BVH (Karras 2012): every triangle
+    /// gets a key, the Morton code of its box centre on a grid over the
+    /// bounding cube of the vertices followed by its index; the keys are
+    /// sorted once (a radix sort on the code bits), and every node splits its range where the
+    /// highest bit differing within it turns to 1 (a binary search). In the
+    /// code bits that is an octree-like spatial split; among equal codes it
+    /// halves the range by index. After the O(n log n) sort the tree costs
+    /// O(n), and it is the same on every run and thread count.
     pub fn build(surface: &TriangleSurface) -> Bvh {
         let n = surface.triangles.len();
-        let tri_bounds: Vec<Aabb> = (0..n)
-            .into_par_iter()
-            .map(|t| {
-                let mut b = Aabb::empty();
-                for p in surface.triangle(t) {
-                    b.grow(&p.coords);
-                }
-                b
-            })
-            .collect();
-        let mut items: Vec<Item> = tri_bounds
+        if n == 0 {
+            return Bvh {
+                nodes: vec![Node {
+                    bounds: Aabb::empty(),
+                    first_or_right: 0,
+                    count: 0,
+                }],
+                corners: Vec::new(),
+                original: Vec::new(),
+                bounds: Aabb::empty(),
+            };
+        }
+        let (lo, hi) = surface
+            .vertices
+            .par_iter()
+            .map(|p| (p.coords, p.coords))
+            .reduce(
+                || (V3::repeat(f64::INFINITY), V3::repeat(f64::NEG_INFINITY)),
+                |a, b| (a.0.inf(&b.0), a.1.sup(&b.1)),
+            );
+        let index_bits = u64::BITS - (n as u64 - 1).leading_zeros();
+        let axis_bits = ((u64::BITS - index_bits) / 3).min(RADIX_DIGIT_BITS);
+        let cells = f64::from(1u32 << axis_bits);
+        let extent = (hi - lo).max();
+        let scale = if extent > 0.0 { cells / extent } else { 0.0 };
+        let top = (1u64 << axis_bits) - 1;
+        let mut keys: Vec<u64> = surface
+            .triangles
             .par_iter()
             .enumerate()
-            .map(|(t, b)| {
-                let c = b.centre();
-                Item {
-                    triangle: t as u32,
-                    centroid: [c.x as f32, c.y as f32, c.z as f32],
-                }
+            .map(|(t, &[a, b, c])| {
+                let (a, b, c) = (
+                    surface.vertices[a as usize].coords,
+                    surface.vertices[b as usize].coords,
+                    surface.vertices[c as usize].coords,
+                );
+                let centre = (a.inf(&b).inf(&c) + a.sup(&b).sup(&c)) * 0.5;
+                let q = ((centre - lo) * scale).map(|x| (x as u64).min(top));
+                (morton(q.x, q.y, q.z) << index_bits) | t as u64
             })
             .collect();
-        let nodes = if n > 0 {
-            build_subtree(&mut items, 0, &tri_bounds)
-        } else {
-            vec![Node {
-                bounds: Aabb::empty(),
-                first_or_right: 0,
-                count: 0,
-            }]
-        };
-        let original: Vec<u32> = items.iter().map(|i| i.triangle).collect();
-        let corners = original
+        radix_sort_codes(&mut keys, index_bits, 3 * axis_bits);
+        let index_mask = (1u64 << index_bits) - 1;
+        let original: Vec<u32> = keys.par_iter().map(|&k| (k & index_mask) as u32).collect();
+        let corners: Vec<[V3; 3]> = original
             .par_iter()
             .map(|&i| surface.triangle(i as usize).map(|p| p.coords))
             .collect();
+        let nodes = build_nodes(&keys, &corners);
         let bounds = nodes[0].bounds;
         Bvh {
             nodes,
@@ -197,7 +217,8 @@ impl Bvh {
         if self.corners.is_empty() {
             return false;
         }
-        let mut stack = [0u32; 64];
+        // Every level of the tree consumes a bit of the 64-bit keys.
+        let mut stack = [0u32; 66];
         let mut top = 1;
         while top > 0 {
             top -= 1;
@@ -247,6 +268,26 @@ impl Bvh {
         )
     }
 
+    /// [`Bvh::any_in_box`], skipping the nodes whose box `prune` says hold
+    /// no triangle `test` could accept (so `prune` must be conservative: the
+    /// answer is then the same, found sooner).
+    pub fn any_in_box_pruned(
+        &self,
+        bx: &Aabb,
+        prune: impl Fn(&Aabb) -> bool,
+        mut test: impl FnMut(&[V3; 3]) -> bool,
+    ) -> bool {
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        self.walk(
+            |b| b.overlaps(bx) && !prune(b),
+            |slot| {
+                let tri = &self.corners[slot];
+                triangle_box_overlap(tri, &centre, &half) && test(tri)
+            },
+        )
+    }
+
     /// The input indices of the triangles overlapping the closed box, ascending.
     pub fn triangles_overlapping_box(&self, bx: &Aabb) -> Vec<u32> {
         let centre = bx.centre();
@@ -265,7 +306,10 @@ impl Bvh {
         out
     }
 
-    /// The closest point of the surface to `p`: (point, input triangle index, distance).
+    /// The closest point of the surface to `p`: (point, input triangle index,
+    /// distance). Among triangles at the same distance (a point nearest to an
+    /// edge or a vertex) the lowest index wins, so the answer does not depend
+    /// on the shape of the tree.
     pub fn closest_point(&self, p: &Point) -> Option<(Point, u32, f64)> {
         if self.corners.is_empty() {
             return None;
@@ -276,7 +320,8 @@ impl Bvh {
         let mut stack: Vec<u32> = vec![0];
         while let Some(i) = stack.pop() {
             let node = &self.nodes[i as usize];
-            if node.bounds.distance_squared(&q) >= best.2 {
+            // `>`, not `>=`: a box at the best distance may hold a tie with a lower index.
+            if node.bounds.distance_squared(&q) > best.2 {
                 continue;
             }
             if node.count > 0 {
@@ -284,7 +329,7 @@ impl Bvh {
                 for slot in first..first + node.count as usize {
                     let c = closest_on_triangle(&q, &self.corners[slot]);
                     let d = (c - q).norm_squared();
-                    if d < best.2 {
+                    if d < best.2 || (d == best.2 && self.original[slot] < best.1) {
                         best = (c, self.original[slot], d);
                     }
                 }
@@ -305,7 +350,8 @@ impl Bvh {
         Some((Point::from(best.0), best.1, best.2.sqrt()))
     }
 
-    /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input triangle index).
+    /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input
+    /// triangle index; the lowest among hits at the same t).
     pub fn first_hit(&self, origin: &Point, dir: &V3) -> Option<(f64, u32)> {
         let o = origin.coords;
         let inv = dir.map(|d| 1.0 / d);
@@ -326,7 +372,10 @@ impl Bvh {
                 let first = node.first_or_right as usize;
                 for slot in first..first + node.count as usize {
                     if let Some(hit) = ray_triangle(&o, dir, &self.corners[slot]) {
-                        if hit.t > 0.0 && best.is_none_or(|(t, _)| hit.t < t) {
+                        let better = |(t, i): (f64, u32)| {
+                            hit.t < t || (hit.t == t && self.original[slot] < i)
+                        };
+                        if hit.t > 0.0 && best.is_none_or(better) {
                             best = Some((hit.t, self.original[slot]));
                         }
                     }
@@ -391,126 +440,216 @@ impl Bvh {
     }
 }
 
-/// A triangle while the tree is built: its index and the centre of its box
-/// (single precision: it only chooses the split, and small items move fast).
-#[derive(Clone, Copy)]
-struct Item {
-    triangle: u32,
-    centroid: [f32; 3],
+/// Interleaves the low 21 bits of x, y, z into a 63-bit Morton code.
+fn morton(x: u64, y: u64, z: u64) -> u64 {
+    fn spread(v: u64) -> u64 {
+        let mut v = v & 0x1f_ffff;
+        v = (v | (v << 32)) & 0x001f_0000_0000_ffff;
+        v = (v | (v << 16)) & 0x001f_0000_ff00_00ff;
+        v = (v | (v << 8)) & 0x100f_00f0_0f00_f00f;
+        v = (v | (v << 4)) & 0x10c3_0c30_c30c_30c3;
+        (v | (v << 2)) & 0x1249_2492_4924_9249
+    }
+    (spread(x) << 2) | (spread(y) << 1) | spread(z)
+}
+
+/// Bits per radix digit, and at most per axis of the Morton code: three
+/// passes sort a 4096³ grid, finer than any leaf needs.
+const RADIX_DIGIT_BITS: u32 = 12;
+
+/// Sorts keys built as `code << index_bits | index` in index order, by their
+/// `code_bits` code bits: an LSD radix sort, stable, so equal codes stay in
+/// index order and the result is that of sorting the whole keys. Linear, where
+/// a comparison sort of 400k keys costs several times more on one core.
+fn radix_sort_codes(keys: &mut Vec<u64>, index_bits: u32, code_bits: u32) {
+    let mask = (1u64 << RADIX_DIGIT_BITS) - 1;
+    let mut buffer = vec![0u64; keys.len()];
+    let mut shift = index_bits;
+    while shift < index_bits + code_bits {
+        let digit = |k: u64| ((k >> shift) & mask) as usize;
+        let mut offset = vec![0usize; 1 << RADIX_DIGIT_BITS];
+        for &k in keys.iter() {
+            offset[digit(k)] += 1;
+        }
+        let mut sum = 0;
+        for o in offset.iter_mut() {
+            let count = *o;
+            *o = sum;
+            sum += count;
+        }
+        for &k in keys.iter() {
+            let slot = &mut offset[digit(k)];
+            buffer[*slot] = k;
+            *slot += 1;
+        }
+        std::mem::swap(keys, &mut buffer);
+        shift += RADIX_DIGIT_BITS;
+    }
+}
+
+/// Where to split a sorted range of keys: the first key with the highest
+/// bit that differs between its ends (all keys share the bits above it).
+fn split_point(keys: &[u64]) -> usize {
+    let (first, last) = (keys[0], keys[keys.len() - 1]);
+    let bit = 1u64 << (63 - (first ^ last).leading_zeros());
+    keys.partition_point(|k| k & bit == 0)
 }
 
 /// Subtrees above this many triangles are built on two threads.
 const PARALLEL_BUILD: usize = 8192;
 
-/// Sorts `items` around their median along the longest axis of their
-/// centroids' bounds; returns the split position.
-fn split_items(items: &mut [Item]) -> usize {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for it in items.iter() {
-        for a in 0..3 {
-            lo[a] = lo[a].min(it.centroid[a]);
-            hi[a] = hi[a].max(it.centroid[a]);
-        }
-    }
-    let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    let axis = if extent[0] >= extent[1] && extent[0] >= extent[2] {
-        0
-    } else if extent[1] >= extent[2] {
-        1
-    } else {
-        2
-    };
-    let mid = items.len() / 2;
-    // Ties broken by triangle index so the tree is the same on every run.
-    items.select_nth_unstable_by(mid, |a, b| {
-        a.centroid[axis]
-            .total_cmp(&b.centroid[axis])
-            .then(a.triangle.cmp(&b.triangle))
-    });
-    mid
-}
-
-fn leaf_bounds(items: &[Item], tri_bounds: &[Aabb]) -> Aabb {
+fn leaf_bounds(corners: &[[V3; 3]]) -> Aabb {
     let mut b = Aabb::empty();
-    for it in items {
-        b.merge(&tri_bounds[it.triangle as usize]);
+    for tri in corners {
+        for p in tri {
+            b.grow(p);
+        }
     }
     b
 }
 
-/// Appends the subtree over `items` (first stored slot `first`) to `nodes`
-/// in depth-first order, indices relative to the vector's start; node boxes
-/// are merged bottom-up. Returns the subtree's box.
-fn build_sequential(
-    nodes: &mut Vec<Node>,
-    items: &mut [Item],
+/// How many nodes the subtree over `keys` has (the splits alone, no boxes).
+fn count_nodes(keys: &[u64]) -> usize {
+    if keys.len() <= LEAF_SIZE {
+        return 1;
+    }
+    let mid = split_point(keys);
+    1 + count_nodes(&keys[..mid]) + count_nodes(&keys[mid..])
+}
+
+/// Writes the subtree over `keys` (first stored slot `first`) into `out`
+/// from `*cursor` on, in depth-first order; `base` is the index of `out[0]`
+/// in the whole node array. Node boxes are merged bottom-up. Returns the
+/// subtree's box.
+fn build_into(
+    out: &mut [Node],
+    base: usize,
+    cursor: &mut usize,
+    keys: &[u64],
     first: usize,
-    tri_bounds: &[Aabb],
+    corners: &[[V3; 3]],
 ) -> Aabb {
-    let index = nodes.len();
-    if items.len() <= LEAF_SIZE {
-        let bounds = leaf_bounds(items, tri_bounds);
-        nodes.push(Node {
+    let index = *cursor;
+    *cursor += 1;
+    if keys.len() <= LEAF_SIZE {
+        let bounds = leaf_bounds(&corners[first..first + keys.len()]);
+        out[index] = Node {
             bounds,
             first_or_right: first as u32,
-            count: items.len() as u32,
-        });
+            count: keys.len() as u32,
+        };
         return bounds;
     }
-    nodes.push(Node {
-        bounds: Aabb::empty(),
-        first_or_right: 0,
+    let mid = split_point(keys);
+    let (left, right) = keys.split_at(mid);
+    let mut bounds = build_into(out, base, cursor, left, first, corners);
+    let right_index = base + *cursor;
+    bounds.merge(&build_into(out, base, cursor, right, first + mid, corners));
+    out[index] = Node {
+        bounds,
+        first_or_right: right_index as u32,
         count: 0,
-    });
-    let mid = split_items(items);
-    let (left, right) = items.split_at_mut(mid);
-    let mut bounds = build_sequential(nodes, left, first, tri_bounds);
-    nodes[index].first_or_right = nodes.len() as u32;
-    bounds.merge(&build_sequential(nodes, right, first + mid, tri_bounds));
-    nodes[index].bounds = bounds;
+    };
     bounds
 }
 
-/// Builds the subtree over `items` (whose first stored slot is `first`):
-/// its nodes in depth-first order with indices relative to the subtree's
-/// root. Median split of the centroids along the longest axis of their
-/// bounds (`select_nth_unstable`, O(n) per level, O(n log n) in all); the
-/// two halves of large subtrees are built in parallel and concatenated, which
-/// gives the same array as a sequential build.
-fn build_subtree(items: &mut [Item], first: usize, tri_bounds: &[Aabb]) -> Vec<Node> {
-    if items.len() <= PARALLEL_BUILD {
-        let mut nodes = Vec::with_capacity(2 * items.len() / LEAF_SIZE + 2);
-        build_sequential(&mut nodes, items, first, tri_bounds);
-        return nodes;
+/// A piece of the top of the tree, in depth-first order: an inner node, or a
+/// subtree small enough for one thread (its first slot and triangle count).
+enum Piece {
+    Inner,
+    Subtree { first: usize, len: usize },
+}
+
+/// Splits the top of the tree until every piece has at most `grain` triangles.
+fn plan(keys: &[u64], first: usize, grain: usize, pieces: &mut Vec<Piece>) {
+    if keys.len() <= grain {
+        pieces.push(Piece::Subtree {
+            first,
+            len: keys.len(),
+        });
+        return;
     }
-    let mid = split_items(items);
-    let (left, right) = items.split_at_mut(mid);
-    let (left_nodes, right_nodes) = rayon::join(
-        || build_subtree(left, first, tri_bounds),
-        || build_subtree(right, first + mid, tri_bounds),
-    );
-    let right_root = 1 + left_nodes.len();
-    let mut bounds = left_nodes[0].bounds;
-    bounds.merge(&right_nodes[0].bounds);
-    let mut nodes = Vec::with_capacity(right_root + right_nodes.len());
-    nodes.push(Node {
-        bounds,
-        first_or_right: right_root as u32,
+    pieces.push(Piece::Inner);
+    let mid = split_point(keys);
+    plan(&keys[..mid], first, grain, pieces);
+    plan(&keys[mid..], first + mid, grain, pieces);
+}
+
+/// All nodes over the sorted `keys`, in depth-first order (the left child
+/// right after its parent). The top of the tree is cut into pieces; each
+/// small subtree's node count is known from its splits, so every subtree is
+/// built in parallel straight into its place in the one node array, and the
+/// few inner nodes above them are linked last. The array is the same as a
+/// sequential build's.
+fn build_nodes(keys: &[u64], corners: &[[V3; 3]]) -> Vec<Node> {
+    let mut pieces = Vec::new();
+    plan(keys, 0, PARALLEL_BUILD, &mut pieces);
+    let sizes: Vec<usize> = pieces
+        .par_iter()
+        .map(|piece| match *piece {
+            Piece::Inner => 1,
+            Piece::Subtree { first, len } => count_nodes(&keys[first..first + len]),
+        })
+        .collect();
+    let empty = Node {
+        bounds: Aabb::empty(),
+        first_or_right: 0,
         count: 0,
-    });
-    // Child subtrees index their inner nodes from their own root: shift them.
-    let shift = |offset: usize| {
-        move |mut n: Node| {
-            if n.count == 0 {
-                n.first_or_right += offset as u32;
-            }
-            n
-        }
     };
-    nodes.extend(left_nodes.into_iter().map(shift(1)));
-    nodes.extend(right_nodes.into_iter().map(shift(right_root)));
+    let mut nodes = vec![empty; sizes.iter().sum()];
+    let mut offsets = Vec::with_capacity(pieces.len());
+    let mut slices = Vec::with_capacity(pieces.len());
+    let mut rest = nodes.as_mut_slice();
+    let mut offset = 0;
+    for &size in &sizes {
+        let (head, tail) = rest.split_at_mut(size);
+        offsets.push(offset);
+        slices.push(head);
+        offset += size;
+        rest = tail;
+    }
+    pieces
+        .par_iter()
+        .zip(slices)
+        .zip(&offsets)
+        .for_each(|((piece, out), &base)| {
+            if let Piece::Subtree { first, len } = *piece {
+                let mut cursor = 0;
+                build_into(
+                    out,
+                    base,
+                    &mut cursor,
+                    &keys[first..first + len],
+                    first,
+                    corners,
+                );
+                debug_assert_eq!(cursor, out.len());
+            }
+        });
+    let mut next = 0;
+    link(&pieces, &offsets, &mut nodes, &mut next);
     nodes
+}
+
+/// Fills in the inner nodes of the top of the tree (piece `*next` and the
+/// pieces below it); returns the box of that piece.
+fn link(pieces: &[Piece], offsets: &[usize], nodes: &mut [Node], next: &mut usize) -> Aabb {
+    let here = *next;
+    *next += 1;
+    match pieces[here] {
+        Piece::Subtree { .. } => nodes[offsets[here]].bounds,
+        Piece::Inner => {
+            let mut bounds = link(pieces, offsets, nodes, next);
+            let right = offsets[*next];
+            bounds.merge(&link(pieces, offsets, nodes, next));
+            nodes[offsets[here]] = Node {
+                bounds,
+                first_or_right: right as u32,
+                count: 0,
+            };
+            bounds
+        }
+    }
 }
 
 struct RayHit {
@@ -770,6 +909,147 @@ mod tests {
             assert_eq!(bvh.triangles_overlapping_box(&bx), brute, "box {k}");
             assert_eq!(bvh.any_overlaps_box(&bx), !brute.is_empty());
         }
+    }
+
+    #[test]
+    fn morton_codes_interleave_the_bits() {
+        let slow = |x: u64, y: u64, z: u64| {
+            (0..21).fold(0u64, |code, bit| {
+                code | ((x >> bit) & 1) << (3 * bit + 2)
+                    | ((y >> bit) & 1) << (3 * bit + 1)
+                    | ((z >> bit) & 1) << (3 * bit)
+            })
+        };
+        for (x, y, z) in [
+            (0, 0, 0),
+            (1, 0, 0),
+            (0, 1, 0),
+            (0, 0, 1),
+            (0x1f_ffff, 0, 0x15_5555),
+            (123_456, 654_321, 1_048_575),
+        ] {
+            assert_eq!(morton(x, y, z), slow(x, y, z), "{x} {y} {z}");
+        }
+        assert_eq!(morton(0x1f_ffff, 0x1f_ffff, 0x1f_ffff), (1u64 << 63) - 1);
+    }
+
+    #[test]
+    fn the_radix_sort_equals_sorting_the_whole_keys() {
+        for (n, index_bits) in [(0usize, 1u32), (1, 1), (1000, 10), (70_000, 17)] {
+            let axis_bits = ((64 - index_bits) / 3).min(RADIX_DIGIT_BITS);
+            let mut state = 0x9e37_79b9_7f4a_7c15u64;
+            let mut keys: Vec<u64> = (0..n as u64)
+                .map(|i| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    // Few distinct codes, so ties are frequent.
+                    let code = (state % 5000) & ((1u64 << (3 * axis_bits)) - 1);
+                    (code << index_bits) | i
+                })
+                .collect();
+            let mut want = keys.clone();
+            want.sort_unstable();
+            radix_sort_codes(&mut keys, index_bits, 3 * axis_bits);
+            assert_eq!(keys, want, "{n}");
+        }
+    }
+
+    /// Every stored triangle once, every node's box holding its children's, depth within the stack.
+    fn assert_well_formed(bvh: &Bvh, triangles: usize) {
+        let mut seen = vec![false; triangles];
+        let mut stack = vec![(0u32, 1usize)];
+        let mut deepest = 0;
+        while let Some((i, depth)) = stack.pop() {
+            deepest = deepest.max(depth);
+            let node = &bvh.nodes[i as usize];
+            let inside = |b: &Aabb| {
+                (0..3).all(|a| node.bounds.min[a] <= b.min[a] && b.max[a] <= node.bounds.max[a])
+            };
+            if node.count > 0 {
+                for slot in
+                    node.first_or_right as usize..(node.first_or_right + node.count) as usize
+                {
+                    assert!(!std::mem::replace(
+                        &mut seen[bvh.original[slot] as usize],
+                        true
+                    ));
+                    let mut b = Aabb::empty();
+                    bvh.corners[slot].iter().for_each(|p| b.grow(p));
+                    assert!(inside(&b));
+                }
+            } else {
+                for child in [i + 1, node.first_or_right] {
+                    assert!(inside(&bvh.nodes[child as usize].bounds));
+                    stack.push((child, depth + 1));
+                }
+            }
+        }
+        assert!(seen.iter().all(|&s| s));
+        assert!(deepest < 64, "depth {deepest}");
+    }
+
+    #[test]
+    fn the_tree_is_the_same_on_any_thread_count_and_well_formed() {
+        let s = sphere(1.0, 6);
+        let build = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| Bvh::build(&s))
+        };
+        let one = build(1);
+        assert_eq!(one, build(2));
+        assert_eq!(one, build(3));
+        assert_well_formed(&one, s.triangles.len());
+    }
+
+    #[test]
+    fn clusters_far_below_the_morton_grid_still_answer_exactly() {
+        // A big sphere plus 3000 tiny triangles within 1e-9 of one point: they
+        // share one Morton code and are split by index alone.
+        let mut s = sphere(1.0, 3);
+        for k in 0..3000u32 {
+            let base = s.vertices.len() as u32;
+            let o = 0.5 + f64::from(k) * 1e-13;
+            s.vertices.push(Point::new(o, 0.1, 0.2));
+            s.vertices.push(Point::new(o + 1e-12, 0.1, 0.2));
+            s.vertices.push(Point::new(o, 0.1 + 1e-12, 0.2));
+            s.triangles.push([base, base + 1, base + 2]);
+        }
+        let bvh = Bvh::build(&s);
+        assert_well_formed(&bvh, s.triangles.len());
+        for (c, h) in [
+            (V3::new(0.5, 0.1, 0.2), 1e-10),
+            (V3::new(0.5 + 1.5e-10, 0.1, 0.2), 1e-11),
+            (V3::new(0.9, 0.0, 0.3), 0.1),
+        ] {
+            let bx = Aabb::new(c - V3::repeat(h), c + V3::repeat(h));
+            // The centre and half size exactly as the query derives them.
+            let (centre, half) = (bx.centre(), (bx.max - bx.min) * 0.5);
+            let brute: Vec<u32> = (0..s.triangles.len() as u32)
+                .filter(|&t| {
+                    triangle_box_overlap(&s.triangle(t as usize).map(|p| p.coords), &centre, &half)
+                })
+                .collect();
+            assert!(!brute.is_empty());
+            assert_eq!(bvh.triangles_overlapping_box(&bx), brute);
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_triangle_index() {
+        let s = cube_surface(0.0, 1.0);
+        let bvh = Bvh::build(&s);
+        // Nearest to the corner (1,1,1), which triangles 2, 3, 6, 7, 8 and 9 share.
+        let (c, t, _) = bvh.closest_point(&Point::new(2.0, 2.0, 2.0)).unwrap();
+        assert_eq!((c, t), (V3::repeat(1.0).into(), 2));
+        // A ray through the middle of the diagonal edge of the top face (triangles 2 and 3).
+        let (hit, t) = bvh
+            .first_hit(&Point::new(0.5, 0.5, 3.0), &-V3::z())
+            .unwrap();
+        assert_eq!((hit, t), (2.0, 2));
     }
 
     #[test]
