@@ -196,7 +196,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Job'
         '202':
-          description: Cancellation requested; the run stops at its next checkpoint.
+          description: Cancellation requested (recorded durably, so a restart cancels the job instead of running it again); the run stops at its next checkpoint.
           content:
             application/json:
               schema:
