@@ -142,10 +142,17 @@ fn parse_id(text: &str) -> Result<Uuid, ApiError> {
 
 /// The job, if it exists and belongs to the tenant (another tenant's job is a 404, not a 403).
 async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobRecord, ApiError> {
-    let store = state.store.clone();
-    let record = run_blocking(move || store.get(id))
-        .await?
-        .map_err(ApiError::internal)?;
+    // The hot path (status polls) is a memory lookup on this thread; only a
+    // job not in memory costs a blocking read.
+    let record = match state.store.peek(id) {
+        Some(record) => Some(record),
+        None => {
+            let store = state.store.clone();
+            run_blocking(move || store.get(id))
+                .await?
+                .map_err(ApiError::internal)?
+        }
+    };
     match record {
         Some(r) if r.tenant == tenant.0 => Ok(r),
         _ => Err(ApiError::not_found("job")),
@@ -218,6 +225,13 @@ async fn read_submission(state: &AppState, request: Request) -> Result<Body2, Ap
     }
 }
 
+/// Removes the inputs of a submission that gets no job (an upload can be
+/// large: not on an async thread).
+async fn discard_inputs(state: &AppState, id: Uuid) {
+    let data = state.data.clone();
+    let _ = run_blocking(move || data.remove_job(id)).await;
+}
+
 /// Writes nothing more: takes a queue slot, commits the job row, wakes a worker, answers 202.
 async fn accept(
     state: &AppState,
@@ -226,7 +240,7 @@ async fn accept(
     spec: JobSpec,
 ) -> Result<Response, ApiError> {
     if !state.try_reserve() {
-        let _ = state.data.remove_job(id);
+        discard_inputs(state, id).await;
         return Err(queue_full());
     }
     let record = JobRecord {
@@ -243,6 +257,7 @@ async fn accept(
         error_code: None,
         error_message: None,
         summary: None,
+        cancel_requested: false,
     };
     let new = NewJob {
         id,
@@ -257,7 +272,7 @@ async fn accept(
         .and_then(|r| r.map_err(ApiError::internal));
     if let Err(e) = inserted {
         state.release_slot();
-        let _ = state.data.remove_job(id);
+        discard_inputs(state, id).await;
         return Err(e);
     }
     state.wake_worker();
@@ -489,6 +504,12 @@ async fn delete_job(
         }
         // A worker claimed it in the meantime: cancel the run instead.
     }
+    // Durable before it is acted on: a restart then cancels the job instead
+    // of running it again. False when the run ended meanwhile (nothing to cancel).
+    let store = state.store.clone();
+    run_blocking(move || store.request_cancel(id))
+        .await?
+        .map_err(ApiError::internal)?;
     state.request_cancel(id, CancelReason::Client);
     let ended = wait_for_end(rx, id, Duration::from_secs(2)).await;
     let record = load_job(&state, &tenant, id).await?;
