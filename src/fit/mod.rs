@@ -487,7 +487,6 @@ fn hold_back(
             }
         }
         let mut region = front.clone();
-        let fitted = mesh.points.clone();
         let mut accepted = None;
         for rings in 1..=HOLD_BACK_MAX_RINGS + 1 {
             let whole = rings > HOLD_BACK_MAX_RINGS;
@@ -507,6 +506,10 @@ fn hold_back(
             } else {
                 region.clone()
             };
+            // The fitted positions of the nodes this try moves (only theirs:
+            // a copy of the whole mesh per tangle would cost O(nodes) each).
+            let fitted: Vec<crate::mesh::Point> =
+                members.iter().map(|&v| mesh.points[v as usize]).collect();
             let mut cells: Vec<u32> = members
                 .iter()
                 .flat_map(|&v| node_cells.of(v).iter().copied())
@@ -526,14 +529,14 @@ fn hold_back(
                     if graded && whole {
                         continue;
                     }
-                    for &v in &members {
+                    for (&v, &b) in members.iter().zip(&fitted) {
                         let kept = if graded {
                             let r = ring[v as usize] as f64;
                             fraction + (1.0 - fraction) * r / (rings as f64 + 1.0)
                         } else {
                             fraction
                         };
-                        let (a, b) = (prepared[v as usize], fitted[v as usize]);
+                        let a = prepared[v as usize];
                         mesh.points[v as usize] = a + (b - a) * kept;
                     }
                     if !cells
@@ -549,8 +552,8 @@ fn hold_back(
             if accepted.is_some() {
                 break;
             }
-            for &v in &members {
-                mesh.points[v as usize] = fitted[v as usize];
+            for (&v, &b) in members.iter().zip(&fitted) {
+                mesh.points[v as usize] = b;
             }
         }
         let Some((fraction, members)) = accepted else {

@@ -88,6 +88,7 @@ const GOOD_BUDGET_USE: f64 = 0.95;
 /// The octree part of a run (octree, balancing, transitions, removal) at one
 /// node budget for the octree mesh.
 struct OctreeMesh {
+    /// Empty once handed to the fitting's preparation (see `fit_budget`).
     mesh: crate::mesh::VolumeMesh,
     stages: Vec<StageReport>,
     background_level: u8,
@@ -347,7 +348,7 @@ fn fit_budget(
     let mut attempts = 0;
     while attempts < MAX_FIT_BUDGET_TRIALS {
         attempts += 1;
-        let octree = match octree_mesh(domain, octree_budget, background, progress) {
+        let mut octree = match octree_mesh(domain, octree_budget, background, progress) {
             Ok(o) => o,
             Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
                 if best.is_some() {
@@ -356,8 +357,8 @@ fn fit_budget(
                 // Below the coarsest octree mesh: that one is the last to try;
                 // if it does not keep the budget once prepared, its prepared
                 // count is the minimum a user must ask for.
-                let coarsest = octree_mesh(domain, minimum, background, progress)?;
-                let prepared = crate::fit::prepare(coarsest.mesh.clone())?;
+                let mut coarsest = octree_mesh(domain, minimum, background, progress)?;
+                let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
                 if prepared.nodes() <= budget {
                     best = Some((coarsest, prepared, std::time::Duration::ZERO));
                     break;
@@ -370,7 +371,9 @@ fn fit_budget(
             Err(e) => return Err(e),
         };
         let prepare_start = Instant::now();
-        let prepared = crate::fit::prepare(octree.mesh.clone())?;
+        let octree_nodes = octree.mesh.points.len();
+        // The preparation takes the mesh; the kept `OctreeMesh` carries the rest.
+        let prepared = crate::fit::prepare(std::mem::take(&mut octree.mesh))?;
         let prepare_time = prepare_start.elapsed();
         let total = prepared.nodes();
         if total <= budget {
@@ -383,7 +386,7 @@ fn fit_budget(
             }
         } else {
             overshoots = Some(overshoots.map_or(octree_budget, |o| o.min(octree_budget)));
-            if octree.mesh.points.len() < 8 {
+            if octree_nodes < 8 {
                 break;
             }
         }
