@@ -209,7 +209,8 @@ pub fn fit_prepared(
     // Every cell is valid here (the octree mesh, split into positive
     // tetrahedra): the fallback of `hold_back` returns to these positions.
     let prepared_points = mesh.points.clone();
-    let targets = project_boundary(&mesh, query)?;
+    let mut targets = project_boundary(&mesh, query)?;
+    spread_targets(&mesh, &mut targets, query, TARGET_SPREAD_PASSES);
     progress.report("fit", 0.2)?;
     let pinned = if options.keep_roi_nodes_in_roi {
         roi_interior_nodes(&mesh)
@@ -261,6 +262,12 @@ pub fn fit_prepared(
         repair_report = Some(repaired);
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
+    let mut released = Released::default();
+    if !report::inverted_cells(&mesh).is_empty() {
+        let (outcome, stats) = release_tangles(&mut mesh, surface, query, options, progress)?;
+        quality = outcome;
+        released = stats;
+    }
     let mut held_back = HeldBack::default();
     if !report::inverted_cells(&mesh).is_empty() {
         held_back = hold_back(&mut mesh, &prepared_points, progress)?;
@@ -288,6 +295,7 @@ pub fn fit_prepared(
             relaxation: strategy_stats,
             repair: repair_report,
             cleared_inner_nodes,
+            released,
             held_back,
             seconds: started.elapsed().as_secs_f64(),
             options,
@@ -339,6 +347,76 @@ pub fn project_boundary(
                 .ok_or_else(|| PipelineError::InvalidSurface("the surface is empty".into()))
         })
         .collect()
+}
+
+/// Passes of [`spread_targets`].
+const TARGET_SPREAD_PASSES: usize = 3;
+
+/// Evens out the boundary nodes' targets on Ω_s: each pass moves every target
+/// halfway to the centroid of its boundary neighbours' targets and back onto
+/// Ω_s by its closest point (all from the same positions, so the result does
+/// not depend on the thread count). A move that lands farther than the mean
+/// distance to those neighbours has jumped across a thin part and is dropped.
+///
+/// Closest points crowd: every staircase node outside a convex ridge of Ω_s
+/// (a crease of the input's facets, a gyral crown) lands on the ridge, and the
+/// boundary triangles between them collapse, which no later node move of
+/// the quality stage, bound to keep the local minimum, undoes (measured on
+/// the cortex: a third fewer tetrahedra below a scaled Jacobian of 0.2).
+pub fn spread_targets(
+    mesh: &VolumeMesh,
+    targets: &mut [(u32, crate::mesh::Point)],
+    query: &dyn SurfaceQuery,
+    passes: usize,
+) {
+    if passes == 0 || targets.is_empty() {
+        return;
+    }
+    let mut index = vec![usize::MAX; mesh.points.len()];
+    for (k, &(n, _)) in targets.iter().enumerate() {
+        index[n as usize] = k;
+    }
+    let mut neighbours = vec![Vec::new(); targets.len()];
+    for face in mesh.boundary_faces() {
+        for i in 0..face.len() {
+            let a = index[face[i] as usize];
+            let b = index[face[(i + 1) % face.len()] as usize];
+            if a != usize::MAX && b != usize::MAX {
+                neighbours[a].push(b);
+                neighbours[b].push(a);
+            }
+        }
+    }
+    for list in &mut neighbours {
+        list.sort_unstable();
+        list.dedup();
+    }
+    for _ in 0..passes {
+        let next: Vec<crate::mesh::Point> = (0..targets.len())
+            .into_par_iter()
+            .map(|k| {
+                let p = targets[k].1;
+                let ring = &neighbours[k];
+                if ring.is_empty() {
+                    return p;
+                }
+                let centroid = ring
+                    .iter()
+                    .fold(nalgebra::Vector3::zeros(), |s, &w| s + targets[w].1.coords)
+                    / ring.len() as f64;
+                let reach = ring.iter().map(|&w| (targets[w].1 - p).norm()).sum::<f64>()
+                    / ring.len() as f64;
+                let halfway = crate::mesh::Point::from((p.coords + centroid) * 0.5);
+                match query.closest_point(&halfway) {
+                    Some(c) if (c.point - p).norm() <= reach => c.point,
+                    _ => p,
+                }
+            })
+            .collect();
+        for (target, p) in targets.iter_mut().zip(next) {
+            target.1 = p;
+        }
+    }
 }
 
 /// How deep inside Ω_s an inner node must lie after the strategy, as a share
@@ -394,6 +472,156 @@ pub fn clear_inner_nodes(
         mesh.points[v] = p;
     }
     moves.len()
+}
+
+/// What [`release_tangles`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Released {
+    /// Rings of nodes around the tangles released in the last round (0: none was needed).
+    pub rings: usize,
+    /// Boundary nodes allowed off Ω_s.
+    pub boundary_nodes: usize,
+    /// Of those, the ones that left it by more than [`RELEASED_TOLERANCE`] of the diagonal.
+    pub off_surface: usize,
+}
+
+/// The ring counts [`release_tangles`] tries around the inverted cells.
+const RELEASE_RINGS: [usize; 3] = [1, 2, 4];
+
+/// A released boundary node farther than this share of Ω_s's diagonal from
+/// Ω_s counts as having left it.
+pub const RELEASED_TOLERANCE: f64 = 1e-4;
+
+/// The second-to-last line of the stage, for tangles that sliding on Ω_s
+/// could not undo: the boundary nodes of the inverted cells and of `k` rings
+/// of nodes around them are released from Ω_s and the quality stage runs
+/// again, with growing `k` ([`RELEASE_RINGS`]). Where the surface folds
+/// within a cell, a node held on Ω_s has nowhere to go; freed, it needs only
+/// a small step off Ω_s, where [`hold_back`] would return a whole region
+/// (on the 50k-node cortex: the whole mesh) part of the way to the octree's
+/// staircase.
+fn release_tangles(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<(untangle::QualityOutcome, Released), PipelineError> {
+    let neighbours = node_neighbours(mesh);
+    let boundary = mesh.boundary_mask();
+    let mut out = Released::default();
+    let mut outcome = untangle::QualityOutcome::default();
+    for rings in RELEASE_RINGS {
+        let inverted = report::inverted_cells(mesh);
+        if inverted.is_empty() {
+            break;
+        }
+        let mut free = vec![false; mesh.points.len()];
+        let mut front: Vec<u32> = inverted
+            .iter()
+            .flat_map(|&c| mesh.cells[c].nodes().iter().copied())
+            .collect();
+        for &v in &front {
+            free[v as usize] = true;
+        }
+        for _ in 0..rings {
+            let mut next = Vec::new();
+            for &v in &front {
+                for &w in &neighbours[v as usize] {
+                    if !free[w as usize] {
+                        free[w as usize] = true;
+                        next.push(w);
+                    }
+                }
+            }
+            front = next;
+        }
+        let before: Vec<(usize, crate::mesh::Point)> = (0..free.len())
+            .filter(|&v| free[v] && boundary[v])
+            .map(|v| (v, mesh.points[v]))
+            .collect();
+        outcome = untangle::improve_releasing(mesh, surface, query, options, progress, &free)?;
+        out.rings = rings;
+        out.boundary_nodes = out.boundary_nodes.max(before.len());
+    }
+    let tolerance = RELEASED_TOLERANCE * report::diagonal(&surface.vertices);
+    let off_surface = |mesh: &VolumeMesh| -> Vec<usize> {
+        (0..mesh.points.len())
+            .into_par_iter()
+            .filter(|&v| boundary[v])
+            .filter(|&v| {
+                query
+                    .closest_point(&mesh.points[v])
+                    .is_some_and(|c| c.distance > tolerance)
+            })
+            .collect()
+    };
+    let mut away = off_surface(mesh);
+    if !away.is_empty() {
+        return_to_surface(mesh, query, &away, options);
+        away = off_surface(mesh);
+        let mut free = vec![false; mesh.points.len()];
+        for &v in &away {
+            free[v] = true;
+        }
+        outcome = untangle::improve_releasing(mesh, surface, query, options, progress, &free)?;
+        away = off_surface(mesh);
+    }
+    out.off_surface = away.len();
+    Ok((outcome, out))
+}
+
+/// The fewest cell quality a node's return to Ω_s may leave around it.
+const RETURN_FLOOR: f64 = 0.05;
+
+/// Moves the released nodes back to Ω_s as far as their cells allow: each
+/// node (in index order, one at a time, so the result does not depend on
+/// the thread count) tries its closest point, then half and a quarter of
+/// the way, and takes the first that keeps every cell around it above
+/// [`RETURN_FLOOR`] or its present minimum, whichever is lower; repeated
+/// while nodes move, a few rounds. Being on Ω_s is worth more than quality
+/// above the floor, which the quality stage afterwards raises again.
+fn return_to_surface(
+    mesh: &mut VolumeMesh,
+    query: &dyn SurfaceQuery,
+    nodes: &[usize],
+    options: &FitOptions,
+) {
+    let node_cells = mesh.node_cells();
+    let local_min = |mesh: &VolumeMesh, v: usize| {
+        node_cells
+            .of(v as u32)
+            .iter()
+            .map(|&c| {
+                let cell = &mesh.cells[c as usize];
+                untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    for _ in 0..4 {
+        let mut moved = 0;
+        for &v in nodes {
+            let start = mesh.points[v];
+            let Some(target) = query.closest_point(&start) else {
+                continue;
+            };
+            if target.distance == 0.0 {
+                continue;
+            }
+            let floor = local_min(mesh, v).min(RETURN_FLOOR);
+            for t in [1.0, 0.5, 0.25] {
+                mesh.points[v] = start + (target.point - start) * t;
+                if local_min(mesh, v) > floor {
+                    moved += 1;
+                    break;
+                }
+                mesh.points[v] = start;
+            }
+        }
+        if moved == 0 {
+            break;
+        }
+    }
 }
 
 /// What [`hold_back`] did.
@@ -544,7 +772,15 @@ fn hold_back(
                         .zip(&may_stay_inverted)
                         .any(|(&c, &may)| !may && inverted_at(mesh, c))
                     {
-                        accepted = Some((fraction, members.clone()));
+                        // Held back are the nodes that moved: the region's
+                        // rim may hold nodes with nothing to return.
+                        let moved: Vec<u32> = members
+                            .iter()
+                            .zip(&fitted)
+                            .filter(|&(&v, &b)| mesh.points[v as usize] != b)
+                            .map(|(&v, _)| v)
+                            .collect();
+                        accepted = Some((fraction, moved));
                         break 'fractions;
                     }
                 }

@@ -23,8 +23,30 @@ pub struct KindStats {
     pub volume_percent: f64,
     pub inverted: usize,
     pub min_scaled_jacobian: f64,
+    /// Infinite (JSON `null`) when a cell of the kind is degenerate, which
+    /// the table before the quality stage may show.
+    #[serde(with = "infinite_as_null")]
     pub mean_aspect_ratio: f64,
+    #[serde(with = "infinite_as_null")]
     pub worst_aspect_ratio: f64,
+}
+
+/// JSON has no infinity: an infinite aspect ratio is written `null` and read
+/// back as infinity, so a report round-trips.
+mod infinite_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(value: &f64, serializer: S) -> Result<S::Ok, S::Error> {
+        if value.is_finite() {
+            serializer.serialize_f64(*value)
+        } else {
+            serializer.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::INFINITY))
+    }
 }
 
 /// One direction of the surface distance.
@@ -67,6 +89,9 @@ pub struct FitReport {
     /// Inner nodes moved inwards because the boundary's move left them
     /// outside Ω_s or flush with it.
     pub cleared_inner_nodes: usize,
+    /// Boundary nodes of tangles let off Ω_s to untangle them.
+    #[serde(default)]
+    pub released: super::Released,
     /// Nodes the stage returned part of the way to keep every cell valid
     /// when nothing else untangled them (boundary ones are then off Ω_s).
     pub held_back: super::HeldBack,
@@ -86,6 +111,7 @@ pub(crate) struct Inputs<'a> {
     pub relaxation: Option<RelaxationStats>,
     pub repair: Option<crate::repair::RepairReport>,
     pub cleared_inner_nodes: usize,
+    pub released: super::Released,
     pub held_back: super::HeldBack,
     pub seconds: f64,
     pub options: &'a FitOptions,
@@ -274,6 +300,7 @@ pub(crate) fn build(
         relaxation: inputs.relaxation,
         repair: inputs.repair,
         cleared_inner_nodes: inputs.cleared_inner_nodes,
+        released: inputs.released,
         held_back: inputs.held_back,
         target_min_scaled_jacobian: options.min_scaled_jacobian,
         target_max_aspect_ratio: options.max_aspect_ratio,

@@ -200,7 +200,7 @@ fn damped_projection_fits_a_thin_tilted_plate() {
     // 2.7 cells thick; sharp edges, so no smooth-shape limits, but every
     // boundary node on it and the mesh valid.
     let shape = testing::plate(centre(), Vector3::new(1.0, 0.7, 0.06), 0.3, 0.2, 8);
-    // Measured 0.203.
+    // Measured 0.214.
     let report = fit_and_check(&shape, 0.045, FitStrategy::DampedProjection, None, TARGET);
     assert!(report.hausdorff_relative <= 0.03, "{report:?}");
     assert!(report.volume_error.abs() <= 0.06, "{report:?}");
@@ -210,10 +210,11 @@ fn damped_projection_fits_a_thin_tilted_plate() {
 fn damped_projection_fits_a_folded_phantom() {
     let shape = testing::folded_phantom(centre(), 1.0);
     // Valid, on the surface, within 1% / 3%, but the folds leave slivers the
-    // quality stage does not lift yet (measured: scaled Jacobian 0.033, ARC 32.8).
+    // quality stage does not lift yet (measured: scaled Jacobian 0.0555, ARC
+    // 14.96; 0.033 and 32.8 before the targets were spread on Ω_s).
     let floor = Floor {
-        min_scaled_jacobian: 0.03,
-        max_tet_aspect_ratio: 40.0,
+        min_scaled_jacobian: 0.05,
+        max_tet_aspect_ratio: 20.0,
     };
     fit_and_check(
         &shape,
@@ -235,5 +236,80 @@ fn projection_and_relaxation_give_valid_meshes_too() {
             assert_eq!(stats.steps, FitOptions::default().max_steps);
             assert!(stats.cg_iterations > 0);
         }
+    }
+}
+
+#[test]
+fn hold_back_returns_a_tangle_towards_the_valid_mesh() {
+    // A lattice block split into tetrahedra, one inner node pushed through
+    // its neighbours: the prepared positions are valid, the moved ones not.
+    let prepared = prepare(testing::lattice_block(8, 8, 8)).unwrap();
+    let mut mesh = prepared.mesh;
+    let valid = mesh.points.clone();
+    let inner = (0..mesh.points.len())
+        .find(|&v| {
+            let p = mesh.points[v];
+            (0..3).all(|a| p[a] > 3.5 && p[a] < 4.5)
+        })
+        .expect("an inner node");
+    mesh.points[inner] += Vector3::new(1.7, 0.3, 0.2);
+    // and a second tangle elsewhere, so regions are handled one at a time
+    let other = (0..mesh.points.len())
+        .find(|&v| {
+            let p = mesh.points[v];
+            p.x > 1.5 && p.x < 2.5 && p.y > 1.5 && p.y < 2.5 && p.z > 5.5 && p.z < 6.5
+        })
+        .expect("a second inner node");
+    mesh.points[other] -= Vector3::new(0.0, 0.0, 1.4);
+    assert!(!report::inverted_cells(&mesh).is_empty());
+    let held = hold_back(&mut mesh, &valid, &Progress::silent()).unwrap();
+    assert!(report::inverted_cells(&mesh).is_empty());
+    assert!(held.nodes > 0);
+    assert!(
+        held.nodes < mesh.points.len(),
+        "held back locally: {held:?}"
+    );
+    assert_eq!(held.boundary_nodes, 0);
+    assert!(held.min_fraction_kept < 1.0);
+    // Nodes far from both tangles keep their positions.
+    let far = (0..mesh.points.len())
+        .find(|&v| mesh.points[v].x < 0.5 && mesh.points[v].y > 7.5 && mesh.points[v].z < 0.5)
+        .unwrap();
+    assert_eq!(mesh.points[far], valid[far]);
+}
+
+#[test]
+fn spread_targets_stay_on_the_surface_and_crowd_less() {
+    // Closest points of the staircase around the phantom's folds crowd on
+    // their ridges; spreading keeps every target on Ω_s and lifts the
+    // shortest boundary edge relative to the mean (measured 0.180 → 0.637).
+    let shape = testing::folded_phantom(centre(), 1.0);
+    let mut mesh = testing::lattice_around(&shape, 1.0 / 13.0);
+    mesh.mark_boundary();
+    let index = Bvh::build(&shape.surface);
+    let mut targets = project_boundary(&mesh, &index).unwrap();
+    let shortest_over_mean = |targets: &[(u32, Point)]| {
+        let mut at = vec![None; mesh.points.len()];
+        for &(n, p) in targets {
+            at[n as usize] = Some(p);
+        }
+        let mut lengths = Vec::new();
+        for face in mesh.boundary_faces() {
+            for i in 0..face.len() {
+                let (a, b) = (face[i] as usize, face[(i + 1) % face.len()] as usize);
+                lengths.push((at[a].unwrap() - at[b].unwrap()).norm());
+            }
+        }
+        let mean = lengths.iter().sum::<f64>() / lengths.len() as f64;
+        lengths.iter().copied().fold(f64::INFINITY, f64::min) / mean
+    };
+    let before = shortest_over_mean(&targets);
+    spread_targets(&mesh, &mut targets, &index, TARGET_SPREAD_PASSES);
+    let after = shortest_over_mean(&targets);
+    eprintln!("shortest boundary edge / mean: {before:.3} → {after:.3}");
+    assert!(after > 3.0 * before, "{before} → {after}");
+    for &(n, p) in &targets {
+        let c = index.closest_point(&p).unwrap();
+        assert!(c.2 < 1e-9, "target of node {n} off the surface by {}", c.2);
     }
 }

@@ -33,6 +33,9 @@ const LAPLACIAN_PASSES: usize = 4;
 /// more than about 1/SHARPNESS above the worst hardly count.
 const SOFT_MIN_SHARPNESS: f64 = 30.0;
 
+/// How far from Ω_s a released boundary node may go, as a share of its mean edge length.
+const RELEASE_LEASH: f64 = 0.3;
+
 /// What the quality stage did.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct QualityOutcome {
@@ -70,6 +73,8 @@ struct Context<'a> {
     neighbours: Vec<Vec<u32>>,
     boundary_neighbours: Vec<Vec<u32>>,
     on_boundary: Vec<bool>,
+    /// Boundary nodes allowed to leave Ω_s (see [`improve_releasing`]).
+    released: &'a [bool],
     query: &'a dyn SurfaceQuery,
     surface: &'a TriangleSurface,
     options: &'a FitOptions,
@@ -82,6 +87,22 @@ pub fn improve(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
+) -> Result<QualityOutcome, PipelineError> {
+    improve_releasing(mesh, surface, query, options, progress, &[])
+}
+
+/// [`improve`], with the boundary nodes marked in `released` moving freely
+/// instead of sliding on Ω_s (an empty slice releases none). The fitting
+/// stage releases the nodes of a tangle that sliding could not undo: a
+/// boundary node a little off Ω_s costs some surface distance, an inverted
+/// cell costs the whole mesh.
+pub fn improve_releasing(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    released: &[bool],
 ) -> Result<QualityOutcome, PipelineError> {
     mesh.mark_boundary();
     let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
@@ -101,6 +122,7 @@ pub fn improve(
         neighbours: node_neighbours(mesh),
         boundary_neighbours,
         on_boundary: mesh.boundary_mask(),
+        released,
         query,
         surface,
         options,
@@ -156,6 +178,10 @@ pub fn improve(
     quality = compute(mesh);
     let mut best_state = (outcome.poor_before, outcome.worst_before);
     let mut stalled = 0usize;
+    // Steps count the classes relocated; 0 = never.
+    let mut step = 0u32;
+    let mut failed_at = vec![0u32; mesh.points.len()];
+    let mut changed_at = vec![0u32; mesh.cells.len()];
     for sweep in 0..options.max_quality_sweeps {
         progress.checkpoint()?;
         let poor: Vec<usize> = (0..quality.len())
@@ -193,11 +219,33 @@ pub fn improve(
             .collect();
         keyed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         let ordered: Vec<u32> = keyed.into_iter().map(|(_, v)| v).collect();
+        // A node that found no better position is tried again only once one
+        // of its cells has changed since: its neighbourhood is the only
+        // input of `relocation`, so the retry would fail the same way.
+        let ordered: Vec<u32> = ordered
+            .into_iter()
+            .filter(|&v| {
+                failed_at[v as usize] == 0
+                    || ctx
+                        .node_cells
+                        .of(v)
+                        .iter()
+                        .any(|&c| changed_at[c as usize] > failed_at[v as usize])
+            })
+            .collect();
         for class in independent_classes(mesh, &ctx.node_cells, &ordered) {
-            let moves: Vec<(u32, Point)> = class
+            step += 1;
+            let tried: Vec<Option<Point>> = class
                 .par_iter()
-                .filter_map(|&v| relocation(mesh, &ctx, v).map(|p| (v, p)))
+                .map(|&v| relocation(mesh, &ctx, v))
                 .collect();
+            let mut moves: Vec<(u32, Point)> = Vec::new();
+            for (&v, p) in class.iter().zip(tried) {
+                match p {
+                    Some(p) => moves.push((v, p)),
+                    None => failed_at[v as usize] = step,
+                }
+            }
             for &(v, p) in &moves {
                 mesh.points[v as usize] = p;
             }
@@ -220,6 +268,7 @@ pub fn improve(
                 .collect();
             for (&c, q) in touched.iter().zip(updated) {
                 quality[c as usize] = q;
+                changed_at[c as usize] = step;
             }
         }
         let state = (
@@ -326,10 +375,21 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
     if scale <= 0.0 {
         return None;
     }
-    let sliding = ctx.on_boundary[vi];
+    let sliding = ctx.on_boundary[vi] && !ctx.released.get(vi).copied().unwrap_or(false);
     // A boundary candidate goes back onto Ω_s; one that lands far away has
     // jumped across a thin part and is dropped.
+    let released = ctx.on_boundary[vi] && !sliding;
     let place = |p: Point| -> Option<Point> {
+        if released {
+            // Free, but on a leash: its cells lie on one side only, so
+            // without one it would drift outwards, growing them.
+            let c = ctx.query.closest_point(&p)?;
+            let leash = RELEASE_LEASH * scale;
+            if c.distance <= leash {
+                return Some(p);
+            }
+            return Some(c.point + (p - c.point) * (leash / c.distance));
+        }
         if !sliding {
             return Some(p);
         }

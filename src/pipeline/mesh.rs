@@ -283,6 +283,13 @@ pub fn run_mesh(
         ));
     }
     if let Some(report) = &fit_report {
+        if report.released.off_surface > 0 {
+            warnings.push(format!(
+                "{} boundary node(s) were released from the surface to untangle their cells and stay off it, by up to {:.2}% of its diagonal; a finer background level (options.background_level) avoids this",
+                report.released.off_surface,
+                100.0 * report.boundary_to_surface.max_relative
+            ));
+        }
         if report.held_back.boundary_nodes > 0 {
             warnings.push(format!(
                 "{} boundary node(s) were held back from the surface (keeping {:.0}% or more of their move) because no cell around them could be untangled on it: the boundary misses the surface by up to {:.2}% of its diagonal; a finer background level (options.background_level) avoids this",
@@ -517,20 +524,30 @@ mod tests {
     }
 
     #[test]
-    fn a_boundary_too_coarse_to_fit_is_held_back_rather_than_inverted() {
-        // Boundary cells a quarter of the radius: projected, 40 cells stay
-        // inverted after the quality stage and the repair engine (measured).
+    fn a_boundary_too_coarse_to_fit_releases_a_few_nodes_rather_than_inverting() {
+        // Boundary cells a quarter of the radius: projected, cells stay
+        // inverted after sliding and the repair engine (measured: 40 before
+        // the release existed, which then held regions back towards the
+        // staircase). Released, 25 boundary nodes untangle them; 16 stay
+        // off the sphere, by at most 1.07% of its diagonal (measured).
         let surface = shapes::icosphere(Point::origin(), 1.0, 4);
         let mut req = request(surface, 6_000, true);
         req.options.background_level = Some(3);
         req.options.fit.as_mut().unwrap().strategy = crate::fit::FitStrategy::Projection;
         let out = run_mesh(&req, &Progress::silent()).unwrap();
         let fit = out.report.fit.as_ref().unwrap();
-        assert!(fit.held_back.boundary_nodes > 0, "{:?}", fit.held_back);
-        assert!(fit.held_back.min_fraction_kept < 1.0);
-        assert!(fit.boundary_to_surface.max_relative > 1e-3);
+        assert_eq!(fit.held_back.nodes, 0, "{:?}", fit.held_back);
+        assert!(fit.released.boundary_nodes > 0, "{:?}", fit.released);
+        assert!(fit.released.off_surface > 0);
+        assert!(fit.released.off_surface <= fit.released.boundary_nodes);
+        assert!(fit.boundary_to_surface.max_relative > crate::fit::RELEASED_TOLERANCE);
         assert!(
-            out.report.warnings.iter().any(|w| w.contains("held back")),
+            fit.boundary_to_surface.max_relative < 0.015,
+            "{:?}",
+            fit.boundary_to_surface
+        );
+        assert!(
+            out.report.warnings.iter().any(|w| w.contains("released")),
             "{:?}",
             out.report.warnings
         );
