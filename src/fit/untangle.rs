@@ -19,7 +19,7 @@ use super::measure::{
 };
 use super::query::{triangle_normal, SurfaceQuery};
 use super::{node_neighbours, FitOptions};
-use crate::mesh::{CellKind, NodeCells, Point, VolumeMesh};
+use crate::mesh::{CellKind, CellPoints, NodeCells, Point, VolumeMesh};
 use crate::pipeline::{PipelineError, Progress};
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
@@ -337,27 +337,35 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
     // follows the gradient of the soft minimum, which blends every nearly
     // worst cell, because the gradient of the minimum itself sees only the
     // worst one and zig-zags between two cells that are worst by turns.
+    // The node's cells gathered once, with the slot the node takes in each:
+    // each evaluation then touches no other memory.
+    let local: Vec<(CellPoints, usize)> = cells
+        .iter()
+        .filter_map(|&c| {
+            let cell = &mesh.cells[c as usize];
+            let slot = cell.nodes().iter().position(|&n| n == v)?;
+            Some((mesh.cell_points(cell), slot))
+        })
+        .collect();
     let evaluate = |pos: Point| -> (f64, f64) {
         let mut q = [0.0f64; 64];
         let mut n = 0;
         let mut min = f64::INFINITY;
-        for &c in cells {
-            let cell = &mesh.cells[c as usize];
-            let mut cp = mesh.cell_points(cell);
-            for (slot, &node) in cp.points_mut().iter_mut().zip(cell.nodes()) {
-                if node == v {
-                    *slot = pos;
-                }
-            }
-            let value = cell_quality(cell.kind, cp.points(), options);
+        for (points, slot) in &local {
+            let mut cp = *points;
+            cp.points_mut()[*slot] = pos;
+            let value = cell_quality(cp.kind, cp.points(), options);
             min = min.min(value);
             if n < q.len() {
                 q[n] = value;
                 n += 1;
             }
         }
+        // Terms more than 40/SHARPNESS above the minimum add under e^-40:
+        // skipped, which saves most of the exponentials.
         let sum: f64 = q[..n]
             .iter()
+            .filter(|&&x| x - min < 40.0 / SOFT_MIN_SHARPNESS)
             .map(|&x| (-SOFT_MIN_SHARPNESS * (x - min)).exp())
             .sum();
         (min, min - sum.ln() / SOFT_MIN_SHARPNESS)
@@ -414,13 +422,15 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             candidates.push(Point::from(centroid));
             candidates.push(Point::from((centroid + current.coords) * 0.5));
         }
-        let eps = 1e-4 * scale;
+        // Forward differences of the (smooth) soft minimum: only a direction
+        // is needed, the line search finds the step, and the evaluations are
+        // the stage's whole cost.
+        let eps = 1e-5 * scale;
         let mut gradient = Vector3::zeros();
         for axis in 0..3 {
             let mut step = Vector3::zeros();
             step[axis] = eps;
-            gradient[axis] =
-                (evaluate(current + step).1 - evaluate(current - step).1) / (2.0 * eps);
+            gradient[axis] = (evaluate(current + step).1 - current_q.1) / eps;
         }
         if sliding {
             if let Some(c) = ctx.query.closest_point(&current) {
@@ -428,26 +438,41 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
                 gradient -= n * n.dot(&gradient);
             }
         }
-        let norm = gradient.norm();
-        if norm > 0.0 && norm.is_finite() {
-            let direction = gradient / norm;
-            let mut step = scale;
-            for _ in 0..7 {
-                candidates.push(current + direction * step);
-                step *= 0.5;
-            }
-        }
         // A move never lowers the minimum of the cells around the node (so
         // the mesh minimum never falls) and must raise the soft minimum.
+        let acceptable = |q: (f64, f64)| q.0 >= current_q.0 && q.1 > current_q.1 + 1e-9;
         let mut best: Option<(Point, (f64, f64))> = None;
         for candidate in candidates {
             let Some(p) = place(candidate) else { continue };
             let q = evaluate(p);
-            if q.0 >= current_q.0
-                && q.1 > current_q.1 + 1e-9
-                && best.is_none_or(|(_, bq)| q.1 > bq.1)
-            {
+            if acceptable(q) && best.is_none_or(|(_, bq)| q.1 > bq.1) {
                 best = Some((p, q));
+            }
+        }
+        // Backtracking along the gradient: halve the step from the mean edge
+        // length down to 1/64 of it until a step is acceptable, then keep
+        // halving only while that raises the soft minimum further.
+        let norm = gradient.norm();
+        if norm > 0.0 && norm.is_finite() {
+            let direction = gradient / norm;
+            let mut step = scale;
+            let mut found: Option<(Point, (f64, f64))> = None;
+            for _ in 0..7 {
+                if let Some(p) = place(current + direction * step) {
+                    let q = evaluate(p);
+                    match found {
+                        None if acceptable(q) => found = Some((p, q)),
+                        Some((_, fq)) if q.1 > fq.1 && acceptable(q) => found = Some((p, q)),
+                        Some(_) => break,
+                        None => {}
+                    }
+                }
+                step *= 0.5;
+            }
+            if let Some((p, q)) = found {
+                if best.is_none_or(|(_, bq)| q.1 > bq.1) {
+                    best = Some((p, q));
+                }
             }
         }
         match best {
