@@ -10,7 +10,6 @@ pub use crate::quality::volume::cell_volume;
 
 use crate::mesh::Point;
 use crate::quality::aspect_ratio::TET_ARC_NORMALISER;
-use crate::quality::scaled_jacobian::tet_scaled_jacobian;
 
 const SQRT_2: f64 = std::f64::consts::SQRT_2;
 
@@ -26,9 +25,34 @@ pub fn tet_volume(p: &[Point]) -> f64 {
 pub fn pyramid_signed_scaled_jacobian(pts: &[Point]) -> f64 {
     [[0, 1, 2, 4], [0, 2, 3, 4], [0, 1, 3, 4], [1, 2, 3, 4]]
         .iter()
-        .map(|t| tet_scaled_jacobian(t.map(|i| pts[i])) * SQRT_2)
+        .map(|t| unclamped_tet_scaled_jacobian(&t.map(|i| pts[i])) * SQRT_2)
         .fold(f64::INFINITY, f64::min)
         .min(1.0)
+}
+
+/// Verdict's tetrahedron scaled Jacobian without its rescaling by the
+/// bounding box, which only guards against overflow at extreme coordinates
+/// (the ratio is scale-free): the pyramid's measure takes four per call and
+/// was a third of the quality stage's time.
+#[inline]
+fn unclamped_tet_scaled_jacobian(p: &[Point; 4]) -> f64 {
+    let e01 = p[1] - p[0];
+    let e12 = p[2] - p[1];
+    let e20 = p[0] - p[2];
+    let e03 = p[3] - p[0];
+    let e13 = p[3] - p[1];
+    let e23 = p[3] - p[2];
+    let det = e03.dot(&e20.cross(&e01));
+    let [l0, l1, l2, l3, l4, l5] = [e01, e12, e20, e03, e13, e23].map(|e| e.norm_squared());
+    let largest = (l0 * l2 * l3)
+        .max(l0 * l1 * l4)
+        .max(l1 * l2 * l5)
+        .max(l3 * l4 * l5);
+    let product = largest.sqrt().max(det.abs());
+    if product <= f64::MIN_POSITIVE {
+        return f64::MAX;
+    }
+    SQRT_2 * det / product
 }
 
 /// The scaled Jacobian and ARC of a tetrahedron from one set of edge
@@ -77,6 +101,7 @@ pub fn tet_scaled_jacobian_and_aspect_ratio(p: &[Point]) -> (f64, f64) {
 mod tests {
     use super::*;
     use crate::mesh::CellKind;
+    use crate::quality::scaled_jacobian::tet_scaled_jacobian;
 
     fn p(x: f64, y: f64, z: f64) -> Point {
         Point::new(x, y, z)
@@ -101,6 +126,18 @@ mod tests {
             let general = aspect_ratio(CellKind::Tetrahedron, &t);
             assert!(arc == general || (arc - general).abs() < 1e-9 * general);
         }
+    }
+
+    #[test]
+    fn the_unscaled_tetrahedron_measure_is_verdicts() {
+        use proptest::prelude::*;
+        let coordinate = -10.0f64..10.0;
+        proptest!(|(c in proptest::collection::vec(coordinate, 12))| {
+            let t = [0, 1, 2, 3].map(|i| p(c[3 * i], c[3 * i + 1], c[3 * i + 2]));
+            let fast = unclamped_tet_scaled_jacobian(&t);
+            let verdict = tet_scaled_jacobian(t);
+            prop_assert!((fast - verdict).abs() < 1e-9 * verdict.abs().max(1.0), "{fast} vs {verdict}");
+        });
     }
 
     #[test]

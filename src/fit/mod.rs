@@ -479,14 +479,19 @@ pub fn clear_inner_nodes(
 pub struct Released {
     /// Rings of nodes around the tangles released in the last round (0: none was needed).
     pub rings: usize,
+    /// How far from Ω_s they could go in it, as a share of their mean edge length.
+    pub leash: f64,
     /// Boundary nodes allowed off Ω_s.
     pub boundary_nodes: usize,
     /// Of those, the ones that left it by more than [`RELEASED_TOLERANCE`] of the diagonal.
     pub off_surface: usize,
 }
 
-/// The ring counts [`release_tangles`] tries around the inverted cells.
-const RELEASE_RINGS: [usize; 3] = [1, 2, 4];
+/// The rounds of [`release_tangles`]: how many rings of nodes around the
+/// inverted cells are released, and how far from Ω_s (as a share of their
+/// mean edge length) they may go. Short leashes first: a node off Ω_s costs
+/// surface distance.
+const RELEASE_ROUNDS: [(usize, f64); 3] = [(1, 0.3), (2, 0.3), (4, 0.3)];
 
 /// A released boundary node farther than this share of Ω_s's diagonal from
 /// Ω_s counts as having left it.
@@ -494,8 +499,8 @@ pub const RELEASED_TOLERANCE: f64 = 1e-4;
 
 /// The second-to-last line of the stage, for tangles that sliding on Ω_s
 /// could not undo: the boundary nodes of the inverted cells and of `k` rings
-/// of nodes around them are released from Ω_s and the quality stage runs
-/// again, with growing `k` ([`RELEASE_RINGS`]). Where the surface folds
+/// of nodes around them are released from Ω_s (on a leash) and the quality
+/// stage runs again, with growing `k` and leash ([`RELEASE_ROUNDS`]). Where the surface folds
 /// within a cell, a node held on Ω_s has nowhere to go; freed, it needs only
 /// a small step off Ω_s, where [`hold_back`] would return a whole region
 /// (on the 50k-node cortex: the whole mesh) part of the way to the octree's
@@ -511,7 +516,7 @@ fn release_tangles(
     let boundary = mesh.boundary_mask();
     let mut out = Released::default();
     let mut outcome = untangle::QualityOutcome::default();
-    for rings in RELEASE_RINGS {
+    for (rings, leash) in RELEASE_ROUNDS {
         let inverted = report::inverted_cells(mesh);
         if inverted.is_empty() {
             break;
@@ -540,8 +545,10 @@ fn release_tangles(
             .filter(|&v| free[v] && boundary[v])
             .map(|v| (v, mesh.points[v]))
             .collect();
-        outcome = untangle::improve_releasing(mesh, surface, query, options, progress, &free)?;
+        outcome =
+            untangle::improve_releasing(mesh, surface, query, options, progress, &free, leash)?;
         out.rings = rings;
+        out.leash = leash;
         out.boundary_nodes = out.boundary_nodes.max(before.len());
     }
     let tolerance = RELEASED_TOLERANCE * report::diagonal(&surface.vertices);
@@ -564,7 +571,8 @@ fn release_tangles(
         for &v in &away {
             free[v] = true;
         }
-        outcome = untangle::improve_releasing(mesh, surface, query, options, progress, &free)?;
+        outcome =
+            untangle::improve_releasing(mesh, surface, query, options, progress, &free, out.leash)?;
         away = off_surface(mesh);
     }
     out.off_surface = away.len();

@@ -209,13 +209,9 @@ fn damped_projection_fits_a_thin_tilted_plate() {
 #[test]
 fn damped_projection_fits_a_folded_phantom() {
     let shape = testing::folded_phantom(centre(), 1.0);
-    // Valid, on the surface, within 1% / 3%, but the folds leave slivers the
-    // quality stage does not lift yet (measured: scaled Jacobian 0.0555, ARC
-    // 14.96; 0.033 and 32.8 before the targets were spread on Ω_s).
-    let floor = Floor {
-        min_scaled_jacobian: 0.05,
-        max_tet_aspect_ratio: 20.0,
-    };
+    // Measured 0.2225, ARC 4.32 (0.033 and 32.8 before the targets were
+    // spread on Ω_s and untangling stopped inverting cells to lift others).
+    let floor = TARGET;
     fit_and_check(
         &shape,
         1.0 / 13.0,

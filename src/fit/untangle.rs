@@ -33,9 +33,6 @@ const LAPLACIAN_PASSES: usize = 4;
 /// more than about 1/SHARPNESS above the worst hardly count.
 const SOFT_MIN_SHARPNESS: f64 = 30.0;
 
-/// How far from Ω_s a released boundary node may go, as a share of its mean edge length.
-const RELEASE_LEASH: f64 = 0.3;
-
 /// What the quality stage did.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct QualityOutcome {
@@ -75,6 +72,8 @@ struct Context<'a> {
     on_boundary: Vec<bool>,
     /// Boundary nodes allowed to leave Ω_s (see [`improve_releasing`]).
     released: &'a [bool],
+    /// How far from Ω_s a released node may go, as a share of its mean edge length.
+    leash: f64,
     query: &'a dyn SurfaceQuery,
     surface: &'a TriangleSurface,
     options: &'a FitOptions,
@@ -88,11 +87,12 @@ pub fn improve(
     options: &FitOptions,
     progress: &Progress,
 ) -> Result<QualityOutcome, PipelineError> {
-    improve_releasing(mesh, surface, query, options, progress, &[])
+    improve_releasing(mesh, surface, query, options, progress, &[], 0.0)
 }
 
 /// [`improve`], with the boundary nodes marked in `released` moving freely
-/// instead of sliding on Ω_s (an empty slice releases none). The fitting
+/// instead of sliding on Ω_s (an empty slice releases none), though never
+/// farther from it than `leash` times their mean edge length. The fitting
 /// stage releases the nodes of a tangle that sliding could not undo: a
 /// boundary node a little off Ω_s costs some surface distance, an inverted
 /// cell costs the whole mesh.
@@ -103,6 +103,7 @@ pub fn improve_releasing(
     options: &FitOptions,
     progress: &Progress,
     released: &[bool],
+    leash: f64,
 ) -> Result<QualityOutcome, PipelineError> {
     mesh.mark_boundary();
     let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
@@ -123,6 +124,7 @@ pub fn improve_releasing(
         boundary_neighbours,
         on_boundary: mesh.boundary_mask(),
         released,
+        leash,
         query,
         surface,
         options,
@@ -171,9 +173,49 @@ pub fn improve_releasing(
                 )
             })
             .collect();
+        let old: Vec<Point> = inner.iter().map(|&v| mesh.points[v]).collect();
         for (&v, p) in inner.iter().zip(moved) {
             mesh.points[v] = p;
         }
+        // A plain Laplacian move can invert a cell (at a concave boundary,
+        // say): the nodes of every cell it made inverted, or more inverted,
+        // go back, until none is left (each round only returns nodes, so
+        // it ends).
+        let mut index = vec![usize::MAX; mesh.points.len()];
+        for (k, &v) in inner.iter().enumerate() {
+            index[v] = k;
+        }
+        let mut cells: Vec<u32> = inner
+            .iter()
+            .flat_map(|&v| ctx.node_cells.of(v as u32).iter().copied())
+            .collect();
+        cells.sort_unstable();
+        cells.dedup();
+        loop {
+            let broken: Vec<u32> = cells
+                .par_iter()
+                .copied()
+                .filter(|&c| {
+                    let cell = &mesh.cells[c as usize];
+                    let now = cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
+                    now <= 0.0 && now < quality[c as usize]
+                })
+                .collect();
+            let mut returned = 0;
+            for c in broken {
+                for &v in mesh.cells[c as usize].nodes() {
+                    let k = index[v as usize];
+                    if k != usize::MAX && mesh.points[v as usize] != old[k] {
+                        mesh.points[v as usize] = old[k];
+                        returned += 1;
+                    }
+                }
+            }
+            if returned == 0 {
+                break;
+            }
+        }
+        quality = compute(mesh);
     }
     quality = compute(mesh);
     let mut best_state = (outcome.poor_before, outcome.worst_before);
@@ -193,19 +235,30 @@ pub fn improve_releasing(
         outcome.sweeps = sweep + 1;
         // The nodes of poor cells, and when that stalls their neighbours too,
         // to make room; worst first.
-        let mut active: Vec<u32> = poor
-            .iter()
-            .flat_map(|&c| mesh.cells[c].nodes().iter().copied())
-            .collect();
+        let mut in_active = vec![false; mesh.points.len()];
+        let mut active: Vec<u32> = Vec::new();
+        for &c in &poor {
+            for &v in mesh.cells[c].nodes() {
+                if !in_active[v as usize] {
+                    in_active[v as usize] = true;
+                    active.push(v);
+                }
+            }
+        }
+        let mut ring_start = 0;
         for _ in 0..stalled.min(2) {
-            let ring: Vec<u32> = active
-                .iter()
-                .flat_map(|&v| ctx.neighbours[v as usize].iter().copied())
-                .collect();
-            active.extend(ring);
+            let ring_end = active.len();
+            for k in ring_start..ring_end {
+                for &w in &ctx.neighbours[active[k] as usize] {
+                    if !in_active[w as usize] {
+                        in_active[w as usize] = true;
+                        active.push(w);
+                    }
+                }
+            }
+            ring_start = ring_end;
         }
         active.sort_unstable();
-        active.dedup();
         let local_worst = |v: u32, q: &[f64]| {
             ctx.node_cells
                 .of(v)
@@ -347,15 +400,17 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             Some((mesh.cell_points(cell), slot))
         })
         .collect();
-    let evaluate = |pos: Point| -> (f64, f64) {
+    let evaluate = |pos: Point| -> (f64, f64, usize) {
         let mut q = [0.0f64; 64];
         let mut n = 0;
+        let mut inverted = 0;
         let mut min = f64::INFINITY;
         for (points, slot) in &local {
             let mut cp = *points;
             cp.points_mut()[*slot] = pos;
             let value = cell_quality(cp.kind, cp.points(), options);
             min = min.min(value);
+            inverted += usize::from(value <= 0.0);
             if n < q.len() {
                 q[n] = value;
                 n += 1;
@@ -368,7 +423,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             .filter(|&&x| x - min < 40.0 / SOFT_MIN_SHARPNESS)
             .map(|&x| (-SOFT_MIN_SHARPNESS * (x - min)).exp())
             .sum();
-        (min, min - sum.ln() / SOFT_MIN_SHARPNESS)
+        (min, min - sum.ln() / SOFT_MIN_SHARPNESS, inverted)
     };
     let start = mesh.points[vi];
     let neighbours = &ctx.neighbours[vi];
@@ -392,7 +447,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             // Free, but on a leash: its cells lie on one side only, so
             // without one it would drift outwards, growing them.
             let c = ctx.query.closest_point(&p)?;
-            let leash = RELEASE_LEASH * scale;
+            let leash = ctx.leash * scale;
             if c.distance <= leash {
                 return Some(p);
             }
@@ -439,9 +494,13 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             }
         }
         // A move never lowers the minimum of the cells around the node (so
-        // the mesh minimum never falls) and must raise the soft minimum.
-        let acceptable = |q: (f64, f64)| q.0 >= current_q.0 && q.1 > current_q.1 + 1e-9;
-        let mut best: Option<(Point, (f64, f64))> = None;
+        // the mesh minimum never falls), never inverts more of them (raising
+        // the worst one by inverting a second is no progress) and must raise
+        // the soft minimum.
+        let acceptable = |q: (f64, f64, usize)| {
+            q.0 >= current_q.0 && q.2 <= current_q.2 && q.1 > current_q.1 + 1e-9
+        };
+        let mut best: Option<(Point, (f64, f64, usize))> = None;
         for candidate in candidates {
             let Some(p) = place(candidate) else { continue };
             let q = evaluate(p);
@@ -456,7 +515,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         if norm > 0.0 && norm.is_finite() {
             let direction = gradient / norm;
             let mut step = scale;
-            let mut found: Option<(Point, (f64, f64))> = None;
+            let mut found: Option<(Point, (f64, f64, usize))> = None;
             for _ in 0..7 {
                 if let Some(p) = place(current + direction * step) {
                     let q = evaluate(p);
