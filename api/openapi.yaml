@@ -569,6 +569,15 @@ components:
           oneOf:
             - type: 'null'
             - $ref: '#/components/schemas/FitOptions'
+        surface_share:
+          type: [number, 'null']
+          minimum: 0
+          maximum: 1
+          description: >-
+            Share of the node budget the surface-feature refinement may add between the background
+            and the RoI refinement: octree leaves where the surface departs most from a plane (folds,
+            sulci, sharp edges) are split first, down to a tolerance. Omitted or `null`: 0 (off)
+            without `fit`, 0.3 with it. Out of range: 422 invalid_options.
     FitOptions:
       type: object
       additionalProperties: false

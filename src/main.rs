@@ -58,6 +58,10 @@ enum Command {
         /// With --fit-strategy: keep the nodes of the RoI inside it (double registration).
         #[arg(long, requires = "fit_strategy")]
         keep_roi_nodes_in_roi: bool,
+        /// Share of the budget (0..1) for refining where the surface is not flat
+        /// within a cell (default: 0 unfitted, 0.3 fitted).
+        #[arg(long)]
+        surface_share: Option<f64>,
     },
     /// Repair a registered volume mesh (thesis 3.2): every cell valid, then every
     /// Jacobian ratio below the threshold; writes the mesh and a JSON report.
@@ -104,6 +108,7 @@ fn main() -> ExitCode {
             cube_root,
             fit_strategy,
             keep_roi_nodes_in_roi,
+            surface_share,
         } => fit_options(fit_strategy.as_deref(), keep_roi_nodes_in_roi).and_then(|fit| {
             mesh(MeshArgs {
                 surface,
@@ -115,6 +120,7 @@ fn main() -> ExitCode {
                     background_level,
                     cube_root,
                     fit,
+                    surface_share,
                 },
             })
         }),

@@ -8,6 +8,7 @@
 //! - [`balance`]: 1-irregular balancing with a worklist (algorithm 4);
 //! - [`finalize`]: kept leaves, manifold repair, hanging patterns;
 //! - [`refine`]: background level and budgeted RoI refinement (3.3.4);
+//! - [`surface_refine`]: surface-feature refinement before the RoI (our addition, see there);
 //! - [`assemble`]: transition templates per leaf, the [`crate::mesh::VolumeMesh`] (3.3.5);
 //! - [`removal`]: template cells entirely outside Ω removed, boundary kept manifold.
 
@@ -17,6 +18,7 @@ pub mod finalize;
 pub mod lattice;
 pub mod refine;
 pub mod removal;
+pub mod surface_refine;
 pub mod tree;
 
 #[cfg(test)]

@@ -10,7 +10,10 @@
 //!    mesh takes at most [`BACKGROUND_SHARE`] of the budget, and never
 //!    coarser than [`DEFAULT_MIN_BACKGROUND_LEVEL`]; if even that level does
 //!    not fit, the budget is refused with that minimum;
-//! 2. the RoI octants (table 3.1: meeting a RoI and Ω) are split coarsest
+//! 2. optionally, the surface-feature stage ([`super::surface_refine`], our
+//!    addition): leaves where Ω_s departs most from a plane are split first,
+//!    within a share of the budget;
+//! 3. the RoI octants (table 3.1: meeting a RoI and Ω) are split coarsest
 //!    level first, and within a level nearest to a RoI's core first; a whole
 //!    level is taken when it fits, otherwise the longest prefix of that
 //!    level's list that fits, found by a safeguarded interpolation/bisection
@@ -19,6 +22,7 @@
 use super::balance::balance;
 use super::finalize::{finalize, Finalized};
 use super::lattice::{Octant, MAX_LEVEL};
+use super::surface_refine::{refine_surface, SurfaceFigures};
 use super::tree::{Domain, LeafInfo, Tree};
 use crate::pipeline::{PipelineError, Progress};
 use rayon::prelude::*;
@@ -61,15 +65,17 @@ pub struct Refined {
     pub partial_level: bool,
     pub trials: usize,
     pub stages: Vec<StageFigures>,
+    /// The surface-feature stage, when it ran.
+    pub surface: Option<SurfaceFigures>,
 }
 
-struct State {
-    tree: Tree,
-    finalized: Finalized,
-    count: usize,
+pub(super) struct State {
+    pub(super) tree: Tree,
+    pub(super) finalized: Finalized,
+    pub(super) count: usize,
 }
 
-fn evaluate(
+pub(super) fn evaluate(
     tree: Tree,
     finalize_progress: &Progress,
     centre: CentreRule,
@@ -108,11 +114,15 @@ fn uniform_to(
     Ok(())
 }
 
-/// Runs the budgeted refinement. `background` overrides the default L_bg.
+/// Runs the budgeted refinement. `background` overrides the default L_bg;
+/// `surface_share` (in [0, 1)) lets the surface-feature stage
+/// ([`super::surface_refine`]) add up to that share of the budget between the
+/// background and the RoI stage (0: skipped).
 pub fn refine(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
+    surface_share: f64,
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<Refined, PipelineError> {
@@ -162,6 +172,22 @@ pub fn refine(
         elements: state.finalized.leaves.len(),
         seconds: start.elapsed().as_secs_f64(),
     });
+
+    let mut surface = None;
+    if surface_share > 0.0 {
+        let start = Instant::now();
+        let cap = budget.min(state.count + (surface_share * budget as f64) as usize);
+        let (refined, figures) = refine_surface(domain, state, cap, centre, progress)?;
+        state = refined;
+        trials += figures.trials;
+        stages.push(StageFigures {
+            name: "surface refinement",
+            nodes: state.count,
+            elements: state.finalized.leaves.len(),
+            seconds: start.elapsed().as_secs_f64(),
+        });
+        surface = Some(figures);
+    }
 
     let start = Instant::now();
     let mut finest_level = background_level;
@@ -276,5 +302,6 @@ pub fn refine(
         partial_level,
         trials,
         stages,
+        surface,
     })
 }

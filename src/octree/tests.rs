@@ -36,6 +36,7 @@ pub(crate) fn run(
         &domain,
         budget,
         background,
+        0.0,
         &no_centres,
         &Progress::silent(),
     )

@@ -59,6 +59,9 @@ pub struct MeshReport {
     pub removed_cells: usize,
     /// Per stage, as table 4.9.
     pub stages: Vec<StageReport>,
+    /// The surface-feature refinement (absent when its share was 0).
+    #[serde(default)]
+    pub surface_refinement: Option<SurfaceRefinementReport>,
     /// Per cell type, as table 4.8 (count, volume share, mean and worst aspect ratio).
     pub by_type: BTreeMap<CellKind, TypeReport>,
     /// Cells with det J ≤ 0 at a corner (0 for a mesh straight from the templates).
@@ -67,6 +70,21 @@ pub struct MeshReport {
     pub fit: Option<crate::fit::FitReport>,
     /// Problems that did not stop the run (a RoI that misses the domain, ...).
     pub warnings: Vec<String>,
+}
+
+/// What the surface-feature refinement ([`crate::octree::surface_refine`]) took and gave.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SurfaceRefinementReport {
+    /// The share of the budget it could use.
+    pub share: f64,
+    /// Leaves it split (besides the splits balancing made).
+    pub leaves_split: usize,
+    /// Nodes of the balanced tree it added to the background mesh.
+    pub nodes_added: usize,
+    /// The largest distance of Ω_s from its least-squares plane within one
+    /// surface leaf, before and after the stage (model units).
+    pub max_leaf_error_before: f64,
+    pub max_leaf_error_after: f64,
 }
 
 fn stage(s: &StageFigures) -> StageReport {
@@ -99,15 +117,24 @@ struct OctreeMesh {
     removed_cells: usize,
     /// RoIs (by index) that meet the domain in no volume.
     rois_missing: Vec<usize>,
+    surface_refinement: Option<SurfaceRefinementReport>,
 }
 
 fn octree_mesh(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
+    surface_share: f64,
     progress: &Progress,
 ) -> Result<OctreeMesh, PipelineError> {
-    let refined = refine(domain, budget, background, &uses_centre, progress)?;
+    let refined = refine(
+        domain,
+        budget,
+        background,
+        surface_share,
+        &uses_centre,
+        progress,
+    )?;
     let mut stages: Vec<StageReport> = refined.stages.iter().map(stage).collect();
     let crate::octree::Refined {
         tree,
@@ -116,8 +143,16 @@ fn octree_mesh(
         finest_level,
         partial_level,
         trials,
+        surface,
         ..
     } = refined;
+    let surface_refinement = surface.map(|f| SurfaceRefinementReport {
+        share: surface_share,
+        leaves_split: f.leaves_split,
+        nodes_added: f.nodes_added,
+        max_leaf_error_before: f.error_before,
+        max_leaf_error_after: f.error_after,
+    });
     // The octree is not needed past this point; free it before the mesh is built.
     drop(tree);
 
@@ -164,6 +199,7 @@ fn octree_mesh(
         restored_leaves: finalized.restored.iter().filter(|&&r| r).count(),
         removed_cells,
         rois_missing,
+        surface_refinement,
     })
 }
 
@@ -190,9 +226,8 @@ pub fn run_mesh(
             ),
         });
     }
-    if let Some(fit_options) = &request.options.fit {
-        crate::fit::check_options(fit_options)?;
-    }
+    request.options.check()?;
+    let surface_share = request.options.effective_surface_share();
     let surface = request.surface.surface();
     let rois: Vec<Roi> = request
         .rois
@@ -220,8 +255,12 @@ pub fn run_mesh(
     let budget = request.node_budget;
 
     let (octree, prepared, attempts) = match &request.options.fit {
-        None => (octree_mesh(&domain, budget, background, progress)?, None, 1),
-        Some(_) => fit_budget(&domain, budget, background, progress)?,
+        None => (
+            octree_mesh(&domain, budget, background, surface_share, progress)?,
+            None,
+            1,
+        ),
+        Some(_) => fit_budget(&domain, budget, background, surface_share, progress)?,
     };
     let OctreeMesh {
         mesh,
@@ -233,6 +272,7 @@ pub fn run_mesh(
         restored_leaves,
         removed_cells,
         rois_missing,
+        surface_refinement,
     } = octree;
     stages.insert(0, surface_stage);
     let (mesh, fit_report) = match (prepared, &request.options.fit) {
@@ -314,6 +354,7 @@ pub fn run_mesh(
         restored_leaves,
         removed_cells,
         stages,
+        surface_refinement,
         by_type: quality.by_type,
         invalid_elements: quality.invalid_elements,
         fit: fit_report,
@@ -331,6 +372,7 @@ fn fit_budget(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
+    surface_share: f64,
     progress: &Progress,
 ) -> Result<
     (
@@ -348,28 +390,30 @@ fn fit_budget(
     let mut attempts = 0;
     while attempts < MAX_FIT_BUDGET_TRIALS {
         attempts += 1;
-        let mut octree = match octree_mesh(domain, octree_budget, background, progress) {
-            Ok(o) => o,
-            Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
-                if best.is_some() {
-                    break;
+        let mut octree =
+            match octree_mesh(domain, octree_budget, background, surface_share, progress) {
+                Ok(o) => o,
+                Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
+                    if best.is_some() {
+                        break;
+                    }
+                    // Below the coarsest octree mesh: that one is the last to try;
+                    // if it does not keep the budget once prepared, its prepared
+                    // count is the minimum a user must ask for.
+                    let mut coarsest =
+                        octree_mesh(domain, minimum, background, surface_share, progress)?;
+                    let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
+                    if prepared.nodes() <= budget {
+                        best = Some((coarsest, prepared, std::time::Duration::ZERO));
+                        break;
+                    }
+                    return Err(PipelineError::BudgetTooSmall {
+                        budget,
+                        minimum: prepared.nodes(),
+                    });
                 }
-                // Below the coarsest octree mesh: that one is the last to try;
-                // if it does not keep the budget once prepared, its prepared
-                // count is the minimum a user must ask for.
-                let mut coarsest = octree_mesh(domain, minimum, background, progress)?;
-                let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
-                if prepared.nodes() <= budget {
-                    best = Some((coarsest, prepared, std::time::Duration::ZERO));
-                    break;
-                }
-                return Err(PipelineError::BudgetTooSmall {
-                    budget,
-                    minimum: prepared.nodes(),
-                });
-            }
-            Err(e) => return Err(e),
-        };
+                Err(e) => return Err(e),
+            };
         let prepare_start = Instant::now();
         let octree_nodes = octree.mesh.points.len();
         // The preparation takes the mesh; the kept `OctreeMesh` carries the rest.
@@ -616,5 +660,109 @@ mod tests {
         assert_eq!(parsed.fit, Some(crate::fit::FitOptions::default()));
         let parsed: MeshOptions = serde_json::from_str("{}").unwrap();
         assert!(parsed.fit.is_none());
+    }
+
+    #[test]
+    fn a_bad_surface_share_is_refused_naming_the_field() {
+        let surface = shapes::icosphere(Point::origin(), 1.0, 2);
+        for share in [-0.1, 1.5, f64::NAN, f64::INFINITY] {
+            let mut req = request(surface.clone(), 3_000, false);
+            req.options.surface_share = Some(share);
+            let err = run_mesh(&req, &Progress::silent()).unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    PipelineError::InvalidOption {
+                        field: "surface_share",
+                        ..
+                    }
+                ),
+                "{share}: {err:?}"
+            );
+            assert_eq!(err.code(), "invalid_options");
+            assert!(err.to_string().contains("surface_share"), "{err}");
+        }
+        let parsed: MeshOptions = serde_json::from_str(r#"{"surface_share": 0.2}"#).unwrap();
+        assert_eq!(parsed.surface_share, Some(0.2));
+        assert_eq!(parsed.effective_surface_share(), 0.2);
+        let fitted: MeshOptions = serde_json::from_str(r#"{"fit": {}}"#).unwrap();
+        assert_eq!(
+            fitted.effective_surface_share(),
+            crate::pipeline::DEFAULT_FITTED_SURFACE_SHARE
+        );
+        assert_eq!(MeshOptions::default().effective_surface_share(), 0.0);
+    }
+
+    #[test]
+    fn the_surface_stage_is_reported_and_keeps_the_budget() {
+        let surface = shapes::folded_sphere(Point::origin(), 1.0, 0.15, 4, 4);
+        let mut req = request(surface, 8_000, false);
+        req.options.surface_share = Some(0.3);
+        let out = run_mesh(&req, &Progress::silent()).unwrap();
+        let r = &out.report;
+        assert!(r.nodes <= 8_000);
+        let stage = r.surface_refinement.as_ref().expect("the stage ran");
+        assert!(
+            stage.nodes_added > 0 && stage.nodes_added <= 2_400,
+            "{stage:?}"
+        );
+        assert!(stage.max_leaf_error_after < stage.max_leaf_error_before);
+        let names: Vec<&str> = r.stages.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "surface",
+                "background",
+                "surface refinement",
+                "refinement",
+                "transitions",
+                "removal"
+            ]
+        );
+        check_valid_and_conforming(&out.mesh);
+        // Off by default without fitting.
+        req.options.surface_share = None;
+        let plain = run_mesh(&req, &Progress::silent()).unwrap();
+        assert!(plain.report.surface_refinement.is_none());
+        assert!(plain
+            .report
+            .stages
+            .iter()
+            .all(|s| s.name != "surface refinement"));
+    }
+
+    #[test]
+    fn the_surface_stage_brings_the_fitted_boundary_closer_at_the_same_budget() {
+        let surface = shapes::folded_sphere(Point::origin(), 1.0, 0.15, 4, 4);
+        let fitted = |share: f64| {
+            let mut req = request(surface.clone(), 8_000, true);
+            req.options.surface_share = Some(share);
+            let out = run_mesh(&req, &Progress::silent()).unwrap();
+            assert!(out.report.nodes <= 8_000);
+            assert_eq!(out.report.invalid_elements, 0);
+            check_valid_and_conforming(&out.mesh);
+            let fit = out.report.fit.clone().unwrap();
+            eprintln!(
+                "folded sphere, 8000 nodes, share {share}: {} nodes, Hausdorff {:.4}% (surface to boundary {:.4}%, mean {:.5}%), volume {:+.4}%, held back {:?}, stage {:?}",
+                out.report.nodes,
+                100.0 * fit.hausdorff_relative,
+                100.0 * fit.surface_to_boundary.max_relative,
+                100.0 * fit.surface_to_boundary.mean_relative,
+                100.0 * fit.volume_error,
+                fit.held_back,
+                out.report.surface_refinement
+            );
+            fit
+        };
+        // Measured: 4.18% of the diagonal without the stage, 2.42% with it.
+        let without = fitted(0.0);
+        let with = fitted(0.3);
+        assert!(
+            with.hausdorff_relative < 0.75 * without.hausdorff_relative,
+            "{} vs {}",
+            with.hausdorff_relative,
+            without.hausdorff_relative
+        );
+        assert!(with.volume_error.abs() <= 0.03, "{}", with.volume_error);
     }
 }

@@ -47,6 +47,45 @@ pub struct MeshOptions {
     /// stage cannot always untangle every cell, and the run then fails rather
     /// than return an inverted cell.
     pub fit: Option<crate::fit::FitOptions>,
+    /// The share of the node budget (in [0, 1]) the surface-feature refinement
+    /// may add between the background and the RoI refinement: leaves where
+    /// Ω_s departs most from a plane are split first (see
+    /// [`crate::octree::surface_refine`]). Absent: 0 (off) without `fit`,
+    /// [`DEFAULT_FITTED_SURFACE_SHARE`] with it.
+    pub surface_share: Option<f64>,
+}
+
+/// The surface-feature refinement's share of the budget when the mesh is
+/// fitted and the request does not say (measured on the cortex, see
+/// [`crate::octree::surface_refine`]).
+pub const DEFAULT_FITTED_SURFACE_SHARE: f64 = 0.3;
+
+impl MeshOptions {
+    /// The surface-feature refinement's share of the budget this run uses.
+    pub fn effective_surface_share(&self) -> f64 {
+        self.surface_share.unwrap_or(if self.fit.is_some() {
+            DEFAULT_FITTED_SURFACE_SHARE
+        } else {
+            0.0
+        })
+    }
+
+    /// Checks the fields that serde's types do not bound (the fitting's own
+    /// options included).
+    pub fn check(&self) -> Result<(), PipelineError> {
+        if let Some(share) = self.surface_share {
+            if !(0.0..=1.0).contains(&share) {
+                return Err(PipelineError::InvalidOption {
+                    field: "surface_share",
+                    message: format!("must be a share of the budget in [0, 1], got {share}"),
+                });
+            }
+        }
+        if let Some(fit) = &self.fit {
+            crate::fit::check_options(fit)?;
+        }
+        Ok(())
+    }
 }
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
@@ -114,6 +153,11 @@ pub enum PipelineError {
     InvalidRoi { index: usize, message: String },
     #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
     BudgetTooSmall { budget: usize, minimum: usize },
+    #[error("invalid option {field}: {message}")]
+    InvalidOption {
+        field: &'static str,
+        message: String,
+    },
     #[error("invalid mesh: {0}")]
     InvalidMesh(String),
     #[error("{0}")]
@@ -135,6 +179,7 @@ impl PipelineError {
             PipelineError::InvalidSurface(_) => "invalid_surface",
             PipelineError::InvalidRoi { .. } => "invalid_roi",
             PipelineError::BudgetTooSmall { .. } => "budget_too_small",
+            PipelineError::InvalidOption { .. } => "invalid_options",
             PipelineError::InvalidMesh(_) => "invalid_mesh",
             PipelineError::Failed(_) => "meshing_failed",
             PipelineError::Cancelled => "cancelled",

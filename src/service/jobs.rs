@@ -178,8 +178,12 @@ fn parse_budget(value: &Value, max: usize) -> Result<usize, ApiError> {
 }
 
 fn parse_mesh_options(value: Value) -> Result<MeshOptions, ApiError> {
-    serde_json::from_value(value)
-        .map_err(|e| ApiError::unprocessable("invalid_options", format!("`options`: {e}")))
+    let options: MeshOptions = serde_json::from_value(value)
+        .map_err(|e| ApiError::unprocessable("invalid_options", format!("`options`: {e}")))?;
+    options
+        .check()
+        .map_err(|e| ApiError::unprocessable("invalid_options", format!("`options`: {e}")))?;
+    Ok(options)
 }
 
 fn parse_repair_options(value: Value) -> Result<RepairOptions, ApiError> {

@@ -1,0 +1,559 @@
+//! Surface-feature refinement: leaves meeting Ω_s are split where a leaf of
+//! their size cannot represent the surface, before the RoI refinement.
+//!
+//! This stage is our addition to the thesis' algorithm 4. The thesis refines
+//! only the RoI (3.3.4) over a uniform background, and its surface
+//! representation is its admitted weak point (4.3.2): once boundary nodes are
+//! moved onto Ω_s, a boundary cell can only follow the surface as a facet
+//! between its nodes, so wherever the surface folds within one cell (the
+//! cortex's sulci are much finer than the background cells) the fitted
+//! boundary bridges the fold. The distance it misses by is bounded by how far
+//! the surface inside the cell departs from a plane; that is the geometric
+//! error measured here, per leaf and in model units (mm):
+//!
+//!   error(leaf) = max over the surface clipped to the leaf of the distance
+//!                 to its area-weighted least-squares plane.
+//!
+//! A fold whose two banks both cross the leaf (a sulcus narrower than the
+//! leaf) counts too: the plane lies between the banks, at half the gap from
+//! each. Leaves are split largest error first: every leaf whose error exceeds
+//! a threshold τ is split, recursively, and τ is the smallest value whose
+//! balanced tree keeps the stage's share of the budget, found by a search
+//! where every trial balances and counts the final nodes exactly (as the RoI
+//! stage's prefix search does), so the budget stays a hard maximum. A leaf is
+//! never split below [`FINEST_LEAF_LEVEL`], nor once its error is below
+//! [`RELATIVE_TOLERANCE`] of its side or [`ABSOLUTE_TOLERANCE`] of the
+//! domain's diagonal, so a smooth surface (a sphere over a fine enough
+//! background) spends nothing.
+
+use super::balance::balance;
+use super::lattice::{KeyMap, Octant};
+use super::refine::{evaluate, CentreRule, State, FINEST_LEAF_LEVEL};
+use super::tree::{Class, Domain, LeafInfo, Tree};
+use crate::pipeline::{PipelineError, Progress};
+use crate::surface::bvh::{Aabb, Bvh};
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+type V3 = Vector3<f64>;
+
+/// A leaf whose surface departs from a plane by less than this share of its
+/// longest side is flat enough: its fitted facets follow the surface within
+/// a twentieth of the cell size.
+pub const RELATIVE_TOLERANCE: f64 = 0.05;
+/// The error of a leaf crossed by two facing sheets of equal area, as a share
+/// of its side (see [`surface_error`]).
+pub const FOLD_WEIGHT: f64 = 0.5;
+/// An absolute floor on the error worth a split, as a share of the diagonal
+/// of the octree's root box (well below the 1% Hausdorff target of issue 4).
+pub const ABSOLUTE_TOLERANCE: f64 = 1e-3;
+
+/// The most trials the threshold search makes (each one balances and counts).
+const MAX_TRIALS: usize = 12;
+
+/// What the surface stage did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SurfaceFigures {
+    /// Leaves the stage split (balancing's splits not counted).
+    pub leaves_split: usize,
+    /// Final nodes the stage added to the background mesh.
+    pub nodes_added: usize,
+    /// The largest surface error of a leaf before the stage (model units).
+    pub error_before: f64,
+    /// The largest surface error of a leaf after it (model units).
+    pub error_after: f64,
+    /// Balanced trees counted by the search.
+    pub trials: usize,
+}
+
+/// The surface error of the part of Ω_s inside `bx` (see the module doc).
+/// 0 when the surface meets the box in no area.
+pub fn surface_error(surface: &Bvh, bx: &Aabb) -> f64 {
+    let centre = bx.centre();
+    let side = (bx.max - bx.min).max();
+    let mut area = 0.0;
+    let mut first = V3::zeros();
+    let mut second = Matrix3::zeros();
+    let mut vertices: Vec<V3> = Vec::new();
+    // Each clipped triangle's area and unit normal, for the fold test.
+    let mut facets: Vec<(f64, V3)> = Vec::new();
+    surface.any_in_box(bx, |tri| {
+        let polygon = clip_to_box(tri, bx);
+        if polygon.len() < 3 {
+            return false;
+        }
+        // Coordinates relative to the box centre keep the moments well conditioned.
+        let p: Vec<V3> = polygon.iter().map(|v| v - centre).collect();
+        let mut polygon_area = 0.0;
+        for k in 1..p.len() - 1 {
+            let (a, b, c) = (p[0], p[k], p[k + 1]);
+            let t = 0.5 * (b - a).cross(&(c - a)).norm();
+            let s = a + b + c;
+            polygon_area += t;
+            first += s * (t / 3.0);
+            // ∫ x xᵀ dA over a triangle = A/12 · (Σ vᵢvᵢᵀ + s sᵀ).
+            second +=
+                (a * a.transpose() + b * b.transpose() + c * c.transpose() + s * s.transpose())
+                    * (t / 12.0);
+        }
+        area += polygon_area;
+        let normal = (tri[1] - tri[0]).cross(&(tri[2] - tri[0]));
+        facets.push((polygon_area, normal.normalize()));
+        vertices.extend(p);
+        false
+    });
+    if area <= 1e-24 * side * side {
+        return 0.0;
+    }
+    let mean = first / area;
+    let covariance = second / area - mean * mean.transpose();
+    let eigen = covariance.symmetric_eigen();
+    let (smallest, _) = eigen
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .expect("three eigenvalues");
+    let normal = eigen.eigenvectors.column(smallest).into_owned();
+    // A convex polygon's farthest point from a plane is one of its vertices.
+    let deviation = vertices
+        .iter()
+        .map(|v| (v - mean).dot(&normal).abs())
+        .fold(0.0, f64::max);
+    // Facing sheets: the surface crosses the leaf twice with opposite
+    // orientations (both banks of a sulcus narrower than the leaf, or both
+    // sides of a thin part). Projected nodes cannot open the gap between the
+    // banks, so the fitted boundary misses the surface there by up to the
+    // leaf's size, however close to parallel the banks are.
+    let facing: f64 = facets
+        .iter()
+        .filter(|(_, n)| n.dot(&normal) < 0.0)
+        .map(|(a, _)| a)
+        .sum();
+    let fold = FOLD_WEIGHT * side * (2.0 * facing.min(area - facing) / area);
+    deviation.max(fold)
+}
+
+/// The triangle clipped to the closed box (Sutherland–Hodgman against the six
+/// face planes): a convex polygon of at most 9 vertices, empty when it misses.
+fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Vec<V3> {
+    let mut polygon: Vec<V3> = tri.to_vec();
+    let mut next = Vec::with_capacity(9);
+    for axis in 0..3 {
+        for (bound, keep_below) in [(bx.min[axis], false), (bx.max[axis], true)] {
+            if polygon.is_empty() {
+                return polygon;
+            }
+            next.clear();
+            let inside = |v: &V3| {
+                if keep_below {
+                    v[axis] <= bound
+                } else {
+                    v[axis] >= bound
+                }
+            };
+            for i in 0..polygon.len() {
+                let a = polygon[i];
+                let b = polygon[(i + 1) % polygon.len()];
+                let (ia, ib) = (inside(&a), inside(&b));
+                if ia {
+                    next.push(a);
+                }
+                if ia != ib {
+                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                    let mut x = a + (b - a) * t;
+                    x[axis] = bound;
+                    next.push(x);
+                }
+            }
+            std::mem::swap(&mut polygon, &mut next);
+        }
+    }
+    polygon
+}
+
+/// Per-octant surface errors, computed once and kept across the trials.
+struct Errors<'d, 'a> {
+    domain: &'d Domain<'a>,
+    known: KeyMap<f64>,
+    absolute: f64,
+}
+
+impl<'d, 'a> Errors<'d, 'a> {
+    fn new(domain: &'d Domain<'a>) -> Self {
+        Errors {
+            domain,
+            known: KeyMap::default(),
+            absolute: ABSOLUTE_TOLERANCE * domain.lattice.extent.norm(),
+        }
+    }
+
+    /// Computes (in parallel) the errors of the surface leaves not yet known.
+    fn fill(&mut self, leaves: &[(Octant, LeafInfo)]) {
+        let missing: Vec<Octant> = leaves
+            .iter()
+            .filter(|(o, i)| i.class == Class::Surface && !self.known.contains_key(&o.key()))
+            .map(|(o, _)| *o)
+            .collect();
+        let computed: Vec<(u64, f64)> = missing
+            .par_iter()
+            .map(|o| {
+                let bx = self.domain.lattice.bounds(o);
+                (o.key(), surface_error(self.domain.surface, &bx))
+            })
+            .collect();
+        self.known.extend(computed);
+    }
+
+    fn get(&self, o: &Octant) -> f64 {
+        self.known.get(&o.key()).copied().unwrap_or(0.0)
+    }
+
+    /// The error a split of this leaf would address: its error when above both
+    /// tolerances and the leaf can still be split, otherwise 0.
+    fn excess(&self, o: &Octant, info: &LeafInfo) -> f64 {
+        if info.class != Class::Surface || o.level >= FINEST_LEAF_LEVEL {
+            return 0.0;
+        }
+        let error = self.get(o);
+        let side = self.domain.lattice.octant_extent(o.level).max();
+        if error > self.absolute && error > RELATIVE_TOLERANCE * side {
+            error
+        } else {
+            0.0
+        }
+    }
+
+    fn largest(&mut self, tree: &Tree) -> f64 {
+        let leaves = tree.leaves();
+        self.fill(&leaves);
+        leaves
+            .iter()
+            .filter(|(_, i)| i.class == Class::Surface)
+            .map(|(o, _)| self.get(o))
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Splits every leaf whose excess error is above `threshold`, recursively,
+/// then balances and counts. `None` when the tree grows past `leaf_limit`
+/// kept leaves before balancing (each node of the mesh is a corner of at most
+/// eight kept leaves and each leaf has eight, so it has at least as many nodes
+/// as kept leaves: such a tree cannot keep a budget below that limit).
+fn split_above(
+    base: &State,
+    errors: &mut Errors,
+    threshold: f64,
+    leaf_limit: usize,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<Option<(State, usize)>, PipelineError> {
+    let domain = errors.domain;
+    let mut tree = base.tree.clone();
+    let leaves = tree.leaves();
+    let mut kept = leaves.iter().filter(|(_, i)| i.meets_domain()).count();
+    let mut frontier: Vec<Octant> = leaves
+        .iter()
+        .filter(|(o, i)| errors.excess(o, i) > threshold)
+        .map(|(o, _)| *o)
+        .collect();
+    let mut created_all = Vec::new();
+    let mut splits = 0;
+    while !frontier.is_empty() {
+        progress.checkpoint()?;
+        splits += frontier.len();
+        let created = tree.split_all(domain, &frontier);
+        let children: Vec<(Octant, LeafInfo)> = created
+            .iter()
+            .filter_map(|o| tree.leaf(o).map(|i| (*o, i)))
+            .collect();
+        kept += children.iter().filter(|(_, i)| i.meets_domain()).count();
+        kept -= frontier.len().min(kept);
+        if kept > leaf_limit {
+            return Ok(None);
+        }
+        errors.fill(&children);
+        frontier = children
+            .iter()
+            .filter(|(o, i)| errors.excess(o, i) > threshold)
+            .map(|(o, _)| *o)
+            .collect();
+        created_all.extend(created);
+    }
+    balance(&mut tree, domain, created_all, progress)?;
+    Ok(Some((evaluate(tree, progress, centre)?, splits)))
+}
+
+/// Runs the stage from the balanced background `base`: the smallest
+/// threshold whose tree has at most `cap` final nodes (see the module doc).
+pub(super) fn refine_surface(
+    domain: &Domain,
+    base: State,
+    cap: usize,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<(State, SurfaceFigures), PipelineError> {
+    let mut errors = Errors::new(domain);
+    let error_before = errors.largest(&base.tree);
+    let mut figures = SurfaceFigures {
+        leaves_split: 0,
+        nodes_added: 0,
+        error_before,
+        error_after: error_before,
+        trials: 0,
+    };
+    let base_leaves = base.tree.leaves();
+    let largest_excess = base_leaves
+        .iter()
+        .map(|(o, i)| errors.excess(o, i))
+        .fold(0.0, f64::max);
+    if largest_excess <= 0.0 || cap <= base.count {
+        return Ok((base, figures));
+    }
+    let base_count = base.count;
+    let leaf_limit = 2 * cap;
+    // The accepted tree (threshold `hi`; the base until a trial fits) and a
+    // threshold known to overshoot (`lo`). Every trial grows from the base, so
+    // a threshold always gives the same tree.
+    let mut hi = largest_excess;
+    let mut lo: Option<f64> = None;
+    let mut accepted: Option<(State, usize)> = None;
+    let close_enough = (cap / 100).max(8);
+    while figures.trials < MAX_TRIALS {
+        let threshold = match lo {
+            // First the whole stage: every leaf down to its tolerance.
+            None => 0.0,
+            // Then bisection in log scale (errors span orders of magnitude),
+            // with 0 standing for the tolerance floor.
+            Some(lo) => (lo.max(0.5 * errors.absolute) * hi).sqrt(),
+        };
+        progress.report(
+            "surface refinement",
+            figures.trials as f64 / MAX_TRIALS as f64,
+        )?;
+        let trial = split_above(&base, &mut errors, threshold, leaf_limit, centre, progress)?;
+        figures.trials += 1;
+        match trial {
+            Some((state, splits)) if state.count <= cap => {
+                hi = threshold;
+                let done = threshold == 0.0 || cap - state.count <= close_enough;
+                accepted = Some((state, splits));
+                if done {
+                    break;
+                }
+            }
+            _ => lo = Some(threshold),
+        }
+        if let Some(lo) = lo {
+            if hi <= lo.max(0.5 * errors.absolute) * 1.02 {
+                break;
+            }
+        }
+    }
+    let Some((state, splits)) = accepted else {
+        return Ok((base, figures));
+    };
+    figures.leaves_split = splits;
+    figures.nodes_added = state.count.saturating_sub(base_count);
+    figures.error_after = errors.largest(&state.tree);
+    Ok((state, figures))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::octree::test_shapes;
+
+    #[test]
+    fn a_flat_face_has_no_error_and_facing_sheets_count_as_a_fold() {
+        // A slab 0.1 thick: a box through both of its large faces sees two
+        // parallel sheets of opposite orientation and equal area, each 0.05
+        // from their least-squares plane; the fold term (half the box's
+        // longest side, 0.9) dominates.
+        let slab = test_shapes::cuboid([-1.0, -1.0, 0.0], [1.0, 1.0, 0.1]);
+        let bvh = Bvh::build(&slab);
+        let across = Aabb::new(V3::new(-0.5, -0.3, -0.2), V3::new(0.4, 0.5, 0.3));
+        let e = surface_error(&bvh, &across);
+        assert!((e - FOLD_WEIGHT * 0.9).abs() < 1e-9, "{e}");
+        let one_face = Aabb::new(V3::new(-0.5, -0.3, 0.05), V3::new(0.4, 0.5, 0.3));
+        assert!(surface_error(&bvh, &one_face) < 1e-12);
+        let empty = Aabb::new(V3::new(-0.5, -0.3, 0.02), V3::new(0.4, 0.5, 0.08));
+        assert_eq!(surface_error(&bvh, &empty), 0.0);
+        // Across a 90° edge of a cube, only the part inside the box counts: an
+        // L of two legs of 1/2 (cross-section), symmetric about the diagonal,
+        // so the best plane is at 45° through the mean (7/8, 7/8) and the
+        // farthest points (corner and leg ends) are 1/(4√2) from it.
+        let cube = test_shapes::cuboid([-1.0; 3], [1.0; 3]);
+        let bvh = Bvh::build(&cube);
+        let edge = Aabb::new(V3::new(0.5, -0.5, 0.5), V3::new(1.5, 0.5, 1.5));
+        let e = surface_error(&bvh, &edge);
+        assert!((e - 0.25 / 2f64.sqrt()).abs() < 1e-9, "{e}");
+    }
+
+    #[test]
+    fn clipping_keeps_the_part_of_a_triangle_inside_the_box() {
+        let tri = [
+            V3::new(-1.0, 0.0, 0.0),
+            V3::new(2.0, 0.0, 0.0),
+            V3::new(0.0, 3.0, 0.0),
+        ];
+        let bx = Aabb::new(V3::new(0.0, 0.0, -1.0), V3::new(1.0, 1.0, 1.0));
+        let polygon = clip_to_box(&tri, &bx);
+        let area: f64 = (1..polygon.len() - 1)
+            .map(|k| {
+                0.5 * (polygon[k] - polygon[0])
+                    .cross(&(polygon[k + 1] - polygon[0]))
+                    .norm()
+            })
+            .sum();
+        // The unit square minus the corner the edge (2,0)–(0,3) cuts off: none,
+        // (1,1) is inside the triangle (1/2 + 1/3 < 1).
+        assert!((area - 1.0).abs() < 1e-12, "{area}");
+        let far = Aabb::new(V3::new(5.0, 5.0, -1.0), V3::new(6.0, 6.0, 1.0));
+        assert!(clip_to_box(&tri, &far).is_empty());
+    }
+}
+
+#[cfg(test)]
+mod stage_tests {
+    use super::tests_support::*;
+    use crate::octree::balance::is_balanced;
+    use crate::octree::test_shapes;
+
+    #[test]
+    fn the_stage_refines_the_folded_cap_and_not_the_smooth_ball() {
+        let ball = ball_with_folded_cap();
+        let plain = run(&ball, 20_000, 0.0);
+        let refined = run(&ball, 20_000, 0.3);
+        let figures = refined.surface.as_ref().expect("the stage ran");
+        assert!(is_balanced(&refined.tree));
+        assert!(refined.node_count <= 20_000);
+        assert_eq!(refined.background_level, plain.background_level);
+        let bg = refined.background_level;
+        let leaves = surface_leaves(&ball, &refined);
+        let mut finer_in_cap = 0;
+        for (o, centre) in &leaves {
+            if o.level > bg + 1 {
+                // Split by the stage itself (balancing grades by one level per leaf).
+                assert!(
+                    centre.z > 0.45,
+                    "{o:?} at {centre:?} is finer than the smooth ball needs"
+                );
+                finer_in_cap += 1;
+            }
+            if centre.z < 0.0 {
+                assert_eq!(
+                    o.level, bg,
+                    "{o:?} at {centre:?}: the smooth half is left alone"
+                );
+            }
+        }
+        eprintln!(
+            "folded cap: background level {bg}, {} leaves split, {} nodes added, {finer_in_cap} cap leaves below level {}, error {:.4} -> {:.4}",
+            figures.leaves_split, figures.nodes_added, bg + 1, figures.error_before, figures.error_after
+        );
+        assert!(finer_in_cap > 50, "{finer_in_cap}");
+        assert!(figures.error_after < 0.5 * figures.error_before);
+    }
+
+    #[test]
+    fn a_smooth_sphere_spends_almost_nothing() {
+        let sphere = test_shapes::sphere([0.0; 3], 1.0);
+        let r = run(&sphere, 12_000, 0.3);
+        let figures = r.surface.as_ref().unwrap();
+        eprintln!("sphere: {figures:?}");
+        assert!(figures.nodes_added <= 12_000 / 50, "{figures:?}");
+    }
+
+    #[test]
+    fn the_budget_is_never_exceeded_and_the_share_is_kept() {
+        let phantom = test_shapes::folded_phantom();
+        for budget in [1_500, 6_000, 20_000] {
+            let base = run(&phantom, budget, 0.0);
+            for share in [0.1, 0.5, 1.0] {
+                let r = run(&phantom, budget, share);
+                let f = r.surface.as_ref().unwrap();
+                assert!(
+                    r.node_count <= budget,
+                    "{} > {budget} (share {share})",
+                    r.node_count
+                );
+                assert!(is_balanced(&r.tree));
+                assert!(
+                    f.nodes_added as f64 <= share * budget as f64,
+                    "{} added with share {share} of {budget}",
+                    f.nodes_added
+                );
+                // The background is the same as without the stage.
+                assert_eq!(r.background_level, base.background_level);
+                if share >= 0.5 && budget >= 6_000 {
+                    assert!(f.nodes_added > 0, "budget {budget} share {share}: {f:?}");
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests_support {
+    use crate::mesh::Point;
+    use crate::octree::lattice::Octant;
+    use crate::octree::refine::{refine, Refined};
+    use crate::octree::tree::{Class, Domain};
+    use crate::octree::{test_shapes, Lattice};
+    use crate::surface::bvh::Bvh;
+    use crate::surface::TriangleSurface;
+
+    fn no_centres(_: u32) -> bool {
+        false
+    }
+
+    /// A unit ball whose northern cap (θ < π/4, z > 0.71) has 12 radial
+    /// folds of 8% of the radius; the rest is smooth.
+    pub fn ball_with_folded_cap() -> TriangleSurface {
+        test_shapes::star_shaped([0.0; 3], 64, 128, |theta: f64, phi: f64| {
+            let cap = std::f64::consts::FRAC_PI_4;
+            let w = if theta < cap {
+                (std::f64::consts::PI * theta / cap).sin()
+            } else {
+                0.0
+            };
+            1.0 + 0.08 * w * (12.0 * phi).sin()
+        })
+    }
+
+    fn lattice_of(bvh: &Bvh) -> Lattice {
+        let b = bvh.bounds();
+        Lattice::new(b.min, b.max, false)
+    }
+
+    /// The budgeted refinement without RoI, the surface stage given `share`.
+    pub fn run(surface: &TriangleSurface, budget: usize, share: f64) -> Refined {
+        let bvh = Bvh::build(surface);
+        let domain = Domain {
+            lattice: lattice_of(&bvh),
+            surface: &bvh,
+            rois: &[],
+        };
+        refine(
+            &domain,
+            budget,
+            None,
+            share,
+            &no_centres,
+            &crate::pipeline::Progress::silent(),
+        )
+        .unwrap()
+    }
+
+    /// The leaves meeting the surface with their centres.
+    pub fn surface_leaves(surface: &TriangleSurface, r: &Refined) -> Vec<(Octant, Point)> {
+        let lattice = lattice_of(&Bvh::build(surface));
+        r.tree
+            .leaves()
+            .into_iter()
+            .filter(|(_, i)| i.class == Class::Surface)
+            .map(|(o, _)| (o, Point::from(lattice.bounds(&o).centre())))
+            .collect()
+    }
+}
