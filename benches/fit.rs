@@ -7,7 +7,9 @@
 //! (octree, balance, transitions) once, then fits that mesh with each
 //! strategy and prints: time, mean and worst ARC per type, minimum scaled
 //! Jacobian, two-sided Hausdorff distance and volume error over Ω_s, and the
-//! share of nodes inside the RoI after fitting.
+//! share of nodes inside the RoI after fitting. `ROIMESH_FIT_BUDGETS=3700,17000`
+//! picks the budgets, `ROIMESH_SURFACE_SHARE` the surface-feature refinement's
+//! share of the budget (default: the fitted default; 0 turns it off).
 
 use roimesh::fit::{fit_to_surface, FitOptions, FitReport, FitStrategy};
 use roimesh::mesh::{Point, VolumeMesh};
@@ -94,12 +96,22 @@ fn main() {
         dir.display(),
         rayon::current_num_threads()
     );
+    // The octree is refined for a fitted mesh: the surface-feature stage at
+    // its fitted default unless ROIMESH_SURFACE_SHARE says otherwise (0: off).
+    let surface_share: f64 = std::env::var("ROIMESH_SURFACE_SHARE")
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(roimesh::pipeline::DEFAULT_FITTED_SURFACE_SHARE);
+    println!("surface-feature refinement share: {surface_share}");
     for budget in budgets {
         let request = MeshRequest {
             surface: valid.clone(),
             rois: vec![RoiSpec::Surface(roi.clone())],
             node_budget: budget,
-            options: MeshOptions::default(),
+            options: MeshOptions {
+                surface_share: Some(surface_share),
+                ..MeshOptions::default()
+            },
         };
         let start = Instant::now();
         let meshed = run_mesh(&request, &Progress::silent()).expect("meshing the cortex");

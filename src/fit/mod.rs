@@ -537,7 +537,14 @@ fn hold_back(
                             fraction
                         };
                         let a = prepared[v as usize];
-                        mesh.points[v as usize] = a + (b - a) * kept;
+                        // A non-finite fitted position (seen from the repair
+                        // engine) has no share to keep: (NaN − a)·0 is NaN.
+                        let finite = b.coords.iter().all(|c| c.is_finite());
+                        mesh.points[v as usize] = if kept == 0.0 || !finite {
+                            a
+                        } else {
+                            a + (b - a) * kept
+                        };
                     }
                     if !cells
                         .par_iter()

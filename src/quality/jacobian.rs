@@ -105,9 +105,14 @@ impl CornerValues {
 }
 
 /// A cell is invalid when det J ≤ 0 at any corner (thesis 1.3.2, 3.2.1).
+/// A corner whose det J is not a finite number (a node at a non-finite
+/// position) counts as invalid too: `min` would skip a NaN.
 #[inline]
 pub fn is_inverted(kind: CellKind, pts: &[Point]) -> bool {
-    corner_determinants(kind, pts).min() <= 0.0
+    corner_determinants(kind, pts)
+        .as_slice()
+        .iter()
+        .any(|&d| !(d.is_finite() && d > 0.0))
 }
 
 /// The Jacobian ratio at each corner, det J_max / det J_i (thesis 3.2.1).
@@ -251,6 +256,16 @@ pub(crate) mod tests {
         let at_one = corner_determinants(CellKind::Hexahedron, &figure_3_3(1.0));
         assert_eq!(at_one.as_slice()[6], 8.0);
         assert_eq!(at_one.as_slice(), &[8.0; 8]);
+    }
+
+    #[test]
+    fn a_node_at_a_non_finite_position_makes_its_cell_invalid() {
+        assert!(!is_inverted(CellKind::Hexahedron, &cube_side_2()));
+        for bad in [f64::NAN, f64::INFINITY] {
+            let mut pts = cube_side_2();
+            pts[6] = p(bad, 1.0, 1.0);
+            assert!(is_inverted(CellKind::Hexahedron, &pts), "{bad}");
+        }
     }
 
     #[test]
