@@ -17,7 +17,8 @@
 //! A fold whose two banks both cross the leaf (a sulcus narrower than the
 //! leaf) counts too: the plane lies between the banks, at half the gap from
 //! each. Leaves are split largest error first: every leaf whose error exceeds
-//! a threshold τ is split, recursively, and τ is the smallest value whose
+//! a threshold τ is split, recursively, with the surface leaves around it
+//! (see [`with_surface_neighbours`] for why), and τ is the smallest value whose
 //! balanced tree keeps the stage's share of the budget, found by a search
 //! where every trial balances and counts the final nodes exactly (as the RoI
 //! stage's prefix search does), so the budget stays a hard maximum. A leaf is
@@ -235,6 +236,58 @@ impl<'d, 'a> Errors<'d, 'a> {
     }
 }
 
+/// `splits` and the surface leaves touching one of them (face, edge or
+/// corner) that are not finer, sorted by key without repeats.
+///
+/// Why a ring: a boundary node moves onto Ω_s by up to the size of its
+/// cells, and where the features are (large error) the moves are largest. A
+/// change of level right there puts a coarse cell's long move next to cells
+/// half its size, which the fitting cannot untangle (measured on the folded
+/// sphere: at 8k and 12k nodes the fitted mesh was held back almost whole
+/// without the ring, not at all with it). The ring moves the level change one
+/// leaf out, to flatter surface.
+fn with_surface_neighbours(tree: &Tree, splits: Vec<Octant>) -> Vec<Octant> {
+    let mut out: Vec<Octant> = splits
+        .par_iter()
+        .flat_map_iter(|o| {
+            let size = o.size() as i64;
+            let mut found = vec![*o];
+            for dz in -1i64..=1 {
+                for dy in -1i64..=1 {
+                    for dx in -1i64..=1 {
+                        if (dx, dy, dz) == (0, 0, 0) {
+                            continue;
+                        }
+                        // A lattice point just inside the neighbouring cell.
+                        let q = [dx, dy, dz].map(|d| d * size);
+                        let point: Option<Vec<u32>> = (0..3)
+                            .map(|a| {
+                                let c = o.origin[a] as i64 + q[a] + size / 2;
+                                u32::try_from(c).ok().filter(|&c| c < super::LATTICE)
+                            })
+                            .collect();
+                        let Some(point) = point else { continue };
+                        if let Some((n, info)) =
+                            tree.leaf_containing([point[0], point[1], point[2]], o.level)
+                        {
+                            if info.class == Class::Surface
+                                && n.level <= o.level
+                                && n.level < FINEST_LEAF_LEVEL
+                            {
+                                found.push(n);
+                            }
+                        }
+                    }
+                }
+            }
+            found
+        })
+        .collect();
+    out.sort_unstable_by_key(|o| o.key());
+    out.dedup();
+    out
+}
+
 /// Splits every leaf whose excess error is above `threshold`, recursively,
 /// then balances and counts. `None` when the tree grows past `leaf_limit`
 /// kept leaves before balancing (each node of the mesh is a corner of at most
@@ -257,6 +310,7 @@ fn split_above(
         .filter(|(o, i)| errors.excess(o, i) > threshold)
         .map(|(o, _)| *o)
         .collect();
+    frontier = with_surface_neighbours(&tree, frontier);
     let mut created_all = Vec::new();
     let mut splits = 0;
     while !frontier.is_empty() {
@@ -278,6 +332,7 @@ fn split_above(
             .filter(|(o, i)| errors.excess(o, i) > threshold)
             .map(|(o, _)| *o)
             .collect();
+        frontier = with_surface_neighbours(&tree, frontier);
         created_all.extend(created);
     }
     balance(&mut tree, domain, created_all, progress)?;

@@ -771,7 +771,8 @@ mod tests {
             );
             fit
         };
-        // Measured: 4.18% of the diagonal without the stage, 2.42% with it.
+        // Measured: 3.41% of the diagonal without the stage, 1.91% with it
+        // (volume +0.73% / −0.05%), nothing held back in either.
         let without = fitted(0.0);
         let with = fitted(0.3);
         assert!(
@@ -781,5 +782,8 @@ mod tests {
             without.hausdorff_relative
         );
         assert!(with.volume_error.abs() <= 0.03, "{}", with.volume_error);
+        // The stage's level changes sit one leaf away from the features, so
+        // the fit keeps every boundary node on the surface.
+        assert_eq!(with.held_back.boundary_nodes, 0, "{:?}", with.held_back);
     }
 }
