@@ -56,8 +56,15 @@ pub struct MeshOptions {
 }
 
 /// The surface-feature refinement's share of the budget when the mesh is
-/// fitted and the request does not say (measured on the cortex, see
-/// [`crate::octree::surface_refine`]).
+/// fitted and the request does not say.
+///
+/// Chosen on the cortex with its RoI, every boundary node on its closest
+/// point of Ω_s (what the cells allow, whatever the fitting then untangles):
+/// surface-to-boundary distance at 17k / 50k nodes 4.34% / 4.34% of the
+/// diagonal with share 0, 2.89% / 1.50% with 0.3, 2.54% / 0.93% with 0.5;
+/// the RoI's node share falls from 0.67 / 0.83 to 0.48 / 0.61 with 0.3 and
+/// 0.34 / 0.44 with 0.5. 0.3 keeps most of the RoI's share (the thesis'
+/// 66.8%) and reaches the 2% of issue 4 at 50k nodes.
 pub const DEFAULT_FITTED_SURFACE_SHARE: f64 = 0.3;
 
 impl MeshOptions {
