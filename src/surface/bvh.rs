@@ -716,8 +716,12 @@ pub fn closest_on_triangle(p: &V3, tri: &[V3; 3]) -> V3 {
         return b;
     }
     let vc = d1 * d4 - d3 * d2;
+    // Each edge-region parameter below has a denominator that is zero only
+    // when the edge has zero length (a degenerate triangle, which a
+    // registered or fitted mesh's boundary may have): its first end then.
+    let ratio = |num: f64, den: f64| if den > 0.0 { num / den } else { 0.0 };
     if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
-        return a + ab * (d1 / (d1 - d3));
+        return a + ab * ratio(d1, d1 - d3);
     }
     let cp = p - c;
     let d5 = ab.dot(&cp);
@@ -727,11 +731,11 @@ pub fn closest_on_triangle(p: &V3, tri: &[V3; 3]) -> V3 {
     }
     let vb = d5 * d2 - d1 * d6;
     if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
-        return a + ac * (d2 / (d2 - d6));
+        return a + ac * ratio(d2, d2 - d6);
     }
     let va = d3 * d6 - d5 * d4;
     if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
-        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
+        return b + (c - b) * ratio(d4 - d3, (d4 - d3) + (d5 - d6));
     }
     let sum = va + vb + vc;
     if sum.abs() <= f64::MIN_POSITIVE {
@@ -788,6 +792,39 @@ pub fn triangle_box_overlap(tri: &[V3; 3], centre: &V3, half: &V3) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn closest_point_on_a_triangle_with_coincident_corners_is_finite() {
+        // a == b, a == c, b == c and all three: each edge-region formula
+        // once divided 0 by 0 here (found as a NaN node on the fitted cortex).
+        let (o, x, y) = (V3::zeros(), V3::new(1.0, 0.0, 0.0), V3::new(0.0, 1.0, 0.0));
+        for tri in [[o, o, y], [o, x, o], [o, x, x], [o, o, o]] {
+            for p in [
+                V3::new(0.3, 0.6, 0.2),
+                V3::new(-1.0, 2.0, 0.0),
+                V3::new(0.5, -0.5, 1.0),
+            ] {
+                let q = closest_on_triangle(&p, &tri);
+                assert!(q.iter().all(|c| c.is_finite()), "{tri:?} {p:?} -> {q:?}");
+                // On the (degenerate) triangle: a convex combination of its corners.
+                let on_segment = |a: V3, b: V3| {
+                    let ab = b - a;
+                    let t = if ab.norm_squared() > 0.0 {
+                        (q - a).dot(&ab) / ab.norm_squared()
+                    } else {
+                        0.0
+                    };
+                    (-1e-12..=1.0 + 1e-12).contains(&t) && (a + ab * t - q).norm() < 1e-12
+                };
+                assert!(
+                    on_segment(tri[0], tri[1])
+                        || on_segment(tri[1], tri[2])
+                        || on_segment(tri[0], tri[2]),
+                    "{tri:?} {p:?} -> {q:?}"
+                );
+            }
+        }
+    }
 
     fn cube_surface(lo: f64, hi: f64) -> TriangleSurface {
         let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
