@@ -13,6 +13,7 @@
 //! 5. the [`FitReport`]. A mesh with an inverted cell is never returned.
 
 pub mod damped;
+pub mod flip;
 pub mod measure;
 pub mod query;
 pub mod relax;
@@ -266,6 +267,7 @@ pub fn fit_prepared(
         held_back = hold_back(&mut mesh, &prepared_points, progress)?;
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
+    let quality = flip::improve_with_flips(&mut mesh, surface, query, options, progress, quality)?;
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
         return Err(PipelineError::Failed(format!(

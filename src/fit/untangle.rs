@@ -46,6 +46,9 @@ pub struct QualityOutcome {
     /// expressed on the same scale) before and after.
     pub worst_before: f64,
     pub worst_after: f64,
+    /// The flips of the rounds after the relocation (see [`super::flip`]).
+    #[serde(default)]
+    pub flips: super::flip::FlipCounts,
 }
 
 /// The quality the stage maximises: the scaled Jacobian, and for a
@@ -82,6 +85,29 @@ pub fn improve(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
+) -> Result<QualityOutcome, PipelineError> {
+    relocate_nodes(mesh, surface, query, options, progress, true)
+}
+
+/// [`improve`] without its Laplacian passes, which do not check quality:
+/// the minimum quality of the mesh never drops, as a round after flips needs.
+pub fn improve_without_laplacian(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<QualityOutcome, PipelineError> {
+    relocate_nodes(mesh, surface, query, options, progress, false)
+}
+
+fn relocate_nodes(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    laplacian_first: bool,
 ) -> Result<QualityOutcome, PipelineError> {
     mesh.mark_boundary();
     let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
@@ -137,7 +163,8 @@ pub fn improve(
     let inner: Vec<usize> = (0..mesh.points.len())
         .filter(|&v| region[v] && !ctx.on_boundary[v] && !ctx.neighbours[v].is_empty())
         .collect();
-    for _ in 0..LAPLACIAN_PASSES {
+    let passes = if laplacian_first { LAPLACIAN_PASSES } else { 0 };
+    for _ in 0..passes {
         let moved: Vec<Point> = inner
             .par_iter()
             .map(|&v| {
