@@ -23,7 +23,13 @@
 //!   tetrahedra: the boundary 2-2 flip), which re-diagonalises the two
 //!   boundary triangles of that edge; allowed only where those triangles are
 //!   nearly coplanar, so the new boundary, whose nodes are the old ones on
-//!   Ω_s, still approximates Ω_s.
+//!   Ω_s, still approximates Ω_s;
+//! - the edge collapse of an inner node onto a neighbour (the cells with
+//!   both go, the others of the node take the neighbour instead), under the
+//!   link condition: for a node squeezed between boundary sheets, where a
+//!   part of Ω is thinner than the cells and every cell of the node is flat.
+//!   It removes a node (the mesh is renumbered), so the fitted mesh can have
+//!   fewer nodes than the prepared one, never more.
 //!
 //! A flip is taken only when every new tetrahedron is positively oriented and
 //! the minimum `cell_quality` of the new tetrahedra is strictly above that of
@@ -35,7 +41,7 @@
 //!
 //! A pass visits the tetrahedra below the target worst first (ties by cell
 //! index), and for each takes the best improving flip among those of its four
-//! faces and six edges; passes repeat while flips happen. The pass is
+//! faces and six edges and the collapses of its inner nodes; passes repeat while flips happen. The pass is
 //! sequential, so the result does not depend on the thread count; its
 //! adjacency (node → cells) is built once per call and kept up to date by
 //! every flip, so a flip costs the size of its nodes' neighbourhoods.
@@ -57,6 +63,9 @@ pub const MAX_RING: usize = 7;
 
 /// Passes over the poor tetrahedra in one call of [`flip_tetrahedra`].
 const MAX_PASSES: usize = 8;
+
+/// The most cells around a node an edge collapse rebuilds.
+const MAX_COLLAPSE_STAR: usize = 64;
 
 /// Rounds of (flips, node relocation) in [`improve_with_flips`].
 const MAX_ROUNDS: usize = 4;
@@ -83,6 +92,9 @@ pub struct FlipCounts {
     pub edge_removals: usize,
     /// Boundary edges removed (two tetrahedra: the 2-2 flip).
     pub boundary: usize,
+    /// Inner nodes removed by collapsing one of their edges.
+    #[serde(default)]
+    pub collapses: usize,
     /// Passes over the poor tetrahedra.
     pub passes: usize,
 }
@@ -90,7 +102,7 @@ pub struct FlipCounts {
 impl FlipCounts {
     /// The flips of every kind.
     pub fn total(&self) -> usize {
-        self.two_three + self.three_two + self.edge_removals + self.boundary
+        self.two_three + self.three_two + self.edge_removals + self.boundary + self.collapses
     }
 
     fn add(&mut self, other: FlipCounts) {
@@ -98,6 +110,7 @@ impl FlipCounts {
         self.three_two += other.three_two;
         self.edge_removals += other.edge_removals;
         self.boundary += other.boundary;
+        self.collapses += other.collapses;
         self.passes += other.passes;
     }
 }
@@ -109,15 +122,17 @@ enum FlipKind {
     ThreeTwo,
     EdgeRemoval,
     Boundary,
+    Collapse,
 }
 
 /// A flip ready to apply: the cells it removes, the tetrahedra (VTK order,
-/// positive) it adds, and the minimum quality of those.
+/// positive) it adds with the removed cell whose tags each takes, and the
+/// minimum quality of those.
 #[derive(Clone, Debug)]
 struct Candidate {
     kind: FlipKind,
     removed: Vec<u32>,
-    added: Vec<[u32; 4]>,
+    added: Vec<([u32; 4], usize)>,
     new_min: f64,
 }
 
@@ -157,6 +172,7 @@ struct Workspace<'a> {
     node_cells: Vec<Vec<u32>>,
     boundary_flips: bool,
     min_fold_cosine: f64,
+    on_boundary: Vec<bool>,
 }
 
 impl<'a> Workspace<'a> {
@@ -181,6 +197,7 @@ impl<'a> Workspace<'a> {
             node_cells,
             boundary_flips,
             min_fold_cosine: MAX_BOUNDARY_FOLD_DEGREES.to_radians().cos(),
+            on_boundary: mesh.boundary_mask(),
         }
     }
 
@@ -211,16 +228,20 @@ impl<'a> Workspace<'a> {
     }
 
     fn apply(&mut self, candidate: &Candidate) {
-        let tags = self.cells[candidate.removed[0] as usize].tags;
+        let tags: Vec<_> = candidate
+            .removed
+            .iter()
+            .map(|&c| self.cells[c as usize].tags)
+            .collect();
         for &c in &candidate.removed {
             self.alive[c as usize] = false;
             for &n in self.cells[c as usize].nodes() {
                 self.node_cells[n as usize].retain(|&x| x != c);
             }
         }
-        for &t in &candidate.added {
+        for &(t, source) in &candidate.added {
             let c = self.cells.len() as u32;
-            self.cells.push(Cell::tet(t).with_tags(tags));
+            self.cells.push(Cell::tet(t).with_tags(tags[source]));
             self.alive.push(true);
             self.quality.push(self.tet_quality(t));
             for &n in &t {
@@ -249,12 +270,12 @@ impl<'a> Workspace<'a> {
         }
         // `face` is counter-clockwise seen from `far`, so around the new edge
         // (apex, far) its nodes run the way of a positive (a, b, x, y).
-        let added: Vec<[u32; 4]> = (0..3)
-            .map(|i| [apex, far, face[i], face[(i + 1) % 3]])
+        let added: Vec<([u32; 4], usize)> = (0..3)
+            .map(|i| ([apex, far, face[i], face[(i + 1) % 3]], 0))
             .collect();
         let new_min = added
             .iter()
-            .map(|&n| self.tet_quality(n))
+            .map(|&(n, _)| self.tet_quality(n))
             .fold(f64::INFINITY, f64::min);
         let old_min = self.quality[c as usize].min(self.quality[other as usize]);
         (new_min > old_min + MIN_GAIN && new_min > 0.0).then(|| Candidate {
@@ -325,8 +346,8 @@ impl<'a> Workspace<'a> {
         }
         let mut added = Vec::with_capacity(2 * triangles.len());
         for &[i, l, j] in &triangles {
-            added.push([ring[i], ring[l], ring[j], b]);
-            added.push([ring[i], ring[j], ring[l], a]);
+            added.push(([ring[i], ring[l], ring[j], b], 0));
+            added.push(([ring[i], ring[j], ring[l], a], 0));
         }
         let kind = match (closed, ring.len()) {
             (false, _) => FlipKind::Boundary,
@@ -338,6 +359,91 @@ impl<'a> Workspace<'a> {
             removed: around,
             added,
             new_min,
+        })
+    }
+
+    /// Collapses the edge (p, q) onto q, removing the inner node p: the cells
+    /// with both go, the other cells of p take q instead (same slot, so the
+    /// same orientation). For a node squeezed between boundary sheets (a
+    /// part of Ω thinner than the cells) whose every cell is flat, where
+    /// neither relocation nor flips can help.
+    fn collapse(&self, p: u32, q: u32) -> Option<Candidate> {
+        if self.on_boundary[p as usize] {
+            return None;
+        }
+        let star = &self.node_cells[p as usize];
+        if star.len() > MAX_COLLAPSE_STAR
+            || star
+                .iter()
+                .any(|&c| self.cells[c as usize].kind != CellKind::Tetrahedron)
+        {
+            return None;
+        }
+        let mut ring: Vec<u32> = Vec::new();
+        let mut link: Vec<u32> = Vec::new();
+        let mut added = Vec::with_capacity(star.len());
+        for (k, &c) in star.iter().enumerate() {
+            let t = tet_nodes(&self.cells[c as usize]);
+            if t.contains(&q) {
+                ring.extend(t.iter().filter(|&&n| n != p && n != q));
+            } else {
+                link.extend(t.iter().filter(|&&n| n != p));
+                added.push((t.map(|n| if n == p { q } else { n }), k));
+            }
+        }
+        if ring.is_empty() || added.is_empty() {
+            return None; // not an edge
+        }
+        ring.sort_unstable();
+        ring.dedup();
+        link.sort_unstable();
+        link.dedup();
+        // The link condition: q may gain no edge it already has elsewhere.
+        if link
+            .iter()
+            .any(|&x| x != q && ring.binary_search(&x).is_err() && self.joined(q, x))
+        {
+            return None;
+        }
+        let new_min = added
+            .iter()
+            .map(|&(n, _)| self.tet_quality(n))
+            .fold(f64::INFINITY, f64::min);
+        let old_min = star
+            .iter()
+            .map(|&c| self.quality[c as usize])
+            .fold(f64::INFINITY, f64::min);
+        (new_min > old_min + MIN_GAIN && new_min > 0.0).then(|| Candidate {
+            kind: FlipKind::Collapse,
+            removed: star.clone(),
+            added,
+            new_min,
+        })
+    }
+
+    /// No face of the new tetrahedra is used more than twice once they
+    /// replace the removed cells: what the orientation argument promises,
+    /// checked because it is cheap next to the quality evaluations.
+    fn conforms(&self, candidate: &Candidate) -> bool {
+        let faces: Vec<[u32; 3]> = candidate
+            .added
+            .iter()
+            .flat_map(|(t, _)| {
+                FACE_AWAY_FROM.map(|f| {
+                    let mut face = f.map(|i| t[i]);
+                    face.sort_unstable();
+                    face
+                })
+            })
+            .collect();
+        faces.iter().all(|face| {
+            let new_uses = faces.iter().filter(|g| *g == face).count();
+            let old_uses = self
+                .cells_with(face)
+                .iter()
+                .filter(|c| !candidate.removed.contains(c))
+                .count();
+            new_uses + old_uses <= 2
         })
     }
 
@@ -475,7 +581,22 @@ impl<'a> Workspace<'a> {
         for &[i, j] in CellKind::Tetrahedron.edges() {
             consider(self.edge_removal(t[i], t[j]));
         }
-        best
+        for &v in &t {
+            if self.on_boundary[v as usize] {
+                continue;
+            }
+            let mut neighbours: Vec<u32> = self.node_cells[v as usize]
+                .iter()
+                .flat_map(|&c| self.cells[c as usize].nodes().iter().copied())
+                .filter(|&n| n != v)
+                .collect();
+            neighbours.sort_unstable();
+            neighbours.dedup();
+            for q in neighbours {
+                consider(self.collapse(v, q));
+            }
+        }
+        best.filter(|b| self.conforms(b))
     }
 
     /// One pass over the tetrahedra below the target, worst first.
@@ -506,6 +627,7 @@ impl<'a> Workspace<'a> {
                 FlipKind::ThreeTwo => counts.three_two += 1,
                 FlipKind::EdgeRemoval => counts.edge_removals += 1,
                 FlipKind::Boundary => counts.boundary += 1,
+                FlipKind::Collapse => counts.collapses += 1,
             }
             self.apply(&candidate);
             flips += 1;
@@ -533,6 +655,7 @@ pub fn flip_tetrahedra(
     progress: &Progress,
 ) -> Result<FlipCounts, PipelineError> {
     let mut counts = FlipCounts::default();
+    mesh.mark_boundary();
     let cells = {
         let mut work = Workspace::new(mesh, options, boundary_flips);
         for _ in 0..MAX_PASSES {
@@ -546,6 +669,9 @@ pub fn flip_tetrahedra(
     };
     if counts.total() > 0 {
         mesh.cells = cells;
+        if counts.collapses > 0 {
+            mesh.remove_orphan_nodes();
+        }
         mesh.mark_boundary();
     }
     Ok(counts)
@@ -679,7 +805,8 @@ mod tests {
         } else {
             vec![Cell::tet([0, 1, 2, 4]), Cell::tet([0, 2, 1, 3])]
         };
-        let mesh = VolumeMesh::new(points, cells);
+        let mut mesh = VolumeMesh::new(points, cells);
+        mesh.mark_boundary();
         assert_valid(&mesh);
         mesh
     }
@@ -777,7 +904,8 @@ mod tests {
         } else {
             cells.push(Cell::pyramid([0, 1, 2, 3, 4]));
         }
-        let mesh = VolumeMesh::new(points, cells);
+        let mut mesh = VolumeMesh::new(points, cells);
+        mesh.mark_boundary();
         assert_valid(&mesh);
         mesh
     }
@@ -895,6 +1023,73 @@ mod tests {
         mesh
     }
 
+    /// The cells that are not tetrahedra, by their corner positions (node
+    /// ids change when a collapse removes a node), in a fixed order.
+    fn other_cells(mesh: &VolumeMesh) -> Vec<(CellKind, Vec<[u64; 3]>)> {
+        let mut out: Vec<(CellKind, Vec<[u64; 3]>)> = mesh
+            .cells
+            .iter()
+            .filter(|c| c.kind != CellKind::Tetrahedron)
+            .map(|c| {
+                let corners = c.nodes().iter().map(|&n| {
+                    let q = mesh.points[n as usize];
+                    [q.x.to_bits(), q.y.to_bits(), q.z.to_bits()]
+                });
+                (c.kind, corners.collect())
+            })
+            .collect();
+        out.sort();
+        out
+    }
+
+    fn boundary_points(mesh: &VolumeMesh) -> Vec<[u64; 3]> {
+        let mut out: Vec<[u64; 3]> = mesh
+            .boundary_nodes
+            .iter()
+            .map(|&n| {
+                let q = mesh.points[n as usize];
+                [q.x.to_bits(), q.y.to_bits(), q.z.to_bits()]
+            })
+            .collect();
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn a_collapse_removes_an_inner_node_squeezed_against_the_boundary() {
+        // A regular-ish tetrahedron (0, 1, 2, 3) coned from an inner node 4
+        // lying almost on the face (0, 1, 2): the cell over that face is
+        // flat, and no position of node 4 inside mends it together with the
+        // other three; collapsing 4 onto node 3 leaves the one good cell.
+        let points = vec![
+            p(0., 0., 0.),
+            p(1., 0., 0.),
+            p(0.5, 0.9, 0.),
+            p(0.5, 0.3, 0.8),
+            p(0.5, 0.3, 0.02),
+        ];
+        let outer = [0u32, 1, 2, 3];
+        let cells: Vec<Cell> = FACE_AWAY_FROM
+            .iter()
+            .map(|f| {
+                let face = f.map(|i| outer[i]);
+                Cell::tet([face[0], face[2], face[1], 4])
+            })
+            .collect();
+        let mut mesh = VolumeMesh::new(points, cells);
+        assert_valid(&mesh);
+        let before = min_quality(&mesh, &options());
+        let volume_before = volume(&mesh);
+        let counts = flip(&mut mesh, &options());
+        assert_eq!(counts.collapses, 1, "{counts:?}");
+        assert_eq!(mesh.points.len(), 4, "the inner node is gone");
+        assert_eq!(mesh.cells.len(), 1);
+        assert_valid(&mesh);
+        assert!((volume(&mesh) - volume_before).abs() < 1e-12);
+        assert!(min_quality(&mesh, &options()) > before + 0.1);
+        assert_eq!(mesh.boundary_nodes, vec![0, 1, 2, 3]);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(48))]
 
@@ -911,19 +1106,14 @@ mod tests {
             let before = min_quality(&mesh, &options);
             prop_assume!(before > 0.0);
             let volume_before = volume(&mesh);
-            let mut others_before: Vec<Cell> =
-                mesh.cells.iter().filter(|c| c.kind != CellKind::Tetrahedron).copied().collect();
-            let boundary_before = mesh.boundary_nodes.clone();
+            let others_before = other_cells(&mesh);
+            let boundary_before = boundary_points(&mesh);
             flip(&mut mesh, &options);
             assert_valid(&mesh);
             prop_assert!(min_quality(&mesh, &options) >= before);
             prop_assert!((volume(&mesh) - volume_before).abs() < 1e-9 * volume_before);
-            let mut others_after: Vec<Cell> =
-                mesh.cells.iter().filter(|c| c.kind != CellKind::Tetrahedron).copied().collect();
-            others_before.sort_by_key(|c| c.nodes().to_vec());
-            others_after.sort_by_key(|c| c.nodes().to_vec());
-            prop_assert_eq!(others_before, others_after);
-            prop_assert_eq!(&mesh.boundary_nodes, &boundary_before);
+            prop_assert_eq!(others_before, other_cells(&mesh));
+            prop_assert_eq!(boundary_before, boundary_points(&mesh));
         }
     }
 

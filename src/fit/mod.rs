@@ -156,8 +156,8 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    /// The nodes of the fitted mesh: fitting moves nodes but adds none after
-    /// the preparation.
+    /// The most nodes of the fitted mesh: fitting moves nodes and adds none
+    /// after the preparation (the quality stage's collapses may remove some).
     pub fn nodes(&self) -> usize {
         self.mesh.points.len()
     }
