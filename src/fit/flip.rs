@@ -367,7 +367,9 @@ impl<'a> Workspace<'a> {
     /// same orientation). For a node squeezed between boundary sheets (a
     /// part of Ω thinner than the cells) whose every cell is flat, where
     /// neither relocation nor flips can help.
-    fn collapse(&self, p: u32, q: u32) -> Option<Candidate> {
+    /// A candidate only when its minimum beats `floor` too (the best one so
+    /// far): most collapses fail on their first cells, so they stop there.
+    fn collapse(&self, p: u32, q: u32, floor: f64) -> Option<Candidate> {
         if self.on_boundary[p as usize] {
             return None;
         }
@@ -405,15 +407,19 @@ impl<'a> Workspace<'a> {
         {
             return None;
         }
-        let new_min = added
-            .iter()
-            .map(|&(n, _)| self.tet_quality(n))
-            .fold(f64::INFINITY, f64::min);
         let old_min = star
             .iter()
             .map(|&c| self.quality[c as usize])
             .fold(f64::INFINITY, f64::min);
-        (new_min > old_min + MIN_GAIN && new_min > 0.0).then(|| Candidate {
+        let must_beat = (old_min + MIN_GAIN).max(0.0).max(floor);
+        let mut new_min = f64::INFINITY;
+        for &(n, _) in &added {
+            new_min = new_min.min(self.tet_quality(n));
+            if new_min <= must_beat {
+                return None;
+            }
+        }
+        Some(Candidate {
             kind: FlipKind::Collapse,
             removed: star.clone(),
             added,
@@ -593,7 +599,10 @@ impl<'a> Workspace<'a> {
             neighbours.sort_unstable();
             neighbours.dedup();
             for q in neighbours {
-                consider(self.collapse(v, q));
+                let floor = best.as_ref().map_or(f64::NEG_INFINITY, |b| b.new_min);
+                if let Some(candidate) = self.collapse(v, q, floor) {
+                    best = Some(candidate);
+                }
             }
         }
         best.filter(|b| self.conforms(b))
