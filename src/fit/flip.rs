@@ -1162,3 +1162,27 @@ mod tests {
         assert_eq!(run(2), (one, counts));
     }
 }
+
+#[cfg(test)]
+mod report_tests {
+    use super::*;
+
+    #[test]
+    fn a_quality_outcome_written_before_flips_existed_still_reads() {
+        let json = r#"{"sweeps":3,"relocations":10,"poor_before":5,"poor_after":1,"worst_before":-0.1,"worst_after":0.2}"#;
+        let outcome: QualityOutcome = serde_json::from_str(json).unwrap();
+        assert_eq!(outcome.flips, FlipCounts::default());
+        let counts = FlipCounts {
+            two_three: 1,
+            three_two: 2,
+            edge_removals: 3,
+            boundary: 4,
+            collapses: 5,
+            passes: 6,
+        };
+        assert_eq!(counts.total(), 15);
+        let back: FlipCounts =
+            serde_json::from_str(&serde_json::to_string(&counts).unwrap()).unwrap();
+        assert_eq!(back, counts);
+    }
+}
