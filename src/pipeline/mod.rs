@@ -47,6 +47,52 @@ pub struct MeshOptions {
     /// stage cannot always untangle every cell, and the run then fails rather
     /// than return an inverted cell.
     pub fit: Option<crate::fit::FitOptions>,
+    /// The share of the node budget (in [0, 1]) the surface-feature refinement
+    /// may add between the background and the RoI refinement: leaves where
+    /// Ω_s departs most from a plane are split first (see
+    /// [`crate::octree::surface_refine`]). Absent: 0 (off) without `fit`,
+    /// [`DEFAULT_FITTED_SURFACE_SHARE`] with it.
+    pub surface_share: Option<f64>,
+}
+
+/// The surface-feature refinement's share of the budget when the mesh is
+/// fitted and the request does not say.
+///
+/// Chosen on the cortex with its RoI, every boundary node on its closest
+/// point of Ω_s (what the cells allow, whatever the fitting then untangles):
+/// surface-to-boundary distance at 17k / 50k nodes 4.34% / 4.34% of the
+/// diagonal with share 0, 2.89% / 1.50% with 0.3, 2.54% / 0.93% with 0.5;
+/// the RoI's node share falls from 0.67 / 0.83 to 0.48 / 0.61 with 0.3 and
+/// 0.34 / 0.44 with 0.5. 0.3 keeps most of the RoI's share (the thesis'
+/// 66.8%) and reaches the 2% of issue 4 at 50k nodes.
+pub const DEFAULT_FITTED_SURFACE_SHARE: f64 = 0.3;
+
+impl MeshOptions {
+    /// The surface-feature refinement's share of the budget this run uses.
+    pub fn effective_surface_share(&self) -> f64 {
+        self.surface_share.unwrap_or(if self.fit.is_some() {
+            DEFAULT_FITTED_SURFACE_SHARE
+        } else {
+            0.0
+        })
+    }
+
+    /// Checks the fields that serde's types do not bound (the fitting's own
+    /// options included).
+    pub fn check(&self) -> Result<(), PipelineError> {
+        if let Some(share) = self.surface_share {
+            if !(0.0..=1.0).contains(&share) {
+                return Err(PipelineError::InvalidOption {
+                    field: "surface_share",
+                    message: format!("must be a share of the budget in [0, 1], got {share}"),
+                });
+            }
+        }
+        if let Some(fit) = &self.fit {
+            crate::fit::check_options(fit)?;
+        }
+        Ok(())
+    }
 }
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
@@ -114,6 +160,11 @@ pub enum PipelineError {
     InvalidRoi { index: usize, message: String },
     #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
     BudgetTooSmall { budget: usize, minimum: usize },
+    #[error("invalid option {field}: {message}")]
+    InvalidOption {
+        field: &'static str,
+        message: String,
+    },
     #[error("invalid mesh: {0}")]
     InvalidMesh(String),
     #[error("{0}")]
@@ -135,6 +186,7 @@ impl PipelineError {
             PipelineError::InvalidSurface(_) => "invalid_surface",
             PipelineError::InvalidRoi { .. } => "invalid_roi",
             PipelineError::BudgetTooSmall { .. } => "budget_too_small",
+            PipelineError::InvalidOption { .. } => "invalid_options",
             PipelineError::InvalidMesh(_) => "invalid_mesh",
             PipelineError::Failed(_) => "meshing_failed",
             PipelineError::Cancelled => "cancelled",
