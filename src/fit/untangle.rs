@@ -46,6 +46,9 @@ pub struct QualityOutcome {
     /// expressed on the same scale) before and after.
     pub worst_before: f64,
     pub worst_after: f64,
+    /// The flips of the rounds after the relocation (see [`super::flip`]).
+    #[serde(default)]
+    pub flips: super::flip::FlipCounts,
 }
 
 /// The quality the stage maximises: the scaled Jacobian, and for a
@@ -87,7 +90,12 @@ pub fn improve(
     options: &FitOptions,
     progress: &Progress,
 ) -> Result<QualityOutcome, PipelineError> {
-    improve_releasing(mesh, surface, query, options, progress, &[], 0.0)
+    let mode = RelocationMode {
+        released: &[],
+        leash: 0.0,
+        laplacian_first: true,
+    };
+    relocate_nodes(mesh, surface, query, options, progress, mode)
 }
 
 /// [`improve`], with the boundary nodes marked in `released` moving freely
@@ -105,6 +113,52 @@ pub fn improve_releasing(
     released: &[bool],
     leash: f64,
 ) -> Result<QualityOutcome, PipelineError> {
+    let mode = RelocationMode {
+        released,
+        leash,
+        laplacian_first: true,
+    };
+    relocate_nodes(mesh, surface, query, options, progress, mode)
+}
+
+/// [`improve`] without its Laplacian passes, which do not check quality:
+/// the minimum quality of the mesh never drops, as a round after flips needs.
+pub fn improve_without_laplacian(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<QualityOutcome, PipelineError> {
+    let mode = RelocationMode {
+        released: &[],
+        leash: 0.0,
+        laplacian_first: false,
+    };
+    relocate_nodes(mesh, surface, query, options, progress, mode)
+}
+
+/// Which boundary nodes move freely (and how far), and whether the
+/// Laplacian passes come first.
+struct RelocationMode<'a> {
+    released: &'a [bool],
+    leash: f64,
+    laplacian_first: bool,
+}
+
+fn relocate_nodes(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    mode: RelocationMode,
+) -> Result<QualityOutcome, PipelineError> {
+    let RelocationMode {
+        released,
+        leash,
+        laplacian_first,
+    } = mode;
     mesh.mark_boundary();
     let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
     for face in mesh.boundary_faces() {
@@ -161,7 +215,8 @@ pub fn improve_releasing(
     let inner: Vec<usize> = (0..mesh.points.len())
         .filter(|&v| region[v] && !ctx.on_boundary[v] && !ctx.neighbours[v].is_empty())
         .collect();
-    for _ in 0..LAPLACIAN_PASSES {
+    let passes = if laplacian_first { LAPLACIAN_PASSES } else { 0 };
+    for _ in 0..passes {
         let moved: Vec<Point> = inner
             .par_iter()
             .map(|&v| {
