@@ -700,10 +700,27 @@ pub fn improve_with_flips(
     progress: &Progress,
     first: QualityOutcome,
 ) -> Result<QualityOutcome, PipelineError> {
-    let mut outcome = first;
     if !report::inverted_cells(mesh).is_empty() {
-        return Ok(outcome);
+        return Ok(first);
     }
+    flip_rounds(mesh, surface, query, options, progress, first)
+}
+
+/// The rounds of [`improve_with_flips`] on any mesh, inverted cells
+/// included: a flip that replaces an inverted tetrahedron by positive ones
+/// raises the minimum like any other, and the fitting stage tries this on a
+/// copy of a tangled mesh before releasing nodes from Ω_s or holding them
+/// back (it keeps the copy only if no cell is left inverted, since those
+/// fallbacks need the prepared mesh's connectivity).
+pub fn flip_rounds(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    first: QualityOutcome,
+) -> Result<QualityOutcome, PipelineError> {
+    let mut outcome = first;
     // A round's relocation mends the neighbourhoods of the flips; most of
     // its gain comes in the first sweeps (measured on the cortex), and the
     // stage's time is spent in them.

@@ -263,7 +263,38 @@ pub fn fit_prepared(
         repair_report = Some(repaired);
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
+    let mut untangled_by_flips = false;
     let mut released = Released::default();
+    if !report::inverted_cells(&mesh).is_empty() {
+        // Flips and collapses change the connectivity, which the hold-back
+        // must not see (it returns nodes towards the prepared mesh): tried,
+        // with the release after them, on a copy that is kept only if no
+        // cell is left inverted.
+        let mut trial = mesh.clone();
+        let mut outcome = flip::flip_rounds(
+            &mut trial,
+            surface,
+            query,
+            options,
+            progress,
+            quality.clone(),
+        )?;
+        let mut trial_released = Released::default();
+        if !report::inverted_cells(&trial).is_empty() {
+            let (after, stats) = release_tangles(&mut trial, surface, query, options, progress)?;
+            outcome.sweeps += after.sweeps;
+            outcome.relocations += after.relocations;
+            outcome.poor_after = after.poor_after;
+            outcome.worst_after = after.worst_after;
+            trial_released = stats;
+        }
+        if report::inverted_cells(&trial).is_empty() {
+            mesh = trial;
+            quality = outcome;
+            released = trial_released;
+            untangled_by_flips = true;
+        }
+    }
     if !report::inverted_cells(&mesh).is_empty() {
         let (outcome, stats) = release_tangles(&mut mesh, surface, query, options, progress)?;
         quality = outcome;
@@ -297,6 +328,7 @@ pub fn fit_prepared(
             relaxation: strategy_stats,
             repair: repair_report,
             cleared_inner_nodes,
+            untangled_by_flips,
             released,
             held_back,
             seconds: started.elapsed().as_secs_f64(),

@@ -89,6 +89,10 @@ pub struct FitReport {
     /// Inner nodes moved inwards because the boundary's move left them
     /// outside Ω_s or flush with it.
     pub cleared_inner_nodes: usize,
+    /// Whether flips and collapses undid the tangles the node moves left
+    /// (then nothing was released or held back).
+    #[serde(default)]
+    pub untangled_by_flips: bool,
     /// Boundary nodes of tangles let off Ω_s to untangle them.
     #[serde(default)]
     pub released: super::Released,
@@ -111,6 +115,7 @@ pub(crate) struct Inputs<'a> {
     pub relaxation: Option<RelaxationStats>,
     pub repair: Option<crate::repair::RepairReport>,
     pub cleared_inner_nodes: usize,
+    pub untangled_by_flips: bool,
     pub released: super::Released,
     pub held_back: super::HeldBack,
     pub seconds: f64,
@@ -300,6 +305,7 @@ pub(crate) fn build(
         relaxation: inputs.relaxation,
         repair: inputs.repair,
         cleared_inner_nodes: inputs.cleared_inner_nodes,
+        untangled_by_flips: inputs.untangled_by_flips,
         released: inputs.released,
         held_back: inputs.held_back,
         target_min_scaled_jacobian: options.min_scaled_jacobian,

@@ -309,3 +309,63 @@ fn spread_targets_stay_on_the_surface_and_crowd_less() {
         assert!(c.2 < 1e-9, "target of node {n} off the surface by {}", c.2);
     }
 }
+
+#[test]
+fn released_tangles_untangle_within_the_leash() {
+    // A fitted phantom, then one boundary node pushed along the surface
+    // across its neighbours: its cells invert. Released, they untangle, and
+    // no node goes farther from Ω_s than the leash (0.3 of a mean edge).
+    let shape = testing::folded_phantom(centre(), 1.0);
+    let h = 0.2;
+    let prepared = prepare(testing::lattice_around(&shape, h)).unwrap();
+    let mut mesh = prepared.mesh;
+    let index = Bvh::build(&shape.surface);
+    let options = FitOptions {
+        strategy: FitStrategy::Projection,
+        ..FitOptions::default()
+    };
+    for (n, p) in project_boundary(&mesh, &index).unwrap() {
+        mesh.points[n as usize] = p;
+    }
+    clear_inner_nodes(&mut mesh, &shape.surface, &index);
+    untangle::improve(
+        &mut mesh,
+        &shape.surface,
+        &index,
+        &options,
+        &Progress::silent(),
+    )
+    .unwrap();
+    assert!(report::inverted_cells(&mesh).is_empty());
+    mesh.mark_boundary();
+    let node = mesh.boundary_nodes[mesh.boundary_nodes.len() / 2] as usize;
+    let neighbours = node_neighbours(&mesh);
+    let far = neighbours[node]
+        .iter()
+        .copied()
+        .max_by(|&a, &b| {
+            let d = |w: u32| (mesh.points[w as usize] - mesh.points[node]).norm();
+            d(a).total_cmp(&d(b))
+        })
+        .unwrap();
+    let pushed = mesh.points[node] + (mesh.points[far as usize] - mesh.points[node]) * 1.6;
+    mesh.points[node] = index.closest_point(&pushed).unwrap().0;
+    let tangled = report::inverted_cells(&mesh).len();
+    assert!(tangled > 0, "the push must invert a cell");
+    let (_, released) = release_tangles(
+        &mut mesh,
+        &shape.surface,
+        &index,
+        &options,
+        &Progress::silent(),
+    )
+    .unwrap();
+    eprintln!("{tangled} inverted → released {released:?}");
+    assert!(report::inverted_cells(&mesh).is_empty(), "{released:?}");
+    assert!(released.rings >= 1 && released.boundary_nodes > 0);
+    assert!(released.off_surface <= released.boundary_nodes);
+    for &n in &mesh.boundary_nodes {
+        let d = index.closest_point(&mesh.points[n as usize]).unwrap().2;
+        assert!(d <= 0.3 * 2.0 * h, "node {n} is {d} off the surface");
+    }
+}

@@ -568,33 +568,33 @@ mod tests {
     }
 
     #[test]
-    fn a_boundary_too_coarse_to_fit_releases_a_few_nodes_rather_than_inverting() {
-        // Boundary cells a quarter of the radius: projected, cells stay
-        // inverted after sliding and the repair engine (measured: 40 before
-        // the release existed, which then held regions back towards the
-        // staircase). Released, 25 boundary nodes untangle them; 16 stay
-        // off the sphere, by at most 1.07% of its diagonal (measured).
+    fn a_boundary_too_coarse_to_fit_is_untangled_by_flips_and_stays_on_the_surface() {
+        // Boundary cells a quarter of the radius: projected, 19 cells stay
+        // inverted after sliding and the repair engine (measured; 40 before
+        // the targets were spread). Flips and collapses of the squeezed
+        // inner nodes untangle them all, so nothing leaves the sphere (before
+        // the flips: 16 released nodes stayed off it by up to 1.07% of the
+        // diagonal; before the release, regions were held back).
         let surface = shapes::icosphere(Point::origin(), 1.0, 4);
         let mut req = request(surface, 6_000, true);
         req.options.background_level = Some(3);
         req.options.fit.as_mut().unwrap().strategy = crate::fit::FitStrategy::Projection;
         let out = run_mesh(&req, &Progress::silent()).unwrap();
         let fit = out.report.fit.as_ref().unwrap();
+        assert!(fit.untangled_by_flips, "{fit:?}");
+        assert!(fit.quality_stage.flips.collapses > 0);
         assert_eq!(fit.held_back.nodes, 0, "{:?}", fit.held_back);
-        assert!(fit.released.boundary_nodes > 0, "{:?}", fit.released);
-        assert!(fit.released.off_surface > 0);
-        assert!(fit.released.off_surface <= fit.released.boundary_nodes);
-        assert!(fit.boundary_to_surface.max_relative > crate::fit::RELEASED_TOLERANCE);
+        assert_eq!(fit.released.off_surface, 0, "{:?}", fit.released);
         assert!(
-            fit.boundary_to_surface.max_relative < 0.015,
+            fit.boundary_to_surface.max_relative <= 1e-3,
             "{:?}",
             fit.boundary_to_surface
         );
-        assert!(
-            out.report.warnings.iter().any(|w| w.contains("released")),
-            "{:?}",
-            out.report.warnings
-        );
+        assert!(out
+            .report
+            .warnings
+            .iter()
+            .all(|w| !w.contains("released") && !w.contains("held back")));
         assert_eq!(out.report.invalid_elements, 0);
         check_valid_and_conforming(&out.mesh);
     }
