@@ -575,15 +575,12 @@ fn release_tangles(
             }
             front = next;
         }
-        let before: Vec<(usize, crate::mesh::Point)> = (0..free.len())
-            .filter(|&v| free[v] && boundary[v])
-            .map(|v| (v, mesh.points[v]))
-            .collect();
+        let released_boundary = (0..free.len()).filter(|&v| free[v] && boundary[v]).count();
         outcome =
             untangle::improve_releasing(mesh, surface, query, options, progress, &free, leash)?;
         out.rings = rings;
         out.leash = leash;
-        out.boundary_nodes = out.boundary_nodes.max(before.len());
+        out.boundary_nodes = out.boundary_nodes.max(released_boundary);
     }
     let tolerance = RELEASED_TOLERANCE * report::diagonal(&surface.vertices);
     let off_surface = |mesh: &VolumeMesh| -> Vec<usize> {

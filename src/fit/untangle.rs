@@ -216,6 +216,17 @@ fn relocate_nodes(
         .filter(|&v| region[v] && !ctx.on_boundary[v] && !ctx.neighbours[v].is_empty())
         .collect();
     let passes = if laplacian_first { LAPLACIAN_PASSES } else { 0 };
+    // The passes move only `inner`, so only their cells change.
+    let mut index = vec![usize::MAX; mesh.points.len()];
+    for (k, &v) in inner.iter().enumerate() {
+        index[v] = k;
+    }
+    let mut cells: Vec<u32> = inner
+        .iter()
+        .flat_map(|&v| ctx.node_cells.of(v as u32).iter().copied())
+        .collect();
+    cells.sort_unstable();
+    cells.dedup();
     for _ in 0..passes {
         let moved: Vec<Point> = inner
             .par_iter()
@@ -236,16 +247,6 @@ fn relocate_nodes(
         // say): the nodes of every cell it made inverted, or more inverted,
         // go back, until none is left (each round only returns nodes, so
         // it ends).
-        let mut index = vec![usize::MAX; mesh.points.len()];
-        for (k, &v) in inner.iter().enumerate() {
-            index[v] = k;
-        }
-        let mut cells: Vec<u32> = inner
-            .iter()
-            .flat_map(|&v| ctx.node_cells.of(v as u32).iter().copied())
-            .collect();
-        cells.sort_unstable();
-        cells.dedup();
         loop {
             let broken: Vec<u32> = cells
                 .par_iter()
@@ -270,9 +271,17 @@ fn relocate_nodes(
                 break;
             }
         }
-        quality = compute(mesh);
+        let updated: Vec<f64> = cells
+            .par_iter()
+            .map(|&c| {
+                let cell = &mesh.cells[c as usize];
+                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+            })
+            .collect();
+        for (&c, q) in cells.iter().zip(updated) {
+            quality[c as usize] = q;
+        }
     }
-    quality = compute(mesh);
     let mut best_state = (outcome.poor_before, outcome.worst_before);
     let mut stalled = 0usize;
     // Steps count the classes relocated; 0 = never.
