@@ -514,6 +514,8 @@ async fn a_full_queue_answers_429_with_retry_after() {
     assert_eq!(second.status(), 202, "one slot in the queue");
     let third = submit_curl(&app, &parts()).await;
     assert_eq!(third.headers()["retry-after"], "5");
+    // Answered without reading the upload: the connection is not reused.
+    assert_eq!(third.headers()["connection"], "close");
     expect_problem(third, 429, "queue_full").await;
     let metrics = app
         .client

@@ -201,6 +201,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .fallback(routes::not_found)
         .method_not_allowed_fallback(routes::method_not_allowed)
         .layer(DefaultBodyLimit::max(config.max_upload_bytes))
+        .layer(axum::middleware::from_fn(routes::close_after_unread_bodies))
         .layer(axum::middleware::from_fn_with_state(
             shared.clone(),
             routes::count_responses,

@@ -90,6 +90,32 @@ pub async fn authenticate(
     }
 }
 
+/// Asks the client to close the connection after an error answer to a
+/// request that carried a body. Such answers (401, 413, 415, 429, ...) are
+/// often given before the body is read, and the server then drops the
+/// connection; a client that believed it kept alive would send its next
+/// request into a closed socket (seen in the tests as hyper's
+/// `IncompleteMessage` on the request after a 429). RFC 9112 §9.6: a server
+/// that closes says so with `Connection: close`.
+pub async fn close_after_unread_bodies(request: Request, next: Next) -> Response {
+    let headers = request.headers();
+    let has_body = headers.contains_key(axum::http::header::TRANSFER_ENCODING)
+        || headers
+            .get(axum::http::header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse::<u64>().ok())
+            .is_some_and(|n| n > 0);
+    let mut response = next.run(request).await;
+    let status = response.status();
+    if has_body && (status.is_client_error() || status.is_server_error()) {
+        response.headers_mut().insert(
+            axum::http::header::CONNECTION,
+            axum::http::HeaderValue::from_static("close"),
+        );
+    }
+    response
+}
+
 /// Counts answers by status for `/metrics`.
 pub async fn count_responses(
     State(state): State<AppState>,
