@@ -3,15 +3,15 @@
 //! Run: `cargo bench --bench fit`. Reads `cortex.off` and `cortex_roi.off`
 //! from `$ROIMESH_DATA`, else from the first of `../shared/data`,
 //! `../../shared/data`, `/work/shared/data` that exists, and says so when it
-//! finds none. For each node budget it meshes the cortex with its RoI
-//! (octree, balance, transitions) once, then fits that mesh with each
-//! strategy and prints: time, mean and worst ARC per type, minimum scaled
+//! finds none. For each node budget and strategy it runs the product path
+//! (`run_mesh` with fitting: the octree for a fitted mesh, the budget search,
+//! the fit) and prints: octree and fit time, mean and worst ARC per type, minimum scaled
 //! Jacobian, two-sided Hausdorff distance and volume error over Ω_s, and the
 //! share of nodes inside the RoI after fitting. `ROIMESH_FIT_BUDGETS=3700,17000`
 //! picks the budgets, `ROIMESH_SURFACE_SHARE` the surface-feature refinement's
 //! share of the budget (default: the fitted default; 0 turns it off).
 
-use roimesh::fit::{fit_to_surface, FitOptions, FitReport, FitStrategy};
+use roimesh::fit::{FitOptions, FitReport, FitStrategy};
 use roimesh::mesh::{Point, VolumeMesh};
 use roimesh::pipeline::mesh::run_mesh;
 use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
@@ -52,7 +52,13 @@ fn roi_share(mesh: &VolumeMesh, roi: &TriangleSurface) -> f64 {
     inside as f64 / mesh.points.len() as f64
 }
 
-fn row(strategy: FitStrategy, report: &FitReport, seconds: f64, share: f64) -> String {
+fn row(
+    strategy: FitStrategy,
+    nodes: usize,
+    octree_seconds: f64,
+    report: &FitReport,
+    share: f64,
+) -> String {
     let mut per_type = String::new();
     for k in &report.after {
         per_type.push_str(&format!(
@@ -69,7 +75,8 @@ fn row(strategy: FitStrategy, report: &FitReport, seconds: f64, share: f64) -> S
         .map(|k| k.min_scaled_jacobian)
         .fold(f64::INFINITY, f64::min);
     format!(
-        "| {strategy:?} | {seconds:.2} s | {per_type}| {min_sj:.3} | {:.2}% | {:+.2}% | {:.1}% | {} |",
+        "| {strategy:?} | {nodes} | {octree_seconds:.2} | {:.2} | {per_type}| {min_sj:.3} | {:.2}% | {:+.2}% | {:.1}% | {}",
+        report.seconds,
         100.0 * report.hausdorff_relative,
         100.0 * report.volume_error,
         100.0 * share,
@@ -104,43 +111,49 @@ fn main() {
         .unwrap_or(roimesh::pipeline::DEFAULT_FITTED_SURFACE_SHARE);
     println!("surface-feature refinement share: {surface_share}");
     for budget in budgets {
-        let request = MeshRequest {
-            surface: valid.clone(),
-            rois: vec![RoiSpec::Surface(roi.clone())],
-            node_budget: budget,
-            options: MeshOptions {
-                surface_share: Some(surface_share),
-                ..MeshOptions::default()
-            },
-        };
-        let start = Instant::now();
-        let meshed = run_mesh(&request, &Progress::silent()).expect("meshing the cortex");
-        let mesh_seconds = start.elapsed().as_secs_f64();
         println!(
-            "\nbudget {budget}: octree + balance + transitions {:.2} s, {} nodes, {} cells, RoI node share {:.1}%",
-            mesh_seconds,
-            meshed.mesh.points.len(),
-            meshed.mesh.cells.len(),
-            100.0 * roi_share(&meshed.mesh, &roi)
+            "\nbudget {budget} (the product path: octree for a fitted mesh, budget search, fit)"
         );
-        println!("| strategy | time | mean / worst ARC per type | min scaled Jacobian | Hausdorff / diagonal | volume error | RoI node share | targets met |");
-        println!("|---|---|---|---|---|---|---|---|");
+        println!("| strategy | nodes | octree s | fit s | mean / worst ARC per type | min scaled Jacobian | Hausdorff / diagonal | volume error | RoI node share | targets met | held back (boundary) |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|");
         for strategy in [
             FitStrategy::Projection,
             FitStrategy::DampedProjection,
             FitStrategy::Relaxation,
         ] {
-            let options = FitOptions {
-                strategy,
-                ..FitOptions::default()
+            let request = MeshRequest {
+                surface: valid.clone(),
+                rois: vec![RoiSpec::Surface(roi.clone())],
+                node_budget: budget,
+                options: MeshOptions {
+                    surface_share: Some(surface_share),
+                    fit: Some(FitOptions {
+                        strategy,
+                        ..FitOptions::default()
+                    }),
+                    ..MeshOptions::default()
+                },
             };
             let start = Instant::now();
-            match fit_to_surface(meshed.mesh.clone(), &surface, &options, &Progress::silent()) {
-                Ok((mesh, report)) => {
-                    let seconds = start.elapsed().as_secs_f64();
+            match run_mesh(&request, &Progress::silent()) {
+                Ok(out) => {
+                    let total = start.elapsed().as_secs_f64();
+                    let report = out
+                        .report
+                        .fit
+                        .as_ref()
+                        .expect("a fitted run reports its fit");
                     println!(
-                        "{}",
-                        row(strategy, &report, seconds, roi_share(&mesh, &roi))
+                        "{} | {} ({}) |",
+                        row(
+                            strategy,
+                            out.report.nodes,
+                            total - report.seconds,
+                            report,
+                            roi_share(&out.mesh, &roi)
+                        ),
+                        report.held_back.nodes,
+                        report.held_back.boundary_nodes
                     );
                 }
                 Err(e) => println!("| {strategy:?} | failed: {e} |"),

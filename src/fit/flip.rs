@@ -95,6 +95,9 @@ pub struct FlipCounts {
     /// Inner nodes removed by collapsing one of their edges.
     #[serde(default)]
     pub collapses: usize,
+    /// Boundary slivers removed ([`super::peel`]).
+    #[serde(default)]
+    pub peeled: usize,
     /// Passes over the poor tetrahedra.
     pub passes: usize,
 }
@@ -102,15 +105,21 @@ pub struct FlipCounts {
 impl FlipCounts {
     /// The flips of every kind.
     pub fn total(&self) -> usize {
-        self.two_three + self.three_two + self.edge_removals + self.boundary + self.collapses
+        self.two_three
+            + self.three_two
+            + self.edge_removals
+            + self.boundary
+            + self.collapses
+            + self.peeled
     }
 
-    fn add(&mut self, other: FlipCounts) {
+    pub(crate) fn add(&mut self, other: FlipCounts) {
         self.two_three += other.two_three;
         self.three_two += other.three_two;
         self.edge_removals += other.edge_removals;
         self.boundary += other.boundary;
         self.collapses += other.collapses;
+        self.peeled += other.peeled;
         self.passes += other.passes;
     }
 }
@@ -1195,9 +1204,10 @@ mod report_tests {
             edge_removals: 3,
             boundary: 4,
             collapses: 5,
+            peeled: 7,
             passes: 6,
         };
-        assert_eq!(counts.total(), 15);
+        assert_eq!(counts.total(), 22);
         let back: FlipCounts =
             serde_json::from_str(&serde_json::to_string(&counts).unwrap()).unwrap();
         assert_eq!(back, counts);

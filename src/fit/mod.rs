@@ -15,6 +15,7 @@
 pub mod damped;
 pub mod flip;
 pub mod measure;
+pub mod peel;
 pub mod query;
 pub mod relax;
 pub mod report;
@@ -302,10 +303,27 @@ pub fn fit_prepared(
     }
     let mut held_back = HeldBack::default();
     if !report::inverted_cells(&mesh).is_empty() {
-        held_back = hold_back(&mut mesh, &prepared_points, progress)?;
+        held_back = hold_back(&mut mesh, &prepared_points, options, progress)?;
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
-    let quality = flip::improve_with_flips(&mut mesh, surface, query, options, progress, quality)?;
+    let mut quality =
+        flip::improve_with_flips(&mut mesh, surface, query, options, progress, quality)?;
+    if quality.poor_after > 0 && report::inverted_cells(&mesh).is_empty() {
+        let peeled = peel_slivers(&mut mesh, query, options);
+        if peeled > 0 {
+            let again =
+                untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
+            let mut again =
+                flip::improve_with_flips(&mut mesh, surface, query, options, progress, again)?;
+            again.sweeps += quality.sweeps;
+            again.relocations += quality.relocations;
+            again.poor_before = quality.poor_before;
+            again.worst_before = quality.worst_before;
+            again.flips.add(quality.flips);
+            again.flips.peeled += peeled;
+            quality = again;
+        }
+    }
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
         return Err(PipelineError::Failed(format!(
@@ -338,6 +356,35 @@ pub fn fit_prepared(
     progress.report("fit", 1.0)?;
     Ok((mesh, fit_report))
 }
+
+/// Removes the boundary slivers ([`peel`]) among the nodes on Ω_s and the
+/// nodes left in no cell; returns how many cells went.
+fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOptions) -> usize {
+    mesh.mark_boundary();
+    let boundary = mesh.boundary_mask();
+    let tolerance = ON_SURFACE_TOLERANCE * report::diagonal(&mesh.points);
+    let mut on_surface: Vec<bool> = mesh
+        .points
+        .par_iter()
+        .zip(boundary.par_iter())
+        .map(|(p, &b)| {
+            b && query
+                .closest_point(p)
+                .is_some_and(|c| c.distance <= tolerance)
+        })
+        .collect();
+    let peeled = peel::peel_boundary_slivers(mesh, &mut on_surface, options, &|p| {
+        query.closest_point(p).map(|c| c.point)
+    });
+    if peeled > 0 {
+        mesh.remove_orphan_nodes();
+        mesh.mark_boundary();
+    }
+    peeled
+}
+
+/// A boundary node this close to Ω_s (share of the mesh's diagonal) is on it.
+const ON_SURFACE_TOLERANCE: f64 = 1e-9;
 
 /// Refuses options out of range, naming the field.
 pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
@@ -674,187 +721,166 @@ pub struct HeldBack {
     pub min_fraction_kept: f64,
 }
 
-/// The fractions of their fitted displacement the core of a held-back region
-/// tries, largest first.
-const HOLD_BACK_FRACTIONS: [f64; 6] = [0.8, 0.6, 0.4, 0.2, 0.1, 0.0];
+/// The steps of the walk from the prepared mesh to the fitted one in
+/// [`hold_back`]: every node may stop at any k/HOLD_BACK_STEPS of its move.
+const HOLD_BACK_STEPS: usize = 20;
 
-/// The most rings a held-back region grows by before the whole mesh is held back.
-const HOLD_BACK_MAX_RINGS: usize = 6;
+/// The least quality (as a share of the target scaled Jacobian) a step of
+/// [`hold_back`] may leave a cell with.
+const HOLD_BACK_MIN_QUALITY: f64 = 0.6;
 
 /// The last line of the stage, for cells the quality stage and the repair
 /// engine could not untangle (typically a boundary coarse against the
-/// surface's curvature). One tangle (inverted cells sharing nodes) at a time,
-/// its nodes (the core) and `k` rings of nodes around them return part of
-/// the way to their positions in the (valid) prepared mesh: the core keeps a
-/// fraction `f` of its fitted displacement and ring `i` keeps
-/// `f + (1 − f)·i/(k + 1)`, so the cells around the region change gradually
-/// (or, failing that, every node keeps `f`); the largest `f` that leaves no
-/// cell of the region inverted is taken.
-/// When even `f = 0` is not enough, the region grows by a ring; after
-/// [`HOLD_BACK_MAX_RINGS`] the whole mesh returns, which is the prepared mesh,
-/// valid by construction, so the stage never has to return an inverted cell.
+/// surface's folds). The mesh walks from the prepared positions (valid by
+/// construction) to the fitted ones in [`HOLD_BACK_STEPS`] steps, one node at
+/// a time free to stop: at each step every node not yet arrived takes the
+/// next step of its own straight path; the nodes of a cell that this made
+/// inverted go back to where they were (repeated until no touched cell is
+/// inverted, which ends, at worst with the step undone) and try again at the
+/// next step, when their neighbours may have made room. The mesh stays valid
+/// throughout, and only the nodes whose own cells cannot follow are held
+/// back, each by as little as the steps allow: where a tangle is local the
+/// rest of the fit is kept whole. (An earlier version returned whole
+/// regions, graded by rings, to a common fraction: on the cortex it held
+/// back tens of thousands of nodes for a few hundred inverted cells.)
+///
 /// The price is boundary nodes off Ω_s, which the report counts and the
-/// distance figures show. Deterministic: the same tangles, regions and
-/// fractions whatever the thread count.
+/// distance figures show. Deterministic: the order of the reverts does not
+/// depend on the thread count.
 fn hold_back(
     mesh: &mut VolumeMesh,
     prepared: &[crate::mesh::Point],
+    options: &FitOptions,
     progress: &Progress,
 ) -> Result<HeldBack, PipelineError> {
-    use crate::quality::jacobian::is_inverted;
-    let neighbours = node_neighbours(mesh);
     let node_cells = mesh.node_cells();
     let n = mesh.points.len();
-    let mut out = HeldBack {
-        min_fraction_kept: 1.0,
-        ..HeldBack::default()
-    };
-    let mut held = vec![false; n];
-    let inverted_at = |mesh: &VolumeMesh, c: u32| {
+    let fitted = mesh.points.clone();
+    // A non-finite fitted position (seen from the repair engine) has no
+    // path to walk: such a node stays where the preparation put it.
+    let finite: Vec<bool> = fitted
+        .iter()
+        .map(|p| p.coords.iter().all(|c| c.is_finite()))
+        .collect();
+    let mut steps_taken = vec![0usize; n];
+    for v in 0..n {
+        if fitted[v] == prepared[v] {
+            steps_taken[v] = HOLD_BACK_STEPS;
+        }
+    }
+    mesh.points.copy_from_slice(prepared);
+    // A step may not take a cell below this quality (nor below the quality
+    // it had in the prepared mesh, if that was lower): the quality stage
+    // after the walk cannot lift a cell whose nodes the walk pinned flat.
+    let floor: Vec<f64> = (0..mesh.cells.len())
+        .into_par_iter()
+        .map(|c| {
+            let cell = &mesh.cells[c];
+            let q = untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
+            q.min(HOLD_BACK_MIN_QUALITY * options.min_scaled_jacobian)
+        })
+        .collect();
+    let below_floor = |mesh: &VolumeMesh, c: u32| {
         let cell = &mesh.cells[c as usize];
-        is_inverted(cell.kind, mesh.cell_points(cell).points())
+        untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+            < floor[c as usize]
+            || crate::quality::jacobian::is_inverted(cell.kind, mesh.cell_points(cell).points())
     };
-    loop {
+    let at_step = |v: usize, k: usize| {
+        if k >= HOLD_BACK_STEPS {
+            fitted[v]
+        } else {
+            prepared[v] + (fitted[v] - prepared[v]) * (k as f64 / HOLD_BACK_STEPS as f64)
+        }
+    };
+    if !report::inverted_cells(mesh).is_empty() {
+        return Err(PipelineError::Failed(
+            "surface fitting: the prepared mesh has an inverted cell".into(),
+        ));
+    }
+    // The walk needs as many rounds as steps, plus a few for nodes that
+    // were held up and catch up once their neighbours have moved.
+    for _round in 0..2 * HOLD_BACK_STEPS {
         progress.checkpoint()?;
-        let inverted = report::inverted_cells(mesh);
-        let Some(&seed) = inverted.first() else {
+        let movers: Vec<u32> = (0..n as u32)
+            .filter(|&v| steps_taken[v as usize] < HOLD_BACK_STEPS && finite[v as usize])
+            .collect();
+        if movers.is_empty() {
             break;
-        };
-        // The tangle of the first inverted cell: inverted cells reached
-        // through shared nodes.
-        let mut is_bad = vec![false; mesh.cells.len()];
-        for &c in &inverted {
-            is_bad[c] = true;
         }
-        let mut core_cells = vec![seed as u32];
-        let mut seen_cell = vec![false; mesh.cells.len()];
-        seen_cell[seed] = true;
-        let mut i = 0;
-        while i < core_cells.len() {
-            let c = core_cells[i] as usize;
-            i += 1;
-            for &v in mesh.cells[c].nodes() {
-                for &d in node_cells.of(v) {
-                    if is_bad[d as usize] && !seen_cell[d as usize] {
-                        seen_cell[d as usize] = true;
-                        core_cells.push(d);
-                    }
-                }
-            }
+        let mut moved = vec![false; n];
+        for &v in &movers {
+            let v = v as usize;
+            mesh.points[v] = at_step(v, steps_taken[v] + 1);
+            moved[v] = true;
         }
-        // Ring distance of every node from the core (0 = a node of the tangle).
-        let mut ring = vec![usize::MAX; n];
-        let mut front: Vec<u32> = Vec::new();
-        for &c in &core_cells {
-            for &v in mesh.cells[c as usize].nodes() {
-                if ring[v as usize] == usize::MAX {
-                    ring[v as usize] = 0;
-                    front.push(v);
-                }
+        let mut cells: Vec<u32> = movers
+            .iter()
+            .flat_map(|&v| node_cells.of(v).iter().copied())
+            .collect();
+        cells.sort_unstable();
+        cells.dedup();
+        loop {
+            let bad: Vec<u32> = cells
+                .par_iter()
+                .copied()
+                .filter(|&c| below_floor(mesh, c))
+                .collect();
+            if bad.is_empty() {
+                break;
             }
-        }
-        let mut region = front.clone();
-        let mut accepted = None;
-        for rings in 1..=HOLD_BACK_MAX_RINGS + 1 {
-            let whole = rings > HOLD_BACK_MAX_RINGS;
-            let mut next = Vec::new();
-            for &v in &front {
-                for &w in &neighbours[v as usize] {
-                    if ring[w as usize] == usize::MAX {
-                        ring[w as usize] = rings;
-                        next.push(w);
-                    }
-                }
+            // Undo this step at every moved node of the inverted cells; the
+            // cells they share are the next ones to look at.
+            let mut undone: Vec<u32> = bad
+                .iter()
+                .flat_map(|&c| mesh.cells[c as usize].nodes().iter().copied())
+                .filter(|&v| moved[v as usize])
+                .collect();
+            undone.sort_unstable();
+            undone.dedup();
+            if undone.is_empty() {
+                // Every node of an inverted cell is where the previous,
+                // valid, step left it: cannot happen unless that step was not.
+                return Err(PipelineError::Failed(
+                    "surface fitting: holding back left a cell inverted".into(),
+                ));
             }
-            region.extend(next.iter().copied());
-            front = next;
-            let members: Vec<u32> = if whole {
-                (0..n as u32).collect()
-            } else {
-                region.clone()
-            };
-            // The fitted positions of the nodes this try moves (only theirs:
-            // a copy of the whole mesh per tangle would cost O(nodes) each).
-            let fitted: Vec<crate::mesh::Point> =
-                members.iter().map(|&v| mesh.points[v as usize]).collect();
-            let mut cells: Vec<u32> = members
+            for &v in &undone {
+                let v = v as usize;
+                mesh.points[v] = at_step(v, steps_taken[v]);
+                moved[v] = false;
+            }
+            cells = undone
                 .iter()
                 .flat_map(|&v| node_cells.of(v).iter().copied())
                 .collect();
             cells.sort_unstable();
             cells.dedup();
-            // A try succeeds when the tangle is valid and no cell that was
-            // valid became inverted; the cells of other tangles the region
-            // reaches may stay inverted, their own turn comes.
-            let may_stay_inverted: Vec<bool> = cells
-                .iter()
-                .map(|&c| is_bad[c as usize] && !seen_cell[c as usize])
-                .collect();
-            'fractions: for &fraction in &HOLD_BACK_FRACTIONS {
-                // Graded by ring first (keeps more of the fit), then uniform.
-                for graded in [true, false] {
-                    if graded && whole {
-                        continue;
-                    }
-                    for (&v, &b) in members.iter().zip(&fitted) {
-                        let kept = if graded {
-                            let r = ring[v as usize] as f64;
-                            fraction + (1.0 - fraction) * r / (rings as f64 + 1.0)
-                        } else {
-                            fraction
-                        };
-                        let a = prepared[v as usize];
-                        // A non-finite fitted position (seen from the repair
-                        // engine) has no share to keep: (NaN − a)·0 is NaN.
-                        let finite = b.coords.iter().all(|c| c.is_finite());
-                        mesh.points[v as usize] = if kept == 0.0 || !finite {
-                            a
-                        } else {
-                            a + (b - a) * kept
-                        };
-                    }
-                    if !cells
-                        .par_iter()
-                        .zip(&may_stay_inverted)
-                        .any(|(&c, &may)| !may && inverted_at(mesh, c))
-                    {
-                        // Held back are the nodes that moved: the region's
-                        // rim may hold nodes with nothing to return.
-                        let moved: Vec<u32> = members
-                            .iter()
-                            .zip(&fitted)
-                            .filter(|&(&v, &b)| mesh.points[v as usize] != b)
-                            .map(|(&v, _)| v)
-                            .collect();
-                        accepted = Some((fraction, moved));
-                        break 'fractions;
-                    }
-                }
-            }
-            if accepted.is_some() {
-                break;
-            }
-            for (&v, &b) in members.iter().zip(&fitted) {
-                mesh.points[v as usize] = b;
+        }
+        let mut advanced = 0;
+        for &v in &movers {
+            if moved[v as usize] {
+                steps_taken[v as usize] += 1;
+                advanced += 1;
             }
         }
-        let Some((fraction, members)) = accepted else {
-            // Every node at its prepared position and still inverted: the
-            // preparation itself made an inverted cell (a bug, not the input).
-            return Err(PipelineError::Failed(
-                "surface fitting: the prepared mesh has an inverted cell".into(),
-            ));
-        };
-        out.min_fraction_kept = out.min_fraction_kept.min(fraction);
-        for v in members {
-            held[v as usize] = true;
+        if advanced == 0 {
+            break;
         }
     }
     mesh.mark_boundary();
     let boundary = mesh.boundary_mask();
-    out.nodes = held.iter().filter(|&&h| h).count();
-    out.boundary_nodes = (0..n).filter(|&v| held[v] && boundary[v]).count();
-    Ok(out)
+    let held: Vec<usize> = (0..n)
+        .filter(|&v| steps_taken[v] < HOLD_BACK_STEPS || !finite[v])
+        .collect();
+    Ok(HeldBack {
+        nodes: held.len(),
+        boundary_nodes: held.iter().filter(|&&v| boundary[v]).count(),
+        min_fraction_kept: held
+            .iter()
+            .map(|&v| steps_taken[v] as f64 / HOLD_BACK_STEPS as f64)
+            .fold(1.0, f64::min),
+    })
 }
 
 /// Inner nodes all of whose cells are RoI cells.

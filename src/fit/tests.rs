@@ -258,7 +258,13 @@ fn hold_back_returns_a_tangle_towards_the_valid_mesh() {
         .expect("a second inner node");
     mesh.points[other] -= Vector3::new(0.0, 0.0, 1.4);
     assert!(!report::inverted_cells(&mesh).is_empty());
-    let held = hold_back(&mut mesh, &valid, &Progress::silent()).unwrap();
+    let held = hold_back(
+        &mut mesh,
+        &valid,
+        &FitOptions::default(),
+        &Progress::silent(),
+    )
+    .unwrap();
     assert!(report::inverted_cells(&mesh).is_empty());
     assert!(held.nodes > 0);
     assert!(

@@ -109,6 +109,25 @@ fn box_beyond_a_face(slabs: &[(V3, f64, f64)], origin: &V3, magnitude: f64, b: &
     })
 }
 
+/// Which template cells of surface leaves leave the mesh.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RemovalRule {
+    /// Cells that meet no triangle of Ω_s and whose centroid is outside Ω
+    /// (the thesis' rule: the mesh covers Ω, its boundary lies outside).
+    Untouched,
+    /// Cells whose centroid is outside Ω, whether they meet Ω_s or not, for a
+    /// mesh that will be fitted: its boundary then straddles Ω_s instead of
+    /// enclosing it, so no kept cell is a thin shell outside Ω that the
+    /// projection flattens (a cell barely touching Ω_s has its outer nodes
+    /// land next to its inner ones).
+    CentroidOutside,
+}
+
+fn centroid_outside(pts: &[Point], surface: &Bvh) -> bool {
+    let centroid = pts.iter().fold(V3::zeros(), |a, q| a + q.coords) / pts.len() as f64;
+    !surface.contains(&Point::from(centroid))
+}
+
 fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
     let mut bx = Aabb::empty();
     for q in pts {
@@ -127,8 +146,7 @@ fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
     ) {
         return false;
     }
-    let centroid = pts.iter().fold(V3::zeros(), |a, q| a + q.coords) / pts.len() as f64;
-    !surface.contains(&Point::from(centroid))
+    centroid_outside(pts, surface)
 }
 
 fn face_key(cell: &Cell, f: &[usize]) -> u128 {
@@ -237,23 +255,29 @@ pub fn remove_outside_cells(
     assembled: &mut Assembled,
     finalized: &Finalized,
     surface: &Bvh,
+    rule: RemovalRule,
     progress: &Progress,
 ) -> Result<usize, Cancelled> {
     progress.report("removal", 0.0)?;
     let mesh = &assembled.mesh;
-    // A leaf without hanging nodes is one hexahedron, which meets Ω_s like its leaf.
+    // A leaf without hanging nodes is one hexahedron, which meets Ω_s like its
+    // leaf: under the thesis' rule it is never outside.
     let candidate = |c: usize| {
         let leaf = assembled.cell_leaf[c] as usize;
         finalized.leaves[leaf].1.class == Class::Surface
             && !finalized.restored[leaf]
-            && finalized.patterns[leaf] != 0
+            && (rule == RemovalRule::CentroidOutside || finalized.patterns[leaf] != 0)
     };
     let outside: Vec<bool> = (0..mesh.cells.len())
         .into_par_iter()
         .map(|c| {
             candidate(c) && {
                 let cell = &mesh.cells[c];
-                cell_outside(cell.kind, mesh.cell_points(cell).points(), surface)
+                let pts = mesh.cell_points(cell);
+                match rule {
+                    RemovalRule::Untouched => cell_outside(cell.kind, pts.points(), surface),
+                    RemovalRule::CentroidOutside => centroid_outside(pts.points(), surface),
+                }
             }
         })
         .collect();

@@ -5,7 +5,7 @@
 use super::assemble::{assemble, uses_centre, Assembled};
 use super::lattice::{LatticePoint, LATTICE};
 use super::refine::refine;
-use super::removal::{convex_cell_meets_triangle, remove_outside_cells};
+use super::removal::{convex_cell_meets_triangle, remove_outside_cells, RemovalRule};
 use super::test_shapes;
 use super::tree::Domain;
 use super::Lattice;
@@ -35,8 +35,14 @@ fn mesh(surface: &TriangleSurface, rois: &[RoiSpec], budget: usize) -> (Assemble
     let refined = refine(&domain, budget, None, 0.0, &uses_centre, &progress).unwrap();
     let mut assembled = assemble(&domain.lattice, &refined.finalized, &progress).unwrap();
     assert_eq!(assembled.mesh.points.len(), refined.node_count);
-    let removed =
-        remove_outside_cells(&mut assembled, &refined.finalized, &bvh, &progress).unwrap();
+    let removed = remove_outside_cells(
+        &mut assembled,
+        &refined.finalized,
+        &bvh,
+        RemovalRule::Untouched,
+        &progress,
+    )
+    .unwrap();
     assert!(assembled.mesh.points.len() <= refined.node_count);
     // Removal never drops a node unless it drops a cell.
     assert!(removed > 0 || assembled.mesh.points.len() == refined.node_count);

@@ -5,7 +5,7 @@ use super::{MeshRequest, Outcome, PipelineError, Progress};
 use crate::mesh::{CellKind, Region};
 use crate::octree::assemble::{assemble, uses_centre};
 use crate::octree::refine::{refine, StageFigures};
-use crate::octree::removal::remove_outside_cells;
+use crate::octree::removal::{remove_outside_cells, RemovalRule};
 use crate::octree::{Domain, Lattice};
 use crate::quality::report::{QualityReport, TypeReport};
 use crate::roi::Roi;
@@ -125,6 +125,7 @@ fn octree_mesh(
     budget: usize,
     background: Option<u8>,
     surface_share: f64,
+    removal: RemovalRule,
     progress: &Progress,
 ) -> Result<OctreeMesh, PipelineError> {
     let refined = refine(
@@ -165,7 +166,13 @@ fn octree_mesh(
         seconds: start.elapsed().as_secs_f64(),
     });
     let start = Instant::now();
-    let removed_cells = remove_outside_cells(&mut assembled, &finalized, domain.surface, progress)?;
+    let removed_cells = remove_outside_cells(
+        &mut assembled,
+        &finalized,
+        domain.surface,
+        removal,
+        progress,
+    )?;
     let mesh = assembled.mesh;
     stages.push(StageReport {
         name: "removal".into(),
@@ -256,7 +263,14 @@ pub fn run_mesh(
 
     let (octree, prepared, attempts) = match &request.options.fit {
         None => (
-            octree_mesh(&domain, budget, background, surface_share, progress)?,
+            octree_mesh(
+                &domain,
+                budget,
+                background,
+                surface_share,
+                RemovalRule::Untouched,
+                progress,
+            )?,
             None,
             1,
         ),
@@ -397,30 +411,42 @@ fn fit_budget(
     let mut attempts = 0;
     while attempts < MAX_FIT_BUDGET_TRIALS {
         attempts += 1;
-        let mut octree =
-            match octree_mesh(domain, octree_budget, background, surface_share, progress) {
-                Ok(o) => o,
-                Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
-                    if best.is_some() {
-                        break;
-                    }
-                    // Below the coarsest octree mesh: that one is the last to try;
-                    // if it does not keep the budget once prepared, its prepared
-                    // count is the minimum a user must ask for.
-                    let mut coarsest =
-                        octree_mesh(domain, minimum, background, surface_share, progress)?;
-                    let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
-                    if prepared.nodes() <= budget {
-                        best = Some((coarsest, prepared, std::time::Duration::ZERO));
-                        break;
-                    }
-                    return Err(PipelineError::BudgetTooSmall {
-                        budget,
-                        minimum: prepared.nodes(),
-                    });
+        let mut octree = match octree_mesh(
+            domain,
+            octree_budget,
+            background,
+            surface_share,
+            RemovalRule::CentroidOutside,
+            progress,
+        ) {
+            Ok(o) => o,
+            Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
+                if best.is_some() {
+                    break;
                 }
-                Err(e) => return Err(e),
-            };
+                // Below the coarsest octree mesh: that one is the last to try;
+                // if it does not keep the budget once prepared, its prepared
+                // count is the minimum a user must ask for.
+                let mut coarsest = octree_mesh(
+                    domain,
+                    minimum,
+                    background,
+                    surface_share,
+                    RemovalRule::CentroidOutside,
+                    progress,
+                )?;
+                let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
+                if prepared.nodes() <= budget {
+                    best = Some((coarsest, prepared, std::time::Duration::ZERO));
+                    break;
+                }
+                return Err(PipelineError::BudgetTooSmall {
+                    budget,
+                    minimum: prepared.nodes(),
+                });
+            }
+            Err(e) => return Err(e),
+        };
         let prepare_start = Instant::now();
         let octree_nodes = octree.mesh.points.len();
         // The preparation takes the mesh; the kept `OctreeMesh` carries the rest.
@@ -446,7 +472,9 @@ fn fit_budget(
             // Nodes added scale with the boundary, roughly with the mesh: aim
             // at the budget by the ratio, a little low to land inside it.
             (None, Some(hi)) => ((hi as f64 * budget as f64 / total as f64) * 0.98) as usize,
-            (Some(lo), None) => ((lo as f64 * budget as f64 / total as f64) as usize).min(budget),
+            // Not capped at the budget: the removal of cells whose centroid
+            // is outside Ω can take more nodes than the split adds.
+            (Some(lo), None) => (lo as f64 * budget as f64 / total as f64) as usize,
             (None, None) => unreachable!("every attempt either fits or overshoots"),
         };
         let settled = match (fits, overshoots) {
@@ -568,13 +596,13 @@ mod tests {
     }
 
     #[test]
-    fn a_boundary_too_coarse_to_fit_is_untangled_by_flips_and_stays_on_the_surface() {
-        // Boundary cells a quarter of the radius: projected, 19 cells stay
-        // inverted after sliding and the repair engine (measured; 40 before
-        // the targets were spread). Flips and collapses of the squeezed
-        // inner nodes untangle them all, so nothing leaves the sphere (before
-        // the flips: 16 released nodes stayed off it by up to 1.07% of the
-        // diagonal; before the release, regions were held back).
+    fn a_boundary_too_coarse_to_fit_is_untangled_by_flips_with_few_nodes_off_the_surface() {
+        // Boundary cells a quarter of the radius, projected. With the thesis'
+        // removal rule (the boundary enclosing Ω) flips and collapses alone
+        // untangled it; with cells whose centroid is outside removed (the
+        // boundary straddling Ω_s, which halves the cortex's Hausdorff
+        // distance) 8 of ~2,000 boundary nodes are released, by up to 0.89%
+        // of the diagonal, volume −1.75% (measured). Nothing is held back.
         let surface = shapes::icosphere(Point::origin(), 1.0, 4);
         let mut req = request(surface, 6_000, true);
         req.options.background_level = Some(3);
@@ -584,17 +612,19 @@ mod tests {
         assert!(fit.untangled_by_flips, "{fit:?}");
         assert!(fit.quality_stage.flips.collapses > 0);
         assert_eq!(fit.held_back.nodes, 0, "{:?}", fit.held_back);
-        assert_eq!(fit.released.off_surface, 0, "{:?}", fit.released);
+        assert!(fit.released.off_surface <= 12, "{:?}", fit.released);
         assert!(
-            fit.boundary_to_surface.max_relative <= 1e-3,
+            fit.boundary_to_surface.max_relative <= 0.01,
             "{:?}",
             fit.boundary_to_surface
         );
-        assert!(out
-            .report
-            .warnings
-            .iter()
-            .all(|w| !w.contains("released") && !w.contains("held back")));
+        assert!(
+            fit.boundary_to_surface.mean_relative <= 2e-4,
+            "{:?}",
+            fit.boundary_to_surface
+        );
+        assert!(fit.volume_error.abs() <= 0.025, "{}", fit.volume_error);
+        assert!(out.report.warnings.iter().all(|w| !w.contains("held back")));
         assert_eq!(out.report.invalid_elements, 0);
         check_valid_and_conforming(&out.mesh);
     }
@@ -771,12 +801,18 @@ mod tests {
             );
             fit
         };
-        // Measured: 3.41% of the diagonal without the stage, 1.91% with it
-        // (volume +0.73% / −0.05%), nothing held back in either.
+        // Measured: 1.55% of the diagonal without the stage, 1.18% with it
+        // (volume −0.44% / −0.47%), nothing held back in either (3.41% and
+        // 1.91% when the boundary enclosed Ω instead of straddling Ω_s).
         let without = fitted(0.0);
         let with = fitted(0.3);
         assert!(
-            with.hausdorff_relative < 0.75 * without.hausdorff_relative,
+            with.hausdorff_relative <= 0.013,
+            "{}",
+            with.hausdorff_relative
+        );
+        assert!(
+            with.hausdorff_relative < 0.8 * without.hausdorff_relative,
             "{} vs {}",
             with.hausdorff_relative,
             without.hausdorff_relative
