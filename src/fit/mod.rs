@@ -384,7 +384,7 @@ fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOp
 }
 
 /// A boundary node this close to Ω_s (share of the mesh's diagonal) is on it.
-const ON_SURFACE_TOLERANCE: f64 = 1e-9;
+const ON_SURFACE_TOLERANCE: f64 = 1e-4;
 
 /// Refuses options out of range, naming the field.
 pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {

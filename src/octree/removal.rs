@@ -249,6 +249,108 @@ fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
     bad
 }
 
+/// Nodes of removed cells around which the kept cells' boundary faces do
+/// not form one fan (their link edges one cycle): two sheets of the
+/// boundary touching at a node, which the edge test cannot see. Needed when
+/// the removal takes whole leaves' worth of cells (the fitted rule), where
+/// the leaf-level repair of [`super::finalize`] no longer holds.
+fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u32> {
+    let mut near = vec![false; node_count];
+    for (c, _) in cells.iter().zip(keep).filter(|(_, &k)| !k) {
+        for &n in c.nodes() {
+            near[n as usize] = true;
+        }
+    }
+    let near = &near;
+    // Faces with a near node, from the kept cells that have one: every cell
+    // sharing such a face has that node too, so the counts are exact.
+    let mut faces: Vec<(u128, [u32; 4], u8)> = cells
+        .par_iter()
+        .zip(keep.par_iter())
+        .filter(|(c, &k)| k && c.nodes().iter().any(|&n| near[n as usize]))
+        .flat_map_iter(|(c, _)| {
+            c.kind.faces().iter().filter_map(move |f| {
+                let mut ordered = [u32::MAX; 4];
+                for (slot, &l) in ordered.iter_mut().zip(f.iter()) {
+                    *slot = c.nodes()[l];
+                }
+                ordered[..f.len()]
+                    .iter()
+                    .any(|&n| near[n as usize])
+                    .then(|| (face_key(c, f), ordered, f.len() as u8))
+            })
+        })
+        .collect();
+    faces.par_sort_unstable_by_key(|f| f.0);
+    // Link edges (node, a, b) of the boundary faces at their near nodes.
+    let mut link: Vec<(u32, u32, u32)> = Vec::new();
+    let mut i = 0;
+    while i < faces.len() {
+        let mut j = i + 1;
+        while j < faces.len() && faces[j].0 == faces[i].0 {
+            j += 1;
+        }
+        if j - i == 1 {
+            let (_, ordered, len) = faces[i];
+            let len = len as usize;
+            for k in 0..len {
+                let v = ordered[k];
+                if !near[v as usize] {
+                    continue;
+                }
+                // The face's cycle without v: len − 2 edges.
+                for s in 1..len - 1 {
+                    let a = ordered[(k + s) % len];
+                    let b = ordered[(k + s + 1) % len];
+                    link.push((v, a.min(b), a.max(b)));
+                }
+            }
+        }
+        i = j;
+    }
+    link.par_sort_unstable();
+    let mut bad = Vec::new();
+    let mut i = 0;
+    while i < link.len() {
+        let mut j = i + 1;
+        while j < link.len() && link[j].0 == link[i].0 {
+            j += 1;
+        }
+        if !is_one_cycle(&link[i..j]) {
+            bad.push(link[i].0);
+        }
+        i = j;
+    }
+    bad
+}
+
+/// Do the edges (the first field is ignored) form one cycle?
+fn is_one_cycle(edges: &[(u32, u32, u32)]) -> bool {
+    let mut ends: Vec<u32> = edges.iter().flat_map(|e| [e.1, e.2]).collect();
+    ends.sort_unstable();
+    // Every vertex in exactly two edges…
+    if ends.len() < 6
+        || ends.chunks(2).any(|c| c[0] != c[1])
+        || ends.windows(3).any(|w| w[0] == w[2])
+    {
+        return false;
+    }
+    // …and all of them reached from the first by walking.
+    let mut remaining: Vec<(u32, u32)> = edges.iter().map(|e| (e.1, e.2)).collect();
+    let (start, mut current) = remaining.swap_remove(0);
+    while current != start {
+        let Some(i) = remaining
+            .iter()
+            .position(|&(a, b)| a == current || b == current)
+        else {
+            return false;
+        };
+        let (a, b) = remaining.swap_remove(i);
+        current = if a == current { b } else { a };
+    }
+    remaining.is_empty()
+}
+
 /// Removes the cells entirely outside Ω where the boundary stays a closed
 /// 2-manifold; returns how many were removed.
 pub fn remove_outside_cells(
@@ -264,9 +366,18 @@ pub fn remove_outside_cells(
     // leaf: under the thesis' rule it is never outside.
     let candidate = |c: usize| {
         let leaf = assembled.cell_leaf[c] as usize;
-        finalized.leaves[leaf].1.class == Class::Surface
-            && !finalized.restored[leaf]
-            && (rule == RemovalRule::CentroidOutside || finalized.patterns[leaf] != 0)
+        match rule {
+            RemovalRule::Untouched => {
+                finalized.leaves[leaf].1.class == Class::Surface
+                    && !finalized.restored[leaf]
+                    && finalized.patterns[leaf] != 0
+            }
+            // Leaves put back outside Ω for a manifold boundary too: their
+            // cells stand off Ω_s by up to a leaf (20 mm on the cortex at
+            // 17k nodes), where the fit cannot bring them; the cell-level
+            // repair below keeps the boundary manifold instead.
+            RemovalRule::CentroidOutside => finalized.leaves[leaf].1.class != Class::Inside,
+        }
     };
     let outside: Vec<bool> = (0..mesh.cells.len())
         .into_par_iter()
@@ -291,7 +402,12 @@ pub fn remove_outside_cells(
     loop {
         progress.checkpoint()?;
         let bad: Vec<u64> = bad_boundary_edges(&mesh.cells, &keep, mesh.points.len());
-        if bad.is_empty() {
+        let bad_nodes: Vec<u32> = if bad.is_empty() && rule == RemovalRule::CentroidOutside {
+            bad_boundary_nodes(&mesh.cells, &keep, mesh.points.len())
+        } else {
+            Vec::new()
+        };
+        if bad.is_empty() && bad_nodes.is_empty() {
             break;
         }
         let restore: Vec<usize> = (0..mesh.cells.len())
@@ -303,7 +419,10 @@ pub fn remove_outside_cells(
                     let (a, b) = (cell.nodes()[e[0]], cell.nodes()[e[1]]);
                     let key = (u64::from(a.min(b)) << 32) | u64::from(a.max(b));
                     bad.binary_search(&key).is_ok()
-                })
+                }) || cell
+                    .nodes()
+                    .iter()
+                    .any(|n| bad_nodes.binary_search(n).is_ok())
             })
             .collect();
         if restore.is_empty() {
@@ -361,6 +480,50 @@ mod tests {
         // Touching the face plane x + y + z = 1 from outside: never pruned.
         let touching = Aabb::new(V3::new(1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0), V3::repeat(0.9));
         assert!(!box_beyond_a_face(&slabs[..n], &origin, 1.0, &touching));
+    }
+
+    /// Unit cubes at integer corners, nodes numbered as they first appear.
+    fn cubes(corners: &[[u32; 3]]) -> Vec<Cell> {
+        let mut ids: std::collections::HashMap<[u32; 3], u32> = Default::default();
+        corners
+            .iter()
+            .map(|&[x, y, z]| {
+                let local = [
+                    [0, 0, 0],
+                    [1, 0, 0],
+                    [1, 1, 0],
+                    [0, 1, 0],
+                    [0, 0, 1],
+                    [1, 0, 1],
+                    [1, 1, 1],
+                    [0, 1, 1],
+                ];
+                let nodes: Vec<u32> = local
+                    .iter()
+                    .map(|d| {
+                        let key = [x + d[0], y + d[1], z + d[2]];
+                        let next = ids.len() as u32;
+                        *ids.entry(key).or_insert(next)
+                    })
+                    .collect();
+                Cell::new(CellKind::Hexahedron, &nodes).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn two_cubes_left_touching_at_a_corner_are_a_bad_node_one_cube_is_not() {
+        // A and B share only the corner (1,1,1) once C (sharing a face with
+        // A and an edge with B) is removed; D is removed too.
+        let cells = cubes(&[[0, 0, 0], [1, 1, 1], [1, 0, 0], [1, 1, 0]]);
+        let corner = cells[0].nodes()[6];
+        assert_eq!(cells[1].nodes()[0], corner);
+        let nodes = 1 + cells.iter().flat_map(|c| c.nodes()).max().copied().unwrap() as usize;
+        let bad = bad_boundary_nodes(&cells, &[true, true, false, false], nodes);
+        assert!(bad.contains(&corner), "{bad:?}");
+        // A single cube left: every node's boundary faces are one fan.
+        let single = bad_boundary_nodes(&cells, &[true, false, false, false], nodes);
+        assert!(single.is_empty(), "{single:?}");
     }
 
     proptest::proptest! {
