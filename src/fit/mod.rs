@@ -248,6 +248,29 @@ pub fn fit_prepared(
     );
     let mut repair_report = None;
     let mut quality = quality;
+    let mut untangled_by_flips = false;
+    let mut released = Released::default();
+    // Flips and collapses change the connectivity, which the hold-back must
+    // not see (it walks from the prepared mesh): they are tried on a copy,
+    // kept only if no cell is left inverted. First on their own, since they
+    // are cheap and untangle most meshes (the cortex at 3.7k–50k nodes);
+    // then, after the repair engine, with the release after them.
+    if !report::inverted_cells(&mesh).is_empty() {
+        let mut trial = mesh.clone();
+        let outcome = flip::flip_rounds(
+            &mut trial,
+            surface,
+            query,
+            options,
+            progress,
+            quality.clone(),
+        )?;
+        if report::inverted_cells(&trial).is_empty() {
+            mesh = trial;
+            quality = outcome;
+            untangled_by_flips = true;
+        }
+    }
     if !report::inverted_cells(&mesh).is_empty() {
         // The repair engine (thesis algorithm 2 with region growth) as a second
         // line: it may move more nodes, boundary nodes sliding on the mesh
@@ -264,13 +287,7 @@ pub fn fit_prepared(
         repair_report = Some(repaired);
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
-    let mut untangled_by_flips = false;
-    let mut released = Released::default();
     if !report::inverted_cells(&mesh).is_empty() {
-        // Flips and collapses change the connectivity, which the hold-back
-        // must not see (it returns nodes towards the prepared mesh): tried,
-        // with the release after them, on a copy that is kept only if no
-        // cell is left inverted.
         let mut trial = mesh.clone();
         let mut outcome = flip::flip_rounds(
             &mut trial,
@@ -308,9 +325,16 @@ pub fn fit_prepared(
     }
     let mut quality =
         flip::improve_with_flips(&mut mesh, surface, query, options, progress, quality)?;
-    if quality.poor_after > 0 && report::inverted_cells(&mesh).is_empty() {
+    // Relocation and flips after a peel can make the next sliver peelable.
+    for _ in 0..PEEL_ROUNDS {
+        if quality.poor_after == 0 || !report::inverted_cells(&mesh).is_empty() {
+            break;
+        }
         let peeled = peel_slivers(&mut mesh, query, options);
-        if peeled > 0 {
+        if peeled == 0 {
+            break;
+        }
+        {
             let again =
                 untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
             let mut again =
@@ -382,6 +406,9 @@ fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOp
     }
     peeled
 }
+
+/// The most rounds of peeling, relocation and flips at the end of the stage.
+const PEEL_ROUNDS: usize = 3;
 
 /// A boundary node this close to Ω_s (share of the mesh's diagonal) is on it.
 const ON_SURFACE_TOLERANCE: f64 = 1e-4;

@@ -224,9 +224,6 @@ pub fn peel_boundary_slivers(
                 if !manifold {
                     continue;
                 }
-                let Some(target) = project(&mesh.points[d as usize]) else {
-                    continue;
-                };
                 let worst = group
                     .iter()
                     .map(|&c| {
@@ -234,22 +231,51 @@ pub fn peel_boundary_slivers(
                         cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
                     })
                     .fold(f64::INFINITY, f64::min);
+                // Where on Ω_s the node goes: its closest point, or (often
+                // better for the cells it keeps) the surface point nearest
+                // the centre of its new boundary fan, or halfway between.
                 let old = mesh.points[d as usize];
-                mesh.points[d as usize] = target;
-                let better = node_cells.of(d).iter().all(|&c| {
-                    let c = c as usize;
-                    if group.contains(&c) {
-                        return true;
+                let ring: Vec<u32> = new
+                    .iter()
+                    .flat_map(|f| f.iter().copied())
+                    .filter(|&v| v != d)
+                    .collect();
+                let centre = ring.iter().fold(nalgebra::Vector3::zeros(), |a, &v| {
+                    a + mesh.points[v as usize].coords
+                }) / ring.len().max(1) as f64;
+                let closest = project(&old);
+                let fan_centre = project(&Point::from(centre));
+                let halfway = match (closest, fan_centre) {
+                    (Some(a), Some(b)) => project(&nalgebra::center(&a, &b)),
+                    _ => None,
+                };
+                let mut best: Option<(f64, Point)> = None;
+                for target in [closest, fan_centre, halfway].into_iter().flatten() {
+                    mesh.points[d as usize] = target;
+                    let mut least = f64::INFINITY;
+                    for &c in node_cells.of(d) {
+                        let c = c as usize;
+                        if group.contains(&c) {
+                            continue;
+                        }
+                        let cell = &mesh.cells[c];
+                        let pts = mesh.cell_points(cell);
+                        let q = if crate::quality::jacobian::is_inverted(cell.kind, pts.points()) {
+                            f64::NEG_INFINITY
+                        } else {
+                            cell_quality(cell.kind, pts.points(), options)
+                        };
+                        least = least.min(q);
                     }
-                    let cell = &mesh.cells[c];
-                    let pts = mesh.cell_points(cell);
-                    !crate::quality::jacobian::is_inverted(cell.kind, pts.points())
-                        && cell_quality(cell.kind, pts.points(), options) > worst
-                });
-                if !better {
+                    if least > worst && best.is_none_or(|(b, _)| least > b) {
+                        best = Some((least, target));
+                    }
+                }
+                let Some((_, target)) = best else {
                     mesh.points[d as usize] = old;
                     continue;
-                }
+                };
+                mesh.points[d as usize] = target;
                 for &c in &group {
                     remove[c] = true;
                 }

@@ -596,13 +596,13 @@ mod tests {
     }
 
     #[test]
-    fn a_boundary_too_coarse_to_fit_is_untangled_by_flips_with_few_nodes_off_the_surface() {
-        // Boundary cells a quarter of the radius, projected. With the thesis'
-        // removal rule (the boundary enclosing Ω) flips and collapses alone
-        // untangled it; with cells whose centroid is outside removed (the
-        // boundary straddling Ω_s, which halves the cortex's Hausdorff
-        // distance) 8 of ~2,000 boundary nodes are released, by up to 0.89%
-        // of the diagonal, volume −1.75% (measured). Nothing is held back.
+    fn a_boundary_too_coarse_to_fit_is_untangled_by_flips_and_stays_on_the_surface() {
+        // Boundary cells a quarter of the radius, projected. Flips and
+        // collapses of the squeezed inner nodes untangle it before the repair
+        // engine is needed, so nothing leaves the sphere (measured: min
+        // scaled Jacobian 0.250, volume −1.78%). When the repair engine ran
+        // first, its sliding on the mesh boundary left 8 nodes to be
+        // released by up to 0.89% of the diagonal.
         let surface = shapes::icosphere(Point::origin(), 1.0, 4);
         let mut req = request(surface, 6_000, true);
         req.options.background_level = Some(3);
@@ -610,19 +610,21 @@ mod tests {
         let out = run_mesh(&req, &Progress::silent()).unwrap();
         let fit = out.report.fit.as_ref().unwrap();
         assert!(fit.untangled_by_flips, "{fit:?}");
+        assert!(fit.repair.is_none(), "the flips came first and were enough");
         assert!(fit.quality_stage.flips.collapses > 0);
         assert_eq!(fit.held_back.nodes, 0, "{:?}", fit.held_back);
-        assert!(fit.released.off_surface <= 12, "{:?}", fit.released);
+        assert_eq!(fit.released.off_surface, 0, "{:?}", fit.released);
         assert!(
-            fit.boundary_to_surface.max_relative <= 0.01,
+            fit.boundary_to_surface.max_relative <= 1e-9,
             "{:?}",
             fit.boundary_to_surface
         );
-        assert!(
-            fit.boundary_to_surface.mean_relative <= 2e-4,
-            "{:?}",
-            fit.boundary_to_surface
-        );
+        let min_sj = fit
+            .after
+            .iter()
+            .map(|k| k.min_scaled_jacobian)
+            .fold(f64::INFINITY, f64::min);
+        assert!(min_sj >= 0.2, "{min_sj}");
         assert!(fit.volume_error.abs() <= 0.025, "{}", fit.volume_error);
         assert!(out.report.warnings.iter().all(|w| !w.contains("held back")));
         assert_eq!(out.report.invalid_elements, 0);
