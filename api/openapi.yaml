@@ -585,7 +585,7 @@ components:
         strategy:
           type: string
           enum: [relaxation, projection, damped_projection]
-          default: relaxation
+          default: projection
           description: >-
             relaxation: algorithm 3 (linear elastic tetrahedra, boundary driven in steps);
             projection: boundary nodes to their closest point (figure 3.22); damped_projection:

@@ -42,14 +42,17 @@ use std::time::Instant;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FitStrategy {
-    /// Boundary nodes jump to their closest point; inner nodes stay (figure 3.22).
+    /// Boundary nodes jump to their closest point; inner nodes stay (figure
+    /// 3.22). The default: on the cortex (fit bench, 3.7k–50k nodes) the
+    /// quality stage ends it at least as well as after the other two — min
+    /// scaled Jacobian 0.250 at 3.7k and 17k where relaxation ends at 0.183
+    /// at 17k — with the smallest Hausdorff distance at 17k and 50k, in a
+    /// half to a quarter of relaxation's time. (Relaxation leaves the
+    /// quality stage fewer inverted cells, but the flips mend those cheaply.)
+    #[default]
     Projection,
     /// Algorithm 3: boundary nodes driven in steps, inner nodes relaxed by a
-    /// linear elastic model whose degrading elements are stiffened. The
-    /// default: measured, it leaves the quality stage the least to repair
-    /// (no inverted cell on the test sphere where the other two leave
-    /// thousands) and ends with the best minimum scaled Jacobian.
-    #[default]
+    /// linear elastic model whose degrading elements are stiffened.
     Relaxation,
     /// 5.2.2: projection, with each ring of inner nodes following a fraction
     /// of the mean displacement of the ring outside it.

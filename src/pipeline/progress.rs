@@ -74,6 +74,8 @@ impl Progress {
     /// Reports that `stage` is `fraction` (0..=1) done, then checks for cancellation.
     pub fn report(&self, stage: &str, fraction: f64) -> Result<(), Cancelled> {
         if let Some(cb) = &self.callback {
+            // NaN (a 0/0 of an empty stage) would serialise as null.
+            let fraction = if fraction.is_nan() { 0.0 } else { fraction };
             cb(stage, fraction.clamp(0.0, 1.0));
         }
         self.checkpoint()

@@ -587,9 +587,12 @@ async fn job_events(
     let rx = state.events.subscribe();
     let record = load_job(&state, &tenant, id).await?;
     let mut first = vec![record_status_event(&record)];
+    // A job that is running but has not reported a stage yet has no
+    // progress to show: a progress event always names its stage.
     if let Some(p) = (record.status == JobStatus::Running)
         .then(|| state.live_progress(id))
         .flatten()
+        .filter(|p| p.stage.is_some())
     {
         first.push(to_sse(&JobEvent {
             id,
