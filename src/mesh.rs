@@ -220,6 +220,34 @@ impl Cell {
     }
 }
 
+/// Do the (undirected) edges form one closed cycle?
+fn is_one_cycle(edges: &[(u32, u32)]) -> bool {
+    if edges.len() < 3 {
+        return false;
+    }
+    let mut degree: HashMap<u32, u32> = HashMap::new();
+    for &(a, b) in edges {
+        *degree.entry(a).or_default() += 1;
+        *degree.entry(b).or_default() += 1;
+    }
+    if degree.values().any(|&d| d != 2) {
+        return false;
+    }
+    let mut remaining = edges.to_vec();
+    let (start, mut current) = remaining.swap_remove(0);
+    while current != start {
+        let Some(i) = remaining
+            .iter()
+            .position(|&(a, b)| a == current || b == current)
+        else {
+            return false;
+        };
+        let (a, b) = remaining.swap_remove(i);
+        current = if a == current { b } else { a };
+    }
+    remaining.is_empty()
+}
+
 /// A face key independent of orientation and starting node: its sorted node ids.
 pub type FaceKey = ([u32; 4], u8);
 
@@ -351,6 +379,26 @@ impl VolumeMesh {
             }
         }
         edge_uses.values().filter(|&&u| u != 2).count()
+    }
+
+    /// Boundary nodes whose boundary faces do not form one fan (two sheets
+    /// of the boundary meeting at the node, which the edge count cannot
+    /// see): 0 when the boundary is a 2-manifold at its vertices too.
+    pub fn non_manifold_boundary_nodes(&self) -> usize {
+        // The link of a node: per boundary face through it, the face's cycle
+        // without the node (one edge for a triangle, two for a quad).
+        let mut link: HashMap<u32, Vec<(u32, u32)>> = HashMap::new();
+        for f in self.boundary_faces() {
+            let n = f.len();
+            for k in 0..n {
+                for s in 1..n - 1 {
+                    link.entry(f[k])
+                        .or_default()
+                        .push((f[(k + s) % n], f[(k + s + 1) % n]));
+                }
+            }
+        }
+        link.values().filter(|edges| !is_one_cycle(edges)).count()
     }
 
     /// Recomputes `boundary_nodes` and every cell's `on_boundary` tag from the faces used once.
@@ -518,6 +566,28 @@ mod tests {
             ],
             vec![Cell::hex([0, 1, 2, 3, 4, 5, 6, 7])],
         )
+    }
+
+    #[test]
+    fn two_tetrahedra_sharing_only_a_corner_make_one_non_manifold_node() {
+        let p = Point::new;
+        let points = vec![
+            p(0.0, 0.0, 0.0),
+            p(1.0, 0.0, 0.0),
+            p(0.0, 1.0, 0.0),
+            p(0.0, 0.0, 1.0),
+            p(-1.0, 0.0, 0.0),
+            p(0.0, -1.0, 0.0),
+            p(0.0, 0.0, -1.0),
+        ];
+        let one = VolumeMesh::new(points.clone(), vec![Cell::tet([0, 1, 2, 3])]);
+        assert_eq!(one.non_manifold_boundary_nodes(), 0);
+        let two = VolumeMesh::new(
+            points,
+            vec![Cell::tet([0, 1, 2, 3]), Cell::tet([0, 4, 6, 5])],
+        );
+        assert_eq!(two.non_manifold_boundary_edges(), 0);
+        assert_eq!(two.non_manifold_boundary_nodes(), 1);
     }
 
     #[test]

@@ -71,6 +71,11 @@ fn fit_and_check(
         0,
         "the boundary is not closed 2-manifold"
     );
+    assert_eq!(
+        mesh.non_manifold_boundary_nodes(),
+        0,
+        "boundary sheets meet at a node"
+    );
     // No inverted cell by corner det J, scaled Jacobian and ARC targets.
     for cell in &mesh.cells {
         let cp = mesh.cell_points(cell);

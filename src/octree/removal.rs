@@ -251,9 +251,10 @@ fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
 
 /// Nodes of removed cells around which the kept cells' boundary faces do
 /// not form one fan (their link edges one cycle): two sheets of the
-/// boundary touching at a node, which the edge test cannot see. Needed when
-/// the removal takes whole leaves' worth of cells (the fitted rule), where
-/// the leaf-level repair of [`super::finalize`] no longer holds.
+/// boundary touching at a node, which the edge test cannot see. The
+/// leaf-level repair of [`super::finalize`] does not cover removals of
+/// template cells inside a leaf (measured: one such node on a folded sphere
+/// under the thesis' rule), nor whole leaves' worth of cells (the fitted rule).
 fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u32> {
     let mut near = vec![false; node_count];
     for (c, _) in cells.iter().zip(keep).filter(|(_, &k)| !k) {
@@ -402,7 +403,7 @@ pub fn remove_outside_cells(
     loop {
         progress.checkpoint()?;
         let bad: Vec<u64> = bad_boundary_edges(&mesh.cells, &keep, mesh.points.len());
-        let bad_nodes: Vec<u32> = if bad.is_empty() && rule == RemovalRule::CentroidOutside {
+        let bad_nodes: Vec<u32> = if bad.is_empty() {
             bad_boundary_nodes(&mesh.cells, &keep, mesh.points.len())
         } else {
             Vec::new()

@@ -536,6 +536,11 @@ mod tests {
             0,
             "boundary not closed 2-manifold"
         );
+        assert_eq!(
+            mesh.non_manifold_boundary_nodes(),
+            0,
+            "boundary sheets meet at a node"
+        );
         for cell in &mesh.cells {
             let cp = mesh.cell_points(cell);
             assert!(corner_determinants(cell.kind, cp.points()).min() > 0.0);

@@ -42,10 +42,9 @@ pub struct MeshOptions {
     /// The surface fitting after the transitions (thesis 3.3.7, issue 4):
     /// `{}` for the defaults. Absent or `null`: not fitted, the octree mesh as
     /// the templates leave it (its boundary a staircase around Ω_s). Not yet
-    /// the default: on boundaries coarse against the surface's curvature
-    /// (measured: boundary cells a quarter of a sphere's radius) the quality
-    /// stage cannot always untangle every cell, and the run then fails rather
-    /// than return an inverted cell.
+    /// the default: it costs seconds to tens of seconds (the cortex at 50k
+    /// nodes: about 15 s, where the octree takes 2 s), and turning it on
+    /// changes what an existing request without `fit` returns.
     pub fit: Option<crate::fit::FitOptions>,
     /// The share of the node budget (in [0, 1]) the surface-feature refinement
     /// may add between the background and the RoI refinement: leaves where
