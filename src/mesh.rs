@@ -220,8 +220,9 @@ impl Cell {
     }
 }
 
-/// Do the (undirected) edges form one closed cycle?
-fn is_one_cycle(edges: &[(u32, u32)]) -> bool {
+/// Do the (undirected) edges form one closed cycle? (A node's boundary faces
+/// form one fan when their link edges do.)
+pub(crate) fn is_one_cycle(edges: &[(u32, u32)]) -> bool {
     if edges.len() < 3 {
         return false;
     }

@@ -259,16 +259,9 @@ pub fn fit_prepared(
     // are cheap and untangle most meshes (the cortex at 3.7k–50k nodes);
     // then, after the repair engine, with the release after them.
     if !report::inverted_cells(&mesh).is_empty() {
-        let mut trial = mesh.clone();
-        let outcome = flip::flip_rounds(
-            &mut trial,
-            surface,
-            query,
-            options,
-            progress,
-            quality.clone(),
-        )?;
-        if report::inverted_cells(&trial).is_empty() {
+        if let Some((trial, outcome, _)) =
+            flip_trial(&mesh, surface, query, options, progress, &quality, false)?
+        {
             mesh = trial;
             quality = outcome;
             untangled_by_flips = true;
@@ -291,25 +284,9 @@ pub fn fit_prepared(
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
     if !report::inverted_cells(&mesh).is_empty() {
-        let mut trial = mesh.clone();
-        let mut outcome = flip::flip_rounds(
-            &mut trial,
-            surface,
-            query,
-            options,
-            progress,
-            quality.clone(),
-        )?;
-        let mut trial_released = Released::default();
-        if !report::inverted_cells(&trial).is_empty() {
-            let (after, stats) = release_tangles(&mut trial, surface, query, options, progress)?;
-            outcome.sweeps += after.sweeps;
-            outcome.relocations += after.relocations;
-            outcome.poor_after = after.poor_after;
-            outcome.worst_after = after.worst_after;
-            trial_released = stats;
-        }
-        if report::inverted_cells(&trial).is_empty() {
+        if let Some((trial, outcome, trial_released)) =
+            flip_trial(&mesh, surface, query, options, progress, &quality, true)?
+        {
             mesh = trial;
             quality = outcome;
             released = trial_released;
@@ -382,6 +359,41 @@ pub fn fit_prepared(
     );
     progress.report("fit", 1.0)?;
     Ok((mesh, fit_report))
+}
+
+/// Flips and collapses on a copy of a tangled mesh, with the release of
+/// [`release_tangles`] after them when `release` says so: the copy, its
+/// quality and what was released, if no cell of it is left inverted.
+fn flip_trial(
+    mesh: &VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    quality: &untangle::QualityOutcome,
+    release: bool,
+) -> Result<Option<(VolumeMesh, untangle::QualityOutcome, Released)>, PipelineError> {
+    let mut trial = mesh.clone();
+    let mut outcome = flip::flip_rounds(
+        &mut trial,
+        surface,
+        query,
+        options,
+        progress,
+        quality.clone(),
+    )?;
+    let mut released = Released::default();
+    if release && !report::inverted_cells(&trial).is_empty() {
+        let (after, stats) = release_tangles(&mut trial, surface, query, options, progress)?;
+        outcome.sweeps += after.sweeps;
+        outcome.relocations += after.relocations;
+        outcome.poor_after = after.poor_after;
+        outcome.worst_after = after.worst_after;
+        released = stats;
+    }
+    Ok(report::inverted_cells(&trial)
+        .is_empty()
+        .then_some((trial, outcome, released)))
 }
 
 /// Removes the boundary slivers ([`peel`]) among the nodes on Ω_s and the

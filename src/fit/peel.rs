@@ -54,49 +54,15 @@ fn triangle_uses(mesh: &VolumeMesh) -> HashMap<[u32; 3], u32> {
 /// Is the set of boundary triangles around `node` one closed fan (its link
 /// edges one cycle), or empty (the node no longer on the boundary)?
 fn single_fan(node: u32, faces: &[[u32; 3]]) -> bool {
-    if faces.is_empty() {
-        return true;
-    }
-    let mut link: Vec<[u32; 2]> = faces
+    let link: Vec<(u32, u32)> = faces
         .iter()
         .filter(|f| f.contains(&node))
         .map(|f| {
-            let mut e = [0u32; 2];
-            let mut k = 0;
-            for &v in f {
-                if v != node {
-                    e[k] = v;
-                    k += 1;
-                }
-            }
-            e
+            let mut others = f.iter().copied().filter(|&v| v != node);
+            (others.next().unwrap_or(node), others.next().unwrap_or(node))
         })
         .collect();
-    if link.len() < 3 {
-        return false;
-    }
-    // Walk the cycle from the first edge; every link vertex must have degree 2.
-    let mut degree: HashMap<u32, u32> = HashMap::new();
-    for e in &link {
-        *degree.entry(e[0]).or_insert(0) += 1;
-        *degree.entry(e[1]).or_insert(0) += 1;
-    }
-    if degree.values().any(|&d| d != 2) {
-        return false;
-    }
-    let start = link[0][0];
-    let mut current = link[0][1];
-    link.swap_remove(0);
-    let mut steps = 1;
-    while current != start {
-        let Some(i) = link.iter().position(|e| e.contains(&current)) else {
-            return false;
-        };
-        let e = link.swap_remove(i);
-        current = if e[0] == current { e[1] } else { e[0] };
-        steps += 1;
-    }
-    link.is_empty() && steps >= 3
+    link.is_empty() || crate::mesh::is_one_cycle(&link)
 }
 
 /// Removes the boundary slivers of the module comment; returns how many.

@@ -317,39 +317,13 @@ fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
         while j < link.len() && link[j].0 == link[i].0 {
             j += 1;
         }
-        if !is_one_cycle(&link[i..j]) {
+        let edges: Vec<(u32, u32)> = link[i..j].iter().map(|e| (e.1, e.2)).collect();
+        if !crate::mesh::is_one_cycle(&edges) {
             bad.push(link[i].0);
         }
         i = j;
     }
     bad
-}
-
-/// Do the edges (the first field is ignored) form one cycle?
-fn is_one_cycle(edges: &[(u32, u32, u32)]) -> bool {
-    let mut ends: Vec<u32> = edges.iter().flat_map(|e| [e.1, e.2]).collect();
-    ends.sort_unstable();
-    // Every vertex in exactly two edges…
-    if ends.len() < 6
-        || ends.chunks(2).any(|c| c[0] != c[1])
-        || ends.windows(3).any(|w| w[0] == w[2])
-    {
-        return false;
-    }
-    // …and all of them reached from the first by walking.
-    let mut remaining: Vec<(u32, u32)> = edges.iter().map(|e| (e.1, e.2)).collect();
-    let (start, mut current) = remaining.swap_remove(0);
-    while current != start {
-        let Some(i) = remaining
-            .iter()
-            .position(|&(a, b)| a == current || b == current)
-        else {
-            return false;
-        };
-        let (a, b) = remaining.swap_remove(i);
-        current = if a == current { b } else { a };
-    }
-    remaining.is_empty()
 }
 
 /// Removes the cells entirely outside Ω where the boundary stays a closed
