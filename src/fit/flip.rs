@@ -29,7 +29,12 @@
 //!   link condition: for a node squeezed between boundary sheets, where a
 //!   part of Ω is thinner than the cells and every cell of the node is flat.
 //!   It removes a node (the mesh is renumbered), so the fitted mesh can have
-//!   fewer nodes than the prepared one, never more.
+//!   fewer nodes than the prepared one, never more;
+//! - the same collapse of a boundary node onto a boundary neighbour along a
+//!   boundary edge, where every boundary triangle it changes keeps its
+//!   orientation within [`MAX_BOUNDARY_FOLD_DEGREES`] (so the boundary, whose
+//!   remaining nodes are on Ω_s, still follows Ω_s): for a flat tetrahedron
+//!   lying along Ω_s with one boundary face.
 //!
 //! A flip is taken only when every new tetrahedron is positively oriented and
 //! the minimum `cell_quality` of the new tetrahedra is strictly above that of
@@ -379,7 +384,9 @@ impl<'a> Workspace<'a> {
     /// A candidate only when its minimum beats `floor` too (the best one so
     /// far): most collapses fail on their first cells, so they stop there.
     fn collapse(&self, p: u32, q: u32, floor: f64) -> Option<Candidate> {
-        if self.on_boundary[p as usize] {
+        if self.on_boundary[p as usize]
+            && !(self.boundary_flips && self.boundary_collapse_keeps_the_surface(p, q))
+        {
             return None;
         }
         let star = &self.node_cells[p as usize];
@@ -434,6 +441,48 @@ impl<'a> Workspace<'a> {
             added,
             new_min,
         })
+    }
+
+    /// For a boundary node `p` collapsing onto `q`: (p, q) is a boundary
+    /// edge, and every boundary triangle of p that does not hold q keeps its
+    /// orientation within [`MAX_BOUNDARY_FOLD_DEGREES`] once p becomes q, so
+    /// the boundary, whose nodes stay on Ω_s, still lies along it. For the
+    /// flat sliver along Ω_s with one boundary face, whose fourth node is a
+    /// boundary node beside it: nothing else removes it (measured on the
+    /// cortex at 50k nodes).
+    fn boundary_collapse_keeps_the_surface(&self, p: u32, q: u32) -> bool {
+        if !self.on_boundary[q as usize] {
+            return false;
+        }
+        let mut along_edge = false;
+        for &c in &self.node_cells[p as usize] {
+            let cell = &self.cells[c as usize];
+            if cell.kind != CellKind::Tetrahedron {
+                return false;
+            }
+            let t = tet_nodes(cell);
+            for face in FACE_AWAY_FROM {
+                let f = face.map(|i| t[i]);
+                if !f.contains(&p) || self.cells_with(&f).len() != 1 {
+                    continue;
+                }
+                if f.contains(&q) {
+                    along_edge = true;
+                    continue;
+                }
+                let normal = |f: [u32; 3]| {
+                    let [a, b, c] = f.map(|n| self.points[n as usize]);
+                    (b - a).cross(&(c - a))
+                };
+                let old = normal(f);
+                let new = normal(f.map(|n| if n == p { q } else { n }));
+                let (lo, ln) = (old.norm(), new.norm());
+                if lo <= 0.0 || ln <= 0.0 || old.dot(&new) < self.min_fold_cosine * lo * ln {
+                    return false;
+                }
+            }
+        }
+        along_edge
     }
 
     /// No face of the new tetrahedra is used more than twice once they
@@ -597,7 +646,7 @@ impl<'a> Workspace<'a> {
             consider(self.edge_removal(t[i], t[j]));
         }
         for &v in &t {
-            if self.on_boundary[v as usize] {
+            if self.on_boundary[v as usize] && !self.boundary_flips {
                 continue;
             }
             let mut neighbours: Vec<u32> = self.node_cells[v as usize]
@@ -1125,11 +1174,50 @@ mod tests {
         assert_eq!(mesh.boundary_nodes, vec![0, 1, 2, 3]);
     }
 
+    #[test]
+    fn a_boundary_node_next_to_another_on_a_flat_face_collapses_onto_it() {
+        // The boundary triangle (a, b, c) split at a node p just beside a,
+        // coned to an apex below: two flat cells at p that neither relocation
+        // (p must stay on the face) nor a 2-2 flip (its triangles exist)
+        // removes. Collapsing p onto a leaves the one good tetrahedron.
+        let points = vec![
+            p(0., 0., 0.),
+            p(1., 0., 0.),
+            p(0., 1., 0.),
+            p(0.02, 0.03, 0.),
+            p(0.3, 0.3, -0.8),
+        ];
+        let (a, b, c, q, e) = (0u32, 1, 2, 3, 4);
+        let mut cells = Vec::new();
+        for t in [[a, b, q, e], [b, c, q, e], [c, a, q, e]] {
+            let pts = t.map(|n| points[n as usize]);
+            let positive = crate::fit::measure::tet_volume(&pts) > 0.0;
+            cells.push(Cell::tet(if positive {
+                t
+            } else {
+                [t[1], t[0], t[2], t[3]]
+            }));
+        }
+        let mut mesh = VolumeMesh::new(points, cells);
+        mesh.mark_boundary();
+        assert_valid(&mesh);
+        let before = min_quality(&mesh, &options());
+        let volume_before = volume(&mesh);
+        let counts = flip(&mut mesh, &options());
+        assert_eq!(counts.collapses, 1, "{counts:?}");
+        assert_eq!(mesh.points.len(), 4, "the boundary node beside a is gone");
+        assert_eq!(mesh.cells.len(), 1);
+        assert_valid(&mesh);
+        assert!((volume(&mesh) - volume_before).abs() < 1e-12);
+        assert!(min_quality(&mesh, &options()) > before + 0.1);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(48))]
 
         /// Flips never lower the minimum quality, keep the mesh conforming and
-        /// its volume, and leave every cell that is not a tetrahedron alone.
+        /// its volume, leave every cell that is not a tetrahedron alone and
+        /// put no boundary node anywhere new.
         #[test]
         fn flips_never_lower_the_minimum_and_keep_the_mesh_conforming(
             split_mask in proptest::collection::vec(proptest::bool::weighted(0.7), 18),
@@ -1148,7 +1236,11 @@ mod tests {
             prop_assert!(min_quality(&mesh, &options) >= before);
             prop_assert!((volume(&mesh) - volume_before).abs() < 1e-9 * volume_before);
             prop_assert_eq!(others_before, other_cells(&mesh));
-            prop_assert_eq!(boundary_before, boundary_points(&mesh));
+            // Boundary nodes stay where they were; a boundary collapse may
+            // take one away (within a flat face of the block: the volume
+            // above holds), never add one.
+            let boundary_after = boundary_points(&mesh);
+            prop_assert!(boundary_after.iter().all(|p| boundary_before.binary_search(p).is_ok()));
         }
     }
 
