@@ -637,6 +637,36 @@ mod tests {
     }
 
     #[test]
+    fn a_plate_thinner_than_the_cells_keeps_its_cells_when_fitted() {
+        // 0.12 thick against background cells of 0.25 (level 3 over a box 2
+        // wide): under the fitted removal rule a cell stays only if its
+        // centroid is inside, so a part thinner than the cells relies on the
+        // finer RoI and surface cells and the manifold repair to keep cells.
+        // Measured: 2,395 nodes, volume −4.1%, surface to boundary 3.2% of
+        // the diagonal (the sharp rim, which closest-point fitting rounds);
+        // at level 4 with 8,000 nodes −1.1% and 2.2%.
+        let surface =
+            shapes::box_surface(Point::new(-1.0, -1.0, -0.06), Point::new(1.0, 1.0, 0.06));
+        let mut req = request(surface, 4_000, true);
+        req.options.background_level = Some(3);
+        let out = run_mesh(&req, &Progress::silent()).unwrap();
+        let fit = out.report.fit.as_ref().unwrap();
+        eprintln!(
+            "thin plate: {} nodes, Hausdorff {:.3}% (surface to boundary {:.3}%), volume {:+.3}%, held {:?}, released {:?}",
+            out.report.nodes,
+            100.0 * fit.hausdorff_relative,
+            100.0 * fit.surface_to_boundary.max_relative,
+            100.0 * fit.volume_error,
+            fit.held_back,
+            fit.released
+        );
+        check_valid_and_conforming(&out.mesh);
+        assert!(fit.volume_error.abs() <= 0.05, "{}", fit.volume_error);
+        assert!(fit.hausdorff_relative <= 0.04, "{}", fit.hausdorff_relative);
+        assert_eq!(fit.held_back.nodes, 0);
+    }
+
+    #[test]
     fn skipping_the_fit_returns_the_octree_mesh() {
         let surface = shapes::icosphere(Point::origin(), 1.0, 3);
         let out = run_mesh(&request(surface, 3_000, false), &Progress::silent()).unwrap();
