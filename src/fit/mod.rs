@@ -314,19 +314,17 @@ pub fn fit_prepared(
         if peeled == 0 {
             break;
         }
-        {
-            let again =
-                untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
-            let mut again =
-                flip::improve_with_flips(&mut mesh, surface, query, options, progress, again)?;
-            again.sweeps += quality.sweeps;
-            again.relocations += quality.relocations;
-            again.poor_before = quality.poor_before;
-            again.worst_before = quality.worst_before;
-            again.flips.add(quality.flips);
-            again.flips.peeled += peeled;
-            quality = again;
-        }
+        let again =
+            untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
+        let mut again =
+            flip::improve_with_flips(&mut mesh, surface, query, options, progress, again)?;
+        again.sweeps += quality.sweeps;
+        again.relocations += quality.relocations;
+        again.poor_before = quality.poor_before;
+        again.worst_before = quality.worst_before;
+        again.flips.add(quality.flips);
+        again.flips.peeled += peeled;
+        quality = again;
     }
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {

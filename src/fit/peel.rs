@@ -293,8 +293,9 @@ mod tests {
     use super::*;
     use crate::mesh::Cell;
 
-    /// Two tetrahedra on a square base: a flat sliver on top of a good
-    /// tetrahedron. The sliver's two upper faces are boundary faces.
+    /// A nearly flat square split into two tetrahedra coned to an apex
+    /// below, with the sliver on the square's four corners on top: the
+    /// sliver's two upper faces are boundary faces.
     #[test]
     fn a_flat_boundary_sliver_is_peeled_and_the_boundary_stays_closed() {
         let p = Point::new;
