@@ -605,6 +605,14 @@ components:
           minimum: 1
           default: 64
           description: Relaxation, the cap on an element's stiffness as a multiple of the initial one.
+        relaxation_rings:
+          type: integer
+          minimum: 0
+          maximum: 1000
+          default: 4
+          description: >-
+            Relaxation, the rings of inner nodes behind the boundary that the mechanical model
+            relaxes; deeper nodes hold still. 0 relaxes every inner node (the thesis' model).
         damping:
           type: number
           minimum: 0

@@ -12,6 +12,8 @@
 //! first-order cells; Abaqus C3D8/C3D6/C3D4 agree as well) into this one.
 
 use nalgebra::Point3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -260,6 +262,53 @@ pub fn face_key(nodes: &[u32]) -> FaceKey {
     (key, nodes.len() as u8)
 }
 
+/// Every face of a mesh as a packed key (its sorted node ids, unused slots
+/// `u32::MAX`), sorted: a face is on the boundary iff its key occurs once.
+/// A parallel sort of 128-bit keys instead of a hash map of tuples: the
+/// boundary is marked after every change of the fitting stage's
+/// connectivity, and a map was the largest single cost of the mesher and of
+/// that stage at 150k cells.
+struct FaceIndex {
+    keys: Vec<u128>,
+}
+
+impl FaceIndex {
+    fn new(mesh: &VolumeMesh) -> FaceIndex {
+        let mut keys: Vec<u128> = mesh
+            .cells
+            .par_iter()
+            .flat_map_iter(|cell| {
+                cell.kind
+                    .faces()
+                    .iter()
+                    .map(move |f| packed_face_key(cell, f))
+            })
+            .collect();
+        keys.par_sort_unstable();
+        FaceIndex { keys }
+    }
+
+    /// Whether face `f` (local node indices) of `cell` is used by no other cell.
+    #[inline]
+    fn used_once(&self, cell: &Cell, f: &[usize]) -> bool {
+        let key = packed_face_key(cell, f);
+        let i = self.keys.partition_point(|&k| k < key);
+        self.keys.get(i + 1) != Some(&key)
+    }
+}
+
+#[inline]
+fn packed_face_key(cell: &Cell, f: &[usize]) -> u128 {
+    let mut k = [u32::MAX; 4];
+    for (slot, &l) in k.iter_mut().zip(f.iter()) {
+        *slot = cell.nodes()[l];
+    }
+    k[..f.len()].sort_unstable();
+    k.iter()
+        .enumerate()
+        .fold(0u128, |acc, (i, &n)| acc | (u128::from(n) << (32 * i)))
+}
+
 /// A mixed-element volume mesh.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct VolumeMesh {
@@ -340,8 +389,9 @@ impl VolumeMesh {
 
     /// Every face of every cell with the number of cells that share it.
     /// Faces used once are on the boundary; a conforming mesh uses no face more than twice.
-    pub fn face_use(&self) -> HashMap<FaceKey, u32> {
-        let mut uses: HashMap<FaceKey, u32> = HashMap::with_capacity(self.cells.len() * 4);
+    pub fn face_use(&self) -> FxHashMap<FaceKey, u32> {
+        let mut uses: FxHashMap<FaceKey, u32> =
+            FxHashMap::with_capacity_and_hasher(self.cells.len() * 4, Default::default());
         let mut buf = [0u32; 4];
         for cell in &self.cells {
             for face in cell.kind.faces() {
@@ -354,25 +404,26 @@ impl VolumeMesh {
         uses
     }
 
-    /// The boundary faces (used by one cell), oriented outwards, as global node ids.
+    /// The boundary faces (used by one cell), oriented outwards, as global node ids, in cell order.
     pub fn boundary_faces(&self) -> Vec<Vec<u32>> {
-        let uses = self.face_use();
-        let mut out = Vec::new();
-        for cell in &self.cells {
-            for face in cell.kind.faces() {
-                let ids: Vec<u32> = face.iter().map(|&l| cell.nodes()[l]).collect();
-                if uses[&face_key(&ids)] == 1 {
-                    out.push(ids);
-                }
-            }
-        }
-        out
+        let faces = FaceIndex::new(self);
+        self.cells
+            .par_iter()
+            .flat_map_iter(|cell| {
+                let faces = &faces;
+                cell.kind
+                    .faces()
+                    .iter()
+                    .filter(move |f| faces.used_once(cell, f))
+                    .map(move |f| f.iter().map(|&l| cell.nodes()[l]).collect())
+            })
+            .collect()
     }
 
     /// Boundary edges not shared by exactly two boundary faces: 0 when the
     /// boundary is a closed 2-manifold (as a conforming mesh of a solid needs).
     pub fn non_manifold_boundary_edges(&self) -> usize {
-        let mut edge_uses: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut edge_uses: FxHashMap<(u32, u32), u32> = FxHashMap::default();
         for f in self.boundary_faces() {
             for i in 0..f.len() {
                 let (a, b) = (f[i], f[(i + 1) % f.len()]);
@@ -388,7 +439,7 @@ impl VolumeMesh {
     pub fn non_manifold_boundary_nodes(&self) -> usize {
         // The link of a node: per boundary face through it, the face's cycle
         // without the node (one edge for a triangle, two for a quad).
-        let mut link: HashMap<u32, Vec<(u32, u32)>> = HashMap::new();
+        let mut link: FxHashMap<u32, Vec<(u32, u32)>> = FxHashMap::default();
         for f in self.boundary_faces() {
             let n = f.len();
             for k in 0..n {
@@ -404,23 +455,27 @@ impl VolumeMesh {
 
     /// Recomputes `boundary_nodes` and every cell's `on_boundary` tag from the faces used once.
     pub fn mark_boundary(&mut self) {
-        let uses = self.face_use();
+        let faces = FaceIndex::new(self);
+        let flags: Vec<bool> = self
+            .cells
+            .par_iter()
+            .map(|cell| cell.kind.faces().iter().any(|f| faces.used_once(cell, f)))
+            .collect();
         let mut is_boundary = vec![false; self.points.len()];
-        let mut buf = [0u32; 4];
-        for cell in &mut self.cells {
-            let mut touches = false;
-            for face in cell.kind.faces() {
-                for (b, &l) in buf.iter_mut().zip(face.iter()) {
-                    *b = cell.nodes()[l];
-                }
-                if uses[&face_key(&buf[..face.len()])] == 1 {
-                    touches = true;
-                    for &n in &buf[..face.len()] {
-                        is_boundary[n as usize] = true;
+        for (cell, &b) in self.cells.iter().zip(&flags) {
+            if b {
+                for f in cell.kind.faces() {
+                    if faces.used_once(cell, f) {
+                        for &l in f.iter() {
+                            is_boundary[cell.nodes()[l] as usize] = true;
+                        }
                     }
                 }
             }
-            cell.tags.on_boundary = touches;
+        }
+        drop(faces);
+        for (cell, b) in self.cells.iter_mut().zip(flags) {
+            cell.tags.on_boundary = b;
         }
         self.boundary_nodes = (0..self.points.len() as u32)
             .filter(|&n| is_boundary[n as usize])

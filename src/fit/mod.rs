@@ -93,6 +93,10 @@ pub struct FitOptions {
     pub max_steps: usize,
     /// Relaxation: the cap on an element's stiffness, as a multiple of the initial one.
     pub max_stiffness_factor: f64,
+    /// Relaxation: the rings of inner nodes behind the boundary that the
+    /// mechanical model relaxes; the deeper ones hold still (0: every inner
+    /// node, the thesis' model).
+    pub relaxation_rings: usize,
     /// Damped projection: the share of the outer ring's displacement a ring follows.
     pub damping: f64,
     /// Damped projection: how many rings of inner nodes follow.
@@ -112,6 +116,7 @@ impl Default for FitOptions {
             keep_roi_nodes_in_roi: false,
             max_steps: 5,
             max_stiffness_factor: 64.0,
+            relaxation_rings: 4,
             damping: 0.5,
             damping_rings: 3,
             min_scaled_jacobian: 0.25,
@@ -214,8 +219,11 @@ pub fn fit_prepared(
     // Every cell is valid here (the octree mesh, split into positive
     // tetrahedra): the fallback of `hold_back` returns to these positions.
     let prepared_points = mesh.points.clone();
+    let t0 = Instant::now();
     let mut targets = project_boundary(&mesh, query)?;
+    let t_project = t0.elapsed().as_secs_f64();
     spread_targets(&mesh, &mut targets, query, TARGET_SPREAD_PASSES);
+    let t_spread = t0.elapsed().as_secs_f64();
     progress.report("fit", 0.2)?;
     let pinned = if options.keep_roi_nodes_in_roi {
         roi_interior_nodes(&mesh)
@@ -238,8 +246,19 @@ pub fn fit_prepared(
         )?),
     };
     progress.report("fit", 0.6)?;
+    let t_moved = t0.elapsed().as_secs_f64();
     let cleared_inner_nodes = clear_inner_nodes(&mut mesh, surface, query);
+    let t_cleared = t0.elapsed().as_secs_f64();
     let after_strategy = report::kind_stats(&mesh);
+    tracing::debug!(
+        prepared_seconds = started.elapsed().as_secs_f64() - t0.elapsed().as_secs_f64(),
+        t_project,
+        t_spread,
+        t_moved,
+        t_cleared,
+        t_stats = t0.elapsed().as_secs_f64(),
+        "fit: strategy timings"
+    );
 
     let t_strategy = started.elapsed().as_secs_f64();
     let quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
@@ -448,6 +467,9 @@ pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
     if options.max_aspect_ratio.is_nan() || options.max_aspect_ratio < 1.0 {
         return bad("max_aspect_ratio", "must be ≥ 1");
     }
+    if options.relaxation_rings > 1000 {
+        return bad("relaxation_rings", "must be in 0..=1000");
+    }
     if options.damping_rings > 64 || options.max_quality_sweeps > 10_000 {
         return bad("damping_rings / max_quality_sweeps", "too large");
     }
@@ -546,7 +568,9 @@ const INNER_CLEARANCE: f64 = 0.25;
 
 /// Moves every inner node that the boundary's move left outside Ω_s, or
 /// closer to it than [`INNER_CLEARANCE`] of its edges, to that depth along
-/// the inward normal at its closest point; returns how many moved.
+/// the inward normal at its closest point; returns how many moved. (Not
+/// only the rings behind the boundary: in a part thinner than the cells,
+/// nodes three rings in lie outside Ω_s.)
 ///
 /// The octree keeps every cell that meets Ω_s, so an inner node can lie
 /// anywhere in the boundary layer: a hair inside Ω_s, or outside it where the

@@ -25,7 +25,7 @@
 use super::untangle::cell_quality;
 use super::FitOptions;
 use crate::mesh::{CellKind, Point, VolumeMesh};
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 /// The most peeling passes (each removes an independent set of slivers; a
 /// removal exposes the cells behind, which the next pass may peel).
@@ -39,7 +39,8 @@ fn sorted3(mut f: [u32; 3]) -> [u32; 3] {
 /// Triangle faces of every cell with how many cells use them (a quad face
 /// is never a tetrahedron's, so triangles are all the peeling needs).
 fn triangle_uses(mesh: &VolumeMesh) -> HashMap<[u32; 3], u32> {
-    let mut uses: HashMap<[u32; 3], u32> = HashMap::with_capacity(mesh.cells.len() * 2);
+    let mut uses: HashMap<[u32; 3], u32> =
+        HashMap::with_capacity_and_hasher(mesh.cells.len() * 2, Default::default());
     for cell in &mesh.cells {
         let n = cell.nodes();
         for f in cell.kind.faces().iter().filter(|f| f.len() == 3) {
@@ -80,7 +81,7 @@ pub fn peel_boundary_slivers(
         let uses = triangle_uses(mesh);
         let is_boundary = |f: [u32; 3]| uses.get(&sorted3(f)) == Some(&1);
         // Boundary triangles by node, for the fan checks.
-        let mut around: HashMap<u32, Vec<[u32; 3]>> = HashMap::new();
+        let mut around: HashMap<u32, Vec<[u32; 3]>> = HashMap::default();
         for (f, &u) in &uses {
             if u == 1 {
                 for &v in f {
@@ -156,7 +157,7 @@ pub fn peel_boundary_slivers(
                     continue;
                 }
                 let mut gone: Vec<[u32; 3]> = Vec::new();
-                let mut inner_faces: HashMap<[u32; 3], u32> = HashMap::new();
+                let mut inner_faces: HashMap<[u32; 3], u32> = HashMap::default();
                 for &c in &group {
                     let m = mesh.cells[c].nodes();
                     for f in CellKind::Tetrahedron.faces() {

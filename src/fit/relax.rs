@@ -7,7 +7,10 @@
 //! incremental, updated-geometry linear solve). Cells whose quality falls
 //! below the target and got worse in the step have their Young's modulus
 //! doubled, up to a cap, and the step is redone from the same start, as
-//! algorithm 3's do-while loop does.
+//! algorithm 3's do-while loop does (at most [`MAX_REDOS`] times a step).
+//! The model is the band of inner nodes within
+//! [`FitOptions::relaxation_rings`] rings of the boundary (the thesis'
+//! whole mesh with 0): see [`relax`].
 //!
 //! The mechanical model is made of tetrahedra only (4.3.2: "a tetrahedralization
 //! of the entire mesh can congruently be done"); the non-tetrahedral cells are
@@ -30,9 +33,21 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 const POISSON: f64 = 0.3;
-/// Redos allowed per step before the stiffness changes are accepted as they are.
-const MAX_REDOS: usize = 6;
-const CG_TOLERANCE: f64 = 1e-8;
+/// Redos allowed per step before the stiffness changes are accepted as they
+/// are. Algorithm 3 redoes a step until no stiffness changes, which on a mesh
+/// of 10^5 cells does not happen before the cap (some cell always degrades a
+/// little more): every step then cost seven solves. Three doublings a step,
+/// the cap reached over two steps, gave the better mesh on the cortex at
+/// 60k nodes (minimum scaled Jacobian after the quality stage 0.248 against
+/// 0.223) in a third of the time.
+const MAX_REDOS: usize = 3;
+/// How much a degrading element's Young's modulus rises per redo ("for
+/// example by a factor of two", 3.3.7).
+const STIFFENING_FACTOR: f64 = 2.0;
+/// The solve's relative residual. A step moves nodes by a fraction of a
+/// cell, and the quality stage follows: 1e-4 leaves node errors of about
+/// 1e-4 of that move, and takes a third of the iterations of 1e-8.
+const CG_TOLERANCE: f64 = 1e-4;
 const CG_MAX_ITERATIONS: usize = 5000;
 
 /// What the relaxation did.
@@ -102,14 +117,15 @@ fn stiffness_block(gi: &Vector3<f64>, gj: &Vector3<f64>, volume: f64, young: f64
         * volume
 }
 
-/// A symmetric block-CSR matrix over the free nodes.
-struct BlockCsr {
-    offsets: Vec<usize>,
-    columns: Vec<u32>,
+/// A symmetric block-CSR matrix over the free nodes (the pattern borrowed:
+/// it is the same for every step).
+struct BlockCsr<'a> {
+    offsets: &'a [usize],
+    columns: &'a [u32],
     blocks: Vec<Matrix3<f64>>,
 }
 
-impl BlockCsr {
+impl BlockCsr<'_> {
     fn multiply(&self, x: &[Vector3<f64>], y: &mut [Vector3<f64>]) {
         y.par_iter_mut().enumerate().for_each(|(r, out)| {
             let mut s = Vector3::zeros();
@@ -134,7 +150,7 @@ fn dot(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
 
 /// Preconditioned conjugate gradients; `x` holds the initial guess. Returns the iterations.
 fn conjugate_gradients(
-    a: &BlockCsr,
+    a: &BlockCsr<'_>,
     preconditioner: &[Matrix3<f64>],
     b: &[Vector3<f64>],
     x: &mut [Vector3<f64>],
@@ -194,8 +210,91 @@ fn conjugate_gradients(
     )))
 }
 
+/// A model tetrahedron's shape-function gradients and volume at a step's start.
+type Element = Option<([Vector3<f64>; 4], f64)>;
+
+/// The mechanical model's connectivity: what assembling a row reads.
+struct Model<'a> {
+    tets: &'a [[u32; 4]],
+    tet_cell: &'a [u32],
+    node_tets: &'a [Vec<u32>],
+    /// The displacement of a node in this step, if it is not an unknown.
+    prescribed: &'a [Option<Vector3<f64>>],
+    free: &'a [u32],
+    free_index: &'a [u32],
+}
+
+/// Adds `modulus[cell]` times the stiffness of every model tetrahedron of
+/// the cells with a non-zero modulus to the free rows of `matrix`, and the
+/// prescribed nodes' share to `rhs`; returns which rows changed. Rows in
+/// parallel, each summing its tetrahedra in order: the same result on any
+/// thread count. The first assembly of a step passes the moduli, a redo
+/// their rise, since K is linear in them.
+fn add_stiffness(
+    model: &Model<'_>,
+    elements: &[Element],
+    modulus: &[f64],
+    matrix: &mut BlockCsr<'_>,
+    rhs: &mut [Vector3<f64>],
+) -> Vec<bool> {
+    let offsets = matrix.offsets;
+    let columns = matrix.columns;
+    let mut rows: Vec<&mut [Matrix3<f64>]> = Vec::with_capacity(model.free.len());
+    let mut rest = &mut matrix.blocks[..];
+    for i in 0..model.free.len() {
+        let (row, tail) = rest.split_at_mut(offsets[i + 1] - offsets[i]);
+        rows.push(row);
+        rest = tail;
+    }
+    rows.into_par_iter()
+        .zip(rhs.par_iter_mut())
+        .enumerate()
+        .map(|(i, (blocks, rhs))| {
+            let v = model.free[i];
+            let cols = &columns[offsets[i]..offsets[i + 1]];
+            let mut touched = false;
+            for &t in &model.node_tets[v as usize] {
+                let e = modulus[model.tet_cell[t as usize] as usize];
+                if e == 0.0 {
+                    continue;
+                }
+                let Some((g, volume)) = &elements[t as usize] else {
+                    continue;
+                };
+                touched = true;
+                let tet = model.tets[t as usize];
+                let li = tet.iter().position(|&w| w == v).expect("node of its tet");
+                for (lj, &w) in tet.iter().enumerate() {
+                    let k = stiffness_block(&g[li], &g[lj], *volume, e);
+                    match model.prescribed[w as usize] {
+                        Some(d) => *rhs -= k * d,
+                        None => {
+                            let j = model.free_index[w as usize];
+                            let slot = cols.binary_search(&j).expect("pattern holds the column");
+                            blocks[slot] += k;
+                        }
+                    }
+                }
+            }
+            touched
+        })
+        .collect()
+}
+
 /// Runs algorithm 3: boundary nodes to `targets` in `options.max_steps`
-/// steps, inner nodes (except `pinned`) relaxed.
+/// steps, the inner nodes of the model (except `pinned`) relaxed.
+///
+/// The model is the band of inner nodes within `options.relaxation_rings`
+/// rings of the boundary (0: every inner node, the thesis' model); the nodes
+/// beyond it hold still. A boundary displacement of up to half a cell, in
+/// directions that change from node to node, fades within a few rings, and
+/// with the band held on both sides the system is far better conditioned:
+/// conjugate gradients need a few dozen iterations instead of hundreds.
+///
+/// Per step the elements' shape-function gradients are computed once at the
+/// step's start; a redo changes only the stiffened cells' Young's moduli, so
+/// the matrix is updated by their difference instead of being assembled
+/// again, and the solve starts from the last solution.
 pub fn relax(
     mesh: &mut VolumeMesh,
     targets: &[(u32, Point)],
@@ -206,11 +305,15 @@ pub fn relax(
     let n = mesh.points.len();
     let mut tets: Vec<[u32; 4]> = Vec::with_capacity(mesh.cells.len() * 6);
     let mut tet_cell: Vec<u32> = Vec::with_capacity(mesh.cells.len() * 6);
+    // The model tetrahedra of cell c are tets[cell_tets[c]..cell_tets[c + 1]].
+    let mut cell_tets: Vec<usize> = Vec::with_capacity(mesh.cells.len() + 1);
     for (c, cell) in mesh.cells.iter().enumerate() {
+        cell_tets.push(tets.len());
         let before = tets.len();
         model_tets(cell, &mut tets);
         tet_cell.extend(std::iter::repeat_n(c as u32, tets.len() - before));
     }
+    cell_tets.push(tets.len());
     // Node → model tetrahedra, in tetrahedron order.
     let mut node_tets: Vec<Vec<u32>> = vec![Vec::new(); n];
     for (t, tet) in tets.iter().enumerate() {
@@ -228,6 +331,33 @@ pub fn relax(
             prescribed[v] = Some(Vector3::zeros());
         }
     }
+    // The band: rings of nodes around the driven ones, through the model's edges.
+    if options.relaxation_rings > 0 {
+        let mut in_band = vec![false; n];
+        let mut front: Vec<u32> = targets.iter().map(|&(v, _)| v).collect();
+        for &v in &front {
+            in_band[v as usize] = true;
+        }
+        for _ in 0..options.relaxation_rings {
+            let mut next: Vec<u32> = front
+                .iter()
+                .flat_map(|&v| node_tets[v as usize].iter())
+                .flat_map(|&t| tets[t as usize].iter().copied())
+                .filter(|&w| !in_band[w as usize])
+                .collect();
+            next.sort_unstable();
+            next.dedup();
+            for &w in &next {
+                in_band[w as usize] = true;
+            }
+            front = next;
+        }
+        for (v, p) in prescribed.iter_mut().enumerate() {
+            if !in_band[v] && p.is_none() {
+                *p = Some(Vector3::zeros());
+            }
+        }
+    }
     let free: Vec<u32> = (0..n as u32)
         .filter(|&v| prescribed[v as usize].is_none() && !node_tets[v as usize].is_empty())
         .collect();
@@ -235,6 +365,20 @@ pub fn relax(
     for (i, &v) in free.iter().enumerate() {
         free_index[v as usize] = i as u32;
     }
+    let moves = |v: u32| {
+        free_index[v as usize] != u32::MAX
+            || prescribed[v as usize].is_some_and(|d| d != Vector3::zeros())
+    };
+    // Only the tetrahedra with a free node enter the system, and only the
+    // cells with a node that moves can change quality.
+    let in_model: Vec<bool> = tets
+        .par_iter()
+        .map(|t| t.iter().any(|&v| free_index[v as usize] != u32::MAX))
+        .collect();
+    let watched: Vec<u32> = (0..mesh.cells.len() as u32)
+        .into_par_iter()
+        .filter(|&c| mesh.cells[c as usize].nodes().iter().any(|&v| moves(v)))
+        .collect();
     // The sparsity pattern: each free node's free neighbours through a tetrahedron, sorted.
     let columns_of: Vec<Vec<u32>> = free
         .par_iter()
@@ -256,80 +400,67 @@ pub fn relax(
         offsets[i + 1] = offsets[i] + c.len();
     }
     let columns: Vec<u32> = columns_of.into_iter().flatten().collect();
+    let model = Model {
+        tets: &tets,
+        tet_cell: &tet_cell,
+        node_tets: &node_tets,
+        prescribed: &prescribed,
+        free: &free,
+        free_index: &free_index,
+    };
 
     let mut young = vec![1.0f64; mesh.cells.len()];
     let mut stats = RelaxationStats {
         unknowns: 3 * free.len(),
         ..RelaxationStats::default()
     };
+    let quality_of = |mesh: &VolumeMesh| -> Vec<f64> {
+        watched
+            .par_iter()
+            .map(|&c| {
+                let cell = &mesh.cells[c as usize];
+                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+            })
+            .collect()
+    };
     let mut guess = vec![Vector3::zeros(); free.len()];
     for step in 0..options.max_steps {
+        progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
         let start = mesh.points.clone();
-        let quality_start: Vec<f64> = mesh
-            .cells
+        let quality_start = quality_of(mesh);
+        // The elements at the step's start: the same for every redo.
+        let elements: Vec<Element> = tets
             .par_iter()
-            .map(|c| cell_quality(c.kind, mesh.cell_points(c).points(), options))
+            .zip(&in_model)
+            .map(|(tet, &used)| {
+                if used {
+                    tet_gradients(tet.map(|v| start[v as usize]))
+                } else {
+                    None
+                }
+            })
+            .collect();
+        // Assemble the free rows and the right-hand side −K_fb Δu_b.
+        let mut matrix = BlockCsr {
+            offsets: &offsets,
+            columns: &columns,
+            blocks: vec![Matrix3::zeros(); columns.len()],
+        };
+        let mut rhs = vec![Vector3::zeros(); free.len()];
+        add_stiffness(&model, &elements, &young, &mut matrix, &mut rhs);
+        let diagonal_inverse = |matrix: &BlockCsr<'_>, i: usize| {
+            let cols = &matrix.columns[matrix.offsets[i]..matrix.offsets[i + 1]];
+            let slot = cols.binary_search(&(i as u32)).expect("diagonal block");
+            matrix.blocks[matrix.offsets[i] + slot]
+                .try_inverse()
+                .unwrap_or_else(Matrix3::identity)
+        };
+        let mut preconditioner: Vec<Matrix3<f64>> = (0..free.len())
+            .into_par_iter()
+            .map(|i| diagonal_inverse(&matrix, i))
             .collect();
         let mut redos = 0;
         loop {
-            progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
-            let points = &start;
-            let element = |t: u32| -> Option<([Vector3<f64>; 4], f64)> {
-                let tet = tets[t as usize];
-                tet_gradients(tet.map(|v| points[v as usize]))
-            };
-            // Assemble the free rows and the right-hand side −K_fb Δu_b.
-            let rows: Vec<(Vec<Matrix3<f64>>, Vector3<f64>)> = free
-                .par_iter()
-                .enumerate()
-                .map(|(i, &v)| {
-                    let cols = &columns[offsets[i]..offsets[i + 1]];
-                    let mut blocks = vec![Matrix3::zeros(); cols.len()];
-                    let mut rhs = Vector3::zeros();
-                    for &t in &node_tets[v as usize] {
-                        let Some((g, volume)) = element(t) else {
-                            continue;
-                        };
-                        let tet = tets[t as usize];
-                        let li = tet.iter().position(|&w| w == v).expect("node of its tet");
-                        let e = young[tet_cell[t as usize] as usize];
-                        for (lj, &w) in tet.iter().enumerate() {
-                            let k = stiffness_block(&g[li], &g[lj], volume, e);
-                            match prescribed[w as usize] {
-                                Some(d) => rhs -= k * d,
-                                None => {
-                                    let j = free_index[w as usize];
-                                    let slot =
-                                        cols.binary_search(&j).expect("pattern holds the column");
-                                    blocks[slot] += k;
-                                }
-                            }
-                        }
-                    }
-                    (blocks, rhs)
-                })
-                .collect();
-            let mut rhs = Vec::with_capacity(free.len());
-            let mut blocks = Vec::with_capacity(columns.len());
-            for (b, r) in rows {
-                blocks.extend(b);
-                rhs.push(r);
-            }
-            let matrix = BlockCsr {
-                offsets: offsets.clone(),
-                columns: columns.clone(),
-                blocks,
-            };
-            let preconditioner: Vec<Matrix3<f64>> = (0..free.len())
-                .into_par_iter()
-                .map(|i| {
-                    let cols = &matrix.columns[matrix.offsets[i]..matrix.offsets[i + 1]];
-                    let slot = cols.binary_search(&(i as u32)).expect("diagonal block");
-                    matrix.blocks[matrix.offsets[i] + slot]
-                        .try_inverse()
-                        .unwrap_or_else(Matrix3::identity)
-                })
-                .collect();
             let mut solution = guess.clone();
             let iterations =
                 conjugate_gradients(&matrix, &preconditioner, &rhs, &mut solution, progress)?;
@@ -345,24 +476,38 @@ pub fn relax(
                 mesh.points[v as usize] += solution[i];
             }
             guess = solution;
+            if redos >= MAX_REDOS {
+                break;
+            }
             // Stiffen the cells that are poor and got worse in this step.
-            let quality: Vec<f64> = mesh
-                .cells
-                .par_iter()
-                .map(|c| cell_quality(c.kind, mesh.cell_points(c).points(), options))
-                .collect();
-            let mut changed = false;
-            for c in 0..mesh.cells.len() {
-                if quality[c] < options.min_scaled_jacobian
-                    && quality[c] < quality_start[c]
-                    && young[c] < options.max_stiffness_factor
+            let quality = quality_of(mesh);
+            let mut rise = vec![0.0f64; mesh.cells.len()];
+            let mut stiffened = false;
+            for (k, &c) in watched.iter().enumerate() {
+                let y = young[c as usize];
+                if quality[k] < options.min_scaled_jacobian
+                    && quality[k] < quality_start[k]
+                    && y < options.max_stiffness_factor
                 {
-                    young[c] = (young[c] * 2.0).min(options.max_stiffness_factor);
-                    changed = true;
+                    let raised = (y * STIFFENING_FACTOR).min(options.max_stiffness_factor);
+                    young[c as usize] = raised;
+                    rise[c as usize] = raised - y;
+                    stiffened = true;
                 }
             }
-            if !changed || redos >= MAX_REDOS {
+            if !stiffened {
                 break;
+            }
+            // K and the right-hand side are linear in the moduli: add the
+            // stiffened cells' share times the rise of theirs.
+            let touched = add_stiffness(&model, &elements, &rise, &mut matrix, &mut rhs);
+            let updated: Vec<(usize, Matrix3<f64>)> = (0..free.len())
+                .into_par_iter()
+                .filter(|&i| touched[i])
+                .map(|i| (i, diagonal_inverse(&matrix, i)))
+                .collect();
+            for (i, inverse) in updated {
+                preconditioner[i] = inverse;
             }
             redos += 1;
             stats.redone_steps += 1;
@@ -409,8 +554,53 @@ mod tests {
         let stats = relax(&mut mesh, &targets, &pinned, &options, &Progress::silent()).unwrap();
         assert_eq!(stats.steps, 3);
         assert_eq!(stats.unknowns, 3 * 27);
+        // Inner nodes move by 0.1–0.17; the solver's relative residual of
+        // 1e-4 leaves them within 2.1e-5 of the exact position (measured).
         for (p, q) in before.iter().zip(&mesh.points) {
-            assert!((scaled(p) - q).norm() < 1e-6, "{p} went to {q}");
+            assert!((scaled(p) - q).norm() < 1e-4, "{p} went to {q}");
+        }
+    }
+
+    #[test]
+    fn nodes_beyond_the_band_hold_still() {
+        // An 8×8×8 block compressed as above with a band of one ring: the
+        // nodes next to the boundary (a coordinate 1 or 7) move, the deeper
+        // ones (every coordinate in 2..=6) do not; with the whole mesh as
+        // the model (0 rings) they all take the affine map.
+        let centre = Point::new(4.0, 4.0, 4.0);
+        let scaled = |p: &Point| centre + (p - centre) * 0.9;
+        for rings in [1, 0] {
+            let mut mesh = lattice_block(8, 8, 8);
+            mesh.mark_boundary();
+            let targets: Vec<(u32, Point)> = mesh
+                .boundary_nodes
+                .iter()
+                .map(|&v| (v, scaled(&mesh.points[v as usize])))
+                .collect();
+            let before = mesh.points.clone();
+            let pinned = vec![false; mesh.points.len()];
+            let options = FitOptions {
+                relaxation_rings: rings,
+                ..FitOptions::default()
+            };
+            let stats = relax(&mut mesh, &targets, &pinned, &options, &Progress::silent()).unwrap();
+            let deep = |p: &Point| (0..3).all(|a| (2.0..=6.0).contains(&p[a]));
+            let inner = |p: &Point| (0..3).all(|a| (1.0..=7.0).contains(&p[a]));
+            if rings == 1 {
+                assert_eq!(stats.unknowns, 3 * (7 * 7 * 7 - 5 * 5 * 5));
+            } else {
+                assert_eq!(stats.unknowns, 3 * 7 * 7 * 7);
+            }
+            for (p, q) in before.iter().zip(&mesh.points) {
+                if rings == 0 {
+                    assert!((scaled(p) - q).norm() < 1e-4, "{p} went to {q}");
+                } else if deep(p) {
+                    assert_eq!(p, q, "a node beyond the band moved");
+                } else if inner(p) {
+                    // 3 or more from the centre: 0.3 or more under the affine map.
+                    assert!((q - p).norm() > 0.05, "{p} did not follow the boundary");
+                }
+            }
         }
     }
 

@@ -20,7 +20,7 @@
 
 use crate::mesh::{face_key, Cell, CellKind, FaceKey, Point, VolumeMesh};
 use nalgebra::Vector3;
-use std::collections::{HashMap, HashSet};
+use rustc_hash::{FxHashMap, FxHashSet};
 
 /// What the preparation did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -61,8 +61,8 @@ pub fn split_cells(mesh: &mut VolumeMesh, split: &[bool]) -> SplitCounts {
     let uses = mesh.face_use();
     // Inner faces that would leave an inner edge or triangle with only
     // boundary nodes get a face centre of their own (see `needs_face_centre`).
-    let mut face_centres: HashMap<FaceKey, u32> = HashMap::new();
-    let mut cut_faces: HashSet<FaceKey> = HashSet::new();
+    let mut face_centres: FxHashMap<FaceKey, u32> = FxHashMap::default();
+    let mut cut_faces: FxHashSet<FaceKey> = FxHashSet::default();
     for (cell, _) in mesh.cells.iter().zip(split).filter(|(_, &s)| s) {
         for face in cell.kind.faces() {
             if face.len() == 4 {

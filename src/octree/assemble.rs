@@ -146,64 +146,13 @@ pub fn assemble(
         cell_leaf.push(leaf);
     }
     let mut mesh = VolumeMesh::new(points, cells);
-    mark_boundary(&mut mesh);
+    mesh.mark_boundary();
     progress.report("transitions", 1.0)?;
     Ok(Assembled {
         mesh,
         lattice_points,
         cell_leaf,
     })
-}
-
-/// The same result as [`VolumeMesh::mark_boundary`], by a parallel sort of
-/// packed face keys instead of a SipHash map of tuples: the mesher's largest
-/// single cost at 150k cells otherwise.
-pub fn mark_boundary(mesh: &mut VolumeMesh) {
-    let face_key = |cell: &Cell, f: &[usize]| -> u128 {
-        let mut k = [u32::MAX; 4];
-        for (slot, &l) in k.iter_mut().zip(f.iter()) {
-            *slot = cell.nodes()[l];
-        }
-        k[..f.len()].sort_unstable();
-        k.iter()
-            .enumerate()
-            .fold(0u128, |acc, (i, &n)| acc | (u128::from(n) << (32 * i)))
-    };
-    let mut faces: Vec<u128> = mesh
-        .cells
-        .par_iter()
-        .flat_map_iter(|cell| cell.kind.faces().iter().map(move |f| face_key(cell, f)))
-        .collect();
-    faces.par_sort_unstable();
-    // A face is on the boundary iff its key occurs once in the sorted list.
-    let once = |key: u128| -> bool {
-        let i = faces.partition_point(|&k| k < key);
-        faces.get(i + 1) != Some(&key)
-    };
-    let flags: Vec<bool> = mesh
-        .cells
-        .par_iter()
-        .map(|cell| cell.kind.faces().iter().any(|f| once(face_key(cell, f))))
-        .collect();
-    let mut node_on_boundary = vec![false; mesh.points.len()];
-    for (cell, &b) in mesh.cells.iter().zip(&flags) {
-        if b {
-            for f in cell.kind.faces() {
-                if once(face_key(cell, f)) {
-                    for &l in f.iter() {
-                        node_on_boundary[cell.nodes()[l] as usize] = true;
-                    }
-                }
-            }
-        }
-    }
-    drop(faces);
-    for (cell, b) in mesh.cells.iter_mut().zip(flags) {
-        cell.tags.on_boundary = b;
-    }
-    mesh.boundary_nodes = (0..mesh.points.len() as u32)
-        .filter(|&n| node_on_boundary[n as usize])
-        .collect();
 }
 
 /// Leaves of `finalized` that touch Ω_s (the fitting stage moves their nodes).

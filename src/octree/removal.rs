@@ -10,7 +10,7 @@
 //! the removed cells around it are put back. Nodes no cell uses any more are
 //! dropped.
 
-use super::assemble::{mark_boundary, Assembled};
+use super::assemble::Assembled;
 use super::finalize::Finalized;
 use super::tree::Class;
 use crate::mesh::{Cell, CellKind, Point};
@@ -426,7 +426,7 @@ pub fn remove_outside_cells(
         }
     }
     assembled.lattice_points = lattice;
-    mark_boundary(mesh);
+    mesh.mark_boundary();
     progress.report("removal", 1.0)?;
     Ok(removed)
 }
