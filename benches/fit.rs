@@ -5,7 +5,9 @@
 //! `../../shared/data`, `/work/shared/data` that exists, and says so when it
 //! finds none. For each node budget and strategy it runs the product path
 //! (`run_mesh` with fitting: the octree for a fitted mesh, the budget search,
-//! the fit) and prints: octree and fit time, mean and worst ARC per type, minimum scaled
+//! the fit) and prints: the octree's time (the whole budget search, and one
+//! build), the fit's (its preparation, the fitting proper, the quality stage),
+//! mean and worst ARC per type, minimum scaled
 //! Jacobian, two-sided Hausdorff distance and volume error over Ω_s, and the
 //! share of nodes inside the RoI after fitting. `ROIMESH_FIT_BUDGETS=3700,17000`
 //! picks the budgets, `ROIMESH_SURFACE_SHARE` the surface-feature refinement's
@@ -52,13 +54,19 @@ fn roi_share(mesh: &VolumeMesh, roi: &TriangleSurface) -> f64 {
     inside as f64 / mesh.points.len() as f64
 }
 
-fn row(
-    strategy: FitStrategy,
+/// The run's figures besides the fit report.
+struct Run {
     nodes: usize,
+    cells: usize,
+    /// Everything before the fit: the budget search with its octree builds.
+    before_fit_seconds: f64,
+    /// One octree build of the chosen size: background, refinements
+    /// (balancing included) and transitions, then the removal.
     octree_seconds: f64,
-    report: &FitReport,
-    share: f64,
-) -> String {
+    removal_seconds: f64,
+}
+
+fn row(strategy: FitStrategy, run: &Run, report: &FitReport, share: f64) -> String {
     let mut per_type = String::new();
     for k in &report.after {
         per_type.push_str(&format!(
@@ -74,9 +82,18 @@ fn row(
         .iter()
         .map(|k| k.min_scaled_jacobian)
         .fold(f64::INFINITY, f64::min);
+    let t = report.timings;
     format!(
-        "| {strategy:?} | {nodes} | {octree_seconds:.2} | {:.2} | {per_type}| {min_sj:.3} | {:.2}% | {:+.2}% | {:.1}% | {}",
+        "| {strategy:?} | {} | {} | {:.2} | {:.2} + {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {per_type}| {min_sj:.3} | {:.2}% | {:+.2}% | {:.1}% | {}",
+        run.nodes,
+        run.cells,
+        run.before_fit_seconds,
+        run.octree_seconds,
+        run.removal_seconds,
         report.seconds,
+        t.preparation,
+        t.fitting,
+        t.quality,
         100.0 * report.hausdorff_relative,
         100.0 * report.volume_error,
         100.0 * share,
@@ -114,8 +131,8 @@ fn main() {
         println!(
             "\nbudget {budget} (the product path: octree for a fitted mesh, budget search, fit)"
         );
-        println!("| strategy | nodes | octree s | fit s | mean / worst ARC per type | min scaled Jacobian | Hausdorff / diagonal | volume error | RoI node share | targets met | held back (boundary) |");
-        println!("|---|---|---|---|---|---|---|---|---|---|---|");
+        println!("| strategy | nodes | cells | before fit s (budget search) | one octree build s (octree, balancing, transitions + removal) | fit s | preparation s | fitting s (projection, strategy, FE solve) | quality stage s | mean / worst ARC per type | min scaled Jacobian | Hausdorff / diagonal | volume error | RoI node share | targets met | held back (boundary) |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
         for strategy in [
             FitStrategy::Projection,
             FitStrategy::DampedProjection,
@@ -143,15 +160,32 @@ fn main() {
                         .fit
                         .as_ref()
                         .expect("a fitted run reports its fit");
+                    let stage = |name: &str| {
+                        out.report
+                            .stages
+                            .iter()
+                            .filter(|s| s.name == name)
+                            .map(|s| s.seconds)
+                            .sum::<f64>()
+                    };
+                    let run = Run {
+                        nodes: out.report.nodes,
+                        cells: out.mesh.cells.len(),
+                        before_fit_seconds: total - report.seconds,
+                        octree_seconds: [
+                            "background",
+                            "surface refinement",
+                            "refinement",
+                            "transitions",
+                        ]
+                        .iter()
+                        .map(|n| stage(n))
+                        .sum(),
+                        removal_seconds: stage("removal"),
+                    };
                     println!(
                         "{} | {} ({}) |",
-                        row(
-                            strategy,
-                            out.report.nodes,
-                            total - report.seconds,
-                            report,
-                            roi_share(&out.mesh, &roi)
-                        ),
+                        row(strategy, &run, report, roi_share(&out.mesh, &roi)),
                         report.held_back.nodes,
                         report.held_back.boundary_nodes
                     );

@@ -262,38 +262,50 @@ pub fn face_key(nodes: &[u32]) -> FaceKey {
     (key, nodes.len() as u8)
 }
 
-/// Every face of a mesh as a packed key (its sorted node ids, unused slots
-/// `u32::MAX`), sorted: a face is on the boundary iff its key occurs once.
-/// A parallel sort of 128-bit keys instead of a hash map of tuples: the
-/// boundary is marked after every change of the fitting stage's
-/// connectivity, and a map was the largest single cost of the mesher and of
-/// that stage at 150k cells.
+/// Which faces of each cell no other cell uses: bit `f` of `mask[c]` is set
+/// when face `f` of cell `c` is on the boundary. Found by sorting every face
+/// by a packed key (its sorted node ids, unused slots `u32::MAX`) and keeping
+/// the keys that occur once: a parallel sort instead of a hash map of
+/// tuples, since the boundary is marked after every change of the fitting
+/// stage's connectivity and a map was the largest single cost of the mesher
+/// and of that stage at 150k cells.
 struct FaceIndex {
-    keys: Vec<u128>,
+    mask: Vec<u8>,
 }
 
 impl FaceIndex {
     fn new(mesh: &VolumeMesh) -> FaceIndex {
-        let mut keys: Vec<u128> = mesh
+        let mut faces: Vec<(u128, u32)> = mesh
             .cells
             .par_iter()
-            .flat_map_iter(|cell| {
-                cell.kind
-                    .faces()
-                    .iter()
-                    .map(move |f| packed_face_key(cell, f))
+            .enumerate()
+            .flat_map_iter(|(c, cell)| {
+                cell.kind.faces().iter().enumerate().map(move |(f, local)| {
+                    (packed_face_key(cell, local), (c as u32) << 3 | f as u32)
+                })
             })
             .collect();
-        keys.par_sort_unstable();
-        FaceIndex { keys }
+        faces.par_sort_unstable_by_key(|&(key, _)| key);
+        let mut mask = vec![0u8; mesh.cells.len()];
+        let mut i = 0;
+        while i < faces.len() {
+            let mut j = i + 1;
+            while j < faces.len() && faces[j].0 == faces[i].0 {
+                j += 1;
+            }
+            if j == i + 1 {
+                let at = faces[i].1;
+                mask[(at >> 3) as usize] |= 1 << (at & 7);
+            }
+            i = j;
+        }
+        FaceIndex { mask }
     }
 
-    /// Whether face `f` (local node indices) of `cell` is used by no other cell.
+    /// Whether face `f` (its index in the kind's face list) of cell `c` is used by no other cell.
     #[inline]
-    fn used_once(&self, cell: &Cell, f: &[usize]) -> bool {
-        let key = packed_face_key(cell, f);
-        let i = self.keys.partition_point(|&k| k < key);
-        self.keys.get(i + 1) != Some(&key)
+    fn used_once(&self, c: usize, f: usize) -> bool {
+        self.mask[c] & (1 << f) != 0
     }
 }
 
@@ -409,13 +421,15 @@ impl VolumeMesh {
         let faces = FaceIndex::new(self);
         self.cells
             .par_iter()
-            .flat_map_iter(|cell| {
+            .enumerate()
+            .flat_map_iter(|(c, cell)| {
                 let faces = &faces;
                 cell.kind
                     .faces()
                     .iter()
-                    .filter(move |f| faces.used_once(cell, f))
-                    .map(move |f| f.iter().map(|&l| cell.nodes()[l]).collect())
+                    .enumerate()
+                    .filter(move |&(f, _)| faces.used_once(c, f))
+                    .map(move |(_, local)| local.iter().map(|&l| cell.nodes()[l]).collect())
             })
             .collect()
     }
@@ -456,26 +470,19 @@ impl VolumeMesh {
     /// Recomputes `boundary_nodes` and every cell's `on_boundary` tag from the faces used once.
     pub fn mark_boundary(&mut self) {
         let faces = FaceIndex::new(self);
-        let flags: Vec<bool> = self
-            .cells
-            .par_iter()
-            .map(|cell| cell.kind.faces().iter().any(|f| faces.used_once(cell, f)))
-            .collect();
         let mut is_boundary = vec![false; self.points.len()];
-        for (cell, &b) in self.cells.iter().zip(&flags) {
-            if b {
-                for f in cell.kind.faces() {
-                    if faces.used_once(cell, f) {
-                        for &l in f.iter() {
-                            is_boundary[cell.nodes()[l] as usize] = true;
-                        }
+        for (c, cell) in self.cells.iter_mut().enumerate() {
+            cell.tags.on_boundary = faces.mask[c] != 0;
+            if faces.mask[c] == 0 {
+                continue;
+            }
+            for (f, local) in cell.kind.faces().iter().enumerate() {
+                if faces.used_once(c, f) {
+                    for &l in local.iter() {
+                        is_boundary[cell.nodes()[l] as usize] = true;
                     }
                 }
             }
-        }
-        drop(faces);
-        for (cell, b) in self.cells.iter_mut().zip(flags) {
-            cell.tags.on_boundary = b;
         }
         self.boundary_nodes = (0..self.points.len() as u32)
             .filter(|&n| is_boundary[n as usize])

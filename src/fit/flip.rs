@@ -384,9 +384,7 @@ impl<'a> Workspace<'a> {
     /// A candidate only when its minimum beats `floor` too (the best one so
     /// far): most collapses fail on their first cells, so they stop there.
     fn collapse(&self, p: u32, q: u32, floor: f64) -> Option<Candidate> {
-        if self.on_boundary[p as usize]
-            && !(self.boundary_flips && self.boundary_collapse_keeps_the_surface(p, q))
-        {
+        if self.on_boundary[p as usize] && !(self.boundary_flips && self.on_boundary[q as usize]) {
             return None;
         }
         let star = &self.node_cells[p as usize];
@@ -398,31 +396,20 @@ impl<'a> Workspace<'a> {
             return None;
         }
         let mut ring: Vec<u32> = Vec::new();
-        let mut link: Vec<u32> = Vec::new();
         let mut added = Vec::with_capacity(star.len());
         for (k, &c) in star.iter().enumerate() {
             let t = tet_nodes(&self.cells[c as usize]);
             if t.contains(&q) {
                 ring.extend(t.iter().filter(|&&n| n != p && n != q));
             } else {
-                link.extend(t.iter().filter(|&&n| n != p));
                 added.push((t.map(|n| if n == p { q } else { n }), k));
             }
         }
         if ring.is_empty() || added.is_empty() {
             return None; // not an edge
         }
-        ring.sort_unstable();
-        ring.dedup();
-        link.sort_unstable();
-        link.dedup();
-        // The link condition: q may gain no edge it already has elsewhere.
-        if link
-            .iter()
-            .any(|&x| x != q && ring.binary_search(&x).is_err() && self.joined(q, x))
-        {
-            return None;
-        }
+        // The quality first: it fails on the first new cells of most
+        // candidates, and the topological checks after it cost more.
         let old_min = star
             .iter()
             .map(|&c| self.quality[c as usize])
@@ -434,6 +421,25 @@ impl<'a> Workspace<'a> {
             if new_min <= must_beat {
                 return None;
             }
+        }
+        ring.sort_unstable();
+        ring.dedup();
+        let mut link: Vec<u32> = added
+            .iter()
+            .flat_map(|(t, _)| t.iter().copied())
+            .filter(|&n| n != q)
+            .collect();
+        link.sort_unstable();
+        link.dedup();
+        // The link condition: q may gain no edge it already has elsewhere.
+        if link
+            .iter()
+            .any(|&x| ring.binary_search(&x).is_err() && self.joined(q, x))
+        {
+            return None;
+        }
+        if self.on_boundary[p as usize] && !self.boundary_collapse_keeps_the_surface(p, q) {
+            return None;
         }
         Some(Candidate {
             kind: FlipKind::Collapse,
@@ -666,7 +672,14 @@ impl<'a> Workspace<'a> {
         best.filter(|b| self.conforms(b))
     }
 
-    /// One pass over the tetrahedra below the target, worst first.
+    /// One pass over the tetrahedra below the target, worst first, each
+    /// flipped by its best flip on the mesh as the flips before it left it.
+    /// The best flips are first found for all of them at once, in parallel,
+    /// on the mesh as the pass found it; one found so is used only while no
+    /// flip has touched what finding it read (the cells around the nodes of
+    /// the tetrahedron's nodes: [`Workspace::reads_changed`]), else it is
+    /// found again. So the pass does exactly what one flip after the other
+    /// would, on any thread count, and most of the search runs in parallel.
     fn pass(&mut self, counts: &mut FlipCounts) -> usize {
         let target = self.options.min_scaled_jacobian;
         let mut poor: Vec<u32> = (0..self.cells.len() as u32)
@@ -681,14 +694,29 @@ impl<'a> Workspace<'a> {
                 .total_cmp(&self.quality[y as usize])
                 .then(x.cmp(&y))
         });
+        let found: Vec<Option<Candidate>> = {
+            let work = &*self;
+            poor.par_iter().map(|&c| work.best_flip(c)).collect()
+        };
+        let mut changed = vec![false; self.points.len()];
         let mut flips = 0;
-        for c in poor {
+        for (c, found) in poor.into_iter().zip(found) {
             if !self.alive[c as usize] {
                 continue;
             }
-            let Some(candidate) = self.best_flip(c) else {
+            let candidate = if self.reads_changed(c, &changed) {
+                self.best_flip(c)
+            } else {
+                found
+            };
+            let Some(candidate) = candidate else {
                 continue;
             };
+            for &r in &candidate.removed {
+                for &n in self.cells[r as usize].nodes() {
+                    changed[n as usize] = true;
+                }
+            }
             match candidate.kind {
                 FlipKind::TwoThree => counts.two_three += 1,
                 FlipKind::ThreeTwo => counts.three_two += 1,
@@ -700,6 +728,22 @@ impl<'a> Workspace<'a> {
             flips += 1;
         }
         flips
+    }
+
+    /// Whether a flip of this pass changed the cells of a node of
+    /// tetrahedron `c` or of a neighbour of one: all that [`Self::best_flip`]
+    /// reads besides the fixed node positions (a flip changes the cells of
+    /// the nodes of the cells it replaces, and only those).
+    fn reads_changed(&self, c: u32, changed: &[bool]) -> bool {
+        self.cells[c as usize].nodes().iter().any(|&v| {
+            changed[v as usize]
+                || self.node_cells[v as usize].iter().any(|&k| {
+                    self.cells[k as usize]
+                        .nodes()
+                        .iter()
+                        .any(|&n| changed[n as usize])
+                })
+        })
     }
 
     fn into_cells(self) -> Vec<Cell> {

@@ -103,7 +103,20 @@ pub struct FitReport {
     pub target_min_scaled_jacobian: f64,
     pub target_max_aspect_ratio: f64,
     pub targets_met: bool,
+    /// The whole stage, and its parts: the boundary preparation (step 1),
+    /// the fitting proper (the closest points, the strategy with its FE
+    /// solve, the inner nodes' clearance) and the quality stage after it.
     pub seconds: f64,
+    #[serde(default)]
+    pub timings: FitTimings,
+}
+
+/// Where the fitting stage's time went, in seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FitTimings {
+    pub preparation: f64,
+    pub fitting: f64,
+    pub quality: f64,
 }
 
 pub(crate) struct Inputs<'a> {
@@ -119,6 +132,7 @@ pub(crate) struct Inputs<'a> {
     pub released: super::Released,
     pub held_back: super::HeldBack,
     pub seconds: f64,
+    pub timings: FitTimings,
     pub options: &'a FitOptions,
 }
 
@@ -311,5 +325,6 @@ pub(crate) fn build(
         target_min_scaled_jacobian: options.min_scaled_jacobian,
         target_max_aspect_ratio: options.max_aspect_ratio,
         seconds: inputs.seconds,
+        timings: inputs.timings,
     }
 }

@@ -392,6 +392,13 @@ fn relocate_nodes(
             quality.iter().filter(|&&q| q < target).count(),
             worst(&quality),
         );
+        tracing::trace!(
+            sweep,
+            poor = state.0,
+            worst = state.1,
+            relocations = outcome.relocations,
+            "fit: relocation sweep"
+        );
         // Progress is fewer poor cells by 1% or a better worst cell by 1e-3.
         if (state.0 as f64) < best_state.0 as f64 * 0.99 || state.1 > best_state.1 + 1e-3 {
             best_state = (best_state.0.min(state.0), best_state.1.max(state.1));
