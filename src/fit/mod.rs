@@ -253,9 +253,11 @@ pub fn fit_prepared(
     // A few sweeps before the first flips: past them the relocation only
     // nibbles at cells that need new connectivity (on the cortex at 60k
     // nodes, sweeps 6–22 took 45k → 33k poor cells, the first round of flips
-    // 33k → 329). Fewer first sweeps left the fitted cortex as good or better
-    // (minimum scaled Jacobian 0.250 / 0.250 / 0.216 at 3.7k / 17k / 60k
-    // against 0.250 / 0.222 / 0.222) in 60% of the time.
+    // 33k → 329). The final minimum depends on the path chaotically (one
+    // sliver decides it), but 4 sweeps left the cortex at 0.250 / 0.237 /
+    // 0.250 / 0.250 / 0.250 / 0.223 (3.7k / 10k / 17k / 30k / 50k / 60k
+    // nodes) in 40% of the time of 60 sweeps (0.250 / – / 0.222 / – / 0.250 /
+    // 0.222); 6 and 8 sweeps each left one budget near 0.17–0.21.
     let first_options = FitOptions {
         max_quality_sweeps: options.max_quality_sweeps.min(SWEEPS_BEFORE_FLIPS),
         ..options.clone()
@@ -462,7 +464,7 @@ fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOp
 }
 
 /// The relocation sweeps of the quality stage before its first flips.
-const SWEEPS_BEFORE_FLIPS: usize = 6;
+const SWEEPS_BEFORE_FLIPS: usize = 4;
 
 /// The most rounds of peeling, relocation and flips at the end of the stage.
 const PEEL_ROUNDS: usize = 3;
