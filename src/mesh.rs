@@ -309,8 +309,10 @@ impl FaceIndex {
     }
 }
 
+/// Face `f` (local node indices) of `cell` as one integer: its sorted node
+/// ids, 32 bits each, unused slots `u32::MAX`. Orientation-free, like [`face_key`].
 #[inline]
-fn packed_face_key(cell: &Cell, f: &[usize]) -> u128 {
+pub(crate) fn packed_face_key(cell: &Cell, f: &[usize]) -> u128 {
     let mut k = [u32::MAX; 4];
     for (slot, &l) in k.iter_mut().zip(f.iter()) {
         *slot = cell.nodes()[l];

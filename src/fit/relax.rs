@@ -531,21 +531,33 @@ mod tests {
     use super::*;
     use crate::fit::testing::lattice_block;
 
+    /// Scaling by 0.9 about the centre of an n×n×n block.
+    fn shrunk(n: usize, p: &Point) -> Point {
+        let half = n as f64 / 2.0;
+        let centre = Point::new(half, half, half);
+        centre + (p - centre) * 0.9
+    }
+
+    /// An n×n×n lattice block with its boundary nodes' targets [`shrunk`].
+    fn compressed_block(n: usize) -> (VolumeMesh, Vec<(u32, Point)>) {
+        let mut mesh = lattice_block(n, n, n);
+        mesh.mark_boundary();
+        let targets: Vec<(u32, Point)> = mesh
+            .boundary_nodes
+            .iter()
+            .map(|&v| (v, shrunk(n, &mesh.points[v as usize])))
+            .collect();
+        (mesh, targets)
+    }
+
     #[test]
     fn uniform_compression_of_a_block_is_linear_inside() {
         // A 4×4×4 block whose boundary is scaled by 0.9 about its centre: the
         // exact elastic solution is the same affine map, so every inner node
         // must land at 0.9 × its position (up to the solver tolerance).
-        let mut mesh = lattice_block(4, 4, 4);
-        mesh.mark_boundary();
-        let centre = Point::new(2.0, 2.0, 2.0);
-        let scaled = |p: &Point| centre + (p - centre) * 0.9;
-        let targets: Vec<(u32, Point)> = mesh
-            .boundary_nodes
-            .iter()
-            .map(|&v| (v, scaled(&mesh.points[v as usize])))
-            .collect();
+        let (mut mesh, targets) = compressed_block(4);
         let before = mesh.points.clone();
+        let scaled = |p: &Point| shrunk(4, p);
         let pinned = vec![false; mesh.points.len()];
         let options = FitOptions {
             max_steps: 3,
@@ -567,17 +579,10 @@ mod tests {
         // nodes next to the boundary (a coordinate 1 or 7) move, the deeper
         // ones (every coordinate in 2..=6) do not; with the whole mesh as
         // the model (0 rings) they all take the affine map.
-        let centre = Point::new(4.0, 4.0, 4.0);
-        let scaled = |p: &Point| centre + (p - centre) * 0.9;
         for rings in [1, 0] {
-            let mut mesh = lattice_block(8, 8, 8);
-            mesh.mark_boundary();
-            let targets: Vec<(u32, Point)> = mesh
-                .boundary_nodes
-                .iter()
-                .map(|&v| (v, scaled(&mesh.points[v as usize])))
-                .collect();
+            let (mut mesh, targets) = compressed_block(8);
             let before = mesh.points.clone();
+            let scaled = |p: &Point| shrunk(8, p);
             let pinned = vec![false; mesh.points.len()];
             let options = FitOptions {
                 relaxation_rings: rings,

@@ -13,7 +13,7 @@
 use super::assemble::Assembled;
 use super::finalize::Finalized;
 use super::tree::Class;
-use crate::mesh::{Cell, CellKind, Point};
+use crate::mesh::{packed_face_key, Cell, CellKind, Point};
 use crate::pipeline::{Cancelled, Progress};
 use crate::surface::bvh::{Aabb, Bvh};
 use nalgebra::Vector3;
@@ -149,17 +149,6 @@ fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
     centroid_outside(pts, surface)
 }
 
-fn face_key(cell: &Cell, f: &[usize]) -> u128 {
-    let mut k = [u32::MAX; 4];
-    for (slot, &l) in k.iter_mut().zip(f.iter()) {
-        *slot = cell.nodes()[l];
-    }
-    k[..f.len()].sort_unstable();
-    k.iter()
-        .enumerate()
-        .fold(0u128, |acc, (i, &n)| acc | (u128::from(n) << (32 * i)))
-}
-
 /// Boundary edges (as `min << 32 | max`) near a removed cell that are not in
 /// exactly two boundary faces.
 ///
@@ -185,7 +174,7 @@ fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
         .par_iter()
         .zip(keep.par_iter())
         .filter(|(_, &k)| k)
-        .flat_map_iter(|(c, _)| c.kind.faces().iter().map(move |f| face_key(c, f)))
+        .flat_map_iter(|(c, _)| c.kind.faces().iter().map(move |f| packed_face_key(c, f)))
         .collect();
     faces.par_sort_unstable();
     let mut edges: Vec<u64> = Vec::new();
@@ -219,7 +208,7 @@ fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
         .flat_map_iter(|(c, _)| {
             let mut v = Vec::new();
             for f in c.kind.faces().iter().filter(|f| f.len() == 4) {
-                let key = face_key(c, f);
+                let key = packed_face_key(c, f);
                 let at = faces.partition_point(|&k| k < key);
                 if faces.get(at + 1) != Some(&key) {
                     for k in 0..4 {
@@ -278,7 +267,7 @@ fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
                 ordered[..f.len()]
                     .iter()
                     .any(|&n| near[n as usize])
-                    .then(|| (face_key(c, f), ordered, f.len() as u8))
+                    .then(|| (packed_face_key(c, f), ordered, f.len() as u8))
             })
         })
         .collect();
