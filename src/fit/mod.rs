@@ -277,25 +277,22 @@ pub fn fit_prepared(
     let mut released = Released::default();
     // Flips and collapses change the connectivity, which the hold-back must
     // not see (it walks from the prepared mesh): they are tried on a copy,
-    // kept only if no cell is left inverted. First on their own, since they
-    // are cheap and untangle most meshes (the cortex at 3.7k–50k nodes);
-    // then, after the repair engine, with the release after them.
-    if !report::inverted_cells(&mesh).is_empty() {
-        if let Some((trial, outcome, _)) =
-            flip_trial(&mesh, surface, query, options, progress, &quality, false)?
-        {
-            mesh = trial;
-            quality = outcome;
-            untangled_by_flips = true;
+    // kept only if no cell is left inverted. First on their own after the
+    // few sweeps, since they are cheap and untangle most meshes (the cortex
+    // at 3.7k–60k nodes); if they cannot, after the full relocation from the
+    // fitted positions (a plate thinner than the cells); then, after the
+    // repair engine, with the release after them.
+    for full_relocation in [false, true] {
+        if report::inverted_cells(&mesh).is_empty() {
+            break;
         }
-    }
-    if !report::inverted_cells(&mesh).is_empty() && options.max_quality_sweeps > SWEEPS_BEFORE_FLIPS
-    {
-        // Too tangled for flips after a few sweeps (a plate thinner than the
-        // cells): the full relocation from the fitted positions, then flips
-        // again.
-        mesh.points.clone_from(&fitted_points);
-        quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
+        if full_relocation {
+            if options.max_quality_sweeps <= SWEEPS_BEFORE_FLIPS {
+                break;
+            }
+            mesh.points.clone_from(&fitted_points);
+            quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
+        }
         if let Some((trial, outcome, _)) =
             flip_trial(&mesh, surface, query, options, progress, &quality, false)?
         {
