@@ -28,8 +28,7 @@
 //!   both go, the others of the node take the neighbour instead), under the
 //!   link condition: for a node squeezed between boundary sheets, where a
 //!   part of Ω is thinner than the cells and every cell of the node is flat.
-//!   It removes a node (the mesh is renumbered), so the fitted mesh can have
-//!   fewer nodes than the prepared one, never more;
+//!   It removes a node (the mesh is renumbered);
 //! - the same collapse of a boundary node onto a boundary neighbour along a
 //!   boundary edge, where every boundary triangle it changes keeps its
 //!   orientation within [`MAX_BOUNDARY_FOLD_DEGREES`] (so the boundary, whose
@@ -103,6 +102,9 @@ pub struct FlipCounts {
     /// Boundary slivers removed ([`super::peel`]).
     #[serde(default)]
     pub peeled: usize,
+    /// Edges split at a new inner node ([`super::steiner`]).
+    #[serde(default)]
+    pub edge_splits: usize,
     /// Passes over the poor tetrahedra.
     pub passes: usize,
 }
@@ -116,6 +118,7 @@ impl FlipCounts {
             + self.boundary
             + self.collapses
             + self.peeled
+            + self.edge_splits
     }
 
     pub(crate) fn add(&mut self, other: FlipCounts) {
@@ -125,6 +128,7 @@ impl FlipCounts {
         self.boundary += other.boundary;
         self.collapses += other.collapses;
         self.peeled += other.peeled;
+        self.edge_splits += other.edge_splits;
         self.passes += other.passes;
     }
 }
@@ -1341,9 +1345,10 @@ mod report_tests {
             boundary: 4,
             collapses: 5,
             peeled: 7,
+            edge_splits: 8,
             passes: 6,
         };
-        assert_eq!(counts.total(), 22);
+        assert_eq!(counts.total(), 30);
         let back: FlipCounts =
             serde_json::from_str(&serde_json::to_string(&counts).unwrap()).unwrap();
         assert_eq!(back, counts);

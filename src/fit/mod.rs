@@ -9,7 +9,8 @@
 //!    outside nodes moving in and nodes of cells that fall short moving out;
 //! 3. one of three strategies ([`FitStrategy`]) moving the nodes;
 //! 4. the quality stage ([`untangle`]): node relocation on the cells that are
-//!    inverted or poor, boundary nodes sliding on Ω_s;
+//!    inverted or poor, boundary nodes sliding on Ω_s, with flips ([`flip`])
+//!    and, for the cells those cannot mend, edge splits ([`steiner`]);
 //! 5. the [`FitReport`]. A mesh with an inverted cell is never returned.
 
 pub mod damped;
@@ -20,6 +21,7 @@ pub mod query;
 pub mod relax;
 pub mod report;
 pub mod split;
+pub mod steiner;
 pub mod untangle;
 
 #[cfg(test)]
@@ -162,13 +164,21 @@ pub struct Prepared {
     mesh: VolumeMesh,
     before: Vec<KindStats>,
     split: split::SplitCounts,
+    node_limit: usize,
 }
 
 impl Prepared {
-    /// The most nodes of the fitted mesh: fitting moves nodes and adds none
-    /// after the preparation (the quality stage's collapses may remove some).
+    /// The nodes of the prepared mesh. Fitting moves nodes; the quality
+    /// stage's collapses remove some and its edge splits ([`steiner`]) add a
+    /// few, never beyond [`Prepared::with_node_limit`].
     pub fn nodes(&self) -> usize {
         self.mesh.points.len()
+    }
+
+    /// The most nodes the fitted mesh may have (a node budget; none by default).
+    pub fn with_node_limit(mut self, limit: usize) -> Prepared {
+        self.node_limit = limit;
+        self
     }
 
     /// The nodes the preparation added (cell and face centres).
@@ -190,6 +200,7 @@ pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, PipelineError> {
         mesh,
         before,
         split,
+        node_limit: usize::MAX,
     })
 }
 
@@ -207,6 +218,7 @@ pub fn fit_prepared(
         mut mesh,
         before,
         split: split_counts,
+        node_limit,
     } = prepared;
     if surface.triangles.is_empty() {
         return Err(PipelineError::InvalidSurface(
@@ -293,9 +305,9 @@ pub fn fit_prepared(
             mesh.points.clone_from(&fitted_points);
             quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
         }
-        if let Some((trial, outcome, _)) =
-            flip_trial(&mesh, surface, query, options, progress, &quality, false)?
-        {
+        if let Some((trial, outcome, _)) = flip_trial(
+            &mesh, surface, query, options, progress, &quality, false, node_limit,
+        )? {
             mesh = trial;
             quality = outcome;
             untangled_by_flips = true;
@@ -318,9 +330,9 @@ pub fn fit_prepared(
         quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
     }
     if !report::inverted_cells(&mesh).is_empty() {
-        if let Some((trial, outcome, trial_released)) =
-            flip_trial(&mesh, surface, query, options, progress, &quality, true)?
-        {
+        if let Some((trial, outcome, trial_released)) = flip_trial(
+            &mesh, surface, query, options, progress, &quality, true, node_limit,
+        )? {
             mesh = trial;
             quality = outcome;
             released = trial_released;
@@ -352,13 +364,51 @@ pub fn fit_prepared(
             untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
         let mut again =
             flip::improve_with_flips(&mut mesh, surface, query, options, progress, again)?;
-        again.sweeps += quality.sweeps;
-        again.relocations += quality.relocations;
-        again.poor_before = quality.poor_before;
-        again.worst_before = quality.worst_before;
-        again.flips.add(quality.flips);
         again.flips.peeled += peeled;
-        quality = again;
+        quality = merged(quality, again);
+    }
+    // The few cells still below the target: an edge split each, then
+    // relocation and flips, for a few rounds on a copy; the best round is
+    // kept if it raised the minimum (module [`steiner`]). Not for a mesh
+    // with many (a part of Ω thinner than its cells, where every cell is
+    // poor and splits would only feed the collapses that cut its rims).
+    let few_poor = quality.poor_after <= MAX_POOR_TO_SPLIT.max(mesh.cells.len() / 1000);
+    if quality.poor_after > 0 && few_poor && report::inverted_cells(&mesh).is_empty() {
+        let mut trial = mesh.clone();
+        let mut trial_quality = quality.clone();
+        for _ in 0..SPLIT_ROUNDS {
+            let poor: Vec<usize> = (0..trial.cells.len())
+                .into_par_iter()
+                .filter(|&c| {
+                    let cell = &trial.cells[c];
+                    untangle::cell_quality(cell.kind, trial.cell_points(cell).points(), options)
+                        < options.min_scaled_jacobian
+                })
+                .collect();
+            let room = node_limit.saturating_sub(trial.points.len());
+            let split = steiner::split_edges(&mut trial, &poor, room);
+            if split == 0 {
+                break;
+            }
+            trial.mark_boundary();
+            let again =
+                untangle::improve_without_laplacian(&mut trial, surface, query, options, progress)?;
+            let mut again =
+                flip::improve_with_flips(&mut trial, surface, query, options, progress, again)?;
+            tracing::debug!(split, ?again, "fit: edges of poor cells split");
+            again.flips.edge_splits += split;
+            trial_quality = merged(trial_quality, again);
+            if !report::inverted_cells(&trial).is_empty() {
+                break;
+            }
+            if trial_quality.worst_after > quality.worst_after {
+                mesh.clone_from(&trial);
+                quality = trial_quality.clone();
+            }
+            if trial_quality.poor_after == 0 {
+                break;
+            }
+        }
     }
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
@@ -399,9 +449,12 @@ pub fn fit_prepared(
     Ok((mesh, fit_report))
 }
 
-/// Flips and collapses on a copy of a tangled mesh, with the release of
-/// [`release_tangles`] after them when `release` says so: the copy, its
-/// quality and what was released, if no cell of it is left inverted.
+/// Flips and collapses on a copy of a tangled mesh, then edge splits
+/// ([`steiner`], up to `node_limit` nodes) for the cells they leave inverted,
+/// with the release of [`release_tangles`] after them when `release` says
+/// so: the copy, its quality and what was released, if no cell of it is
+/// left inverted.
+#[allow(clippy::too_many_arguments)]
 fn flip_trial(
     mesh: &VolumeMesh,
     surface: &TriangleSurface,
@@ -410,6 +463,7 @@ fn flip_trial(
     progress: &Progress,
     quality: &untangle::QualityOutcome,
     release: bool,
+    node_limit: usize,
 ) -> Result<Option<(VolumeMesh, untangle::QualityOutcome, Released)>, PipelineError> {
     let mut trial = mesh.clone();
     let mut outcome = flip::flip_rounds(
@@ -420,6 +474,21 @@ fn flip_trial(
         progress,
         quality.clone(),
     )?;
+    for _ in 0..SPLIT_ROUNDS {
+        let inverted = report::inverted_cells(&trial);
+        let room = node_limit.saturating_sub(trial.points.len());
+        let split = steiner::split_edges(&mut trial, &inverted, room);
+        if split == 0 {
+            break;
+        }
+        trial.mark_boundary();
+        let again =
+            untangle::improve_without_laplacian(&mut trial, surface, query, options, progress)?;
+        let mut again = flip::flip_rounds(&mut trial, surface, query, options, progress, again)?;
+        tracing::debug!(split, ?again, "fit: edges split");
+        again.flips.edge_splits += split;
+        outcome = merged(outcome, again);
+    }
     let mut released = Released::default();
     if release && !report::inverted_cells(&trial).is_empty() {
         let (after, stats) = release_tangles(&mut trial, surface, query, options, progress)?;
@@ -459,6 +528,30 @@ fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOp
     }
     peeled
 }
+
+/// The outcome of `first` followed by `then`: their work added, `first`'s
+/// state before, `then`'s after.
+fn merged(
+    first: untangle::QualityOutcome,
+    mut then: untangle::QualityOutcome,
+) -> untangle::QualityOutcome {
+    then.sweeps += first.sweeps;
+    then.relocations += first.relocations;
+    then.poor_before = first.poor_before;
+    then.worst_before = first.worst_before;
+    then.flips.add(first.flips);
+    then
+}
+
+/// The quality stage splits edges of the cells below the target at its end
+/// only when there are at most this many of them, or a thousandth of the
+/// cells (the cortex ends with 5–40 at 8k–60k nodes; a plate thinner than
+/// its cells with thousands).
+const MAX_POOR_TO_SPLIT: usize = 64;
+
+/// Rounds of edge splits, relocation and flips for the cells the flips
+/// leave inverted (each round splits an edge of each cell left).
+const SPLIT_ROUNDS: usize = 3;
 
 /// The relocation sweeps of the quality stage before its first flips.
 const SWEEPS_BEFORE_FLIPS: usize = 4;

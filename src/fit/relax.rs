@@ -117,6 +117,11 @@ fn stiffness_block(gi: &Vector3<f64>, gj: &Vector3<f64>, volume: f64, young: f64
         * volume
 }
 
+/// Vectors are cut into chunks of this many nodes for the parallel passes;
+/// every reduction sums its chunks' partial sums in chunk order, so results
+/// do not depend on the thread count.
+const CHUNK: usize = 1024;
+
 /// A symmetric block-CSR matrix over the free nodes (the pattern borrowed:
 /// it is the same for every step).
 struct BlockCsr<'a> {
@@ -126,20 +131,39 @@ struct BlockCsr<'a> {
 }
 
 impl BlockCsr<'_> {
-    fn multiply(&self, x: &[Vector3<f64>], y: &mut [Vector3<f64>]) {
-        y.par_iter_mut().enumerate().for_each(|(r, out)| {
-            let mut s = Vector3::zeros();
-            for k in self.offsets[r]..self.offsets[r + 1] {
-                s += self.blocks[k] * x[self.columns[k] as usize];
-            }
-            *out = s;
-        });
+    /// `y = A x`, and `x · y` from the same pass.
+    fn multiply_dot(&self, x: &[Vector3<f64>], y: &mut [Vector3<f64>]) -> f64 {
+        let partial: Vec<f64> = y
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(k, out)| {
+                let mut xy = 0.0;
+                for (r, out) in (k * CHUNK..).zip(out.iter_mut()) {
+                    let mut s = Vector3::zeros();
+                    for b in self.offsets[r]..self.offsets[r + 1] {
+                        s += self.blocks[b] * x[self.columns[b] as usize];
+                    }
+                    *out = s;
+                    xy += s.dot(&x[r]);
+                }
+                xy
+            })
+            .collect();
+        partial.iter().sum()
+    }
+
+    /// The inverse of row `i`'s diagonal block (the identity if it is singular).
+    fn diagonal_inverse(&self, i: usize) -> Matrix3<f64> {
+        let cols = &self.columns[self.offsets[i]..self.offsets[i + 1]];
+        let slot = cols.binary_search(&(i as u32)).expect("diagonal block");
+        self.blocks[self.offsets[i] + slot]
+            .try_inverse()
+            .unwrap_or_else(Matrix3::identity)
     }
 }
 
 /// Σ a·b over fixed chunks summed in order: the same result on any thread count.
 fn dot(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
-    const CHUNK: usize = 2048;
     let partial: Vec<f64> = a
         .par_chunks(CHUNK)
         .zip(b.par_chunks(CHUNK))
@@ -148,7 +172,11 @@ fn dot(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
     partial.iter().sum()
 }
 
-/// Preconditioned conjugate gradients; `x` holds the initial guess. Returns the iterations.
+/// Preconditioned conjugate gradients; `x` holds the initial guess. Returns
+/// the iterations. Each iteration is three parallel passes (the product
+/// with its dot product; the updates of x, r and z with theirs; the new
+/// direction): on two cores the many small passes of the textbook loop
+/// cost a fifth of the time in thread wake-ups.
 fn conjugate_gradients(
     a: &BlockCsr<'_>,
     preconditioner: &[Matrix3<f64>],
@@ -163,7 +191,7 @@ fn conjugate_gradients(
         return Ok(0);
     }
     let mut r = vec![Vector3::zeros(); n];
-    a.multiply(x, &mut r);
+    a.multiply_dot(x, &mut r);
     r.par_iter_mut().zip(b).for_each(|(ri, bi)| *ri = bi - *ri);
     let mut z: Vec<Vector3<f64>> = r
         .par_iter()
@@ -172,33 +200,42 @@ fn conjugate_gradients(
         .collect();
     let mut p = z.clone();
     let mut rz = dot(&r, &z);
+    let mut rr = dot(&r, &r);
     let mut ap = vec![Vector3::zeros(); n];
     for iteration in 0..CG_MAX_ITERATIONS {
-        if dot(&r, &r).sqrt() <= CG_TOLERANCE * b_norm {
+        if rr.sqrt() <= CG_TOLERANCE * b_norm {
             return Ok(iteration);
         }
         if iteration % 64 == 0 {
             progress.checkpoint()?;
         }
-        a.multiply(&p, &mut ap);
-        let pap = dot(&p, &ap);
+        let pap = a.multiply_dot(&p, &mut ap);
         if pap <= 0.0 || !pap.is_finite() {
             return Err(PipelineError::Failed(format!(
                 "relaxation: the stiffness matrix is not positive definite (pᵀAp = {pap:e} at iteration {iteration})"
             )));
         }
         let alpha = rz / pap;
-        x.par_iter_mut()
-            .zip(&p)
-            .for_each(|(xi, pi)| *xi += pi * alpha);
-        r.par_iter_mut()
-            .zip(&ap)
-            .for_each(|(ri, api)| *ri -= api * alpha);
-        z.par_iter_mut()
-            .zip(&r)
-            .zip(preconditioner)
-            .for_each(|((zi, ri), m)| *zi = m * ri);
-        let rz_next = dot(&r, &z);
+        let partial: Vec<(f64, f64)> = x
+            .par_chunks_mut(CHUNK)
+            .zip(r.par_chunks_mut(CHUNK))
+            .zip(z.par_chunks_mut(CHUNK))
+            .zip(p.par_chunks(CHUNK).zip(ap.par_chunks(CHUNK)))
+            .zip(preconditioner.par_chunks(CHUNK))
+            .map(|((((x, r), z), (p, ap)), m)| {
+                let (mut rz, mut rr) = (0.0, 0.0);
+                for k in 0..x.len() {
+                    x[k] += p[k] * alpha;
+                    r[k] -= ap[k] * alpha;
+                    z[k] = m[k] * r[k];
+                    rz += r[k].dot(&z[k]);
+                    rr += r[k].norm_squared();
+                }
+                (rz, rr)
+            })
+            .collect();
+        let rz_next: f64 = partial.iter().map(|&(rz, _)| rz).sum();
+        rr = partial.iter().map(|&(_, rr)| rr).sum();
         let beta = rz_next / rz;
         rz = rz_next;
         p.par_iter_mut()
@@ -213,72 +250,82 @@ fn conjugate_gradients(
 /// A model tetrahedron's shape-function gradients and volume at a step's start.
 type Element = Option<([Vector3<f64>; 4], f64)>;
 
+/// A column that is not an unknown: its displacement goes to the right-hand side.
+const PRESCRIBED: u32 = u32::MAX;
+
+/// A model tetrahedron as one free row sees it: the row node's place in it
+/// and, per node of it, the index of the row's block for that node's
+/// column (or [`PRESCRIBED`]). Found once, so that no assembly searches
+/// the pattern.
+#[derive(Clone, Copy)]
+struct RowTet {
+    tet: u32,
+    local: u8,
+    slots: [u32; 4],
+}
+
 /// The mechanical model's connectivity: what assembling a row reads.
 struct Model<'a> {
     tets: &'a [[u32; 4]],
     tet_cell: &'a [u32],
-    node_tets: &'a [Vec<u32>],
+    /// The tetrahedra of free row i: `row_tets[row_offsets[i]..row_offsets[i + 1]]`.
+    row_offsets: &'a [usize],
+    row_tets: &'a [RowTet],
     /// The displacement of a node in this step, if it is not an unknown.
     prescribed: &'a [Option<Vector3<f64>>],
-    free: &'a [u32],
-    free_index: &'a [u32],
 }
 
+/// A free row's blocks and right-hand side, to be assembled in parallel.
+type RowBlocks<'a> = (usize, &'a mut [Matrix3<f64>], &'a mut Vector3<f64>);
+
 /// Adds `modulus[cell]` times the stiffness of every model tetrahedron of
-/// the cells with a non-zero modulus to the free rows of `matrix`, and the
-/// prescribed nodes' share to `rhs`; returns which rows changed. Rows in
-/// parallel, each summing its tetrahedra in order: the same result on any
-/// thread count. The first assembly of a step passes the moduli, a redo
-/// their rise, since K is linear in them.
+/// the cells with a non-zero modulus to the free rows of `matrix` that
+/// `rows` selects (all if `None`), and the prescribed nodes' share to
+/// `rhs`. Rows in parallel, each summing its tetrahedra in order: the same
+/// result on any thread count. The first assembly of a step passes the
+/// moduli, a redo their rise, since K is linear in them.
 fn add_stiffness(
     model: &Model<'_>,
     elements: &[Element],
     modulus: &[f64],
+    rows: Option<&[bool]>,
     matrix: &mut BlockCsr<'_>,
     rhs: &mut [Vector3<f64>],
-) -> Vec<bool> {
+) {
     let offsets = matrix.offsets;
-    let columns = matrix.columns;
-    let mut rows: Vec<&mut [Matrix3<f64>]> = Vec::with_capacity(model.free.len());
+    let mut row_blocks: Vec<RowBlocks<'_>> = Vec::with_capacity(rhs.len());
     let mut rest = &mut matrix.blocks[..];
-    for i in 0..model.free.len() {
+    for (i, rhs) in rhs.iter_mut().enumerate() {
         let (row, tail) = rest.split_at_mut(offsets[i + 1] - offsets[i]);
-        rows.push(row);
         rest = tail;
+        if rows.is_none_or(|rows| rows[i]) {
+            row_blocks.push((i, row, rhs));
+        }
     }
-    rows.into_par_iter()
-        .zip(rhs.par_iter_mut())
-        .enumerate()
-        .map(|(i, (blocks, rhs))| {
-            let v = model.free[i];
-            let cols = &columns[offsets[i]..offsets[i + 1]];
-            let mut touched = false;
-            for &t in &model.node_tets[v as usize] {
-                let e = modulus[model.tet_cell[t as usize] as usize];
-                if e == 0.0 {
-                    continue;
-                }
-                let Some((g, volume)) = &elements[t as usize] else {
-                    continue;
-                };
-                touched = true;
-                let tet = model.tets[t as usize];
-                let li = tet.iter().position(|&w| w == v).expect("node of its tet");
-                for (lj, &w) in tet.iter().enumerate() {
-                    let k = stiffness_block(&g[li], &g[lj], *volume, e);
-                    match model.prescribed[w as usize] {
-                        Some(d) => *rhs -= k * d,
-                        None => {
-                            let j = model.free_index[w as usize];
-                            let slot = cols.binary_search(&j).expect("pattern holds the column");
-                            blocks[slot] += k;
-                        }
+    row_blocks.into_par_iter().for_each(|(i, blocks, rhs)| {
+        let first = offsets[i];
+        for row_tet in &model.row_tets[model.row_offsets[i]..model.row_offsets[i + 1]] {
+            let t = row_tet.tet as usize;
+            let e = modulus[model.tet_cell[t] as usize];
+            if e == 0.0 {
+                continue;
+            }
+            let Some((g, volume)) = &elements[t] else {
+                continue;
+            };
+            let gi = &g[row_tet.local as usize];
+            for (lj, &slot) in row_tet.slots.iter().enumerate() {
+                let k = stiffness_block(gi, &g[lj], *volume, e);
+                if slot == PRESCRIBED {
+                    if let Some(d) = model.prescribed[model.tets[t][lj] as usize] {
+                        *rhs -= k * d;
                     }
+                } else {
+                    blocks[slot as usize - first] += k;
                 }
             }
-            touched
-        })
-        .collect()
+        }
+    });
 }
 
 /// Runs algorithm 3: boundary nodes to `targets` in `options.max_steps`
@@ -293,8 +340,8 @@ fn add_stiffness(
 ///
 /// Per step the elements' shape-function gradients are computed once at the
 /// step's start; a redo changes only the stiffened cells' Young's moduli, so
-/// the matrix is updated by their difference instead of being assembled
-/// again, and the solve starts from the last solution.
+/// the rows of their nodes are updated by their difference instead of the
+/// matrix being assembled again, and the solve starts from the last solution.
 pub fn relax(
     mesh: &mut VolumeMesh,
     targets: &[(u32, Point)],
@@ -314,13 +361,25 @@ pub fn relax(
         tet_cell.extend(std::iter::repeat_n(c as u32, tets.len() - before));
     }
     cell_tets.push(tets.len());
-    // Node → model tetrahedra, in tetrahedron order.
-    let mut node_tets: Vec<Vec<u32>> = vec![Vec::new(); n];
-    for (t, tet) in tets.iter().enumerate() {
+    // Node → model tetrahedra, in tetrahedron order (CSR).
+    let mut node_offsets = vec![0usize; n + 1];
+    for tet in &tets {
         for &v in tet {
-            node_tets[v as usize].push(t as u32);
+            node_offsets[v as usize + 1] += 1;
         }
     }
+    for v in 0..n {
+        node_offsets[v + 1] += node_offsets[v];
+    }
+    let mut node_tets = vec![0u32; node_offsets[n]];
+    let mut fill = node_offsets.clone();
+    for (t, tet) in tets.iter().enumerate() {
+        for &v in tet {
+            node_tets[fill[v as usize]] = t as u32;
+            fill[v as usize] += 1;
+        }
+    }
+    let tets_of = |v: u32| &node_tets[node_offsets[v as usize]..node_offsets[v as usize + 1]];
     let mut prescribed = vec![None; n];
     for &(v, target) in targets {
         prescribed[v as usize] =
@@ -341,7 +400,7 @@ pub fn relax(
         for _ in 0..options.relaxation_rings {
             let mut next: Vec<u32> = front
                 .iter()
-                .flat_map(|&v| node_tets[v as usize].iter())
+                .flat_map(|&v| tets_of(v).iter())
                 .flat_map(|&t| tets[t as usize].iter().copied())
                 .filter(|&w| !in_band[w as usize])
                 .collect();
@@ -359,36 +418,36 @@ pub fn relax(
         }
     }
     let free: Vec<u32> = (0..n as u32)
-        .filter(|&v| prescribed[v as usize].is_none() && !node_tets[v as usize].is_empty())
+        .filter(|&v| prescribed[v as usize].is_none() && !tets_of(v).is_empty())
         .collect();
-    let mut free_index = vec![u32::MAX; n];
+    let mut free_index = vec![PRESCRIBED; n];
     for (i, &v) in free.iter().enumerate() {
         free_index[v as usize] = i as u32;
     }
     let moves = |v: u32| {
-        free_index[v as usize] != u32::MAX
+        free_index[v as usize] != PRESCRIBED
             || prescribed[v as usize].is_some_and(|d| d != Vector3::zeros())
     };
     // Only the tetrahedra with a free node enter the system, and only the
     // cells with a node that moves can change quality.
     let in_model: Vec<bool> = tets
         .par_iter()
-        .map(|t| t.iter().any(|&v| free_index[v as usize] != u32::MAX))
+        .map(|t| t.iter().any(|&v| free_index[v as usize] != PRESCRIBED))
         .collect();
     let watched: Vec<u32> = (0..mesh.cells.len() as u32)
         .into_par_iter()
         .filter(|&c| mesh.cells[c as usize].nodes().iter().any(|&v| moves(v)))
         .collect();
-    // The sparsity pattern: each free node's free neighbours through a tetrahedron, sorted.
+    // The sparsity pattern: each free node's free neighbours through a
+    // tetrahedron, sorted; and each row's tetrahedra with their slots.
     let columns_of: Vec<Vec<u32>> = free
         .par_iter()
         .map(|&v| {
-            let mut cols: Vec<u32> = node_tets[v as usize]
+            let mut cols: Vec<u32> = tets_of(v)
                 .iter()
                 .flat_map(|&t| tets[t as usize].iter().copied())
-                .filter_map(|w| {
-                    (free_index[w as usize] != u32::MAX).then_some(free_index[w as usize])
-                })
+                .map(|w| free_index[w as usize])
+                .filter(|&j| j != PRESCRIBED)
                 .collect();
             cols.sort_unstable();
             cols.dedup();
@@ -400,13 +459,40 @@ pub fn relax(
         offsets[i + 1] = offsets[i] + c.len();
     }
     let columns: Vec<u32> = columns_of.into_iter().flatten().collect();
+    let mut row_offsets = vec![0usize; free.len() + 1];
+    for (i, &v) in free.iter().enumerate() {
+        row_offsets[i + 1] = row_offsets[i] + tets_of(v).len();
+    }
+    let row_tets: Vec<RowTet> = free
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(i, &v)| {
+            let cols = &columns[offsets[i]..offsets[i + 1]];
+            let (columns_start, free_index, tets) = (offsets[i], &free_index, &tets);
+            tets_of(v).iter().map(move |&t| {
+                let tet = tets[t as usize];
+                let local = tet.iter().position(|&w| w == v).expect("node of its tet") as u8;
+                let slots = tet.map(|w| match free_index[w as usize] {
+                    PRESCRIBED => PRESCRIBED,
+                    j => {
+                        let slot = cols.binary_search(&j).expect("pattern holds the column");
+                        (columns_start + slot) as u32
+                    }
+                });
+                RowTet {
+                    tet: t,
+                    local,
+                    slots,
+                }
+            })
+        })
+        .collect();
     let model = Model {
         tets: &tets,
         tet_cell: &tet_cell,
-        node_tets: &node_tets,
+        row_offsets: &row_offsets,
+        row_tets: &row_tets,
         prescribed: &prescribed,
-        free: &free,
-        free_index: &free_index,
     };
 
     let mut young = vec![1.0f64; mesh.cells.len()];
@@ -424,9 +510,10 @@ pub fn relax(
             .collect()
     };
     let mut guess = vec![Vector3::zeros(); free.len()];
+    let mut start = mesh.points.clone();
     for step in 0..options.max_steps {
         progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
-        let start = mesh.points.clone();
+        start.clone_from(&mesh.points);
         let quality_start = quality_of(mesh);
         // The elements at the step's start: the same for every redo.
         let elements: Vec<Element> = tets
@@ -447,17 +534,10 @@ pub fn relax(
             blocks: vec![Matrix3::zeros(); columns.len()],
         };
         let mut rhs = vec![Vector3::zeros(); free.len()];
-        add_stiffness(&model, &elements, &young, &mut matrix, &mut rhs);
-        let diagonal_inverse = |matrix: &BlockCsr<'_>, i: usize| {
-            let cols = &matrix.columns[matrix.offsets[i]..matrix.offsets[i + 1]];
-            let slot = cols.binary_search(&(i as u32)).expect("diagonal block");
-            matrix.blocks[matrix.offsets[i] + slot]
-                .try_inverse()
-                .unwrap_or_else(Matrix3::identity)
-        };
+        add_stiffness(&model, &elements, &young, None, &mut matrix, &mut rhs);
         let mut preconditioner: Vec<Matrix3<f64>> = (0..free.len())
             .into_par_iter()
-            .map(|i| diagonal_inverse(&matrix, i))
+            .map(|i| matrix.diagonal_inverse(i))
             .collect();
         let mut redos = 0;
         loop {
@@ -466,12 +546,11 @@ pub fn relax(
                 conjugate_gradients(&matrix, &preconditioner, &rhs, &mut solution, progress)?;
             stats.cg_iterations += iterations;
             stats.max_cg_iterations = stats.max_cg_iterations.max(iterations);
-            mesh.points.clone_from(&start);
-            for (v, d) in prescribed.iter().enumerate() {
-                if let Some(d) = d {
-                    mesh.points[v] += d;
-                }
-            }
+            mesh.points
+                .par_iter_mut()
+                .zip(&start)
+                .zip(&prescribed)
+                .for_each(|((p, s), d)| *p = s + d.unwrap_or_else(Vector3::zeros));
             for (i, &v) in free.iter().enumerate() {
                 mesh.points[v as usize] += solution[i];
             }
@@ -482,6 +561,7 @@ pub fn relax(
             // Stiffen the cells that are poor and got worse in this step.
             let quality = quality_of(mesh);
             let mut rise = vec![0.0f64; mesh.cells.len()];
+            let mut rows = vec![false; free.len()];
             let mut stiffened = false;
             for (k, &c) in watched.iter().enumerate() {
                 let y = young[c as usize];
@@ -493,18 +573,26 @@ pub fn relax(
                     young[c as usize] = raised;
                     rise[c as usize] = raised - y;
                     stiffened = true;
+                    for tet in &tets[cell_tets[c as usize]..cell_tets[c as usize + 1]] {
+                        for &v in tet {
+                            if free_index[v as usize] != PRESCRIBED {
+                                rows[free_index[v as usize] as usize] = true;
+                            }
+                        }
+                    }
                 }
             }
             if !stiffened {
                 break;
             }
             // K and the right-hand side are linear in the moduli: add the
-            // stiffened cells' share times the rise of theirs.
-            let touched = add_stiffness(&model, &elements, &rise, &mut matrix, &mut rhs);
+            // stiffened cells' share times the rise of theirs to the rows
+            // of their nodes.
+            add_stiffness(&model, &elements, &rise, Some(&rows), &mut matrix, &mut rhs);
             let updated: Vec<(usize, Matrix3<f64>)> = (0..free.len())
                 .into_par_iter()
-                .filter(|&i| touched[i])
-                .map(|i| (i, diagonal_inverse(&matrix, i)))
+                .filter(|&i| rows[i])
+                .map(|i| (i, matrix.diagonal_inverse(i)))
                 .collect();
             for (i, inverse) in updated {
                 preconditioner[i] = inverse;

@@ -292,8 +292,14 @@ pub fn run_mesh(
     let (mesh, fit_report) = match (prepared, &request.options.fit) {
         (Some((prepared, prepared_at)), Some(fit_options)) => {
             let started = Instant::now() - prepared_at;
-            let (fitted, report) =
-                crate::fit::fit_prepared(prepared, surface, &bvh, fit_options, progress, started)?;
+            let (fitted, report) = crate::fit::fit_prepared(
+                prepared.with_node_limit(budget),
+                surface,
+                &bvh,
+                fit_options,
+                progress,
+                started,
+            )?;
             stages.push(StageReport {
                 name: "fit".into(),
                 nodes: fitted.points.len(),
