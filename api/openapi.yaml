@@ -598,8 +598,8 @@ components:
           type: integer
           minimum: 1
           maximum: 1000
-          default: 5
-          description: Relaxation, MAX_STEP.
+          default: 2
+          description: Relaxation, MAX_STEP (each step one solve and, if cells were stiffened, one redo).
         max_stiffness_factor:
           type: number
           minimum: 1

@@ -91,7 +91,8 @@ pub struct FitOptions {
     /// Inner nodes whose cells are all in the RoI do not follow the boundary
     /// (damped projection and relaxation), so the RoI keeps its nodes.
     pub keep_roi_nodes_in_roi: bool,
-    /// Relaxation: MAX_STEP, the number of steps the boundary takes to reach Ω_s.
+    /// Relaxation: MAX_STEP, the number of steps the boundary takes to reach
+    /// Ω_s (default 2; see `relax::MAX_REDOS` for what more steps buy).
     pub max_steps: usize,
     /// Relaxation: the cap on an element's stiffness, as a multiple of the initial one.
     pub max_stiffness_factor: f64,
@@ -116,7 +117,7 @@ impl Default for FitOptions {
         FitOptions {
             strategy: FitStrategy::default(),
             keep_roi_nodes_in_roi: false,
-            max_steps: 5,
+            max_steps: 2,
             max_stiffness_factor: 64.0,
             relaxation_rings: 4,
             damping: 0.5,
@@ -234,7 +235,9 @@ pub fn fit_prepared(
     let fitting_started = Instant::now();
     let preparation = started.elapsed().as_secs_f64();
     let mut targets = project_boundary(&mesh, query)?;
+    let projected = fitting_started.elapsed().as_secs_f64();
     spread_targets(&mesh, &mut targets, query, TARGET_SPREAD_PASSES);
+    let spread = fitting_started.elapsed().as_secs_f64();
     progress.report("fit", 0.2)?;
     let pinned = if options.keep_roi_nodes_in_roi {
         roi_interior_nodes(&mesh)
@@ -257,10 +260,18 @@ pub fn fit_prepared(
         )?),
     };
     progress.report("fit", 0.6)?;
+    let moved = fitting_started.elapsed().as_secs_f64();
     let cleared_inner_nodes = clear_inner_nodes(&mut mesh, surface, query);
+    let fitting = fitting_started.elapsed().as_secs_f64();
+    tracing::debug!(
+        projection_seconds = projected,
+        spread_seconds = spread - projected,
+        strategy_seconds = moved - spread,
+        clearance_seconds = fitting - moved,
+        "fit: fitting proper"
+    );
     let after_strategy = report::kind_stats(&mesh);
 
-    let fitting = fitting_started.elapsed().as_secs_f64();
     let quality_started = Instant::now();
     // A few sweeps before the first flips: past them the relocation only
     // nibbles at cells that need new connectivity (on the cortex at 60k
@@ -683,6 +694,11 @@ pub fn spread_targets(
 /// of its mean edge length.
 const INNER_CLEARANCE: f64 = 0.25;
 
+/// An offset from the closest point this close to parallel with the
+/// triangle's normal (cosine) is along it: the closest point is inside the
+/// triangle.
+const NORMAL_OFFSET: f64 = 1.0 - 1e-9;
+
 /// Moves every inner node that the boundary's move left outside Ω_s, or
 /// closer to it than [`INNER_CLEARANCE`] of its edges, to that depth along
 /// the inward normal at its closest point; returns how many moved. (Not
@@ -696,27 +712,59 @@ const INNER_CLEARANCE: f64 = 0.25;
 /// cells are flat or inverted in a way moving the node by its neighbours
 /// (the quality stage) undoes only slowly, if at all. All moves are computed
 /// from the same positions, so the result does not depend on the thread count.
+/// `mesh.boundary_nodes` must be current.
 pub fn clear_inner_nodes(
     mesh: &mut VolumeMesh,
     surface: &TriangleSurface,
     query: &dyn SurfaceQuery,
 ) -> usize {
-    mesh.mark_boundary();
     let boundary = mesh.boundary_mask();
-    let neighbours = node_neighbours(mesh);
+    let node_cells = mesh.node_cells();
     let moves: Vec<(usize, crate::mesh::Point)> = (0..mesh.points.len())
         .into_par_iter()
-        .filter(|&v| !boundary[v] && !neighbours[v].is_empty())
+        .filter(|&v| !boundary[v] && !node_cells.of(v as u32).is_empty())
         .filter_map(|v| {
             let p = mesh.points[v];
-            let edge = neighbours[v]
+            let mut neighbours: Vec<u32> = node_cells
+                .of(v as u32)
+                .iter()
+                .flat_map(|&c| {
+                    let cell = &mesh.cells[c as usize];
+                    cell.kind.edges().iter().filter_map(move |&[a, b]| {
+                        let (a, b) = (cell.nodes()[a], cell.nodes()[b]);
+                        (a as usize == v)
+                            .then_some(b)
+                            .or((b as usize == v).then_some(a))
+                    })
+                })
+                .collect();
+            neighbours.sort_unstable();
+            neighbours.dedup();
+            let edge = neighbours
                 .iter()
                 .map(|&w| (mesh.points[w as usize] - p).norm())
                 .sum::<f64>()
-                / neighbours[v].len() as f64;
+                / neighbours.len() as f64;
             let depth = INNER_CLEARANCE * edge;
-            let closest = query.closest_point(&p)?;
-            let inside = query.contains(&p);
+            // Most inner nodes are deeper than that: the bounded query
+            // dismisses them cheaply, and only those outside need the rest.
+            let closest = match query.closest_point_within(&p, depth) {
+                Some(closest) => closest,
+                None if query.contains(&p) => return None,
+                None => query.closest_point(&p)?,
+            };
+            let normal = query::triangle_normal(&surface.triangle(closest.triangle));
+            // Where the closest point is inside its triangle, the offset is
+            // along the triangle's normal and its sign tells the side; only
+            // a closest point on an edge or a corner needs the ray cast
+            // (which costs several times the closest point on the cortex).
+            let along = (p - closest.point).dot(&normal);
+            let inside =
+                if closest.distance > 0.0 && along.abs() >= NORMAL_OFFSET * closest.distance {
+                    along < 0.0
+                } else {
+                    query.contains(&p)
+                };
             if inside && closest.distance >= depth {
                 return None;
             }
@@ -725,7 +773,7 @@ pub fn clear_inner_nodes(
             let inward = if inside && closest.distance > 1e-3 * edge {
                 (p - closest.point) / closest.distance
             } else {
-                -query::triangle_normal(&surface.triangle(closest.triangle))
+                -normal
             };
             (inward.norm() > 0.5).then(|| (v, closest.point + inward * depth))
         })

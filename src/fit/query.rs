@@ -21,6 +21,13 @@ pub struct ClosestPoint {
 pub trait SurfaceQuery: Sync {
     /// The closest point of the surface to `p`; `None` only for an empty surface.
     fn closest_point(&self, p: &Point) -> Option<ClosestPoint>;
+    /// The closest point if it is within `radius` of `p` (the same one
+    /// [`SurfaceQuery::closest_point`] gives), else `None`: an index prunes
+    /// everything beyond `radius` from the start, which makes the query
+    /// cheap for points far from the surface.
+    fn closest_point_within(&self, p: &Point, radius: f64) -> Option<ClosestPoint> {
+        self.closest_point(p).filter(|c| c.distance <= radius)
+    }
     /// Whether `p` lies inside the closed surface.
     fn contains(&self, p: &Point) -> bool;
 }
@@ -30,6 +37,14 @@ impl SurfaceQuery for Bvh {
     /// falls inside the triangle, else the nearest point of its edges.
     fn closest_point(&self, p: &Point) -> Option<ClosestPoint> {
         Bvh::closest_point(self, p).map(|(point, triangle, distance)| ClosestPoint {
+            point,
+            triangle: triangle as usize,
+            distance,
+        })
+    }
+
+    fn closest_point_within(&self, p: &Point, radius: f64) -> Option<ClosestPoint> {
+        Bvh::closest_point_within(self, p, radius).map(|(point, triangle, distance)| ClosestPoint {
             point,
             triangle: triangle as usize,
             distance,

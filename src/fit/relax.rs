@@ -36,18 +36,23 @@ const POISSON: f64 = 0.3;
 /// Redos allowed per step before the stiffness changes are accepted as they
 /// are. Algorithm 3 redoes a step until no stiffness changes, which on a mesh
 /// of 10^5 cells does not happen before the cap (some cell always degrades a
-/// little more): every step then cost seven solves. Three doublings a step,
-/// the cap reached over two steps, gave the better mesh on the cortex at
-/// 60k nodes (minimum scaled Jacobian after the quality stage 0.248 against
-/// 0.223) in a third of the time.
-const MAX_REDOS: usize = 3;
+/// little more): every step then cost seven solves. What more steps and
+/// redos buy is fewer inverted cells for the quality stage; since that stage
+/// splits the edges it cannot otherwise mend, its result no longer depends on
+/// them. On the cortex at 60k nodes (MAX_STEP × redos: tetrahedra inverted
+/// after the relaxation, its time, minimum scaled Jacobian after the stage):
+/// 5 × 3: 872, 1.4 s, 0.250; 5 × 1: 916, 0.7 s, 0.250; 3 × 1: 949, 0.43 s,
+/// 0.250; 2 × 1 (the default): 973, 0.3 s, 0.250; projection alone: 1,867.
+const MAX_REDOS: usize = 1;
 /// How much a degrading element's Young's modulus rises per redo ("for
 /// example by a factor of two", 3.3.7).
 const STIFFENING_FACTOR: f64 = 2.0;
 /// The solve's relative residual. A step moves nodes by a fraction of a
-/// cell, and the quality stage follows: 1e-4 leaves node errors of about
-/// 1e-4 of that move, and takes a third of the iterations of 1e-8.
-const CG_TOLERANCE: f64 = 1e-4;
+/// cell, and the quality stage follows: 1e-3 leaves node errors of about
+/// 1e-3 of that move (0.3% of the largest move on the compressed blocks of
+/// the tests) in half the iterations of 1e-4 (cortex at 60k nodes, 3 steps:
+/// 949 inverted tetrahedra after the relaxation at 1e-3 and at 1e-2).
+const CG_TOLERANCE: f64 = 1e-3;
 const CG_MAX_ITERATIONS: usize = 5000;
 
 /// What the relaxation did.
@@ -75,16 +80,16 @@ fn model_tets(cell: &Cell, out: &mut Vec<[u32; 4]>) {
     }
     let apex = *nodes.iter().min().expect("nodes");
     for face in cell.kind.faces() {
-        let ids: Vec<u32> = face.iter().map(|&l| nodes[l]).collect();
-        if ids.contains(&apex) {
+        if face.iter().any(|&l| nodes[l] == apex) {
             continue;
         }
-        let tris: Vec<[u32; 3]> = if ids.len() == 3 {
-            vec![[ids[0], ids[1], ids[2]]]
+        let id = |k: usize| nodes[face[k]];
+        let (tris, count) = if face.len() == 3 {
+            ([[id(0), id(1), id(2)], [0; 3]], 1)
         } else {
-            cut_quad([ids[0], ids[1], ids[2], ids[3]]).to_vec()
+            (cut_quad([id(0), id(1), id(2), id(3)]), 2)
         };
-        for t in tris {
+        for t in &tris[..count] {
             out.push([t[0], t[2], t[1], apex]);
         }
     }
@@ -109,13 +114,16 @@ fn tet_gradients(p: [Point; 4]) -> Option<([Vector3<f64>; 4], f64)> {
 /// tetrahedron: V (λ g_i g_jᵀ + μ g_j g_iᵀ + μ (g_i·g_j) I).
 #[inline]
 fn stiffness_block(gi: &Vector3<f64>, gj: &Vector3<f64>, volume: f64, young: f64) -> Matrix3<f64> {
-    let lambda = young * POISSON / ((1.0 + POISSON) * (1.0 - 2.0 * POISSON));
-    let mu = young / (2.0 * (1.0 + POISSON));
-    (gi * gj.transpose() * lambda
+    let lambda = young * volume * LAMBDA_PER_YOUNG;
+    let mu = young * volume * MU_PER_YOUNG;
+    gi * gj.transpose() * lambda
         + gj * gi.transpose() * mu
-        + Matrix3::identity() * (mu * gi.dot(gj)))
-        * volume
+        + Matrix3::identity() * (mu * gi.dot(gj))
 }
+
+/// The Lamé parameters per unit Young's modulus at [`POISSON`]: λ/E and μ/E.
+const LAMBDA_PER_YOUNG: f64 = POISSON / ((1.0 + POISSON) * (1.0 - 2.0 * POISSON));
+const MU_PER_YOUNG: f64 = 1.0 / (2.0 * (1.0 + POISSON));
 
 /// Vectors are cut into chunks of this many nodes for the parallel passes;
 /// every reduction sums its chunks' partial sums in chunk order, so results
@@ -253,10 +261,10 @@ type Element = Option<([Vector3<f64>; 4], f64)>;
 /// A column that is not an unknown: its displacement goes to the right-hand side.
 const PRESCRIBED: u32 = u32::MAX;
 
-/// A model tetrahedron as one free row sees it: the row node's place in it
-/// and, per node of it, the index of the row's block for that node's
-/// column (or [`PRESCRIBED`]). Found once, so that no assembly searches
-/// the pattern.
+/// A tetrahedron of the system (one with a free node) as one free row sees
+/// it: its index among the system's, the row node's place in it and, per
+/// node of it, the index of the row's block for that node's column (or
+/// [`PRESCRIBED`]). Found once, so that no assembly searches the pattern.
 #[derive(Clone, Copy)]
 struct RowTet {
     tet: u32,
@@ -266,6 +274,7 @@ struct RowTet {
 
 /// The mechanical model's connectivity: what assembling a row reads.
 struct Model<'a> {
+    /// The system's tetrahedra (those with a free node) and their cells.
     tets: &'a [[u32; 4]],
     tet_cell: &'a [u32],
     /// The tetrahedra of free row i: `row_tets[row_offsets[i]..row_offsets[i + 1]]`.
@@ -430,10 +439,16 @@ pub fn relax(
     };
     // Only the tetrahedra with a free node enter the system, and only the
     // cells with a node that moves can change quality.
-    let in_model: Vec<bool> = tets
-        .par_iter()
-        .map(|t| t.iter().any(|&v| free_index[v as usize] != PRESCRIBED))
-        .collect();
+    let mut system_index = vec![PRESCRIBED; tets.len()];
+    let mut system_tets: Vec<[u32; 4]> = Vec::new();
+    let mut system_cell: Vec<u32> = Vec::new();
+    for (t, tet) in tets.iter().enumerate() {
+        if tet.iter().any(|&v| free_index[v as usize] != PRESCRIBED) {
+            system_index[t] = system_tets.len() as u32;
+            system_tets.push(*tet);
+            system_cell.push(tet_cell[t]);
+        }
+    }
     let watched: Vec<u32> = (0..mesh.cells.len() as u32)
         .into_par_iter()
         .filter(|&c| mesh.cells[c as usize].nodes().iter().any(|&v| moves(v)))
@@ -468,7 +483,8 @@ pub fn relax(
         .enumerate()
         .flat_map_iter(|(i, &v)| {
             let cols = &columns[offsets[i]..offsets[i + 1]];
-            let (columns_start, free_index, tets) = (offsets[i], &free_index, &tets);
+            let (columns_start, free_index, tets, system_index) =
+                (offsets[i], &free_index, &tets, &system_index);
             tets_of(v).iter().map(move |&t| {
                 let tet = tets[t as usize];
                 let local = tet.iter().position(|&w| w == v).expect("node of its tet") as u8;
@@ -480,7 +496,7 @@ pub fn relax(
                     }
                 });
                 RowTet {
-                    tet: t,
+                    tet: system_index[t as usize],
                     local,
                     slots,
                 }
@@ -488,8 +504,8 @@ pub fn relax(
         })
         .collect();
     let model = Model {
-        tets: &tets,
-        tet_cell: &tet_cell,
+        tets: &system_tets,
+        tet_cell: &system_cell,
         row_offsets: &row_offsets,
         row_tets: &row_tets,
         prescribed: &prescribed,
@@ -511,22 +527,16 @@ pub fn relax(
     };
     let mut guess = vec![Vector3::zeros(); free.len()];
     let mut start = mesh.points.clone();
+    let mut elements: Vec<Element> = vec![None; system_tets.len()];
     for step in 0..options.max_steps {
         progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
         start.clone_from(&mesh.points);
         let quality_start = quality_of(mesh);
         // The elements at the step's start: the same for every redo.
-        let elements: Vec<Element> = tets
-            .par_iter()
-            .zip(&in_model)
-            .map(|(tet, &used)| {
-                if used {
-                    tet_gradients(tet.map(|v| start[v as usize]))
-                } else {
-                    None
-                }
-            })
-            .collect();
+        elements
+            .par_iter_mut()
+            .zip(&system_tets)
+            .for_each(|(element, tet)| *element = tet_gradients(tet.map(|v| start[v as usize])));
         // Assemble the free rows and the right-hand side −K_fb Δu_b.
         let mut matrix = BlockCsr {
             offsets: &offsets,
@@ -655,9 +665,9 @@ mod tests {
         assert_eq!(stats.steps, 3);
         assert_eq!(stats.unknowns, 3 * 27);
         // Inner nodes move by 0.1–0.17; the solver's relative residual of
-        // 1e-4 leaves them within 2.1e-5 of the exact position (measured).
+        // 1e-3 leaves them within 1.7e-4 of the exact position (measured).
         for (p, q) in before.iter().zip(&mesh.points) {
-            assert!((scaled(p) - q).norm() < 1e-4, "{p} went to {q}");
+            assert!((scaled(p) - q).norm() < 3e-4, "{p} went to {q}");
         }
     }
 
@@ -686,7 +696,8 @@ mod tests {
             }
             for (p, q) in before.iter().zip(&mesh.points) {
                 if rings == 0 {
-                    assert!((scaled(p) - q).norm() < 1e-4, "{p} went to {q}");
+                    // Moves up to 0.35: within 9.4e-4 at the relative residual 1e-3 (measured).
+                    assert!((scaled(p) - q).norm() < 2e-3, "{p} went to {q}");
                 } else if deep(p) {
                     assert_eq!(p, q, "a node beyond the band moved");
                 } else if inner(p) {

@@ -311,11 +311,18 @@ impl Bvh {
     /// edge or a vertex) the lowest index wins, so the answer does not depend
     /// on the shape of the tree.
     pub fn closest_point(&self, p: &Point) -> Option<(Point, u32, f64)> {
+        self.closest_point_within(p, f64::INFINITY)
+    }
+
+    /// [`Bvh::closest_point`] if it is within `radius` of `p`, else `None`;
+    /// boxes farther than `radius` are pruned from the start.
+    pub fn closest_point_within(&self, p: &Point, radius: f64) -> Option<(Point, u32, f64)> {
         if self.corners.is_empty() {
             return None;
         }
         let q = p.coords;
-        let mut best = (V3::zeros(), 0u32, f64::INFINITY);
+        // No triangle yet: any one within the radius beats this.
+        let mut best = (V3::zeros(), u32::MAX, radius * radius);
         // Depth-first, nearer child first, pruning boxes farther than the best so far.
         let mut stack: Vec<u32> = vec![0];
         while let Some(i) = stack.pop() {
@@ -347,7 +354,7 @@ impl Bvh {
                 }
             }
         }
-        Some((Point::from(best.0), best.1, best.2.sqrt()))
+        (best.1 != u32::MAX).then(|| (Point::from(best.0), best.1, best.2.sqrt()))
     }
 
     /// The nearest intersection of the ray `origin + t·dir`, t > 0: (t, input
@@ -1104,6 +1111,27 @@ mod tests {
         assert!(bvh
             .first_hit(&Point::new(0.0, 3.0, -5.0), &V3::z())
             .is_none());
+    }
+
+    #[test]
+    fn the_bounded_closest_point_is_the_closest_point_or_none() {
+        let s = sphere(2.0, 3);
+        let bvh = Bvh::build(&s);
+        for k in 0..200 {
+            let f = k as f64;
+            let p = Point::new(
+                3.0 * (0.37 * f).sin(),
+                2.5 * (0.71 * f).cos(),
+                2.0 * (0.13 * f).sin(),
+            );
+            let full = bvh.closest_point(&p).unwrap();
+            for radius in [0.1, 0.5, 1.0, 3.0] {
+                match bvh.closest_point_within(&p, radius) {
+                    Some(near) => assert_eq!(near, full),
+                    None => assert!(full.2 > radius, "{p}: {} within {radius}", full.2),
+                }
+            }
+        }
     }
 
     #[test]
