@@ -269,12 +269,12 @@ pub fn face_key(nodes: &[u32]) -> FaceKey {
 /// tuples, since the boundary is marked after every change of the fitting
 /// stage's connectivity and a map was the largest single cost of the mesher
 /// and of that stage at 150k cells.
-struct FaceIndex {
+pub(crate) struct FaceIndex {
     mask: Vec<u8>,
 }
 
 impl FaceIndex {
-    fn new(mesh: &VolumeMesh) -> FaceIndex {
+    pub(crate) fn new(mesh: &VolumeMesh) -> FaceIndex {
         let mut faces: Vec<(u128, u32)> = mesh
             .cells
             .par_iter()
@@ -304,7 +304,7 @@ impl FaceIndex {
 
     /// Whether face `f` (its index in the kind's face list) of cell `c` is used by no other cell.
     #[inline]
-    fn used_once(&self, c: usize, f: usize) -> bool {
+    pub(crate) fn used_once(&self, c: usize, f: usize) -> bool {
         self.mask[c] & (1 << f) != 0
     }
 }
@@ -472,6 +472,11 @@ impl VolumeMesh {
     /// Recomputes `boundary_nodes` and every cell's `on_boundary` tag from the faces used once.
     pub fn mark_boundary(&mut self) {
         let faces = FaceIndex::new(self);
+        self.mark_boundary_with(&faces);
+    }
+
+    /// [`VolumeMesh::mark_boundary`] with the face index of the current cells.
+    pub(crate) fn mark_boundary_with(&mut self, faces: &FaceIndex) {
         let mut is_boundary = vec![false; self.points.len()];
         for (c, cell) in self.cells.iter_mut().enumerate() {
             cell.tags.on_boundary = faces.mask[c] != 0;

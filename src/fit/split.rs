@@ -18,7 +18,7 @@
 //! inwards. A pyramid whose base is cut needs no centre: it becomes two
 //! tetrahedra.
 
-use crate::mesh::{face_key, Cell, CellKind, FaceKey, Point, VolumeMesh};
+use crate::mesh::{face_key, Cell, CellKind, FaceIndex, FaceKey, Point, VolumeMesh};
 use nalgebra::Vector3;
 use rustc_hash::{FxHashMap, FxHashSet};
 
@@ -56,9 +56,9 @@ fn cone_tet(face: [u32; 3], apex: u32) -> Cell {
 /// kept neighbours across cut quadrilaterals (see the module comment). Tags
 /// are inherited; boundary marks are recomputed.
 pub fn split_cells(mesh: &mut VolumeMesh, split: &[bool]) -> SplitCounts {
-    mesh.mark_boundary();
+    let faces = FaceIndex::new(mesh);
+    mesh.mark_boundary_with(&faces);
     let on_boundary = mesh.boundary_mask();
-    let uses = mesh.face_use();
     // Inner faces that would leave an inner edge or triangle with only
     // boundary nodes get a face centre of their own (see `needs_face_centre`).
     let mut face_centres: FxHashMap<FaceKey, u32> = FxHashMap::default();
@@ -72,11 +72,16 @@ pub fn split_cells(mesh: &mut VolumeMesh, split: &[bool]) -> SplitCounts {
         }
     }
     let mut counts = SplitCounts::default();
-    for (cell, _) in mesh.cells.iter().zip(split).filter(|(_, &s)| s) {
-        for face in cell.kind.faces() {
+    for (c, cell) in mesh
+        .cells
+        .iter()
+        .enumerate()
+        .filter(|&(c, _)| split.get(c) == Some(&true))
+    {
+        for (f, face) in cell.kind.faces().iter().enumerate() {
             let ids: Vec<u32> = face.iter().map(|&l| cell.nodes()[l]).collect();
             let key = face_key(&ids);
-            if uses[&key] == 2
+            if !faces.used_once(c, f)
                 && needs_face_centre(&ids, &on_boundary)
                 && !face_centres.contains_key(&key)
             {
