@@ -396,14 +396,12 @@ pub fn fit_prepared(
                         < options.min_scaled_jacobian
                 })
                 .collect();
-            let room = node_limit.saturating_sub(trial.points.len());
-            let split = steiner::split_edges(&mut trial, &poor, room);
-            if split == 0 {
+            let Some((split, again)) = split_and_relocate(
+                &mut trial, &poor, node_limit, surface, query, options, progress,
+            )?
+            else {
                 break;
-            }
-            trial.mark_boundary();
-            let again =
-                untangle::improve_without_laplacian(&mut trial, surface, query, options, progress)?;
+            };
             let mut again =
                 flip::improve_with_flips(&mut trial, surface, query, options, progress, again)?;
             tracing::debug!(split, ?again, "fit: edges of poor cells split");
@@ -487,14 +485,12 @@ fn flip_trial(
     )?;
     for _ in 0..SPLIT_ROUNDS {
         let inverted = report::inverted_cells(&trial);
-        let room = node_limit.saturating_sub(trial.points.len());
-        let split = steiner::split_edges(&mut trial, &inverted, room);
-        if split == 0 {
+        let Some((split, again)) = split_and_relocate(
+            &mut trial, &inverted, node_limit, surface, query, options, progress,
+        )?
+        else {
             break;
-        }
-        trial.mark_boundary();
-        let again =
-            untangle::improve_without_laplacian(&mut trial, surface, query, options, progress)?;
+        };
         let mut again = flip::flip_rounds(&mut trial, surface, query, options, progress, again)?;
         tracing::debug!(split, ?again, "fit: edges split");
         again.flips.edge_splits += split;
@@ -538,6 +534,29 @@ fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOp
         mesh.mark_boundary();
     }
     peeled
+}
+
+/// Splits an edge of each of `cells` ([`steiner`]) while `mesh` has fewer
+/// than `node_limit` nodes, then relocates: how many were split and the
+/// relocation's outcome, or `None` if none was.
+#[allow(clippy::too_many_arguments)]
+fn split_and_relocate(
+    mesh: &mut VolumeMesh,
+    cells: &[usize],
+    node_limit: usize,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+) -> Result<Option<(usize, untangle::QualityOutcome)>, PipelineError> {
+    let room = node_limit.saturating_sub(mesh.points.len());
+    let split = steiner::split_edges(mesh, cells, room);
+    if split == 0 {
+        return Ok(None);
+    }
+    mesh.mark_boundary();
+    let relocated = untangle::improve_without_laplacian(mesh, surface, query, options, progress)?;
+    Ok(Some((split, relocated)))
 }
 
 /// The outcome of `first` followed by `then`: their work added, `first`'s
