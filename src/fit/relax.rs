@@ -183,8 +183,8 @@ fn dot(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
 /// Preconditioned conjugate gradients; `x` holds the initial guess. Returns
 /// the iterations. Each iteration is three parallel passes (the product
 /// with its dot product; the updates of x, r and z with theirs; the new
-/// direction): on two cores the many small passes of the textbook loop
-/// cost a fifth of the time in thread wake-ups.
+/// direction) instead of the textbook loop's eight; the product dominates
+/// either way (about 1.3 ms an iteration on the cortex at 60k nodes).
 fn conjugate_gradients(
     a: &BlockCsr<'_>,
     preconditioner: &[Matrix3<f64>],
