@@ -263,7 +263,7 @@ const PRESCRIBED: u32 = u32::MAX;
 
 /// A tetrahedron of the system (one with a free node) as one free row sees
 /// it: its index among the system's, the row node's place in it and, per
-/// node of it, the index of the row's block for that node's column (or
+/// node of it, the place of that node's column among the row's blocks (or
 /// [`PRESCRIBED`]). Found once, so that no assembly searches the pattern.
 #[derive(Clone, Copy)]
 struct RowTet {
@@ -312,7 +312,6 @@ fn add_stiffness(
         }
     }
     row_blocks.into_par_iter().for_each(|(i, blocks, rhs)| {
-        let first = offsets[i];
         for row_tet in &model.row_tets[model.row_offsets[i]..model.row_offsets[i + 1]] {
             let t = row_tet.tet as usize;
             let e = modulus[model.tet_cell[t] as usize];
@@ -330,7 +329,7 @@ fn add_stiffness(
                         *rhs -= k * d;
                     }
                 } else {
-                    blocks[slot as usize - first] += k;
+                    blocks[slot as usize] += k;
                 }
             }
         }
@@ -358,6 +357,7 @@ pub fn relax(
     options: &FitOptions,
     progress: &Progress,
 ) -> Result<RelaxationStats, PipelineError> {
+    let clock = std::time::Instant::now();
     let n = mesh.points.len();
     let mut tets: Vec<[u32; 4]> = Vec::with_capacity(mesh.cells.len() * 6);
     let mut tet_cell: Vec<u32> = Vec::with_capacity(mesh.cells.len() * 6);
@@ -454,55 +454,61 @@ pub fn relax(
         .filter(|&c| mesh.cells[c as usize].nodes().iter().any(|&v| moves(v)))
         .collect();
     // The sparsity pattern: each free node's free neighbours through a
-    // tetrahedron, sorted; and each row's tetrahedra with their slots.
-    let columns_of: Vec<Vec<u32>> = free
+    // tetrahedron, sorted; and each row's tetrahedra with the slots of their
+    // nodes' blocks in the row. A dense column → slot map per thread (reset
+    // after each row) finds both in one pass without searching.
+    let rows: Vec<(Vec<u32>, Vec<RowTet>)> = free
         .par_iter()
-        .map(|&v| {
-            let mut cols: Vec<u32> = tets_of(v)
-                .iter()
-                .flat_map(|&t| tets[t as usize].iter().copied())
-                .map(|w| free_index[w as usize])
-                .filter(|&j| j != PRESCRIBED)
-                .collect();
-            cols.sort_unstable();
-            cols.dedup();
-            cols
-        })
+        .map_init(
+            || vec![PRESCRIBED; free.len()],
+            |slot_of, &v| {
+                let mut cols: Vec<u32> = Vec::new();
+                for &t in tets_of(v) {
+                    for &w in &tets[t as usize] {
+                        let j = free_index[w as usize];
+                        if j != PRESCRIBED && slot_of[j as usize] == PRESCRIBED {
+                            slot_of[j as usize] = 0;
+                            cols.push(j);
+                        }
+                    }
+                }
+                cols.sort_unstable();
+                for (k, &j) in cols.iter().enumerate() {
+                    slot_of[j as usize] = k as u32;
+                }
+                let row_tets = tets_of(v)
+                    .iter()
+                    .map(|&t| {
+                        let tet = tets[t as usize];
+                        RowTet {
+                            tet: system_index[t as usize],
+                            local: tet.iter().position(|&w| w == v).expect("node of its tet") as u8,
+                            slots: tet.map(|w| match free_index[w as usize] {
+                                PRESCRIBED => PRESCRIBED,
+                                j => slot_of[j as usize],
+                            }),
+                        }
+                    })
+                    .collect();
+                for &j in &cols {
+                    slot_of[j as usize] = PRESCRIBED;
+                }
+                (cols, row_tets)
+            },
+        )
         .collect();
     let mut offsets = vec![0usize; free.len() + 1];
-    for (i, c) in columns_of.iter().enumerate() {
-        offsets[i + 1] = offsets[i] + c.len();
-    }
-    let columns: Vec<u32> = columns_of.into_iter().flatten().collect();
     let mut row_offsets = vec![0usize; free.len() + 1];
-    for (i, &v) in free.iter().enumerate() {
-        row_offsets[i + 1] = row_offsets[i] + tets_of(v).len();
+    for (i, (cols, row_tets)) in rows.iter().enumerate() {
+        offsets[i + 1] = offsets[i] + cols.len();
+        row_offsets[i + 1] = row_offsets[i] + row_tets.len();
     }
-    let row_tets: Vec<RowTet> = free
-        .par_iter()
-        .enumerate()
-        .flat_map_iter(|(i, &v)| {
-            let cols = &columns[offsets[i]..offsets[i + 1]];
-            let (columns_start, free_index, tets, system_index) =
-                (offsets[i], &free_index, &tets, &system_index);
-            tets_of(v).iter().map(move |&t| {
-                let tet = tets[t as usize];
-                let local = tet.iter().position(|&w| w == v).expect("node of its tet") as u8;
-                let slots = tet.map(|w| match free_index[w as usize] {
-                    PRESCRIBED => PRESCRIBED,
-                    j => {
-                        let slot = cols.binary_search(&j).expect("pattern holds the column");
-                        (columns_start + slot) as u32
-                    }
-                });
-                RowTet {
-                    tet: system_index[t as usize],
-                    local,
-                    slots,
-                }
-            })
-        })
-        .collect();
+    let mut columns: Vec<u32> = Vec::with_capacity(offsets[free.len()]);
+    let mut row_tets: Vec<RowTet> = Vec::with_capacity(row_offsets[free.len()]);
+    for (cols, tets_of_row) in rows {
+        columns.extend(cols);
+        row_tets.extend(tets_of_row);
+    }
     let model = Model {
         tets: &system_tets,
         tet_cell: &system_cell,
@@ -511,6 +517,8 @@ pub fn relax(
         prescribed: &prescribed,
     };
 
+    let setup_seconds = clock.elapsed().as_secs_f64();
+    let (mut assembly_seconds, mut solve_seconds, mut quality_seconds) = (0.0, 0.0, 0.0);
     let mut young = vec![1.0f64; mesh.cells.len()];
     let mut stats = RelaxationStats {
         unknowns: 3 * free.len(),
@@ -531,7 +539,10 @@ pub fn relax(
     for step in 0..options.max_steps {
         progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
         start.clone_from(&mesh.points);
+        let lap = std::time::Instant::now();
         let quality_start = quality_of(mesh);
+        quality_seconds += lap.elapsed().as_secs_f64();
+        let lap = std::time::Instant::now();
         // The elements at the step's start: the same for every redo.
         elements
             .par_iter_mut()
@@ -549,11 +560,14 @@ pub fn relax(
             .into_par_iter()
             .map(|i| matrix.diagonal_inverse(i))
             .collect();
+        assembly_seconds += lap.elapsed().as_secs_f64();
         let mut redos = 0;
         loop {
             let mut solution = guess.clone();
+            let lap = std::time::Instant::now();
             let iterations =
                 conjugate_gradients(&matrix, &preconditioner, &rhs, &mut solution, progress)?;
+            solve_seconds += lap.elapsed().as_secs_f64();
             stats.cg_iterations += iterations;
             stats.max_cg_iterations = stats.max_cg_iterations.max(iterations);
             mesh.points
@@ -569,6 +583,7 @@ pub fn relax(
                 break;
             }
             // Stiffen the cells that are poor and got worse in this step.
+            let lap = std::time::Instant::now();
             let quality = quality_of(mesh);
             let mut rise = vec![0.0f64; mesh.cells.len()];
             let mut rows = vec![false; free.len()];
@@ -592,9 +607,11 @@ pub fn relax(
                     }
                 }
             }
+            quality_seconds += lap.elapsed().as_secs_f64();
             if !stiffened {
                 break;
             }
+            let lap = std::time::Instant::now();
             // K and the right-hand side are linear in the moduli: add the
             // stiffened cells' share times the rise of theirs to the rows
             // of their nodes.
@@ -607,6 +624,7 @@ pub fn relax(
             for (i, inverse) in updated {
                 preconditioner[i] = inverse;
             }
+            assembly_seconds += lap.elapsed().as_secs_f64();
             redos += 1;
             stats.redone_steps += 1;
         }
@@ -616,6 +634,14 @@ pub fn relax(
     for &(v, target) in targets {
         mesh.points[v as usize] = target;
     }
+    tracing::debug!(
+        setup_seconds,
+        assembly_seconds,
+        solve_seconds,
+        quality_seconds,
+        total_seconds = clock.elapsed().as_secs_f64(),
+        "fit: relaxation"
+    );
     stats.stiffened_cells = young.iter().filter(|&&y| y > 1.0).count();
     stats.capped_cells = young
         .iter()
