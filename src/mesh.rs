@@ -420,12 +420,15 @@ impl VolumeMesh {
 
     /// The boundary faces (used by one cell), oriented outwards, as global node ids, in cell order.
     pub fn boundary_faces(&self) -> Vec<Vec<u32>> {
-        let faces = FaceIndex::new(self);
+        self.boundary_faces_with(&FaceIndex::new(self))
+    }
+
+    /// [`VolumeMesh::boundary_faces`] with the face index of the current cells.
+    pub(crate) fn boundary_faces_with(&self, faces: &FaceIndex) -> Vec<Vec<u32>> {
         self.cells
             .par_iter()
             .enumerate()
             .flat_map_iter(|(c, cell)| {
-                let faces = &faces;
                 cell.kind
                     .faces()
                     .iter()
@@ -434,6 +437,29 @@ impl VolumeMesh {
                     .map(move |(_, local)| local.iter().map(|&l| cell.nodes()[l]).collect())
             })
             .collect()
+    }
+
+    /// Node → its neighbours along the edges of the boundary faces, sorted
+    /// (empty for an inner node).
+    pub fn boundary_neighbours(&self) -> Vec<Vec<u32>> {
+        self.boundary_neighbours_with(&FaceIndex::new(self))
+    }
+
+    /// [`VolumeMesh::boundary_neighbours`] with the face index of the current cells.
+    pub(crate) fn boundary_neighbours_with(&self, faces: &FaceIndex) -> Vec<Vec<u32>> {
+        let mut neighbours = vec![Vec::new(); self.points.len()];
+        for face in self.boundary_faces_with(faces) {
+            for i in 0..face.len() {
+                let (a, b) = (face[i], face[(i + 1) % face.len()]);
+                neighbours[a as usize].push(b);
+                neighbours[b as usize].push(a);
+            }
+        }
+        neighbours.par_iter_mut().for_each(|list: &mut Vec<u32>| {
+            list.sort_unstable();
+            list.dedup();
+        });
+        neighbours
     }
 
     /// Boundary edges not shared by exactly two boundary faces: 0 when the
@@ -718,6 +744,15 @@ mod tests {
         mesh.mark_boundary();
         assert_eq!(mesh.boundary_nodes.len(), 8);
         assert!(mesh.cells[0].tags.on_boundary);
+        // Every corner of a cube is joined to three others along face edges,
+        // never across a face diagonal.
+        for (v, ring) in mesh.boundary_neighbours().iter().enumerate() {
+            assert_eq!(ring.len(), 3, "node {v}: {ring:?}");
+            for &w in ring {
+                let edge = mesh.points[v] - mesh.points[w as usize];
+                assert!((edge.norm() - 1.0).abs() < 1e-12, "{v}–{w} is not an edge");
+            }
+        }
     }
 
     #[test]

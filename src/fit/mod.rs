@@ -166,6 +166,10 @@ pub struct Prepared {
     before: Vec<KindStats>,
     split: split::SplitCounts,
     node_limit: usize,
+    /// Node → its neighbours on the mesh boundary, from the split's face
+    /// index: fitting moves nodes but changes no cell, so they still hold
+    /// when [`spread_targets`] reads them.
+    boundary_neighbours: Vec<Vec<u32>>,
 }
 
 impl Prepared {
@@ -196,12 +200,14 @@ pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, PipelineError> {
     let before = report::kind_stats(&mesh);
     mesh.mark_boundary();
     let to_split = split::cells_on_boundary(&mesh);
-    let split = split::split_cells(&mut mesh, &to_split);
+    let (split, faces) = split::split_cells_indexed(&mut mesh, &to_split);
+    let boundary_neighbours = mesh.boundary_neighbours_with(&faces);
     Ok(Prepared {
         mesh,
         before,
         split,
         node_limit: usize::MAX,
+        boundary_neighbours,
     })
 }
 
@@ -220,6 +226,7 @@ pub fn fit_prepared(
         before,
         split: split_counts,
         node_limit,
+        boundary_neighbours,
     } = prepared;
     if surface.triangles.is_empty() {
         return Err(PipelineError::InvalidSurface(
@@ -236,7 +243,13 @@ pub fn fit_prepared(
     let preparation = started.elapsed().as_secs_f64();
     let mut targets = project_boundary(&mesh, query)?;
     let projected = fitting_started.elapsed().as_secs_f64();
-    spread_targets(&mesh, &mut targets, query, TARGET_SPREAD_PASSES);
+    spread_targets(
+        &boundary_neighbours,
+        &mut targets,
+        query,
+        TARGET_SPREAD_PASSES,
+    );
+    drop(boundary_neighbours);
     let spread = fitting_started.elapsed().as_secs_f64();
     progress.report("fit", 0.2)?;
     let pinned = if options.keep_roi_nodes_in_roi {
@@ -653,8 +666,11 @@ const TARGET_SPREAD_PASSES: usize = 3;
 /// boundary triangles between them collapse, which no later node move of
 /// the quality stage, bound to keep the local minimum, undoes (measured on
 /// the cortex: a third fewer tetrahedra below a scaled Jacobian of 0.2).
+///
+/// `boundary_neighbours` is [`VolumeMesh::boundary_neighbours`] of the mesh
+/// whose boundary nodes the targets are for.
 pub fn spread_targets(
-    mesh: &VolumeMesh,
+    boundary_neighbours: &[Vec<u32>],
     targets: &mut [(u32, crate::mesh::Point)],
     query: &dyn SurfaceQuery,
     passes: usize,
@@ -662,25 +678,21 @@ pub fn spread_targets(
     if passes == 0 || targets.is_empty() {
         return;
     }
-    let mut index = vec![usize::MAX; mesh.points.len()];
+    let mut index = vec![usize::MAX; boundary_neighbours.len()];
     for (k, &(n, _)) in targets.iter().enumerate() {
         index[n as usize] = k;
     }
-    let mut neighbours = vec![Vec::new(); targets.len()];
-    for face in mesh.boundary_faces() {
-        for i in 0..face.len() {
-            let a = index[face[i] as usize];
-            let b = index[face[(i + 1) % face.len()] as usize];
-            if a != usize::MAX && b != usize::MAX {
-                neighbours[a].push(b);
-                neighbours[b].push(a);
-            }
-        }
-    }
-    for list in &mut neighbours {
-        list.sort_unstable();
-        list.dedup();
-    }
+    // Each target's neighbours among the targets, as target indices.
+    let neighbours: Vec<Vec<usize>> = targets
+        .par_iter()
+        .map(|&(n, _)| {
+            boundary_neighbours[n as usize]
+                .iter()
+                .map(|&w| index[w as usize])
+                .filter(|&k| k != usize::MAX)
+                .collect()
+        })
+        .collect();
     for _ in 0..passes {
         let next: Vec<crate::mesh::Point> = (0..targets.len())
             .into_par_iter()

@@ -56,6 +56,15 @@ fn cone_tet(face: [u32; 3], apex: u32) -> Cell {
 /// kept neighbours across cut quadrilaterals (see the module comment). Tags
 /// are inherited; boundary marks are recomputed.
 pub fn split_cells(mesh: &mut VolumeMesh, split: &[bool]) -> SplitCounts {
+    split_cells_indexed(mesh, split).0
+}
+
+/// [`split_cells`], also returning the face index of the split mesh (which
+/// marking its boundary needs anyway) for the caller's further queries.
+pub(crate) fn split_cells_indexed(
+    mesh: &mut VolumeMesh,
+    split: &[bool],
+) -> (SplitCounts, FaceIndex) {
     let faces = FaceIndex::new(mesh);
     mesh.mark_boundary_with(&faces);
     let on_boundary = mesh.boundary_mask();
@@ -155,8 +164,9 @@ pub fn split_cells(mesh: &mut VolumeMesh, split: &[bool]) -> SplitCounts {
         }
     }
     mesh.cells = out;
-    mesh.mark_boundary();
-    counts
+    let faces = FaceIndex::new(mesh);
+    mesh.mark_boundary_with(&faces);
+    (counts, faces)
 }
 
 /// Whether an inner face must be fanned around a centre of its own: when

@@ -311,7 +311,12 @@ fn spread_targets_stay_on_the_surface_and_crowd_less() {
         lengths.iter().copied().fold(f64::INFINITY, f64::min) / mean
     };
     let before = shortest_over_mean(&targets);
-    spread_targets(&mesh, &mut targets, &index, TARGET_SPREAD_PASSES);
+    spread_targets(
+        &mesh.boundary_neighbours(),
+        &mut targets,
+        &index,
+        TARGET_SPREAD_PASSES,
+    );
     let after = shortest_over_mean(&targets);
     eprintln!("shortest boundary edge / mean: {before:.3} → {after:.3}");
     assert!(after > 3.0 * before, "{before} → {after}");

@@ -19,7 +19,7 @@ use super::measure::{
 };
 use super::query::{triangle_normal, SurfaceQuery};
 use super::{node_neighbours, FitOptions};
-use crate::mesh::{CellKind, CellPoints, NodeCells, Point, VolumeMesh};
+use crate::mesh::{CellKind, CellPoints, FaceIndex, NodeCells, Point, VolumeMesh};
 use crate::pipeline::{PipelineError, Progress};
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
@@ -159,19 +159,9 @@ fn relocate_nodes(
         leash,
         laplacian_first,
     } = mode;
-    mesh.mark_boundary();
-    let mut boundary_neighbours = vec![Vec::new(); mesh.points.len()];
-    for face in mesh.boundary_faces() {
-        for i in 0..face.len() {
-            let (a, b) = (face[i], face[(i + 1) % face.len()]);
-            boundary_neighbours[a as usize].push(b);
-            boundary_neighbours[b as usize].push(a);
-        }
-    }
-    for list in &mut boundary_neighbours {
-        list.sort_unstable();
-        list.dedup();
-    }
+    let faces = FaceIndex::new(mesh);
+    mesh.mark_boundary_with(&faces);
+    let boundary_neighbours = mesh.boundary_neighbours_with(&faces);
     let ctx = Context {
         node_cells: mesh.node_cells(),
         neighbours: node_neighbours(mesh),
