@@ -440,52 +440,112 @@ fn independent_classes(
     classes
 }
 
+/// Cells more than this above the minimum add under e^-40 to the soft
+/// minimum's sum: they are left out, which saves most of the exponentials.
+const SOFT_MIN_REACH: f64 = 40.0 / SOFT_MIN_SHARPNESS;
+
+/// The soft minimum sums at most this many cells of a star (a node has 10–30).
+const SOFT_MIN_TERMS: usize = 64;
+
+/// The cells around a node, each with the slot the node takes in it.
+struct Star<'a> {
+    cells: Vec<(CellPoints, usize)>,
+    options: &'a FitOptions,
+}
+
+/// What relocation compares positions by: the minimum quality of a star's
+/// cells, its soft minimum and how many of the cells are inverted.
+#[derive(Clone, Copy, Debug)]
+struct StarQuality {
+    min: f64,
+    soft: f64,
+    inverted: usize,
+}
+
+impl<'a> Star<'a> {
+    /// The cells `cells` around node `v`, gathered once with the slot `v`
+    /// takes in each: each evaluation then touches no other memory.
+    fn around(mesh: &VolumeMesh, cells: &[u32], v: u32, options: &'a FitOptions) -> Star<'a> {
+        Star {
+            cells: cells
+                .iter()
+                .filter_map(|&c| {
+                    let cell = &mesh.cells[c as usize];
+                    let slot = cell.nodes().iter().position(|&n| n == v)?;
+                    Some((mesh.cell_points(cell), slot))
+                })
+                .collect(),
+            options,
+        }
+    }
+
+    /// The quality of cell `k` with the node at `pos`.
+    #[inline]
+    fn value(&self, k: usize, pos: Point) -> f64 {
+        let (points, slot) = &self.cells[k];
+        let mut moved = *points;
+        moved.points_mut()[*slot] = pos;
+        cell_quality(moved.kind, moved.points(), self.options)
+    }
+
+    /// Every cell's quality with the node at `pos`.
+    fn values(&self, pos: Point) -> Vec<f64> {
+        (0..self.cells.len()).map(|k| self.value(k, pos)).collect()
+    }
+
+    /// The star's quality with the node at `pos`, or `None` as soon as a
+    /// cell falls below `floor` (the rest are not evaluated).
+    fn at_least(&self, pos: Point, floor: f64) -> Option<StarQuality> {
+        let mut values = [0.0f64; SOFT_MIN_TERMS];
+        let (mut min, mut inverted) = (f64::INFINITY, 0);
+        for k in 0..self.cells.len() {
+            let value = self.value(k, pos);
+            if value < floor {
+                return None;
+            }
+            min = min.min(value);
+            inverted += usize::from(value <= 0.0);
+            if let Some(slot) = values.get_mut(k) {
+                *slot = value;
+            }
+        }
+        let terms = self.cells.len().min(SOFT_MIN_TERMS);
+        Some(StarQuality {
+            min,
+            soft: min - soft_sum(&values[..terms], min).ln() / SOFT_MIN_SHARPNESS,
+            inverted,
+        })
+    }
+}
+
+/// Σ e^(−SHARPNESS (x − min)) over the values within [`SOFT_MIN_REACH`] of `min`.
+fn soft_sum(values: &[f64], min: f64) -> f64 {
+    values
+        .iter()
+        .filter(|&&x| x - min < SOFT_MIN_REACH)
+        .map(|&x| (-SOFT_MIN_SHARPNESS * (x - min)).exp())
+        .sum()
+}
+
+/// The minimum, soft minimum (over the first [`SOFT_MIN_TERMS`]) and
+/// inverted count of a star's cell qualities.
+fn soft_min(values: &[f64]) -> StarQuality {
+    let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let terms = &values[..values.len().min(SOFT_MIN_TERMS)];
+    StarQuality {
+        min,
+        soft: min - soft_sum(terms, min).ln() / SOFT_MIN_SHARPNESS,
+        inverted: values.iter().filter(|&&x| x <= 0.0).count(),
+    }
+}
+
 /// The best candidate position for node `v`, if one raises the minimum
 /// quality of its cells. Reads the mesh only, so independent nodes can be
 /// relocated at the same time.
 fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
-    let cells = ctx.node_cells.of(v);
     let vi = v as usize;
     let options = ctx.options;
-    // (the minimum quality of the cells, its soft minimum): the line search
-    // follows the gradient of the soft minimum, which blends every nearly
-    // worst cell, because the gradient of the minimum itself sees only the
-    // worst one and zig-zags between two cells that are worst by turns.
-    // The node's cells gathered once, with the slot the node takes in each:
-    // each evaluation then touches no other memory.
-    let local: Vec<(CellPoints, usize)> = cells
-        .iter()
-        .filter_map(|&c| {
-            let cell = &mesh.cells[c as usize];
-            let slot = cell.nodes().iter().position(|&n| n == v)?;
-            Some((mesh.cell_points(cell), slot))
-        })
-        .collect();
-    let evaluate = |pos: Point| -> (f64, f64, usize) {
-        let mut q = [0.0f64; 64];
-        let mut n = 0;
-        let mut inverted = 0;
-        let mut min = f64::INFINITY;
-        for (points, slot) in &local {
-            let mut cp = *points;
-            cp.points_mut()[*slot] = pos;
-            let value = cell_quality(cp.kind, cp.points(), options);
-            min = min.min(value);
-            inverted += usize::from(value <= 0.0);
-            if n < q.len() {
-                q[n] = value;
-                n += 1;
-            }
-        }
-        // Terms more than 40/SHARPNESS above the minimum add under e^-40:
-        // skipped, which saves most of the exponentials.
-        let sum: f64 = q[..n]
-            .iter()
-            .filter(|&&x| x - min < 40.0 / SOFT_MIN_SHARPNESS)
-            .map(|&x| (-SOFT_MIN_SHARPNESS * (x - min)).exp())
-            .sum();
-        (min, min - sum.ln() / SOFT_MIN_SHARPNESS, inverted)
-    };
+    let star = Star::around(mesh, ctx.node_cells.of(v), v, options);
     let start = mesh.points[vi];
     let neighbours = &ctx.neighbours[vi];
     if neighbours.is_empty() {
@@ -521,7 +581,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         ((c.point - start).norm() <= 2.0 * scale).then_some(c.point)
     };
     let mut current = start;
-    let mut current_q = evaluate(current);
+    let mut current_q = soft_min(&star.values(current));
     let mut moved = false;
     for _ in 0..2 {
         let mut candidates: Vec<Point> = Vec::with_capacity(12);
@@ -546,7 +606,8 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         for axis in 0..3 {
             let mut step = Vector3::zeros();
             step[axis] = eps;
-            gradient[axis] = (evaluate(current + step).1 - current_q.1) / eps;
+            let stepped = star.at_least(current + step, f64::NEG_INFINITY);
+            gradient[axis] = (stepped.map_or(f64::NAN, |q| q.soft) - current_q.soft) / eps;
         }
         if sliding {
             if let Some(c) = ctx.query.closest_point(&current) {
@@ -555,18 +616,21 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             }
         }
         // A move never lowers the minimum of the cells around the node (so
-        // the mesh minimum never falls), never inverts more of them (raising
-        // the worst one by inverting a second is no progress) and must raise
-        // the soft minimum.
-        let acceptable = |q: (f64, f64, usize)| {
-            q.0 >= current_q.0 && q.2 <= current_q.2 && q.1 > current_q.1 + 1e-9
-        };
-        let mut best: Option<(Point, (f64, f64, usize))> = None;
+        // the mesh minimum never falls: `at_least` drops a position as soon
+        // as one cell is below it), never inverts more of them (raising the
+        // worst one by inverting a second is no progress) and must raise the
+        // soft minimum.
+        let floor = current_q.min;
+        let acceptable =
+            |q: &StarQuality| q.inverted <= current_q.inverted && q.soft > current_q.soft + 1e-9;
+        let try_at = |p: Point| star.at_least(p, floor).filter(acceptable);
+        let mut best: Option<(Point, StarQuality)> = None;
         for candidate in candidates {
             let Some(p) = place(candidate) else { continue };
-            let q = evaluate(p);
-            if acceptable(q) && best.is_none_or(|(_, bq)| q.1 > bq.1) {
-                best = Some((p, q));
+            if let Some(q) = try_at(p) {
+                if best.is_none_or(|(_, bq)| q.soft > bq.soft) {
+                    best = Some((p, q));
+                }
             }
         }
         // Backtracking along the gradient: halve the step from the mean edge
@@ -576,21 +640,20 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         if norm > 0.0 && norm.is_finite() {
             let direction = gradient / norm;
             let mut step = scale;
-            let mut found: Option<(Point, (f64, f64, usize))> = None;
+            let mut found: Option<(Point, StarQuality)> = None;
             for _ in 0..7 {
                 if let Some(p) = place(current + direction * step) {
-                    let q = evaluate(p);
-                    match found {
-                        None if acceptable(q) => found = Some((p, q)),
-                        Some((_, fq)) if q.1 > fq.1 && acceptable(q) => found = Some((p, q)),
-                        Some(_) => break,
-                        None => {}
+                    match (found, try_at(p)) {
+                        (None, Some(q)) => found = Some((p, q)),
+                        (Some((_, fq)), Some(q)) if q.soft > fq.soft => found = Some((p, q)),
+                        (Some(_), _) => break,
+                        (None, None) => {}
                     }
                 }
                 step *= 0.5;
             }
             if let Some((p, q)) = found {
-                if best.is_none_or(|(_, bq)| q.1 > bq.1) {
+                if best.is_none_or(|(_, bq)| q.soft > bq.soft) {
                     best = Some((p, q));
                 }
             }
@@ -605,4 +668,41 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         }
     }
     moved.then_some(current)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::testing::lattice_block;
+
+    #[test]
+    fn a_star_drops_a_position_below_its_floor_and_otherwise_gives_its_soft_minimum() {
+        // The centre node of a 2×2×2 block of unit cubes pushed almost onto
+        // the far corner of one: that cube is inverted, the other seven
+        // stretched but valid.
+        let mesh = lattice_block(2, 2, 2);
+        let centre = Point::new(1.0, 1.0, 1.0);
+        let v = mesh.points.iter().position(|p| *p == centre).unwrap() as u32;
+        let cells: Vec<u32> = (0..mesh.cells.len() as u32)
+            .filter(|&c| mesh.cells[c as usize].nodes().contains(&v))
+            .collect();
+        let options = FitOptions::default();
+        let star = Star::around(&mesh, &cells, v, &options);
+        assert_eq!(star.cells.len(), 8);
+        let pos = Point::new(1.9, 1.9, 1.9);
+        let values = star.values(pos);
+        let all = soft_min(&values);
+        assert!(all.min < -0.5, "the pushed cube is not tangled: {values:?}");
+        assert_eq!(all.inverted, 1, "{values:?}");
+        let at_floor = star
+            .at_least(pos, all.min)
+            .expect("no cell is below the minimum");
+        assert_eq!((at_floor.min, at_floor.soft), (all.min, all.soft));
+        assert!(star.at_least(pos, all.min + 1e-9).is_none());
+        // At the centre every cube is a unit cube: the soft minimum is the
+        // minimum less ln(8)/SHARPNESS.
+        let rest = soft_min(&star.values(centre));
+        assert!((rest.min - 1.0).abs() < 1e-12);
+        assert!((rest.soft - (1.0 - 8f64.ln() / SOFT_MIN_SHARPNESS)).abs() < 1e-12);
+    }
 }
