@@ -427,14 +427,27 @@ impl Bvh {
     /// edge or vertex (or grazes a face): the first clean ray's parity decides.
     /// Only if all seven rays are degenerate (a point on the surface itself)
     /// does the majority of their parities decide. Points outside the
-    /// bounding box are outside without a ray.
+    /// bounding box are outside without a ray. The rays are cast shortest
+    /// first (to the bounding box).
     pub fn contains(&self, p: &Point) -> bool {
         let b = &self.bounds;
         if (0..3).any(|a| p[a] < b.min[a] || p[a] > b.max[a]) {
             return false;
         }
+        // The shortest ray first: a ray's cost is the boxes it passes, and
+        // any clean ray gives the same parity.
+        let exit = |d: &[f64; 3]| {
+            (0..3)
+                .map(|a| {
+                    let bound = if d[a] > 0.0 { b.max[a] } else { b.min[a] };
+                    (bound - p[a]) / d[a]
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let mut order = RAY_DIRECTIONS;
+        order.sort_by(|x, y| exit(x).total_cmp(&exit(y)));
         let mut fallback_inside = 0;
-        for d in RAY_DIRECTIONS {
+        for d in order {
             let dir = V3::from(d).normalize();
             let (crossings, degenerate) = self.ray_crossings(p, &dir);
             let inside = crossings % 2 == 1;
