@@ -95,18 +95,18 @@ fn model_tets(cell: &Cell, out: &mut Vec<[u32; 4]>) {
     }
 }
 
-/// Shape-function gradients and |volume| of a linear tetrahedron.
+/// Shape-function gradients and |volume| of a linear tetrahedron: with
+/// edges a = p1 − p0, b = p2 − p0, c = p3 − p0 and det = a · (b × c), the
+/// gradients of N1..N3 are the rows of the inverse of [a b c], (b × c) / det,
+/// (c × a) / det and (a × b) / det, and N0 = 1 − N1 − N2 − N3.
 fn tet_gradients(p: [Point; 4]) -> Option<([Vector3<f64>; 4], f64)> {
-    let m = Matrix3::from_columns(&[p[1] - p[0], p[2] - p[0], p[3] - p[0]]);
-    let det = m.determinant();
-    if det.abs() <= f64::MIN_POSITIVE {
+    let (a, b, c) = (p[1] - p[0], p[2] - p[0], p[3] - p[0]);
+    let (bc, ca, ab) = (b.cross(&c), c.cross(&a), a.cross(&b));
+    let det = a.dot(&bc);
+    if det.abs() <= f64::MIN_POSITIVE || !det.is_finite() {
         return None;
     }
-    let inv = m.try_inverse()?;
-    // Rows of inv are the gradients of N1..N3; N0 = 1 − N1 − N2 − N3.
-    let g1 = Vector3::new(inv[(0, 0)], inv[(0, 1)], inv[(0, 2)]);
-    let g2 = Vector3::new(inv[(1, 0)], inv[(1, 1)], inv[(1, 2)]);
-    let g3 = Vector3::new(inv[(2, 0)], inv[(2, 1)], inv[(2, 2)]);
+    let (g1, g2, g3) = (bc / det, ca / det, ab / det);
     Some(([-(g1 + g2 + g3), g1, g2, g3], det.abs() / 6.0))
 }
 
