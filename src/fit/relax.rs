@@ -407,16 +407,16 @@ pub fn relax(
             in_band[v as usize] = true;
         }
         for _ in 0..options.relaxation_rings {
-            let mut next: Vec<u32> = front
-                .iter()
-                .flat_map(|&v| tets_of(v).iter())
-                .flat_map(|&t| tets[t as usize].iter().copied())
-                .filter(|&w| !in_band[w as usize])
-                .collect();
-            next.sort_unstable();
-            next.dedup();
-            for &w in &next {
-                in_band[w as usize] = true;
+            let mut next: Vec<u32> = Vec::with_capacity(front.len() * 2);
+            for &v in &front {
+                for &t in tets_of(v) {
+                    for &w in &tets[t as usize] {
+                        if !in_band[w as usize] {
+                            in_band[w as usize] = true;
+                            next.push(w);
+                        }
+                    }
+                }
             }
             front = next;
         }
@@ -524,24 +524,12 @@ pub fn relax(
         unknowns: 3 * free.len(),
         ..RelaxationStats::default()
     };
-    let quality_of = |mesh: &VolumeMesh| -> Vec<f64> {
-        watched
-            .par_iter()
-            .map(|&c| {
-                let cell = &mesh.cells[c as usize];
-                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            })
-            .collect()
-    };
     let mut guess = vec![Vector3::zeros(); free.len()];
     let mut start = mesh.points.clone();
     let mut elements: Vec<Element> = vec![None; system_tets.len()];
     for step in 0..options.max_steps {
         progress.report("fit", 0.2 + 0.4 * (step as f64 / options.max_steps as f64))?;
         start.clone_from(&mesh.points);
-        let lap = std::time::Instant::now();
-        let quality_start = quality_of(mesh);
-        quality_seconds += lap.elapsed().as_secs_f64();
         let lap = std::time::Instant::now();
         // The elements at the step's start: the same for every redo.
         elements
@@ -582,27 +570,39 @@ pub fn relax(
             if redos >= MAX_REDOS {
                 break;
             }
-            // Stiffen the cells that are poor and got worse in this step.
+            // Stiffen the cells that are poor and got worse in this step
+            // (their quality at the step's start is needed only for the poor).
             let lap = std::time::Instant::now();
-            let quality = quality_of(mesh);
+            let degraded: Vec<bool> = watched
+                .par_iter()
+                .map(|&c| {
+                    let cell = &mesh.cells[c as usize];
+                    let now = cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
+                    if now >= options.min_scaled_jacobian
+                        || young[c as usize] >= options.max_stiffness_factor
+                    {
+                        return false;
+                    }
+                    let mut at_start = [Point::origin(); 8];
+                    for (p, &v) in at_start.iter_mut().zip(cell.nodes()) {
+                        *p = start[v as usize];
+                    }
+                    now < cell_quality(cell.kind, &at_start[..cell.nodes().len()], options)
+                })
+                .collect();
             let mut rise = vec![0.0f64; mesh.cells.len()];
             let mut rows = vec![false; free.len()];
             let mut stiffened = false;
-            for (k, &c) in watched.iter().enumerate() {
+            for (&c, _) in watched.iter().zip(&degraded).filter(|(_, &d)| d) {
                 let y = young[c as usize];
-                if quality[k] < options.min_scaled_jacobian
-                    && quality[k] < quality_start[k]
-                    && y < options.max_stiffness_factor
-                {
-                    let raised = (y * STIFFENING_FACTOR).min(options.max_stiffness_factor);
-                    young[c as usize] = raised;
-                    rise[c as usize] = raised - y;
-                    stiffened = true;
-                    for tet in &tets[cell_tets[c as usize]..cell_tets[c as usize + 1]] {
-                        for &v in tet {
-                            if free_index[v as usize] != PRESCRIBED {
-                                rows[free_index[v as usize] as usize] = true;
-                            }
+                let raised = (y * STIFFENING_FACTOR).min(options.max_stiffness_factor);
+                young[c as usize] = raised;
+                rise[c as usize] = raised - y;
+                stiffened = true;
+                for tet in &tets[cell_tets[c as usize]..cell_tets[c as usize + 1]] {
+                    for &v in tet {
+                        if free_index[v as usize] != PRESCRIBED {
+                            rows[free_index[v as usize] as usize] = true;
                         }
                     }
                 }
