@@ -655,6 +655,17 @@ impl<'a> Workspace<'a> {
         for &[i, j] in CellKind::Tetrahedron.edges() {
             consider(self.edge_removal(t[i], t[j]));
         }
+        // A collapse removes a node, and the nodes are the budget: when a
+        // flip that keeps them all already lifts the cells to the target,
+        // none is tried (cortex, nodes delivered at 3.7k / 17k / 60k:
+        // 2,520 → 2,638, 13,955 → 14,300, 52,808 → 53,644; the same
+        // minimum, 0.250, and Hausdorff distance, 2.44 → 2.42% at 3.7k).
+        if best
+            .as_ref()
+            .is_some_and(|b| b.new_min >= self.options.min_scaled_jacobian)
+        {
+            return best.filter(|b| self.conforms(b));
+        }
         for &v in &t {
             if self.on_boundary[v as usize] && !self.boundary_flips {
                 continue;
