@@ -662,9 +662,9 @@ impl<'a> Workspace<'a> {
         // minimum, 0.250, and Hausdorff distance, 2.44 → 2.42% at 3.7k).
         if best
             .as_ref()
-            .is_some_and(|b| b.new_min >= self.options.min_scaled_jacobian)
+            .is_some_and(|b| b.new_min >= self.options.min_scaled_jacobian && self.conforms(b))
         {
-            return best.filter(|b| self.conforms(b));
+            return best;
         }
         for &v in &t {
             if self.on_boundary[v as usize] && !self.boundary_flips {
@@ -1301,6 +1301,66 @@ mod tests {
             let boundary_after = boundary_points(&mesh);
             prop_assert!(boundary_after.iter().all(|p| boundary_before.binary_search(p).is_ok()));
         }
+    }
+
+    #[test]
+    fn no_collapse_is_chosen_where_a_flip_keeping_every_node_reaches_the_target() {
+        // Jittered mixed blocks at the default target: for every poor
+        // tetrahedron the best flip that keeps all nodes (2-3 over a face,
+        // removal of an edge) is compared with the one chosen. Without the
+        // rule a collapse with a higher minimum wins in some of them (at
+        // targets 0.2 / 0.3: 103 / 150 times over these blocks).
+        let (mut kept, mut collapsed) = (0, 0);
+        for seed in 0..24u32 {
+            let mask: Vec<bool> = (0..18).map(|i| (i * 7 + seed) % 5 != 0).collect();
+            let jitter: Vec<[f64; 3]> = (0..11)
+                .map(|i| {
+                    let x = f64::from(i * 13 + seed * 7);
+                    [
+                        0.25 * x.sin(),
+                        0.25 * (1.3 * x).cos(),
+                        0.2 * (0.7 * x).sin(),
+                    ]
+                })
+                .collect();
+            let mesh = mixed_block(&mask, &jitter);
+            let options = FitOptions::default();
+            let target = options.min_scaled_jacobian;
+            let work = Workspace::new(&mesh, &options, true);
+            for c in 0..work.cells.len() as u32 {
+                let cell = &work.cells[c as usize];
+                if cell.kind != CellKind::Tetrahedron || work.quality[c as usize] >= target {
+                    continue;
+                }
+                let t = tet_nodes(cell);
+                let keeping = (0..4)
+                    .filter_map(|k| work.two_three(c, k))
+                    .chain(
+                        CellKind::Tetrahedron
+                            .edges()
+                            .iter()
+                            .filter_map(|&[i, j]| work.edge_removal(t[i], t[j])),
+                    )
+                    .filter(|b| work.conforms(b))
+                    .map(|b| b.new_min)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                let Some(chosen) = work.best_flip(c) else {
+                    continue;
+                };
+                if keeping >= target {
+                    kept += 1;
+                    assert!(
+                        chosen.kind != FlipKind::Collapse,
+                        "cell {c}: a flip reaches {keeping}, a collapse was chosen"
+                    );
+                } else if chosen.kind == FlipKind::Collapse {
+                    collapsed += 1;
+                }
+            }
+        }
+        // Both branches ran (counts measured: the assertion is not vacuous).
+        eprintln!("flips reaching the target: {kept}; collapses where none did: {collapsed}");
+        assert!(kept > 0 && collapsed > 0, "{kept} / {collapsed}");
     }
 
     #[test]
