@@ -174,7 +174,7 @@ fn is_even_permutation(tet: [u32; 4], order: [u32; 4]) -> bool {
     inversions % 2 == 0
 }
 
-fn tet_nodes(cell: &Cell) -> [u32; 4] {
+pub(super) fn tet_nodes(cell: &Cell) -> [u32; 4] {
     let n = cell.nodes();
     [n[0], n[1], n[2], n[3]]
 }

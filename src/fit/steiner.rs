@@ -25,6 +25,7 @@
 //! its two crossing edges; for a flat cap, the edges of its base). Each split adds one node, so the caller gives the most it may add
 //! (the node budget).
 
+use super::flip::tet_nodes;
 use crate::mesh::{Cell, CellKind, Point, VolumeMesh};
 use rustc_hash::FxHashSet;
 
@@ -153,11 +154,6 @@ fn edge_to_split(
         }
     }
     best.and_then(|((chord, agrees, _), edge)| (chord || agrees).then_some(edge))
-}
-
-fn tet_nodes(cell: &Cell) -> [u32; 4] {
-    let n = cell.nodes();
-    [n[0], n[1], n[2], n[3]]
 }
 
 fn edge_key(a: u32, b: u32) -> (u32, u32) {
