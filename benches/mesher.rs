@@ -101,7 +101,7 @@ fn run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize, threads:
             surface: valid,
             rois: vec![RoiSpec::Surface(roi.clone())],
             node_budget: budget,
-            options: MeshOptions::default(),
+            options: MeshOptions::unfitted(),
         };
         let start = Instant::now();
         let out = pool
@@ -163,7 +163,7 @@ fn memory_run(surface: &TriangleSurface, roi: &TriangleSurface, budget: usize) {
         surface: validate(surface.clone()).expect("a valid surface"),
         rois: vec![RoiSpec::Surface(roi.clone())],
         node_budget: budget,
-        options: MeshOptions::default(),
+        options: MeshOptions::unfitted(),
     };
     let out = run_mesh(&request, &progress).expect("meshing the cortex");
     let stages: Vec<String> = log

@@ -44,24 +44,34 @@ enum Command {
         /// Where to write the JSON report (stages, cell types, RoI share, warnings).
         #[arg(long)]
         report: Option<PathBuf>,
-        /// Octree level outside the RoI (default: chosen from the budget).
+        /// Octree level outside the RoI (default: 3 for a fitted mesh, refined
+        /// where the domain is thin; chosen from the budget for --no-fit).
         #[arg(long)]
         background_level: Option<u32>,
         /// Use the smallest enclosing cube as the octree root.
         #[arg(long)]
         cube_root: bool,
-        /// Fit the boundary to the surface (thesis 3.3.7) with this strategy:
-        /// relaxation, projection or damped_projection. Without it the octree
-        /// mesh is written as the templates leave it.
+        /// How the boundary is fitted to the surface (thesis 3.3.7): a buffer
+        /// layer (the default), or the boundary cells split into tetrahedra and
+        /// moved by projection, relaxation or damped projection.
+        #[arg(long, value_enum, default_value_t = FitStrategyArg::Layer)]
+        fit_strategy: FitStrategyArg,
+        /// Do not fit: write the octree mesh as the templates leave it (its
+        /// boundary a staircase around the surface).
+        #[arg(long, conflicts_with_all = ["fit_strategy", "keep_roi_nodes_in_roi"])]
+        no_fit: bool,
+        /// Keep the nodes of the RoI inside it (damped projection and relaxation).
         #[arg(long)]
-        fit_strategy: Option<String>,
-        /// With --fit-strategy: keep the nodes of the RoI inside it (double registration).
-        #[arg(long, requires = "fit_strategy")]
         keep_roi_nodes_in_roi: bool,
-        /// Share of the budget (0..1) for refining where the surface is not flat
-        /// within a cell (default: 0 unfitted, 0.3 fitted).
+        /// Share of the budget (0..1) the surface refinement may use at most
+        /// (default: 0.3 fitted, 0 with --no-fit).
         #[arg(long)]
         surface_share: Option<f64>,
+        /// Surface error (model units) the refinement aims at far from the
+        /// RoIs, a quarter of it near them (default: 0.5% of the surface's
+        /// bounding-box diagonal).
+        #[arg(long)]
+        surface_tolerance: Option<f64>,
     },
     /// Repair a registered volume mesh (thesis 3.2): every cell valid, then every
     /// Jacobian ratio below the threshold; writes the mesh and a JSON report.
@@ -96,6 +106,16 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Serve(_)) {
+        // The other commands log warnings (and what ROIMESH_LOG asks for) on stderr.
+        use tracing_subscriber::EnvFilter;
+        let filter =
+            EnvFilter::try_from_env("ROIMESH_LOG").unwrap_or_else(|_| EnvFilter::new("warn"));
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .init();
+    }
     let result = match cli.command {
         Command::Quality { mesh, threshold } => quality(&mesh, threshold),
         Command::Mesh {
@@ -107,22 +127,27 @@ fn main() -> ExitCode {
             background_level,
             cube_root,
             fit_strategy,
+            no_fit,
             keep_roi_nodes_in_roi,
             surface_share,
-        } => fit_options(fit_strategy.as_deref(), keep_roi_nodes_in_roi).and_then(|fit| {
-            mesh(MeshArgs {
-                surface,
-                rois,
-                node_budget,
-                output,
-                report,
-                options: roimesh::pipeline::MeshOptions {
-                    background_level,
-                    cube_root,
-                    fit,
-                    surface_share,
-                },
-            })
+            surface_tolerance,
+        } => mesh(MeshArgs {
+            surface,
+            rois,
+            node_budget,
+            output,
+            report,
+            options: roimesh::pipeline::MeshOptions {
+                background_level,
+                cube_root,
+                fit: (!no_fit).then(|| roimesh::fit::FitOptions {
+                    strategy: fit_strategy.into(),
+                    keep_roi_nodes_in_roi,
+                    ..roimesh::fit::FitOptions::default()
+                }),
+                surface_share,
+                surface_tolerance,
+            },
         }),
         Command::Repair {
             input,
@@ -160,22 +185,26 @@ fn quality(path: &std::path::Path, threshold: f64) -> Result<(), String> {
     Ok(())
 }
 
-/// The fitting options of `roimesh mesh` (`None`: no fitting).
-fn fit_options(
-    strategy: Option<&str>,
-    keep_roi_nodes_in_roi: bool,
-) -> Result<Option<roimesh::fit::FitOptions>, String> {
-    let Some(strategy) = strategy else {
-        return Ok(None);
-    };
-    let strategy = roimesh::fit::FitStrategy::from_name(strategy).ok_or_else(|| {
-        format!("--fit-strategy {strategy}: use relaxation, projection or damped_projection")
-    })?;
-    Ok(Some(roimesh::fit::FitOptions {
-        strategy,
-        keep_roi_nodes_in_roi,
-        ..roimesh::fit::FitOptions::default()
-    }))
+/// `--fit-strategy` (the library's [`roimesh::fit::FitStrategy`], named as in JSON).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[value(rename_all = "snake_case")]
+enum FitStrategyArg {
+    Layer,
+    Projection,
+    Relaxation,
+    DampedProjection,
+}
+
+impl From<FitStrategyArg> for roimesh::fit::FitStrategy {
+    fn from(arg: FitStrategyArg) -> Self {
+        use roimesh::fit::FitStrategy;
+        match arg {
+            FitStrategyArg::Layer => FitStrategy::Layer,
+            FitStrategyArg::Projection => FitStrategy::Projection,
+            FitStrategyArg::Relaxation => FitStrategy::Relaxation,
+            FitStrategyArg::DampedProjection => FitStrategy::DampedProjection,
+        }
+    }
 }
 
 struct MeshArgs {
@@ -234,15 +263,28 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         eprintln!("roimesh: warning: {w}");
     }
     eprintln!(
-        "roimesh: {} nodes ({:.1}% of the budget of {}), {} cells, {:.1}% of the nodes in the RoI -> {}",
+        "roimesh: {} nodes ({:.1}% of the budget of {}), {} cells, {:.1}% of the nodes in the RoI, peak memory {:.0} MB -> {}",
         r.nodes,
         100.0 * r.budget_used,
         r.node_budget,
         r.elements,
         100.0 * r.roi_node_share,
+        peak_memory_mb(),
         args.output.display()
     );
     Ok(())
+}
+
+/// This process's peak resident memory (VmHWM), in MB; 0 where /proc has none.
+fn peak_memory_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// `roimesh repair`: read, repair (validity, then quality), write the mesh and the report.

@@ -13,8 +13,10 @@
 //!    and, for the cells those cannot mend, edge splits ([`steiner`]);
 //! 5. the [`FitReport`]. A mesh with an inverted cell is never returned.
 
+pub mod capture;
 pub mod damped;
 pub mod flip;
+pub mod layer;
 pub mod measure;
 pub mod peel;
 pub mod query;
@@ -40,18 +42,20 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
-/// How the boundary nodes reach Ω_s and what the inner nodes do meanwhile.
+/// How the boundary reaches Ω_s.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FitStrategy {
-    /// Boundary nodes jump to their closest point; inner nodes stay (figure
-    /// 3.22). The default: on the cortex (fit bench, 3.7k–50k nodes) the
-    /// quality stage ends it at least as well as after the other two — min
-    /// scaled Jacobian 0.250 at 3.7k and 17k where relaxation ends at 0.183
-    /// at 17k — with the smallest Hausdorff distance at 17k and 50k, in a
-    /// half to a quarter of relaxation's time. (Relaxation leaves the
-    /// quality stage fewer inverted cells, but the flips mend those cheaply.)
+    /// A buffer layer ([`layer`]): the octree mesh is cut back to a core
+    /// strictly inside Ω and one layer of hexahedra and prisms joins the
+    /// core's boundary to its closest points on Ω_s. The default: no cell
+    /// has two faces on Ω_s, so few cells need the quality stage, and the
+    /// layer adds only the core's boundary nodes (no tetrahedra, no centre
+    /// nodes), which leaves the budget to the RoI.
     #[default]
+    Layer,
+    /// The boundary cells are split into tetrahedra ([`split`]) and the
+    /// boundary nodes jump to their closest point; inner nodes stay (figure 3.22).
     Projection,
     /// Algorithm 3: boundary nodes driven in steps, inner nodes relaxed by a
     /// linear elastic model whose degrading elements are stiffened.
@@ -62,9 +66,17 @@ pub enum FitStrategy {
 }
 
 impl FitStrategy {
+    pub const ALL: [FitStrategy; 4] = [
+        FitStrategy::Layer,
+        FitStrategy::Projection,
+        FitStrategy::Relaxation,
+        FitStrategy::DampedProjection,
+    ];
+
     /// The name used in JSON and on the command line.
     pub fn name(self) -> &'static str {
         match self {
+            FitStrategy::Layer => "layer",
             FitStrategy::Projection => "projection",
             FitStrategy::Relaxation => "relaxation",
             FitStrategy::DampedProjection => "damped_projection",
@@ -73,13 +85,7 @@ impl FitStrategy {
 
     /// The strategy of a name given by [`FitStrategy::name`].
     pub fn from_name(name: &str) -> Option<FitStrategy> {
-        [
-            FitStrategy::Projection,
-            FitStrategy::Relaxation,
-            FitStrategy::DampedProjection,
-        ]
-        .into_iter()
-        .find(|s| s.name() == name)
+        FitStrategy::ALL.into_iter().find(|s| s.name() == name)
     }
 }
 
@@ -110,6 +116,10 @@ pub struct FitOptions {
     pub max_aspect_ratio: f64,
     /// The quality stage's budget of optimisation sweeps.
     pub max_quality_sweeps: usize,
+    /// Vertex capture ([`capture`]): boundary nodes move onto the input's
+    /// vertices farther than this share of the surface's bounding-box
+    /// diagonal from the boundary (0: off).
+    pub capture_tolerance: f64,
 }
 
 impl Default for FitOptions {
@@ -125,6 +135,7 @@ impl Default for FitOptions {
             min_scaled_jacobian: 0.25,
             max_aspect_ratio: 16.0,
             max_quality_sweeps: 60,
+            capture_tolerance: 0.002,
         }
     }
 }
@@ -151,8 +162,17 @@ pub fn fit_to_surface_with(
     progress: &Progress,
 ) -> Result<(VolumeMesh, FitReport), PipelineError> {
     let started = Instant::now();
-    let prepared = prepare(mesh)?;
-    fit_prepared(prepared, surface, query, options, progress, started)
+    if surface.triangles.is_empty() {
+        return Err(PipelineError::InvalidSurface(
+            "the surface to fit has no triangles".into(),
+        ));
+    }
+    check_options(options)?;
+    let prepared = match options.strategy {
+        FitStrategy::Layer => prepare_layer(mesh, query, &layer::Hints::default())?,
+        _ => prepare(mesh)?,
+    };
+    fit_prepared(prepared, surface, query, options, None, progress, started)
 }
 
 /// A mesh after the boundary preparation (step 1), ready to be fitted.
@@ -170,6 +190,20 @@ pub struct Prepared {
     /// index: fitting moves nodes but changes no cell, so they still hold
     /// when [`spread_targets`] reads them.
     boundary_neighbours: Vec<Vec<u32>>,
+    /// The buffer layer, when the mesh was prepared by [`prepare_layer`]
+    /// (its boundary is then on Ω_s already).
+    layer: Option<LayerPreparation>,
+}
+
+/// What [`prepare_layer`] keeps for the fitting: the octree mesh the layer
+/// was built from, so that a core cell under a tangle the quality stage
+/// cannot undo can be left out and the layer built again.
+#[derive(Clone, Debug)]
+struct LayerPreparation {
+    source: layer::Source,
+    counts: layer::LayerCounts,
+    /// Per cell of the prepared mesh: its source cell.
+    origin: Vec<u32>,
 }
 
 impl Prepared {
@@ -208,7 +242,152 @@ pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, PipelineError> {
         split,
         node_limit: usize::MAX,
         boundary_neighbours,
+        layer: None,
     })
+}
+
+/// Step 1 for [`FitStrategy::Layer`]: the core of `mesh` with its buffer
+/// layer on Ω_s ([`layer`]); `hints` from the octree save surface queries.
+pub fn prepare_layer(
+    mesh: VolumeMesh,
+    query: &dyn SurfaceQuery,
+    hints: &layer::Hints,
+) -> Result<Prepared, PipelineError> {
+    mesh.check_topology()
+        .map_err(|e| PipelineError::InvalidMesh(e.to_string()))?;
+    let before = report::kind_stats(&mesh);
+    let source = layer::Source::new(mesh, query, layer::DEFAULT_CLEARANCE, hints);
+    let layered = layer::build(&source, query, TARGET_SPREAD_PASSES, &[])
+        .map_err(|e| PipelineError::Failed(format!("surface fitting: {e}")))?;
+    Ok(Prepared {
+        mesh: layered.mesh,
+        before,
+        split: split::SplitCounts::default(),
+        node_limit: usize::MAX,
+        boundary_neighbours: Vec::new(),
+        layer: Some(LayerPreparation {
+            source,
+            counts: layered.counts,
+            origin: layered.origin,
+        }),
+    })
+}
+
+/// Rounds of [`fit_layered`]: the layer is built again without the core
+/// cells under the cells its quality stage left inverted.
+const LAYER_REBUILDS: usize = 3;
+
+/// Steps 2–5 for a mesh prepared by [`prepare_layer`]: relocation, vertex
+/// capture ([`capture`]) and relocation around the captured nodes; where a
+/// cell is left inverted, the core cells under it (and next to it) are left
+/// out and the layer is built again, up to [`LAYER_REBUILDS`] times, then
+/// the tangles' boundary nodes are released from Ω_s ([`release_tangles`]).
+#[allow(clippy::too_many_arguments)]
+fn fit_layered(
+    mut mesh: VolumeMesh,
+    preparation: LayerPreparation,
+    node_limit: usize,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
+    progress: &Progress,
+) -> Result<(VolumeMesh, Layered), PipelineError> {
+    let LayerPreparation {
+        source,
+        mut counts,
+        mut origin,
+    } = preparation;
+    let diagonal = report::diagonal(&surface.vertices);
+    let after_strategy = report::kind_stats(&mesh);
+    let mut excluded = vec![false; source.mesh.cells.len()];
+    let mut quality = untangle::QualityOutcome::default();
+    let mut captured_total = capture::CaptureCounts::default();
+    let mut rebuilds = 0;
+    loop {
+        let mut outcome = untangle::improve(&mut mesh, surface, query, options, progress)?;
+        if options.capture_tolerance > 0.0 && report::inverted_cells(&mesh).is_empty() {
+            let mut captured = Vec::new();
+            let far = options.capture_tolerance * diagonal;
+            let tolerance = |p: &crate::mesh::Point| {
+                if focus.is_some_and(|f| f(p)) {
+                    far * crate::octree::surface_refine::NEAR_ROI_TOLERANCE
+                } else {
+                    far
+                }
+            };
+            let counts =
+                capture::capture_vertices(&mut mesh, surface, options, &tolerance, &mut captured);
+            captured_total.add(counts);
+            let again = untangle::improve_around_fixed(
+                &mut mesh, surface, query, options, progress, &captured,
+            )?;
+            outcome = merged(outcome, again);
+        }
+        quality = if rebuilds == 0 {
+            outcome
+        } else {
+            merged(quality, outcome)
+        };
+        let inverted = report::inverted_cells(&mesh);
+        if inverted.is_empty() || rebuilds == LAYER_REBUILDS {
+            break;
+        }
+        // The core cells under the tangle, and those sharing a node with
+        // them: the layer there then stands on the faces behind them.
+        let mut under: Vec<bool> = vec![false; source.mesh.points.len()];
+        for &c in &inverted {
+            for &n in source.mesh.cells[origin[c] as usize].nodes() {
+                under[n as usize] = true;
+            }
+        }
+        for (c, cell) in source.mesh.cells.iter().enumerate() {
+            if cell.nodes().iter().any(|&n| under[n as usize]) {
+                excluded[c] = true;
+            }
+        }
+        let rebuilt = layer::build(&source, query, TARGET_SPREAD_PASSES, &excluded)
+            .map_err(|e| PipelineError::Failed(format!("surface fitting: {e}")))?;
+        if rebuilt.mesh.points.len() > node_limit {
+            break;
+        }
+        tracing::debug!(
+            rebuild = rebuilds + 1,
+            inverted = inverted.len(),
+            excluded = excluded.iter().filter(|&&e| e).count(),
+            "fit: layer rebuilt without the core cells under a tangle"
+        );
+        mesh = rebuilt.mesh;
+        origin = rebuilt.origin;
+        counts = rebuilt.counts;
+        rebuilds += 1;
+    }
+    let mut released = Released::default();
+    if !report::inverted_cells(&mesh).is_empty() {
+        let (outcome, stats) = release_tangles(&mut mesh, surface, query, options, progress)?;
+        quality = merged(quality, outcome);
+        released = stats;
+    }
+    counts.rebuilds = rebuilds;
+    Ok((
+        mesh,
+        Layered {
+            counts,
+            after_strategy,
+            quality,
+            captured: captured_total,
+            released,
+        },
+    ))
+}
+
+/// What [`fit_layered`] reports.
+struct Layered {
+    counts: layer::LayerCounts,
+    after_strategy: Vec<KindStats>,
+    quality: untangle::QualityOutcome,
+    captured: capture::CaptureCounts,
+    released: Released,
 }
 
 /// Steps 2–5 of the stage on a prepared mesh; `started` is when the stage
@@ -218,6 +397,7 @@ pub fn fit_prepared(
     surface: &TriangleSurface,
     query: &dyn SurfaceQuery,
     options: &FitOptions,
+    focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
     progress: &Progress,
     started: Instant,
 ) -> Result<(VolumeMesh, FitReport), PipelineError> {
@@ -227,6 +407,7 @@ pub fn fit_prepared(
         split: split_counts,
         node_limit,
         boundary_neighbours,
+        layer: layer_counts,
     } = prepared;
     if surface.triangles.is_empty() {
         return Err(PipelineError::InvalidSurface(
@@ -235,7 +416,59 @@ pub fn fit_prepared(
     }
     check_options(options)?;
     progress.report("fit", 0.1)?;
-
+    if let Some(preparation) = layer_counts {
+        let preparation_seconds = started.elapsed().as_secs_f64();
+        let quality_started = Instant::now();
+        let (mesh, layered) = fit_layered(
+            mesh,
+            preparation,
+            node_limit,
+            surface,
+            query,
+            options,
+            focus,
+            progress,
+        )?;
+        let inverted = report::inverted_cells(&mesh);
+        if let Some(&first) = inverted.first() {
+            return Err(PipelineError::Failed(format!(
+                "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that neither relocation nor a layer without the core cells under them could untangle",
+                inverted.len(),
+                mesh.cells[first].kind.name()
+            )));
+        }
+        progress.report("fit", 0.9)?;
+        let timings = report::FitTimings {
+            preparation: preparation_seconds,
+            fitting: 0.0,
+            quality: quality_started.elapsed().as_secs_f64(),
+        };
+        let mut fit_report = report::build(
+            &mesh,
+            surface,
+            query,
+            report::Inputs {
+                strategy: options.strategy,
+                split: split_counts,
+                before,
+                after_strategy: layered.after_strategy,
+                quality: layered.quality,
+                relaxation: None,
+                repair: None,
+                cleared_inner_nodes: 0,
+                untangled_by_flips: false,
+                released: layered.released,
+                held_back: HeldBack::default(),
+                seconds: started.elapsed().as_secs_f64(),
+                timings,
+                options,
+            },
+        );
+        fit_report.layer = Some(layered.counts);
+        fit_report.captured = Some(layered.captured);
+        progress.report("fit", 1.0)?;
+        return Ok((mesh, fit_report));
+    }
     // Every cell is valid here (the octree mesh, split into positive
     // tetrahedra): the fallback of `hold_back` returns to these positions.
     let prepared_points = mesh.points.clone();
@@ -258,7 +491,7 @@ pub fn fit_prepared(
         vec![false; mesh.points.len()]
     };
     let strategy_stats = match options.strategy {
-        FitStrategy::Projection => {
+        FitStrategy::Layer | FitStrategy::Projection => {
             for &(node, target) in &targets {
                 mesh.points[node as usize] = target;
             }

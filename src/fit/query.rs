@@ -4,8 +4,9 @@
 //! this point"; it takes that as a trait, implemented by the surface BVH, so a
 //! caller that already has an index over Ω_s hands it in.
 
-use crate::mesh::Point;
-use crate::surface::bvh::Bvh;
+use crate::mesh::{CellKind, Point};
+use crate::octree::removal::convex_cell_meets_triangle;
+use crate::surface::bvh::{Aabb, Bvh};
 use nalgebra::Vector3;
 
 /// The closest point of Ω_s to a query point.
@@ -30,6 +31,10 @@ pub trait SurfaceQuery: Sync {
     }
     /// Whether `p` lies inside the closed surface.
     fn contains(&self, p: &Point) -> bool;
+    /// Whether the surface meets the convex cell with corners `pts`.
+    fn meets_cell(&self, kind: CellKind, pts: &[Point]) -> bool;
+    /// The first point of the surface on the ray `origin + t·dir`, t > 0.
+    fn ray_hit(&self, origin: &Point, dir: &Vector3<f64>) -> Option<Point>;
 }
 
 impl SurfaceQuery for Bvh {
@@ -53,6 +58,18 @@ impl SurfaceQuery for Bvh {
 
     fn contains(&self, p: &Point) -> bool {
         Bvh::contains(self, p)
+    }
+
+    fn ray_hit(&self, origin: &Point, dir: &Vector3<f64>) -> Option<Point> {
+        self.first_hit(origin, dir).map(|(t, _)| origin + dir * t)
+    }
+
+    fn meets_cell(&self, kind: CellKind, pts: &[Point]) -> bool {
+        let mut bx = Aabb::empty();
+        for q in pts {
+            bx.grow(&q.coords);
+        }
+        self.any_in_box(&bx, |tri| convex_cell_meets_triangle(kind, pts, tri))
     }
 }
 

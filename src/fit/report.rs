@@ -63,6 +63,12 @@ pub struct SurfaceDistance {
 pub struct FitReport {
     pub strategy: FitStrategy,
     pub split: SplitCounts,
+    /// The buffer layer (strategy `layer`).
+    #[serde(default)]
+    pub layer: Option<super::layer::LayerCounts>,
+    /// Boundary nodes put on the input's vertices (strategy `layer`).
+    #[serde(default)]
+    pub captured: Option<super::capture::CaptureCounts>,
     pub nodes: usize,
     pub cells: usize,
     pub boundary_nodes: usize,
@@ -74,6 +80,9 @@ pub struct FitReport {
     pub surface_to_boundary: SurfaceDistance,
     /// The two-sided (Hausdorff) distance, over the diagonal.
     pub hausdorff_relative: f64,
+    /// The same within the RoIs (see [`hausdorff_within`]); set by the pipeline.
+    #[serde(default)]
+    pub hausdorff_in_roi_relative: Option<f64>,
     pub mesh_volume: f64,
     pub enclosed_volume: f64,
     /// (mesh − enclosed) / enclosed.
@@ -281,6 +290,38 @@ pub fn surface_distances(
     )
 }
 
+/// The two-sided distance between the mesh boundary and Ω_s within a region,
+/// over Ω_s's diagonal: from the mesh's boundary nodes in the region to Ω_s,
+/// and from Ω_s's vertices in the region to the mesh boundary (0 when the
+/// region holds neither).
+pub fn hausdorff_within(
+    mesh: &VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    region: &(dyn Fn(&Point) -> bool + Sync),
+) -> f64 {
+    let diag = diagonal(&surface.vertices);
+    let to_surface = mesh
+        .boundary_nodes
+        .par_iter()
+        .map(|&n| mesh.points[n as usize])
+        .filter(|p| region(p))
+        .map(|p| {
+            query
+                .closest_point(&p)
+                .map_or(f64::INFINITY, |c| c.distance)
+        })
+        .reduce(|| 0.0, f64::max);
+    let index = Bvh::build(&boundary_surface(mesh));
+    let to_boundary = surface
+        .vertices
+        .par_iter()
+        .filter(|p| region(p))
+        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.2))
+        .reduce(|| 0.0, f64::max);
+    to_surface.max(to_boundary) / diag
+}
+
 pub(crate) fn build(
     mesh: &VolumeMesh,
     surface: &TriangleSurface,
@@ -299,6 +340,8 @@ pub(crate) fn build(
     FitReport {
         strategy: inputs.strategy,
         split: inputs.split,
+        layer: None,
+        captured: None,
         nodes: mesh.points.len(),
         cells: mesh.cells.len(),
         boundary_nodes: mesh.boundary_nodes.len(),
@@ -308,6 +351,7 @@ pub(crate) fn build(
         hausdorff_relative: boundary_to_surface
             .max_relative
             .max(surface_to_boundary.max_relative),
+        hausdorff_in_roi_relative: None,
         mesh_volume,
         enclosed_volume: enclosed,
         volume_error: (mesh_volume - enclosed) / enclosed,

@@ -77,6 +77,8 @@ struct Context<'a> {
     released: &'a [bool],
     /// How far from Ω_s a released node may go, as a share of its mean edge length.
     leash: f64,
+    /// Nodes that never move (an empty slice fixes none).
+    fixed: &'a [bool],
     query: &'a dyn SurfaceQuery,
     surface: &'a TriangleSurface,
     options: &'a FitOptions,
@@ -94,6 +96,26 @@ pub fn improve(
         released: &[],
         leash: 0.0,
         laplacian_first: true,
+        fixed: &[],
+    };
+    relocate_nodes(mesh, surface, query, options, progress, mode)
+}
+
+/// [`improve`] without its Laplacian passes and with the nodes marked in
+/// `fixed` kept where they are (nodes put on the input's vertices, say).
+pub fn improve_around_fixed(
+    mesh: &mut VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    options: &FitOptions,
+    progress: &Progress,
+    fixed: &[bool],
+) -> Result<QualityOutcome, PipelineError> {
+    let mode = RelocationMode {
+        released: &[],
+        leash: 0.0,
+        laplacian_first: false,
+        fixed,
     };
     relocate_nodes(mesh, surface, query, options, progress, mode)
 }
@@ -117,6 +139,7 @@ pub fn improve_releasing(
         released,
         leash,
         laplacian_first: true,
+        fixed: &[],
     };
     relocate_nodes(mesh, surface, query, options, progress, mode)
 }
@@ -134,6 +157,7 @@ pub fn improve_without_laplacian(
         released: &[],
         leash: 0.0,
         laplacian_first: false,
+        fixed: &[],
     };
     relocate_nodes(mesh, surface, query, options, progress, mode)
 }
@@ -144,6 +168,7 @@ struct RelocationMode<'a> {
     released: &'a [bool],
     leash: f64,
     laplacian_first: bool,
+    fixed: &'a [bool],
 }
 
 fn relocate_nodes(
@@ -158,6 +183,7 @@ fn relocate_nodes(
         released,
         leash,
         laplacian_first,
+        fixed,
     } = mode;
     let faces = FaceIndex::new(mesh);
     mesh.mark_boundary_with(&faces);
@@ -169,6 +195,7 @@ fn relocate_nodes(
         on_boundary: mesh.boundary_mask(),
         released,
         leash,
+        fixed,
         query,
         surface,
         options,
@@ -544,6 +571,9 @@ fn soft_min(values: &[f64]) -> StarQuality {
 /// relocated at the same time.
 fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
     let vi = v as usize;
+    if ctx.fixed.get(vi) == Some(&true) {
+        return None;
+    }
     let options = ctx.options;
     let star = Star::around(mesh, ctx.node_cells.of(v), v, options);
     let start = mesh.points[vi];

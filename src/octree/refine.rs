@@ -22,7 +22,7 @@
 use super::balance::balance;
 use super::finalize::{finalize, Finalized};
 use super::lattice::{Octant, MAX_LEVEL};
-use super::surface_refine::{refine_surface, SurfaceFigures};
+use super::surface_refine::{refine_surface, refine_thin_parts, RefinePlan, SurfaceFigures};
 use super::tree::{Domain, LeafInfo, Tree};
 use crate::pipeline::{PipelineError, Progress};
 use rayon::prelude::*;
@@ -115,14 +115,15 @@ fn uniform_to(
 }
 
 /// Runs the budgeted refinement. `background` overrides the default L_bg;
-/// `surface_share` (in [0, 1)) lets the surface-feature stage
-/// ([`super::surface_refine`]) add up to that share of the budget between the
-/// background and the RoI stage (0: skipped).
+/// `surface` says what the surface stages ([`super::surface_refine`]) do
+/// between the background and the RoI stage: the thin parts, which belong to
+/// the coarsest faithful mesh (a budget below it is refused with that
+/// minimum), and the flatness stage, within its share of the budget.
 pub fn refine(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
-    surface_share: f64,
+    surface: RefinePlan,
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<Refined, PipelineError> {
@@ -137,6 +138,13 @@ pub fn refine(
     uniform_to(&mut tree, domain, first_level, progress)?;
     let mut state = evaluate(tree, progress, centre)?;
     trials += 1;
+    let mut thin_splits = 0;
+    if surface.thin_parts {
+        let (thin, splits) = refine_thin_parts(domain, state, centre, progress)?;
+        state = thin;
+        thin_splits = splits;
+        trials += 1;
+    }
     if state.count > budget {
         return Err(PipelineError::BudgetTooSmall {
             budget,
@@ -173,11 +181,14 @@ pub fn refine(
         seconds: start.elapsed().as_secs_f64(),
     });
 
+    let surface_plan = surface;
     let mut surface = None;
-    if surface_share > 0.0 {
+    if surface_plan.share > 0.0 {
         let start = Instant::now();
-        let cap = budget.min(state.count + (surface_share * budget as f64) as usize);
-        let (refined, figures) = refine_surface(domain, state, cap, centre, progress)?;
+        let cap = budget.min(state.count + (surface_plan.share * budget as f64) as usize);
+        let (refined, mut figures) =
+            refine_surface(domain, state, cap, surface_plan.tolerance, centre, progress)?;
+        figures.thin_splits = thin_splits;
         state = refined;
         trials += figures.trials;
         stages.push(StageFigures {
@@ -192,12 +203,22 @@ pub fn refine(
     let start = Instant::now();
     let mut finest_level = background_level;
     let mut partial_level = false;
+    // The round in which a RoI leaf is split: its level, later by the rim
+    // lag when it straddles the boundary of every RoI it meets.
+    let lag = surface_plan.roi_rim_lag;
+    let round_of = |o: &Octant, i: &LeafInfo| -> u8 {
+        if i.roi_contains & i.roi == 0 {
+            o.level + lag
+        } else {
+            o.level
+        }
+    };
     loop {
         let leaves = state.tree.leaves();
         let Some(level) = leaves
             .iter()
             .filter(|(o, i)| i.is_roi_candidate() && o.level < FINEST_LEAF_LEVEL)
-            .map(|(o, _)| o.level)
+            .map(|(o, i)| round_of(o, i))
             .min()
         else {
             break;
@@ -208,7 +229,9 @@ pub fn refine(
         )?;
         let mut candidates: Vec<(f64, Octant, LeafInfo)> = leaves
             .par_iter()
-            .filter(|(o, i)| i.is_roi_candidate() && o.level == level)
+            .filter(|(o, i)| {
+                i.is_roi_candidate() && round_of(o, i) == level && o.level < FINEST_LEAF_LEVEL
+            })
             .map(|(o, i)| {
                 let c = domain.lattice.bounds(o).centre();
                 let d = domain

@@ -155,7 +155,7 @@ fn cell_outside(kind: CellKind, pts: &[Point], surface: &Bvh) -> bool {
 /// Only an edge with both ends on removed cells can change: every face and
 /// every cell around such an edge holds both its ends, so counting over the
 /// kept cells that touch a removed cell's node is exact for those edges.
-fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u64> {
+pub(crate) fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u64> {
     let mut near = vec![false; node_count];
     for (c, _) in cells.iter().zip(keep).filter(|(_, &k)| !k) {
         for &n in c.nodes() {
@@ -244,7 +244,7 @@ fn bad_boundary_edges(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u
 /// leaf-level repair of [`super::finalize`] does not cover removals of
 /// template cells inside a leaf (measured: one such node on a folded sphere
 /// under the thesis' rule), nor whole leaves' worth of cells (the fitted rule).
-fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u32> {
+pub(crate) fn bad_boundary_nodes(cells: &[Cell], keep: &[bool], node_count: usize) -> Vec<u32> {
     let mut near = vec![false; node_count];
     for (c, _) in cells.iter().zip(keep).filter(|(_, &k)| !k) {
         for &n in c.nodes() {

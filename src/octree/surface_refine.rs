@@ -65,6 +65,8 @@ pub struct SurfaceFigures {
     pub error_after: f64,
     /// Balanced trees counted by the search.
     pub trials: usize,
+    /// Leaves the thin-part stage split before it.
+    pub thin_splits: usize,
 }
 
 /// The surface error of the part of Ω_s inside `bx` (see the module doc).
@@ -173,19 +175,96 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Vec<V3> {
     polygon
 }
 
+/// What the refinement aims at besides the budget: the surface stages (see
+/// the module doc) and how the RoI's rim is refined ([`RefinePlan::roi_rim_lag`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RefinePlan {
+    /// Split surface leaves until each is at most [`THICKNESS_PER_CELL`] of
+    /// the wall of Ω behind its triangles (a plate, a tube, a protrusion):
+    /// part of the coarsest faithful mesh, so not capped by a share.
+    pub thin_parts: bool,
+    /// The share of the budget (in [0, 1]) the flatness stage may add (0: off).
+    pub share: f64,
+    /// The surface error allowed far from every RoI, in model units: the
+    /// flatness stage stops where every leaf is within it (tighter near a RoI,
+    /// see [`leaf_tolerance`]) and uses less than its share when it can.
+    /// `None`: no tolerance, the stage uses its whole share.
+    pub tolerance: Option<f64>,
+    /// Levels by which the RoI leaves that straddle a RoI's boundary trail
+    /// the leaves inside it (0: the thesis, every leaf meeting a RoI refined
+    /// alike). With 1 the rim is one level coarser than the RoI's inside,
+    /// so the 1-irregular grading down to the background starts on the rim
+    /// and its shell of finest cells around the RoI, most of the nodes
+    /// outside it, is not built: on the cortex at 17k nodes 85% of the nodes
+    /// lie inside the RoI instead of 62% (the peer C++ implementation: 58%).
+    pub roi_rim_lag: u8,
+}
+
+impl RefinePlan {
+    /// No surface stage at all (the thesis' octree).
+    pub const OFF: RefinePlan = RefinePlan {
+        thin_parts: false,
+        share: 0.0,
+        tolerance: None,
+        roi_rim_lag: 0,
+    };
+
+    /// The flatness stage with a share of the budget and no tolerance.
+    pub fn share(share: f64) -> RefinePlan {
+        RefinePlan {
+            share,
+            ..RefinePlan::OFF
+        }
+    }
+}
+
+/// A surface leaf is split until its longest side is at most this share of
+/// the thickness of Ω behind it, so that the part holds a layer of cells
+/// whose nodes all keep their distance from Ω_s (the fitting's core, see
+/// `crate::fit::layer`): a plate three cells thick has one such layer whatever
+/// its position against the lattice.
+pub const THICKNESS_PER_CELL: f64 = 1.0 / 3.0;
+
+/// Near a RoI the tolerance is this share of the far one ...
+pub const NEAR_ROI_TOLERANCE: f64 = 0.25;
+/// ... rising linearly to the far one over this share of the domain's diagonal.
+pub const ROI_TOLERANCE_FALLOFF: f64 = 0.15;
+
+/// The surface error allowed in leaf `o` when `far` is allowed away from
+/// every RoI: [`NEAR_ROI_TOLERANCE`] of it in a leaf meeting a RoI or its
+/// box, rising linearly with the distance to the nearest RoI's box to `far`
+/// at [`ROI_TOLERANCE_FALLOFF`] of the diagonal.
+pub fn leaf_tolerance(domain: &Domain, o: &Octant, far: f64) -> f64 {
+    if domain.rois.is_empty() {
+        return far;
+    }
+    let bx = domain.lattice.bounds(o);
+    let centre = bx.centre();
+    let distance = domain
+        .rois
+        .iter()
+        .map(|r| r.bounds().distance_squared(&centre).sqrt())
+        .fold(f64::INFINITY, f64::min);
+    let falloff = ROI_TOLERANCE_FALLOFF * domain.lattice.extent.norm();
+    let t = (distance / falloff).clamp(0.0, 1.0);
+    far * (NEAR_ROI_TOLERANCE + (1.0 - NEAR_ROI_TOLERANCE) * t)
+}
+
 /// Per-octant surface errors, computed once and kept across the trials.
 struct Errors<'d, 'a> {
     domain: &'d Domain<'a>,
     known: KeyMap<f64>,
     absolute: f64,
+    tolerance: Option<f64>,
 }
 
 impl<'d, 'a> Errors<'d, 'a> {
-    fn new(domain: &'d Domain<'a>) -> Self {
+    fn new(domain: &'d Domain<'a>, tolerance: Option<f64>) -> Self {
         Errors {
             domain,
             known: KeyMap::default(),
             absolute: ABSOLUTE_TOLERANCE * domain.lattice.extent.norm(),
+            tolerance,
         }
     }
 
@@ -210,18 +289,30 @@ impl<'d, 'a> Errors<'d, 'a> {
         self.known.get(&o.key()).copied().unwrap_or(0.0)
     }
 
-    /// The error a split of this leaf would address: its error when above both
-    /// tolerances and the leaf can still be split, otherwise 0.
+    /// What a split of this leaf would address, 0 when nothing: without a
+    /// tolerance its error when above both floors; with one, the error over
+    /// the leaf's tolerance (a split is due above 1).
     fn excess(&self, o: &Octant, info: &LeafInfo) -> f64 {
         if info.class != Class::Surface || o.level >= FINEST_LEAF_LEVEL {
             return 0.0;
         }
         let error = self.get(o);
         let side = self.domain.lattice.octant_extent(o.level).max();
-        if error > self.absolute && error > RELATIVE_TOLERANCE * side {
-            error
-        } else {
-            0.0
+        if error <= self.absolute || error <= RELATIVE_TOLERANCE * side {
+            return 0.0;
+        }
+        match self.tolerance {
+            None => error,
+            Some(far) => error / leaf_tolerance(self.domain, o, far),
+        }
+    }
+
+    /// The threshold that splits every leaf due for it, and the lowest the
+    /// search bisects towards.
+    fn floor(&self) -> (f64, f64) {
+        match self.tolerance {
+            None => (0.0, 0.5 * self.absolute),
+            Some(_) => (1.0, 1.0),
         }
     }
 
@@ -234,6 +325,96 @@ impl<'d, 'a> Errors<'d, 'a> {
             .map(|(o, _)| self.get(o))
             .fold(0.0, f64::max)
     }
+}
+
+/// Per-octant thickness of Ω behind its triangles (the least
+/// [`Bvh::inward_thickness`] of the triangles meeting it), cached.
+struct Thickness<'d, 'a> {
+    domain: &'d Domain<'a>,
+    per_triangle: &'d [f64],
+    known: KeyMap<f64>,
+}
+
+impl<'d, 'a> Thickness<'d, 'a> {
+    fn new(domain: &'d Domain<'a>) -> Self {
+        Thickness {
+            domain,
+            per_triangle: domain.surface.inward_thickness(),
+            known: KeyMap::default(),
+        }
+    }
+
+    /// The surface leaves among `leaves` thicker than [`THICKNESS_PER_CELL`]
+    /// of their wall, that can still be split.
+    fn too_coarse(&mut self, leaves: &[(Octant, LeafInfo)]) -> Vec<Octant> {
+        let candidates: Vec<Octant> = leaves
+            .iter()
+            .filter(|(o, i)| i.class == Class::Surface && o.level < FINEST_LEAF_LEVEL)
+            .map(|(o, _)| *o)
+            .collect();
+        let missing: Vec<(u64, f64)> = candidates
+            .par_iter()
+            .filter(|o| !self.known.contains_key(&o.key()))
+            .map(|o| {
+                let bx = self.domain.lattice.bounds(o);
+                let wall = self
+                    .domain
+                    .surface
+                    .triangles_overlapping_box(&bx)
+                    .iter()
+                    .map(|&t| self.per_triangle[t as usize])
+                    .fold(f64::INFINITY, f64::min);
+                (o.key(), wall)
+            })
+            .collect();
+        self.known.extend(missing);
+        candidates
+            .into_iter()
+            .filter(|o| {
+                let side = self.domain.lattice.octant_extent(o.level).max();
+                side > THICKNESS_PER_CELL * self.known[&o.key()]
+            })
+            .collect()
+    }
+}
+
+/// The thin-part stage (see [`RefinePlan::thin_parts`]): splits, recursively,
+/// every surface leaf too coarse for the wall behind it, then balances and
+/// counts. Returns the tree and how many leaves it split.
+pub(super) fn refine_thin_parts(
+    domain: &Domain,
+    base: State,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<(State, usize), PipelineError> {
+    let mut thickness = Thickness::new(domain);
+    let mut tree = base.tree;
+    let mut frontier = thickness.too_coarse(&tree.leaves());
+    if frontier.is_empty() {
+        return Ok((
+            State {
+                tree,
+                finalized: base.finalized,
+                count: base.count,
+            },
+            0,
+        ));
+    }
+    let mut created_all = Vec::new();
+    let mut splits = 0;
+    while !frontier.is_empty() {
+        progress.checkpoint()?;
+        splits += frontier.len();
+        let created = tree.split_all(domain, &frontier);
+        let children: Vec<(Octant, LeafInfo)> = created
+            .iter()
+            .filter_map(|o| tree.leaf(o).map(|i| (*o, i)))
+            .collect();
+        frontier = thickness.too_coarse(&children);
+        created_all.extend(created);
+    }
+    balance(&mut tree, domain, created_all, progress)?;
+    Ok((evaluate(tree, progress, centre)?, splits))
 }
 
 /// `splits` and the surface leaves touching one of them (face, edge or
@@ -345,10 +526,12 @@ pub(super) fn refine_surface(
     domain: &Domain,
     base: State,
     cap: usize,
+    tolerance: Option<f64>,
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<(State, SurfaceFigures), PipelineError> {
-    let mut errors = Errors::new(domain);
+    let mut errors = Errors::new(domain, tolerance);
+    let (all_due, lowest) = errors.floor();
     let error_before = errors.largest(&base.tree);
     let mut figures = SurfaceFigures {
         leaves_split: 0,
@@ -356,13 +539,14 @@ pub(super) fn refine_surface(
         error_before,
         error_after: error_before,
         trials: 0,
+        thin_splits: 0,
     };
     let base_leaves = base.tree.leaves();
     let largest_excess = base_leaves
         .iter()
         .map(|(o, i)| errors.excess(o, i))
         .fold(0.0, f64::max);
-    if largest_excess <= 0.0 || cap <= base.count {
+    if largest_excess <= all_due || cap <= base.count {
         return Ok((base, figures));
     }
     let base_count = base.count;
@@ -377,10 +561,10 @@ pub(super) fn refine_surface(
     while figures.trials < MAX_TRIALS {
         let threshold = match lo {
             // First the whole stage: every leaf down to its tolerance.
-            None => 0.0,
+            None => all_due,
             // Then bisection in log scale (errors span orders of magnitude),
             // with 0 standing for the tolerance floor.
-            Some(lo) => (lo.max(0.5 * errors.absolute) * hi).sqrt(),
+            Some(lo) => (lo.max(lowest) * hi).sqrt(),
         };
         progress.report(
             "surface refinement",
@@ -391,7 +575,7 @@ pub(super) fn refine_surface(
         match trial {
             Some((state, splits)) if state.count <= cap => {
                 hi = threshold;
-                let done = threshold == 0.0 || cap - state.count <= close_enough;
+                let done = threshold == all_due || cap - state.count <= close_enough;
                 accepted = Some((state, splits));
                 if done {
                     break;
@@ -400,7 +584,7 @@ pub(super) fn refine_surface(
             _ => lo = Some(threshold),
         }
         if let Some(lo) = lo {
-            if hi <= lo.max(0.5 * errors.absolute) * 1.02 {
+            if hi <= lo.max(lowest) * 1.02 {
                 break;
             }
         }
@@ -594,7 +778,7 @@ mod tests_support {
             &domain,
             budget,
             None,
-            share,
+            super::RefinePlan::share(share),
             &no_centres,
             &crate::pipeline::Progress::silent(),
         )

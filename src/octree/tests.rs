@@ -36,7 +36,7 @@ pub(crate) fn run(
         &domain,
         budget,
         background,
-        0.0,
+        crate::octree::surface_refine::RefinePlan::OFF,
         &no_centres,
         &Progress::silent(),
     )

@@ -32,7 +32,15 @@ fn mesh(surface: &TriangleSurface, rois: &[RoiSpec], budget: usize) -> (Assemble
         rois: &rois,
     };
     let progress = Progress::silent();
-    let refined = refine(&domain, budget, None, 0.0, &uses_centre, &progress).unwrap();
+    let refined = refine(
+        &domain,
+        budget,
+        None,
+        crate::octree::surface_refine::RefinePlan::OFF,
+        &uses_centre,
+        &progress,
+    )
+    .unwrap();
     let mut assembled = assemble(&domain.lattice, &refined.finalized, &progress).unwrap();
     assert_eq!(assembled.mesh.points.len(), refined.node_count);
     let removed = remove_outside_cells(
@@ -246,7 +254,15 @@ fn mesh_volume_is_the_volume_of_the_kept_octants() {
         rois: &rois,
     };
     let p = Progress::silent();
-    let refined = refine(&domain, 5_000, None, 0.0, &uses_centre, &p).unwrap();
+    let refined = refine(
+        &domain,
+        5_000,
+        None,
+        crate::octree::surface_refine::RefinePlan::OFF,
+        &uses_centre,
+        &p,
+    )
+    .unwrap();
     let a = assemble(&domain.lattice, &refined.finalized, &p).unwrap();
     let cells: f64 = a
         .mesh

@@ -1,15 +1,17 @@
 //! The meshing run (thesis algorithm 4): surface → RoI → octree → balance →
 //! transitions → fitting → quality.
 
-use super::{MeshRequest, Outcome, PipelineError, Progress};
+use super::{MeshOptions, MeshRequest, Outcome, PipelineError, Progress};
 use crate::mesh::{CellKind, Region};
 use crate::octree::assemble::{assemble, uses_centre};
 use crate::octree::refine::{refine, StageFigures};
 use crate::octree::removal::{remove_outside_cells, RemovalRule};
-use crate::octree::{Domain, Lattice};
+use crate::octree::surface_refine::RefinePlan;
+use crate::octree::{Class, Domain, Lattice};
 use crate::quality::report::{QualityReport, TypeReport};
 use crate::roi::Roi;
 use crate::surface::bvh::Bvh;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -41,8 +43,13 @@ pub struct MeshReport {
     pub node_budget: usize,
     /// `nodes / node_budget`.
     pub budget_used: f64,
-    /// Share of the nodes used by a cell inside or meeting a RoI (the thesis: 66.8%).
+    /// Share of the nodes inside or on a RoI: where the budget went.
     pub roi_node_share: f64,
+    /// Share of the nodes used by a cell inside or meeting a RoI (the
+    /// thesis' figure, 66.8% in 4.3.2; larger than `roi_node_share`, since
+    /// the RoI's cells reach out of it).
+    #[serde(default)]
+    pub roi_cell_node_share: f64,
     /// Octree level of the cells outside the RoI (root = 0).
     pub background_level: u32,
     /// The finest octree level reached (in the RoI).
@@ -81,6 +88,13 @@ pub struct SurfaceRefinementReport {
     pub leaves_split: usize,
     /// Nodes of the balanced tree it added to the background mesh.
     pub nodes_added: usize,
+    /// The surface error allowed far from the RoIs (model units), if the
+    /// stage stopped at a tolerance rather than at its share.
+    #[serde(default)]
+    pub tolerance: Option<f64>,
+    /// Leaves split because the domain behind them is thinner than three of them.
+    #[serde(default)]
+    pub thin_part_splits: usize,
     /// The largest distance of Ω_s from its least-squares plane within one
     /// surface leaf, before and after the stage (model units).
     pub max_leaf_error_before: f64,
@@ -108,6 +122,8 @@ const GOOD_BUDGET_USE: f64 = 0.95;
 struct OctreeMesh {
     /// Empty once handed to the fitting's preparation (see `fit_budget`).
     mesh: crate::mesh::VolumeMesh,
+    /// What the buffer layer's preparation may take from the octree.
+    hints: crate::fit::layer::Hints,
     stages: Vec<StageReport>,
     background_level: u8,
     finest_level: u8,
@@ -124,18 +140,11 @@ fn octree_mesh(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
-    surface_share: f64,
-    removal: RemovalRule,
+    surface: RefinePlan,
+    removal: Option<RemovalRule>,
     progress: &Progress,
 ) -> Result<OctreeMesh, PipelineError> {
-    let refined = refine(
-        domain,
-        budget,
-        background,
-        surface_share,
-        &uses_centre,
-        progress,
-    )?;
+    let refined = refine(domain, budget, background, surface, &uses_centre, progress)?;
     let mut stages: Vec<StageReport> = refined.stages.iter().map(stage).collect();
     let crate::octree::Refined {
         tree,
@@ -144,11 +153,13 @@ fn octree_mesh(
         finest_level,
         partial_level,
         trials,
-        surface,
+        surface: surface_figures,
         ..
     } = refined;
-    let surface_refinement = surface.map(|f| SurfaceRefinementReport {
-        share: surface_share,
+    let surface_refinement = surface_figures.map(|f| SurfaceRefinementReport {
+        share: surface.share,
+        tolerance: surface.tolerance,
+        thin_part_splits: f.thin_splits,
         leaves_split: f.leaves_split,
         nodes_added: f.nodes_added,
         max_leaf_error_before: f.error_before,
@@ -165,21 +176,29 @@ fn octree_mesh(
         elements: assembled.mesh.cells.len(),
         seconds: start.elapsed().as_secs_f64(),
     });
-    let start = Instant::now();
-    let removed_cells = remove_outside_cells(
-        &mut assembled,
-        &finalized,
-        domain.surface,
-        removal,
-        progress,
-    )?;
+    let mut removed_cells = 0;
+    if let Some(removal) = removal {
+        let start = Instant::now();
+        removed_cells = remove_outside_cells(
+            &mut assembled,
+            &finalized,
+            domain.surface,
+            removal,
+            progress,
+        )?;
+        stages.push(StageReport {
+            name: "removal".into(),
+            nodes: assembled.mesh.points.len(),
+            elements: assembled.mesh.cells.len(),
+            seconds: start.elapsed().as_secs_f64(),
+        });
+    }
+    let cell_inside: Vec<bool> = assembled
+        .cell_leaf
+        .iter()
+        .map(|&l| finalized.leaves[l as usize].1.class == Class::Inside)
+        .collect();
     let mesh = assembled.mesh;
-    stages.push(StageReport {
-        name: "removal".into(),
-        nodes: mesh.points.len(),
-        elements: mesh.cells.len(),
-        seconds: start.elapsed().as_secs_f64(),
-    });
     if mesh.points.len() > budget {
         // The refinement counted exactly these nodes; this is a bug guard, not a fallback.
         return Err(PipelineError::Failed(format!(
@@ -198,6 +217,7 @@ fn octree_mesh(
         .collect();
     Ok(OctreeMesh {
         mesh,
+        hints: crate::fit::layer::Hints { cell_inside },
         stages,
         background_level,
         finest_level,
@@ -234,7 +254,6 @@ pub fn run_mesh(
         });
     }
     request.options.check()?;
-    let surface_share = request.options.effective_surface_share();
     let surface = request.surface.surface();
     let rois: Vec<Roi> = request
         .rois
@@ -255,29 +274,45 @@ pub fn run_mesh(
         elements: surface.triangles.len(),
         seconds: start.elapsed().as_secs_f64(),
     };
-    let background = request
-        .options
-        .background_level
-        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
     let budget = request.node_budget;
-
-    let (octree, prepared, attempts) = match &request.options.fit {
-        None => (
-            octree_mesh(
-                &domain,
-                budget,
-                background,
-                surface_share,
-                RemovalRule::Untouched,
-                progress,
-            )?,
-            None,
-            1,
-        ),
-        Some(_) => fit_budget(&domain, budget, background, surface_share, progress)?,
+    let diagonal = surface_diagonal(&bounds);
+    let in_roi = |p: &crate::mesh::Point| rois.iter().any(|r| r.contains(&p.coords));
+    let focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)> =
+        (!rois.is_empty()).then_some(&in_roi as _);
+    let run = |options: &MeshOptions, progress: &Progress| {
+        octree_and_fit(&domain, surface, budget, options, diagonal, focus, progress)
+    };
+    let mut fallback_warning = None;
+    let (octree, fitted, attempts) = match run(&request.options, progress) {
+        // A buffer layer that cannot be untangled is the rare case of a
+        // shape the cells are too coarse for; the split-and-project fitting
+        // always ends valid (its last line holds nodes back), so it takes over.
+        Err(PipelineError::Failed(why))
+            if request
+                .options
+                .fit
+                .as_ref()
+                .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer) =>
+        {
+            let mut options = request.options.clone();
+            if let Some(fit) = options.fit.as_mut() {
+                fit.strategy = crate::fit::FitStrategy::Projection;
+            }
+            tracing::warn!(%why, "fit: the buffer layer failed, fitting by projection");
+            fallback_warning = Some(format!(
+                "the buffer layer could not be fitted ({why}); the mesh was fitted by projection instead"
+            ));
+            // Its stages were reported already: the second run reports as one.
+            progress.report("fit by projection", 0.0)?;
+            let again = run(&options, &progress.unreported())?;
+            progress.report("fit by projection", 1.0)?;
+            again
+        }
+        other => other?,
     };
     let OctreeMesh {
         mesh,
+        hints: _,
         mut stages,
         background_level,
         finest_level,
@@ -289,17 +324,14 @@ pub fn run_mesh(
         surface_refinement,
     } = octree;
     stages.insert(0, surface_stage);
-    let (mesh, fit_report) = match (prepared, &request.options.fit) {
-        (Some((prepared, prepared_at)), Some(fit_options)) => {
-            let started = Instant::now() - prepared_at;
-            let (fitted, report) = crate::fit::fit_prepared(
-                prepared.with_node_limit(budget),
-                surface,
-                &bvh,
-                fit_options,
-                progress,
-                started,
-            )?;
+    let (mesh, fit_report) = match fitted {
+        Some((mut fitted, mut report)) => {
+            if !rois.is_empty() {
+                report.hausdorff_in_roi_relative = Some(crate::fit::report::hausdorff_within(
+                    &fitted, surface, &bvh, &in_roi,
+                ));
+            }
+            fitted.mark_boundary();
             stages.push(StageReport {
                 name: "fit".into(),
                 nodes: fitted.points.len(),
@@ -308,7 +340,7 @@ pub fn run_mesh(
             });
             (fitted, Some(report))
         }
-        _ => (mesh, None),
+        None => (mesh, None),
     };
     if mesh.points.len() > budget {
         return Err(PipelineError::Failed(format!(
@@ -324,7 +356,12 @@ pub fn run_mesh(
         }
     }
     let roi_nodes = in_roi.iter().filter(|&&b| b).count();
-    let mut warnings = Vec::new();
+    let inside_roi = mesh
+        .points
+        .par_iter()
+        .filter(|p| rois.iter().any(|r| r.contains(&p.coords)))
+        .count();
+    let mut warnings: Vec<String> = fallback_warning.into_iter().collect();
     for i in rois_missing {
         warnings.push(format!(
             "region of interest {i} ({}) meets the domain in no volume: nothing was refined for it",
@@ -372,7 +409,8 @@ pub fn run_mesh(
         elements: mesh.cells.len(),
         node_budget: request.node_budget,
         budget_used: mesh.points.len() as f64 / request.node_budget.max(1) as f64,
-        roi_node_share: roi_nodes as f64 / mesh.points.len().max(1) as f64,
+        roi_node_share: inside_roi as f64 / mesh.points.len().max(1) as f64,
+        roi_cell_node_share: roi_nodes as f64 / mesh.points.len().max(1) as f64,
         background_level: u32::from(background_level),
         finest_level: u32::from(finest_level),
         partial_level,
@@ -391,6 +429,195 @@ pub fn run_mesh(
     Ok(Outcome { mesh, report })
 }
 
+/// What [`octree_and_fit`] gives: the octree mesh (empty once fitted) with
+/// its figures, the fitted mesh and its report, and how many octree meshes
+/// the budget search built.
+type Built = (
+    OctreeMesh,
+    Option<(crate::mesh::VolumeMesh, crate::fit::FitReport)>,
+    usize,
+);
+
+/// The octree stages under the budget and, when `options` ask for it, the
+/// fitting: the budget search of the fitting's strategy, then the fit.
+fn octree_and_fit(
+    domain: &Domain,
+    surface: &crate::surface::TriangleSurface,
+    budget: usize,
+    options: &MeshOptions,
+    diagonal: f64,
+    focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
+    progress: &Progress,
+) -> Result<Built, PipelineError> {
+    let layered = options
+        .fit
+        .as_ref()
+        .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer);
+    let user_background = options
+        .background_level
+        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
+    // The buffer layer's octree: the background for the domain's shape (the
+    // coarsest level, refined wherever Ω is thinner than three cells), the
+    // surface refined to a tolerance, the rest of the budget in the RoI.
+    let background = if layered {
+        user_background.or(Some(crate::octree::refine::DEFAULT_MIN_BACKGROUND_LEVEL))
+    } else {
+        user_background
+    };
+    let plan = options.surface_plan(diagonal);
+    let Some(fit_options) = &options.fit else {
+        let octree = octree_mesh(
+            domain,
+            budget,
+            background,
+            plan,
+            Some(RemovalRule::Untouched),
+            progress,
+        )?;
+        return Ok((octree, None, 1));
+    };
+    let (octree, prepared, attempts) = if layered {
+        layer_budget(domain, budget, background, plan, progress)?
+    } else {
+        fit_budget(domain, budget, background, plan, progress)?
+    };
+    let Some((prepared, prepared_at)) = prepared else {
+        return Ok((octree, None, attempts));
+    };
+    let started = Instant::now() - prepared_at;
+    let fitted = crate::fit::fit_prepared(
+        prepared.with_node_limit(budget),
+        surface,
+        domain.surface,
+        fit_options,
+        focus,
+        progress,
+        started,
+    )?;
+    Ok((octree, Some(fitted), attempts))
+}
+
+/// The bounding-box diagonal of the surface, the unit of relative tolerances.
+fn surface_diagonal(bounds: &crate::surface::bvh::Aabb) -> f64 {
+    (bounds.max - bounds.min).norm()
+}
+
+/// Octree meshes built by [`layer_budget`] at most.
+const MAX_LAYER_BUDGET_TRIALS: usize = 4;
+
+/// A layered mesh may use this share of the budget and stop looking for a larger one.
+const GOOD_LAYER_BUDGET_USE: f64 = 0.94;
+
+/// The budget search of a run fitted by a buffer layer: the octree is built
+/// for a node budget, cut to its core and layered; the layer drops the
+/// nodes of the cells near Ω_s and adds one per boundary node of the core,
+/// usually fewer, so the first octree is built at the budget itself and
+/// rebuilt (aiming by the ratio the last one missed by) only when the
+/// layered mesh overshoots or uses less than [`GOOD_LAYER_BUDGET_USE`] of it.
+#[allow(clippy::type_complexity)]
+fn layer_budget(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    plan: RefinePlan,
+    progress: &Progress,
+) -> Result<
+    (
+        OctreeMesh,
+        Option<(crate::fit::Prepared, std::time::Duration)>,
+        usize,
+    ),
+    PipelineError,
+> {
+    let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
+    let mut octree_budget = budget;
+    // Octree budgets known to give a layered mesh within / above the budget.
+    let mut fits: Option<usize> = None;
+    let mut overshoots: Option<usize> = None;
+    let mut attempts = 0;
+    let mut minimum = None;
+    while attempts < MAX_LAYER_BUDGET_TRIALS {
+        attempts += 1;
+        // The octree stages report their progress once; a rebuild reports
+        // the search's own.
+        let stages = if attempts == 1 {
+            progress.clone()
+        } else {
+            progress.report(
+                "budget search",
+                attempts as f64 / MAX_LAYER_BUDGET_TRIALS as f64,
+            )?;
+            progress.unreported()
+        };
+        let mut octree = match octree_mesh(domain, octree_budget, background, plan, None, &stages) {
+            Ok(o) => o,
+            Err(PipelineError::BudgetTooSmall { minimum: m, .. }) if best.is_none() => {
+                // The octree's own minimum: build it, and its layered count
+                // is what a user must ask for if that is above the budget.
+                if minimum.is_some() {
+                    break;
+                }
+                minimum = Some(m);
+                octree_budget = m;
+                continue;
+            }
+            Err(PipelineError::BudgetTooSmall { .. }) => break,
+            Err(e) => return Err(e),
+        };
+        let prepare_start = Instant::now();
+        let hints = std::mem::take(&mut octree.hints);
+        let prepared =
+            crate::fit::prepare_layer(std::mem::take(&mut octree.mesh), domain.surface, &hints)?;
+        let prepare_time = prepare_start.elapsed();
+        let total = prepared.nodes();
+        tracing::debug!(
+            attempt = attempts,
+            octree_budget,
+            layered = total,
+            budget,
+            octree_seconds = octree.stages.iter().map(|s| s.seconds).sum::<f64>(),
+            layer_seconds = prepare_time.as_secs_f64(),
+            "fit: layered octree attempt"
+        );
+        if total <= budget {
+            fits = Some(fits.map_or(octree_budget, |f| f.max(octree_budget)));
+            if best.as_ref().is_none_or(|(_, p, _)| total > p.nodes()) {
+                best = Some((octree, prepared, prepare_time));
+            }
+            if total as f64 >= GOOD_LAYER_BUDGET_USE * budget as f64 {
+                break;
+            }
+        } else {
+            overshoots = Some(overshoots.map_or(octree_budget, |o| o.min(octree_budget)));
+            if minimum == Some(octree_budget) {
+                return Err(PipelineError::BudgetTooSmall {
+                    budget,
+                    minimum: total,
+                });
+            }
+        }
+        let aim = (octree_budget as f64 * budget as f64 / total.max(1) as f64 * 0.995) as usize;
+        let next = match (fits, overshoots) {
+            (Some(lo), Some(hi)) => aim.clamp(lo + 1, hi.max(lo + 2) - 1),
+            _ => aim,
+        };
+        let settled = match (fits, overshoots) {
+            (Some(lo), Some(hi)) => hi <= lo + (budget / 200).max(1),
+            _ => false,
+        };
+        if settled || next == octree_budget || next == 0 {
+            break;
+        }
+        octree_budget = next;
+    }
+    match best {
+        Some((octree, prepared, at)) => Ok((octree, Some((prepared, at)), attempts)),
+        None => Err(PipelineError::Failed(format!(
+            "no octree mesh within {attempts} attempts keeps the budget of {budget} nodes once layered for fitting"
+        ))),
+    }
+}
+
 /// The octree meshes of [`run_mesh`]'s budget search for a fitted run: the
 /// largest one whose prepared (split) mesh keeps `budget`, its preparation and
 /// when that began, and how many octree meshes were built.
@@ -399,7 +626,7 @@ fn fit_budget(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
-    surface_share: f64,
+    plan: RefinePlan,
     progress: &Progress,
 ) -> Result<
     (
@@ -417,13 +644,22 @@ fn fit_budget(
     let mut attempts = 0;
     while attempts < MAX_FIT_BUDGET_TRIALS {
         attempts += 1;
+        let stages = if attempts == 1 {
+            progress.clone()
+        } else {
+            progress.report(
+                "budget search",
+                attempts as f64 / MAX_FIT_BUDGET_TRIALS as f64,
+            )?;
+            progress.unreported()
+        };
         let mut octree = match octree_mesh(
             domain,
             octree_budget,
             background,
-            surface_share,
-            RemovalRule::CentroidOutside,
-            progress,
+            plan,
+            Some(RemovalRule::CentroidOutside),
+            &stages,
         ) {
             Ok(o) => o,
             Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
@@ -437,9 +673,9 @@ fn fit_budget(
                     domain,
                     minimum,
                     background,
-                    surface_share,
-                    RemovalRule::CentroidOutside,
-                    progress,
+                    plan,
+                    Some(RemovalRule::CentroidOutside),
+                    &progress.unreported(),
                 )?;
                 let prepared = crate::fit::prepare(std::mem::take(&mut coarsest.mesh))?;
                 if prepared.nodes() <= budget {
@@ -748,8 +984,29 @@ mod tests {
         );
         let parsed: MeshOptions = serde_json::from_str(r#"{"fit": {}}"#).unwrap();
         assert_eq!(parsed.fit, Some(crate::fit::FitOptions::default()));
+        // Fitting is on by default, off with false (or null, its meaning
+        // from before it was the default).
         let parsed: MeshOptions = serde_json::from_str("{}").unwrap();
+        assert_eq!(parsed.fit, Some(crate::fit::FitOptions::default()));
+        assert_eq!(parsed, MeshOptions::default());
+        let parsed: MeshOptions = serde_json::from_str(r#"{"fit": true}"#).unwrap();
+        assert_eq!(parsed.fit, Some(crate::fit::FitOptions::default()));
+        let parsed: MeshOptions = serde_json::from_str(r#"{"fit": false}"#).unwrap();
         assert!(parsed.fit.is_none());
+        assert_eq!(parsed, MeshOptions::unfitted());
+        // The options round-trip, and a wrong field is named.
+        for options in [MeshOptions::default(), MeshOptions::unfitted()] {
+            let text = serde_json::to_string(&options).unwrap();
+            assert_eq!(serde_json::from_str::<MeshOptions>(&text).unwrap(), options);
+        }
+        let err = serde_json::from_str::<MeshOptions>(r#"{"fit": {"strategy": "magic"}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("magic"), "{err}");
+        let err = serde_json::from_str::<MeshOptions>(r#"{"fit": {"dampin": 0.3}}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("dampin"), "{err}");
     }
 
     #[test]
@@ -775,12 +1032,17 @@ mod tests {
         let parsed: MeshOptions = serde_json::from_str(r#"{"surface_share": 0.2}"#).unwrap();
         assert_eq!(parsed.surface_share, Some(0.2));
         assert_eq!(parsed.effective_surface_share(), 0.2);
-        let fitted: MeshOptions = serde_json::from_str(r#"{"fit": {}}"#).unwrap();
+        let projected: MeshOptions =
+            serde_json::from_str(r#"{"fit": {"strategy": "projection"}}"#).unwrap();
         assert_eq!(
-            fitted.effective_surface_share(),
+            projected.effective_surface_share(),
             crate::pipeline::DEFAULT_FITTED_SURFACE_SHARE
         );
-        assert_eq!(MeshOptions::default().effective_surface_share(), 0.0);
+        assert_eq!(MeshOptions::unfitted().effective_surface_share(), 0.0);
+        assert_eq!(
+            MeshOptions::default().effective_surface_share(),
+            crate::pipeline::DEFAULT_LAYER_SURFACE_SHARE
+        );
     }
 
     #[test]

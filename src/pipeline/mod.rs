@@ -32,27 +32,121 @@ pub enum RoiSpec {
 }
 
 /// Options of a meshing run; every field has a sensible default.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MeshOptions {
-    /// Octree level of the cells outside the RoI (root = 0); default: chosen from the budget.
+    /// Octree level of the cells outside the RoI (root = 0); default: 3 for
+    /// a mesh fitted by a buffer layer (refined where Ω is thin), else
+    /// chosen from the budget.
     pub background_level: Option<u32>,
     /// Use the smallest enclosing cube as the octree root instead of the bounding box.
     pub cube_root: bool,
-    /// The surface fitting after the transitions (thesis 3.3.7, issue 4):
-    /// `{}` for the defaults. Absent or `null`: not fitted, the octree mesh as
-    /// the templates leave it (its boundary a staircase around Ω_s). Not yet
-    /// the default: it costs seconds to tens of seconds (the cortex at 50k
-    /// nodes: about 15 s, where the octree takes 2 s), and turning it on
-    /// changes what an existing request without `fit` returns.
+    /// The surface fitting after the transitions (thesis 3.3.7). On by
+    /// default (absent, `true` or `{}`: the default options, a buffer
+    /// layer); `false` or `null` (`None` from Rust) for the octree mesh as
+    /// the templates leave it, its boundary a staircase around Ω_s. (`null`
+    /// keeps the meaning it had when fitting was off by default, so stored
+    /// jobs and older clients get what they asked for.)
+    #[serde(with = "fit_setting")]
     pub fit: Option<crate::fit::FitOptions>,
     /// The share of the node budget (in [0, 1]) the surface-feature refinement
-    /// may add between the background and the RoI refinement: leaves where
-    /// Ω_s departs most from a plane are split first (see
+    /// may add at most between the background and the RoI refinement:
+    /// leaves where Ω_s departs most from a plane are split first (see
     /// [`crate::octree::surface_refine`]). Absent: 0 (off) without `fit`,
-    /// [`DEFAULT_FITTED_SURFACE_SHARE`] with it.
+    /// [`DEFAULT_LAYER_SURFACE_SHARE`] for a buffer layer,
+    /// [`DEFAULT_FITTED_SURFACE_SHARE`] for the other strategies.
     pub surface_share: Option<f64>,
+    /// The surface error (model units) the surface refinement of a mesh fitted
+    /// by a buffer layer aims at far from the RoIs (a quarter of it near
+    /// them), within its share of the budget. Absent:
+    /// [`DEFAULT_SURFACE_TOLERANCE`] of the surface's bounding-box diagonal.
+    pub surface_tolerance: Option<f64>,
 }
+
+impl Default for MeshOptions {
+    fn default() -> Self {
+        MeshOptions {
+            background_level: None,
+            cube_root: false,
+            fit: Some(crate::fit::FitOptions::default()),
+            surface_share: None,
+            surface_tolerance: None,
+        }
+    }
+}
+
+impl MeshOptions {
+    /// The options of the octree mesh without fitting (`"fit": false`).
+    pub fn unfitted() -> MeshOptions {
+        MeshOptions {
+            fit: None,
+            ..MeshOptions::default()
+        }
+    }
+}
+
+/// `"fit"` in JSON: `false` or `null` for no fitting; `true` (or absent, by
+/// `MeshOptions`' default) for the default options; an object for options
+/// of its own.
+mod fit_setting {
+    use crate::fit::FitOptions;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(
+        value: &Option<FitOptions>,
+        serializer: S,
+    ) -> Result<S::Ok, S::Error> {
+        match value {
+            Some(options) => options.serialize(serializer),
+            None => serializer.serialize_bool(false),
+        }
+    }
+
+    struct Setting;
+
+    impl<'de> serde::de::Visitor<'de> for Setting {
+        type Value = Option<FitOptions>;
+
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("false, true, null or an object of fitting options")
+        }
+
+        fn visit_bool<E: serde::de::Error>(self, on: bool) -> Result<Self::Value, E> {
+            Ok(on.then(FitOptions::default))
+        }
+
+        fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+
+        fn visit_none<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+            d.deserialize_any(Setting)
+        }
+
+        // An object keeps FitOptions' own messages (which field is wrong).
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
+            FitOptions::deserialize(serde::de::value::MapAccessDeserializer::new(map)).map(Some)
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(
+        deserializer: D,
+    ) -> Result<Option<FitOptions>, D::Error> {
+        deserializer.deserialize_any(Setting)
+    }
+}
+
+/// The surface tolerance far from the RoIs, as a share of the surface's
+/// bounding-box diagonal, when the request does not give one.
+pub const DEFAULT_SURFACE_TOLERANCE: f64 = 0.005;
+
+/// The share of the budget the surface refinement of a layered mesh may use
+/// at most, when the request does not say.
+pub const DEFAULT_LAYER_SURFACE_SHARE: f64 = 0.15;
 
 /// The surface-feature refinement's share of the budget when the mesh is
 /// fitted and the request does not say.
@@ -67,12 +161,31 @@ pub struct MeshOptions {
 pub const DEFAULT_FITTED_SURFACE_SHARE: f64 = 0.3;
 
 impl MeshOptions {
-    /// The surface-feature refinement's share of the budget this run uses.
+    /// What the octree's surface stages do for this run, `diagonal` being the
+    /// surface's bounding-box diagonal.
+    pub fn surface_plan(&self, diagonal: f64) -> crate::octree::surface_refine::RefinePlan {
+        use crate::octree::surface_refine::RefinePlan;
+        match &self.fit {
+            Some(f) if f.strategy == crate::fit::FitStrategy::Layer => RefinePlan {
+                thin_parts: true,
+                share: self.effective_surface_share(),
+                tolerance: Some(
+                    self.surface_tolerance
+                        .unwrap_or(DEFAULT_SURFACE_TOLERANCE * diagonal),
+                ),
+                roi_rim_lag: 1,
+            },
+            _ => RefinePlan::share(self.effective_surface_share()),
+        }
+    }
+
+    /// The surface-feature refinement's share of the budget this run uses
+    /// (at most, for a buffer layer).
     pub fn effective_surface_share(&self) -> f64 {
-        self.surface_share.unwrap_or(if self.fit.is_some() {
-            DEFAULT_FITTED_SURFACE_SHARE
-        } else {
-            0.0
+        self.surface_share.unwrap_or(match &self.fit {
+            None => 0.0,
+            Some(f) if f.strategy == crate::fit::FitStrategy::Layer => DEFAULT_LAYER_SURFACE_SHARE,
+            Some(_) => DEFAULT_FITTED_SURFACE_SHARE,
         })
     }
 

@@ -91,6 +91,16 @@ impl Progress {
         }
     }
 
+    /// The same cancellation without the reports: for a stage run again
+    /// (another octree of a budget search), whose fractions would otherwise
+    /// go back to 0 under a name already reported done.
+    pub fn unreported(&self) -> Progress {
+        Progress {
+            callback: None,
+            cancel: self.cancel.clone(),
+        }
+    }
+
     pub fn cancel_token(&self) -> &CancelToken {
         &self.cancel
     }

@@ -151,6 +151,19 @@ impl Roi {
         }
     }
 
+    /// Is `p` inside the region or on its boundary? (What the RoI node share
+    /// of the report counts.)
+    pub fn contains(&self, p: &V3) -> bool {
+        match self {
+            Roi::Box { min, max } => (0..3).all(|a| min[a] <= p[a] && p[a] <= max[a]),
+            Roi::Sphere { centre, radius } => (p - centre).norm_squared() <= radius * radius,
+            Roi::Capsule { a, b, radius } => {
+                segment_point_distance_squared(a, b, p) <= radius * radius
+            }
+            Roi::Surface(s) => s.contains(p),
+        }
+    }
+
     /// Distance from `p` to the region's core (centre, axis segment or
     /// centroid): the order in which RoI octants are refined (3.3.4).
     pub fn core_distance(&self, p: &V3) -> f64 {

@@ -115,6 +115,8 @@ pub struct Bvh {
     /// The input index of each stored triangle.
     original: Vec<u32>,
     bounds: Aabb,
+    /// [`Bvh::inward_thickness`], once asked for.
+    thickness: std::sync::OnceLock<Vec<f64>>,
 }
 
 const LEAF_SIZE: usize = 4;
@@ -153,6 +155,7 @@ impl Bvh {
                 corners: Vec::new(),
                 original: Vec::new(),
                 bounds: Aabb::empty(),
+                thickness: Default::default(),
             };
         }
         let (lo, hi) = surface
@@ -198,6 +201,7 @@ impl Bvh {
             corners,
             original,
             bounds,
+            thickness: Default::default(),
         }
     }
 
@@ -393,6 +397,47 @@ impl Bvh {
             }
         }
         best
+    }
+
+    /// Per input triangle, the thickness of Ω behind it: the distance from its
+    /// centroid, along its inward normal, to the next triangle the ray meets
+    /// (infinite when it meets none, as for an open or inward surface). For an
+    /// outward surface that is the local wall thickness: a plate's, a tube's
+    /// diameter, a protrusion's width — what a mesh of Ω must resolve with
+    /// cells smaller than it.
+    /// Computed on the first call and kept.
+    pub fn inward_thickness(&self) -> &[f64] {
+        self.thickness
+            .get_or_init(|| self.compute_inward_thickness())
+    }
+
+    fn compute_inward_thickness(&self) -> Vec<f64> {
+        let mut out = vec![f64::INFINITY; self.corners.len()];
+        let by_slot: Vec<(u32, f64)> = (0..self.corners.len())
+            .into_par_iter()
+            .map(|slot| {
+                let [a, b, c] = self.corners[slot];
+                let normal = (b - a).cross(&(c - a));
+                let len = normal.norm();
+                if len == 0.0 {
+                    return (self.original[slot], f64::INFINITY);
+                }
+                let inward = -normal / len;
+                let centroid = Point::from((a + b + c) / 3.0);
+                // The ray starts on the triangle itself: hits within a hair of
+                // the start are the triangle (or its neighbours across an edge).
+                let size = (b - a).norm().max((c - a).norm()).max((c - b).norm());
+                let start = centroid + inward * (1e-6 * size);
+                let t = self
+                    .first_hit(&start, &inward)
+                    .map_or(f64::INFINITY, |(t, _)| t + 1e-6 * size);
+                (self.original[slot], t)
+            })
+            .collect();
+        for (t, thickness) in by_slot {
+            out[t as usize] = thickness;
+        }
+        out
     }
 
     /// Crossings of the ray `origin + t·dir` (t > 0) with the surface, and

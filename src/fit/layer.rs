@@ -1,0 +1,298 @@
+//! Boundary preparation by a buffer layer ("pillowing"): the octree mesh is
+//! cut back to a core that lies strictly inside Ω, and one layer of cells is
+//! grown from the core's boundary onto Ω_s.
+//!
+//! The thesis moves the nodes of the octree's boundary onto Ω_s (3.3.7,
+//! figure 3.22) and admits the result: poor and inverted cells wherever the
+//! staircase is far from the surface or turns a corner (4.3.2). The reason
+//! is structural: a cell at an edge or corner of the staircase has two or
+//! three faces on the boundary, and once their nodes lie on the (locally
+//! flat) surface the cell is flat. A buffer layer removes the cause: every
+//! layer cell has exactly one face on Ω_s, opposite a face of the core, so
+//! putting the boundary on the surface stretches or shears cells but
+//! flattens none. This is the standard remedy of grid-based hexahedral
+//! meshing (Schneiders 1996; Maréchal 2009, "Advances in octree-based
+//! all-hexahedral mesh generation"; Mitchell & Tautges' pillowing).
+//!
+//! - **Core**: the cells whose every node is inside Ω and at least
+//!   `clearance` × its mean edge length away from Ω_s. The layer is then at
+//!   least that thick everywhere, and the closest point of Ω_s to a core
+//!   node is on its own side of the surface: the segment from an inside
+//!   point to its closest surface point crosses no other part of Ω_s (any
+//!   crossing would be closer), so two bodies or the two banks of a sulcus
+//!   never swap nodes.
+//! - **Manifold core**: the core's boundary must be a closed 2-manifold (a
+//!   pillar per boundary node, one layer cell per boundary face, conforming
+//!   side faces); where two core cells touch only along an edge or at a node,
+//!   the core cells there are dropped until it is.
+//! - **Layer**: each boundary node of the core gets a partner on Ω_s (its
+//!   closest point, evened out along the surface by
+//!   [`super::spread_targets`]); each boundary quadrilateral of the core
+//!   becomes a hexahedron with its partners, each triangle a prism. Their
+//!   side faces are shared by the layer cells on either side, so the mesh is
+//!   conforming with no new cut faces, and the nodes added are exactly the
+//!   core's boundary nodes.
+
+use super::query::SurfaceQuery;
+use crate::mesh::{Cell, FaceIndex, Point, VolumeMesh};
+use crate::octree::removal::{bad_boundary_edges, bad_boundary_nodes};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The default clearance of the core from Ω_s, as a share of a node's mean
+/// edge length: the layer is at least this thick.
+pub const DEFAULT_CLEARANCE: f64 = 0.3;
+
+/// What the layer preparation did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LayerCounts {
+    /// Cells of the octree mesh kept as the core.
+    pub core_cells: usize,
+    /// Of the octree mesh's cells, those dropped so the core's boundary is a 2-manifold.
+    pub dropped_for_manifold: usize,
+    /// Layer cells: hexahedra (on the core's quadrilaterals) and prisms (on its triangles).
+    pub layer_hexahedra: usize,
+    pub layer_prisms: usize,
+    /// Nodes the layer added on Ω_s (one per boundary node of the core).
+    pub layer_nodes: usize,
+    /// Times the layer was built again without the core cells under a
+    /// tangle the quality stage could not undo.
+    #[serde(default)]
+    pub rebuilds: usize,
+}
+
+/// Why no layer could be built.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LayerError {
+    #[error("no cell of the octree mesh lies inside the surface with the clearance the buffer layer needs: the cells are too coarse for the domain (refine it)")]
+    EmptyCore,
+}
+
+/// Each node's mean incident edge length (0 for a node no cell uses).
+pub fn mean_edge_lengths(mesh: &VolumeMesh) -> Vec<f64> {
+    let mut sum = vec![0.0f64; mesh.points.len()];
+    let mut count = vec![0u32; mesh.points.len()];
+    for cell in &mesh.cells {
+        let n = cell.nodes();
+        for &[a, b] in cell.kind.edges() {
+            let (a, b) = (n[a] as usize, n[b] as usize);
+            let l = (mesh.points[a] - mesh.points[b]).norm();
+            sum[a] += l;
+            sum[b] += l;
+            count[a] += 1;
+            count[b] += 1;
+        }
+    }
+    sum.iter()
+        .zip(&count)
+        .map(|(&s, &c)| if c > 0 { s / f64::from(c) } else { 0.0 })
+        .collect()
+}
+
+/// What the octree already knows about the mesh, which spares the core's
+/// selection most of its surface queries.
+#[derive(Clone, Debug, Default)]
+pub struct Hints {
+    /// Per cell: it lies in an octant that meets Ω but not Ω_s (inside Ω,
+    /// off the surface). Empty: unknown.
+    pub cell_inside: Vec<bool>,
+}
+
+/// Per node: inside Ω and at least `clearance` × its mean edge length from Ω_s.
+/// `inside` says which nodes are known to be inside Ω (a corner of an octant
+/// inside Ω), so only the others need the inside test.
+pub fn core_nodes(
+    mesh: &VolumeMesh,
+    query: &dyn SurfaceQuery,
+    clearance: f64,
+    inside: &[bool],
+) -> Vec<bool> {
+    let h = mean_edge_lengths(mesh);
+    (0..mesh.points.len())
+        .into_par_iter()
+        .map(|v| {
+            h[v] > 0.0
+                && query
+                    .closest_point_within(&mesh.points[v], clearance * h[v])
+                    .is_none()
+                && (inside.get(v) == Some(&true) || query.contains(&mesh.points[v]))
+        })
+        .collect()
+}
+
+/// The octree mesh with what the core's selection needs from Ω_s, computed
+/// once: a layer can be rebuilt from it with more cells left out of the core.
+#[derive(Clone, Debug)]
+pub struct Source {
+    pub mesh: VolumeMesh,
+    /// Per cell: every node inside Ω with the clearance, and no part of Ω_s
+    /// inside the cell (a sulcus or a gap narrower than the cell passes
+    /// between core nodes).
+    eligible: Vec<bool>,
+}
+
+impl Source {
+    /// Classifies the nodes and cells of `mesh` (see [`core_nodes`]).
+    pub fn new(
+        mesh: VolumeMesh,
+        query: &dyn SurfaceQuery,
+        clearance: f64,
+        hints: &Hints,
+    ) -> Source {
+        let mut inside = vec![false; mesh.points.len()];
+        for (cell, _) in mesh
+            .cells
+            .iter()
+            .zip(&hints.cell_inside)
+            .filter(|(_, &i)| i)
+        {
+            for &n in cell.nodes() {
+                inside[n as usize] = true;
+            }
+        }
+        let core = core_nodes(&mesh, query, clearance, &inside);
+        let eligible = (0..mesh.cells.len())
+            .into_par_iter()
+            .map(|c| {
+                let cell = &mesh.cells[c];
+                cell.nodes().iter().all(|&n| core[n as usize])
+                    && (hints.cell_inside.get(c) == Some(&true)
+                        || !query.meets_cell(cell.kind, mesh.cell_points(cell).points()))
+            })
+            .collect();
+        Source { mesh, eligible }
+    }
+}
+
+/// The cells of the core: the eligible ones not `excluded`, then dropped
+/// around non-manifold boundary edges and nodes until the core's boundary is
+/// a closed 2-manifold. Returns the flags and how many cells the manifold
+/// repair dropped.
+fn core_cells(source: &Source, excluded: &[bool]) -> (Vec<bool>, usize) {
+    let mesh = &source.mesh;
+    let mut keep: Vec<bool> = (0..mesh.cells.len())
+        .map(|c| source.eligible[c] && excluded.get(c) != Some(&true))
+        .collect();
+    let mut dropped = 0;
+    loop {
+        let edges = bad_boundary_edges(&mesh.cells, &keep, mesh.points.len());
+        let nodes = if edges.is_empty() {
+            bad_boundary_nodes(&mesh.cells, &keep, mesh.points.len())
+        } else {
+            Vec::new()
+        };
+        if edges.is_empty() && nodes.is_empty() {
+            break;
+        }
+        let drop: Vec<usize> = (0..mesh.cells.len())
+            .into_par_iter()
+            .filter(|&c| keep[c])
+            .filter(|&c| {
+                let cell = &mesh.cells[c];
+                cell.kind.edges().iter().any(|e| {
+                    let (a, b) = (cell.nodes()[e[0]], cell.nodes()[e[1]]);
+                    let key = (u64::from(a.min(b)) << 32) | u64::from(a.max(b));
+                    edges.binary_search(&key).is_ok()
+                }) || cell.nodes().iter().any(|n| nodes.binary_search(n).is_ok())
+            })
+            .collect();
+        if drop.is_empty() {
+            break;
+        }
+        dropped += drop.len();
+        for c in drop {
+            keep[c] = false;
+        }
+    }
+    (keep, dropped)
+}
+
+/// A layered mesh and where its cells came from.
+#[derive(Clone, Debug)]
+pub struct Layered {
+    pub mesh: VolumeMesh,
+    pub counts: LayerCounts,
+    /// Per cell: the source cell it is (a core cell) or stands on (a layer cell).
+    pub origin: Vec<u32>,
+}
+
+/// The core of `source` (without the `excluded` source cells) with a buffer
+/// layer on it whose outer nodes are at their closest points of Ω_s, evened
+/// out by `spread_passes` passes of [`super::spread_targets`] (module
+/// comment). The result's boundary nodes are the layer's outer nodes.
+pub fn build(
+    source: &Source,
+    query: &dyn SurfaceQuery,
+    spread_passes: usize,
+    excluded: &[bool],
+) -> Result<Layered, LayerError> {
+    let (keep, dropped) = core_cells(source, excluded);
+    let mut origin: Vec<u32> = (0..keep.len() as u32)
+        .filter(|&c| keep[c as usize])
+        .collect();
+    if origin.is_empty() {
+        return Err(LayerError::EmptyCore);
+    }
+    let mut mesh = VolumeMesh::new(
+        source.mesh.points.clone(),
+        origin
+            .iter()
+            .map(|&c| source.mesh.cells[c as usize])
+            .collect(),
+    );
+    mesh.remove_orphan_nodes();
+    let faces = FaceIndex::new(&mesh);
+    mesh.mark_boundary_with(&faces);
+    let neighbours = mesh.boundary_neighbours_with(&faces);
+    let mut targets: Vec<(u32, Point)> = mesh
+        .boundary_nodes
+        .par_iter()
+        .map(|&v| {
+            let p = mesh.points[v as usize];
+            (v, query.closest_point(&p).map_or(p, |c| c.point))
+        })
+        .collect();
+    super::spread_targets(&neighbours, &mut targets, query, spread_passes);
+    let mut partner = vec![u32::MAX; mesh.points.len()];
+    for &(v, t) in &targets {
+        partner[v as usize] = mesh.points.len() as u32;
+        mesh.points.push(t);
+    }
+    let mut counts = LayerCounts {
+        core_cells: mesh.cells.len(),
+        dropped_for_manifold: dropped,
+        layer_nodes: targets.len(),
+        ..LayerCounts::default()
+    };
+    let core_count = mesh.cells.len();
+    let mut layer = Vec::new();
+    for c in 0..core_count {
+        let cell = mesh.cells[c];
+        for (f, local) in cell.kind.faces().iter().enumerate() {
+            if !faces.used_once(c, f) {
+                continue;
+            }
+            // Faces are oriented outwards, and VTK wants a hexahedron's and a
+            // prism's first face counter-clockwise seen from the opposite
+            // one: the core face, seen from its partners on Ω_s.
+            let n: Vec<u32> = local.iter().map(|&l| cell.nodes()[l]).collect();
+            let p = |i: usize| partner[n[i] as usize];
+            let new = if n.len() == 4 {
+                counts.layer_hexahedra += 1;
+                Cell::hex([n[0], n[1], n[2], n[3], p(0), p(1), p(2), p(3)])
+            } else {
+                counts.layer_prisms += 1;
+                Cell::prism([n[0], n[1], n[2], p(0), p(1), p(2)])
+            };
+            layer.push(new.with_tags(cell.tags));
+            origin.push(origin[c]);
+        }
+    }
+    mesh.cells.extend(layer);
+    mesh.mark_boundary();
+    Ok(Layered {
+        mesh,
+        counts,
+        origin,
+    })
+}
