@@ -48,9 +48,14 @@ enum Command {
         /// where the domain is thin; chosen from the budget for --no-fit).
         #[arg(long)]
         background_level: Option<u32>,
-        /// Use the smallest enclosing cube as the octree root.
-        #[arg(long)]
+        /// Use the smallest enclosing cube as the octree root (the default for
+        /// the buffer layer).
+        #[arg(long, conflicts_with = "box_root")]
         cube_root: bool,
+        /// Use the surface's bounding box as the octree root (the default
+        /// with --no-fit and the split strategies).
+        #[arg(long)]
+        box_root: bool,
         /// How the boundary is fitted to the surface (thesis 3.3.7): a buffer
         /// layer (the default), or the boundary cells split into tetrahedra and
         /// moved by projection, relaxation or damped projection.
@@ -126,6 +131,7 @@ fn main() -> ExitCode {
             report,
             background_level,
             cube_root,
+            box_root,
             fit_strategy,
             no_fit,
             keep_roi_nodes_in_roi,
@@ -139,7 +145,13 @@ fn main() -> ExitCode {
             report,
             options: roimesh::pipeline::MeshOptions {
                 background_level,
-                cube_root,
+                cube_root: if cube_root {
+                    Some(true)
+                } else if box_root {
+                    Some(false)
+                } else {
+                    None
+                },
                 fit: (!no_fit).then(|| roimesh::fit::FitOptions {
                     strategy: fit_strategy.into(),
                     keep_roi_nodes_in_roi,

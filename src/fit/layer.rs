@@ -296,3 +296,55 @@ pub fn build(
         origin,
     })
 }
+
+/// A vertex of Ω_s farther from a layered mesh's boundary than this share of
+/// the boundary's local edge length is missed: not a chord between nodes on
+/// Ω_s (a chord stays within a fraction of its length of any surface its
+/// leaves' tolerance let through) but a part of Ω the core does not reach.
+pub const MISS_FACTOR: f64 = 1.0;
+
+/// The most vertices [`missed_vertices`] looks at: a larger surface is
+/// sampled evenly (a missed part has many vertices).
+const MISS_SAMPLES: usize = 20_000;
+
+/// The vertices of Ω_s the boundary of `mesh` misses (see [`MISS_FACTOR`]),
+/// each with half the local boundary edge length: the leaf size that
+/// resolves it. `mesh.boundary_nodes` must be current.
+pub fn missed_vertices(
+    mesh: &VolumeMesh,
+    surface: &crate::surface::TriangleSurface,
+) -> Vec<(Point, f64)> {
+    let boundary = super::report::boundary_surface(mesh);
+    if boundary.triangles.is_empty() {
+        return Vec::new();
+    }
+    let mut edge = vec![(0.0f64, 0u32); mesh.points.len()];
+    for t in &boundary.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k] as usize, t[(k + 1) % 3] as usize);
+            let l = (mesh.points[a] - mesh.points[b]).norm();
+            edge[a].0 += l;
+            edge[a].1 += 1;
+            edge[b].0 += l;
+            edge[b].1 += 1;
+        }
+    }
+    let index = crate::surface::bvh::Bvh::build(&boundary);
+    let step = surface.vertices.len().div_ceil(MISS_SAMPLES).max(1);
+    surface
+        .vertices
+        .par_iter()
+        .step_by(step)
+        .filter_map(|p| {
+            let (_, t, d) = index.closest_point(p)?;
+            let local = boundary.triangles[t as usize]
+                .iter()
+                .map(|&n| {
+                    let (sum, count) = edge[n as usize];
+                    sum / f64::from(count.max(1))
+                })
+                .fold(0.0, f64::max);
+            (d > MISS_FACTOR * local).then_some((*p, 0.5 * local))
+        })
+        .collect()
+}

@@ -18,10 +18,12 @@ pub mod damped;
 pub mod flip;
 pub mod layer;
 pub mod measure;
+pub(crate) mod passes;
 pub mod peel;
 pub mod query;
 pub mod relax;
 pub mod report;
+pub mod schedule;
 pub mod split;
 pub mod steiner;
 pub mod untangle;
@@ -31,6 +33,8 @@ pub(crate) mod testing;
 #[cfg(test)]
 mod tests;
 
+pub use passes::hold_back::HeldBack;
+pub use passes::release::{Released, RELEASED_TOLERANCE};
 pub use query::{ClosestPoint, SurfaceQuery};
 pub use report::{FitReport, KindStats, SurfaceDistance};
 
@@ -220,6 +224,11 @@ impl Prepared {
         self
     }
 
+    /// The prepared mesh.
+    pub fn mesh(&self) -> &VolumeMesh {
+        &self.mesh
+    }
+
     /// The nodes the preparation added (cell and face centres).
     pub fn added_nodes(&self) -> usize {
         self.split.centre_nodes + self.split.face_centre_nodes
@@ -273,125 +282,9 @@ pub fn prepare_layer(
     })
 }
 
-/// Rounds of [`fit_layered`]: the layer is built again without the core
-/// cells under the cells its quality stage left inverted.
-const LAYER_REBUILDS: usize = 3;
-
-/// Steps 2–5 for a mesh prepared by [`prepare_layer`]: relocation, vertex
-/// capture ([`capture`]) and relocation around the captured nodes; where a
-/// cell is left inverted, the core cells under it (and next to it) are left
-/// out and the layer is built again, up to [`LAYER_REBUILDS`] times, then
-/// the tangles' boundary nodes are released from Ω_s ([`release_tangles`]).
-#[allow(clippy::too_many_arguments)]
-fn fit_layered(
-    mut mesh: VolumeMesh,
-    preparation: LayerPreparation,
-    node_limit: usize,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-    options: &FitOptions,
-    focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
-    progress: &Progress,
-) -> Result<(VolumeMesh, Layered), PipelineError> {
-    let LayerPreparation {
-        source,
-        mut counts,
-        mut origin,
-    } = preparation;
-    let diagonal = report::diagonal(&surface.vertices);
-    let after_strategy = report::kind_stats(&mesh);
-    let mut excluded = vec![false; source.mesh.cells.len()];
-    let mut quality = untangle::QualityOutcome::default();
-    let mut captured_total = capture::CaptureCounts::default();
-    let mut rebuilds = 0;
-    loop {
-        let mut outcome = untangle::improve(&mut mesh, surface, query, options, progress)?;
-        if options.capture_tolerance > 0.0 && report::inverted_cells(&mesh).is_empty() {
-            let mut captured = Vec::new();
-            let far = options.capture_tolerance * diagonal;
-            let tolerance = |p: &crate::mesh::Point| {
-                if focus.is_some_and(|f| f(p)) {
-                    far * crate::octree::surface_refine::NEAR_ROI_TOLERANCE
-                } else {
-                    far
-                }
-            };
-            let counts =
-                capture::capture_vertices(&mut mesh, surface, options, &tolerance, &mut captured);
-            captured_total.add(counts);
-            let again = untangle::improve_around_fixed(
-                &mut mesh, surface, query, options, progress, &captured,
-            )?;
-            outcome = merged(outcome, again);
-        }
-        quality = if rebuilds == 0 {
-            outcome
-        } else {
-            merged(quality, outcome)
-        };
-        let inverted = report::inverted_cells(&mesh);
-        if inverted.is_empty() || rebuilds == LAYER_REBUILDS {
-            break;
-        }
-        // The core cells under the tangle, and those sharing a node with
-        // them: the layer there then stands on the faces behind them.
-        let mut under: Vec<bool> = vec![false; source.mesh.points.len()];
-        for &c in &inverted {
-            for &n in source.mesh.cells[origin[c] as usize].nodes() {
-                under[n as usize] = true;
-            }
-        }
-        for (c, cell) in source.mesh.cells.iter().enumerate() {
-            if cell.nodes().iter().any(|&n| under[n as usize]) {
-                excluded[c] = true;
-            }
-        }
-        let rebuilt = layer::build(&source, query, TARGET_SPREAD_PASSES, &excluded)
-            .map_err(|e| PipelineError::Failed(format!("surface fitting: {e}")))?;
-        if rebuilt.mesh.points.len() > node_limit {
-            break;
-        }
-        tracing::debug!(
-            rebuild = rebuilds + 1,
-            inverted = inverted.len(),
-            excluded = excluded.iter().filter(|&&e| e).count(),
-            "fit: layer rebuilt without the core cells under a tangle"
-        );
-        mesh = rebuilt.mesh;
-        origin = rebuilt.origin;
-        counts = rebuilt.counts;
-        rebuilds += 1;
-    }
-    let mut released = Released::default();
-    if !report::inverted_cells(&mesh).is_empty() {
-        let (outcome, stats) = release_tangles(&mut mesh, surface, query, options, progress)?;
-        quality = merged(quality, outcome);
-        released = stats;
-    }
-    counts.rebuilds = rebuilds;
-    Ok((
-        mesh,
-        Layered {
-            counts,
-            after_strategy,
-            quality,
-            captured: captured_total,
-            released,
-        },
-    ))
-}
-
-/// What [`fit_layered`] reports.
-struct Layered {
-    counts: layer::LayerCounts,
-    after_strategy: Vec<KindStats>,
-    quality: untangle::QualityOutcome,
-    captured: capture::CaptureCounts,
-    released: Released,
-}
-
 /// Steps 2–5 of the stage on a prepared mesh; `started` is when the stage
-/// began (the report's time includes the preparation).
+/// began (the report's time includes the preparation). `focus` says which
+/// points are inside a RoI (vertex capture is tighter there).
 pub fn fit_prepared(
     prepared: Prepared,
     surface: &TriangleSurface,
@@ -407,7 +300,7 @@ pub fn fit_prepared(
         split: split_counts,
         node_limit,
         boundary_neighbours,
-        layer: layer_counts,
+        layer: layer_preparation,
     } = prepared;
     if surface.triangles.is_empty() {
         return Err(PipelineError::InvalidSurface(
@@ -416,259 +309,114 @@ pub fn fit_prepared(
     }
     check_options(options)?;
     progress.report("fit", 0.1)?;
-    if let Some(preparation) = layer_counts {
-        let preparation_seconds = started.elapsed().as_secs_f64();
-        let quality_started = Instant::now();
-        let (mesh, layered) = fit_layered(
-            mesh,
-            preparation,
-            node_limit,
-            surface,
-            query,
-            options,
-            focus,
-            progress,
-        )?;
-        let inverted = report::inverted_cells(&mesh);
-        if let Some(&first) = inverted.first() {
-            return Err(PipelineError::Failed(format!(
-                "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that neither relocation nor a layer without the core cells under them could untangle",
-                inverted.len(),
-                mesh.cells[first].kind.name()
-            )));
-        }
-        progress.report("fit", 0.9)?;
-        let timings = report::FitTimings {
-            preparation: preparation_seconds,
-            fitting: 0.0,
-            quality: quality_started.elapsed().as_secs_f64(),
-        };
-        let mut fit_report = report::build(
-            &mesh,
-            surface,
-            query,
-            report::Inputs {
-                strategy: options.strategy,
-                split: split_counts,
-                before,
-                after_strategy: layered.after_strategy,
-                quality: layered.quality,
-                relaxation: None,
-                repair: None,
-                cleared_inner_nodes: 0,
-                untangled_by_flips: false,
-                released: layered.released,
-                held_back: HeldBack::default(),
-                seconds: started.elapsed().as_secs_f64(),
-                timings,
-                options,
-            },
-        );
-        fit_report.layer = Some(layered.counts);
-        fit_report.captured = Some(layered.captured);
-        progress.report("fit", 1.0)?;
-        return Ok((mesh, fit_report));
-    }
-    // Every cell is valid here (the octree mesh, split into positive
-    // tetrahedra): the fallback of `hold_back` returns to these positions.
-    let prepared_points = mesh.points.clone();
-    let fitting_started = Instant::now();
     let preparation = started.elapsed().as_secs_f64();
-    let mut targets = project_boundary(&mesh, query)?;
-    let projected = fitting_started.elapsed().as_secs_f64();
-    spread_targets(
-        &boundary_neighbours,
-        &mut targets,
-        query,
-        TARGET_SPREAD_PASSES,
-    );
-    drop(boundary_neighbours);
-    let spread = fitting_started.elapsed().as_secs_f64();
-    progress.report("fit", 0.2)?;
-    let pinned = if options.keep_roi_nodes_in_roi {
-        roi_interior_nodes(&mesh)
-    } else {
-        vec![false; mesh.points.len()]
-    };
-    let strategy_stats = match options.strategy {
-        FitStrategy::Layer | FitStrategy::Projection => {
-            for &(node, target) in &targets {
-                mesh.points[node as usize] = target;
-            }
-            None
-        }
-        FitStrategy::DampedProjection => {
-            damped::damped_projection(&mut mesh, &targets, &pinned, options);
-            None
-        }
-        FitStrategy::Relaxation => Some(relax::relax(
-            &mut mesh, &targets, &pinned, options, progress,
-        )?),
-    };
-    progress.report("fit", 0.6)?;
-    let moved = fitting_started.elapsed().as_secs_f64();
-    let cleared_inner_nodes = clear_inner_nodes(&mut mesh, surface, query);
-    let fitting = fitting_started.elapsed().as_secs_f64();
-    tracing::debug!(
-        projection_seconds = projected,
-        spread_seconds = spread - projected,
-        strategy_seconds = moved - spread,
-        clearance_seconds = fitting - moved,
-        "fit: fitting proper"
-    );
-    let after_strategy = report::kind_stats(&mesh);
-
-    let quality_started = Instant::now();
-    // A few sweeps before the first flips: past them the relocation only
-    // nibbles at cells that need new connectivity (on the cortex at 60k
-    // nodes, sweeps 6–22 took 45k → 33k poor cells, the first round of flips
-    // 33k → 329). The final minimum depends on the path chaotically (one
-    // sliver decides it), but 4 sweeps left the cortex at 0.250 / 0.237 /
-    // 0.250 / 0.250 / 0.250 / 0.223 (3.7k / 10k / 17k / 30k / 50k / 60k
-    // nodes) in 40% of the time of 60 sweeps (0.250 / – / 0.222 / – / 0.250 /
-    // 0.222); 6 and 8 sweeps each left one budget near 0.17–0.21.
-    let first_options = FitOptions {
-        max_quality_sweeps: options.max_quality_sweeps.min(SWEEPS_BEFORE_FLIPS),
-        ..options.clone()
-    };
-    let fitted_points = mesh.points.clone();
-    let quality = untangle::improve(&mut mesh, surface, query, &first_options, progress)?;
-    tracing::debug!(
-        preparation_seconds = preparation,
-        fitting_seconds = fitting,
-        relocation_seconds = quality_started.elapsed().as_secs_f64(),
-        ?quality,
-        "fit: fitted, first relocation done"
-    );
-    let mut repair_report = None;
-    let mut quality = quality;
-    let mut untangled_by_flips = false;
-    let mut released = Released::default();
-    // Flips and collapses change the connectivity, which the hold-back must
-    // not see (it walks from the prepared mesh): they are tried on a copy,
-    // kept only if no cell is left inverted. First on their own after the
-    // few sweeps, since they are cheap and untangle most meshes (the cortex
-    // at 3.7k–60k nodes); if they cannot, after the full relocation from the
-    // fitted positions (a plate thinner than the cells); then, after the
-    // repair engine, with the release after them.
-    for full_relocation in [false, true] {
-        if report::inverted_cells(&mesh).is_empty() {
-            break;
-        }
-        if full_relocation {
-            if options.max_quality_sweeps <= SWEEPS_BEFORE_FLIPS {
-                break;
-            }
-            mesh.points.clone_from(&fitted_points);
-            quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
-        }
-        if let Some((trial, outcome, _)) = flip_trial(
-            &mesh, surface, query, options, progress, &quality, false, node_limit,
-        )? {
-            mesh = trial;
-            quality = outcome;
-            untangled_by_flips = true;
-        }
-    }
-    if !report::inverted_cells(&mesh).is_empty() {
-        // The repair engine (thesis algorithm 2 with region growth) as a second
-        // line: it may move more nodes, boundary nodes sliding on the mesh
-        // boundary, which lies on Ω_s by now.
-        let settings = crate::repair::RepairSettings {
-            boundary: crate::repair::BoundaryNodes::Slide,
-            ..crate::repair::RepairSettings::default()
+    let fitting_started = Instant::now();
+    let mut strategy_stats = None;
+    let mut cleared_inner_nodes = 0;
+    let mut prepared_points = Vec::new();
+    let layered = layer_preparation.is_some();
+    if !layered {
+        // Every cell is valid here (the octree mesh, split into positive
+        // tetrahedra): the hold-back returns to these positions.
+        prepared_points = mesh.points.clone();
+        let mut targets = project_boundary(&mesh, query)?;
+        let projected = fitting_started.elapsed().as_secs_f64();
+        spread_targets(
+            &boundary_neighbours,
+            &mut targets,
+            query,
+            TARGET_SPREAD_PASSES,
+        );
+        let spread = fitting_started.elapsed().as_secs_f64();
+        progress.report("fit", 0.2)?;
+        let pinned = if options.keep_roi_nodes_in_roi {
+            roi_interior_nodes(&mesh)
+        } else {
+            vec![false; mesh.points.len()]
         };
-        let repaired =
-            crate::repair::repair(&mut mesh, &settings, progress).map_err(|e| match e {
-                crate::repair::RepairError::Cancelled => PipelineError::Cancelled,
-                other => PipelineError::Failed(format!("repair after fitting: {other}")),
-            })?;
-        repair_report = Some(repaired);
-        quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
-    }
-    if !report::inverted_cells(&mesh).is_empty() {
-        if let Some((trial, outcome, trial_released)) = flip_trial(
-            &mesh, surface, query, options, progress, &quality, true, node_limit,
-        )? {
-            mesh = trial;
-            quality = outcome;
-            released = trial_released;
-            untangled_by_flips = true;
-        }
-    }
-    if !report::inverted_cells(&mesh).is_empty() {
-        let (outcome, stats) = release_tangles(&mut mesh, surface, query, options, progress)?;
-        quality = outcome;
-        released = stats;
-    }
-    let mut held_back = HeldBack::default();
-    if !report::inverted_cells(&mesh).is_empty() {
-        held_back = hold_back(&mut mesh, &prepared_points, options, progress)?;
-        quality = untangle::improve(&mut mesh, surface, query, options, progress)?;
-    }
-    let mut quality =
-        flip::improve_with_flips(&mut mesh, surface, query, options, progress, quality)?;
-    // Relocation and flips after a peel can make the next sliver peelable.
-    for _ in 0..PEEL_ROUNDS {
-        if quality.poor_after == 0 || !report::inverted_cells(&mesh).is_empty() {
-            break;
-        }
-        let peeled = peel_slivers(&mut mesh, query, options);
-        if peeled == 0 {
-            break;
-        }
-        let again =
-            untangle::improve_without_laplacian(&mut mesh, surface, query, options, progress)?;
-        let mut again =
-            flip::improve_with_flips(&mut mesh, surface, query, options, progress, again)?;
-        again.flips.peeled += peeled;
-        quality = merged(quality, again);
-    }
-    // The few cells still below the target: an edge split each, then
-    // relocation and flips, for a few rounds on a copy; the best round is
-    // kept if it raised the minimum (module [`steiner`]). Not for a mesh
-    // with many (a part of Ω thinner than its cells, where every cell is
-    // poor and splits would only feed the collapses that cut its rims).
-    let few_poor = quality.poor_after <= MAX_POOR_TO_SPLIT.max(mesh.cells.len() / 1000);
-    if quality.poor_after > 0 && few_poor && report::inverted_cells(&mesh).is_empty() {
-        let mut trial = mesh.clone();
-        let mut trial_quality = quality.clone();
-        for _ in 0..SPLIT_ROUNDS {
-            let poor: Vec<usize> = (0..trial.cells.len())
-                .into_par_iter()
-                .filter(|&c| {
-                    let cell = &trial.cells[c];
-                    untangle::cell_quality(cell.kind, trial.cell_points(cell).points(), options)
-                        < options.min_scaled_jacobian
-                })
-                .collect();
-            let Some((split, again)) = split_and_relocate(
-                &mut trial, &poor, node_limit, surface, query, options, progress,
-            )?
-            else {
-                break;
-            };
-            let mut again =
-                flip::improve_with_flips(&mut trial, surface, query, options, progress, again)?;
-            tracing::debug!(split, ?again, "fit: edges of poor cells split");
-            again.flips.edge_splits += split;
-            trial_quality = merged(trial_quality, again);
-            if !report::inverted_cells(&trial).is_empty() {
-                break;
+        strategy_stats = match options.strategy {
+            FitStrategy::Layer | FitStrategy::Projection => {
+                for &(node, target) in &targets {
+                    mesh.points[node as usize] = target;
+                }
+                None
             }
-            if trial_quality.worst_after > quality.worst_after {
-                mesh.clone_from(&trial);
-                quality = trial_quality.clone();
+            FitStrategy::DampedProjection => {
+                damped::damped_projection(&mut mesh, &targets, &pinned, options);
+                None
             }
-            if trial_quality.poor_after == 0 {
-                break;
-            }
-        }
+            FitStrategy::Relaxation => Some(relax::relax(
+                &mut mesh, &targets, &pinned, options, progress,
+            )?),
+        };
+        progress.report("fit", 0.6)?;
+        let moved = fitting_started.elapsed().as_secs_f64();
+        cleared_inner_nodes = clear_inner_nodes(&mut mesh, surface, query);
+        tracing::debug!(
+            projection_seconds = projected,
+            spread_seconds = spread - projected,
+            strategy_seconds = moved - spread,
+            clearance_seconds = fitting_started.elapsed().as_secs_f64() - moved,
+            "fit: fitting proper"
+        );
     }
+    drop(boundary_neighbours);
+    let fitting = fitting_started.elapsed().as_secs_f64();
+    let after_strategy = report::kind_stats(&mesh);
+    let quality_started = Instant::now();
+    let fitted_points = if layered {
+        Vec::new()
+    } else {
+        mesh.points.clone()
+    };
+    let layer_run = layer_preparation.map(|p| schedule::LayerRun {
+        excluded: vec![false; p.source.mesh.cells.len()],
+        source: p.source,
+        origin: p.origin,
+        counts: p.counts,
+    });
+    let mut run = schedule::Run {
+        mesh,
+        surface,
+        query,
+        options,
+        focus,
+        progress,
+        node_limit,
+        quality: None,
+        prepared_points,
+        fitted_points,
+        captured: Vec::new(),
+        capture: capture::CaptureCounts::default(),
+        released: Released::default(),
+        held_back: HeldBack::default(),
+        repair: None,
+        untangled_by_flips: false,
+        layer: layer_run,
+    };
+    let steps = schedule::run(
+        &mut run,
+        if layered {
+            schedule::LAYER
+        } else {
+            schedule::SPLIT
+        },
+    )?;
+    let quality = run.quality();
+    let schedule::Run {
+        mesh,
+        capture: captured,
+        released,
+        held_back,
+        repair: repair_report,
+        untangled_by_flips,
+        layer: layer_run,
+        ..
+    } = run;
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
         return Err(PipelineError::Failed(format!(
-            "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that node relocation could not untangle",
+            "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that the quality stage could not untangle",
             inverted.len(),
             mesh.cells[first].kind.name()
         )));
@@ -679,7 +427,7 @@ pub fn fit_prepared(
         fitting,
         quality: quality_started.elapsed().as_secs_f64(),
     };
-    let fit_report = report::build(
+    let mut fit_report = report::build(
         &mesh,
         surface,
         query,
@@ -700,114 +448,18 @@ pub fn fit_prepared(
             options,
         },
     );
+    fit_report.schedule = steps;
+    if let Some(layer_run) = layer_run {
+        fit_report.layer = Some(layer_run.counts);
+        fit_report.captured = Some(captured);
+    }
     progress.report("fit", 1.0)?;
     Ok((mesh, fit_report))
 }
 
-/// Flips and collapses on a copy of a tangled mesh, then edge splits
-/// ([`steiner`], up to `node_limit` nodes) for the cells they leave inverted,
-/// with the release of [`release_tangles`] after them when `release` says
-/// so: the copy, its quality and what was released, if no cell of it is
-/// left inverted.
-#[allow(clippy::too_many_arguments)]
-fn flip_trial(
-    mesh: &VolumeMesh,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-    options: &FitOptions,
-    progress: &Progress,
-    quality: &untangle::QualityOutcome,
-    release: bool,
-    node_limit: usize,
-) -> Result<Option<(VolumeMesh, untangle::QualityOutcome, Released)>, PipelineError> {
-    let mut trial = mesh.clone();
-    let mut outcome = flip::flip_rounds(
-        &mut trial,
-        surface,
-        query,
-        options,
-        progress,
-        quality.clone(),
-    )?;
-    for _ in 0..SPLIT_ROUNDS {
-        let inverted = report::inverted_cells(&trial);
-        let Some((split, again)) = split_and_relocate(
-            &mut trial, &inverted, node_limit, surface, query, options, progress,
-        )?
-        else {
-            break;
-        };
-        let mut again = flip::flip_rounds(&mut trial, surface, query, options, progress, again)?;
-        tracing::debug!(split, ?again, "fit: edges split");
-        again.flips.edge_splits += split;
-        outcome = merged(outcome, again);
-    }
-    let mut released = Released::default();
-    if release && !report::inverted_cells(&trial).is_empty() {
-        let (after, stats) = release_tangles(&mut trial, surface, query, options, progress)?;
-        outcome.sweeps += after.sweeps;
-        outcome.relocations += after.relocations;
-        outcome.poor_after = after.poor_after;
-        outcome.worst_after = after.worst_after;
-        released = stats;
-    }
-    Ok(report::inverted_cells(&trial)
-        .is_empty()
-        .then_some((trial, outcome, released)))
-}
-
-/// Removes the boundary slivers ([`peel`]) among the nodes on Ω_s and the
-/// nodes left in no cell; returns how many cells went.
-fn peel_slivers(mesh: &mut VolumeMesh, query: &dyn SurfaceQuery, options: &FitOptions) -> usize {
-    mesh.mark_boundary();
-    let boundary = mesh.boundary_mask();
-    let tolerance = ON_SURFACE_TOLERANCE * report::diagonal(&mesh.points);
-    let mut on_surface: Vec<bool> = mesh
-        .points
-        .par_iter()
-        .zip(boundary.par_iter())
-        .map(|(p, &b)| {
-            b && query
-                .closest_point(p)
-                .is_some_and(|c| c.distance <= tolerance)
-        })
-        .collect();
-    let peeled = peel::peel_boundary_slivers(mesh, &mut on_surface, options, &|p| {
-        query.closest_point(p).map(|c| c.point)
-    });
-    if peeled > 0 {
-        mesh.remove_orphan_nodes();
-        mesh.mark_boundary();
-    }
-    peeled
-}
-
-/// Splits an edge of each of `cells` ([`steiner`]) while `mesh` has fewer
-/// than `node_limit` nodes, then relocates: how many were split and the
-/// relocation's outcome, or `None` if none was.
-#[allow(clippy::too_many_arguments)]
-fn split_and_relocate(
-    mesh: &mut VolumeMesh,
-    cells: &[usize],
-    node_limit: usize,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-    options: &FitOptions,
-    progress: &Progress,
-) -> Result<Option<(usize, untangle::QualityOutcome)>, PipelineError> {
-    let room = node_limit.saturating_sub(mesh.points.len());
-    let split = steiner::split_edges(mesh, cells, room);
-    if split == 0 {
-        return Ok(None);
-    }
-    mesh.mark_boundary();
-    let relocated = untangle::improve_without_laplacian(mesh, surface, query, options, progress)?;
-    Ok(Some((split, relocated)))
-}
-
 /// The outcome of `first` followed by `then`: their work added, `first`'s
 /// state before, `then`'s after.
-fn merged(
+pub(crate) fn merged(
     first: untangle::QualityOutcome,
     mut then: untangle::QualityOutcome,
 ) -> untangle::QualityOutcome {
@@ -818,25 +470,6 @@ fn merged(
     then.flips.add(first.flips);
     then
 }
-
-/// The quality stage splits edges of the cells below the target at its end
-/// only when there are at most this many of them, or a thousandth of the
-/// cells (the cortex ends with 5–40 at 8k–60k nodes; a plate thinner than
-/// its cells with thousands).
-const MAX_POOR_TO_SPLIT: usize = 64;
-
-/// Rounds of edge splits, relocation and flips for the cells the flips
-/// leave inverted (each round splits an edge of each cell left).
-const SPLIT_ROUNDS: usize = 3;
-
-/// The relocation sweeps of the quality stage before its first flips.
-const SWEEPS_BEFORE_FLIPS: usize = 4;
-
-/// The most rounds of peeling, relocation and flips at the end of the stage.
-const PEEL_ROUNDS: usize = 3;
-
-/// A boundary node this close to Ω_s (share of the mesh's diagonal) is on it.
-const ON_SURFACE_TOLERANCE: f64 = 1e-4;
 
 /// Refuses options out of range, naming the field.
 pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
@@ -886,7 +519,7 @@ pub fn project_boundary(
 }
 
 /// Passes of [`spread_targets`].
-const TARGET_SPREAD_PASSES: usize = 3;
+pub(crate) const TARGET_SPREAD_PASSES: usize = 3;
 
 /// Evens out the boundary nodes' targets on Ω_s: each pass moves every target
 /// halfway to the centroid of its boundary neighbours' targets and back onto
@@ -1046,334 +679,6 @@ pub fn clear_inner_nodes(
         mesh.points[v] = p;
     }
     moves.len()
-}
-
-/// What [`release_tangles`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Released {
-    /// Rings of nodes around the tangles released in the last round (0: none was needed).
-    pub rings: usize,
-    /// How far from Ω_s they could go in it, as a share of their mean edge length.
-    pub leash: f64,
-    /// Boundary nodes allowed off Ω_s.
-    pub boundary_nodes: usize,
-    /// Of those, the ones that left it by more than [`RELEASED_TOLERANCE`] of the diagonal.
-    pub off_surface: usize,
-}
-
-/// The rounds of [`release_tangles`]: how many rings of nodes around the
-/// inverted cells are released, and how far from Ω_s (as a share of their
-/// mean edge length) they may go. Short leashes first: a node off Ω_s costs
-/// surface distance.
-const RELEASE_ROUNDS: [(usize, f64); 3] = [(1, 0.3), (2, 0.3), (4, 0.3)];
-
-/// A released boundary node farther than this share of Ω_s's diagonal from
-/// Ω_s counts as having left it.
-pub const RELEASED_TOLERANCE: f64 = 1e-4;
-
-/// The second-to-last line of the stage, for tangles that sliding on Ω_s
-/// could not undo: the boundary nodes of the inverted cells and of `k` rings
-/// of nodes around them are released from Ω_s (on a leash) and the quality
-/// stage runs again, with growing `k` and leash ([`RELEASE_ROUNDS`]). Where the surface folds
-/// within a cell, a node held on Ω_s has nowhere to go; freed, it needs only
-/// a small step off Ω_s, where [`hold_back`] would return a whole region
-/// (on the 50k-node cortex: the whole mesh) part of the way to the octree's
-/// staircase.
-fn release_tangles(
-    mesh: &mut VolumeMesh,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-    options: &FitOptions,
-    progress: &Progress,
-) -> Result<(untangle::QualityOutcome, Released), PipelineError> {
-    let neighbours = node_neighbours(mesh);
-    let boundary = mesh.boundary_mask();
-    let mut out = Released::default();
-    let mut outcome = untangle::QualityOutcome::default();
-    for (rings, leash) in RELEASE_ROUNDS {
-        let inverted = report::inverted_cells(mesh);
-        if inverted.is_empty() {
-            break;
-        }
-        let mut free = vec![false; mesh.points.len()];
-        let mut front: Vec<u32> = inverted
-            .iter()
-            .flat_map(|&c| mesh.cells[c].nodes().iter().copied())
-            .collect();
-        for &v in &front {
-            free[v as usize] = true;
-        }
-        for _ in 0..rings {
-            let mut next = Vec::new();
-            for &v in &front {
-                for &w in &neighbours[v as usize] {
-                    if !free[w as usize] {
-                        free[w as usize] = true;
-                        next.push(w);
-                    }
-                }
-            }
-            front = next;
-        }
-        let released_boundary = (0..free.len()).filter(|&v| free[v] && boundary[v]).count();
-        outcome =
-            untangle::improve_releasing(mesh, surface, query, options, progress, &free, leash)?;
-        out.rings = rings;
-        out.leash = leash;
-        out.boundary_nodes = out.boundary_nodes.max(released_boundary);
-    }
-    let tolerance = RELEASED_TOLERANCE * report::diagonal(&surface.vertices);
-    let off_surface = |mesh: &VolumeMesh| -> Vec<usize> {
-        (0..mesh.points.len())
-            .into_par_iter()
-            .filter(|&v| boundary[v])
-            .filter(|&v| {
-                query
-                    .closest_point(&mesh.points[v])
-                    .is_some_and(|c| c.distance > tolerance)
-            })
-            .collect()
-    };
-    let mut away = off_surface(mesh);
-    if !away.is_empty() {
-        return_to_surface(mesh, query, &away, options);
-        away = off_surface(mesh);
-        let mut free = vec![false; mesh.points.len()];
-        for &v in &away {
-            free[v] = true;
-        }
-        outcome =
-            untangle::improve_releasing(mesh, surface, query, options, progress, &free, out.leash)?;
-        away = off_surface(mesh);
-    }
-    out.off_surface = away.len();
-    Ok((outcome, out))
-}
-
-/// The fewest cell quality a node's return to Ω_s may leave around it.
-const RETURN_FLOOR: f64 = 0.05;
-
-/// Moves the released nodes back to Ω_s as far as their cells allow: each
-/// node (in index order, one at a time, so the result does not depend on
-/// the thread count) tries its closest point, then half and a quarter of
-/// the way, and takes the first that keeps every cell around it above
-/// [`RETURN_FLOOR`] or its present minimum, whichever is lower; repeated
-/// while nodes move, a few rounds. Being on Ω_s is worth more than quality
-/// above the floor, which the quality stage afterwards raises again.
-fn return_to_surface(
-    mesh: &mut VolumeMesh,
-    query: &dyn SurfaceQuery,
-    nodes: &[usize],
-    options: &FitOptions,
-) {
-    let node_cells = mesh.node_cells();
-    let local_min = |mesh: &VolumeMesh, v: usize| {
-        node_cells
-            .of(v as u32)
-            .iter()
-            .map(|&c| {
-                let cell = &mesh.cells[c as usize];
-                untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            })
-            .fold(f64::INFINITY, f64::min)
-    };
-    for _ in 0..4 {
-        let mut moved = 0;
-        for &v in nodes {
-            let start = mesh.points[v];
-            let Some(target) = query.closest_point(&start) else {
-                continue;
-            };
-            if target.distance == 0.0 {
-                continue;
-            }
-            let floor = local_min(mesh, v).min(RETURN_FLOOR);
-            for t in [1.0, 0.5, 0.25] {
-                mesh.points[v] = start + (target.point - start) * t;
-                if local_min(mesh, v) > floor {
-                    moved += 1;
-                    break;
-                }
-                mesh.points[v] = start;
-            }
-        }
-        if moved == 0 {
-            break;
-        }
-    }
-}
-
-/// What [`hold_back`] did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct HeldBack {
-    /// Nodes returned part of the way to where the octree put them.
-    pub nodes: usize,
-    /// Of those, nodes of the mesh boundary: no longer on Ω_s.
-    pub boundary_nodes: usize,
-    /// The share of its fitted displacement each of them kept (the smallest over the regions).
-    pub min_fraction_kept: f64,
-}
-
-/// The steps of the walk from the prepared mesh to the fitted one in
-/// [`hold_back`]: every node may stop at any k/HOLD_BACK_STEPS of its move.
-const HOLD_BACK_STEPS: usize = 20;
-
-/// The least quality (as a share of the target scaled Jacobian) a step of
-/// [`hold_back`] may leave a cell with.
-const HOLD_BACK_MIN_QUALITY: f64 = 0.6;
-
-/// The last line of the stage, for cells the quality stage and the repair
-/// engine could not untangle (typically a boundary coarse against the
-/// surface's folds). The mesh walks from the prepared positions (valid by
-/// construction) to the fitted ones in [`HOLD_BACK_STEPS`] steps, one node at
-/// a time free to stop: at each step every node not yet arrived takes the
-/// next step of its own straight path; the nodes of a cell that this made
-/// inverted go back to where they were (repeated until no touched cell is
-/// inverted, which ends, at worst with the step undone) and try again at the
-/// next step, when their neighbours may have made room. The mesh stays valid
-/// throughout, and only the nodes whose own cells cannot follow are held
-/// back, each by as little as the steps allow: where a tangle is local the
-/// rest of the fit is kept whole. (An earlier version returned whole
-/// regions, graded by rings, to a common fraction: on the cortex it held
-/// back tens of thousands of nodes for a few hundred inverted cells.)
-///
-/// The price is boundary nodes off Ω_s, which the report counts and the
-/// distance figures show. Deterministic: the order of the reverts does not
-/// depend on the thread count.
-fn hold_back(
-    mesh: &mut VolumeMesh,
-    prepared: &[crate::mesh::Point],
-    options: &FitOptions,
-    progress: &Progress,
-) -> Result<HeldBack, PipelineError> {
-    let node_cells = mesh.node_cells();
-    let n = mesh.points.len();
-    let fitted = mesh.points.clone();
-    // A non-finite fitted position (seen from the repair engine) has no
-    // path to walk: such a node stays where the preparation put it.
-    let finite: Vec<bool> = fitted
-        .iter()
-        .map(|p| p.coords.iter().all(|c| c.is_finite()))
-        .collect();
-    let mut steps_taken = vec![0usize; n];
-    for v in 0..n {
-        if fitted[v] == prepared[v] {
-            steps_taken[v] = HOLD_BACK_STEPS;
-        }
-    }
-    mesh.points.copy_from_slice(prepared);
-    // A step may not take a cell below this quality (nor below the quality
-    // it had in the prepared mesh, if that was lower): the quality stage
-    // after the walk cannot lift a cell whose nodes the walk pinned flat.
-    let floor: Vec<f64> = (0..mesh.cells.len())
-        .into_par_iter()
-        .map(|c| {
-            let cell = &mesh.cells[c];
-            let q = untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
-            q.min(HOLD_BACK_MIN_QUALITY * options.min_scaled_jacobian)
-        })
-        .collect();
-    let below_floor = |mesh: &VolumeMesh, c: u32| {
-        let cell = &mesh.cells[c as usize];
-        untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            < floor[c as usize]
-            || crate::quality::jacobian::is_inverted(cell.kind, mesh.cell_points(cell).points())
-    };
-    let at_step = |v: usize, k: usize| {
-        if k >= HOLD_BACK_STEPS {
-            fitted[v]
-        } else {
-            prepared[v] + (fitted[v] - prepared[v]) * (k as f64 / HOLD_BACK_STEPS as f64)
-        }
-    };
-    if !report::inverted_cells(mesh).is_empty() {
-        return Err(PipelineError::Failed(
-            "surface fitting: the prepared mesh has an inverted cell".into(),
-        ));
-    }
-    // The walk needs as many rounds as steps, plus a few for nodes that
-    // were held up and catch up once their neighbours have moved.
-    for _round in 0..2 * HOLD_BACK_STEPS {
-        progress.checkpoint()?;
-        let movers: Vec<u32> = (0..n as u32)
-            .filter(|&v| steps_taken[v as usize] < HOLD_BACK_STEPS && finite[v as usize])
-            .collect();
-        if movers.is_empty() {
-            break;
-        }
-        let mut moved = vec![false; n];
-        for &v in &movers {
-            let v = v as usize;
-            mesh.points[v] = at_step(v, steps_taken[v] + 1);
-            moved[v] = true;
-        }
-        let mut cells: Vec<u32> = movers
-            .iter()
-            .flat_map(|&v| node_cells.of(v).iter().copied())
-            .collect();
-        cells.sort_unstable();
-        cells.dedup();
-        loop {
-            let bad: Vec<u32> = cells
-                .par_iter()
-                .copied()
-                .filter(|&c| below_floor(mesh, c))
-                .collect();
-            if bad.is_empty() {
-                break;
-            }
-            // Undo this step at every moved node of the inverted cells; the
-            // cells they share are the next ones to look at.
-            let mut undone: Vec<u32> = bad
-                .iter()
-                .flat_map(|&c| mesh.cells[c as usize].nodes().iter().copied())
-                .filter(|&v| moved[v as usize])
-                .collect();
-            undone.sort_unstable();
-            undone.dedup();
-            if undone.is_empty() {
-                // Every node of an inverted cell is where the previous,
-                // valid, step left it: cannot happen unless that step was not.
-                return Err(PipelineError::Failed(
-                    "surface fitting: holding back left a cell inverted".into(),
-                ));
-            }
-            for &v in &undone {
-                let v = v as usize;
-                mesh.points[v] = at_step(v, steps_taken[v]);
-                moved[v] = false;
-            }
-            cells = undone
-                .iter()
-                .flat_map(|&v| node_cells.of(v).iter().copied())
-                .collect();
-            cells.sort_unstable();
-            cells.dedup();
-        }
-        let mut advanced = 0;
-        for &v in &movers {
-            if moved[v as usize] {
-                steps_taken[v as usize] += 1;
-                advanced += 1;
-            }
-        }
-        if advanced == 0 {
-            break;
-        }
-    }
-    mesh.mark_boundary();
-    let boundary = mesh.boundary_mask();
-    let held: Vec<usize> = (0..n)
-        .filter(|&v| steps_taken[v] < HOLD_BACK_STEPS || !finite[v])
-        .collect();
-    Ok(HeldBack {
-        nodes: held.len(),
-        boundary_nodes: held.iter().filter(|&&v| boundary[v]).count(),
-        min_fraction_kept: held
-            .iter()
-            .map(|&v| steps_taken[v] as f64 / HOLD_BACK_STEPS as f64)
-            .fold(1.0, f64::min),
-    })
 }
 
 /// Inner nodes all of whose cells are RoI cells.

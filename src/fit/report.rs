@@ -69,6 +69,9 @@ pub struct FitReport {
     /// Boundary nodes put on the input's vertices (strategy `layer`).
     #[serde(default)]
     pub captured: Option<super::capture::CaptureCounts>,
+    /// The quality stage's schedule, step by step ([`super::schedule`]).
+    #[serde(default)]
+    pub schedule: Vec<super::schedule::StepRecord>,
     pub nodes: usize,
     pub cells: usize,
     pub boundary_nodes: usize,
@@ -342,6 +345,7 @@ pub(crate) fn build(
         split: inputs.split,
         layer: None,
         captured: None,
+        schedule: Vec::new(),
         nodes: mesh.points.len(),
         cells: mesh.cells.len(),
         boundary_nodes: mesh.boundary_nodes.len(),

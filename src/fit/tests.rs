@@ -1,5 +1,7 @@
 //! The fitting stage on shapes built in code (issue 4, "must show").
 
+use super::passes::hold_back::hold_back;
+use super::passes::release::release_tangles;
 use super::testing::{self, Shape};
 use super::*;
 use crate::mesh::Point;

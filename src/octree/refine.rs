@@ -69,6 +69,7 @@ pub struct Refined {
     pub surface: Option<SurfaceFigures>,
 }
 
+#[derive(Clone, Debug)]
 pub(super) struct State {
     pub(super) tree: Tree,
     pub(super) finalized: Finalized,
@@ -123,10 +124,52 @@ pub fn refine(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
-    surface: RefinePlan,
+    surface: &RefinePlan,
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<Refined, PipelineError> {
+    let staged = refine_before_rois(domain, budget, background, surface, centre, progress)?;
+    refine_rois(
+        domain,
+        staged,
+        budget,
+        surface.roi_rim_lag,
+        centre,
+        progress,
+    )
+}
+
+/// The tree after the background and the surface stages: everything the
+/// RoI stage starts from. It depends on the budget only through the
+/// surface stage's share of it, so a budget search that keeps that share
+/// fixed refines the RoIs of one `Staged` at several budgets.
+#[derive(Clone, Debug)]
+pub struct Staged {
+    state: State,
+    stages: Vec<StageFigures>,
+    trials: usize,
+    background_level: u8,
+    surface: Option<SurfaceFigures>,
+}
+
+impl Staged {
+    /// The final nodes of the tree so far: the least budget the RoI stage accepts.
+    pub fn nodes(&self) -> usize {
+        self.state.count
+    }
+}
+
+/// The stages before the RoI refinement (see [`refine`]): the background,
+/// the thin parts and the surface's flatness, the last within
+/// `surface.share` of `budget`.
+pub fn refine_before_rois(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    surface: &RefinePlan,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<Staged, PipelineError> {
     let start = Instant::now();
     let mut stages = Vec::new();
     let mut trials = 0;
@@ -140,7 +183,8 @@ pub fn refine(
     trials += 1;
     let mut thin_splits = 0;
     if surface.thin_parts {
-        let (thin, splits) = refine_thin_parts(domain, state, centre, progress)?;
+        let resolve = surface.resolve.as_deref().map_or(&[][..], |r| &r[..]);
+        let (thin, splits) = refine_thin_parts(domain, state, resolve, centre, progress)?;
         state = thin;
         thin_splits = splits;
         trials += 1;
@@ -198,14 +242,53 @@ pub fn refine(
             seconds: start.elapsed().as_secs_f64(),
         });
         surface = Some(figures);
+    } else if thin_splits > 0 {
+        surface = Some(SurfaceFigures {
+            leaves_split: 0,
+            nodes_added: 0,
+            error_before: 0.0,
+            error_after: 0.0,
+            trials: 0,
+            thin_splits,
+        });
     }
+    Ok(Staged {
+        state,
+        stages,
+        trials,
+        background_level,
+        surface,
+    })
+}
 
+/// The RoI stage (thesis 3.3.4, see the module doc) on a [`Staged`] tree,
+/// up to `budget` final nodes; `lag` is [`RefinePlan::roi_rim_lag`].
+pub fn refine_rois(
+    domain: &Domain,
+    staged: Staged,
+    budget: usize,
+    lag: u8,
+    centre: CentreRule,
+    progress: &Progress,
+) -> Result<Refined, PipelineError> {
+    let Staged {
+        mut state,
+        mut stages,
+        mut trials,
+        background_level,
+        surface,
+    } = staged;
+    if state.count > budget {
+        return Err(PipelineError::BudgetTooSmall {
+            budget,
+            minimum: state.count,
+        });
+    }
     let start = Instant::now();
     let mut finest_level = background_level;
     let mut partial_level = false;
     // The round in which a RoI leaf is split: its level, later by the rim
     // lag when it straddles the boundary of every RoI it meets.
-    let lag = surface_plan.roi_rim_lag;
     let round_of = |o: &Octant, i: &LeafInfo| -> u8 {
         if i.roi_contains & i.roi == 0 {
             o.level + lag

@@ -72,6 +72,23 @@ pub struct SurfaceFigures {
 /// The surface error of the part of Ω_s inside `bx` (see the module doc).
 /// 0 when the surface meets the box in no area.
 pub fn surface_error(surface: &Bvh, bx: &Aabb) -> f64 {
+    surface_error_around(surface, bx, bx)
+}
+
+/// [`surface_error`] with the deviation from the plane measured over
+/// `around` (a box containing `bx`) and the fold over `bx` alone: the
+/// facing sheets of a sulcus beside a leaf are not a fold in it.
+pub fn surface_error_around(surface: &Bvh, bx: &Aabb, around: &Aabb) -> f64 {
+    let (deviation, fold) = plane_deviation(surface, bx);
+    if around == bx {
+        return deviation.max(fold);
+    }
+    plane_deviation(surface, around).0.max(fold)
+}
+
+/// Over the part of Ω_s inside `bx`: the largest distance from its
+/// area-weighted least-squares plane, and the fold term (facing sheets).
+fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
     let centre = bx.centre();
     let side = (bx.max - bx.min).max();
     let mut area = 0.0;
@@ -106,7 +123,7 @@ pub fn surface_error(surface: &Bvh, bx: &Aabb) -> f64 {
         false
     });
     if area <= 1e-24 * side * side {
-        return 0.0;
+        return (0.0, 0.0);
     }
     let mean = first / area;
     let covariance = second / area - mean * mean.transpose();
@@ -134,7 +151,7 @@ pub fn surface_error(surface: &Bvh, bx: &Aabb) -> f64 {
         .map(|(a, _)| a)
         .sum();
     let fold = FOLD_WEIGHT * side * (2.0 * facing.min(area - facing) / area);
-    deviation.max(fold)
+    (deviation, fold)
 }
 
 /// The triangle clipped to the closed box (Sutherland–Hodgman against the six
@@ -177,7 +194,7 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Vec<V3> {
 
 /// What the refinement aims at besides the budget: the surface stages (see
 /// the module doc) and how the RoI's rim is refined ([`RefinePlan::roi_rim_lag`]).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct RefinePlan {
     /// Split surface leaves until each is at most [`THICKNESS_PER_CELL`] of
     /// the wall of Ω behind its triangles (a plate, a tube, a protrusion):
@@ -198,6 +215,11 @@ pub struct RefinePlan {
     /// outside it, is not built: on the cortex at 17k nodes 85% of the nodes
     /// lie inside the RoI instead of 62% (the peer C++ implementation: 58%).
     pub roi_rim_lag: u8,
+    /// Points of Ω_s a mesh of an earlier plan missed, each with the leaf
+    /// side it needs there: the thin-part stage splits the surface leaves
+    /// holding them until they are that small (see
+    /// `crate::pipeline::mesh`'s layered budget search).
+    pub resolve: Option<std::sync::Arc<Vec<(crate::mesh::Point, f64)>>>,
 }
 
 impl RefinePlan {
@@ -207,6 +229,7 @@ impl RefinePlan {
         share: 0.0,
         tolerance: None,
         roi_rim_lag: 0,
+        resolve: None,
     };
 
     /// The flatness stage with a share of the budget and no tolerance.
@@ -224,6 +247,12 @@ impl RefinePlan {
 /// `crate::fit::layer`): a plate three cells thick has one such layer whatever
 /// its position against the lattice.
 pub const THICKNESS_PER_CELL: f64 = 1.0 / 3.0;
+
+/// With a tolerance, a leaf's error is measured over its box grown by this
+/// share of its size on every side (see [`Errors::fill`]). Measured on a
+/// sphere at 20k nodes: the fitted boundary missed it by 2.2% of the
+/// diagonal with the leaf's own box, 0.21% with the doubled one.
+const NEIGHBOURHOOD_PAD: f64 = 0.5;
 
 /// Near a RoI the tolerance is this share of the far one ...
 pub const NEAR_ROI_TOLERANCE: f64 = 0.25;
@@ -279,7 +308,20 @@ impl<'d, 'a> Errors<'d, 'a> {
             .par_iter()
             .map(|o| {
                 let bx = self.domain.lattice.bounds(o);
-                (o.key(), surface_error(self.domain.surface, &bx))
+                let mut around = bx;
+                if self.tolerance.is_some() {
+                    // A layered mesh's boundary faces span about two
+                    // leaves (the core's boundary lies a leaf inside, and
+                    // projection spreads it): the deviation that matters
+                    // is over the leaf with half a leaf around it.
+                    let pad = (bx.max - bx.min) * NEIGHBOURHOOD_PAD;
+                    around.min -= pad;
+                    around.max += pad;
+                }
+                (
+                    o.key(),
+                    surface_error_around(self.domain.surface, &bx, &around),
+                )
             })
             .collect();
         self.known.extend(computed);
@@ -333,15 +375,28 @@ struct Thickness<'d, 'a> {
     domain: &'d Domain<'a>,
     per_triangle: &'d [f64],
     known: KeyMap<f64>,
+    resolve: &'d [(crate::mesh::Point, f64)],
 }
 
 impl<'d, 'a> Thickness<'d, 'a> {
-    fn new(domain: &'d Domain<'a>) -> Self {
+    fn new(domain: &'d Domain<'a>, resolve: &'d [(crate::mesh::Point, f64)]) -> Self {
         Thickness {
             domain,
             per_triangle: domain.surface.inward_thickness(),
             known: KeyMap::default(),
+            resolve,
         }
+    }
+
+    /// Does a point to resolve lie in the (closed) box of `o` and need it smaller?
+    fn must_resolve(&self, o: &Octant, side: f64) -> bool {
+        if self.resolve.is_empty() {
+            return false;
+        }
+        let bx = self.domain.lattice.bounds(o);
+        self.resolve.iter().any(|(p, needed)| {
+            side > *needed && (0..3).all(|a| bx.min[a] <= p[a] && p[a] <= bx.max[a])
+        })
     }
 
     /// The surface leaves among `leaves` thicker than [`THICKNESS_PER_CELL`]
@@ -372,7 +427,7 @@ impl<'d, 'a> Thickness<'d, 'a> {
             .into_iter()
             .filter(|o| {
                 let side = self.domain.lattice.octant_extent(o.level).max();
-                side > THICKNESS_PER_CELL * self.known[&o.key()]
+                side > THICKNESS_PER_CELL * self.known[&o.key()] || self.must_resolve(o, side)
             })
             .collect()
     }
@@ -384,10 +439,11 @@ impl<'d, 'a> Thickness<'d, 'a> {
 pub(super) fn refine_thin_parts(
     domain: &Domain,
     base: State,
+    resolve: &[(crate::mesh::Point, f64)],
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<(State, usize), PipelineError> {
-    let mut thickness = Thickness::new(domain);
+    let mut thickness = Thickness::new(domain, resolve);
     let mut tree = base.tree;
     let mut frontier = thickness.too_coarse(&tree.leaves());
     if frontier.is_empty() {
@@ -778,7 +834,7 @@ mod tests_support {
             &domain,
             budget,
             None,
-            super::RefinePlan::share(share),
+            &super::RefinePlan::share(share),
             &no_centres,
             &crate::pipeline::Progress::silent(),
         )

@@ -36,7 +36,7 @@ pub(crate) fn run(
         &domain,
         budget,
         background,
-        crate::octree::surface_refine::RefinePlan::OFF,
+        &crate::octree::surface_refine::RefinePlan::OFF,
         &no_centres,
         &Progress::silent(),
     )

@@ -36,7 +36,7 @@ fn mesh(surface: &TriangleSurface, rois: &[RoiSpec], budget: usize) -> (Assemble
         &domain,
         budget,
         None,
-        crate::octree::surface_refine::RefinePlan::OFF,
+        &crate::octree::surface_refine::RefinePlan::OFF,
         &uses_centre,
         &progress,
     )
@@ -258,7 +258,7 @@ fn mesh_volume_is_the_volume_of_the_kept_octants() {
         &domain,
         5_000,
         None,
-        crate::octree::surface_refine::RefinePlan::OFF,
+        &crate::octree::surface_refine::RefinePlan::OFF,
         &uses_centre,
         &p,
     )

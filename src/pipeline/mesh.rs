@@ -140,11 +140,23 @@ fn octree_mesh(
     domain: &Domain,
     budget: usize,
     background: Option<u8>,
-    surface: RefinePlan,
+    surface: &RefinePlan,
     removal: Option<RemovalRule>,
     progress: &Progress,
 ) -> Result<OctreeMesh, PipelineError> {
     let refined = refine(domain, budget, background, surface, &uses_centre, progress)?;
+    octree_mesh_of(domain, refined, surface, removal, progress)
+}
+
+/// [`octree_mesh`] from a refined tree: transitions, the removal (if any), the figures.
+fn octree_mesh_of(
+    domain: &Domain,
+    refined: crate::octree::Refined,
+    surface: &RefinePlan,
+    removal: Option<RemovalRule>,
+    progress: &Progress,
+) -> Result<OctreeMesh, PipelineError> {
+    let budget = refined.node_count;
     let mut stages: Vec<StageReport> = refined.stages.iter().map(stage).collect();
     let crate::octree::Refined {
         tree,
@@ -264,7 +276,7 @@ pub fn run_mesh(
     let bvh = Bvh::build(surface);
     let bounds = bvh.bounds();
     let domain = Domain {
-        lattice: Lattice::new(bounds.min, bounds.max, request.options.cube_root),
+        lattice: Lattice::new(bounds.min, bounds.max, request.options.uses_cube_root()),
         surface: &bvh,
         rois: &rois,
     };
@@ -470,14 +482,14 @@ fn octree_and_fit(
             domain,
             budget,
             background,
-            plan,
+            &plan,
             Some(RemovalRule::Untouched),
             progress,
         )?;
         return Ok((octree, None, 1));
     };
     let (octree, prepared, attempts) = if layered {
-        layer_budget(domain, budget, background, plan, progress)?
+        layer_budget(domain, surface, budget, background, plan, progress)?
     } else {
         fit_budget(domain, budget, background, plan, progress)?
     };
@@ -506,7 +518,7 @@ fn surface_diagonal(bounds: &crate::surface::bvh::Aabb) -> f64 {
 const MAX_LAYER_BUDGET_TRIALS: usize = 4;
 
 /// A layered mesh may use this share of the budget and stop looking for a larger one.
-const GOOD_LAYER_BUDGET_USE: f64 = 0.94;
+const GOOD_LAYER_BUDGET_USE: f64 = 0.95;
 
 /// The budget search of a run fitted by a buffer layer: the octree is built
 /// for a node budget, cut to its core and layered; the layer drops the
@@ -517,9 +529,10 @@ const GOOD_LAYER_BUDGET_USE: f64 = 0.94;
 #[allow(clippy::type_complexity)]
 fn layer_budget(
     domain: &Domain,
+    surface: &crate::surface::TriangleSurface,
     budget: usize,
     background: Option<u8>,
-    plan: RefinePlan,
+    mut plan: RefinePlan,
     progress: &Progress,
 ) -> Result<
     (
@@ -529,13 +542,16 @@ fn layer_budget(
     ),
     PipelineError,
 > {
+    use crate::octree::refine::{refine_before_rois, refine_rois};
+    // The stages before the RoIs are built once, their share taken of the
+    // user's budget; only the RoI stage runs again at each octree budget.
+    let mut staged = refine_before_rois(domain, budget, background, &plan, &uses_centre, progress)?;
     let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
     let mut octree_budget = budget;
     // Octree budgets known to give a layered mesh within / above the budget.
     let mut fits: Option<usize> = None;
     let mut overshoots: Option<usize> = None;
     let mut attempts = 0;
-    let mut minimum = None;
     while attempts < MAX_LAYER_BUDGET_TRIALS {
         attempts += 1;
         // The octree stages report their progress once; a rebuild reports
@@ -549,30 +565,49 @@ fn layer_budget(
             )?;
             progress.unreported()
         };
-        let mut octree = match octree_mesh(domain, octree_budget, background, plan, None, &stages) {
-            Ok(o) => o,
-            Err(PipelineError::BudgetTooSmall { minimum: m, .. }) if best.is_none() => {
-                // The octree's own minimum: build it, and its layered count
-                // is what a user must ask for if that is above the budget.
-                if minimum.is_some() {
-                    break;
-                }
-                minimum = Some(m);
-                octree_budget = m;
-                continue;
-            }
-            Err(PipelineError::BudgetTooSmall { .. }) => break,
-            Err(e) => return Err(e),
-        };
+        let refined = refine_rois(
+            domain,
+            staged.clone(),
+            octree_budget.max(staged.nodes()),
+            plan.roi_rim_lag,
+            &uses_centre,
+            &stages,
+        )?;
+        let octree_nodes = refined.node_count;
+        let mut octree = octree_mesh_of(domain, refined, &plan, None, &stages)?;
         let prepare_start = Instant::now();
         let hints = std::mem::take(&mut octree.hints);
         let prepared =
             crate::fit::prepare_layer(std::mem::take(&mut octree.mesh), domain.surface, &hints)?;
         let prepare_time = prepare_start.elapsed();
         let total = prepared.nodes();
+        // A part of Ω the core did not reach (thinner than the thin-part
+        // stage could tell, or lost to the clearance) is refined where the
+        // boundary missed it, once, and the octree built again at the same
+        // budget: a mesh without a part of the organ is no mesh of it.
+        if plan.resolve.is_none() && attempts < MAX_LAYER_BUDGET_TRIALS {
+            let missed = crate::fit::layer::missed_vertices(prepared.mesh(), surface);
+            if !missed.is_empty() {
+                tracing::debug!(
+                    missed = missed.len(),
+                    "fit: layered mesh missed part of the surface; refining there"
+                );
+                plan.resolve = Some(std::sync::Arc::new(missed));
+                staged = refine_before_rois(
+                    domain,
+                    budget,
+                    background,
+                    &plan,
+                    &uses_centre,
+                    &progress.unreported(),
+                )?;
+                continue;
+            }
+        }
         tracing::debug!(
             attempt = attempts,
             octree_budget,
+            octree_nodes,
             layered = total,
             budget,
             octree_seconds = octree.stages.iter().map(|s| s.seconds).sum::<f64>(),
@@ -589,14 +624,19 @@ fn layer_budget(
             }
         } else {
             overshoots = Some(overshoots.map_or(octree_budget, |o| o.min(octree_budget)));
-            if minimum == Some(octree_budget) {
+            if octree_budget <= staged.nodes() {
+                // Even the octree without any RoI refinement layers above the budget.
                 return Err(PipelineError::BudgetTooSmall {
                     budget,
                     minimum: total,
                 });
             }
         }
-        let aim = (octree_budget as f64 * budget as f64 / total.max(1) as f64 * 0.995) as usize;
+        // The layer changes the count by about as much at the next budget
+        // (it works near Ω_s, which the RoI stage changes little): aim by
+        // the difference, a little short of the budget.
+        let shift = budget as f64 - total as f64;
+        let aim = (octree_budget as f64 + shift * LAYER_AIM).max(1.0) as usize;
         let next = match (fits, overshoots) {
             (Some(lo), Some(hi)) => aim.clamp(lo + 1, hi.max(lo + 2) - 1),
             _ => aim,
@@ -605,7 +645,7 @@ fn layer_budget(
             (Some(lo), Some(hi)) => hi <= lo + (budget / 200).max(1),
             _ => false,
         };
-        if settled || next == octree_budget || next == 0 {
+        if settled || next == octree_budget {
             break;
         }
         octree_budget = next;
@@ -617,6 +657,10 @@ fn layer_budget(
         ))),
     }
 }
+
+/// [`layer_budget`] aims the next octree this share of the way to the
+/// layered count's shortfall or excess.
+const LAYER_AIM: f64 = 0.9;
 
 /// The octree meshes of [`run_mesh`]'s budget search for a fitted run: the
 /// largest one whose prepared (split) mesh keeps `budget`, its preparation and
@@ -657,7 +701,7 @@ fn fit_budget(
             domain,
             octree_budget,
             background,
-            plan,
+            &plan,
             Some(RemovalRule::CentroidOutside),
             &stages,
         ) {
@@ -673,7 +717,7 @@ fn fit_budget(
                     domain,
                     minimum,
                     background,
-                    plan,
+                    &plan,
                     Some(RemovalRule::CentroidOutside),
                     &progress.unreported(),
                 )?;

@@ -39,8 +39,11 @@ pub struct MeshOptions {
     /// a mesh fitted by a buffer layer (refined where Ω is thin), else
     /// chosen from the budget.
     pub background_level: Option<u32>,
-    /// Use the smallest enclosing cube as the octree root instead of the bounding box.
-    pub cube_root: bool,
+    /// The octree root: the smallest enclosing cube (`true`) or the bounding
+    /// box (`false`). Absent: the cube for a mesh fitted by a buffer layer
+    /// (isotropic cells: a flat domain's box root gives cells as flat as it,
+    /// whose core a thin part loses), the box otherwise (the thesis').
+    pub cube_root: Option<bool>,
     /// The surface fitting after the transitions (thesis 3.3.7). On by
     /// default (absent, `true` or `{}`: the default options, a buffer
     /// layer); `false` or `null` (`None` from Rust) for the octree mesh as
@@ -67,7 +70,7 @@ impl Default for MeshOptions {
     fn default() -> Self {
         MeshOptions {
             background_level: None,
-            cube_root: false,
+            cube_root: None,
             fit: Some(crate::fit::FitOptions::default()),
             surface_share: None,
             surface_tolerance: None,
@@ -76,6 +79,15 @@ impl Default for MeshOptions {
 }
 
 impl MeshOptions {
+    /// Whether the octree's root is the enclosing cube for this run.
+    pub fn uses_cube_root(&self) -> bool {
+        self.cube_root.unwrap_or_else(|| {
+            self.fit
+                .as_ref()
+                .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer)
+        })
+    }
+
     /// The options of the octree mesh without fitting (`"fit": false`).
     pub fn unfitted() -> MeshOptions {
         MeshOptions {
@@ -145,7 +157,11 @@ mod fit_setting {
 pub const DEFAULT_SURFACE_TOLERANCE: f64 = 0.005;
 
 /// The share of the budget the surface refinement of a layered mesh may use
-/// at most, when the request does not say.
+/// at most, when the request does not say. Chosen on the cortex with its
+/// RoI at the peer's node counts (3.6k / 17k / 103k; versus_peer bench):
+/// 0.15 kept 44 / 76 / 84% of the nodes in the RoI with a Hausdorff
+/// distance of 1.9 / 1.8 / 1.6% of the diagonal; 0.3 gave 37 / 65 / 73%
+/// and 1.6 / 2.2 / 0.7%. The tolerance was met by neither: the share bounds.
 pub const DEFAULT_LAYER_SURFACE_SHARE: f64 = 0.15;
 
 /// The surface-feature refinement's share of the budget when the mesh is
@@ -174,6 +190,7 @@ impl MeshOptions {
                         .unwrap_or(DEFAULT_SURFACE_TOLERANCE * diagonal),
                 ),
                 roi_rim_lag: 1,
+                resolve: None,
             },
             _ => RefinePlan::share(self.effective_surface_share()),
         }

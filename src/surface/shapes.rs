@@ -197,6 +197,46 @@ pub fn box_surface(min: Point, max: Point) -> TriangleSurface {
     TriangleSurface::new(vertices, triangles)
 }
 
+/// A square plate with a round hole drilled through it: the plate
+/// `[-half, half]² × [-thickness/2, thickness/2]`, the hole of `radius` on
+/// the z axis, `segments` (rounded up to a multiple of 8, so the square's
+/// corners are vertices) around it. Sharp edges along the plate's rim and
+/// the hole's. Its volume is (4·half² − π·radius²)·thickness, less the
+/// polygon's shortfall against the circle.
+pub fn plate_with_hole(half: f64, thickness: f64, radius: f64, segments: usize) -> TriangleSurface {
+    let n = segments.max(8).div_ceil(8) * 8;
+    let z = [-0.5 * thickness, 0.5 * thickness];
+    // Per level (bottom, top) and angle k: the hole's point, then the
+    // square's point on the same ray.
+    let mut vertices = Vec::with_capacity(4 * n);
+    for &zk in &z {
+        for k in 0..n {
+            let a = 2.0 * PI * k as f64 / n as f64;
+            let (s, c) = a.sin_cos();
+            vertices.push(Point::new(radius * c, radius * s, zk));
+            let scale = half / c.abs().max(s.abs());
+            vertices.push(Point::new(scale * c, scale * s, zk));
+        }
+    }
+    let hole = |level: usize, k: usize| (level * 2 * n + 2 * (k % n)) as u32;
+    let rim = |level: usize, k: usize| hole(level, k) + 1;
+    let mut triangles = Vec::with_capacity(8 * n);
+    for k in 0..n {
+        let j = k + 1;
+        // Top (+z): counter-clockwise seen from above; the bottom reversed.
+        triangles.push([hole(1, k), rim(1, k), rim(1, j)]);
+        triangles.push([hole(1, k), rim(1, j), hole(1, j)]);
+        triangles.push([hole(0, k), rim(0, j), rim(0, k)]);
+        triangles.push([hole(0, k), hole(0, j), rim(0, j)]);
+        // The rim faces out, the hole's wall in towards the axis.
+        triangles.push([rim(0, k), rim(0, j), rim(1, j)]);
+        triangles.push([rim(0, k), rim(1, j), rim(1, k)]);
+        triangles.push([hole(0, k), hole(1, j), hole(0, j)]);
+        triangles.push([hole(0, k), hole(1, k), hole(1, j)]);
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
 /// Two disjoint icospheres of the same radius (two components).
 pub fn two_spheres(
     centre_a: Point,
