@@ -45,6 +45,9 @@ impl CaptureCounts {
     }
 }
 
+/// The most input vertices a capture looks at.
+const CAPTURE_SAMPLES: usize = 25_000;
+
 /// Rounds of capture: after a round the boundary's facets change, and
 /// vertices that were near a captured one may now be the farthest.
 const ROUNDS: usize = 3;
@@ -75,24 +78,32 @@ pub fn capture_vertices(
             .fold(f64::INFINITY, f64::min)
     };
     let mut counts = CaptureCounts::default();
+    // A finer input than this is sampled evenly (its vertices between the
+    // coarse ones lie on the same facets and stand out no more).
+    let step = surface.vertices.len().div_ceil(CAPTURE_SAMPLES).max(1);
+    let mut candidates: Vec<u32> = (0..surface.vertices.len() as u32).step_by(step).collect();
     for round in 0..ROUNDS {
         let boundary = boundary_surface(mesh);
         let index = Bvh::build(&boundary);
         // The vertices off the boundary by more than the tolerance, with the
         // boundary triangle nearest to each; the bounded query dismisses the
-        // rest cheaply.
-        let mut off: Vec<(f64, u32, u32)> = surface
-            .vertices
+        // rest cheaply. After the first round only the vertices that were
+        // off are looked at again: a capture moves a node along Ω_s by less
+        // than an edge, which brings the boundary nearer to the vertices
+        // around it, seldom farther.
+        let mut off: Vec<(f64, u32, u32)> = candidates
             .par_iter()
-            .enumerate()
-            .filter_map(|(i, p)| {
+            .filter_map(|&i| {
+                let p = &surface.vertices[i as usize];
                 if index.closest_point_within(p, tolerance(p)).is_some() {
                     return None;
                 }
                 let (_, t, d) = index.closest_point(p)?;
-                Some((d, i as u32, t))
+                Some((d, i, t))
             })
             .collect();
+        candidates = off.iter().map(|&(_, i, _)| i).collect();
+        candidates.sort_unstable();
         if round == 0 {
             counts.vertices_off = off.len();
         }
@@ -132,4 +143,49 @@ pub fn capture_vertices(
         }
     }
     counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::layer::{build, Hints, Source, DEFAULT_CLEARANCE};
+    use crate::fit::testing;
+
+    #[test]
+    fn a_bump_the_boundary_misses_gets_a_node_and_nothing_gets_worse() {
+        let shape = testing::sphere(Point::origin(), 1.0);
+        let mut bumped = shape.surface.clone();
+        // A vertex pushed out by 4% of the radius: a bump narrower than the
+        // layer's faces (0.2 cells).
+        let v = bumped.vertices.len() / 3;
+        bumped.vertices[v] = Point::from(bumped.vertices[v].coords * 1.04);
+        let bvh = Bvh::build(&bumped);
+        let mesh = testing::lattice_around(&shape, 0.2);
+        let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
+        let mut mesh = build(&source, &bvh, 0, &[]).unwrap().mesh;
+        let distance = |mesh: &VolumeMesh| {
+            let index = Bvh::build(&boundary_surface(mesh));
+            index.closest_point(&bumped.vertices[v]).unwrap().2
+        };
+        let before = distance(&mesh);
+        assert!(before > 0.02, "{before}");
+        let options = FitOptions::default();
+        let worst = |mesh: &VolumeMesh| {
+            mesh.cells
+                .iter()
+                .map(|c| cell_quality(c.kind, mesh.cell_points(c).points(), &options))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let quality_before = worst(&mesh);
+        let mut captured = Vec::new();
+        let counts = capture_vertices(&mut mesh, &bumped, &options, &|_| 0.01, &mut captured);
+        assert!(
+            counts.vertices_off >= 1 && counts.captured >= 1,
+            "{counts:?}"
+        );
+        assert!(distance(&mesh) < 1e-12, "{}", distance(&mesh));
+        assert_eq!(captured.iter().filter(|&&c| c).count(), counts.captured);
+        // A capture never takes a cell below the target or the quality it had.
+        assert!(worst(&mesh) >= quality_before.min(options.min_scaled_jacobian));
+    }
 }

@@ -348,3 +348,84 @@ pub fn missed_vertices(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::testing;
+    use crate::quality::jacobian::corner_determinants;
+    use crate::surface::bvh::Bvh;
+
+    #[test]
+    fn a_layer_on_a_lattice_ball_has_one_cell_per_core_face_and_no_inverted_cell() {
+        let shape = testing::sphere(Point::origin(), 1.0);
+        let mesh = testing::lattice_around(&shape, 0.2);
+        let bvh = Bvh::build(&shape.surface);
+        let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
+        let layered = build(&source, &bvh, 0, &[]).unwrap();
+        let c = layered.counts;
+        // Hexahedra only in a lattice: one layer cell per boundary quad of the
+        // core, one node on Ω_s per boundary node of the core.
+        assert_eq!(c.layer_prisms, 0);
+        assert_eq!(layered.mesh.cells.len(), c.core_cells + c.layer_hexahedra);
+        let mesh = &layered.mesh;
+        assert_eq!(mesh.boundary_nodes.len(), c.layer_nodes);
+        // The boundary is a closed 2-manifold and every boundary node is on
+        // the sphere's facets (their radius at most 1).
+        assert_eq!(mesh.non_manifold_boundary_edges(), 0);
+        assert_eq!(mesh.non_manifold_boundary_nodes(), 0);
+        for &n in &mesh.boundary_nodes {
+            let r = mesh.points[n as usize].coords.norm();
+            assert!(r <= 1.0 + 1e-9 && r > 0.98, "boundary node {n} at {r}");
+        }
+        // Every core node keeps its clearance: no core node within 0.3 of
+        // its edge length (0.2) of the sphere.
+        for (cell, &o) in mesh.cells.iter().zip(&layered.origin).take(c.core_cells) {
+            assert!(source.eligible[o as usize]);
+            for &n in cell.nodes() {
+                let r = mesh.points[n as usize].coords.norm();
+                assert!(r < 1.0 - DEFAULT_CLEARANCE * 0.2 + 1e-9, "core node at {r}");
+            }
+        }
+        // Layered straight from a ball's lattice: nothing is inverted before
+        // any relocation, and the layer cells point outwards.
+        for cell in &mesh.cells {
+            let cp = mesh.cell_points(cell);
+            assert!(corner_determinants(cell.kind, cp.points()).min() > 0.0);
+        }
+        // Leaving cells out shrinks the core; its layer follows.
+        let mut excluded = vec![false; source.mesh.cells.len()];
+        excluded[layered.origin[0] as usize] = true;
+        let again = build(&source, &bvh, 0, &excluded).unwrap();
+        assert!(again.counts.core_cells < c.core_cells);
+        assert_eq!(again.mesh.non_manifold_boundary_edges(), 0);
+    }
+
+    #[test]
+    fn a_lattice_too_coarse_for_the_ball_has_no_core() {
+        let shape = testing::sphere(Point::origin(), 1.0);
+        let mesh = testing::lattice_around(&shape, 1.2);
+        let bvh = Bvh::build(&shape.surface);
+        let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
+        assert_eq!(
+            build(&source, &bvh, 0, &[]).unwrap_err(),
+            LayerError::EmptyCore
+        );
+    }
+
+    #[test]
+    fn a_missed_part_is_found_and_a_covered_surface_has_none() {
+        let shape = testing::sphere(Point::origin(), 1.0);
+        let bvh = Bvh::build(&shape.surface);
+        let mesh = testing::lattice_around(&shape, 0.2);
+        let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
+        let layered = build(&source, &bvh, 0, &[]).unwrap();
+        assert!(missed_vertices(&layered.mesh, &shape.surface).is_empty());
+        // A second, far sphere the mesh does not reach: all of it is missed.
+        let far = testing::sphere(Point::new(5.0, 0.0, 0.0), 1.0);
+        let both = testing::union(shape, far);
+        let missed = missed_vertices(&layered.mesh, &both.surface);
+        assert!(!missed.is_empty());
+        assert!(missed.iter().all(|(p, _)| p.x > 3.0));
+    }
+}

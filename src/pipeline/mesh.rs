@@ -518,7 +518,7 @@ fn surface_diagonal(bounds: &crate::surface::bvh::Aabb) -> f64 {
 const MAX_LAYER_BUDGET_TRIALS: usize = 4;
 
 /// A layered mesh may use this share of the budget and stop looking for a larger one.
-const GOOD_LAYER_BUDGET_USE: f64 = 0.95;
+const GOOD_LAYER_BUDGET_USE: f64 = 0.93;
 
 /// The budget search of a run fitted by a buffer layer: the octree is built
 /// for a node budget, cut to its core and layered; the layer drops the
@@ -635,8 +635,16 @@ fn layer_budget(
         // The layer changes the count by about as much at the next budget
         // (it works near Ω_s, which the RoI stage changes little): aim by
         // the difference, a little short of the budget.
+        // Past the budget, step back by more than the excess: the RoI stage
+        // counts to within a hundredth of its budget, so a step of a few
+        // nodes may not change its tree at all.
         let shift = budget as f64 - total as f64;
-        let aim = (octree_budget as f64 + shift * LAYER_AIM).max(1.0) as usize;
+        let step = if shift >= 0.0 {
+            shift * LAYER_AIM
+        } else {
+            1.5 * shift - budget as f64 / 100.0
+        };
+        let aim = (octree_budget as f64 + step).max(1.0) as usize;
         let next = match (fits, overshoots) {
             (Some(lo), Some(hi)) => aim.clamp(lo + 1, hi.max(lo + 2) - 1),
             _ => aim,

@@ -158,11 +158,12 @@ pub const DEFAULT_SURFACE_TOLERANCE: f64 = 0.005;
 
 /// The share of the budget the surface refinement of a layered mesh may use
 /// at most, when the request does not say. Chosen on the cortex with its
-/// RoI at the peer's node counts (3.6k / 17k / 103k; versus_peer bench):
-/// 0.15 kept 44 / 76 / 84% of the nodes in the RoI with a Hausdorff
-/// distance of 1.9 / 1.8 / 1.6% of the diagonal; 0.3 gave 37 / 65 / 73%
-/// and 1.6 / 2.2 / 0.7%. The tolerance was met by neither: the share bounds.
-pub const DEFAULT_LAYER_SURFACE_SHARE: f64 = 0.15;
+/// RoI at the peer's node counts (3.6k / 17k / 103k): 0.15 kept 46 / 78 /
+/// 86% of the nodes in the RoI with a Hausdorff distance of 1.7 / 2.4 /
+/// 1.3% of the diagonal, 0.25 kept 43 / 73 / 79% at 2.8 / 2.2 / 0.9%; on the
+/// test shapes at 5k–20k nodes 0.25 halved the volume errors of 0.15. The
+/// cortex's tolerance is met at none of these budgets: the share bounds.
+pub const DEFAULT_LAYER_SURFACE_SHARE: f64 = 0.25;
 
 /// The surface-feature refinement's share of the budget when the mesh is
 /// fitted and the request does not say.

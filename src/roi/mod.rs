@@ -375,6 +375,32 @@ pub fn segment_box_distance_squared(a: &V3, b: &V3, bx: &Aabb) -> f64 {
 mod tests {
     use super::*;
 
+    #[test]
+    fn points_on_a_region_count_as_inside_it() {
+        let roi = |spec: RoiSpec| Roi::from_spec(&spec, 0).unwrap();
+        let cube = roi(RoiSpec::Box {
+            min: [0.0; 3],
+            max: [1.0; 3],
+        });
+        assert!(cube.contains(&V3::new(0.5, 0.5, 0.5)));
+        assert!(cube.contains(&V3::new(1.0, 0.0, 0.5)));
+        assert!(!cube.contains(&V3::new(1.0 + 1e-9, 0.5, 0.5)));
+        let ball = roi(RoiSpec::Sphere {
+            centre: [0.0; 3],
+            radius: 2.0,
+        });
+        assert!(ball.contains(&V3::new(0.0, 2.0, 0.0)));
+        assert!(!ball.contains(&V3::new(1.5, 1.5, 0.0)));
+        let path = roi(RoiSpec::Capsule {
+            a: [0.0; 3],
+            b: [0.0, 0.0, 4.0],
+            radius: 1.0,
+        });
+        assert!(path.contains(&V3::new(1.0, 0.0, 2.0)));
+        assert!(path.contains(&V3::new(0.0, 0.0, 4.9)));
+        assert!(!path.contains(&V3::new(0.8, 0.8, 2.0)));
+    }
+
     fn unit_box() -> Aabb {
         Aabb::new(V3::zeros(), V3::repeat(1.0))
     }

@@ -115,8 +115,6 @@ pub struct Bvh {
     /// The input index of each stored triangle.
     original: Vec<u32>,
     bounds: Aabb,
-    /// [`Bvh::inward_thickness`], once asked for.
-    thickness: std::sync::OnceLock<Vec<f64>>,
 }
 
 const LEAF_SIZE: usize = 4;
@@ -155,7 +153,6 @@ impl Bvh {
                 corners: Vec::new(),
                 original: Vec::new(),
                 bounds: Aabb::empty(),
-                thickness: Default::default(),
             };
         }
         let (lo, hi) = surface
@@ -201,7 +198,6 @@ impl Bvh {
             corners,
             original,
             bounds,
-            thickness: Default::default(),
         }
     }
 
@@ -290,6 +286,67 @@ impl Bvh {
                 triangle_box_overlap(tri, &centre, &half) && test(tri)
             },
         )
+    }
+
+    /// Calls `visit` with a sample of the triangles overlapping the closed
+    /// box: every one down to subtrees whose box is at most `detail` across,
+    /// of which only the first overlapping triangle is taken. The cost is
+    /// bounded by the box's size over `detail`, not by how finely the
+    /// surface is tessellated (a 400k-triangle input costs what a 6k one does).
+    pub fn sample_in_box(&self, bx: &Aabb, detail: f64, mut visit: impl FnMut(&[V3; 3])) {
+        if self.corners.is_empty() {
+            return;
+        }
+        let centre = bx.centre();
+        let half = (bx.max - bx.min) * 0.5;
+        let mut stack = [0u32; 66];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let index = stack[top];
+            let node = &self.nodes[index as usize];
+            if !node.bounds.overlaps(bx) {
+                continue;
+            }
+            let small = (node.bounds.max - node.bounds.min).max() <= detail;
+            if node.count > 0 || small {
+                // The subtree's triangles are contiguous in storage from its
+                // leftmost leaf on: take the first that overlaps the box.
+                let (first, count) = self.subtree_slots(index);
+                let limit = if small { 1 } else { count };
+                let mut taken = 0;
+                for slot in first..first + count {
+                    if taken == limit {
+                        break;
+                    }
+                    if triangle_box_overlap(&self.corners[slot], &centre, &half) {
+                        visit(&self.corners[slot]);
+                        taken += 1;
+                    }
+                }
+            } else {
+                stack[top] = node.first_or_right;
+                stack[top + 1] = index + 1;
+                top += 2;
+            }
+        }
+    }
+
+    /// The stored triangle slots under node `index`: (first, count).
+    fn subtree_slots(&self, index: u32) -> (usize, usize) {
+        // The leftmost leaf starts the range, the rightmost ends it.
+        let mut left = index;
+        while self.nodes[left as usize].count == 0 {
+            left += 1;
+        }
+        let mut right = index;
+        while self.nodes[right as usize].count == 0 {
+            right = self.nodes[right as usize].first_or_right;
+        }
+        let first = self.nodes[left as usize].first_or_right as usize;
+        let r = &self.nodes[right as usize];
+        let end = r.first_or_right as usize + r.count as usize;
+        (first, end - first)
     }
 
     /// The input indices of the triangles overlapping the closed box, ascending.
@@ -399,45 +456,43 @@ impl Bvh {
         best
     }
 
-    /// Per input triangle, the thickness of Ω behind it: the distance from its
-    /// centroid, along its inward normal, to the next triangle the ray meets
-    /// (infinite when it meets none, as for an open or inward surface). For an
-    /// outward surface that is the local wall thickness: a plate's, a tube's
-    /// diameter, a protrusion's width — what a mesh of Ω must resolve with
-    /// cells smaller than it.
-    /// Computed on the first call and kept.
-    pub fn inward_thickness(&self) -> &[f64] {
-        self.thickness
-            .get_or_init(|| self.compute_inward_thickness())
+    /// The thickness of Ω behind the triangles overlapping the closed box:
+    /// the least, over at most `samples` of them (spread over the box, so
+    /// the cost does not grow with a finer input), of the distance
+    /// from a triangle's centroid along its inward normal to the next
+    /// triangle the ray meets (infinite when it meets none, as for an open
+    /// or inward surface). For an outward surface that is the local wall
+    /// thickness: a plate's, a tube's diameter, a protrusion's width — what a
+    /// mesh of Ω must resolve with cells smaller than it.
+    pub fn thinnest_wall_in_box(&self, bx: &Aabb, samples: usize) -> f64 {
+        // Patches of about a √samples-th of the box, one triangle each.
+        let detail = (bx.max - bx.min).max() / (samples.max(1) as f64).sqrt();
+        let mut tris = Vec::new();
+        self.sample_in_box(bx, detail, |t| tris.push(*t));
+        let step = tris.len().div_ceil(samples.max(1)).max(1);
+        tris.iter()
+            .step_by(step)
+            .map(|t| self.wall_behind(t))
+            .fold(f64::INFINITY, f64::min)
     }
 
-    fn compute_inward_thickness(&self) -> Vec<f64> {
-        let mut out = vec![f64::INFINITY; self.corners.len()];
-        let by_slot: Vec<(u32, f64)> = (0..self.corners.len())
-            .into_par_iter()
-            .map(|slot| {
-                let [a, b, c] = self.corners[slot];
-                let normal = (b - a).cross(&(c - a));
-                let len = normal.norm();
-                if len == 0.0 {
-                    return (self.original[slot], f64::INFINITY);
-                }
-                let inward = -normal / len;
-                let centroid = Point::from((a + b + c) / 3.0);
-                // The ray starts on the triangle itself: hits within a hair of
-                // the start are the triangle (or its neighbours across an edge).
-                let size = (b - a).norm().max((c - a).norm()).max((c - b).norm());
-                let start = centroid + inward * (1e-6 * size);
-                let t = self
-                    .first_hit(&start, &inward)
-                    .map_or(f64::INFINITY, |(t, _)| t + 1e-6 * size);
-                (self.original[slot], t)
-            })
-            .collect();
-        for (t, thickness) in by_slot {
-            out[t as usize] = thickness;
+    /// The distance from the centroid of a triangle along its inward normal
+    /// to the next triangle (see [`Bvh::thinnest_wall_in_box`]).
+    fn wall_behind(&self, tri: &[V3; 3]) -> f64 {
+        let [a, b, c] = *tri;
+        let normal = (b - a).cross(&(c - a));
+        let len = normal.norm();
+        if len == 0.0 {
+            return f64::INFINITY;
         }
-        out
+        let inward = -normal / len;
+        let centroid = Point::from((a + b + c) / 3.0);
+        // The ray starts on the triangle itself: hits within a hair of the
+        // start are the triangle (or its neighbours across an edge).
+        let size = (b - a).norm().max((c - a).norm()).max((c - b).norm());
+        let start = centroid + inward * (1e-6 * size);
+        self.first_hit(&start, &inward)
+            .map_or(f64::INFINITY, |(t, _)| t + 1e-6 * size)
     }
 
     /// Crossings of the ray `origin + t·dir` (t > 0) with the surface, and
@@ -1011,6 +1066,75 @@ mod tests {
             assert_eq!(bvh.triangles_overlapping_box(&bx), brute, "box {k}");
             assert_eq!(bvh.any_overlaps_box(&bx), !brute.is_empty());
         }
+    }
+
+    #[test]
+    fn sampling_a_box_takes_every_triangle_at_no_detail_and_fewer_at_more() {
+        let s = sphere(1.0, 6);
+        let bvh = Bvh::build(&s);
+        let key = |t: &[V3; 3]| t.map(|p| [p.x, p.y, p.z].map(|x| (x * 1e9).round() as i64));
+        for k in 0..20 {
+            let c = V3::new(
+                ((k * 37) % 17) as f64 / 8.5 - 1.0,
+                ((k * 11) % 13) as f64 / 6.5 - 1.0,
+                ((k * 7) % 19) as f64 / 9.5 - 1.0,
+            );
+            let half = V3::repeat(0.1 + (k % 4) as f64 * 0.1);
+            let bx = Aabb::new(c - half, c + half);
+            let mut all = Vec::new();
+            bvh.sample_in_box(&bx, 0.0, |t| all.push(key(t)));
+            all.sort();
+            let mut brute: Vec<_> = bvh
+                .triangles_overlapping_box(&bx)
+                .iter()
+                .map(|&t| key(&s.triangle(t as usize).map(|p| p.coords)))
+                .collect();
+            brute.sort();
+            assert_eq!(all, brute, "box {k}");
+            // Coarser patches: a subset of those, none missed where any overlap.
+            let mut some = Vec::new();
+            bvh.sample_in_box(&bx, 0.25 * half.x, |t| some.push(key(t)));
+            assert!(some.iter().all(|t| brute.binary_search(t).is_ok()));
+            assert_eq!(some.is_empty(), brute.is_empty());
+            assert!(some.len() <= brute.len());
+        }
+    }
+
+    #[test]
+    fn the_wall_behind_a_slab_is_its_thickness() {
+        let slab = TriangleSurface::new(
+            (0..8)
+                .map(|i| {
+                    Point::new(
+                        if i & 1 == 0 { -1.0 } else { 1.0 },
+                        if i & 2 == 0 { -1.0 } else { 1.0 },
+                        if i & 4 == 0 { 0.0 } else { 0.2 },
+                    )
+                })
+                .collect(),
+            vec![
+                [0, 2, 3],
+                [0, 3, 1],
+                [4, 5, 7],
+                [4, 7, 6],
+                [0, 1, 5],
+                [0, 5, 4],
+                [2, 6, 7],
+                [2, 7, 3],
+                [0, 4, 6],
+                [0, 6, 2],
+                [1, 3, 7],
+                [1, 7, 5],
+            ],
+        );
+        let bvh = Bvh::build(&slab);
+        // A box on the top face sees the slab's 0.2; one at the rim sees the
+        // side faces' 2.0 too, and the least wins.
+        let top = Aabb::new(V3::new(-0.3, -0.3, 0.15), V3::new(0.3, 0.3, 0.25));
+        let wall = bvh.thinnest_wall_in_box(&top, 16);
+        assert!((wall - 0.2).abs() < 1e-6, "{wall}");
+        let empty = Aabb::new(V3::new(-0.3, -0.3, 0.05), V3::new(0.3, 0.3, 0.15));
+        assert_eq!(bvh.thinnest_wall_in_box(&empty, 16), f64::INFINITY);
     }
 
     #[test]

@@ -1,0 +1,317 @@
+//! The default pipeline (fitted by a buffer layer) on shapes built in code:
+//! a sphere, two bodies, an inward-oriented sphere, a cube (sharp edges and
+//! corners), a plate with a drilled hole (thin, sharp), a folded sphere, a
+//! thin torus. Every mesh: no inverted cell (any corner Jacobian, VTK's node
+//! order), minimum scaled Jacobian ≥ 0.2, worst tetrahedron ARC ≤ 20, the
+//! budget kept and mostly used, the boundary a closed 2-manifold, every
+//! boundary node on the surface; distance and volume bounds per shape.
+
+use roimesh::fit::schedule::Pass;
+use roimesh::fit::FitStrategy;
+use roimesh::mesh::{CellKind, Point, VolumeMesh};
+use roimesh::pipeline::mesh::{run_mesh, MeshReport};
+use roimesh::pipeline::{MeshOptions, MeshRequest, PipelineError, Progress, RoiSpec};
+use roimesh::quality::jacobian::corner_determinants;
+use roimesh::quality::scaled_jacobian::scaled_jacobian;
+use roimesh::surface::{shapes, TriangleSurface};
+
+fn request(surface: TriangleSurface, roi: RoiSpec, budget: usize) -> MeshRequest {
+    MeshRequest {
+        surface: roimesh::surface::validate(surface).expect("a valid test surface"),
+        rois: vec![roi],
+        node_budget: budget,
+        options: MeshOptions::default(),
+    }
+}
+
+struct Bounds {
+    hausdorff: f64,
+    volume: f64,
+}
+
+/// Runs the default pipeline and checks what every fitted mesh must hold;
+/// returns the report and the mesh.
+fn fitted(name: &str, req: &MeshRequest, bounds: Bounds) -> (MeshReport, VolumeMesh) {
+    let out = run_mesh(req, &Progress::silent()).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let r = out.report;
+    let fit = r.fit.as_ref().expect("fitted by default");
+    let mesh = out.mesh;
+    eprintln!(
+        "{name}: {} of {} nodes, RoI share {:.3}, Hausdorff {:.3}%, volume {:+.3}%, strategy {:?}, schedule {:?}",
+        r.nodes,
+        r.node_budget,
+        r.roi_node_share,
+        100.0 * fit.hausdorff_relative,
+        100.0 * fit.volume_error,
+        fit.strategy,
+        fit.schedule
+            .iter()
+            .filter(|s| s.rounds > 0)
+            .map(|s| (s.pass.name(), s.count))
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(fit.strategy, FitStrategy::Layer, "{name}: {:?}", r.warnings);
+    assert!(
+        r.nodes <= r.node_budget,
+        "{name}: {} > {}",
+        r.nodes,
+        r.node_budget
+    );
+    assert!(
+        r.nodes as f64 >= 0.9 * r.node_budget as f64,
+        "{name}: {} of {}",
+        r.nodes,
+        r.node_budget
+    );
+    assert_eq!(r.invalid_elements, 0, "{name}");
+    let mut worst_arc: f64 = 0.0;
+    for cell in &mesh.cells {
+        let cp = mesh.cell_points(cell);
+        assert!(
+            corner_determinants(cell.kind, cp.points()).min() > 0.0,
+            "{name}: an inverted {:?}",
+            cell.kind
+        );
+        let sj = scaled_jacobian(cell.kind, cp.points());
+        assert!(
+            sj >= 0.2,
+            "{name}: a {:?} at scaled Jacobian {sj}",
+            cell.kind
+        );
+        if cell.kind == CellKind::Tetrahedron {
+            worst_arc = worst_arc.max(roimesh::quality::aspect_ratio::aspect_ratio(
+                cell.kind,
+                cp.points(),
+            ));
+        }
+    }
+    assert!(worst_arc <= 20.0, "{name}: tetrahedron ARC {worst_arc}");
+    assert_eq!(mesh.non_manifold_boundary_edges(), 0, "{name}");
+    assert_eq!(mesh.non_manifold_boundary_nodes(), 0, "{name}");
+    assert!(
+        fit.boundary_to_surface.max_relative <= 1e-6,
+        "{name}: {:?}",
+        fit.boundary_to_surface
+    );
+    assert!(
+        fit.hausdorff_relative <= bounds.hausdorff,
+        "{name}: Hausdorff {:.4}% above {:.4}%",
+        100.0 * fit.hausdorff_relative,
+        100.0 * bounds.hausdorff
+    );
+    assert!(
+        fit.volume_error.abs() <= bounds.volume,
+        "{name}: volume {:+.4}% beyond {:.4}%",
+        100.0 * fit.volume_error,
+        100.0 * bounds.volume
+    );
+    // The schedule is reported step by step, the relocation first.
+    assert_eq!(fit.schedule.first().map(|s| s.pass), Some(Pass::Relocate));
+    assert!(fit.schedule.iter().all(|s| s.seconds >= 0.0));
+    (r, mesh)
+}
+
+fn ball(centre: [f64; 3], radius: f64) -> RoiSpec {
+    RoiSpec::Sphere { centre, radius }
+}
+
+// Measured (20k nodes): Hausdorff 0.28%, volume −0.60%, RoI share 0.71.
+#[test]
+fn a_sphere_is_fitted_within_a_percent() {
+    let req = request(
+        shapes::icosphere(Point::origin(), 1.0, 4),
+        ball([0.3, 0.2, 0.1], 0.35),
+        20_000,
+    );
+    let (r, mesh) = fitted(
+        "sphere",
+        &req,
+        Bounds {
+            hausdorff: 0.01,
+            volume: 0.015,
+        },
+    );
+    // Every boundary node on the unit sphere (within its facets' chord).
+    let mut mesh = mesh;
+    mesh.mark_boundary();
+    for &n in &mesh.boundary_nodes {
+        let d = mesh.points[n as usize].coords.norm();
+        assert!((d - 1.0).abs() < 2e-3, "boundary node {n} at radius {d}");
+    }
+    // Most of the budget goes to the RoI, far more than its share of the volume (4%).
+    assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
+}
+
+// Measured (20k nodes): Hausdorff 0.26%, volume −0.99%, RoI share 0.76.
+#[test]
+fn two_bodies_are_both_fitted() {
+    let req = request(
+        shapes::two_spheres(
+            Point::new(-1.2, 0.0, 0.0),
+            Point::new(1.2, 0.0, 0.0),
+            1.0,
+            4,
+        ),
+        ball([1.2, 0.0, 0.5], 0.4),
+        20_000,
+    );
+    let (r, mesh) = fitted(
+        "two spheres",
+        &req,
+        Bounds {
+            hausdorff: 0.01,
+            volume: 0.02,
+        },
+    );
+    // Both bodies are there: cells on either side of x = 0.
+    let side = |sign: f64| {
+        mesh.cells.iter().any(|c| {
+            let cp = mesh.cell_points(c);
+            cp.points().iter().all(|p| p.x * sign > 0.5)
+        })
+    };
+    assert!(side(1.0) && side(-1.0));
+    assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
+}
+
+#[test]
+fn an_inward_oriented_surface_is_fitted_like_the_outward_one() {
+    let outward = shapes::icosphere(Point::origin(), 1.0, 4);
+    let mut inward = outward.clone();
+    for t in &mut inward.triangles {
+        t.swap(1, 2);
+    }
+    let roi = ball([0.3, 0.2, 0.1], 0.35);
+    let a = run_mesh(&request(outward, roi.clone(), 8_000), &Progress::silent()).unwrap();
+    let b = run_mesh(&request(inward, roi, 8_000), &Progress::silent()).unwrap();
+    assert_eq!(a.mesh, b.mesh);
+}
+
+// Measured (20k nodes): Hausdorff 2.66%, volume −1.12%: the layer cuts the
+// cube's edges and corners by less than a cell.
+#[test]
+fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
+    let req = request(
+        shapes::box_surface(Point::new(-0.5, -0.5, -0.5), Point::new(0.5, 0.5, 0.5)),
+        ball([0.5, 0.5, 0.5], 0.3),
+        20_000,
+    );
+    fitted(
+        "cube",
+        &req,
+        Bounds {
+            hausdorff: 0.03,
+            volume: 0.03,
+        },
+    );
+}
+
+// Measured (20k nodes): Hausdorff 1.10%, volume −1.65%. Thin (the plate is
+// 0.16 thick in a 2 × 2 square): refined to three cells across it.
+#[test]
+fn a_plate_with_a_drilled_hole_is_fitted_within_three_percent() {
+    let req = request(
+        shapes::plate_with_hole(1.0, 0.16, 0.3, 64),
+        RoiSpec::Box {
+            min: [-0.5, -0.5, -0.1],
+            max: [0.0, 0.0, 0.1],
+        },
+        20_000,
+    );
+    let (_, mesh) = fitted(
+        "plate with a hole",
+        &req,
+        Bounds {
+            hausdorff: 0.03,
+            volume: 0.03,
+        },
+    );
+    // The hole stays open: no cell has its centroid within the hole.
+    for c in &mesh.cells {
+        let cp = mesh.cell_points(c);
+        let centre = cp
+            .points()
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |s, p| s + p.coords)
+            / cp.points().len() as f64;
+        assert!(
+            (centre.x * centre.x + centre.y * centre.y).sqrt() > 0.28,
+            "a cell in the hole at {centre:?}"
+        );
+    }
+}
+
+#[test]
+fn a_plate_too_thin_for_the_budget_is_refused_with_its_minimum() {
+    let req = request(
+        shapes::plate_with_hole(1.0, 0.16, 0.3, 64),
+        RoiSpec::Box {
+            min: [-0.5, -0.5, -0.1],
+            max: [0.0, 0.0, 0.1],
+        },
+        5_000,
+    );
+    let err = run_mesh(&req, &Progress::silent()).unwrap_err();
+    let PipelineError::BudgetTooSmall { budget, minimum } = err else {
+        panic!("{err:?}")
+    };
+    assert_eq!(budget, 5_000);
+    assert!(minimum > 5_000 && minimum < 20_000, "{minimum}");
+}
+
+// Measured (20k nodes): Hausdorff 1.25%, volume −1.10%.
+#[test]
+fn a_folded_sphere_is_fitted() {
+    let req = request(
+        shapes::folded_sphere(Point::origin(), 1.0, 0.15, 4, 4),
+        ball([0.3, 0.2, 0.1], 0.35),
+        20_000,
+    );
+    fitted(
+        "folded sphere",
+        &req,
+        Bounds {
+            hausdorff: 0.02,
+            volume: 0.03,
+        },
+    );
+}
+
+// Measured (20k nodes): Hausdorff 1.22%, volume −6.7%: the tube (radius
+// 0.15 around a 1.0 ring) is three to four cells across outside the RoI and
+// its cross-section there is a polygon of few sides. Valid and good cells;
+// the volume bound is what it is today (issue 15 asks for 3%).
+#[test]
+fn a_thin_torus_is_fitted_with_valid_cells() {
+    let req = request(
+        shapes::torus(1.0, 0.15, 96, 24),
+        ball([1.0, 0.0, 0.0], 0.3),
+        20_000,
+    );
+    fitted(
+        "torus",
+        &req,
+        Bounds {
+            hausdorff: 0.02,
+            volume: 0.1,
+        },
+    );
+}
+
+#[test]
+fn the_layered_mesh_is_the_same_whatever_the_thread_count() {
+    let req = request(
+        shapes::folded_sphere(Point::origin(), 1.0, 0.15, 4, 4),
+        ball([0.3, 0.2, 0.1], 0.35),
+        6_000,
+    );
+    let go = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| run_mesh(&req, &Progress::silent()))
+            .unwrap()
+    };
+    assert_eq!(go(1).mesh, go(2).mesh);
+}
