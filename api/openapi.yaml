@@ -555,18 +555,24 @@ components:
         background_level:
           type: [integer, 'null']
           minimum: 0
-          description: Octree level outside the RoIs (root = 0); default chosen from the budget.
+          description: >-
+            Octree level outside the RoIs (root = 0). Default: 3 for a mesh fitted by a buffer
+            layer (refined wherever the domain is thinner than three cells), else chosen from the
+            budget.
         cube_root:
-          type: boolean
-          default: false
-          description: Use the smallest enclosing cube as the octree root.
+          type: [boolean, 'null']
+          description: >-
+            The octree root: the smallest enclosing cube (true) or the surface's bounding box
+            (false). Default: the cube for the buffer layer (isotropic cells), the box otherwise.
         fit:
           description: >-
-            The surface fitting after the transitions (thesis 3.3.7); `{}` for the defaults.
-            Omitted or `null`: not fitted (the octree mesh, its boundary a staircase around the
-            surface). The node budget holds for the fitted mesh. A fit that would leave an
-            inverted cell fails the job (code meshing_failed).
+            The surface fitting after the transitions (thesis 3.3.7), on by default: omitted,
+            `true` or `{}` fit with the default options (a buffer layer); `false` or `null` return
+            the octree mesh, its boundary a staircase around the surface (`null` keeps the
+            meaning it had before fitting was the default). The node budget holds for the fitted
+            mesh. A fit that would leave an inverted cell fails the job (code meshing_failed).
           oneOf:
+            - type: boolean
             - type: 'null'
             - $ref: '#/components/schemas/FitOptions'
         surface_share:
@@ -574,19 +580,30 @@ components:
           minimum: 0
           maximum: 1
           description: >-
-            Share of the node budget the surface-feature refinement may add between the background
-            and the RoI refinement: octree leaves where the surface departs most from a plane (folds,
-            sulci, sharp edges) are split first, down to a tolerance. Omitted or `null`: 0 (off)
-            without `fit`, 0.3 with it. Out of range: 422 invalid_options.
+            Share of the node budget the surface refinement may add at most between the
+            background and the RoI refinement: octree leaves where the surface departs most from
+            a plane (folds, sulci, sharp edges) are split first, down to the surface tolerance.
+            Omitted or `null`: 0 (off) without `fit`, 0.25 for the buffer layer, 0.3 for the other
+            strategies. Out of range: 422 invalid_options.
+        surface_tolerance:
+          type: [number, 'null']
+          exclusiveMinimum: 0
+          description: >-
+            The surface error (model units) the refinement of a layered mesh aims at far from the
+            RoIs, a quarter of it inside and near them, within its share of the budget. Omitted or
+            `null`: 0.5% of the surface's bounding-box diagonal.
     FitOptions:
       type: object
       additionalProperties: false
       properties:
         strategy:
           type: string
-          enum: [relaxation, projection, damped_projection]
-          default: projection
+          enum: [layer, relaxation, projection, damped_projection]
+          default: layer
           description: >-
+            layer: the octree mesh cut back to a core inside the surface and one buffer layer of
+            hexahedra and prisms onto it (no cell with two faces on the surface, no added centre
+            nodes). The others split the boundary cells into tetrahedra and move their nodes:
             relaxation: algorithm 3 (linear elastic tetrahedra, boundary driven in steps);
             projection: boundary nodes to their closest point (figure 3.22); damped_projection:
             5.2.2, inner rings follow part of the outer ring's displacement.
@@ -639,6 +656,15 @@ components:
           minimum: 0
           maximum: 10000
           default: 60
+        capture_tolerance:
+          type: number
+          minimum: 0
+          exclusiveMaximum: 0.5
+          default: 0.002
+          description: >-
+            Vertex capture (layer): boundary nodes move onto the input's vertices farther than
+            this share of the surface's bounding-box diagonal from the boundary (a quarter of it
+            inside the RoIs); 0 turns it off.
     MeshSubmission:
       type: object
       required: [surface, node_budget]

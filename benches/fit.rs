@@ -1,4 +1,4 @@
-//! Surface-fitting benchmark (issue 4): the three strategies on the cortex.
+//! Surface-fitting benchmark (issues 4 and 15): the four strategies on the cortex.
 //!
 //! Run: `cargo bench --bench fit`. Reads `cortex.off` and `cortex_roi.off`
 //! from `$ROIMESH_DATA`, else from the first of `../shared/data`,
@@ -11,7 +11,7 @@
 //! Jacobian, two-sided Hausdorff distance and volume error over Ω_s, and the
 //! share of nodes inside the RoI after fitting. `ROIMESH_FIT_BUDGETS=3700,17000`
 //! picks the budgets, `ROIMESH_SURFACE_SHARE` the surface-feature refinement's
-//! share of the budget (default: the fitted default; 0 turns it off).
+//! share of the budget (default: each strategy's own; 0 turns it off).
 
 use roimesh::fit::{FitOptions, FitReport, FitStrategy};
 use roimesh::mesh::{Point, VolumeMesh};
@@ -122,28 +122,27 @@ fn main() {
     );
     // The octree is refined for a fitted mesh: the surface-feature stage at
     // its fitted default unless ROIMESH_SURFACE_SHARE says otherwise (0: off).
-    let surface_share: f64 = std::env::var("ROIMESH_SURFACE_SHARE")
+    let share_override: Option<f64> = std::env::var("ROIMESH_SURFACE_SHARE")
         .ok()
-        .and_then(|s| s.trim().parse().ok())
-        .unwrap_or(roimesh::pipeline::DEFAULT_FITTED_SURFACE_SHARE);
-    println!("surface-feature refinement share: {surface_share}");
+        .and_then(|s| s.trim().parse().ok());
+    println!(
+        "surface-feature refinement share: {}",
+        share_override.map_or("each strategy's default".into(), |s| s.to_string())
+    );
     for budget in budgets {
         println!(
             "\nbudget {budget} (the product path: octree for a fitted mesh, budget search, fit)"
         );
         println!("| strategy | nodes | cells | before fit s (budget search) | one octree build s (octree, balancing, transitions + removal) | fit s | preparation s | fitting s (projection, strategy, FE solve) | quality stage s | mean / worst ARC per type | min scaled Jacobian | Hausdorff / diagonal | volume error | RoI node share | targets met | held back (boundary) |");
         println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-        for strategy in [
-            FitStrategy::Projection,
-            FitStrategy::DampedProjection,
-            FitStrategy::Relaxation,
-        ] {
+        for strategy in FitStrategy::ALL {
             let request = MeshRequest {
                 surface: valid.clone(),
                 rois: vec![RoiSpec::Surface(roi.clone())],
                 node_budget: budget,
                 options: MeshOptions {
-                    surface_share: Some(surface_share),
+                    // Each strategy's own default share unless the variable gives one.
+                    surface_share: share_override,
                     fit: Some(FitOptions {
                         strategy,
                         ..FitOptions::default()

@@ -499,6 +499,9 @@ pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
     if options.damping_rings > 64 || options.max_quality_sweeps > 10_000 {
         return bad("damping_rings / max_quality_sweeps", "too large");
     }
+    if !(options.capture_tolerance >= 0.0 && options.capture_tolerance < 0.5) {
+        return bad("capture_tolerance", "must be in [0, 0.5)");
+    }
     Ok(())
 }
 

@@ -518,7 +518,7 @@ fn surface_diagonal(bounds: &crate::surface::bvh::Aabb) -> f64 {
 const MAX_LAYER_BUDGET_TRIALS: usize = 4;
 
 /// A layered mesh may use this share of the budget and stop looking for a larger one.
-const GOOD_LAYER_BUDGET_USE: f64 = 0.93;
+const GOOD_LAYER_BUDGET_USE: f64 = 0.9;
 
 /// The budget search of a run fitted by a buffer layer: the octree is built
 /// for a node budget, cut to its core and layered; the layer drops the

@@ -218,6 +218,14 @@ impl MeshOptions {
                 });
             }
         }
+        if let Some(tolerance) = self.surface_tolerance {
+            if !(tolerance.is_finite() && tolerance > 0.0) {
+                return Err(PipelineError::InvalidOption {
+                    field: "surface_tolerance",
+                    message: format!("must be a positive length in model units, got {tolerance}"),
+                });
+            }
+        }
         if let Some(fit) = &self.fit {
             crate::fit::check_options(fit)?;
         }

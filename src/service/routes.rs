@@ -846,6 +846,58 @@ mod tests {
     use std::collections::BTreeSet;
 
     #[test]
+    fn the_openapi_fitting_options_have_the_code_s_fields_and_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml");
+        let text = std::fs::read_to_string(&path).expect("api/openapi.yaml exists");
+        let doc: serde_yaml::Value = serde_yaml::from_str(&text).expect("api/openapi.yaml is YAML");
+        let schema = &doc["components"]["schemas"]["FitOptions"]["properties"];
+        let defaults = serde_json::to_value(crate::fit::FitOptions::default()).unwrap();
+        let fields = defaults.as_object().unwrap();
+        let documented: BTreeSet<String> = schema
+            .as_mapping()
+            .expect("FitOptions properties")
+            .keys()
+            .filter_map(|k| k.as_str().map(str::to_string))
+            .collect();
+        assert_eq!(
+            documented,
+            fields.keys().cloned().collect::<BTreeSet<_>>(),
+            "FitOptions fields"
+        );
+        for (name, value) in fields {
+            let spec = &schema[name.as_str()]["default"];
+            let spec: serde_json::Value = serde_yaml::from_value(spec.clone()).unwrap();
+            let same = match (spec.as_f64(), value.as_f64()) {
+                (Some(a), Some(b)) => a == b,
+                _ => &spec == value,
+            };
+            assert!(same, "FitOptions.{name}: spec {spec}, code {value}");
+        }
+        let strategies: Vec<String> = schema["strategy"]["enum"]
+            .as_sequence()
+            .unwrap()
+            .iter()
+            .filter_map(|v| v.as_str().map(str::to_string))
+            .collect();
+        let names: Vec<String> = crate::fit::FitStrategy::ALL
+            .iter()
+            .map(|s| s.name().to_string())
+            .collect();
+        assert_eq!(
+            strategies.iter().collect::<BTreeSet<_>>(),
+            names.iter().collect::<BTreeSet<_>>()
+        );
+        let mesh = &doc["components"]["schemas"]["MeshOptions"]["properties"];
+        let options = serde_json::to_value(crate::pipeline::MeshOptions::default()).unwrap();
+        for name in options.as_object().unwrap().keys() {
+            assert!(
+                mesh[name.as_str()].is_mapping(),
+                "MeshOptions.{name} documented"
+            );
+        }
+    }
+
+    #[test]
     fn the_openapi_document_lists_exactly_the_served_routes() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml");
         let text = std::fs::read_to_string(&path).expect("api/openapi.yaml exists");
