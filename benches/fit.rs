@@ -18,18 +18,10 @@ use roimesh::mesh::{Point, VolumeMesh};
 use roimesh::pipeline::mesh::run_mesh;
 use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
 use roimesh::surface::{read_surface, validate, TriangleSurface};
-use std::path::PathBuf;
 use std::time::Instant;
 
-fn data_dir() -> Option<PathBuf> {
-    if let Ok(d) = std::env::var("ROIMESH_DATA") {
-        return Some(PathBuf::from(d));
-    }
-    ["../shared/data", "../../shared/data", "/work/shared/data"]
-        .iter()
-        .map(PathBuf::from)
-        .find(|p| p.join("cortex.off").exists())
-}
+mod common;
+use common::data_dir;
 
 /// Inside a convex closed surface: behind every face plane (either orientation).
 fn inside_convex(roi: &TriangleSurface, p: &Point) -> bool {

@@ -15,42 +15,10 @@
 use roimesh::pipeline::mesh::run_mesh;
 use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
 use roimesh::surface::{read_surface, validate, TriangleSurface};
-use std::collections::HashMap;
-use std::path::PathBuf;
 use std::time::Instant;
 
-fn data_dir() -> Option<PathBuf> {
-    if let Ok(d) = std::env::var("ROIMESH_DATA") {
-        return Some(PathBuf::from(d));
-    }
-    ["../shared/data", "../../shared/data", "/work/shared/data"]
-        .iter()
-        .map(PathBuf::from)
-        .find(|p| p.join("cortex.off").exists())
-}
-
-/// Midpoint subdivision: every triangle into four; the surface keeps its shape exactly.
-fn subdivide(s: &TriangleSurface) -> TriangleSurface {
-    let mut vertices = s.vertices.clone();
-    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut triangles = Vec::with_capacity(s.triangles.len() * 4);
-    for t in &s.triangles {
-        let mut m = [0u32; 3];
-        for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            m[k] = *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                let p = nalgebra::center(&vertices[a as usize], &vertices[b as usize]);
-                vertices.push(p);
-                (vertices.len() - 1) as u32
-            });
-        }
-        triangles.push([t[0], m[0], m[2]]);
-        triangles.push([m[0], t[1], m[1]]);
-        triangles.push([m[2], m[1], t[2]]);
-        triangles.push([m[0], m[1], m[2]]);
-    }
-    TriangleSurface::new(vertices, triangles)
-}
+mod common;
+use common::data_dir;
 
 /// CPU seconds (user + system) of this process so far, from /proc/self/stat:
 /// on a shared machine the wall time alone mixes in other jobs.
@@ -224,7 +192,7 @@ fn main() {
         .expect("valid cortex")
         .into_surface();
     while fine.triangles.len() < 400_000 {
-        fine = subdivide(&fine);
+        fine = roimesh::surface::shapes::subdivide(&fine);
     }
     let t = Instant::now();
     let checked = validate(fine.clone()).expect("valid subdivided cortex");

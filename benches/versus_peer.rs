@@ -25,20 +25,12 @@ use roimesh::quality::scaled_jacobian::scaled_jacobian;
 use roimesh::roi::Roi;
 use roimesh::surface::bvh::Bvh;
 use roimesh::surface::{read_surface, validate, TriangleSurface};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-fn data_dir() -> Option<PathBuf> {
-    if let Ok(d) = std::env::var("ROIMESH_DATA") {
-        return Some(PathBuf::from(d));
-    }
-    ["../shared/data", "../../shared/data", "/work/shared/data"]
-        .iter()
-        .map(PathBuf::from)
-        .find(|p| p.join("cortex.off").exists())
-}
+mod common;
+use common::data_dir;
 
 /// Runs a command to completion: wall seconds and the peak resident memory
 /// (MB) the program printed of itself (ours: "peak memory N MB" on stderr;
@@ -272,7 +264,7 @@ fn main() {
         let mut fine = surface.clone();
         for step in 0..4 {
             if step > 0 {
-                fine = subdivide(&fine);
+                fine = roimesh::surface::shapes::subdivide(&fine);
             }
             let input = work.path().join(format!("cortex{step}.off"));
             write_off(&fine, &input);
@@ -305,29 +297,6 @@ fn main() {
             );
         }
     }
-}
-
-/// Midpoint subdivision: every triangle into four; the surface keeps its shape exactly.
-fn subdivide(s: &TriangleSurface) -> TriangleSurface {
-    let mut vertices = s.vertices.clone();
-    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut triangles = Vec::with_capacity(s.triangles.len() * 4);
-    for t in &s.triangles {
-        let mut m = [0u32; 3];
-        for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            m[k] = *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                let p = nalgebra::center(&vertices[a as usize], &vertices[b as usize]);
-                vertices.push(p);
-                (vertices.len() - 1) as u32
-            });
-        }
-        triangles.push([t[0], m[0], m[2]]);
-        triangles.push([m[0], t[1], m[1]]);
-        triangles.push([m[2], m[1], t[2]]);
-        triangles.push([m[0], m[1], m[2]]);
-    }
-    TriangleSurface::new(vertices, triangles)
 }
 
 fn write_off(s: &TriangleSurface, path: &Path) {

@@ -17,7 +17,7 @@
 //! afterwards leaves them where they are.
 
 use super::report::boundary_surface;
-use super::untangle::cell_quality;
+use super::untangle::local_min_quality;
 use super::FitOptions;
 use crate::mesh::{Point, VolumeMesh};
 use crate::surface::bvh::Bvh;
@@ -67,16 +67,8 @@ pub fn capture_vertices(
     let node_cells = mesh.node_cells();
     let on_boundary = mesh.boundary_mask();
     let floor = options.min_scaled_jacobian;
-    let local_min = |mesh: &VolumeMesh, v: usize| {
-        node_cells
-            .of(v as u32)
-            .iter()
-            .map(|&c| {
-                let cell = &mesh.cells[c as usize];
-                cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            })
-            .fold(f64::INFINITY, f64::min)
-    };
+    let local_min =
+        |mesh: &VolumeMesh, v: usize| local_min_quality(mesh, &node_cells, v as u32, options);
     let mut counts = CaptureCounts::default();
     // A finer input than this is sampled evenly (its vertices between the
     // coarse ones lie on the same facets and stand out no more).
@@ -150,6 +142,7 @@ mod tests {
     use super::*;
     use crate::fit::layer::{build, Hints, Source, DEFAULT_CLEARANCE};
     use crate::fit::testing;
+    use crate::fit::untangle::cell_quality;
 
     #[test]
     fn a_bump_the_boundary_misses_gets_a_node_and_nothing_gets_worse() {

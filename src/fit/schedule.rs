@@ -196,6 +196,32 @@ impl Run<'_> {
         });
     }
 
+    /// Relocation ([`super::untangle::improve`]) with the run's options.
+    pub fn relocate(&mut self) -> Result<QualityOutcome, PipelineError> {
+        super::untangle::improve(
+            &mut self.mesh,
+            self.surface,
+            self.query,
+            self.options,
+            self.progress,
+        )
+    }
+
+    /// Flips and relocation on the poor cells ([`super::flip::improve_with_flips`]) after `outcome`.
+    pub fn polish_from(
+        &mut self,
+        outcome: QualityOutcome,
+    ) -> Result<QualityOutcome, PipelineError> {
+        super::flip::improve_with_flips(
+            &mut self.mesh,
+            self.surface,
+            self.query,
+            self.options,
+            self.progress,
+            outcome,
+        )
+    }
+
     /// The stage's outcome so far (the default before any relocation).
     pub fn quality(&self) -> QualityOutcome {
         self.quality.clone().unwrap_or_default()

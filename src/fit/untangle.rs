@@ -68,6 +68,23 @@ pub fn cell_quality(kind: CellKind, pts: &[Point], options: &FitOptions) -> f64 
     scaled_jacobian(kind, pts)
 }
 
+/// The lowest [`cell_quality`] of the cells around node `v`.
+pub fn local_min_quality(
+    mesh: &VolumeMesh,
+    node_cells: &NodeCells,
+    v: u32,
+    options: &FitOptions,
+) -> f64 {
+    node_cells
+        .of(v)
+        .iter()
+        .map(|&c| {
+            let cell = &mesh.cells[c as usize];
+            cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 struct Context<'a> {
     node_cells: NodeCells,
     neighbours: Vec<Vec<u32>>,

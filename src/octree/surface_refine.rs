@@ -448,7 +448,7 @@ pub(super) fn refine_thin_parts(
 ) -> Result<(State, usize), PipelineError> {
     let mut thickness = Thickness::new(domain, resolve);
     let mut tree = base.tree;
-    let mut frontier = thickness.too_coarse(&tree.leaves());
+    let frontier = thickness.too_coarse(&tree.leaves());
     if frontier.is_empty() {
         return Ok((
             State {
@@ -459,19 +459,12 @@ pub(super) fn refine_thin_parts(
             0,
         ));
     }
-    let mut created_all = Vec::new();
-    let mut splits = 0;
-    while !frontier.is_empty() {
-        progress.checkpoint()?;
-        splits += frontier.len();
-        let created = tree.split_all(domain, &frontier);
-        let children: Vec<(Octant, LeafInfo)> = created
-            .iter()
-            .filter_map(|o| tree.leaf(o).map(|i| (*o, i)))
-            .collect();
-        frontier = thickness.too_coarse(&children);
-        created_all.extend(created);
-    }
+    // The stage never gives up (its `next` always answers), so `None` does not occur.
+    let (created_all, splits) =
+        split_recursively(&mut tree, domain, frontier, progress, |_, _, children| {
+            Some(thickness.too_coarse(children))
+        })?
+        .unwrap_or_default();
     balance(&mut tree, domain, created_all, progress)?;
     Ok((evaluate(tree, progress, centre)?, splits))
 }
@@ -559,6 +552,44 @@ fn split_above(
     if ring {
         frontier = with_surface_neighbours(&tree, frontier);
     }
+    let next = |tree: &Tree, split: &[Octant], children: &[(Octant, LeafInfo)]| {
+        kept += children.iter().filter(|(_, i)| i.meets_domain()).count();
+        kept -= split.len().min(kept);
+        if kept > leaf_limit {
+            return None;
+        }
+        errors.fill(children);
+        let frontier: Vec<Octant> = children
+            .iter()
+            .filter(|(o, i)| errors.excess(o, i) > threshold)
+            .map(|(o, _)| *o)
+            .collect();
+        Some(if ring {
+            with_surface_neighbours(tree, frontier)
+        } else {
+            frontier
+        })
+    };
+    let Some((created_all, splits)) =
+        split_recursively(&mut tree, domain, frontier, progress, next)?
+    else {
+        return Ok(None);
+    };
+    balance(&mut tree, domain, created_all, progress)?;
+    Ok(Some((evaluate(tree, progress, centre)?, splits)))
+}
+
+/// Splits `frontier`, then whatever `next` picks among the children (given
+/// the tree, the leaves just split and their children), until it picks
+/// none: the octants created and how many were split, or `None` when `next`
+/// gives up.
+fn split_recursively(
+    tree: &mut Tree,
+    domain: &Domain,
+    mut frontier: Vec<Octant>,
+    progress: &Progress,
+    mut next: impl FnMut(&Tree, &[Octant], &[(Octant, LeafInfo)]) -> Option<Vec<Octant>>,
+) -> Result<Option<(Vec<Octant>, usize)>, PipelineError> {
     let mut created_all = Vec::new();
     let mut splits = 0;
     while !frontier.is_empty() {
@@ -569,24 +600,13 @@ fn split_above(
             .iter()
             .filter_map(|o| tree.leaf(o).map(|i| (*o, i)))
             .collect();
-        kept += children.iter().filter(|(_, i)| i.meets_domain()).count();
-        kept -= frontier.len().min(kept);
-        if kept > leaf_limit {
+        let Some(more) = next(tree, &frontier, &children) else {
             return Ok(None);
-        }
-        errors.fill(&children);
-        frontier = children
-            .iter()
-            .filter(|(o, i)| errors.excess(o, i) > threshold)
-            .map(|(o, _)| *o)
-            .collect();
-        if ring {
-            frontier = with_surface_neighbours(&tree, frontier);
-        }
+        };
+        frontier = more;
         created_all.extend(created);
     }
-    balance(&mut tree, domain, created_all, progress)?;
-    Ok(Some((evaluate(tree, progress, centre)?, splits)))
+    Ok(Some((created_all, splits)))
 }
 
 /// Runs the stage from the balanced background `base`: the smallest

@@ -554,17 +554,7 @@ fn layer_budget(
     let mut attempts = 0;
     while attempts < MAX_LAYER_BUDGET_TRIALS {
         attempts += 1;
-        // The octree stages report their progress once; a rebuild reports
-        // the search's own.
-        let stages = if attempts == 1 {
-            progress.clone()
-        } else {
-            progress.report(
-                "budget search",
-                attempts as f64 / MAX_LAYER_BUDGET_TRIALS as f64,
-            )?;
-            progress.unreported()
-        };
+        let stages = attempt_progress(progress, attempts, MAX_LAYER_BUDGET_TRIALS)?;
         let refined = refine_rois(
             domain,
             staged.clone(),
@@ -666,6 +656,20 @@ fn layer_budget(
     }
 }
 
+/// The progress an attempt of a budget search hands its octree stages: they
+/// report once, the first time; a rebuild reports the search's own.
+fn attempt_progress(
+    progress: &Progress,
+    attempt: usize,
+    most: usize,
+) -> Result<Progress, PipelineError> {
+    if attempt == 1 {
+        return Ok(progress.clone());
+    }
+    progress.report("budget search", attempt as f64 / most as f64)?;
+    Ok(progress.unreported())
+}
+
 /// [`layer_budget`] aims the next octree this share of the way to the
 /// layered count's shortfall or excess.
 const LAYER_AIM: f64 = 0.9;
@@ -696,15 +700,7 @@ fn fit_budget(
     let mut attempts = 0;
     while attempts < MAX_FIT_BUDGET_TRIALS {
         attempts += 1;
-        let stages = if attempts == 1 {
-            progress.clone()
-        } else {
-            progress.report(
-                "budget search",
-                attempts as f64 / MAX_FIT_BUDGET_TRIALS as f64,
-            )?;
-            progress.unreported()
-        };
+        let stages = attempt_progress(progress, attempts, MAX_FIT_BUDGET_TRIALS)?;
         let mut octree = match octree_mesh(
             domain,
             octree_budget,

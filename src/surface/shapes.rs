@@ -237,6 +237,31 @@ pub fn plate_with_hole(half: f64, thickness: f64, radius: f64, segments: usize) 
     TriangleSurface::new(vertices, triangles)
 }
 
+/// Midpoint subdivision: every triangle into four, the new vertices at the
+/// edges' midpoints, so the surface keeps its shape exactly (what the
+/// input-size benchmarks mesh: the same organ with more triangles).
+pub fn subdivide(s: &TriangleSurface) -> TriangleSurface {
+    let mut vertices = s.vertices.clone();
+    let mut mid: std::collections::HashMap<(u32, u32), u32> = Default::default();
+    let mut triangles = Vec::with_capacity(s.triangles.len() * 4);
+    for t in &s.triangles {
+        let mut m = [0u32; 3];
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            m[k] = *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
+                let p = nalgebra::center(&vertices[a as usize], &vertices[b as usize]);
+                vertices.push(p);
+                (vertices.len() - 1) as u32
+            });
+        }
+        triangles.push([t[0], m[0], m[2]]);
+        triangles.push([m[0], t[1], m[1]]);
+        triangles.push([m[2], m[1], t[2]]);
+        triangles.push([m[0], m[1], m[2]]);
+    }
+    TriangleSurface::new(vertices, triangles)
+}
+
 /// Two disjoint icospheres of the same radius (two components).
 pub fn two_spheres(
     centre_a: Point,

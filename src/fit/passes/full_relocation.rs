@@ -3,7 +3,6 @@
 //! plate thinner than the cells), then the flips.
 
 use crate::fit::schedule::Run;
-use crate::fit::untangle;
 use crate::pipeline::PipelineError;
 
 /// What the flips did (0 when the options allow no more sweeps than the
@@ -15,13 +14,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
         return Ok(0);
     }
     run.mesh.points.clone_from(&run.fitted_points);
-    let outcome = untangle::improve(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-    )?;
+    let outcome = run.relocate()?;
     run.quality = Some(outcome);
     super::flips::run(run, false)
 }

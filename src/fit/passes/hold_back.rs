@@ -21,13 +21,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
         run.progress,
     )?;
     run.held_back = held;
-    let outcome = untangle::improve(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-    )?;
+    let outcome = run.relocate()?;
     run.absorb(outcome);
     Ok(held.nodes.max(1))
 }

@@ -2,7 +2,7 @@
 //! and flips, which can make the next sliver peelable (the step repeats).
 
 use crate::fit::schedule::Run;
-use crate::fit::{flip, peel, report, untangle, FitOptions, SurfaceQuery};
+use crate::fit::{peel, report, untangle, FitOptions, SurfaceQuery};
 use crate::mesh::VolumeMesh;
 use crate::pipeline::PipelineError;
 use rayon::prelude::*;
@@ -23,14 +23,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
         run.options,
         run.progress,
     )?;
-    let mut again = flip::improve_with_flips(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-        again,
-    )?;
+    let mut again = run.polish_from(again)?;
     again.flips.peeled += peeled;
     run.absorb(again);
     Ok(peeled)

@@ -1,7 +1,6 @@
 //! `polish`: flips and relocation on the cells below the target
 //! ([`crate::fit::flip::improve_with_flips`]), the minimum never falling.
 
-use crate::fit::flip;
 use crate::fit::schedule::Run;
 use crate::pipeline::PipelineError;
 
@@ -9,14 +8,7 @@ use crate::pipeline::PipelineError;
 pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
     let before = run.quality();
     let flips_before = before.flips;
-    let outcome = flip::improve_with_flips(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-        before,
-    )?;
+    let outcome = run.polish_from(before)?;
     let f = outcome.flips;
     let work = (f.two_three + f.three_two + f.edge_removals + f.boundary + f.collapses)
         .saturating_sub(

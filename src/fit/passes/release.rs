@@ -143,14 +143,7 @@ fn return_to_surface(
 ) {
     let node_cells = mesh.node_cells();
     let local_min = |mesh: &VolumeMesh, v: usize| {
-        node_cells
-            .of(v as u32)
-            .iter()
-            .map(|&c| {
-                let cell = &mesh.cells[c as usize];
-                untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-            })
-            .fold(f64::INFINITY, f64::min)
+        untangle::local_min_quality(mesh, &node_cells, v as u32, options)
     };
     for _ in 0..4 {
         let mut moved = 0;

@@ -18,13 +18,7 @@ pub(crate) const SWEEPS_BEFORE_FLIPS: usize = 4;
 
 /// Relocation with the options' budget of sweeps; the nodes moved.
 pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
-    let outcome = untangle::improve(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-    )?;
+    let outcome = run.relocate()?;
     let moved = outcome.relocations;
     run.absorb(outcome);
     Ok(moved.max(1))

@@ -4,7 +4,6 @@
 //! now; then relocation.
 
 use crate::fit::schedule::Run;
-use crate::fit::untangle;
 use crate::pipeline::PipelineError;
 
 /// The nodes the engine moved.
@@ -20,13 +19,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
         })?;
     let moved = repaired.displacement.nodes_moved;
     run.repair = Some(repaired);
-    let outcome = untangle::improve(
-        &mut run.mesh,
-        run.surface,
-        run.query,
-        run.options,
-        run.progress,
-    )?;
+    let outcome = run.relocate()?;
     run.quality = Some(outcome);
     Ok(moved.max(1))
 }
