@@ -65,7 +65,11 @@ paths:
           application/json:
             schema:
               $ref: '#/components/schemas/MeshSubmission'
+      parameters:
+        - $ref: '#/components/parameters/IdempotencyKey'
       responses:
+        '200':
+          $ref: '#/components/responses/Replayed'
         '202':
           $ref: '#/components/responses/Accepted'
         '400':
@@ -151,7 +155,11 @@ paths:
           application/json:
             schema:
               $ref: '#/components/schemas/RepairSubmission'
+      parameters:
+        - $ref: '#/components/parameters/IdempotencyKey'
       responses:
+        '200':
+          $ref: '#/components/responses/Replayed'
         '202':
           $ref: '#/components/responses/Accepted'
         '400':
@@ -186,26 +194,51 @@ paths:
           $ref: '#/components/responses/Problem'
     delete:
       operationId: deleteJob
-      summary: Cancel a queued or running job, or delete a finished one and its files
+      summary: Delete a finished job and its files
+      description: |
+        Only a job that has ended (succeeded, failed or cancelled) is deleted;
+        a queued or running one is a 409 `job_not_finished` — cancel it first
+        with `POST /v1/jobs/{id}/cancel`. Deleting is never cancelling, so a
+        retried DELETE cannot remove a job a first request only meant to stop.
       tags: [jobs]
       responses:
-        '200':
-          description: The job was cancelled (it is now `cancelled`).
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/Job'
-        '202':
-          description: Cancellation requested (recorded durably, so a restart cancels the job instead of running it again); the run stops at its next checkpoint.
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/Job'
         '204':
           description: The finished job and its files were deleted.
         '401':
           $ref: '#/components/responses/Problem'
         '404':
+          $ref: '#/components/responses/Problem'
+        '409':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/cancel:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    post:
+      operationId: cancelJob
+      summary: Cancel a queued or running job
+      description: |
+        Idempotent: a job already cancelled answers 200 with its state; a job
+        that succeeded or failed is a 409 `job_finished`. The cancellation is
+        recorded durably, so a restart cancels the job instead of running it again.
+      tags: [jobs]
+      responses:
+        '200':
+          description: The job is cancelled.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '202':
+          description: Cancellation requested; the run stops at its next checkpoint (follow it on `/events`).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+        '409':
           $ref: '#/components/responses/Problem'
   /v1/jobs/{id}/events:
     parameters:
@@ -237,6 +270,9 @@ paths:
       summary: The resulting volume mesh
       description: |
         `?format=` wins, else the best match of `Accept` among the media types below, else VTU.
+        Every answer carries `ETag` and `Last-Modified`; `Range` gives a part (206) and
+        `If-None-Match` with the current tag a 304, so an interrupted download resumes.
+        Like every `/v1` answer, it carries `Cache-Control: no-store` (patient anatomy).
       tags: [results]
       parameters:
         - name: format
@@ -266,16 +302,26 @@ paths:
           $ref: '#/components/responses/Problem'
         '404':
           $ref: '#/components/responses/Problem'
+        '206':
+          description: The requested byte range of the mesh file.
+        '304':
+          description: The mesh is the one the client holds (`If-None-Match`).
         '406':
           $ref: '#/components/responses/Problem'
         '409':
           $ref: '#/components/responses/Problem'
+        '416':
+          description: The requested range lies outside the file.
   /v1/jobs/{id}/report:
     parameters:
       - $ref: '#/components/parameters/JobId'
     get:
       operationId: downloadReport
       summary: The quality report of the run, with its stage statistics
+      description: |
+        Served once the job has succeeded, and also for a job that failed after
+        its run ended (a repair leaving invalid cells, `unrepaired_cells`): the
+        report says which cells and regions. Answers `ETag`, `Range` as the mesh does.
       tags: [results]
       responses:
         '200':
@@ -289,6 +335,20 @@ paths:
         '404':
           $ref: '#/components/responses/Problem'
         '409':
+          $ref: '#/components/responses/Problem'
+  /v1/openapi.yaml:
+    get:
+      operationId: openapi
+      summary: This description of the API
+      tags: [operations]
+      responses:
+        '200':
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema:
+                type: string
+        '401':
           $ref: '#/components/responses/Problem'
   /healthz:
     get:
@@ -351,6 +411,20 @@ components:
       type: http
       scheme: bearer
   parameters:
+    IdempotencyKey:
+      name: Idempotency-Key
+      in: header
+      description: |
+        1 to 255 visible ASCII characters. The same key with the same request within 24 hours
+        returns the job it created (200, its `Location`), across restarts; the same key with a
+        different request is a 422 `idempotency_key_reused`. Keys belong to their tenant. The
+        request is compared by what it asks for (files, RoIs, budget, options), not by its bytes,
+        so a multipart retry with a new boundary matches.
+      required: false
+      schema:
+        type: string
+        minLength: 1
+        maxLength: 255
     JobId:
       name: id
       in: path
@@ -359,6 +433,20 @@ components:
         type: string
         format: uuid
   responses:
+    Replayed:
+      description: A retry of an earlier submission with the same `Idempotency-Key`; the job it created.
+      headers:
+        Location:
+          schema:
+            type: string
+        Idempotent-Replayed:
+          schema:
+            type: string
+            enum: ['true']
+      content:
+        application/json:
+          schema:
+            $ref: '#/components/schemas/Job'
     Accepted:
       description: The job is persisted and queued.
       headers:

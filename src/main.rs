@@ -355,7 +355,10 @@ fn repair(
         r.quality.unrepaired.len(),
         output.display()
     );
-    Ok(())
+    match roimesh::pipeline::repair::unrepaired(r) {
+        Some(message) => Err(message),
+        None => Ok(()),
+    }
 }
 
 fn serve(config: roimesh::service::ServiceConfig) -> Result<(), String> {

@@ -296,16 +296,36 @@ async fn jobs_cancel_while_queued_or_running_and_finished_ones_delete() {
     let queued = &long[1];
     let (_, before) = app.get_json(&format!("/v1/jobs/{queued}")).await;
     assert_eq!(before["status"], "queued");
+    // Deleting is not cancelling: a job not finished is a 409 and stays.
     let r = app
         .client
         .delete(app.url(&format!("/v1/jobs/{queued}")))
         .send()
         .await
         .unwrap();
+    expect_problem(r, 409, "job_not_finished").await;
+    let (_, still) = app.get_json(&format!("/v1/jobs/{queued}")).await;
+    assert_eq!(still["status"], "queued");
+    let cancel = |id: String| {
+        let request = app.client.post(app.url(&format!("/v1/jobs/{id}/cancel")));
+        async move { request.send().await.unwrap() }
+    };
+    let r = cancel(queued.clone()).await;
     assert_eq!(r.status(), 200);
     let cancelled: Value = r.json().await.unwrap();
     assert_eq!(cancelled["status"], "cancelled");
     assert_eq!(cancelled["error"]["code"], "cancelled");
+    // A retried cancel answers the same, and the job is still there...
+    let r = cancel(queued.clone()).await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "cancelled");
+    // ... until it is deleted; a retried delete is then a 404.
+    let delete = |id: String| {
+        let request = app.client.delete(app.url(&format!("/v1/jobs/{id}")));
+        async move { request.send().await.unwrap() }
+    };
+    assert_eq!(delete(queued.clone()).await.status(), 204);
+    expect_problem(delete(queued.clone()).await, 404, "not_found").await;
 
     let running = &long[0];
     let job = app.wait_until_running(running, DONE).await;
@@ -313,12 +333,7 @@ async fn jobs_cancel_while_queued_or_running_and_finished_ones_delete() {
         job["status"], "running",
         "the long job is still running: {job}"
     );
-    let r = app
-        .client
-        .delete(app.url(&format!("/v1/jobs/{running}")))
-        .send()
-        .await
-        .unwrap();
+    let r = cancel(running.clone()).await;
     assert!([200, 202].contains(&r.status().as_u16()));
     let done = app.wait_until_done(running, DONE).await;
     assert_eq!(done["status"], "cancelled", "{done}");
@@ -346,6 +361,12 @@ async fn jobs_cancel_while_queued_or_running_and_finished_ones_delete() {
         .unwrap();
     assert_eq!(r.status(), 204);
     assert!(!dir.exists());
+    // A finished job cannot be cancelled.
+    let r = cancel(long[0].clone()).await;
+    assert_eq!(r.status(), 200, "cancelled already: idempotent");
+    let other = submit_small(&app).await;
+    app.wait_until_done(&other, DONE).await;
+    expect_problem(cancel(other.clone()).await, 409, "job_finished").await;
     let gone = app
         .client
         .get(app.url(&format!("/v1/jobs/{small}")))
@@ -799,8 +820,26 @@ async fn operations_endpoints_report_health_readiness_and_metrics() {
         "{text}"
     );
     assert!(
-        text.contains("roimesh_job_duration_seconds_count{kind=\"mesh\",status=\"succeeded\"} 1\n")
+        text.contains("roimesh_job_duration_seconds_count{kind=\"mesh\",state=\"succeeded\"} 1\n")
     );
+    assert!(
+        text.contains("roimesh_jobs_submitted_total{kind=\"mesh\"} 1\n"),
+        "{text}"
+    );
+    assert!(text.contains("roimesh_jobs_finished_total{kind=\"mesh\",state=\"succeeded\"} 1\n"));
+    assert!(
+        text.contains(
+            "roimesh_http_request_duration_seconds_count{method=\"POST\",route=\"/v1/jobs\"} 1\n"
+        ),
+        "{text}"
+    );
+    let resident: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("process_resident_memory_bytes "))
+        .expect("resident memory")
+        .parse()
+        .unwrap();
+    assert!(resident > 1e6, "{resident}");
     let r = app.client.get(app.url("/healthz")).send().await.unwrap();
     assert!(r.headers().contains_key("x-request-id"));
     app.stop().await;

@@ -6,43 +6,12 @@ mod common;
 
 use common::*;
 use serde_json::Value;
-use std::process::Stdio;
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::process::{Child, Command};
+use tokio::process::Child;
 
-/// Starts `roimesh serve` on a free port; returns the child and its base URL.
+/// Starts `roimesh serve` on a free port with one worker.
 async fn start_server(data_dir: &std::path::Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_roimesh"))
-        .args([
-            "serve",
-            "--bind",
-            "127.0.0.1:0",
-            "--workers",
-            "1",
-            "--data-dir",
-        ])
-        .arg(data_dir)
-        .env_remove("ROIMESH_TOKENS")
-        .env_remove("ROIMESH_AUTH_TOKENS_FILE")
-        .env("ROIMESH_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .kill_on_drop(true)
-        .spawn()
-        .expect("the roimesh binary starts");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut lines = BufReader::new(stdout).lines();
-    let first = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
-        .await
-        .expect("the server prints its address")
-        .expect("stdout readable")
-        .expect("a first line");
-    let base = first
-        .strip_prefix("roimesh: listening on ")
-        .unwrap_or_else(|| panic!("unexpected first line `{first}`"))
-        .to_string();
-    (child, base)
+    start_server_with(data_dir, &["--workers", "1"]).await
 }
 
 async fn job(client: &reqwest::Client, base: &str, id: &str) -> Value {

@@ -432,6 +432,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         return Err(syntax(0, "no <Piece> element"));
     }
 
+    let inflation = Inflation::new(bytes.len());
     let mut points: Vec<Point> = Vec::new();
     let mut cells = Vec::new();
     let mut region: Option<Vec<Region>> = Some(Vec::new());
@@ -443,10 +444,15 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 .iter()
                 .find(|a| a.piece == p && a.section == sec && name.is_none_or(|n| a.name == n))
         };
-        let decode = |a: &ArrayDesc| decode_array(a, bytes, appended, info);
+        // What each array can need, from the piece's counts: inflation stops
+        // there, so a header's claim cannot make the reader allocate more.
+        let decode = |a: &ArrayDesc, values: u64| {
+            let need = values.saturating_mul(type_size(&a.ty).map_or(8, |(s, _)| s as u64));
+            decode_array(a, bytes, appended, info, need, &inflation)
+        };
         let base = points.len() as u64;
         let coords = match find(Section::Points, None) {
-            Some(a) => decode(a)?.floats(a)?,
+            Some(a) => decode(a, n_points.saturating_mul(3))?.floats(a)?,
             None if n_points == 0 => Vec::new(),
             None => return Err(syntax(0, format!("piece {p} has no Points array"))),
         };
@@ -466,9 +472,9 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 .ok_or_else(|| syntax(0, format!("piece {p} has no Cells/{name} array")))
         };
         let (conn_a, off_a, types_a) = (need("connectivity")?, need("offsets")?, need("types")?);
-        let conn = decode(conn_a)?.ints(conn_a)?;
-        let mut offsets = decode(off_a)?.ints(off_a)?;
-        let types = decode(types_a)?.ints(types_a)?;
+        let conn = decode(conn_a, n_cells.saturating_mul(MAX_CELL_NODES))?.ints(conn_a)?;
+        let mut offsets = decode(off_a, n_cells.saturating_add(1))?.ints(off_a)?;
+        let types = decode(types_a, n_cells)?.ints(types_a)?;
         if offsets.len() as u64 == n_cells + 1 && offsets.first() == Some(&0) {
             offsets.remove(0);
         }
@@ -501,7 +507,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         let cell_flags = |name: &str| -> Result<Option<Vec<f64>>, MeshReadError> {
             match find(Section::CellData, Some(name)) {
                 Some(a) => {
-                    let v = decode(a)?.floats(a)?;
+                    let v = decode(a, n_cells)?.floats(a)?;
                     if v.len() as u64 != n_cells {
                         return Err(syntax(
                             a.at,
@@ -526,7 +532,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
             boundary.as_mut(),
         ) {
             (Some(a), Some(b)) => {
-                let v = decode(a)?.floats(a)?;
+                let v = decode(a, n_points)?.floats(a)?;
                 if v.len() as u64 != n_points {
                     return Err(syntax(
                         a.at,
@@ -605,7 +611,10 @@ fn decode_array(
     bytes: &[u8],
     appended: Option<(usize, bool)>,
     info: FileInfo,
+    need: u64,
+    inflation: &Inflation,
 ) -> Result<Values, MeshReadError> {
+    let limit = Limit { need, inflation };
     let (size, _) = type_size(&a.ty).ok_or_else(|| {
         syntax(
             a.at,
@@ -621,7 +630,7 @@ fn decode_array(
                 .copied()
                 .filter(|b| !b.is_ascii_whitespace())
                 .collect();
-            from_base64_blocks(&chars, a, info)?
+            from_base64_blocks(&chars, a, info, &limit)?
         }
         Storage::Appended(offset) => {
             let (start, base64) = appended.ok_or_else(|| {
@@ -652,9 +661,9 @@ fn decode_array(
                     .take_while(|&b| b != b'<')
                     .filter(|b| !b.is_ascii_whitespace())
                     .collect();
-                from_base64_blocks(&chars, a, info)?
+                from_base64_blocks(&chars, a, info, &limit)?
             } else {
-                raw_blocks(&bytes[from..], a, info, from)?
+                raw_blocks(&bytes[from..], a, info, from, &limit)?
             }
         }
     };
@@ -785,7 +794,25 @@ fn inflate(
     data: &[u8],
     (block, last, sizes): &BlockHeader,
     a: &ArrayDesc,
+    limit: &Limit,
 ) -> Result<Vec<u8>, MeshReadError> {
+    // The header's claim, checked before anything is inflated: no more than
+    // the piece's counts need, no more than the file's allowance leaves.
+    let declared = match sizes.len() as u64 {
+        0 => 0,
+        n if *last != 0 => block.saturating_mul(n - 1).saturating_add(*last),
+        n => block.saturating_mul(n),
+    };
+    if declared > limit.need {
+        return Err(syntax(
+            a.at,
+            format!(
+                "DataArray {}: its compressed blocks declare {declared} bytes, more than the piece's NumberOfPoints/NumberOfCells can need ({} bytes)",
+                a.name, limit.need
+            ),
+        ));
+    }
+    limit.inflation.take(declared, a)?;
     let total: u64 = sizes.iter().fold(0u64, |s, &x| s.saturating_add(x));
     if total > data.len() as u64 {
         return Err(syntax(
@@ -832,11 +859,72 @@ fn inflate(
     Ok(out)
 }
 
+/// The largest cell of the VTK formats read (the triquadratic hexahedron): what
+/// one cell can add to the connectivity array.
+const MAX_CELL_NODES: u64 = 27;
+
+/// The most a VTU file inflates to, as a multiple of its size. Meshes
+/// compress by 1.2–5x with zlib (coordinates barely; connectivity 3–5x; the
+/// offsets and types arrays far more, but they are a small share of a file);
+/// a file inflating past 32x its size is a decompression bomb.
+pub const MAX_INFLATION_RATIO: u64 = 32;
+
+/// Small files may inflate to this much whatever their ratio (a tiny mesh of
+/// constant arrays compresses far beyond the ratio and is harmless).
+pub const MIN_INFLATION_ALLOWANCE: u64 = 64 << 20;
+
+/// No file inflates past this, whatever its size: 512 MiB holds a hexahedral
+/// mesh of about 5 million cells with Int64 connectivity (the largest node
+/// budget a server takes by default), and the reader's decoded arrays take
+/// up to twice the inflated bytes again.
+pub const MAX_INFLATED_BYTES: u64 = 512 << 20;
+
+/// What the whole file may still inflate to ([`MAX_INFLATION_RATIO`]).
+struct Inflation {
+    left: std::cell::Cell<u64>,
+    allowance: u64,
+}
+
+impl Inflation {
+    fn new(file_bytes: usize) -> Inflation {
+        let allowance = (file_bytes as u64)
+            .saturating_mul(MAX_INFLATION_RATIO)
+            .clamp(MIN_INFLATION_ALLOWANCE, MAX_INFLATED_BYTES);
+        Inflation {
+            left: std::cell::Cell::new(allowance),
+            allowance,
+        }
+    }
+
+    fn take(&self, bytes: u64, a: &ArrayDesc) -> Result<(), MeshReadError> {
+        let left = self.left.get();
+        if bytes > left {
+            return Err(syntax(
+                a.at,
+                format!(
+                    "DataArray {}: the file's compressed arrays would inflate to more than {} bytes ({MAX_INFLATION_RATIO} times its size, {MAX_INFLATED_BYTES} at most): refused as a decompression bomb",
+                    a.name, self.allowance
+                ),
+            ));
+        }
+        self.left.set(left - bytes);
+        Ok(())
+    }
+}
+
+/// An array's bounds while it is decoded.
+struct Limit<'a> {
+    /// What the piece's counts let it hold (bytes).
+    need: u64,
+    inflation: &'a Inflation,
+}
+
 fn raw_blocks(
     data: &[u8],
     a: &ArrayDesc,
     info: FileInfo,
     at: usize,
+    limit: &Limit,
 ) -> Result<Vec<u8>, MeshReadError> {
     let w = if info.header_u64 { 8 } else { 4 };
     let short = || {
@@ -874,7 +962,7 @@ fn raw_blocks(
         return Err(short());
     }
     let header = parse_block_header(data, info, a, data.len())?;
-    inflate(&data[hb as usize..], &header, a)
+    inflate(&data[hb as usize..], &header, a, limit)
 }
 
 /// Decodes base64 text holding a header then data. VTK encodes the header
@@ -886,6 +974,7 @@ fn from_base64_blocks(
     chars: &[u8],
     a: &ArrayDesc,
     info: FileInfo,
+    limit: &Limit,
 ) -> Result<Vec<u8>, MeshReadError> {
     let engine = &base64::engine::general_purpose::STANDARD;
     let bad =
@@ -965,7 +1054,7 @@ fn from_base64_blocks(
     };
     if info.compressed {
         let block_header = parse_block_header(&header, info, a, data.len())?;
-        inflate(&data, &block_header, a)
+        inflate(&data, &block_header, a, limit)
     } else {
         let n = header_word(&header, info);
         if n > data.len() as u64 {
@@ -1040,20 +1129,35 @@ mod tests {
             header_u64: false,
             compressed: true,
         };
-        assert_eq!(raw_blocks(&data, &a, info, 0).unwrap(), payload);
+        let inflation = Inflation::new(data.len());
+        let limit = Limit {
+            need: 100,
+            inflation: &inflation,
+        };
+        assert_eq!(raw_blocks(&data, &a, info, 0, &limit).unwrap(), payload);
+        // An array whose counts need fewer bytes than its blocks declare.
+        let short = Limit {
+            need: 99,
+            inflation: &inflation,
+        };
+        let e = raw_blocks(&data, &a, info, 0, &short).unwrap_err();
+        assert!(e.to_string().contains("declare 100 bytes"), "{e}");
         // The same as inline base64, header and data encoded separately as VTK does.
         let e = &base64::engine::general_purpose::STANDARD;
         let mut chars = e.encode(&data[..20]).into_bytes();
         chars.extend(e.encode(&data[20..]).into_bytes());
-        assert_eq!(from_base64_blocks(&chars, &a, info).unwrap(), payload);
+        assert_eq!(
+            from_base64_blocks(&chars, &a, info, &limit).unwrap(),
+            payload
+        );
         // A header claiming a larger block than the data inflates to.
         let mut lying = data.clone();
         lying[8..12].copy_from_slice(&40u32.to_le_bytes());
-        assert!(raw_blocks(&lying, &a, info, 0).is_err());
+        assert!(raw_blocks(&lying, &a, info, 0, &limit).is_err());
         // A header claiming 2^32 blocks.
         let mut lying = data.clone();
         lying[..4].copy_from_slice(&u32::MAX.to_le_bytes());
-        assert!(raw_blocks(&lying, &a, info, 0).is_err());
+        assert!(raw_blocks(&lying, &a, info, 0, &limit).is_err());
     }
 
     #[test]
@@ -1063,6 +1167,84 @@ mod tests {
         assert!(
             e.to_string().contains("NumberOfPoints=1000000000000"),
             "{e}"
+        );
+    }
+
+    /// A compressed VTU of `points` points whose coordinates are all zero,
+    /// compressed in one block: a few hundred kilobytes for millions of points.
+    fn zero_points_vtu(points: u64, claimed_points: u64) -> Vec<u8> {
+        let raw = points * 24;
+        let mut enc = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::fast());
+        let chunk = vec![0u8; 1 << 20];
+        let mut left = raw;
+        while left > 0 {
+            let n = left.min(chunk.len() as u64) as usize;
+            enc.write_all(&chunk[..n]).unwrap();
+            left -= n as u64;
+        }
+        let block = enc.finish().unwrap();
+        let mut out = format!(
+            r#"<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64" compressor="vtkZLibDataCompressor"><UnstructuredGrid><Piece NumberOfPoints="{claimed_points}" NumberOfCells="0"><Points><DataArray type="Float64" NumberOfComponents="3" format="appended" offset="0"/></Points></Piece></UnstructuredGrid><AppendedData encoding="raw">_"#
+        )
+        .into_bytes();
+        for w in [1u64, raw, raw, block.len() as u64] {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        out.extend_from_slice(&block);
+        out.extend_from_slice(b"</AppendedData></VTKFile>");
+        out
+    }
+
+    #[test]
+    fn a_block_inflating_past_what_the_counts_need_is_refused_before_inflating() {
+        // 4 million points' worth of zeros (96 MB) behind a piece of 8 points.
+        let bomb = zero_points_vtu(4_000_000, 8);
+        assert!(bomb.len() < 1 << 20, "{} bytes", bomb.len());
+        let e = read(&bomb).unwrap_err().to_string();
+        assert!(
+            e.contains("declare 96000000 bytes") && e.contains("(192 bytes)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_file_inflating_past_its_allowance_is_a_decompression_bomb() {
+        // The counts are honest (4 million points), the file is ~400 kB: its
+        // 96 MB would be ~240 times its size, past the 64 MiB floor.
+        let bomb = zero_points_vtu(4_000_000, 4_000_000);
+        let e = read(&bomb).unwrap_err().to_string();
+        assert!(e.contains("decompression bomb"), "{e}");
+        assert!(e.contains(&MIN_INFLATION_ALLOWANCE.to_string()), "{e}");
+        // Below the allowance the same kind of file reads (all points at the origin).
+        let fine = zero_points_vtu(1000, 1000);
+        let e = read(&fine).unwrap_err().to_string();
+        assert!(!e.contains("decompression"), "{e}");
+    }
+
+    #[test]
+    fn the_inflation_allowance_grows_with_the_file_between_its_floor_and_ceiling() {
+        assert_eq!(Inflation::new(1000).allowance, MIN_INFLATION_ALLOWANCE);
+        assert_eq!(
+            Inflation::new(10 << 20).allowance,
+            (10 << 20) * MAX_INFLATION_RATIO
+        );
+        // A 22 MB file (the one that took a server down) may not reach 700 MB.
+        assert_eq!(Inflation::new(22_000_000).allowance, MAX_INFLATED_BYTES);
+        let inflation = Inflation::new(1000);
+        let a = ArrayDesc {
+            section: Section::Points,
+            piece: 0,
+            name: "Points".into(),
+            ty: "Float64".into(),
+            storage: Storage::Appended(0),
+            text: Vec::new(),
+            at: 0,
+        };
+        inflation.take(MIN_INFLATION_ALLOWANCE - 1, &a).unwrap();
+        inflation.take(1, &a).unwrap();
+        assert!(
+            inflation.take(1, &a).is_err(),
+            "the allowance is for the whole file"
         );
     }
 }

@@ -23,7 +23,7 @@ use super::balance::balance;
 use super::finalize::{finalize, Finalized};
 use super::lattice::{Octant, MAX_LEVEL};
 use super::surface_refine::{refine_surface, refine_thin_parts, RefinePlan, SurfaceFigures};
-use super::tree::{Domain, LeafInfo, Tree};
+use super::tree::{Class, Domain, LeafInfo, Tree};
 use crate::pipeline::{PipelineError, Progress};
 use rayon::prelude::*;
 use std::time::Instant;
@@ -90,25 +90,56 @@ pub(super) fn evaluate(
     })
 }
 
+/// Inside leaves a uniform split may make without the budget check (64³: a
+/// tree of this size costs tens of megabytes).
+const UNGUARDED_LEAVES: usize = 1 << 18;
+
 /// Refines every leaf meeting Ω to `level`, then balances.
+///
+/// With `budget`, a split that would leave more leaves inside Ω than the
+/// budget has nodes (and more than [`UNGUARDED_LEAVES`]) is refused
+/// (`LevelTooFine`, with that lower bound as the minimum) before it is made: every
+/// leaf inside Ω stays in the mesh, and `n` disjoint boxes have at least `n`
+/// distinct corners (a point is a corner of at most eight of them, each has
+/// eight), so such a tree can never fit. The check costs a count per level
+/// and keeps a background level a user asks for from allocating a uniform
+/// tree of 8^level leaves before the budget is looked at.
 fn uniform_to(
     tree: &mut Tree,
     domain: &Domain,
     level: u8,
+    budget: Option<usize>,
     progress: &Progress,
 ) -> Result<(), PipelineError> {
     let mut created_all = Vec::new();
     loop {
         progress.checkpoint()?;
-        let todo: Vec<Octant> = tree
+        let todo: Vec<(Octant, LeafInfo)> = tree
             .leaves()
             .into_iter()
             .filter(|(o, i)| i.meets_domain() && o.level < level)
-            .map(|(o, _)| o)
             .collect();
         if todo.is_empty() {
             break;
         }
+        // A tree this small is built and counted, so that a budget below it
+        // is refused with its exact minimum (the budget searches retry at
+        // it); a larger one is refused with the lower bound, before the split.
+        if let Some(budget) = budget {
+            let inside_after = todo
+                .iter()
+                .filter(|(_, i)| i.class == Class::Inside)
+                .count()
+                .saturating_mul(8);
+            if inside_after > budget && inside_after > UNGUARDED_LEAVES {
+                return Err(PipelineError::LevelTooFine {
+                    level: u32::from(level),
+                    budget,
+                    minimum: inside_after,
+                });
+            }
+        }
+        let todo: Vec<Octant> = todo.into_iter().map(|(o, _)| o).collect();
         created_all.extend(tree.split_all(domain, &todo));
     }
     balance(tree, domain, created_all, progress)?;
@@ -178,7 +209,7 @@ pub fn refine_before_rois(
     let first_level = background
         .unwrap_or(DEFAULT_MIN_BACKGROUND_LEVEL)
         .min(FINEST_LEAF_LEVEL);
-    uniform_to(&mut tree, domain, first_level, progress)?;
+    uniform_to(&mut tree, domain, first_level, Some(budget), progress)?;
     let mut state = evaluate(tree, progress, centre)?;
     trials += 1;
     let mut thin_splits = 0;
@@ -207,7 +238,7 @@ pub fn refine_before_rois(
                 break;
             }
             let mut next = state.tree.clone();
-            uniform_to(&mut next, domain, background_level + 1, progress)?;
+            uniform_to(&mut next, domain, background_level + 1, None, progress)?;
             let candidate = evaluate(next, progress, centre)?;
             trials += 1;
             if candidate.count as f64 > share {

@@ -75,6 +75,10 @@ pub struct MeshReport {
     pub invalid_elements: usize,
     /// The surface fitting (absent when the request skipped it).
     pub fit: Option<crate::fit::FitReport>,
+    /// What validating the input surface found and did (merged vertices,
+    /// flipped components, enclosed volume).
+    #[serde(default)]
+    pub surface: Option<crate::surface::SurfaceReport>,
     /// Problems that did not stop the run (a RoI that misses the domain, ...).
     pub warnings: Vec<String>,
 }
@@ -374,6 +378,8 @@ pub fn run_mesh(
         .filter(|p| rois.iter().any(|r| r.contains(&p.coords)))
         .count();
     let mut warnings: Vec<String> = fallback_warning.into_iter().collect();
+    let surface_report = request.surface.report().clone();
+    warnings.extend(surface_warnings(&surface_report));
     for i in rois_missing {
         warnings.push(format!(
             "region of interest {i} ({}) meets the domain in no volume: nothing was refined for it",
@@ -435,10 +441,26 @@ pub fn run_mesh(
         by_type: quality.by_type,
         invalid_elements: quality.invalid_elements,
         fit: fit_report,
+        surface: Some(surface_report),
         warnings,
     };
     progress.report("quality", 1.0)?;
     Ok(Outcome { mesh, report })
+}
+
+/// What validation changed in the input, said where a client reads first:
+/// an inward-facing component meshed as it was would have been a cavity.
+/// (Merged duplicate vertices are in the report's `surface` only: every STL
+/// file has them, one copy per triangle corner.)
+fn surface_warnings(report: &crate::surface::SurfaceReport) -> Vec<String> {
+    let mut warnings = Vec::new();
+    if report.flipped {
+        warnings.push(format!(
+            "the surface faced inwards: {} of its {} component(s) were flipped to face outwards before meshing",
+            report.flipped_components, report.components
+        ));
+    }
+    warnings
 }
 
 /// What [`octree_and_fit`] gives: the octree mesh (empty once fitted) with

@@ -210,6 +210,17 @@ impl MeshOptions {
     /// Checks the fields that serde's types do not bound (the fitting's own
     /// options included).
     pub fn check(&self) -> Result<(), PipelineError> {
+        if let Some(level) = self.background_level {
+            if level > MAX_BACKGROUND_LEVEL {
+                return Err(PipelineError::InvalidOption {
+                    field: "background_level",
+                    message: format!(
+                        "must be at most {MAX_BACKGROUND_LEVEL} (a uniform level {MAX_BACKGROUND_LEVEL} has {} cells over the root), got {level}",
+                        (1u64 << (3 * MAX_BACKGROUND_LEVEL))
+                    ),
+                });
+            }
+        }
         if let Some(share) = self.surface_share {
             if !(0.0..=1.0).contains(&share) {
                 return Err(PipelineError::InvalidOption {
@@ -232,6 +243,12 @@ impl MeshOptions {
         Ok(())
     }
 }
+
+/// The finest background level an option may ask for: level 8 is 256³ ≈ 16.8
+/// million cells over the root, three times the largest node budget a
+/// server accepts by default; a finer one can never fit a budget and would
+/// only cost memory until it is refused.
+pub const MAX_BACKGROUND_LEVEL: u32 = 8;
 
 /// A meshing job: the organ surface, the RoIs, the node budget (a hard maximum).
 ///
@@ -298,6 +315,12 @@ pub enum PipelineError {
     InvalidRoi { index: usize, message: String },
     #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
     BudgetTooSmall { budget: usize, minimum: usize },
+    #[error("a background level of {level} leaves at least {minimum} cells inside the domain, more than the node budget of {budget}: choose a coarser options.background_level")]
+    LevelTooFine {
+        level: u32,
+        budget: usize,
+        minimum: usize,
+    },
     #[error("invalid option {field}: {message}")]
     InvalidOption {
         field: &'static str,
@@ -323,7 +346,9 @@ impl PipelineError {
         match self {
             PipelineError::InvalidSurface(_) => "invalid_surface",
             PipelineError::InvalidRoi { .. } => "invalid_roi",
-            PipelineError::BudgetTooSmall { .. } => "budget_too_small",
+            PipelineError::BudgetTooSmall { .. } | PipelineError::LevelTooFine { .. } => {
+                "budget_too_small"
+            }
             PipelineError::InvalidOption { .. } => "invalid_options",
             PipelineError::InvalidMesh(_) => "invalid_mesh",
             PipelineError::Failed(_) => "meshing_failed",

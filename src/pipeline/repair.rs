@@ -27,6 +27,25 @@ pub fn run_repair(
     Ok(Outcome { mesh, report })
 }
 
+/// Why a finished repair is not a valid mesh, if it is not: the invalid
+/// cells left (a region that could not be untangled, typically because the
+/// boundary was fixed), counted, with the regions the report lists.
+pub fn unrepaired(report: &RepairReport) -> Option<String> {
+    let invalid = report.after.invalid_cells;
+    (invalid > 0).then(|| {
+        format!(
+            "{invalid} of {} cells are still invalid after the repair ({} validity regions not repaired{}); the report lists them",
+            report.after.cells,
+            report.validity.unrepaired.len(),
+            if report.boundary == BoundaryNodes::Fixed {
+                "; the boundary was fixed: \"boundary\": \"slide\" lets its nodes move along it"
+            } else {
+                ""
+            }
+        )
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -55,15 +55,46 @@ impl Tokens {
                 .extend(Tokens::parse(&text, &path.display().to_string())?.entries);
         }
         if let Some(text) = env {
-            tokens
-                .entries
-                .extend(Tokens::parse(text, "ROIMESH_TOKENS")?.entries);
+            let parsed = Tokens::parse(text, "ROIMESH_TOKENS")?;
+            // Set but empty is a mistake (a template left unfilled), not "no
+            // auth": starting open would expose every tenant's jobs.
+            if parsed.entries.is_empty() {
+                return Err("ROIMESH_TOKENS is set but holds no `token:tenant` entry; unset it to run without authentication".to_string());
+            }
+            tokens.entries.extend(parsed.entries);
+        }
+        if let Some(path) = file {
+            if tokens.entries.is_empty() {
+                return Err(format!(
+                    "the tokens file {} holds no `token:tenant` entry",
+                    path.display()
+                ));
+            }
+        }
+        // One token naming two tenants would let the first listed win
+        // silently: the other tenant's client would act as the first.
+        let mut seen: std::collections::HashMap<&[u8], &str> = Default::default();
+        for (token, tenant) in &tokens.entries {
+            if let Some(first) = seen.insert(token, tenant) {
+                if first != tenant {
+                    return Err(format!(
+                        "a token is listed for two tenants, `{first}` and `{tenant}`; each token must name one tenant"
+                    ));
+                }
+            }
         }
         Ok(tokens)
     }
 
     pub fn enabled(&self) -> bool {
         !self.entries.is_empty()
+    }
+
+    /// How many distinct tenants the tokens name.
+    pub fn tenant_count(&self) -> usize {
+        let tenants: std::collections::HashSet<&str> =
+            self.entries.iter().map(|(_, t)| t.as_str()).collect();
+        tenants.len()
     }
 
     /// The tenant of a request, or 401.
@@ -84,8 +115,9 @@ impl Tokens {
             .to_str()
             .ok()
             .and_then(|v| {
-                v.strip_prefix("Bearer ")
-                    .or_else(|| v.strip_prefix("bearer "))
+                // RFC 9110 §11.1: the scheme is case-insensitive.
+                let (scheme, rest) = v.split_once(' ')?;
+                scheme.eq_ignore_ascii_case("bearer").then_some(rest)
             })
             .map(str::trim)
             .ok_or_else(|| unauthorized("the Authorization header must be `Bearer <token>`"))?;
@@ -153,5 +185,47 @@ mod tests {
             Tokens::default().authenticate(&HeaderMap::new()).unwrap().0,
             ANONYMOUS_TENANT
         );
+    }
+
+    #[test]
+    fn the_scheme_is_case_insensitive_and_the_token_is_not() {
+        let tokens = Tokens::parse("secret-aaaa:radiology", "test").unwrap();
+        for scheme in ["Bearer", "bearer", "BEARER", "bEaReR"] {
+            let mut headers = HeaderMap::new();
+            headers.insert(
+                header::AUTHORIZATION,
+                HeaderValue::from_str(&format!("{scheme} secret-aaaa")).unwrap(),
+            );
+            assert_eq!(tokens.authenticate(&headers).unwrap().0, "radiology");
+        }
+        let mut headers = HeaderMap::new();
+        headers.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_static("Bearer SECRET-AAAA"),
+        );
+        assert!(tokens.authenticate(&headers).is_err());
+    }
+
+    #[test]
+    fn an_ambiguous_or_empty_token_list_stops_the_start_up() {
+        let twice =
+            Tokens::load(None, Some("secret-aaaa:radiology,secret-aaaa:surgery")).unwrap_err();
+        assert!(
+            twice.contains("two tenants")
+                && twice.contains("radiology")
+                && twice.contains("surgery"),
+            "{twice}"
+        );
+        // The same token twice for one tenant is only redundant.
+        assert!(Tokens::load(None, Some("secret-aaaa:radiology\nsecret-aaaa:radiology")).is_ok());
+        for empty in ["", "  ", "# nothing yet"] {
+            let e = Tokens::load(None, Some(empty)).unwrap_err();
+            assert!(e.contains("ROIMESH_TOKENS is set but holds no"), "{e}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("tokens");
+        std::fs::write(&file, "# to be filled\n").unwrap();
+        let e = Tokens::load(Some(&file), None).unwrap_err();
+        assert!(e.contains("holds no"), "{e}");
     }
 }

@@ -23,7 +23,8 @@
 //! ones; a job not in memory is read from the store (and kept) when asked for.
 
 use super::store::{
-    Finish, JobRecord, JobStatus, JobStore, ListQuery, NewJob, Recovery, StoreError,
+    Finish, Idempotency, Inserted, JobRecord, JobStatus, JobStore, ListQuery, NewJob, Recovery,
+    StoreError,
 };
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::{Mutex, RwLock};
@@ -172,6 +173,32 @@ impl<S: JobStore> JobStore for CachedStore<S> {
         self.change(job.id, |s| s.insert(job))
     }
 
+    fn insert_once(
+        &self,
+        job: &NewJob,
+        key: &Idempotency,
+        since: i64,
+    ) -> Result<Inserted, StoreError> {
+        self.change(job.id, |s| s.insert_once(job, key, since))
+    }
+
+    fn find_idempotent(
+        &self,
+        tenant: &str,
+        key: &str,
+        since: i64,
+    ) -> Result<Option<(Uuid, String)>, StoreError> {
+        self.inner.find_idempotent(tenant, key, since)
+    }
+
+    fn expire_idempotency(&self, before: i64) -> Result<usize, StoreError> {
+        self.inner.expire_idempotency(before)
+    }
+
+    fn queued_count(&self, tenant: &str) -> Result<usize, StoreError> {
+        self.inner.queued_count(tenant)
+    }
+
     fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError> {
         if let Some(record) = self.peek(id) {
             return Ok(Some(record));
@@ -227,6 +254,10 @@ impl<S: JobStore> JobStore for CachedStore<S> {
 
     fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError> {
         self.change(id, |s| s.delete_finished(id))
+    }
+
+    fn finished_before(&self, cutoff: i64, limit: usize) -> Result<Vec<Uuid>, StoreError> {
+        self.inner.finished_before(cutoff, limit)
     }
 
     fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {

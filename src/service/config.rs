@@ -8,10 +8,15 @@ use std::time::Duration;
 
 pub const DEFAULT_BIND: &str = "127.0.0.1:8080";
 pub const DEFAULT_QUEUE_CAPACITY: usize = 64;
+pub const DEFAULT_TENANT_QUEUE_SHARE: f64 = 0.5;
 pub const DEFAULT_JOB_TIMEOUT: &str = "10m";
 pub const DEFAULT_REQUEST_TIMEOUT: &str = "2m";
 pub const DEFAULT_MAX_UPLOAD_BYTES: &str = "256MiB";
 pub const DEFAULT_MAX_NODE_BUDGET: usize = 5_000_000;
+pub const DEFAULT_HEADER_READ_TIMEOUT: &str = "10s";
+pub const DEFAULT_IDLE_TIMEOUT: &str = "3m";
+pub const DEFAULT_RETENTION: &str = "7d";
+pub const DEFAULT_MIN_FREE_SPACE: &str = "256MiB";
 
 /// How the service runs. Build it from the command line (it is a `clap::Args`)
 /// or with [`ServiceConfig::new`] and field updates.
@@ -29,22 +34,58 @@ pub struct ServiceConfig {
     /// Queued jobs beyond which submissions get 429 with Retry-After.
     #[arg(long, env = "ROIMESH_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
     pub queue_capacity: usize,
+    /// With several tenants, the share of the queue one tenant may fill
+    /// (at least one job); beyond it its submissions get 429 while the
+    /// others' are still taken.
+    #[arg(long, env = "ROIMESH_TENANT_QUEUE_SHARE", default_value_t = DEFAULT_TENANT_QUEUE_SHARE)]
+    pub tenant_queue_share: f64,
     /// Time limit of one job run (`90s`, `10m`, `250ms` or seconds); the job then fails with code `timeout`.
     #[arg(long, env = "ROIMESH_JOB_TIMEOUT", default_value = DEFAULT_JOB_TIMEOUT, value_parser = parse_duration)]
     pub job_timeout: Duration,
     /// Time limit of one HTTP request other than the event stream.
     #[arg(long, env = "ROIMESH_REQUEST_TIMEOUT", default_value = DEFAULT_REQUEST_TIMEOUT, value_parser = parse_duration)]
     pub request_timeout: Duration,
+    /// Time a request's headers may take to arrive; also how long a
+    /// keep-alive connection may wait idle for its next request.
+    #[arg(long, env = "ROIMESH_HEADER_READ_TIMEOUT", default_value = DEFAULT_HEADER_READ_TIMEOUT, value_parser = parse_duration)]
+    pub header_read_timeout: Duration,
+    /// A connection on which no byte moved either way for this long is
+    /// closed (keep it above --request-timeout: a request being answered
+    /// moves no byte while its handler works).
+    #[arg(long, env = "ROIMESH_IDLE_TIMEOUT", default_value = DEFAULT_IDLE_TIMEOUT, value_parser = parse_duration)]
+    pub idle_timeout: Duration,
+    /// Open connections at most; more wait in the kernel's backlog (default:
+    /// the descriptor limit less 64, at most 4096).
+    #[arg(long, env = "ROIMESH_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Below this much free space in the data directory `/readyz` says not
+    /// ready and the workers wait before starting a job.
+    #[arg(long, env = "ROIMESH_MIN_FREE_SPACE", default_value = DEFAULT_MIN_FREE_SPACE, value_parser = parse_bytes)]
+    pub min_free_space: usize,
+    /// Finished jobs and their files are removed this long after they ended
+    /// (`7d`, `12h`, ...).
+    #[arg(long, env = "ROIMESH_RETENTION", default_value = DEFAULT_RETENTION, value_parser = parse_duration)]
+    pub retention: Duration,
     /// Largest accepted request body (`256MiB`, `10MB`, or bytes); larger ones get 413.
     #[arg(long, env = "ROIMESH_MAX_UPLOAD_BYTES", default_value = DEFAULT_MAX_UPLOAD_BYTES, value_parser = parse_bytes)]
     pub max_upload_bytes: usize,
     /// Largest accepted node budget; larger ones get 422.
     #[arg(long, env = "ROIMESH_MAX_NODE_BUDGET", default_value_t = DEFAULT_MAX_NODE_BUDGET)]
     pub max_node_budget: usize,
+    /// Memory one meshing job may use (`4GiB`, bytes, ...): a submission whose
+    /// node budget and surface would need more (estimated from measured
+    /// bytes per node and per triangle) gets 422. Default: 80% of the
+    /// machine's memory shared among the workers.
+    #[arg(long, env = "ROIMESH_MAX_JOB_MEMORY", value_parser = parse_bytes)]
+    pub max_job_memory: Option<usize>,
     /// File of bearer tokens, one `token:tenant` per line (`#` starts a comment).
     /// With it (or ROIMESH_TOKENS) every /v1 request needs `Authorization: Bearer <token>`.
     #[arg(long, env = "ROIMESH_AUTH_TOKENS_FILE")]
     pub auth_tokens_file: Option<PathBuf>,
+    /// Serve without authentication on an address other machines can reach
+    /// (without it, a non-loopback `--bind` needs tokens: patient data).
+    #[arg(long, env = "ROIMESH_NO_AUTH")]
+    pub no_auth: bool,
     /// Tokens as `token:tenant,token:tenant`, only from the environment
     /// (ROIMESH_TOKENS) so that they never show in a process list.
     #[arg(skip = std::env::var("ROIMESH_TOKENS").ok())]
@@ -59,11 +100,20 @@ impl ServiceConfig {
             data_dir: data_dir.into(),
             workers: None,
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
+            tenant_queue_share: DEFAULT_TENANT_QUEUE_SHARE,
             job_timeout: parse_duration(DEFAULT_JOB_TIMEOUT).expect("valid default"),
             request_timeout: parse_duration(DEFAULT_REQUEST_TIMEOUT).expect("valid default"),
+            header_read_timeout: parse_duration(DEFAULT_HEADER_READ_TIMEOUT)
+                .expect("valid default"),
+            idle_timeout: parse_duration(DEFAULT_IDLE_TIMEOUT).expect("valid default"),
+            max_connections: None,
+            retention: parse_duration(DEFAULT_RETENTION).expect("valid default"),
+            min_free_space: parse_bytes(DEFAULT_MIN_FREE_SPACE).expect("valid default"),
             max_upload_bytes: parse_bytes(DEFAULT_MAX_UPLOAD_BYTES).expect("valid default"),
             max_node_budget: DEFAULT_MAX_NODE_BUDGET,
+            max_job_memory: None,
             auth_tokens_file: None,
+            no_auth: false,
             tokens: None,
         }
     }
@@ -78,9 +128,37 @@ impl ServiceConfig {
             })
             .max(1)
     }
+
+    /// What one connection may cost (see [`super::server`]).
+    pub fn connection_limits(&self) -> super::server::ConnectionLimits {
+        super::server::ConnectionLimits {
+            header_read_timeout: self.header_read_timeout,
+            idle_timeout: self.idle_timeout,
+            max_connections: self
+                .max_connections
+                .unwrap_or_else(super::server::default_max_connections),
+        }
+    }
+
+    /// The memory one job may use: the configured one, else 80% of the
+    /// machine's memory over the workers (8 GiB where it cannot be read).
+    pub fn job_memory_limit(&self) -> usize {
+        self.max_job_memory.unwrap_or_else(|| {
+            let total = physical_memory().unwrap_or(8 << 30);
+            (total as f64 * 0.8 / self.worker_count() as f64) as usize
+        })
+    }
 }
 
-/// `"250ms"`, `"90s"`, `"10m"`, `"1h"` or plain (possibly fractional) seconds.
+/// The machine's memory in bytes (Linux: `MemTotal` of /proc/meminfo).
+fn physical_memory() -> Option<usize> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: usize = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
+
+/// `"250ms"`, `"90s"`, `"10m"`, `"1h"`, `"7d"` or plain (possibly fractional) seconds.
 pub fn parse_duration(text: &str) -> Result<Duration, String> {
     let text = text.trim();
     let split = text
@@ -95,6 +173,7 @@ pub fn parse_duration(text: &str) -> Result<Duration, String> {
         "ms" => value / 1000.0,
         "m" | "min" => value * 60.0,
         "h" => value * 3600.0,
+        "d" => value * 86400.0,
         other => return Err(format!("unknown duration unit `{other}` in `{text}`")),
     };
     if !seconds.is_finite() || seconds <= 0.0 {
@@ -138,10 +217,14 @@ mod tests {
         assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));
         assert_eq!(parse_duration("90s").unwrap(), Duration::from_secs(90));
         assert_eq!(parse_duration("10m").unwrap(), Duration::from_secs(600));
+        assert_eq!(
+            parse_duration("7d").unwrap(),
+            Duration::from_secs(7 * 86400)
+        );
         assert_eq!(parse_duration("1.5").unwrap(), Duration::from_millis(1500));
         assert!(parse_duration("0").is_err());
         assert!(parse_duration("ten").is_err());
-        assert!(parse_duration("5d").is_err());
+        assert!(parse_duration("5w").is_err());
         assert_eq!(parse_bytes("256MiB").unwrap(), 256 << 20);
         assert_eq!(parse_bytes("10MB").unwrap(), 10_000_000);
         assert_eq!(parse_bytes("4096").unwrap(), 4096);

@@ -154,6 +154,50 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
     ApiError::internal(format_args!("a request handler panicked: {message}")).into_response()
 }
 
+impl ApiError {
+    /// An I/O error of the data directory as the client should see it: no
+    /// room is a 507 `storage_full`, a read-only disk a 503
+    /// `storage_read_only` (both with `Retry-After`: nothing was lost, the
+    /// same request can succeed later); anything else an internal error.
+    pub fn storage(what: &str, e: &std::io::Error) -> ApiError {
+        if super::files::is_storage_full(e) {
+            tracing::error!("{what}: {e}");
+            ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "storage_full",
+                "the server's disk is full; nothing was stored, retry later",
+            )
+            .with_retry_after(30)
+        } else if super::files::is_read_only(e) {
+            tracing::error!("{what}: {e}");
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "storage_read_only",
+                "the server's disk is read-only; nothing was stored, retry later",
+            )
+            .with_retry_after(30)
+        } else {
+            ApiError::internal(format_args!("{what}: {e}"))
+        }
+    }
+}
+
+impl ApiError {
+    /// A store error as the client sees it: a full disk under the database
+    /// is a 507 `storage_full` like a full data directory.
+    pub fn from_store(e: super::store::StoreError) -> ApiError {
+        if let super::store::StoreError::Sqlite(rusqlite::Error::SqliteFailure(failure, _)) = &e {
+            if failure.code == rusqlite::ErrorCode::DiskFull {
+                return ApiError::storage(
+                    "the job database cannot grow",
+                    &std::io::Error::from_raw_os_error(libc::ENOSPC),
+                );
+            }
+        }
+        ApiError::internal(e)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -80,6 +80,10 @@ impl InputError {
 pub struct JobResult {
     pub mesh: VolumeMesh,
     pub report: serde_json::Value,
+    /// The run ended but its result must not be called a success (a repair
+    /// that left invalid cells): the job fails with this error, and its
+    /// report is kept for the client to see why.
+    pub failure: Option<InputError>,
 }
 
 /// The domain operations a job uses. Implementations are called from
@@ -93,13 +97,14 @@ pub trait JobExecutor: Send + Sync + 'static {
     fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError>;
     /// Parses a volume mesh file and checks its topology.
     fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError>;
-    /// Writes a volume mesh.
+    /// Writes a volume mesh (the I/O error kept whole: a full disk is told
+    /// apart from a broken writer).
     fn write_volume(
         &self,
         mesh: &VolumeMesh,
         format: MeshFormat,
         out: &mut dyn Write,
-    ) -> Result<(), String>;
+    ) -> std::io::Result<()>;
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
     fn repair(
         &self,
@@ -142,8 +147,8 @@ impl JobExecutor for PipelineExecutor {
         mesh: &VolumeMesh,
         format: MeshFormat,
         mut out: &mut dyn Write,
-    ) -> Result<(), String> {
-        crate::io::write_volume(mesh, format.into(), &mut out).map_err(|e| e.to_string())
+    ) -> std::io::Result<()> {
+        crate::io::write_volume(mesh, format.into(), &mut out)
     }
 
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {
@@ -151,6 +156,7 @@ impl JobExecutor for PipelineExecutor {
         Ok(JobResult {
             report: report_json(&outcome.report)?,
             mesh: outcome.mesh,
+            failure: None,
         })
     }
 
@@ -162,6 +168,8 @@ impl JobExecutor for PipelineExecutor {
         let outcome = crate::pipeline::repair::run_repair(request, progress)?;
         Ok(JobResult {
             report: report_json(&outcome.report)?,
+            failure: crate::pipeline::repair::unrepaired(&outcome.report)
+                .map(|message| InputError::new("unrepaired_cells", message)),
             mesh: outcome.mesh,
         })
     }

@@ -27,6 +27,10 @@ impl DataDir {
         })
     }
 
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
     pub fn database(&self) -> PathBuf {
         self.root.join("jobs.db")
     }
@@ -106,6 +110,56 @@ pub fn sync_dir(dir: &Path) -> io::Result<()> {
         Ok(d) => d.sync_all().or(Ok(())),
         Err(_) => Ok(()),
     }
+}
+
+/// Whether an I/O error means the disk (or the process' file-size limit)
+/// has no room: the data is fine, the write can succeed later.
+pub fn is_storage_full(e: &io::Error) -> bool {
+    matches!(
+        e.raw_os_error(),
+        Some(libc::ENOSPC) | Some(libc::EDQUOT) | Some(libc::EFBIG)
+    ) || e.kind() == io::ErrorKind::StorageFull
+}
+
+/// Whether an I/O error means the data directory is read-only.
+pub fn is_read_only(e: &io::Error) -> bool {
+    e.raw_os_error() == Some(libc::EROFS)
+}
+
+/// Free bytes on the filesystem holding `dir` (for the unprivileged user).
+pub fn free_space(dir: &Path) -> io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let path = std::ffi::CString::new(dir.as_os_str().as_bytes())
+        .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e))?;
+    // SAFETY: statvfs writes only the struct it is given; the path is a valid C string.
+    let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(path.as_ptr(), &mut stats) } != 0 {
+        return Err(io::Error::last_os_error());
+    }
+    Ok(stats.f_bavail as u64 * stats.f_frsize as u64)
+}
+
+/// Whether the data directory can take work: writable (a probe file is
+/// written, synced and removed) and with at least `min_free` bytes free.
+pub fn storage_ready(dir: &Path, min_free: u64) -> Result<(), String> {
+    let free = free_space(dir)
+        .map_err(|e| format!("cannot read the free space of {}: {e}", dir.display()))?;
+    if free < min_free {
+        return Err(format!(
+            "the data directory {} has {} MB free, below --min-free-space ({} MB)",
+            dir.display(),
+            free / 1_000_000,
+            min_free / 1_000_000
+        ));
+    }
+    let probe = dir.join(format!(".probe.{}", Uuid::new_v4().simple()));
+    let written = (|| {
+        let mut file = File::create(&probe)?;
+        file.write_all(b"probe")?;
+        file.sync_all()
+    })();
+    let _ = fs::remove_file(&probe);
+    written.map_err(|e| format!("the data directory {} is not writable: {e}", dir.display()))
 }
 
 #[cfg(test)]

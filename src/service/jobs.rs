@@ -307,6 +307,20 @@ fn unknown_field(name: &str, known: &str) -> ApiError {
     )
 }
 
+/// A form field that may appear once, seen a second time: a 422 rather than
+/// the last value winning (a client sending `node_budget` twice has a bug
+/// that must not pick its budget by accident).
+fn once(seen: &mut Vec<String>, name: &str) -> Result<(), ApiError> {
+    if seen.iter().any(|n| n == name) {
+        return Err(ApiError::unprocessable(
+            "repeated_field",
+            format!("the field `{name}` is given more than once; send it once"),
+        ));
+    }
+    seen.push(name.to_string());
+    Ok(())
+}
+
 fn missing(field: &str) -> ApiError {
     ApiError::unprocessable("missing_field", format!("the field `{field}` is required"))
 }
@@ -323,6 +337,7 @@ pub async fn mesh_from_multipart(
     let mut rois = Vec::new();
     let mut budget: Option<String> = None;
     let mut options = MeshOptions::default();
+    let mut seen = Vec::new();
     while let Some(field) = multipart
         .next_field()
         .await
@@ -330,6 +345,9 @@ pub async fn mesh_from_multipart(
     {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
+        if name != "roi" && name != "rois" {
+            once(&mut seen, &name)?;
+        }
         match name.as_str() {
             "surface" => {
                 let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
@@ -458,6 +476,7 @@ pub async fn repair_from_multipart(
     let mut mesh: Option<(Bytes, Option<String>)> = None;
     let mut mesh_format = None;
     let mut options = RepairOptions::default();
+    let mut seen = Vec::new();
     while let Some(field) = multipart
         .next_field()
         .await
@@ -465,6 +484,7 @@ pub async fn repair_from_multipart(
     {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
+        once(&mut seen, &name)?;
         match name.as_str() {
             "mesh" => {
                 mesh = Some((
@@ -530,6 +550,80 @@ pub fn repair_from_json(body: &[u8]) -> Result<RepairSubmission, ApiError> {
         format,
         options,
     })
+}
+
+// ---------------------------------------------------------------- idempotency
+
+/// SHA-256 of what a submission asks for (not of its bytes on the wire: a
+/// retried multipart body has a new boundary), as hex.
+fn digest(parts: impl FnOnce(&mut dyn FnMut(&[u8]))) -> String {
+    use sha2::{Digest, Sha256};
+    let mut hasher = Sha256::new();
+    parts(&mut |bytes: &[u8]| {
+        // Length-prefixed, so no two different part lists hash alike.
+        hasher.update((bytes.len() as u64).to_le_bytes());
+        hasher.update(bytes);
+    });
+    hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+impl MeshSubmission {
+    pub fn fingerprint(&self) -> String {
+        digest(|add| {
+            add(b"mesh");
+            add(self.surface.format.as_bytes());
+            add(&self.surface.bytes);
+            for roi in &self.rois {
+                match roi {
+                    RawRoi::File(file) => {
+                        add(b"file");
+                        add(file.format.as_bytes());
+                        add(&file.bytes);
+                    }
+                    RawRoi::Shape(shape) => {
+                        add(b"shape");
+                        add(serde_json::to_string(shape).unwrap_or_default().as_bytes());
+                    }
+                }
+            }
+            add(&(self.node_budget as u64).to_le_bytes());
+            add(serde_json::to_string(&self.options)
+                .unwrap_or_default()
+                .as_bytes());
+        })
+    }
+}
+
+impl RepairSubmission {
+    pub fn fingerprint(&self) -> String {
+        digest(|add| {
+            add(b"repair");
+            add(self.mesh.format.as_bytes());
+            add(&self.mesh.bytes);
+            add(serde_json::to_string(&self.options)
+                .unwrap_or_default()
+                .as_bytes());
+        })
+    }
+}
+
+/// The `Idempotency-Key` header, if given: 1 to 255 visible ASCII characters.
+pub fn idempotency_key(headers: &axum::http::HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(value) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let text = value.to_str().ok().map(str::trim).unwrap_or("");
+    if text.is_empty() || text.len() > 255 || !text.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(ApiError::bad_request(
+            "invalid_idempotency_key",
+            "`Idempotency-Key` must be 1 to 255 visible ASCII characters (a UUID, say)",
+        ));
+    }
+    Ok(Some(text.to_string()))
 }
 
 // ---------------------------------------------------------------- fast checks
@@ -672,6 +766,47 @@ pub fn check_mesh(
         rois.push(spec);
     }
     Ok((surface, rois))
+}
+
+/// Peak memory of a meshing run per node of its budget, measured on the
+/// cortex (`roimesh mesh` prints its peak: 102 MB at 94k nodes, 347 MB at
+/// 384k, 823 MB at 984k, fitting on), with a margin of a fifth.
+pub const BYTES_PER_NODE: usize = 1024;
+/// ... per input triangle (the cortex subdivided to 403k triangles takes
+/// 80 MB more than the original at the same budget: the validation's maps
+/// and the BVH), with the same margin.
+pub const BYTES_PER_TRIANGLE: usize = 256;
+/// ... and the process' share that does not grow with the job.
+pub const BYTES_PER_JOB: usize = 32 << 20;
+
+/// The memory a meshing run of this size is estimated to need (bytes).
+pub fn estimated_job_memory(node_budget: usize, triangles: usize) -> usize {
+    node_budget
+        .saturating_mul(BYTES_PER_NODE)
+        .saturating_add(triangles.saturating_mul(BYTES_PER_TRIANGLE))
+        .saturating_add(BYTES_PER_JOB)
+}
+
+/// Refuses a run whose estimated memory exceeds the server's per-job limit,
+/// naming the largest budget that fits.
+pub fn check_memory(node_budget: usize, triangles: usize, limit: usize) -> Result<(), ApiError> {
+    let need = estimated_job_memory(node_budget, triangles);
+    if need <= limit {
+        return Ok(());
+    }
+    let fits = limit
+        .saturating_sub(estimated_job_memory(0, triangles))
+        .checked_div(BYTES_PER_NODE)
+        .unwrap_or(0);
+    let mb = |b: usize| b as f64 / 1e6;
+    Err(ApiError::unprocessable(
+        "exceeds_memory_limit",
+        format!(
+            "a node budget of {node_budget} with {triangles} surface triangles needs about {:.0} MB, more than the {:.0} MB a job may use here (--max-job-memory); the largest budget that fits is {fits}",
+            mb(need),
+            mb(limit)
+        ),
+    ))
 }
 
 /// The checks done before a repair job is acknowledged.

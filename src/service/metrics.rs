@@ -50,6 +50,14 @@ struct Inner {
     jobs: BTreeMap<(String, String), Histogram>,
     /// HTTP status code → answers.
     http: BTreeMap<u16, u64>,
+    /// (method, route template) → request durations.
+    http_durations: BTreeMap<(String, String), Histogram>,
+    /// Job kind → accepted submissions.
+    submitted: BTreeMap<String, u64>,
+    /// Error code → refused submissions.
+    rejected: BTreeMap<String, u64>,
+    /// (job kind, final state) → finished jobs.
+    finished: BTreeMap<(String, String), u64>,
 }
 
 /// The in-process metrics; the job counts come from the store at scrape time.
@@ -65,6 +73,19 @@ pub struct Snapshot {
     pub queue_capacity: usize,
     pub running: usize,
     pub workers: usize,
+    /// (resident, peak resident) bytes of this process, where known.
+    pub resident_memory: Option<(u64, u64)>,
+}
+
+/// This process' resident and peak resident memory (Linux `VmRSS`, `VmHWM`).
+pub fn resident_memory() -> Option<(u64, u64)> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(name))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib * 1024)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
 }
 
 fn escape(label: &str) -> String {
@@ -87,12 +108,33 @@ impl Metrics {
             .observe(elapsed.as_secs_f64());
     }
 
-    pub fn observe_job(&self, kind: &str, status: &str, elapsed: Duration) {
-        self.lock()
+    pub fn observe_job(&self, kind: &str, state: &str, elapsed: Duration) {
+        let mut inner = self.lock();
+        inner
             .jobs
-            .entry((kind.to_string(), status.to_string()))
+            .entry((kind.to_string(), state.to_string()))
             .or_default()
             .observe(elapsed.as_secs_f64());
+        *inner
+            .finished
+            .entry((kind.to_string(), state.to_string()))
+            .or_default() += 1;
+    }
+
+    pub fn observe_http(&self, method: &str, route: &str, elapsed: Duration) {
+        self.lock()
+            .http_durations
+            .entry((method.to_string(), route.to_string()))
+            .or_default()
+            .observe(elapsed.as_secs_f64());
+    }
+
+    pub fn count_submitted(&self, kind: &str) {
+        *self.lock().submitted.entry(kind.to_string()).or_default() += 1;
+    }
+
+    pub fn count_rejected(&self, code: &str) {
+        *self.lock().rejected.entry(code.to_string()).or_default() += 1;
     }
 
     pub fn count_http(&self, status: u16) {
@@ -127,16 +169,55 @@ impl Metrics {
             );
         }
         out.push_str("# HELP roimesh_job_duration_seconds Run time of finished jobs.\n# TYPE roimesh_job_duration_seconds histogram\n");
-        for ((kind, status), h) in &inner.jobs {
+        for ((kind, state), h) in &inner.jobs {
             h.render(
                 &mut out,
                 "roimesh_job_duration_seconds",
-                &format!("kind=\"{}\",status=\"{}\"", escape(kind), escape(status)),
+                &format!("kind=\"{}\",state=\"{}\"", escape(kind), escape(state)),
+            );
+        }
+        out.push_str("# HELP roimesh_jobs_submitted_total Submissions accepted (202).\n# TYPE roimesh_jobs_submitted_total counter\n");
+        for (kind, n) in &inner.submitted {
+            let _ = writeln!(
+                out,
+                "roimesh_jobs_submitted_total{{kind=\"{}\"}} {n}",
+                escape(kind)
+            );
+        }
+        out.push_str("# HELP roimesh_jobs_rejected_total Submissions refused, by error code.\n# TYPE roimesh_jobs_rejected_total counter\n");
+        for (reason, n) in &inner.rejected {
+            let _ = writeln!(
+                out,
+                "roimesh_jobs_rejected_total{{reason=\"{}\"}} {n}",
+                escape(reason)
+            );
+        }
+        out.push_str("# HELP roimesh_jobs_finished_total Jobs that ended, by final state.\n# TYPE roimesh_jobs_finished_total counter\n");
+        for ((kind, state), n) in &inner.finished {
+            let _ = writeln!(
+                out,
+                "roimesh_jobs_finished_total{{kind=\"{}\",state=\"{}\"}} {n}",
+                escape(kind),
+                escape(state)
+            );
+        }
+        out.push_str("# HELP roimesh_http_request_duration_seconds Time to answer a request (to its headers), by route.\n# TYPE roimesh_http_request_duration_seconds histogram\n");
+        for ((method, route), h) in &inner.http_durations {
+            h.render(
+                &mut out,
+                "roimesh_http_request_duration_seconds",
+                &format!("method=\"{}\",route=\"{}\"", escape(method), escape(route)),
             );
         }
         out.push_str("# HELP roimesh_http_responses_total HTTP responses by status code.\n# TYPE roimesh_http_responses_total counter\n");
         for (status, n) in &inner.http {
             let _ = writeln!(out, "roimesh_http_responses_total{{code=\"{status}\"}} {n}");
+        }
+        if let Some((resident, peak)) = snapshot.resident_memory {
+            out.push_str("# HELP process_resident_memory_bytes Resident memory of the server.\n# TYPE process_resident_memory_bytes gauge\n");
+            let _ = writeln!(out, "process_resident_memory_bytes {resident}");
+            out.push_str("# HELP roimesh_process_peak_resident_memory_bytes The largest resident memory since start.\n# TYPE roimesh_process_peak_resident_memory_bytes gauge\n");
+            let _ = writeln!(out, "roimesh_process_peak_resident_memory_bytes {peak}");
         }
         out
     }
@@ -157,6 +238,7 @@ mod tests {
             queue_capacity: 8,
             running: 1,
             workers: 2,
+            resident_memory: Some((10 << 20, 12 << 20)),
         });
         assert!(text.contains("roimesh_jobs{state=\"queued\"} 3\n"));
         assert!(text.contains("roimesh_queue_depth 3\n"));
@@ -171,5 +253,44 @@ mod tests {
         ));
         assert!(text
             .contains("roimesh_stage_duration_seconds_count{kind=\"mesh\",stage=\"octree\"} 2\n"));
+        assert!(text.contains("process_resident_memory_bytes 10485760\n"));
+    }
+
+    #[test]
+    fn job_series_share_the_state_label_and_counters_end_in_total() {
+        let metrics = Metrics::default();
+        metrics.count_submitted("mesh");
+        metrics.count_submitted("mesh");
+        metrics.count_rejected("invalid_surface");
+        metrics.observe_job("mesh", "succeeded", Duration::from_secs(2));
+        metrics.observe_http("GET", "/v1/jobs/{id}", Duration::from_millis(3));
+        let text = metrics.render(&Snapshot {
+            jobs_by_status: vec![(JobStatus::Succeeded, 1)],
+            queue_depth: 0,
+            queue_capacity: 8,
+            running: 0,
+            workers: 1,
+            resident_memory: None,
+        });
+        assert!(text.contains("roimesh_jobs_submitted_total{kind=\"mesh\"} 2\n"));
+        assert!(text.contains("roimesh_jobs_rejected_total{reason=\"invalid_surface\"} 1\n"));
+        assert!(text.contains("roimesh_jobs_finished_total{kind=\"mesh\",state=\"succeeded\"} 1\n"));
+        assert!(text
+            .contains("roimesh_job_duration_seconds_count{kind=\"mesh\",state=\"succeeded\"} 1\n"));
+        assert!(text.contains(
+            "roimesh_http_request_duration_seconds_bucket{method=\"GET\",route=\"/v1/jobs/{id}\",le=\"0.005\"} 1\n"
+        ));
+        // No series labels a job's state `status`.
+        assert!(!text.contains("status=\""), "{text}");
+        // Every counter's name ends in _total.
+        for line in text
+            .lines()
+            .filter(|l| l.starts_with("# TYPE") && l.ends_with("counter"))
+        {
+            assert!(
+                line.split(' ').nth(2).unwrap().ends_with("_total"),
+                "{line}"
+            );
+        }
     }
 }

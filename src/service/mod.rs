@@ -21,7 +21,9 @@ pub mod executor;
 pub mod files;
 pub mod jobs;
 pub mod metrics;
+pub mod retention;
 pub mod routes;
+pub mod server;
 pub mod store;
 pub mod worker;
 
@@ -31,7 +33,7 @@ pub use executor::{JobExecutor, PipelineExecutor};
 pub use store::{JobStore, SqliteStore};
 
 use axum::extract::DefaultBodyLimit;
-use axum::http::StatusCode;
+use axum::http::{header, HeaderValue, StatusCode};
 use axum::Router;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -40,6 +42,7 @@ use tokio::task::JoinHandle;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::compression::CompressionLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::set_header::SetResponseHeaderLayer;
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 use worker::Shared;
@@ -103,6 +106,12 @@ pub async fn build_app_with(
 ) -> Result<(Router, ServiceHandle), ServiceError> {
     let tokens = auth::Tokens::load(config.auth_tokens_file.as_deref(), config.tokens.as_deref())
         .map_err(ServiceError::Auth)?;
+    if !tokens.enabled() && !config.bind.ip().is_loopback() && !config.no_auth {
+        return Err(ServiceError::Auth(format!(
+            "{} can be reached from other machines and no tokens are configured: set ROIMESH_TOKENS or --auth-tokens-file, or pass --no-auth (ROIMESH_NO_AUTH=true) to serve every client as one tenant",
+            config.bind
+        )));
+    }
     let data_dir = config.data_dir.clone();
     let (data, store, queued) = worker::blocking(move || -> Result<_, ServiceError> {
         let data = files::DataDir::create(&data_dir).map_err(|source| ServiceError::DataDir {
@@ -160,9 +169,13 @@ pub async fn build_app_with(
         .start_handler(|_| worker::lower_thread_priority())
         .build_global();
     let (stop, stop_rx) = watch::channel(false);
-    let workers = (0..config.worker_count())
+    let mut workers: Vec<_> = (0..config.worker_count())
         .map(|_| tokio::spawn(worker::worker_loop(shared.clone(), stop_rx.clone())))
         .collect();
+    workers.push(tokio::spawn(retention::retention_loop(
+        shared.clone(),
+        stop_rx.clone(),
+    )));
     let router = router(shared.clone());
     Ok((
         router,
@@ -193,10 +206,16 @@ pub fn router(shared: Arc<Shared>) -> Router {
             ops = ops.route(route.path, handler);
         }
     }
-    let api = api.route_layer(axum::middleware::from_fn_with_state(
-        shared.clone(),
-        routes::authenticate,
-    ));
+    // Jobs, reports and meshes describe patients: no cache may keep them.
+    let api = api
+        .route_layer(axum::middleware::from_fn_with_state(
+            shared.clone(),
+            routes::authenticate,
+        ))
+        .layer(SetResponseHeaderLayer::overriding(
+            header::CACHE_CONTROL,
+            HeaderValue::from_static("no-store"),
+        ));
     api.merge(ops)
         .fallback(routes::not_found)
         .method_not_allowed_fallback(routes::method_not_allowed)
@@ -228,8 +247,8 @@ pub async fn serve(
         shutdown.await;
         shared.begin_shutdown();
     };
-    let served = axum::serve(listener, router)
-        .with_graceful_shutdown(signal)
+    let limits = handle.shared.config.connection_limits();
+    let served = server::serve_connections(listener, router, limits, signal)
         .await
         .map_err(ServiceError::Serve);
     handle.shutdown().await;
@@ -238,6 +257,13 @@ pub async fn serve(
 
 /// `roimesh serve`: binds, prints the address, serves until Ctrl-C or SIGTERM.
 pub async fn run(config: ServiceConfig) -> Result<(), ServiceError> {
+    // A write past the file-size limit must fail with EFBIG (and be reported
+    // as a full disk) rather than kill the server with SIGXFSZ.
+    // SAFETY: setting a signal's disposition to "ignore" has no handler to race.
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let addr = config.bind;
     let (router, handle) = build_app(config).await?;
     let listener = tokio::net::TcpListener::bind(addr)

@@ -7,7 +7,9 @@ use super::executor::{JobExecutor, MeshFormat};
 use super::files::DataDir;
 use super::jobs::{self, job_view, now_ms, JobSpec};
 use super::metrics::Snapshot;
-use super::store::{JobRecord, JobStatus, ListQuery, NewJob};
+use super::store::{
+    Idempotency, Inserted, JobRecord, JobStatus, ListQuery, NewJob, IDEMPOTENCY_WINDOW_MS,
+};
 use super::worker::{blocking, CancelReason, EventKind, JobEvent, Shared};
 use axum::body::{Body, Bytes};
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
@@ -23,8 +25,8 @@ use serde_json::{json, Value};
 use std::convert::Infallible;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::io::AsyncReadExt;
 use tokio::sync::broadcast;
+use tower::ServiceExt;
 use uuid::Uuid;
 
 pub type AppState = Arc<Shared>;
@@ -53,12 +55,14 @@ pub fn route_table() -> Vec<Route> {
         r(Method::POST, "/v1/repair-jobs", post(submit_repair)),
         r(Method::GET, "/v1/jobs/{id}", get(get_job)),
         r(Method::DELETE, "/v1/jobs/{id}", delete(delete_job)),
+        r(Method::POST, "/v1/jobs/{id}/cancel", post(cancel_job)),
         Route {
             streaming: true,
             ..r(Method::GET, "/v1/jobs/{id}/events", get(job_events))
         },
         r(Method::GET, "/v1/jobs/{id}/mesh", get(download_mesh)),
         r(Method::GET, "/v1/jobs/{id}/report", get(download_report)),
+        r(Method::GET, "/v1/openapi.yaml", get(openapi)),
         r(Method::GET, "/healthz", get(healthz)),
         r(Method::GET, "/readyz", get(readyz)),
         r(Method::GET, "/metrics", get(metrics)),
@@ -122,8 +126,19 @@ pub async fn count_responses(
     request: Request,
     next: Next,
 ) -> Response {
+    let started = std::time::Instant::now();
+    let method = request.method().clone();
+    // The route's template, not the path: one series per endpoint, whatever the ids.
+    let route = request
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or("unmatched", |p| p.as_str())
+        .to_string();
     let response = next.run(request).await;
     state.metrics.count_http(response.status().as_u16());
+    state
+        .metrics
+        .observe_http(method.as_str(), &route, started.elapsed());
     response
 }
 
@@ -264,7 +279,25 @@ async fn accept(
     tenant: &Tenant,
     id: Uuid,
     spec: JobSpec,
+    idempotency: Option<Idempotency>,
 ) -> Result<Response, ApiError> {
+    let _admission = state.admission.lock().await;
+    if let Some(limit) = state.tenant_queue_limit() {
+        let store = state.store.clone();
+        let name = tenant.0.clone();
+        let queued = run_blocking(move || store.queued_count(&name))
+            .await?
+            .map_err(ApiError::internal)?;
+        if queued >= limit {
+            discard_inputs(state, id).await;
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "tenant_queue_full",
+                format!("this tenant has {queued} jobs queued, its share of the queue (--tenant-queue-share); retry later"),
+            )
+            .with_retry_after(5));
+        }
+    }
     if !state.try_reserve() {
         discard_inputs(state, id).await;
         return Err(queue_full());
@@ -293,13 +326,29 @@ async fn accept(
         created_at: record.created_at,
     };
     let store = state.store.clone();
-    let inserted = run_blocking(move || store.insert(&new))
-        .await
-        .and_then(|r| r.map_err(ApiError::internal));
-    if let Err(e) = inserted {
-        state.release_slot();
-        discard_inputs(state, id).await;
-        return Err(e);
+    let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
+    let inserted = run_blocking(move || match &idempotency {
+        Some(key) => store.insert_once(&new, key, since),
+        None => store.insert(&new).map(|()| Inserted::New),
+    })
+    .await
+    .and_then(|r| r.map_err(ApiError::from_store));
+    match inserted {
+        Ok(Inserted::New) => {}
+        Ok(Inserted::Existing {
+            id: original,
+            same_request,
+        }) => {
+            // A concurrent request with the same key won the race.
+            state.release_slot();
+            discard_inputs(state, id).await;
+            return replay(state, tenant, original, same_request).await;
+        }
+        Err(e) => {
+            state.release_slot();
+            discard_inputs(state, id).await;
+            return Err(e);
+        }
     }
     state.wake_worker();
     tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
@@ -309,15 +358,90 @@ async fn accept(
     Ok(response)
 }
 
+/// The answer to a retried submission: the job its key named (200, with
+/// its `Location`), or a 422 when the same key came with another request.
+async fn replay(
+    state: &AppState,
+    tenant: &Tenant,
+    id: Uuid,
+    same_request: bool,
+) -> Result<Response, ApiError> {
+    if !same_request {
+        return Err(ApiError::unprocessable(
+            "idempotency_key_reused",
+            format!("this `Idempotency-Key` was used for job {id} with a different request; use a new key for a new job"),
+        ));
+    }
+    let record = load_job(state, tenant, id).await?;
+    let location = HeaderValue::from_str(&format!("/v1/jobs/{id}")).map_err(ApiError::internal)?;
+    let mut response = (StatusCode::OK, Json(view(state, &record))).into_response();
+    response.headers_mut().insert(header::LOCATION, location);
+    response
+        .headers_mut()
+        .insert("idempotent-replayed", HeaderValue::from_static("true"));
+    Ok(response)
+}
+
+/// The key of a submission and the job it already names, if any. A keyed
+/// retry is answered even when the queue is full: it adds no job.
+async fn known_key(
+    state: &AppState,
+    tenant: &Tenant,
+    headers: &HeaderMap,
+) -> Result<(Option<String>, Option<(Uuid, String)>), ApiError> {
+    let Some(key) = jobs::idempotency_key(headers)? else {
+        return Ok((None, None));
+    };
+    let store = state.store.clone();
+    let (tenant, lookup) = (tenant.0.clone(), key.clone());
+    let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
+    let known = run_blocking(move || store.find_idempotent(&tenant, &lookup, since))
+        .await?
+        .map_err(ApiError::internal)?;
+    Ok((Some(key), known))
+}
+
 // ---------------------------------------------------------------- submissions
+
+/// Counts a submission's outcome: accepted by kind, refused by its code.
+fn count_submission(
+    state: &AppState,
+    kind: &str,
+    outcome: Result<Response, ApiError>,
+) -> Result<Response, ApiError> {
+    match &outcome {
+        Ok(_) => state.metrics.count_submitted(kind),
+        Err(e) => state.metrics.count_rejected(&e.code),
+    }
+    outcome
+}
 
 async fn submit_mesh(
     State(state): State<AppState>,
     Extension(tenant): Extension<Tenant>,
     request: Request,
 ) -> Result<Response, ApiError> {
+    let outcome = submit_mesh_inner(state.clone(), tenant, request).await;
+    count_submission(&state, "mesh", outcome)
+}
+
+async fn submit_repair(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let outcome = submit_repair_inner(state.clone(), tenant, request).await;
+    count_submission(&state, "repair", outcome)
+}
+
+async fn submit_mesh_inner(
+    state: AppState,
+    tenant: Tenant,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let (key, known) = known_key(&state, &tenant, request.headers()).await?;
     // Refuse early when full; the slot itself is taken at commit time.
-    if state.queue_full() {
+    if known.is_none() && state.queue_full() {
         return Err(queue_full());
     }
     let max_budget = state.config.max_node_budget;
@@ -327,22 +451,39 @@ async fn submit_mesh(
         }
         Body2::Json(bytes) => jobs::mesh_from_json(&bytes, max_budget)?,
     };
+    let idempotency = key.map(|key| Idempotency {
+        key,
+        fingerprint: submission.fingerprint(),
+    });
+    if let (Some((id, fingerprint)), Some(key)) = (&known, &idempotency) {
+        return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
+    }
+    let memory_limit = state.config.job_memory_limit();
     check_and_accept(
         state,
         &tenant,
         submission,
-        |executor, submission| jobs::check_mesh(executor, submission).map(drop),
+        move |executor, submission| {
+            let (surface, _) = jobs::check_mesh(executor, submission)?;
+            jobs::check_memory(
+                submission.node_budget,
+                surface.surface().triangles.len(),
+                memory_limit,
+            )
+        },
         jobs::persist_mesh,
+        idempotency,
     )
     .await
 }
 
-async fn submit_repair(
-    State(state): State<AppState>,
-    Extension(tenant): Extension<Tenant>,
+async fn submit_repair_inner(
+    state: AppState,
+    tenant: Tenant,
     request: Request,
 ) -> Result<Response, ApiError> {
-    if state.queue_full() {
+    let (key, known) = known_key(&state, &tenant, request.headers()).await?;
+    if known.is_none() && state.queue_full() {
         return Err(queue_full());
     }
     let submission = match read_submission(&state, request).await? {
@@ -351,12 +492,20 @@ async fn submit_repair(
         }
         Body2::Json(bytes) => jobs::repair_from_json(&bytes)?,
     };
+    let idempotency = key.map(|key| Idempotency {
+        key,
+        fingerprint: submission.fingerprint(),
+    });
+    if let (Some((id, fingerprint)), Some(key)) = (&known, &idempotency) {
+        return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
+    }
     check_and_accept(
         state,
         &tenant,
         submission,
         |executor, submission| jobs::check_repair(executor, submission).map(drop),
         jobs::persist_repair,
+        idempotency,
     )
     .await
 }
@@ -368,8 +517,9 @@ async fn check_and_accept<S: Send + 'static>(
     state: AppState,
     tenant: &Tenant,
     submission: S,
-    check: fn(&dyn JobExecutor, &S) -> Result<(), ApiError>,
+    check: impl FnOnce(&dyn JobExecutor, &S) -> Result<(), ApiError> + Send + 'static,
     persist: fn(&DataDir, Uuid, &S) -> std::io::Result<JobSpec>,
+    idempotency: Option<Idempotency>,
 ) -> Result<Response, ApiError> {
     let _permit = state
         .check_permits
@@ -382,11 +532,11 @@ async fn check_and_accept<S: Send + 'static>(
         check(task_state.executor.as_ref(), &submission)?;
         persist(&task_state.data, id, &submission).map_err(|e| {
             let _ = task_state.data.remove_job(id);
-            ApiError::internal(format_args!("cannot persist the inputs of job {id}: {e}"))
+            ApiError::storage(&format!("cannot persist the inputs of job {id}"), &e)
         })
     })
     .await??;
-    accept(&state, tenant, id, spec).await
+    accept(&state, tenant, id, spec, idempotency).await
 }
 
 // ---------------------------------------------------------------- reading jobs
@@ -488,6 +638,9 @@ async fn wait_for_end(mut rx: broadcast::Receiver<JobEvent>, id: Uuid, within: D
     tokio::time::timeout(within, wait).await.unwrap_or(false)
 }
 
+/// `DELETE /v1/jobs/{id}`: removes a finished job and its files (204). A job
+/// still queued or running is a 409: deleting is not cancelling, so that a
+/// retried DELETE can never remove what a first one only meant to stop.
 async fn delete_job(
     State(state): State<AppState>,
     Extension(tenant): Extension<Tenant>,
@@ -495,20 +648,56 @@ async fn delete_job(
 ) -> Result<Response, ApiError> {
     let id = parse_id(&id)?;
     let record = load_job(&state, &tenant, id).await?;
-    if record.status.is_terminal() {
-        let store = state.store.clone();
-        let deleted = run_blocking(move || store.delete_finished(id))
-            .await?
-            .map_err(ApiError::internal)?;
-        if !deleted {
-            return Err(ApiError::not_found("job"));
+    if !record.status.is_terminal() {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "job_not_finished",
+            format!(
+                "job {id} is {}; cancel it first (POST /v1/jobs/{id}/cancel), then delete it",
+                record.status.as_str()
+            ),
+        ));
+    }
+    let store = state.store.clone();
+    let deleted = run_blocking(move || store.delete_finished(id))
+        .await?
+        .map_err(ApiError::internal)?;
+    if !deleted {
+        return Err(ApiError::not_found("job"));
+    }
+    let data = state.data.clone();
+    run_blocking(move || data.remove_job(id))
+        .await?
+        .map_err(ApiError::internal)?;
+    tracing::info!(job = %id, "job deleted");
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// `POST /v1/jobs/{id}/cancel`: stops a queued or running job. Idempotent: a
+/// job already cancelled answers 200 with its state again; one that
+/// succeeded or failed is a 409 (there is nothing left to stop).
+async fn cancel_job(
+    State(state): State<AppState>,
+    Extension(tenant): Extension<Tenant>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let record = load_job(&state, &tenant, id).await?;
+    match record.status {
+        JobStatus::Cancelled => {
+            return Ok((StatusCode::OK, Json(view(&state, &record))).into_response())
         }
-        let data = state.data.clone();
-        run_blocking(move || data.remove_job(id))
-            .await?
-            .map_err(ApiError::internal)?;
-        tracing::info!(job = %id, "job deleted");
-        return Ok(StatusCode::NO_CONTENT.into_response());
+        JobStatus::Succeeded | JobStatus::Failed => {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "job_finished",
+                format!(
+                    "job {id} already {}; there is nothing to cancel",
+                    record.status.as_str()
+                ),
+            ))
+        }
+        JobStatus::Queued | JobStatus::Running => {}
     }
     let rx = state.events.subscribe();
     if record.status == JobStatus::Queued {
@@ -702,36 +891,47 @@ fn not_succeeded(record: &JobRecord, what: &str) -> ApiError {
 }
 
 /// Streams a result file in chunks.
+/// A result file as the answer to `request`'s headers: tower-http's file
+/// service gives `Range` (206, 416), `ETag` / `If-None-Match` (304) and
+/// `Last-Modified`; the media type and file name are ours.
 async fn file_response(
     path: std::path::PathBuf,
     content_type: &'static str,
     filename: Option<String>,
+    request_headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
-    let file = tokio::fs::File::open(&path).await.map_err(|e| {
-        ApiError::internal(format_args!(
-            "result file {} of a succeeded job: {e}",
+    if !tokio::fs::try_exists(&path).await.unwrap_or(false) {
+        return Err(ApiError::internal(format_args!(
+            "result file {} of a finished job is missing",
             path.display()
-        ))
-    })?;
-    let length = file.metadata().await.map_err(ApiError::internal)?.len();
-    let chunks = stream::unfold(file, |mut file| async move {
-        let mut buffer = vec![0u8; 64 * 1024];
-        match file.read(&mut buffer).await {
-            Ok(0) => None,
-            Ok(n) => {
-                buffer.truncate(n);
-                Some((Ok::<_, std::io::Error>(Bytes::from(buffer)), file))
-            }
-            Err(e) => Some((Err(e), file)),
+        )));
+    }
+    let mut request = axum::http::Request::new(Body::empty());
+    for name in [
+        header::RANGE,
+        header::IF_RANGE,
+        header::IF_NONE_MATCH,
+        header::IF_MATCH,
+        header::IF_MODIFIED_SINCE,
+        header::IF_UNMODIFIED_SINCE,
+    ] {
+        if let Some(value) = request_headers.get(&name) {
+            request.headers_mut().insert(name, value.clone());
         }
-    });
-    let mut response = Response::new(Body::from_stream(chunks));
+    }
+    let served = tower_http::services::ServeFile::new(&path)
+        .oneshot(request)
+        .await
+        .map_err(|e| ApiError::internal(format_args!("{}: {e}", path.display())))?;
+    let mut response = served.map(Body::new);
+    let success = response.status().is_success();
     let headers = response.headers_mut();
-    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    headers.insert(header::CONTENT_LENGTH, HeaderValue::from(length));
-    if let Some(name) = filename {
-        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
-            headers.insert(header::CONTENT_DISPOSITION, v);
+    if success {
+        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+        if let Some(name) = filename {
+            if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+                headers.insert(header::CONTENT_DISPOSITION, v);
+            }
         }
     }
     headers.insert(header::VARY, HeaderValue::from_static("accept"));
@@ -762,6 +962,7 @@ async fn download_mesh(
         path,
         format.media_type(),
         Some(format!("{id}.{}", format.extension())),
+        &headers,
     )
     .await
 }
@@ -770,21 +971,43 @@ async fn download_report(
     State(state): State<AppState>,
     Extension(tenant): Extension<Tenant>,
     Path(id): Path<String>,
+    headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let id = parse_id(&id)?;
     let record = load_job(&state, &tenant, id).await?;
-    if record.status != JobStatus::Succeeded {
+    // A run that ended but was refused (a repair leaving invalid cells)
+    // keeps its report: it says what is wrong.
+    let refused = record.status == JobStatus::Failed
+        && tokio::fs::try_exists(state.data.result(id).join("report.json"))
+            .await
+            .unwrap_or(false);
+    if record.status != JobStatus::Succeeded && !refused {
         return Err(not_succeeded(&record, "report"));
     }
     file_response(
         state.data.result(id).join("report.json"),
         "application/json",
         None,
+        &headers,
     )
     .await
 }
 
 // ---------------------------------------------------------------- operations
+
+/// The API description this server implements (the same file as `api/openapi.yaml`).
+pub const OPENAPI: &str = include_str!("../../api/openapi.yaml");
+
+async fn openapi() -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/yaml"),
+        )],
+        OPENAPI,
+    )
+        .into_response()
+}
 
 async fn healthz() -> Json<Value> {
     Json(json!({"status": "ok"}))
@@ -809,6 +1032,11 @@ async fn readyz(State(state): State<AppState>) -> Result<Json<Value>, ApiError> 
             "{alive} of {workers} workers are running"
         )));
     }
+    let root = state.data.root().to_path_buf();
+    let min_free = state.config.min_free_space as u64;
+    if let Err(why) = run_blocking(move || super::files::storage_ready(&root, min_free)).await? {
+        return Err(not_ready(why));
+    }
     Ok(Json(json!({
         "status": "ready",
         "workers": workers,
@@ -829,6 +1057,7 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
         queue_capacity: state.config.queue_capacity,
         running: state.running(),
         workers: state.config.worker_count(),
+        resident_memory: super::metrics::resident_memory(),
     });
     Ok((
         [(

@@ -115,6 +115,26 @@ pub struct NewJob {
     pub created_at: i64,
 }
 
+/// A submission's `Idempotency-Key` and the fingerprint of what it asked for.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Idempotency {
+    pub key: String,
+    pub fingerprint: String,
+}
+
+/// How long an idempotency key names its job (24 hours).
+pub const IDEMPOTENCY_WINDOW_MS: i64 = 24 * 3600 * 1000;
+
+/// What [`JobStore::insert_once`] did.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Inserted {
+    /// The job was inserted (with its key).
+    New,
+    /// The key already names a job of the tenant within the window:
+    /// nothing was inserted. `same_request` says whether the fingerprints match.
+    Existing { id: Uuid, same_request: bool },
+}
+
 /// How a run ended.
 #[derive(Clone, Debug)]
 pub enum Finish {
@@ -155,6 +175,27 @@ pub enum StoreError {
 /// Job metadata storage. Implementations must make each method atomic.
 pub trait JobStore: Send + Sync + 'static {
     fn insert(&self, job: &NewJob) -> Result<(), StoreError>;
+    /// Inserts the job under the tenant's idempotency key, in one
+    /// transaction, unless the key already names a job of the tenant that
+    /// exists and was keyed after `since` (ms).
+    fn insert_once(
+        &self,
+        job: &NewJob,
+        key: &Idempotency,
+        since: i64,
+    ) -> Result<Inserted, StoreError>;
+    /// The job the tenant's key names (and its fingerprint), if it was keyed
+    /// after `since` and still exists.
+    fn find_idempotent(
+        &self,
+        tenant: &str,
+        key: &str,
+        since: i64,
+    ) -> Result<Option<(Uuid, String)>, StoreError>;
+    /// The tenant's queued jobs.
+    fn queued_count(&self, tenant: &str) -> Result<usize, StoreError>;
+    /// Forgets the keys given before `before` (ms); returns how many.
+    fn expire_idempotency(&self, before: i64) -> Result<usize, StoreError>;
     fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError>;
     fn list(&self, query: &ListQuery) -> Result<Vec<JobRecord>, StoreError>;
     /// Moves the oldest queued job to running and returns it.
@@ -174,6 +215,9 @@ pub trait JobStore: Send + Sync + 'static {
     fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError>;
     /// Deletes a finished job; false when it is missing or not finished.
     fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError>;
+    /// Up to `limit` jobs that ended before `cutoff` (ms), oldest first: what
+    /// the retention removes.
+    fn finished_before(&self, cutoff: i64, limit: usize) -> Result<Vec<Uuid>, StoreError>;
     /// The number of jobs in each state.
     fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError>;
     /// Every job id (to find job directories without a job).
@@ -215,6 +259,16 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_by_tenant ON jobs (tenant, seq);
 CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
+CREATE INDEX IF NOT EXISTS jobs_by_tenant_status ON jobs (tenant, status);
+CREATE INDEX IF NOT EXISTS jobs_by_tenant_start ON jobs (tenant, started_at);
+CREATE TABLE IF NOT EXISTS idempotency (
+    tenant TEXT NOT NULL,
+    key TEXT NOT NULL,
+    fingerprint TEXT NOT NULL,
+    job_id TEXT NOT NULL,
+    created_at INTEGER NOT NULL,
+    PRIMARY KEY (tenant, key)
+);
 ";
 
 const COLUMNS: &str = "seq, id, tenant, kind, status, spec, created_at, started_at, finished_at, \
@@ -242,6 +296,10 @@ impl SqliteStore {
         // committed insert survive a power cut, which is what the 202 promises.
         writer.pragma_update(None, "journal_mode", "WAL")?;
         writer.pragma_update(None, "synchronous", "FULL")?;
+        // A short WAL (checkpointed every 128 pages, cut back to 1 MiB after):
+        // on a nearly full disk the log is what must still find room.
+        writer.pragma_update(None, "wal_autocheckpoint", 128)?;
+        writer.pragma_update(None, "journal_size_limit", 1 << 20)?;
         writer.busy_timeout(std::time::Duration::from_secs(5))?;
         writer.execute_batch(SCHEMA)?;
         migrate(&writer)?;
@@ -330,7 +388,88 @@ fn query_records(
     Ok(out)
 }
 
+/// The job a key names, if keyed after `since` and the job still exists.
+fn keyed_job(
+    conn: &Connection,
+    tenant: &str,
+    key: &str,
+    since: i64,
+) -> Result<Option<(Uuid, String)>, StoreError> {
+    let found = conn
+        .query_row(
+            "SELECT i.job_id, i.fingerprint FROM idempotency i JOIN jobs j ON j.id = i.job_id \
+             WHERE i.tenant = ?1 AND i.key = ?2 AND i.created_at >= ?3",
+            params![tenant, key, since],
+            |row| Ok((row.get::<_, String>(0)?, row.get::<_, String>(1)?)),
+        )
+        .optional()?;
+    found
+        .map(|(id, fingerprint)| {
+            Uuid::parse_str(&id)
+                .map(|id| (id, fingerprint))
+                .map_err(|_| StoreError::Corrupt(format!("job id `{id}` is not a UUID")))
+        })
+        .transpose()
+}
+
 impl JobStore for SqliteStore {
+    fn insert_once(
+        &self,
+        job: &NewJob,
+        key: &Idempotency,
+        since: i64,
+    ) -> Result<Inserted, StoreError> {
+        self.write(|conn| {
+            let tx = conn.transaction()?;
+            if let Some((id, fingerprint)) = keyed_job(&tx, &job.tenant, &key.key, since)? {
+                return Ok(Inserted::Existing {
+                    id,
+                    same_request: fingerprint == key.fingerprint,
+                });
+            }
+            tx.execute(
+                "INSERT INTO jobs (id, tenant, kind, status, spec, created_at) VALUES (?1, ?2, ?3, 'queued', ?4, ?5)",
+                params![job.id.to_string(), job.tenant, job.kind.as_str(), job.spec, job.created_at],
+            )?;
+            // An expired key, or one whose job was deleted, is taken over.
+            tx.execute(
+                "INSERT OR REPLACE INTO idempotency (tenant, key, fingerprint, job_id, created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![job.tenant, key.key, key.fingerprint, job.id.to_string(), job.created_at],
+            )?;
+            tx.commit()?;
+            Ok(Inserted::New)
+        })
+    }
+
+    fn find_idempotent(
+        &self,
+        tenant: &str,
+        key: &str,
+        since: i64,
+    ) -> Result<Option<(Uuid, String)>, StoreError> {
+        self.read(|conn| keyed_job(conn, tenant, key, since))
+    }
+
+    fn queued_count(&self, tenant: &str) -> Result<usize, StoreError> {
+        self.read(|conn| {
+            let n: i64 = conn.query_row(
+                "SELECT COUNT(*) FROM jobs WHERE tenant = ?1 AND status = 'queued'",
+                params![tenant],
+                |row| row.get(0),
+            )?;
+            Ok(n as usize)
+        })
+    }
+
+    fn expire_idempotency(&self, before: i64) -> Result<usize, StoreError> {
+        self.write(|conn| {
+            Ok(conn.execute(
+                "DELETE FROM idempotency WHERE created_at < ?1",
+                params![before],
+            )?)
+        })
+    }
+
     fn insert(&self, job: &NewJob) -> Result<(), StoreError> {
         self.write(|conn| {
             conn.execute(
@@ -378,9 +517,16 @@ impl JobStore for SqliteStore {
 
     fn claim_next(&self, now: i64) -> Result<Option<JobRecord>, StoreError> {
         self.write(|conn| {
+            // Tenants in turn: the queued job of the tenant with the fewest
+            // running jobs, then of the one served least recently, then the
+            // oldest. One tenant's full queue then delays another tenant's
+            // job by one run at most, not by the whole queue.
             let sql = format!(
                 "UPDATE jobs SET status = 'running', started_at = ?1, attempts = attempts + 1 \
-                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1) \
+                 WHERE seq = (SELECT q.seq FROM jobs q WHERE q.status = 'queued' ORDER BY \
+                   (SELECT COUNT(*) FROM jobs r WHERE r.tenant = q.tenant AND r.status = 'running'), \
+                   COALESCE((SELECT MAX(s.started_at) FROM jobs s WHERE s.tenant = q.tenant), 0), \
+                   q.seq LIMIT 1) \
                  RETURNING {COLUMNS}"
             );
             let mut records = query_records(conn, &sql, params![now])?;
@@ -480,6 +626,23 @@ impl JobStore for SqliteStore {
                 params![id.to_string()],
             )?;
             Ok(changed == 1)
+        })
+    }
+
+    fn finished_before(&self, cutoff: i64, limit: usize) -> Result<Vec<Uuid>, StoreError> {
+        self.read(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT id FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND finished_at < ?1 ORDER BY finished_at LIMIT ?2",
+            )?;
+            let ids = stmt
+                .query_map(params![cutoff, limit as i64], |row| row.get::<_, String>(0))?
+                .collect::<Result<Vec<_>, _>>()?;
+            ids.iter()
+                .map(|id| {
+                    Uuid::parse_str(id)
+                        .map_err(|_| StoreError::Corrupt(format!("job id `{id}` is not a UUID")))
+                })
+                .collect()
         })
     }
 

@@ -93,6 +93,10 @@ pub struct Shared {
     pub events: broadcast::Sender<JobEvent>,
     live: Mutex<HashMap<Uuid, Arc<Mutex<LiveJob>>>>,
     queued: AtomicUsize,
+    /// Held from a tenant's queue count to its job's insert, so that two
+    /// submissions at once cannot both take the tenant's last slot.
+    pub admission: tokio::sync::Mutex<()>,
+
     wake: Notify,
     stopping: AtomicBool,
     workers_alive: AtomicUsize,
@@ -129,7 +133,17 @@ impl Shared {
             stopping: AtomicBool::new(false),
             workers_alive: AtomicUsize::new(0),
             check_permits: Semaphore::new(permits),
+            admission: tokio::sync::Mutex::new(()),
         }
+    }
+
+    /// The most jobs one tenant may have queued, when several tenants share
+    /// the queue (`None` with one tenant: the whole queue is its own).
+    pub fn tenant_queue_limit(&self) -> Option<usize> {
+        (self.tokens.tenant_count() >= 2).then(|| {
+            let share = self.config.tenant_queue_share.clamp(0.0, 1.0);
+            ((self.config.queue_capacity as f64 * share).ceil() as usize).max(1)
+        })
     }
 
     pub fn queue_depth(&self) -> usize {
@@ -321,7 +335,23 @@ pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
 #[derive(Debug)]
 enum Failure {
     Cancelled,
-    Failed { code: String, message: String },
+    Failed {
+        code: String,
+        message: String,
+    },
+    /// The results could not be written for want of space: the job fails
+    /// with `storage_full`, not as an opaque internal error.
+    StorageFull(String),
+}
+
+/// A failure to write a result: a full disk is named as such.
+fn write_failure(what: &str, e: std::io::Error) -> Failure {
+    if super::files::is_storage_full(&e) {
+        tracing::error!("{what}: {e}");
+        Failure::StorageFull(format!("{what}: {e}"))
+    } else {
+        internal_failure(what, e)
+    }
 }
 
 impl From<PipelineError> for Failure {
@@ -401,9 +431,20 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                 Ok(Err(Failure::Failed { code, message })) => {
                     (Finish::Failed { code, message }, false)
                 }
+                Ok(Err(Failure::StorageFull(why))) => {
+                    // Its partial results are never served: a re-run clears them.
+                    let _ = std::fs::remove_dir_all(shared.data.result(id));
+                    (
+                        Finish::Failed {
+                            code: "storage_full".to_string(),
+                            message: format!("the server's disk is full; the results could not be written ({why}); submit the job again once there is room"),
+                        },
+                        false,
+                    )
+                }
                 Err(cause) => match internal_failure(&format!("job {id} panicked"), cause) {
                     Failure::Failed { code, message } => (Finish::Failed { code, message }, false),
-                    Failure::Cancelled => (Finish::Cancelled, false),
+                    _ => (Finish::Cancelled, false),
                 },
             }
         }
@@ -609,17 +650,18 @@ fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<Stri
         progress.report("writing", i as f64 / steps as f64)?;
         let path = result.join(format!("mesh.{}", format.extension()));
         write_atomically(&path, |out| {
-            executor
-                .write_volume(&outcome.mesh, format, out)
-                .map_err(std::io::Error::other)
+            executor.write_volume(&outcome.mesh, format, out)
         })
-        .map_err(|e| internal_failure(&format!("cannot write {}", path.display()), e))?;
+        .map_err(|e| write_failure(&format!("cannot write {}", path.display()), e))?;
     }
     progress.report("writing", (steps - 1) as f64 / steps as f64)?;
     write_atomically(&result.join("report.json"), |out| {
         serde_json::to_writer_pretty(&mut *out, &outcome.report).map_err(std::io::Error::other)
     })
-    .map_err(|e| internal_failure("cannot write report.json", e))?;
+    .map_err(|e| write_failure("cannot write report.json", e))?;
     progress.report("writing", 1.0)?;
+    if let Some(failure) = outcome.failure {
+        return Err(failure.into());
+    }
     Ok(mesh_summary(&outcome.mesh, run_seconds).to_string())
 }

@@ -367,6 +367,67 @@ impl Bvh {
         out
     }
 
+    /// Calls `visit(i, j, corners_i, corners_j)` once for every unordered pair
+    /// of triangles (input indices, in either order) whose bounding boxes,
+    /// each grown by `margin`, overlap and which share no vertex: the
+    /// candidate pairs of a self-intersection test. `triangles` are the index
+    /// triples the tree was built from. Pairs with a common vertex are left
+    /// out because their boxes always overlap, so in a fine mesh they are
+    /// nearly all of the overlapping pairs (99% on a 400k-triangle cortex),
+    /// and whether two triangles around one vertex fold over each other is
+    /// better answered from that vertex's fan.
+    ///
+    /// The tree is descended against itself (node pairs, as in collision
+    /// detection between two hierarchies): a pair of nodes whose boxes are
+    /// apart drops every triangle pair under it at once, each candidate pair
+    /// is met exactly once, and no walk restarts from the root, where one box
+    /// query per triangle would find every pair twice and pay the descent
+    /// n times. The upper levels of the descent run on rayon's threads, so
+    /// `visit` is called concurrently and in no fixed order.
+    pub fn for_each_overlapping_pair<F>(&self, margin: f64, triangles: &[[u32; 3]], visit: F)
+    where
+        F: Fn(u32, u32, &[V3; 3], &[V3; 3]) + Sync,
+    {
+        assert_eq!(
+            triangles.len(),
+            self.corners.len(),
+            "the index triples the tree was built from"
+        );
+        if self.corners.len() < 2 {
+            return;
+        }
+        let walk = PairWalk {
+            bvh: self,
+            boxes: self
+                .corners
+                .par_iter()
+                .map(|[a, b, c]| Aabb::new(a.inf(b).inf(c), a.sup(b).sup(c)))
+                .collect(),
+            ids: self
+                .original
+                .par_iter()
+                .map(|&t| triangles[t as usize])
+                .collect(),
+            // Children come after their parent: one backward sweep.
+            spans: {
+                let mut spans = vec![(0u32, 0u32); self.nodes.len()];
+                for n in (0..self.nodes.len()).rev() {
+                    let node = &self.nodes[n];
+                    spans[n] = if node.count > 0 {
+                        (node.first_or_right, node.count)
+                    } else {
+                        let (l, r) = (spans[n + 1], spans[node.first_or_right as usize]);
+                        (l.0, l.1 + r.1)
+                    };
+                }
+                spans
+            },
+            margin,
+            visit: &visit,
+        };
+        walk.within(0, 0);
+    }
+
     /// The closest point of the surface to `p`: (point, input triangle index,
     /// distance). Among triangles at the same distance (a point nearest to an
     /// edge or a vertex) the lowest index wins, so the answer does not depend
@@ -557,6 +618,141 @@ impl Bvh {
             fallback_inside += inside as usize;
         }
         2 * fallback_inside > RAY_DIRECTIONS.len()
+    }
+}
+
+/// Levels of the pair descent ([`Bvh::for_each_overlapping_pair`]) that
+/// fork with `rayon::join`: enough tasks to balance two to a few dozen
+/// cores, few enough that forking costs nothing next to the leaf tests.
+const PARALLEL_PAIR_DEPTH: u32 = 12;
+
+/// Subtrees of at most this many triangles are paired by testing all their
+/// triangles' boxes rather than by descending to the leaves: at the bottom
+/// levels the node tests cost as much as the box tests they would save
+/// (8 measured ~5% faster than descending to the 4-triangle leaves on a
+/// 400k-triangle cortex; 16 no faster than 8).
+const PAIR_BLOCK: usize = 8;
+
+/// The state of one [`Bvh::for_each_overlapping_pair`] descent.
+struct PairWalk<'a, F> {
+    bvh: &'a Bvh,
+    /// The box of each stored triangle, in slot order: every box is met in
+    /// many node pairs, so it is computed once.
+    boxes: Vec<Aabb>,
+    /// The vertex ids of each stored triangle, in slot order.
+    ids: Vec<[u32; 3]>,
+    /// The stored triangles under each node: (first slot, count).
+    spans: Vec<(u32, u32)>,
+    margin: f64,
+    visit: &'a F,
+}
+
+impl<F> PairWalk<'_, F>
+where
+    F: Fn(u32, u32, &[V3; 3], &[V3; 3]) + Sync,
+{
+    /// Do the triangles in slots `i` and `j` share a vertex?
+    #[inline]
+    fn adjacent(&self, i: usize, j: usize) -> bool {
+        let (a, b) = (&self.ids[i], &self.ids[j]);
+        a.iter().any(|v| b.contains(v))
+    }
+
+    /// Do the boxes, each grown by the margin, overlap? Without branches:
+    /// the outcome is a coin toss at the leaves, where a mispredicted
+    /// branch costs more than the six comparisons.
+    #[inline]
+    fn meet(&self, a: &Aabb, b: &Aabb) -> bool {
+        let m = self.margin;
+        (a.min.x <= b.max.x + m)
+            & (b.min.x <= a.max.x + m)
+            & (a.min.y <= b.max.y + m)
+            & (b.min.y <= a.max.y + m)
+            & (a.min.z <= b.max.z + m)
+            & (b.min.z <= a.max.z + m)
+    }
+
+    /// The pairs of triangles both under node `n`.
+    fn within(&self, n: u32, depth: u32) {
+        let node = &self.bvh.nodes[n as usize];
+        let (first, count) = self.spans[n as usize];
+        if count as usize <= PAIR_BLOCK {
+            let first = first as usize;
+            let end = first + count as usize;
+            for i in first..end {
+                for j in i + 1..end {
+                    if self.meet(&self.boxes[i], &self.boxes[j]) && !self.adjacent(i, j) {
+                        self.report(i, j);
+                    }
+                }
+            }
+            return;
+        }
+        let (left, right) = (n + 1, node.first_or_right);
+        if depth < PARALLEL_PAIR_DEPTH {
+            rayon::join(
+                || self.within(left, depth + 1),
+                || {
+                    rayon::join(
+                        || self.within(right, depth + 1),
+                        || self.between(left, right, depth + 1),
+                    )
+                },
+            );
+        } else {
+            self.within(left, depth + 1);
+            self.within(right, depth + 1);
+            self.between(left, right, depth + 1);
+        }
+    }
+
+    /// The pairs of one triangle under node `a` and one under node `b`
+    /// (disjoint subtrees).
+    fn between(&self, a: u32, b: u32, depth: u32) {
+        let (na, nb) = (&self.bvh.nodes[a as usize], &self.bvh.nodes[b as usize]);
+        if !self.meet(&na.bounds, &nb.bounds) {
+            return;
+        }
+        let (sa, sb) = (self.spans[a as usize], self.spans[b as usize]);
+        if sa.1 as usize <= PAIR_BLOCK && sb.1 as usize <= PAIR_BLOCK {
+            let (fa, fb) = (sa.0 as usize, sb.0 as usize);
+            let boxes_b = &self.boxes[fb..fb + sb.1 as usize];
+            for i in fa..fa + sa.1 as usize {
+                let bi = &self.boxes[i];
+                if !self.meet(bi, &nb.bounds) {
+                    continue;
+                }
+                for (k, bj) in boxes_b.iter().enumerate() {
+                    if self.meet(bi, bj) && !self.adjacent(i, fb + k) {
+                        self.report(i, fb + k);
+                    }
+                }
+            }
+            return;
+        }
+        // Open the inner node with the larger box (both inner: the one whose
+        // children are likelier to fall apart from the other).
+        let extent = |n: &Node| (n.bounds.max - n.bounds.min).max();
+        let open_a =
+            sb.1 as usize <= PAIR_BLOCK || (sa.1 as usize > PAIR_BLOCK && extent(na) >= extent(nb));
+        let (open, keep) = if open_a { (a, b) } else { (b, a) };
+        let node = &self.bvh.nodes[open as usize];
+        let (left, right) = (open + 1, node.first_or_right);
+        if depth < PARALLEL_PAIR_DEPTH {
+            rayon::join(
+                || self.between(left, keep, depth + 1),
+                || self.between(right, keep, depth + 1),
+            );
+        } else {
+            self.between(left, keep, depth + 1);
+            self.between(right, keep, depth + 1);
+        }
+    }
+
+    #[inline]
+    fn report(&self, i: usize, j: usize) {
+        let c = &self.bvh.corners;
+        (self.visit)(self.bvh.original[i], self.bvh.original[j], &c[i], &c[j]);
     }
 }
 
@@ -1065,6 +1261,56 @@ mod tests {
                 .collect();
             assert_eq!(bvh.triangles_overlapping_box(&bx), brute, "box {k}");
             assert_eq!(bvh.any_overlaps_box(&bx), !brute.is_empty());
+        }
+    }
+
+    #[test]
+    fn the_pair_descent_finds_each_overlapping_pair_without_a_common_vertex_once() {
+        // Two overlapping spheres (pairs across them, and within each), a
+        // cube, and a sphere big enough for the parallel descent and blocks.
+        let mut two = sphere(1.0, 3);
+        let other = sphere(0.8, 3);
+        let offset = two.vertices.len() as u32;
+        two.vertices
+            .extend(other.vertices.iter().map(|p| p + V3::new(0.9, 0.1, 0.0)));
+        two.triangles
+            .extend(other.triangles.iter().map(|t| t.map(|v| v + offset)));
+        for (s, margin) in [
+            (two, 0.0),
+            (cube_surface(0.0, 1.0), 0.0),
+            (sphere(1.0, 5), 1e-3),
+        ] {
+            let bvh = Bvh::build(&s);
+            let found = std::sync::Mutex::new(Vec::new());
+            bvh.for_each_overlapping_pair(margin, &s.triangles, |i, j, p, q| {
+                assert_eq!(*p, s.triangle(i as usize).map(|x| x.coords));
+                assert_eq!(*q, s.triangle(j as usize).map(|x| x.coords));
+                found.lock().unwrap().push([i.min(j), i.max(j)]);
+            });
+            let mut found = found.into_inner().unwrap();
+            found.sort_unstable();
+            let n = s.triangles.len() as u32;
+            let bounds = |t: u32| {
+                let mut b = Aabb::empty();
+                s.triangle(t as usize)
+                    .iter()
+                    .for_each(|p| b.grow(&p.coords));
+                b
+            };
+            let mut brute = Vec::new();
+            for i in 0..n {
+                for j in i + 1..n {
+                    let (a, b) = (bounds(i), bounds(j));
+                    let meet = (0..3)
+                        .all(|k| a.min[k] <= b.max[k] + margin && b.min[k] <= a.max[k] + margin);
+                    let (ti, tj) = (s.triangles[i as usize], s.triangles[j as usize]);
+                    if meet && !ti.iter().any(|v| tj.contains(v)) {
+                        brute.push([i, j]);
+                    }
+                }
+            }
+            assert!(!brute.is_empty());
+            assert_eq!(found, brute, "{} triangles", n);
         }
     }
 

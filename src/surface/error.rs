@@ -96,6 +96,28 @@ pub enum SurfaceError {
         triangles: [usize; 2],
     },
 
+    /// Two triangles meet other than along their shared edge or at their
+    /// shared vertex (by more than `validate::INTERSECTION_TOLERANCE` of the
+    /// diagonal): the surface passes through itself, so it bounds no
+    /// well-defined volume and the mesher's inside test would leave a void
+    /// where the parts overlap.
+    #[error("the surface intersects itself: triangles {} and {} {how} near ({:.6}, {:.6}, {:.6}); {count} pair(s) of triangles intersect. The surface overlaps itself: union the parts or remove the overlap before meshing", .triangles[0], .triangles[1], .point[0], .point[1], .point[2])]
+    SelfIntersection {
+        /// The lowest such pair (lower index first).
+        triangles: [usize; 2],
+        /// How they meet: "cross each other", "lie in one plane and overlap",
+        /// "share a corner and cross each other away from it", or "share a
+        /// corner and overlap in one plane (the surface folds over onto itself)".
+        how: &'static str,
+        /// A point on both triangles (within the tolerance).
+        point: [f64; 3],
+        /// The corners of the two triangles, in the order of `triangles`
+        /// (boxed: they would triple the size of every `SurfaceError`).
+        corners: Box<[[[f64; 3]; 3]; 2]>,
+        /// How many pairs of triangles intersect in all.
+        count: usize,
+    },
+
     #[error("the surface has {triangles} triangles, more than the {limit} this program indexes with 32-bit ids")]
     TooLarge { triangles: u64, limit: u64 },
 }

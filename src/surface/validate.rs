@@ -2,11 +2,16 @@
 //! octree mesher assumes a closed, 2-manifold, outward-oriented surface Ω_s
 //! (thesis 3.1), so anything else is refused here with an actionable error.
 
+use super::bvh::Bvh;
 use super::{EdgeWitness, SurfaceError, TriangleSurface};
 use crate::mesh::Point;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+type V3 = nalgebra::Vector3<f64>;
 
 /// Vertices closer than this fraction of the bounding-box diagonal are merged
 /// into one. STL stores every triangle's corners separately, and exporters
@@ -26,7 +31,7 @@ pub const DEGENERATE_TOLERANCE: f64 = 1e-12;
 const MAX_COMPONENTS_FOR_NESTING: usize = 1000;
 
 /// What validation found and did, serialisable for job reports.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SurfaceReport {
     /// Vertices after merging and dropping unused ones.
     pub vertices: usize,
@@ -81,8 +86,12 @@ impl ValidSurface {
 /// Order of the checks (the first failure is returned, naming the element and
 /// how many share the problem): empty → non-finite coordinate → index out of
 /// range → (merge duplicate vertices, see [`MERGE_TOLERANCE`]) → degenerate
-/// triangle → open edges → non-manifold edges → inconsistent orientation.
-/// Vertex ids in edge errors are those after merging; positions are given too.
+/// triangle → open edges → non-manifold edges → inconsistent orientation →
+/// (orient every component outward) → self-intersection (two triangles meeting
+/// other than along their shared edge or at their shared vertex, by more than
+/// [`INTERSECTION_TOLERANCE`]). Vertex ids in edge errors are those after
+/// merging; positions are given too. Triangle indices are the input's in every
+/// error: merging renumbers vertices, never triangles.
 ///
 /// Several components are allowed. Each component's orientation is decided by
 /// its nesting depth (how many other components contain it): at even depth its
@@ -184,6 +193,8 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
         / 6.0;
 
     let surface = TriangleSurface::new(vertices, triangles);
+    // Last: the costliest check, after the cheaper ones that name more specific problems.
+    check_self_intersection(&surface, diagonal)?;
     let report = SurfaceReport {
         vertices: surface.vertices.len(),
         triangles: surface.triangles.len(),
@@ -408,6 +419,476 @@ fn check_degenerate(vertices: &[Point], triangles: &[[u32; 3]]) -> Result<(), Su
         });
     }
     Ok(())
+}
+
+/// Two triangles are taken to intersect only when they cross, or overlap in a
+/// common plane, by more than this fraction of the bounding-box diagonal
+/// (see `check_self_intersection`); a contact along a line or at a point,
+/// or a crossing shallower than that, counts as touching and is accepted. It
+/// is ten times [`MERGE_TOLERANCE`] (corners nearer than that were merged, so
+/// a contact at this scale is the file's rounding, not a shape: 0.2 nm on a
+/// 200 mm organ), and far above the rounding of the plane distances computed
+/// from f64 coordinates (about 1e-16 of the coordinates' magnitude, so a
+/// surface may lie up to ~10⁵ diagonals from the origin before rounding
+/// could mimic an overlap).
+pub const INTERSECTION_TOLERANCE: f64 = 1e-9;
+
+/// Where and how two triangles of [`check_self_intersection`] meet.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Contact {
+    how: &'static str,
+    point: V3,
+}
+
+/// The intersecting pairs found so far, from any thread: how many, and the
+/// lowest pair (by lower, then higher index) with its contact, so that the
+/// error is the same whatever the order the pairs are met in.
+#[derive(Default)]
+struct Contacts {
+    count: AtomicUsize,
+    lowest: Mutex<Option<([u32; 2], Contact)>>,
+}
+
+impl Contacts {
+    fn add(&self, i: u32, j: u32, contact: Contact) {
+        self.count.fetch_add(1, Ordering::Relaxed);
+        let pair = [i.min(j), i.max(j)];
+        let mut lowest = self.lowest.lock().unwrap_or_else(|e| e.into_inner());
+        if lowest.is_none_or(|(best, _)| pair < best) {
+            *lowest = Some((pair, contact));
+        }
+    }
+}
+
+/// Refuses a surface that passes through itself (two overlapping parts given
+/// as one file, a vertex pulled through the opposite wall): the edge checks
+/// cannot see it, every edge still has its two triangles, yet the surface
+/// bounds no well-defined volume and the mesher's ray-parity inside test
+/// turns the overlap into a void.
+///
+/// Triangles of a valid surface meet only along their common edge or at
+/// their common vertex. Any other meeting, by more than ε = `tolerance`
+/// (see [`INTERSECTION_TOLERANCE`]), is refused:
+///
+/// - disjoint triangles: Möller's test (T. Möller, "A fast triangle-triangle
+///   intersection test", J. Graphics Tools 2(2), 1997) with margins: each
+///   triangle's corners reach more than ε to both sides of the other's plane,
+///   and the two segments where each meets the other's plane overlap on the
+///   planes' common line by more than ε. The plane test first makes it fast:
+///   nearby triangles of a smooth surface lie to one side of each other's
+///   planes. Triangles within ε of each other's plane instead fall to a
+///   separating-axis test in that plane: they intersect when they overlap by
+///   more than ε, whichever way they face. Doubled (two overlapping boxes with
+///   flush sides) or pressed together face to face (two solids, or a cavity
+///   against the outer wall, leaving a zero-thickness wall), the surface
+///   meets itself in an area the mesher cannot resolve; orientation cannot
+///   tell these apart either, since between components it comes from their
+///   nesting, which such a contact makes ambiguous.
+/// - sharing one vertex v, `(v, a, b)` and `(v, c, d)`: when edge `cd`
+///   passes through the interior of the first or `ab` through the second,
+///   each by more than ε (their intersection is a segment from v, whose other
+///   end lies on one of those opposite edges); or, both within ε of a common
+///   plane, when their angles at v overlap (a fan folded over itself).
+/// - sharing an edge: only when they lie in one plane and fold back onto each
+///   other across it (the same angle test at the edge's lower vertex); two
+///   planes through a common edge meet nowhere else.
+///
+/// The disjoint pairs to test are those whose boxes come within ε, found by
+/// descending the BVH against itself ([`Bvh::for_each_overlapping_pair`]).
+/// The pairs with a common corner (about twelve per triangle, 99% of the
+/// overlapping boxes of a fine mesh) are not tested one by one but per
+/// vertex: when every triangle around v faces along one direction u and
+/// their projections along u wind around v once, each triangle is the graph
+/// of a function over its projection, the projections meet only where the
+/// triangles share a corner or a side, and so do the triangles
+/// ([`fan_is_simple`], exact). Only the fans that fail this (a fold, a very
+/// sharp spike, a pinched vertex where two fans meet) are tested pair by
+/// pair; a valid smooth or flat surface's fans pass.
+///
+/// The geometry is hand-written: no crate in our dependencies tests triangle
+/// pairs on our BVH (parry3d would mean a second tree and a conversion of the
+/// surface). The count is exact and the pair named the lowest, so the error
+/// is the same on any thread count.
+fn check_self_intersection(surface: &TriangleSurface, diagonal: f64) -> Result<(), SurfaceError> {
+    let tolerance = INTERSECTION_TOLERANCE * diagonal;
+    let normals: Vec<V3> = (0..surface.triangles.len())
+        .into_par_iter()
+        .map(|t| unit_normal(&surface.triangle(t).map(|p| p.coords)))
+        .collect();
+    let contacts = Contacts::default();
+    let bvh = Bvh::build(surface);
+    bvh.for_each_overlapping_pair(tolerance, &surface.triangles, |i, j, p, q| {
+        let (ni, nj) = (&normals[i as usize], &normals[j as usize]);
+        if let Some(contact) = crossing_contact(p, ni, q, nj, tolerance) {
+            contacts.add(i, j, contact);
+        }
+    });
+    let fans = VertexFans::new(&surface.triangles, surface.vertices.len());
+    (0..surface.vertices.len() as u32)
+        .into_par_iter()
+        .with_min_len(1024)
+        .for_each(|v| {
+            let fan = fans.of(v);
+            if fan_is_simple(surface, &normals, fan) {
+                return;
+            }
+            for (x, &cs) in fan.iter().enumerate() {
+                let (s, ps) = fan_corner(surface, cs);
+                let ts = &surface.triangles[s as usize];
+                for &ct in &fan[x + 1..] {
+                    let (t, pt) = fan_corner(surface, ct);
+                    let tt = &surface.triangles[t as usize];
+                    // Neighbours across an edge v–w are tested at its lower end
+                    // only (if that fan is simple, they do not fold back).
+                    if ts.iter().any(|&w| w != v && tt.contains(&w) && w < v) {
+                        continue;
+                    }
+                    let (ns, nt) = (&normals[s as usize], &normals[t as usize]);
+                    if let Some(contact) = fold_contact(&ps, ns, &pt, nt, tolerance) {
+                        contacts.add(s, t, contact);
+                    }
+                }
+            }
+        });
+    let lowest = contacts
+        .lowest
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner());
+    match lowest {
+        None => Ok(()),
+        Some((pair, contact)) => Err(SurfaceError::SelfIntersection {
+            triangles: pair.map(|t| t as usize),
+            how: contact.how,
+            point: contact.point.into(),
+            corners: Box::new(pair.map(|t| surface.triangle(t as usize).map(|p| p.coords.into()))),
+            count: contacts.count.into_inner(),
+        }),
+    }
+}
+
+/// The triangle corners at each vertex, as corner ids `3·t + k` (corner k
+/// of triangle t; they fit 32 bits below [`SurfaceError::TooLarge`]'s
+/// limit), in compressed rows: the fan of v is `corners[start[v]..start[v + 1]]`.
+struct VertexFans {
+    start: Vec<u32>,
+    corners: Vec<u32>,
+}
+
+impl VertexFans {
+    fn new(triangles: &[[u32; 3]], vertex_count: usize) -> VertexFans {
+        let mut start = vec![0u32; vertex_count + 1];
+        for t in triangles {
+            for &v in t {
+                start[v as usize + 1] += 1;
+            }
+        }
+        for v in 0..vertex_count {
+            start[v + 1] += start[v];
+        }
+        let mut fill = start.clone();
+        let mut corners = vec![0u32; 3 * triangles.len()];
+        for (t, tri) in triangles.iter().enumerate() {
+            for (k, &v) in tri.iter().enumerate() {
+                let slot = &mut fill[v as usize];
+                corners[*slot as usize] = 3 * t as u32 + k as u32;
+                *slot += 1;
+            }
+        }
+        VertexFans { start, corners }
+    }
+
+    fn of(&self, v: u32) -> &[u32] {
+        &self.corners[self.start[v as usize] as usize..self.start[v as usize + 1] as usize]
+    }
+}
+
+/// The triangle of a corner id of [`VertexFans`] and its corners, rotated
+/// (which keeps the orientation) to start at that corner's vertex.
+#[inline]
+fn fan_corner(surface: &TriangleSurface, corner: u32) -> (u32, [V3; 3]) {
+    let (t, k) = (corner / 3, corner as usize % 3);
+    let tri = &surface.triangles[t as usize];
+    let p = |m: usize| surface.vertices[tri[(k + m) % 3] as usize].coords;
+    (t, [p(0), p(1), p(2)])
+}
+
+/// Can no two triangles around a vertex v (its `fan` of corner ids) meet away
+/// from it? True when, along u = the sum of their unit normals, every one
+/// faces forward (n·u > 0: its projection along u keeps its orientation, so
+/// the triangle is the graph of a function over it) and the projected angles
+/// at v wind around it once: then the angles tile the plane around v without
+/// overlapping, the projections of two triangles meet only at v (or along
+/// the side they share), and so do the triangles themselves.
+///
+/// The winding is counted without angles: the bisector of the first
+/// triangle's angle lies in exactly as many projected angles as the fan
+/// winds around v (each cycle of triangles around v at least once; a
+/// pinched vertex has two cycles), so it must lie in no other. The
+/// containment test is inclusive with a relative slack, so rounding can
+/// make a fan fail (then its pairs are tested one by one), never pass.
+fn fan_is_simple(surface: &TriangleSurface, normals: &[V3], fan: &[u32]) -> bool {
+    // Far above the rounding of the unit normals, far below any real slope.
+    const FACING: f64 = 1e-9;
+    // Relative to the lengths in a containment product: far above its rounding.
+    const SLACK: f64 = 1e-12;
+    if fan.len() < 3 {
+        return false;
+    }
+    let u: V3 = fan.iter().map(|&c| normals[c as usize / 3]).sum();
+    let u_len = u.norm();
+    if u_len == 0.0
+        || fan
+            .iter()
+            .any(|&c| normals[c as usize / 3].dot(&u) <= FACING * u_len)
+    {
+        return false;
+    }
+    let (_, [v, a, b]) = fan_corner(surface, fan[0]);
+    let (a, b) = (a - v, b - v);
+    let bisector = a * b.norm() + b * a.norm();
+    // x = u·(side × bisector) counts as ≥ 0 down to −SLACK·|u|·|side|·|bisector|,
+    // compared squared to spare a square root per side.
+    let slack2 = (SLACK * u_len).powi(2) * bisector.norm_squared();
+    let at_least_zero = |x: f64, side: &V3| x >= 0.0 || x * x <= slack2 * side.norm_squared();
+    fan[1..].iter().all(|&c| {
+        let (_, [w, a, b]) = fan_corner(surface, c);
+        let (a, b) = (a - w, b - w);
+        // Inside the angle from a counter-clockwise (about u) to b, or on its sides.
+        let inside = at_least_zero(u.dot(&a.cross(&bisector)), &a)
+            && at_least_zero(u.dot(&bisector.cross(&b)), &b);
+        !inside
+    })
+}
+
+/// The unit normal of a triangle (zero for a degenerate one), from the two
+/// edges at its largest angle: their cross product keeps full relative
+/// precision even for a needle, where the two long edges' would not.
+fn unit_normal(&[a, b, c]: &[V3; 3]) -> V3 {
+    let (ab, bc, ca) = (
+        (b - a).norm_squared(),
+        (c - b).norm_squared(),
+        (a - c).norm_squared(),
+    );
+    // (b−a)×(c−a) = (c−b)×(a−b) = (a−c)×(b−c): the same normal from any corner.
+    let n = if ab >= bc && ab >= ca {
+        (a - c).cross(&(b - c))
+    } else if bc >= ca {
+        (b - a).cross(&(c - a))
+    } else {
+        (c - b).cross(&(a - b))
+    };
+    let len = n.norm();
+    if len > 0.0 {
+        n / len
+    } else {
+        V3::zeros()
+    }
+}
+
+/// The signed distances of `x`'s corners from the plane through `origin`
+/// with unit normal `n`.
+#[inline]
+fn plane_distances(n: &V3, origin: &V3, x: &[V3; 3]) -> [f64; 3] {
+    x.map(|c| n.dot(&(c - origin)))
+}
+
+/// Do the distances reach more than `tolerance` to both sides?
+#[inline]
+fn straddles(d: &[f64], tolerance: f64) -> bool {
+    d.iter().any(|&x| x > tolerance) && d.iter().any(|&x| x < -tolerance)
+}
+
+/// Möller's test for triangles without a common vertex (see
+/// [`check_self_intersection`] for the margins).
+fn crossing_contact(p: &[V3; 3], np: &V3, q: &[V3; 3], nq: &V3, tolerance: f64) -> Option<Contact> {
+    let within = |d: &[f64; 3]| d.iter().all(|d| d.abs() <= tolerance);
+    let dq = plane_distances(np, &p[0], q);
+    if !straddles(&dq, tolerance) {
+        return within(&dq).then(|| coplanar_contact(p, np, q, nq, tolerance))?;
+    }
+    let dp = plane_distances(nq, &q[0], p);
+    if !straddles(&dp, tolerance) {
+        // A small triangle lying on a large one (within ε of its plane) is coplanar too.
+        return within(&dp).then(|| coplanar_contact(q, nq, p, np, tolerance))?;
+    }
+    let line = np.cross(nq);
+    let len = line.norm();
+    if len == 0.0 {
+        return None;
+    }
+    let line = line / len;
+    let (lo_p, hi_p) = plane_section(p, &dp, &line);
+    let (lo_q, hi_q) = plane_section(q, &dq, &line);
+    let lo = if lo_p.0 >= lo_q.0 { lo_p } else { lo_q };
+    let hi = if hi_p.0 <= hi_q.0 { hi_p } else { hi_q };
+    (hi.0 - lo.0 > tolerance).then(|| Contact {
+        how: "cross each other",
+        point: (lo.1 + hi.1) * 0.5,
+    })
+}
+
+/// Where the triangle `x` meets the other plane (signed distances `d` of its
+/// corners from it, of both signs): the ends of that segment as (position
+/// along the planes' common `line`, point), lower first.
+fn plane_section(x: &[V3; 3], d: &[f64; 3], line: &V3) -> ((f64, V3), (f64, V3)) {
+    let mut lo = (f64::INFINITY, x[0]);
+    let mut hi = (f64::NEG_INFINITY, x[0]);
+    let mut take = |point: V3| {
+        let s = line.dot(&point);
+        if s < lo.0 {
+            lo = (s, point);
+        }
+        if s > hi.0 {
+            hi = (s, point);
+        }
+    };
+    for k in 0..3 {
+        let (a, b) = (k, (k + 1) % 3);
+        if d[a] == 0.0 {
+            take(x[a]);
+        } else if (d[a] < 0.0 && d[b] > 0.0) || (d[a] > 0.0 && d[b] < 0.0) {
+            take(x[a] + (x[b] - x[a]) * (d[a] / (d[a] - d[b])));
+        }
+    }
+    (lo, hi)
+}
+
+/// Two triangles sharing their first corner v, `p` = (v, a, b) and
+/// `q` = (v, c, d): do they meet away from v (beyond their common edge, if
+/// they share one)? See [`check_self_intersection`].
+fn fold_contact(p: &[V3; 3], np: &V3, q: &[V3; 3], nq: &V3, tolerance: f64) -> Option<Contact> {
+    let dq = [np.dot(&(q[1] - p[0])), np.dot(&(q[2] - p[0]))];
+    let dp = [nq.dot(&(p[1] - q[0])), nq.dot(&(p[2] - q[0]))];
+    let within = |d: &[f64; 2]| d.iter().all(|d| d.abs() <= tolerance);
+    if within(&dq) {
+        return wedge_contact(p, np, q, nq, tolerance);
+    }
+    if within(&dp) {
+        return wedge_contact(q, nq, p, np, tolerance);
+    }
+    let through = edge_through(p, np, (&q[1], &q[2]), dq, tolerance)
+        .or_else(|| edge_through(q, nq, (&p[1], &p[2]), dp, tolerance))?;
+    Some(Contact {
+        how: "share a corner and cross each other away from it",
+        point: through,
+    })
+}
+
+/// [`fold_contact`] when `q` lies within `tolerance` of the plane of `p`:
+/// they overlap away from v exactly when their angles at v do (each triangle
+/// fills a neighbourhood of v inside its angle), whichever way each faces.
+/// They do when a side of one angle passes more than `tolerance` inside the
+/// other (measured at that side's far corner), or both sides coincide: a
+/// few products, where the separating-axis test costs a dozen. A pair
+/// sharing an edge v–w has the side along it in common, and overlaps when
+/// folded back onto itself across it.
+fn wedge_contact(p: &[V3; 3], np: &V3, q: &[V3; 3], nq: &V3, tolerance: f64) -> Option<Contact> {
+    let v = p[0];
+    let [a, b] = [p[1] - v, p[2] - v];
+    // Both angles counter-clockwise about `np`: `q` turns the other way if it faces the other way.
+    let [c, d] = if np.dot(nq) >= 0.0 {
+        [q[1] - v, q[2] - v]
+    } else {
+        [q[2] - v, q[1] - v]
+    };
+    // The distance of y's end from the line along x, positive on the side
+    // counter-clockwise from x about the normal.
+    let left = |x: &V3, y: &V3| np.dot(&x.cross(y)) / x.norm();
+    // y's side strictly inside the angle from x0 counter-clockwise to x1.
+    let inside = |x0: &V3, x1: &V3, y: &V3| left(x0, y) > tolerance && -left(x1, y) > tolerance;
+    let along = |x: &V3, y: &V3| left(x, y).abs() <= tolerance && x.dot(y) > 0.0;
+    let overlap = inside(&a, &b, &c)
+        || inside(&a, &b, &d)
+        || inside(&c, &d, &a)
+        || inside(&c, &d, &b)
+        || (along(&a, &c) && along(&b, &d));
+    overlap.then(|| Contact {
+        how: "share a corner and overlap in one plane (the surface folds over onto itself)",
+        point: overlap_centre(p, q, nq),
+    })
+}
+
+/// Where the segment `(a, b)`, at signed distances `d` from the plane of
+/// triangle `t` (unit normal `n`), passes through its interior, both ends
+/// more than `tolerance` off the plane and the crossing more than
+/// `tolerance` inside every edge.
+fn edge_through(
+    t: &[V3; 3],
+    n: &V3,
+    (a, b): (&V3, &V3),
+    d: [f64; 2],
+    tolerance: f64,
+) -> Option<V3> {
+    if !straddles(&d, tolerance) {
+        return None;
+    }
+    let x = a + (b - a) * (d[0] / (d[0] - d[1]));
+    for k in 0..3 {
+        let edge = t[(k + 1) % 3] - t[k];
+        // The in-plane distance from the edge's line, positive inside.
+        if n.cross(&edge).dot(&(x - t[k])) <= tolerance * edge.norm() {
+            return None;
+        }
+    }
+    Some(x)
+}
+
+/// `q` within `tolerance` of the plane of `p`: do they overlap in that plane
+/// by more than `tolerance` on every separating axis, whichever way each
+/// faces? The axes are the six edge normals in the plane: by the
+/// separating-axis theorem in 2-D, two convex polygons with disjoint
+/// interiors are parted by a line along one of their edges.
+fn coplanar_contact(p: &[V3; 3], np: &V3, q: &[V3; 3], nq: &V3, tolerance: f64) -> Option<Contact> {
+    for x in [p, q] {
+        for k in 0..3 {
+            let axis = np.cross(&(x[(k + 1) % 3] - x[k]));
+            let len = axis.norm();
+            if len == 0.0 {
+                continue;
+            }
+            let sp = p.map(|c| axis.dot(&c));
+            let sq = q.map(|c| axis.dot(&c));
+            let (lo_p, hi_p) = (sp[0].min(sp[1]).min(sp[2]), sp[0].max(sp[1]).max(sp[2]));
+            let (lo_q, hi_q) = (sq[0].min(sq[1]).min(sq[2]), sq[0].max(sq[1]).max(sq[2]));
+            if hi_p.min(hi_q) - lo_p.max(lo_q) <= tolerance * len {
+                return None;
+            }
+        }
+    }
+    Some(Contact {
+        how: "lie in one plane and overlap",
+        point: overlap_centre(p, q, nq),
+    })
+}
+
+/// A point inside the overlap of two coplanar triangles: the mean corner of
+/// `p` clipped to the three half-planes of `q` (normal `nq`, so that its
+/// sides' inward normals `nq × edge` point inside whichever way it faces;
+/// Sutherland–Hodgman), which is convex.
+fn overlap_centre(p: &[V3; 3], q: &[V3; 3], nq: &V3) -> V3 {
+    let mut polygon: Vec<V3> = p.to_vec();
+    for k in 0..3 {
+        let (origin, edge) = (q[k], q[(k + 1) % 3] - q[k]);
+        let inward = nq.cross(&edge);
+        let side = |x: &V3| inward.dot(&(x - origin));
+        let mut clipped = Vec::with_capacity(polygon.len() + 1);
+        for (m, a) in polygon.iter().enumerate() {
+            let b = polygon[(m + 1) % polygon.len()];
+            let (sa, sb) = (side(a), side(&b));
+            if sa >= 0.0 {
+                clipped.push(*a);
+            }
+            if (sa < 0.0 && sb > 0.0) || (sa > 0.0 && sb < 0.0) {
+                clipped.push(a + (b - a) * (sa / (sa - sb)));
+            }
+        }
+        if clipped.is_empty() {
+            // Overlapping by the tolerance only: any corner of the pair will do.
+            return p[0];
+        }
+        polygon = clipped;
+    }
+    polygon.iter().sum::<V3>() / polygon.len() as f64
 }
 
 /// Whether some triangle uses each vertex's representative.
@@ -1256,5 +1737,545 @@ mod tests {
             msg.contains("not closed") && msg.contains("3 edges"),
             "{msg}"
         );
+    }
+
+    /// Every pair of triangles tested directly, with no BVH and no per-vertex
+    /// shortcut: (intersecting pairs, the lowest), the definition
+    /// [`check_self_intersection`] must agree with.
+    fn brute_force_contacts(s: &TriangleSurface) -> (usize, Option<[usize; 2]>) {
+        let (lo, hi) = bounding_box(&s.vertices);
+        let tolerance = INTERSECTION_TOLERANCE * (hi - lo).norm();
+        let corners: Vec<[V3; 3]> = (0..s.triangles.len())
+            .map(|t| s.triangle(t).map(|p| p.coords))
+            .collect();
+        let normals: Vec<V3> = corners.iter().map(unit_normal).collect();
+        let (mut count, mut lowest) = (0, None);
+        for i in 0..s.triangles.len() {
+            for j in i + 1..s.triangles.len() {
+                let (a, b) = (s.triangles[i], s.triangles[j]);
+                let shared: Vec<(usize, usize)> = (0..3)
+                    .filter_map(|k| b.iter().position(|&w| w == a[k]).map(|m| (k, m)))
+                    .collect();
+                let rotate = |x: &[V3; 3], k: usize| [x[k], x[(k + 1) % 3], x[(k + 2) % 3]];
+                let (p, q, np, nq) = (&corners[i], &corners[j], &normals[i], &normals[j]);
+                // Pairs with a common corner are tested at the lowest one.
+                let contact = match shared.iter().min_by_key(|&&(k, _)| a[k]) {
+                    None => crossing_contact(p, np, q, nq, tolerance),
+                    Some(&(k, m)) => fold_contact(&rotate(p, k), np, &rotate(q, m), nq, tolerance),
+                };
+                if contact.is_some() {
+                    count += 1;
+                    lowest = lowest.or(Some([i, j]));
+                }
+            }
+        }
+        (count, lowest)
+    }
+
+    /// The self-intersection error's fields, or a panic naming what came instead.
+    fn self_intersection(s: TriangleSurface) -> ([usize; 2], &'static str, V3, usize) {
+        match validate(s) {
+            Err(SurfaceError::SelfIntersection {
+                triangles,
+                how,
+                point,
+                count,
+                ..
+            }) => (triangles, how, V3::from(point), count),
+            Err(e) => panic!("wrong error {e}"),
+            Ok(_) => panic!("a self-intersecting surface was accepted"),
+        }
+    }
+
+    #[test]
+    fn triangle_pairs_meet_as_drawn() {
+        let v = |x: f64, y: f64, z: f64| V3::new(x, y, z);
+        let tol = 1e-9;
+        let cross = |p: [V3; 3], q: [V3; 3]| {
+            crossing_contact(&p, &unit_normal(&p), &q, &unit_normal(&q), tol)
+        };
+        let fold =
+            |p: [V3; 3], q: [V3; 3]| fold_contact(&p, &unit_normal(&p), &q, &unit_normal(&q), tol);
+        let p = [v(0., 0., 0.), v(1., 0., 0.), v(0., 1., 0.)];
+        // Upright in x = 0.25, through p along y ∈ [0.1, 0.6] (its corner on p's plane).
+        let upright = |x: f64, z: f64| [v(x, 0.1, z - 1.0), v(x, 0.1, z + 1.0), v(x, 0.6, z)];
+        let hit = cross(p, upright(0.25, 0.0)).unwrap();
+        assert_eq!(hit.how, "cross each other");
+        assert!(
+            (hit.point - v(0.25, 0.35, 0.0)).norm() < 1e-12,
+            "{}",
+            hit.point
+        );
+        // At x = 0.9, p spans y ∈ [0, 0.1]: the segments only touch. Raised
+        // until its lowest corner is on the plane: touching again.
+        assert_eq!(cross(p, upright(0.9, 0.0)), None);
+        assert_eq!(
+            cross(p, [v(0.25, 0.1, 0.), v(0.25, 0.1, 1.), v(0.25, 0.6, 0.5)]),
+            None
+        );
+        // In p's plane: overlapping (either facing), apart, touching at a corner.
+        let over = [v(0.2, 0.2, 0.), v(1., 0.2, 0.), v(0.2, 1., 0.)];
+        let hit = cross(p, over).unwrap();
+        assert_eq!(hit.how, "lie in one plane and overlap");
+        assert!(hit.point.x > 0.2 && hit.point.y > 0.2 && hit.point.x + hit.point.y < 1.0);
+        assert!(cross(p, [over[0], over[2], over[1]]).is_some());
+        assert_eq!(
+            cross(p, [v(1., 1., 0.), v(2., 1., 0.), v(1., 2., 0.)]),
+            None
+        );
+        assert_eq!(
+            cross(p, [v(1., 0., 0.), v(2., 0., 0.), v(1., 1., 0.)]),
+            None
+        );
+
+        // Sharing the corner at the origin: a flat fan's far neighbour, a
+        // fold inside p's angle, an edge through p away from the corner, a
+        // tent that meets p only at the corner.
+        let o = v(0., 0., 0.);
+        assert_eq!(fold(p, [o, v(-1., 0., 0.), v(0., -1., 0.)]), None);
+        let inside = fold(p, [o, v(0.5, 0.2, 0.), v(0.2, 0.5, 0.)]).unwrap();
+        assert!(inside.how.contains("folds over"), "{}", inside.how);
+        let through = fold(p, [o, v(0.3, 0.3, -1.), v(0.3, 0.3, 1.)]).unwrap();
+        assert_eq!(
+            through.how,
+            "share a corner and cross each other away from it"
+        );
+        assert!((through.point - v(0.3, 0.3, 0.)).norm() < 1e-12);
+        assert_eq!(fold(p, [o, v(-1., 0., 1.), v(0., -1., 1.)]), None);
+        // Sharing the edge along x: the flat neighbour, then folded back onto p.
+        let rotated = [o, v(1., 0., 0.), v(0., 1., 0.)];
+        assert_eq!(fold(rotated, [o, v(0.5, -1., 0.), v(1., 0., 0.)]), None);
+        assert!(fold(rotated, [o, v(0.5, 0.5, 0.), v(1., 0., 0.)]).is_some());
+        // Or hinged upwards: the planes meet along the edge only.
+        assert_eq!(fold(rotated, [o, v(0.5, 0.5, 0.5), v(1., 0., 0.)]), None);
+    }
+
+    #[test]
+    fn two_overlapping_spheres_are_refused_naming_a_triangle_of_each() {
+        // Off the axes, so that no vertex of one lands on a vertex of the other
+        // (they would be merged, and the spheres joined at it).
+        let (a, b) = (Point::new(-0.45, 0.02, 0.01), Point::new(0.5, -0.01, 0.0));
+        let s = shapes::two_spheres(a, b, 1.0, 2);
+        assert_eq!(s.triangles.len(), 640);
+        let (triangles, how, point, count) = self_intersection(s.clone());
+        assert!(triangles[0] < 320 && triangles[1] >= 320, "{triangles:?}");
+        assert_eq!(how, "cross each other");
+        // On both spheres (to their polyhedra's sagitta, 0.015), so on the
+        // circle where they cross, of radius √(1 − (|ab|/2)²) around the midpoint.
+        let (ra, rb) = ((point - a.coords).norm(), (point - b.coords).norm());
+        assert!(
+            (ra - 1.0).abs() < 0.02 && (rb - 1.0).abs() < 0.02,
+            "{point}: {ra} {rb}"
+        );
+        let half = 0.5 * (b - a).norm();
+        let around = (point - nalgebra::center(&a, &b).coords).norm();
+        assert!(
+            (around - (1.0 - half * half).sqrt()).abs() < 0.03,
+            "{point}"
+        );
+        // A circle of circumference 5.4 across edges 0.3 long: dozens of pairs, all counted.
+        let (brute, lowest) = brute_force_contacts(&s);
+        assert_eq!((count, Some(triangles)), (brute, lowest));
+        assert!((30..400).contains(&count), "{count}");
+    }
+
+    #[test]
+    fn the_error_names_the_pair_and_the_count_and_says_what_to_do() {
+        let a = Point::new(-0.45, 0.02, 0.01);
+        let s = shapes::two_spheres(a, Point::new(0.5, -0.01, 0.), 1.0, 1);
+        let err = validate(s).unwrap_err();
+        let SurfaceError::SelfIntersection {
+            triangles,
+            count,
+            point,
+            corners,
+            ..
+        } = &err
+        else {
+            panic!("wrong error {err}");
+        };
+        let msg = err.to_string();
+        let pair = format!(
+            "triangles {} and {} cross each other near (",
+            triangles[0], triangles[1]
+        );
+        assert!(msg.starts_with("the surface intersects itself: "), "{msg}");
+        assert!(msg.contains(&pair), "{msg}");
+        assert!(msg.contains(&format!("{:.6}", point[0])), "{msg}");
+        assert!(
+            msg.contains(&format!("{count} pair(s) of triangles intersect")),
+            "{msg}"
+        );
+        assert!(
+            msg.contains("union the parts or remove the overlap before meshing"),
+            "{msg}"
+        );
+        // The corners are the named triangles' (the first sphere's ids are the file's).
+        let first = shapes::icosphere(a, 1.0, 1);
+        assert_eq!(
+            corners[0],
+            first
+                .triangle(triangles[0])
+                .map(|p| -> [f64; 3] { p.coords.into() })
+        );
+    }
+
+    #[test]
+    fn a_vertex_pulled_through_the_opposite_side_is_refused() {
+        let sphere = shapes::icosphere(Point::origin(), 1.0, 2);
+        let v = 0usize;
+        let dir = sphere.vertices[v].coords.normalize();
+        let mut spiked = sphere.clone();
+        spiked.vertices[v] = Point::from(-1.3 * dir);
+        let (triangles, how, point, count) = self_intersection(spiked.clone());
+        // One triangle of the spike's fan, one of the far side it pierces.
+        let in_fan = |t: usize| sphere.triangles[t].contains(&(v as u32));
+        assert!(
+            in_fan(triangles[0]) != in_fan(triangles[1]),
+            "{triangles:?}"
+        );
+        let far = if in_fan(triangles[0]) {
+            triangles[1]
+        } else {
+            triangles[0]
+        };
+        let centroid = sphere.triangle(far).iter().map(|p| p.coords).sum::<V3>() / 3.0;
+        assert!(centroid.dot(&dir) < -0.8, "{centroid}");
+        assert!(point.dot(&dir) < -0.9 && point.dot(&dir) > -1.0, "{point}");
+        assert_eq!(how, "cross each other");
+        assert_eq!((count, Some(triangles)), brute_force_contacts(&spiked));
+
+        // Pushed in halfway (a dent, not through anything): accepted.
+        let mut dented = sphere.clone();
+        dented.vertices[v] = Point::from(0.5 * dir);
+        assert!(validate(dented).is_ok());
+    }
+
+    #[test]
+    fn a_fold_at_a_vertex_is_refused_as_a_fold() {
+        // A vertex pushed sideways past its neighbours, so that its fan turns
+        // over itself: the fan's triangles overlap next to the vertex.
+        let sphere = shapes::icosphere(Point::origin(), 1.0, 2);
+        let v = 5usize;
+        let p = sphere.vertices[v].coords;
+        let neighbour = sphere
+            .triangles
+            .iter()
+            .find(|t| t.contains(&(v as u32)))
+            .and_then(|t| t.iter().find(|&&w| w != v as u32))
+            .map(|&w| sphere.vertices[w as usize].coords)
+            .unwrap();
+        let mut folded = sphere.clone();
+        // Past the neighbour by twice the edge, pulled a little inward.
+        folded.vertices[v] = Point::from(p + 2.0 * (neighbour - p) * 1.0 - 0.05 * p);
+        let (brute, lowest) = brute_force_contacts(&folded);
+        assert!(brute > 0);
+        let (triangles, _, _, count) = self_intersection(folded);
+        assert_eq!((count, Some(triangles)), (brute, lowest));
+    }
+
+    #[test]
+    fn disjoint_nested_and_touching_solids_pass() {
+        let ok = |s: TriangleSurface| match validate(s) {
+            Ok(v) => v,
+            Err(e) => panic!("{e}"),
+        };
+        // Apart, and a ball with an off-centre cavity (the inner sphere inward).
+        ok(shapes::two_spheres(
+            Point::new(-1.2, 0., 0.),
+            Point::new(1.2, 0., 0.),
+            1.0,
+            3,
+        ));
+        let hollow = concat(
+            &shapes::icosphere(Point::origin(), 2.0, 3),
+            &flipped(shapes::icosphere(Point::new(0.3, 0., 0.), 1.0, 3)),
+        );
+        assert_eq!(ok(hollow).report.components, 2);
+
+        // Boxes touching along an edge (no area in common) or a corner: touching, accepted.
+        let cube = shapes::box_surface(Point::new(0., 0., 0.), Point::new(1., 1., 1.));
+        let edge = shapes::box_surface(Point::new(1., 1., 0.2), Point::new(2., 2., 0.8));
+        ok(concat(&cube, &edge));
+        let corner = shapes::box_surface(Point::new(1., 1., 1.), Point::new(2., 2., 2.));
+        ok(concat(&cube, &shapes::subdivide(&corner)));
+    }
+
+    /// A box beside the unit cube, its face on the cube's face x = 1 (shifted by `dx`).
+    fn box_against_cube(dx: f64) -> TriangleSurface {
+        let cube = shapes::box_surface(Point::new(0., 0., 0.), Point::new(1., 1., 1.));
+        let beside = shapes::box_surface(
+            Point::new(1.0 + dx, 0.25, 0.25),
+            Point::new(2.0 + dx, 0.75, 0.75),
+        );
+        concat(&cube, &beside)
+    }
+
+    #[test]
+    fn solids_pressed_together_or_overlapping_are_refused() {
+        // The tolerance is 1e-9 of the diagonal √6.
+        let tolerance = INTERSECTION_TOLERANCE * 6f64.sqrt();
+        // A millimetre apart: fine. Face to face (in contact, or within the
+        // tolerance of it): an area in common, refused whichever way the faces turn.
+        assert!(validate(box_against_cube(1e-3)).is_ok());
+        for dx in [0.0, 0.5 * tolerance, -0.5 * tolerance] {
+            let (triangles, how, point, count) = self_intersection(box_against_cube(dx));
+            assert_eq!(how, "lie in one plane and overlap", "{dx}");
+            assert!(triangles[0] < 12 && triangles[1] >= 12, "{triangles:?}");
+            assert!((point.x - 1.0).abs() < 1e-6, "{point}");
+            assert_eq!(
+                (count, Some(triangles)),
+                brute_force_contacts(&box_against_cube(dx))
+            );
+        }
+        // Pushed in by 100 tolerances: the side faces cross the cube's face.
+        let (_, how, point, _) = self_intersection(box_against_cube(-100.0 * tolerance));
+        assert_eq!(how, "cross each other");
+        assert!((point.x - 1.0).abs() < 1e-6, "{point}");
+
+        // Two overlapping boxes with flush sides: no face crosses another, the
+        // shared planes overlap.
+        let a = shapes::box_surface(Point::new(0., 0., 0.), Point::new(2., 2., 2.));
+        let b = shapes::box_surface(Point::new(1., 0., 0.), Point::new(3., 2., 2.));
+        let s = concat(&a, &b);
+        let (triangles, how, point, count) = self_intersection(s.clone());
+        assert_eq!(how, "lie in one plane and overlap");
+        assert!(triangles[0] < 12 && triangles[1] >= 12, "{triangles:?}");
+        assert!((1.0..=2.0).contains(&point.x), "{point}");
+        assert_eq!((count, Some(triangles)), brute_force_contacts(&s));
+    }
+
+    #[test]
+    fn a_triangle_folded_back_across_its_edge_is_refused() {
+        // A zero-volume pillow: one triangle and its reverse, closed and
+        // consistently oriented, but the two sides lie on each other.
+        let pillow = TriangleSurface::new(
+            vec![
+                Point::new(0., 0., 0.),
+                Point::new(1., 0., 0.),
+                Point::new(0., 1., 0.),
+            ],
+            vec![[0, 1, 2], [0, 2, 1]],
+        );
+        let (triangles, how, point, count) = self_intersection(pillow);
+        assert_eq!((triangles, count), ([0, 1], 1));
+        assert!(how.contains("folds over"), "{how}");
+        assert!(
+            point.x > 0.0 && point.y > 0.0 && point.x + point.y < 1.0,
+            "{point}"
+        );
+
+        // An icosahedron with one vertex moved into the plane of the triangle
+        // across an edge, on that triangle's side: the pair folds flat onto itself.
+        let mut s = shapes::icosphere(Point::origin(), 1.0, 0);
+        let [v, w, c] = s.triangles[0];
+        let q = (1..s.triangles.len())
+            .find(|&t| s.triangles[t].contains(&v) && s.triangles[t].contains(&w))
+            .unwrap();
+        let d = *s.triangles[q].iter().find(|&&x| x != v && x != w).unwrap();
+        let [pv, pw, pc] = [v, w, c].map(|x| s.vertices[x as usize]);
+        let mid = nalgebra::center(&pv, &pw);
+        s.vertices[d as usize] = mid + 0.5 * (pc - mid);
+        let brute = brute_force_contacts(&s);
+        let (triangles, _, _, count) = self_intersection(s);
+        assert_eq!((count, Some(triangles)), brute);
+        assert!(count >= 1);
+    }
+
+    #[test]
+    fn every_test_shape_passes_without_a_false_positive() {
+        let o = Point::origin();
+        let shapes = [
+            (
+                "uv sphere",
+                shapes::uv_sphere(Point::new(1., 2., 3.), 2.0, 24, 48),
+            ),
+            ("uv sphere, coarse", shapes::uv_sphere(o, 1.0, 2, 3)),
+            ("icosahedron", shapes::icosphere(o, 1.0, 0)),
+            ("icosphere", shapes::icosphere(o, 1.0, 4)),
+            ("torus", shapes::torus(3.0, 1.0, 48, 24)),
+            ("thin torus", shapes::torus(10.0, 0.05, 96, 6)),
+            ("box", shapes::box_surface(o, Point::new(1., 2., 3.))),
+            ("flat box", shapes::box_surface(o, Point::new(1., 1., 1e-6))),
+            (
+                "plate with a hole",
+                shapes::plate_with_hole(2.0, 0.2, 0.5, 32),
+            ),
+            (
+                "two spheres",
+                shapes::two_spheres(Point::new(-1.05, 0., 0.), Point::new(1.05, 0., 0.), 1.0, 3),
+            ),
+            (
+                "folded sphere",
+                shapes::folded_sphere(Point::new(10., 20., 30.), 60.0, 0.15, 5, 4),
+            ),
+            ("deep folds", shapes::folded_sphere(o, 1.0, 0.6, 7, 4)),
+        ];
+        for (name, s) in shapes {
+            for (level, s) in [
+                (0, s.clone()),
+                (1, shapes::subdivide(&s)),
+                (2, shapes::subdivide(&shapes::subdivide(&s))),
+            ] {
+                if s.triangles.len() <= 3000 {
+                    assert_eq!(
+                        brute_force_contacts(&s),
+                        (0, None),
+                        "{name}, subdivided {level}×"
+                    );
+                }
+                if let Err(e) = validate(s) {
+                    panic!("{name}, subdivided {level}×: {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_shared_cortex_passes_and_a_spike_through_it_is_refused() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/cortex.off");
+        if !path.exists() {
+            eprintln!("{} not found beside the project: skipped", path.display());
+            return;
+        }
+        let cortex = crate::surface::read_surface(&path, None).unwrap();
+        let valid = validate(cortex.clone()).unwrap();
+        // Subdivided (flat fans of coplanar triangles everywhere) it still passes.
+        assert!(validate(shapes::subdivide(valid.surface())).is_ok());
+        // The topmost vertex pulled down through the brain and out of its base.
+        let top = (0..cortex.vertices.len())
+            .max_by(|&a, &b| cortex.vertices[a].z.total_cmp(&cortex.vertices[b].z))
+            .unwrap();
+        let bottom = valid.report().bbox_min[2];
+        let mut spiked = cortex.clone();
+        spiked.vertices[top].z = bottom - 5.0;
+        let (triangles, _, point, count) = self_intersection(spiked.clone());
+        assert!(
+            triangles
+                .iter()
+                .any(|&t| cortex.triangles[t].contains(&(top as u32))),
+            "{triangles:?}"
+        );
+        assert!(
+            count >= 2,
+            "in through the top's far side and out through the base: {count}"
+        );
+        assert!(point.z < cortex.vertices[top].z, "{point}");
+    }
+
+    #[test]
+    fn the_error_is_the_same_on_any_thread_count() {
+        let s = shapes::two_spheres(Point::new(-0.7, 0.1, 0.), Point::new(0.7, 0., 0.2), 1.0, 4);
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| validate(s.clone()).unwrap_err())
+        };
+        let one = on(1);
+        assert!(
+            matches!(one, SurfaceError::SelfIntersection { .. }),
+            "{one}"
+        );
+        assert_eq!(one, on(3));
+        assert_eq!(one, on(8));
+    }
+
+    /// A random rotation (an axis from two angles, an angle about it).
+    fn rotation(theta: f64, phi: f64, angle: f64) -> nalgebra::Rotation3<f64> {
+        let axis = V3::new(
+            theta.sin() * phi.cos(),
+            theta.sin() * phi.sin(),
+            theta.cos(),
+        );
+        nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle)
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(32))]
+        /// Moved, turned and scaled anywhere, a folded sphere never intersects itself.
+        #[test]
+        fn rigid_motions_never_make_a_self_intersection(
+            theta in 0.0..std::f64::consts::PI, phi in 0.0..std::f64::consts::TAU,
+            angle in 0.0..std::f64::consts::TAU, log_scale in -3.0..3.0f64,
+            shift in proptest::array::uniform3(-1e3..1e3f64),
+        ) {
+            let rot = rotation(theta, phi, angle);
+            let scale = 10f64.powf(log_scale);
+            let mut s = shapes::folded_sphere(Point::origin(), 1.0, 0.3, 4, 3);
+            for p in &mut s.vertices {
+                *p = Point::from(rot * p.coords * scale + V3::from(shift));
+            }
+            proptest::prop_assert!(validate(s).is_ok());
+        }
+
+        /// Two icospheres intersect when their centres are nearer than the sum
+        /// of their in-radii and farther than the difference of the outer
+        /// radius of one and the in-radius of the other (neither inside the
+        /// other), and not when they are apart or nested; in between (where the
+        /// facets decide) only agreement with the brute force is asked.
+        #[test]
+        fn two_spheres_intersect_exactly_when_their_shells_cross(
+            r1 in 0.3..1.5f64, r2 in 0.3..1.5f64, d in 0.0..3.2f64,
+            theta in 0.0..std::f64::consts::PI, phi in 0.0..std::f64::consts::TAU,
+            angle in 0.0..std::f64::consts::TAU,
+        ) {
+            let rot = rotation(theta, phi, angle);
+            let a = shapes::icosphere(Point::origin(), r1, 2);
+            let mut b = shapes::icosphere(Point::origin(), r2, 2);
+            let offset = rot * V3::new(d, 0.0, 0.0);
+            for p in &mut b.vertices {
+                *p = Point::from(rot * p.coords + offset);
+            }
+            // The icosphere's faces come within about cos(0.17 rad) of the radius.
+            let unit = shapes::icosphere(Point::origin(), 1.0, 2);
+            let in_radius = (0..unit.triangles.len())
+                .map(|t| {
+                    let c = unit.triangle(t).map(|p| p.coords);
+                    unit_normal(&c).dot(&c[0])
+                })
+                .fold(f64::INFINITY, f64::min);
+            let (i1, i2) = (in_radius * r1, in_radius * r2);
+            let s = concat(&a, &b);
+            let crossing = d < i1 + i2 && d + i2 > r1 && d + i1 > r2;
+            let apart = d > r1 + r2 || d + r2 < i1 || d + r1 < i2;
+            match validate(s.clone()) {
+                Err(SurfaceError::SelfIntersection { triangles, count, .. }) => {
+                    proptest::prop_assert!(!apart, "d {d}, r {r1} {r2}");
+                    proptest::prop_assert!(triangles[0] < 320 && triangles[1] >= 320);
+                    proptest::prop_assert_eq!((count, Some(triangles)), brute_force_contacts(&s));
+                }
+                Ok(_) => {
+                    proptest::prop_assert!(!crossing, "d {d}, r {r1} {r2}");
+                    proptest::prop_assert_eq!(brute_force_contacts(&s), (0, None));
+                }
+                Err(e) => proptest::prop_assert!(false, "{}", e),
+            }
+        }
+
+        /// Random vertex displacements of an icosphere (folds, spikes, crossings
+        /// of every kind): the check finds exactly the pairs the brute force does.
+        #[test]
+        fn the_fast_check_agrees_with_testing_every_pair(
+            moves in proptest::collection::vec(
+                (0usize..42, proptest::array::uniform3(-1.2..1.2f64)), 1..6),
+        ) {
+            let mut s = shapes::icosphere(Point::origin(), 1.0, 1);
+            for &(v, m) in &moves {
+                s.vertices[v] = Point::from(s.vertices[v].coords + V3::from(m));
+            }
+            let brute = brute_force_contacts(&s);
+            match validate(s) {
+                Err(SurfaceError::SelfIntersection { triangles, count, .. }) => {
+                    proptest::prop_assert_eq!((count, Some(triangles)), brute);
+                }
+                Ok(_) => proptest::prop_assert_eq!(brute, (0, None)),
+                // A displacement may flatten a triangle: refused before this check.
+                Err(SurfaceError::DegenerateTriangle { .. }) => {}
+                Err(e) => proptest::prop_assert!(false, "{}", e),
+            }
+        }
     }
 }

@@ -23,13 +23,22 @@ pub async fn spawn_app(configure: impl FnOnce(&mut ServiceConfig)) -> TestApp {
     let mut config = ServiceConfig::new(data.path());
     config.workers = Some(2);
     configure(&mut config);
+    let limits = config.connection_limits();
     let (router, handle) = build_app(config).await.expect("service starts");
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
     let addr = listener.local_addr().expect("address");
+    // The connection layer `roimesh serve` runs (timeouts, connection limit).
     let server = tokio::spawn(async move {
-        axum::serve(listener, router).await.expect("server runs");
+        roimesh::service::server::serve_connections(
+            listener,
+            router,
+            limits,
+            std::future::pending(),
+        )
+        .await
+        .expect("server runs");
     });
     TestApp {
         base: format!("http://{addr}"),
@@ -96,6 +105,50 @@ impl TestApp {
         }
         self.server.abort();
     }
+}
+
+/// Starts the `roimesh serve` binary on a free port over `data_dir` with
+/// `args` besides; returns the child (killed when dropped) and its base URL.
+pub async fn start_server_with(
+    data_dir: &std::path::Path,
+    args: &[&str],
+) -> (tokio::process::Child, String) {
+    use tokio::io::AsyncBufReadExt;
+    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
+        .arg(data_dir)
+        .args(args)
+        .env_remove("ROIMESH_TOKENS")
+        .env_remove("ROIMESH_AUTH_TOKENS_FILE")
+        .env("ROIMESH_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("the roimesh binary starts");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut lines = tokio::io::BufReader::new(stdout).lines();
+    let first = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
+        .await
+        .expect("the server prints its address")
+        .expect("stdout readable")
+        .expect("a first line");
+    let base = first
+        .strip_prefix("roimesh: listening on ")
+        .unwrap_or_else(|| panic!("unexpected first line `{first}`"))
+        .to_string();
+    (child, base)
+}
+
+/// The peak resident memory of a process (Linux `VmHWM`), in bytes.
+pub fn peak_memory(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    let line = status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .expect("VmHWM line");
+    let kib: u64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    kib * 1024
 }
 
 /// A multipart body byte for byte as `curl -F` (7.88) sends it: file parts
@@ -190,6 +243,11 @@ pub const SMALL_BUDGET: usize = 3000;
 /// A 2×2×2 block of unit hexahedra as legacy VTK text (a repair input), with
 /// the centre node moved by `shift` (a registration that folded it).
 pub fn hex_block_vtk(shift: [f64; 3]) -> String {
+    hex_block_vtk_moving((1, 1, 1), shift)
+}
+
+/// The same block with the lattice node `moved` (i, j, k in 0..3) shifted.
+pub fn hex_block_vtk_moving(moved: (usize, usize, usize), shift: [f64; 3]) -> String {
     let n = 3usize;
     let id = |i: usize, j: usize, k: usize| i + n * (j + n * k);
     let mut points = Vec::new();
@@ -197,7 +255,7 @@ pub fn hex_block_vtk(shift: [f64; 3]) -> String {
         for j in 0..n {
             for i in 0..n {
                 let mut p = [i as f64, j as f64, k as f64];
-                if (i, j, k) == (1, 1, 1) {
+                if (i, j, k) == moved {
                     for a in 0..3 {
                         p[a] += shift[a];
                     }

@@ -1,0 +1,81 @@
+//! Retention: finished jobs and their files are removed once they are older
+//! than `--retention` (default 7 days). The inputs and results are patient
+//! anatomy; keeping them forever is neither needed nor safe.
+
+use super::worker::{blocking, Shared};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// Jobs removed per sweep at most (one sweep must not hold the writer long).
+const BATCH: usize = 500;
+
+/// How often the sweep runs: a tenth of the retention, between 1 s and a minute.
+pub fn sweep_interval(retention: Duration) -> Duration {
+    (retention / 10).clamp(Duration::from_secs(1), Duration::from_secs(60))
+}
+
+/// Removes every finished job that ended more than `retention` ago, row
+/// first (so it is never served again), then its files. Returns how many.
+pub fn sweep(shared: &Shared, retention: Duration) -> usize {
+    let now = super::jobs::now_ms();
+    let cutoff = now - retention.as_millis().min(i64::MAX as u128) as i64;
+    if let Err(e) = shared
+        .store
+        .expire_idempotency(now - super::store::IDEMPOTENCY_WINDOW_MS)
+    {
+        tracing::warn!("retention: cannot forget expired idempotency keys: {e}");
+    }
+    let mut removed = 0;
+    loop {
+        let ids = match shared.store.finished_before(cutoff, BATCH) {
+            Ok(ids) => ids,
+            Err(e) => {
+                tracing::warn!("retention: cannot list expired jobs: {e}");
+                return removed;
+            }
+        };
+        let batch = ids.len();
+        for id in ids {
+            match shared.store.delete_finished(id) {
+                Ok(true) => {
+                    if let Err(e) = shared.data.remove_job(id) {
+                        // The start-up removes directories without a job row.
+                        tracing::warn!(job = %id, "retention: cannot remove the files: {e}");
+                    }
+                    removed += 1;
+                }
+                Ok(false) => {}
+                Err(e) => {
+                    tracing::warn!(job = %id, "retention: cannot delete the job: {e}");
+                    return removed;
+                }
+            }
+        }
+        if batch < BATCH {
+            return removed;
+        }
+    }
+}
+
+/// Runs [`sweep`] every [`sweep_interval`] until `stop` turns true.
+pub async fn retention_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    let retention = shared.config.retention;
+    let mut ticks = tokio::time::interval(sweep_interval(retention));
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = ticks.tick() => {}
+            _ = stop.changed() => return,
+        }
+        if *stop.borrow() {
+            return;
+        }
+        let task = shared.clone();
+        match blocking(move || sweep(&task, retention)).await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(removed = n, "retention: expired jobs removed"),
+            Err(e) => tracing::error!("retention sweep panicked: {e}"),
+        }
+    }
+}
