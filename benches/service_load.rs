@@ -101,6 +101,8 @@ async fn main() {
         .thread_name("roimesh-server")
         .build()
         .expect("server runtime");
+    // The connection layer of `roimesh serve`, with its limits in place.
+    let limits = config.connection_limits();
     let (router, handle) = server_runtime
         .spawn(build_app(config))
         .await
@@ -112,7 +114,16 @@ async fn main() {
         .unwrap()
         .unwrap();
     let base = format!("http://{}", listener.local_addr().unwrap());
-    server_runtime.spawn(async move { axum::serve(listener, router).await.unwrap() });
+    server_runtime.spawn(async move {
+        roimesh::service::server::serve_connections(
+            listener,
+            router,
+            limits,
+            std::future::pending(),
+        )
+        .await
+        .unwrap()
+    });
 
     let sphere = icosphere(Point::origin(), 10.0, 4);
     let job_body = json!({

@@ -2194,7 +2194,7 @@ mod tests {
     }
 
     proptest::proptest! {
-        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(32))]
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
         /// Moved, turned and scaled anywhere, a folded sphere never intersects itself.
         #[test]
         fn rigid_motions_never_make_a_self_intersection(
