@@ -509,6 +509,13 @@ impl Contacts {
 /// pairs on our BVH (parry3d would mean a second tree and a conversion of the
 /// surface). The count is exact and the pair named the lowest, so the error
 /// is the same on any thread count.
+///
+/// Cost, measured on the cortex subdivided to 403,200 triangles, one core:
+/// the BVH build ~55 ms, the pair descent ~85–110 ms, the fans ~30 ms; it
+/// takes validation from ~58 ms to ~275 ms. The descent's work is the ~2.5M
+/// overlapping pairs of boxes it must pass over, 99% of them neighbours.
+/// A surface of long thin triangles whose boxes all overlap (a tube
+/// tessellated lengthwise, say) makes the pairs, and the cost, quadratic.
 fn check_self_intersection(surface: &TriangleSurface, diagonal: f64) -> Result<(), SurfaceError> {
     let tolerance = INTERSECTION_TOLERANCE * diagonal;
     let normals: Vec<V3> = (0..surface.triangles.len())
@@ -1999,6 +2006,13 @@ mod tests {
         ok(concat(&cube, &edge));
         let corner = shapes::box_surface(Point::new(1., 1., 1.), Point::new(2., 2., 2.));
         ok(concat(&cube, &shapes::subdivide(&corner)));
+        // Two spheres touching at a vertex, merged into one: a pinched vertex
+        // with two fans, tested pair by pair, meeting only there.
+        let a = shapes::icosphere(Point::origin(), 1.0, 2);
+        let b = shapes::icosphere(Point::from(2.0 * a.vertices[0].coords), 1.0, 2);
+        let pinched = ok(concat(&a, &b));
+        assert_eq!(pinched.report.merged_vertices, 1);
+        assert_eq!(pinched.report.components, 2);
     }
 
     /// A box beside the unit cube, its face on the cube's face x = 1 (shifted by `dx`).
