@@ -28,7 +28,9 @@ paths:
         `multipart/form-data` as curl sends it
         (`curl -F surface=@brain.stl -F roi=@tumour.off -F node_budget=2000 -F 'options={"cube_root":true}'`)
         or `application/json` with the surface inline. The surface format comes from the file
-        name's extension (`off`, `stl`, `obj`, ...) or from `surface_format`.
+        name's extension (`off`, `stl`, `obj`, ...) or from `surface_format`. File parts stream
+        to the server's disk as they arrive (large surfaces belong in a form, not in JSON, which
+        is parsed in memory); text parts are at most 16 MiB (413 `field_too_large`).
       tags: [jobs]
       requestBody:
         required: true
@@ -83,6 +85,10 @@ paths:
         '422':
           $ref: '#/components/responses/Problem'
         '429':
+          $ref: '#/components/responses/Busy'
+        '503':
+          $ref: '#/components/responses/Busy'
+        '507':
           $ref: '#/components/responses/Busy'
     get:
       operationId: listJobs
@@ -173,6 +179,10 @@ paths:
         '422':
           $ref: '#/components/responses/Problem'
         '429':
+          $ref: '#/components/responses/Busy'
+        '503':
+          $ref: '#/components/responses/Busy'
+        '507':
           $ref: '#/components/responses/Busy'
   /v1/jobs/{id}:
     parameters:
@@ -465,7 +475,7 @@ components:
           schema:
             $ref: '#/components/schemas/Problem'
     Busy:
-      description: Too busy (queue full) or not ready; retry after the given seconds.
+      description: Too busy (queue full), not ready, or no room on the server's disk (507 `storage_full`, nothing stored); retry after the given seconds.
       headers:
         Retry-After:
           schema:
@@ -511,8 +521,9 @@ components:
           format: date-time
         attempts:
           type: integer
-          description: Runs started (a restart re-runs an interrupted job).
+          description: Runs started (a restart re-runs an interrupted job; a run that could not write its results for want of space runs again once there is room, up to three runs).
         error:
+          description: Why a job failed or was cancelled; on a queued job, why it waits (`storage_full` - it runs again by itself once the data directory has room).
           oneOf:
             - type: 'null'
             - type: object
@@ -849,12 +860,23 @@ components:
             - request_timeout
             - job_not_succeeded
             - payload_too_large
+            - field_too_large
             - unsupported_media_type
+            - repeated_field
+            - invalid_idempotency_key
+            - idempotency_key_reused
+            - exceeds_memory_limit
             - queue_full
+            - tenant_queue_full
+            - job_finished
+            - job_not_finished
             - not_ready
+            - storage_full
+            - storage_read_only
             - cancelled
             - timeout
             - interrupted
+            - unrepaired_cells
             - internal_error
         error_id:
           type: string

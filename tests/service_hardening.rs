@@ -951,6 +951,44 @@ fn set_file_size_limit(pid: u32, bytes: u64) {
     assert_eq!(set, 0, "prlimit: {}", std::io::Error::last_os_error());
 }
 
+async fn submit(client: &reqwest::Client, base: &str, parts: &[(&str, Part)]) -> String {
+    let r = post_form(client, format!("{base}/v1/jobs"), parts).await;
+    assert_eq!(r.status(), 202);
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Polls a job until `done` says so of its JSON.
+async fn wait_for(
+    client: &reqwest::Client,
+    base: &str,
+    id: &str,
+    done: impl Fn(&Value) -> bool,
+) -> Value {
+    let start = Instant::now();
+    loop {
+        let job: Value = client
+            .get(format!("{base}/v1/jobs/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if done(&job) {
+            return job;
+        }
+        assert!(start.elapsed() < DONE, "{job}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn waiting_for_storage(job: &Value) -> bool {
+    job["status"] == "queued" && job["error"]["code"] == "storage_full"
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_is_a_clear_error_and_the_server_recovers_when_there_is_room() {
     // The disk is "full" for any file past 1 MiB: the server's file-size
@@ -991,37 +1029,161 @@ async fn a_full_disk_is_a_clear_error_and_the_server_recovers_when_there_is_room
         0,
         "no job was created"
     );
+    assert_eq!(
+        std::fs::read_dir(data.path().join("incoming"))
+            .unwrap()
+            .count(),
+        0,
+        "the refused upload's spool file is gone"
+    );
     healthy(&client, &base).await;
-    // A job whose results outgrow the limit fails with that code, not as an internal error.
-    let r = post_form(
-        &client,
-        format!("{base}/v1/jobs"),
-        &mesh_parts(12_000, json!({})),
-    )
-    .await;
-    assert_eq!(r.status(), 202);
-    let id = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    // A job whose results outgrow the limit waits in the queue with the
+    // reason, runs again after a backoff, and after its third attempt fails
+    // with that code, not as an internal error.
+    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    let waiting = wait_for(&client, &base, &id, waiting_for_storage).await;
+    assert_eq!(waiting["attempts"], 1, "{waiting}");
+    assert!(
+        waiting["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("runs again once there is room"),
+        "{waiting}"
+    );
+    healthy(&client, &base).await;
     let job = wait_done(&client, &base, &id).await;
     assert_eq!(job["status"], "failed", "{job}");
     assert_eq!(job["error"]["code"], "storage_full", "{job}");
+    assert_eq!(job["attempts"], 3, "{job}");
     healthy(&client, &base).await;
-    // Once there is room, the same submission succeeds.
+    // Room comes back while a job waits: it runs again by itself and succeeds.
+    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    wait_for(&client, &base, &id, waiting_for_storage).await;
     set_file_size_limit(pid, u64::MAX);
-    let r = post_form(
-        &client,
-        format!("{base}/v1/jobs"),
-        &mesh_parts(12_000, json!({})),
-    )
-    .await;
-    assert_eq!(r.status(), 202);
-    let id = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
+    let job = wait_done(&client, &base, &id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    assert!(job["error"].is_null(), "{job}");
+    drop(server);
+}
+
+/// A tmpfs mounted for one test, unmounted when dropped.
+struct SmallFilesystem {
+    dir: tempfile::TempDir,
+}
+
+impl SmallFilesystem {
+    /// `None` where mounting is not permitted (not root, or a container
+    /// without CAP_SYS_ADMIN).
+    fn mount(size: &str) -> Option<SmallFilesystem> {
+        let dir = tempfile::tempdir().unwrap();
+        let mounted = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir.path())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        mounted.then_some(SmallFilesystem { dir })
+    }
+
+    fn path(&self) -> &std::path::Path {
+        self.dir.path()
+    }
+
+    fn free(&self) -> u64 {
+        let out = std::process::Command::new("df")
+            .args(["--output=avail", "-B1"])
+            .arg(self.path())
+            .output()
+            .unwrap();
+        let text = String::from_utf8(out.stdout).unwrap();
+        text.lines().nth(1).unwrap().trim().parse().unwrap()
+    }
+
+    /// Grows `filler` until `leave` bytes are free.
+    fn fill_to(&self, leave: u64) {
+        let free = self.free();
+        let filler = self.path().join("filler");
+        let len = std::fs::metadata(&filler).map_or(0, |m| m.len());
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&filler)
+            .unwrap();
+        let more = free.saturating_sub(leave);
+        let block = vec![1u8; 64 << 10];
+        let mut written = 0;
+        while written < more {
+            let n = block.len().min((more - written) as usize);
+            file.write_all(&block[..n]).unwrap();
+            written += n as u64;
+        }
+        file.sync_all().unwrap();
+        assert!(std::fs::metadata(&filler).unwrap().len() >= len);
+    }
+}
+
+impl Drop for SmallFilesystem {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(self.dir.path())
+            .status();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_a_full_filesystem_jobs_wait_and_run_again_once_there_is_room() {
+    let Some(disk) = SmallFilesystem::mount("32m") else {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root or CAP_SYS_ADMIN)");
+        return;
+    };
+    let data = disk.path().join("data");
+    let (mut server, base) =
+        start_server_with(&data, &["--workers", "1", "--min-free-space", "1MiB"]).await;
+    let client = reqwest::Client::new();
+    // Room for the inputs and the database, not for the results.
+    disk.fill_to(1_500_000);
+    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    let waiting = wait_for(&client, &base, &id, waiting_for_storage).await;
+    assert_eq!(waiting["attempts"], 1, "{waiting}");
+    // Fuller still: not ready, and the job stays queued past its backoff.
+    disk.fill_to(200_000);
+    let (status, ready): (u16, Value) = {
+        let r = client.get(format!("{base}/readyz")).send().await.unwrap();
+        (r.status().as_u16(), r.json().await.unwrap())
+    };
+    assert_eq!(status, 503, "{ready}");
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let still: Value = client
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
         .unwrap()
-        .to_string();
-    assert_eq!(wait_done(&client, &base, &id).await["status"], "succeeded");
+        .json()
+        .await
+        .unwrap();
+    assert!(waiting_for_storage(&still), "{still}");
+    assert_eq!(
+        still["attempts"], 1,
+        "no attempt while there is no room: {still}"
+    );
+    healthy(&client, &base).await;
+    // Space comes back: the job runs again by itself and succeeds.
+    std::fs::remove_file(disk.path().join("filler")).unwrap();
+    let job = wait_done(&client, &base, &id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "{job}");
+    let r = client
+        .get(format!("{base}/v1/jobs/{id}/mesh"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        server.try_wait().unwrap().is_none(),
+        "the server lived through the full disk"
+    );
     drop(server);
 }
 
@@ -1037,4 +1199,80 @@ async fn readiness_fails_while_the_data_directory_is_nearly_full() {
     let app = spawn_app(|_| {}).await;
     assert_eq!(app.get_json("/readyz").await.0, 200);
     app.stop().await;
+}
+
+/// A form as a stream of chunks: the sphere's OFF padded with comment lines
+/// to `padding` bytes, the RoI and the budget; sent chunked (no length), as
+/// the 256 MB uploads that once took 1.25 GB of the server's memory were.
+fn padded_upload(padding: usize) -> (String, reqwest::Body) {
+    use futures_util::stream;
+    let boundary = "roimesh-padded-upload-7c1d";
+    let head = format!(
+        "--{boundary}\r\ncontent-disposition: form-data; name=\"surface\"; filename=\"padded.off\"\r\ncontent-type: application/octet-stream\r\n\r\n{}",
+        sphere_off()
+    );
+    let tail = format!(
+        "\r\n--{boundary}\r\ncontent-disposition: form-data; name=\"roi\"\r\n\r\n{ROI}\r\n--{boundary}\r\ncontent-disposition: form-data; name=\"node_budget\"\r\n\r\n2000\r\n--{boundary}--\r\n"
+    );
+    let line = format!("# {}\n", "x".repeat(125));
+    let block: axum::body::Bytes = line.repeat((256 << 10) / line.len()).into();
+    let blocks = padding.div_ceil(block.len());
+    let chunks = std::iter::once(axum::body::Bytes::from(head))
+        .chain(std::iter::repeat_n(block, blocks))
+        .chain(std::iter::once(axum::body::Bytes::from(tail)))
+        .map(Ok::<_, std::io::Error>);
+    (
+        format!("multipart/form-data; boundary={boundary}"),
+        reqwest::Body::wrap_stream(stream::iter(chunks)),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn six_concurrent_200_mb_uploads_stream_to_disk_in_bounded_memory() {
+    const UPLOAD: usize = 200_000_000;
+    let data = tempfile::tempdir().unwrap();
+    let (server, base) = start_server_with(data.path(), &["--workers", "2"]).await;
+    let pid = server.id().unwrap();
+    let client = reqwest::Client::new();
+    let uploads = (0..6).map(|_| {
+        let (content_type, body) = padded_upload(UPLOAD);
+        let request = client
+            .post(format!("{base}/v1/jobs"))
+            .header("content-type", content_type)
+            .body(body)
+            .send();
+        async move {
+            let r = request.await.expect("the server answers");
+            let status = r.status().as_u16();
+            let body: Value = r.json().await.unwrap();
+            assert_eq!(status, 202, "{body}");
+            body["id"].as_str().unwrap().to_string()
+        }
+    });
+    let started = Instant::now();
+    let ids = futures_util::future::join_all(uploads).await;
+    let uploaded = started.elapsed();
+    healthy(&client, &base).await;
+    for id in &ids {
+        let job = wait_done(&client, &base, id).await;
+        assert_eq!(job["status"], "succeeded", "{job}");
+        let input = data.path().join(format!("jobs/{id}/input/surface.off"));
+        assert!(std::fs::metadata(&input).unwrap().len() as usize > UPLOAD);
+    }
+    let peak = peak_memory(pid);
+    eprintln!(
+        "6 x {} MB uploads: all accepted in {:.1} s, every job succeeded, server peak resident memory {} MB",
+        UPLOAD / 1_000_000,
+        uploaded.as_secs_f64(),
+        peak / 1_000_000
+    );
+    assert!(peak < 300_000_000, "peak {peak} bytes");
+    assert_eq!(
+        std::fs::read_dir(data.path().join("incoming"))
+            .unwrap()
+            .count(),
+        0,
+        "every spooled upload was moved into its job"
+    );
+    drop(server);
 }

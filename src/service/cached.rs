@@ -244,6 +244,10 @@ impl<S: JobStore> JobStore for CachedStore<S> {
         self.change(id, |s| s.requeue(id))
     }
 
+    fn retry_later(&self, id: Uuid, code: &str, message: &str) -> Result<bool, StoreError> {
+        self.change(id, |s| s.retry_later(id, code, message))
+    }
+
     fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError> {
         let _order = self.ordered();
         let result = self.inner.recover(max_attempts, now);

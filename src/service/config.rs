@@ -12,6 +12,7 @@ pub const DEFAULT_TENANT_QUEUE_SHARE: f64 = 0.5;
 pub const DEFAULT_JOB_TIMEOUT: &str = "10m";
 pub const DEFAULT_REQUEST_TIMEOUT: &str = "2m";
 pub const DEFAULT_MAX_UPLOAD_BYTES: &str = "256MiB";
+pub const DEFAULT_UPLOAD_MEMORY: &str = "256MiB";
 pub const DEFAULT_MAX_NODE_BUDGET: usize = 5_000_000;
 pub const DEFAULT_HEADER_READ_TIMEOUT: &str = "10s";
 pub const DEFAULT_IDLE_TIMEOUT: &str = "3m";
@@ -69,6 +70,12 @@ pub struct ServiceConfig {
     /// Largest accepted request body (`256MiB`, `10MB`, or bytes); larger ones get 413.
     #[arg(long, env = "ROIMESH_MAX_UPLOAD_BYTES", default_value = DEFAULT_MAX_UPLOAD_BYTES, value_parser = parse_bytes)]
     pub max_upload_bytes: usize,
+    /// Uploaded bytes held in memory at once, by all requests together:
+    /// uploads stream to disk through this budget, and a submission being
+    /// checked or a job reading its inputs holds their size from it (a
+    /// larger input waits its turn). Keep it at least --max-upload-bytes.
+    #[arg(long, env = "ROIMESH_UPLOAD_MEMORY", default_value = DEFAULT_UPLOAD_MEMORY, value_parser = parse_bytes)]
+    pub upload_memory: usize,
     /// Largest accepted node budget; larger ones get 422.
     #[arg(long, env = "ROIMESH_MAX_NODE_BUDGET", default_value_t = DEFAULT_MAX_NODE_BUDGET)]
     pub max_node_budget: usize,
@@ -110,6 +117,7 @@ impl ServiceConfig {
             retention: parse_duration(DEFAULT_RETENTION).expect("valid default"),
             min_free_space: parse_bytes(DEFAULT_MIN_FREE_SPACE).expect("valid default"),
             max_upload_bytes: parse_bytes(DEFAULT_MAX_UPLOAD_BYTES).expect("valid default"),
+            upload_memory: parse_bytes(DEFAULT_UPLOAD_MEMORY).expect("valid default"),
             max_node_budget: DEFAULT_MAX_NODE_BUDGET,
             max_job_memory: None,
             auth_tokens_file: None,

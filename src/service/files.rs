@@ -4,6 +4,8 @@
 //! data-dir/jobs.db                 the job store
 //! data-dir/jobs/{id}/input/...     the uploaded inputs, written before the 202
 //! data-dir/jobs/{id}/result/...    mesh.{vtu,vtk,msh,inp} and report.json
+//! data-dir/incoming/*.part         uploads being received (renamed into a
+//!                                  job's input once it is accepted)
 //! ```
 //! Every file is written to a temporary name in the same directory, flushed
 //! to disk and renamed, so a reader (or a restart after kill -9) sees either
@@ -22,9 +24,29 @@ pub struct DataDir {
 impl DataDir {
     pub fn create(root: &Path) -> io::Result<DataDir> {
         fs::create_dir_all(root.join("jobs"))?;
+        fs::create_dir_all(root.join("incoming"))?;
         Ok(DataDir {
             root: root.to_path_buf(),
         })
+    }
+
+    /// Where uploads are spooled as they arrive: on the data directory's
+    /// filesystem, so that accepting one is a rename, not a copy.
+    pub fn incoming(&self) -> PathBuf {
+        self.root.join("incoming")
+    }
+
+    /// Removes the uploads a stopped process was still receiving (none of
+    /// them was acknowledged); returns how many.
+    pub fn clear_incoming(&self) -> io::Result<usize> {
+        let mut removed = 0;
+        for entry in fs::read_dir(self.incoming())? {
+            let path = entry?.path();
+            if path.extension().is_some_and(|e| e == "part") && fs::remove_file(&path).is_ok() {
+                removed += 1;
+            }
+        }
+        Ok(removed)
     }
 
     pub fn root(&self) -> &Path {

@@ -9,14 +9,14 @@
 
 use super::error::ApiError;
 use super::executor::{InputError, JobExecutor, MeshFormat};
-use super::files::{write_atomically, DataDir};
+use super::files::DataDir;
 use super::store::{JobKind, JobRecord, JobStatus};
+use super::uploads::{self, multipart_error, Content, MemoryBudget};
 use crate::mesh::{Point, VolumeMesh};
 use crate::pipeline::{MeshOptions, RepairOptions, RoiSpec};
 use crate::surface::ValidSurface;
 use axum::body::Bytes;
-use axum::extract::multipart::{Multipart, MultipartError};
-use axum::http::StatusCode;
+use axum::extract::multipart::Multipart;
 use base64::Engine;
 use chrono::{DateTime, SecondsFormat, Utc};
 use serde::{Deserialize, Serialize};
@@ -26,21 +26,46 @@ use uuid::Uuid;
 /// More RoIs than this in one job is refused (each costs a pass over the octree).
 pub const MAX_ROIS: usize = 64;
 
-/// An uploaded file: its bytes and its format (the lower-case extension).
-#[derive(Clone, Debug)]
+/// An uploaded file: its content and its format (the lower-case extension).
+#[derive(Debug)]
 pub struct RawFile {
-    pub bytes: Bytes,
+    pub content: Content,
     pub format: String,
 }
 
-#[derive(Clone, Debug)]
+impl RawFile {
+    fn memory(bytes: impl Into<Bytes>, format: String) -> RawFile {
+        RawFile {
+            content: Content::Memory(bytes.into()),
+            format,
+        }
+    }
+
+    /// The bytes, read back from disk if the file was spooled.
+    pub fn load(&self) -> Result<Bytes, ApiError> {
+        self.content
+            .load()
+            .map_err(|e| ApiError::storage("cannot read an upload back", &e))
+    }
+}
+
+/// Where a form's file parts go as they arrive, and the memory they may use.
+#[derive(Clone, Copy)]
+pub struct Spool<'a> {
+    pub dir: &'a std::path::Path,
+    pub budget: &'a MemoryBudget,
+    /// The body limit, named in a 413.
+    pub limit: usize,
+}
+
+#[derive(Debug)]
 pub enum RawRoi {
     File(RawFile),
     Shape(RoiSpec),
 }
 
 /// A meshing submission as received, not yet checked.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct MeshSubmission {
     pub surface: RawFile,
     pub rois: Vec<RawRoi>,
@@ -49,7 +74,7 @@ pub struct MeshSubmission {
 }
 
 /// A repair submission as received, not yet checked.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct RepairSubmission {
     pub mesh: RawFile,
     pub format: MeshFormat,
@@ -102,17 +127,6 @@ impl JobSpec {
 }
 
 // ---------------------------------------------------------------- parsing
-
-fn multipart_error(e: MultipartError, limit: usize) -> ApiError {
-    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError::too_large(limit)
-    } else {
-        ApiError::bad_request(
-            "invalid_multipart",
-            format!("malformed multipart body: {}", e.body_text()),
-        )
-    }
-}
 
 /// The format of an uploaded file: an explicit `*_format` field wins, else the file name's extension.
 fn format_of(
@@ -260,10 +274,7 @@ fn parse_inline_surface(field: &str, value: Value) -> Result<RawFile, ApiError> 
             for [a, b, c] in &triangles {
                 off.push_str(&format!("3 {a} {b} {c}\n"));
             }
-            Ok(RawFile {
-                bytes: Bytes::from(off),
-                format: "off".to_string(),
-            })
+            Ok(RawFile::memory(off, "off".to_string()))
         }
         InlineSurface {
             vertices: None,
@@ -288,10 +299,10 @@ fn parse_inline_surface(field: &str, value: Value) -> Result<RawFile, ApiError> 
                     ))
                 }
             };
-            Ok(RawFile {
+            Ok(RawFile::memory(
                 bytes,
-                format: format.trim().trim_start_matches('.').to_ascii_lowercase(),
-            })
+                format.trim().trim_start_matches('.').to_ascii_lowercase(),
+            ))
         }
         _ => Err(ApiError::unprocessable(
             "invalid_request",
@@ -329,10 +340,11 @@ fn missing(field: &str) -> ApiError {
 pub async fn mesh_from_multipart(
     mut multipart: Multipart,
     max_budget: usize,
-    limit: usize,
+    spool: Spool<'_>,
 ) -> Result<MeshSubmission, ApiError> {
     const KNOWN: &str = "surface, surface_format, roi (repeatable), node_budget, options";
-    let mut surface: Option<(Bytes, Option<String>)> = None;
+    let limit = spool.limit;
+    let mut surface: Option<(Content, Option<String>)> = None;
     let mut surface_format: Option<String> = None;
     let mut rois = Vec::new();
     let mut budget: Option<String> = None;
@@ -350,23 +362,28 @@ pub async fn mesh_from_multipart(
         }
         match name.as_str() {
             "surface" => {
-                let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
-                surface = Some((bytes, file_name));
+                let content = uploads::spool(field, spool.dir, spool.budget, limit).await?;
+                surface = Some((Content::Spooled(content), file_name));
             }
-            "surface_format" => {
-                surface_format = Some(field.text().await.map_err(|e| multipart_error(e, limit))?)
-            }
+            "surface_format" => surface_format = Some(uploads::text(field, &name, limit).await?),
             "roi" | "rois" => {
                 let index = rois.len();
-                let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
                 if file_name.is_some() && !file_name.as_deref().unwrap_or("").ends_with(".json") {
                     let format = format_of("roi", file_name.as_deref(), None)?;
-                    rois.push(RawRoi::File(RawFile { bytes, format }));
+                    let content = uploads::spool(field, spool.dir, spool.budget, limit).await?;
+                    rois.push(RawRoi::File(RawFile {
+                        content: Content::Spooled(content),
+                        format,
+                    }));
                 } else {
-                    let text = std::str::from_utf8(&bytes).map_err(|_| {
-                        ApiError::unprocessable("invalid_roi", format!("region of interest {index} is neither a surface file nor JSON text"))
+                    let text = uploads::text(field, &name, limit).await.map_err(|e| {
+                        if e.code == "invalid_multipart" {
+                            ApiError::unprocessable("invalid_roi", format!("region of interest {index} is neither a surface file nor JSON text"))
+                        } else {
+                            e
+                        }
                     })?;
-                    match parse_json_text("roi", text)? {
+                    match parse_json_text("roi", &text)? {
                         Value::Array(items) => {
                             for item in items {
                                 let i = rois.len();
@@ -377,24 +394,22 @@ pub async fn mesh_from_multipart(
                     }
                 }
             }
-            "node_budget" => {
-                budget = Some(field.text().await.map_err(|e| multipart_error(e, limit))?)
-            }
+            "node_budget" => budget = Some(uploads::text(field, &name, limit).await?),
             "options" => {
-                let text = field.text().await.map_err(|e| multipart_error(e, limit))?;
+                let text = uploads::text(field, &name, limit).await?;
                 options = parse_mesh_options(parse_json_text("options", &text)?)?;
             }
             other => return Err(unknown_field(other, KNOWN)),
         }
     }
-    let (bytes, file_name) = surface.ok_or_else(|| missing("surface"))?;
+    let (content, file_name) = surface.ok_or_else(|| missing("surface"))?;
     let format = format_of("surface", file_name.as_deref(), surface_format.as_deref())?;
     let node_budget = parse_budget(
         &Value::String(budget.ok_or_else(|| missing("node_budget"))?),
         max_budget,
     )?;
     Ok(MeshSubmission {
-        surface: RawFile { bytes, format },
+        surface: RawFile { content, format },
         rois,
         node_budget,
         options,
@@ -470,10 +485,11 @@ fn volume_format(format: &str) -> Result<MeshFormat, ApiError> {
 /// Parses `curl -F mesh=@registered.vtu -F options='{"threshold": 30, "boundary": "slide"}'`.
 pub async fn repair_from_multipart(
     mut multipart: Multipart,
-    limit: usize,
+    spool: Spool<'_>,
 ) -> Result<RepairSubmission, ApiError> {
     const KNOWN: &str = "mesh, mesh_format, options";
-    let mut mesh: Option<(Bytes, Option<String>)> = None;
+    let limit = spool.limit;
+    let mut mesh: Option<(Content, Option<String>)> = None;
     let mut mesh_format = None;
     let mut options = RepairOptions::default();
     let mut seen = Vec::new();
@@ -487,27 +503,23 @@ pub async fn repair_from_multipart(
         once(&mut seen, &name)?;
         match name.as_str() {
             "mesh" => {
-                mesh = Some((
-                    field.bytes().await.map_err(|e| multipart_error(e, limit))?,
-                    file_name,
-                ))
+                let content = uploads::spool(field, spool.dir, spool.budget, limit).await?;
+                mesh = Some((Content::Spooled(content), file_name))
             }
-            "mesh_format" => {
-                mesh_format = Some(field.text().await.map_err(|e| multipart_error(e, limit))?)
-            }
+            "mesh_format" => mesh_format = Some(uploads::text(field, &name, limit).await?),
             "options" => {
-                let text = field.text().await.map_err(|e| multipart_error(e, limit))?;
+                let text = uploads::text(field, &name, limit).await?;
                 options = parse_repair_options(parse_json_text("options", &text)?)?;
             }
             other => return Err(unknown_field(other, KNOWN)),
         }
     }
-    let (bytes, file_name) = mesh.ok_or_else(|| missing("mesh"))?;
+    let (content, file_name) = mesh.ok_or_else(|| missing("mesh"))?;
     let format_name = format_of("mesh", file_name.as_deref(), mesh_format.as_deref())?;
     let format = volume_format(&format_name)?;
     Ok(RepairSubmission {
         mesh: RawFile {
-            bytes,
+            content,
             format: format_name,
         },
         format,
@@ -572,17 +584,26 @@ fn digest(parts: impl FnOnce(&mut dyn FnMut(&[u8]))) -> String {
 }
 
 impl MeshSubmission {
+    /// Bytes a check reads back from disk (what it holds from the upload budget).
+    pub fn spooled_len(&self) -> u64 {
+        let rois = self.rois.iter().map(|roi| match roi {
+            RawRoi::File(file) => file.content.spooled_len(),
+            RawRoi::Shape(_) => 0,
+        });
+        self.surface.content.spooled_len() + rois.sum::<u64>()
+    }
+
     pub fn fingerprint(&self) -> String {
         digest(|add| {
             add(b"mesh");
             add(self.surface.format.as_bytes());
-            add(&self.surface.bytes);
+            add(&self.surface.content.sha256());
             for roi in &self.rois {
                 match roi {
                     RawRoi::File(file) => {
                         add(b"file");
                         add(file.format.as_bytes());
-                        add(&file.bytes);
+                        add(&file.content.sha256());
                     }
                     RawRoi::Shape(shape) => {
                         add(b"shape");
@@ -599,11 +620,15 @@ impl MeshSubmission {
 }
 
 impl RepairSubmission {
+    pub fn spooled_len(&self) -> u64 {
+        self.mesh.content.spooled_len()
+    }
+
     pub fn fingerprint(&self) -> String {
         digest(|add| {
             add(b"repair");
             add(self.mesh.format.as_bytes());
-            add(&self.mesh.bytes);
+            add(&self.mesh.content.sha256());
             add(serde_json::to_string(&self.options)
                 .unwrap_or_default()
                 .as_bytes());
@@ -729,7 +754,7 @@ pub fn check_mesh(
         ));
     }
     let surface = executor
-        .read_surface(&submission.surface.bytes, &submission.surface.format)
+        .read_surface(&submission.surface.load()?, &submission.surface.format)
         .map_err(input_error)?;
     let domain = Bounds::of_points(&surface.surface().vertices)
         .ok_or_else(|| ApiError::unprocessable("invalid_surface", "the surface has no vertices"))?;
@@ -739,7 +764,7 @@ pub fn check_mesh(
             RawRoi::Shape(shape) => shape.clone(),
             RawRoi::File(file) => RoiSpec::Surface(
                 executor
-                    .read_surface(&file.bytes, &file.format)
+                    .read_surface(&file.load()?, &file.format)
                     .map(ValidSurface::into_surface)
                     .map_err(|e| {
                         ApiError::unprocessable(
@@ -815,7 +840,7 @@ pub fn check_repair(
     submission: &RepairSubmission,
 ) -> Result<VolumeMesh, ApiError> {
     executor
-        .read_volume(&submission.mesh.bytes, submission.format)
+        .read_volume(&submission.mesh.load()?, submission.format)
         .map_err(input_error)
 }
 
@@ -829,9 +854,10 @@ pub fn persist_mesh(
 ) -> std::io::Result<JobSpec> {
     let input = dir.input(id);
     let surface_name = format!("surface.{}", submission.surface.format);
-    write_atomically(&input.join(&surface_name), |w| {
-        w.write_all(&submission.surface.bytes)
-    })?;
+    submission
+        .surface
+        .content
+        .persist(&input.join(&surface_name))?;
     let mut rois = Vec::with_capacity(submission.rois.len());
     for (i, roi) in submission.rois.iter().enumerate() {
         rois.push(match roi {
@@ -840,7 +866,7 @@ pub fn persist_mesh(
             },
             RawRoi::File(file) => {
                 let name = format!("roi-{i}.{}", file.format);
-                write_atomically(&input.join(&name), |w| w.write_all(&file.bytes))?;
+                file.content.persist(&input.join(&name))?;
                 StoredRoi::File(StoredFile {
                     file: name,
                     format: file.format.clone(),
@@ -865,9 +891,10 @@ pub fn persist_repair(
     submission: &RepairSubmission,
 ) -> std::io::Result<JobSpec> {
     let name = format!("mesh.{}", submission.format.extension());
-    write_atomically(&dir.input(id).join(&name), |w| {
-        w.write_all(&submission.mesh.bytes)
-    })?;
+    submission
+        .mesh
+        .content
+        .persist(&dir.input(id).join(&name))?;
     Ok(JobSpec::Repair(RepairSpec {
         mesh: StoredFile {
             file: name,
@@ -1050,7 +1077,8 @@ mod tests {
         });
         let sub = mesh_from_json(body.to_string().as_bytes(), 1000).unwrap();
         assert_eq!(sub.surface.format, "off");
-        let text = std::str::from_utf8(&sub.surface.bytes).unwrap();
+        let bytes = sub.surface.load().unwrap();
+        let text = std::str::from_utf8(&bytes).unwrap();
         assert!(text.starts_with("OFF\n4 4 0\n0.1 0 0\n"), "{text}");
         assert!(text.ends_with("3 2 0 3\n"));
         assert_eq!(sub.rois.len(), 1);

@@ -25,6 +25,7 @@ pub mod retention;
 pub mod routes;
 pub mod server;
 pub mod store;
+pub mod uploads;
 pub mod worker;
 
 pub use cached::CachedStore;
@@ -119,6 +120,11 @@ pub async fn build_app_with(
             source,
         })?;
         let store = SqliteStore::open(&data.database(), 4)?;
+        match data.clear_incoming() {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!(uploads = n, "removed uploads cut short by the last stop"),
+            Err(e) => tracing::warn!("cannot clear {}: {e}", data.incoming().display()),
+        }
         let recovery = store.recover(worker::MAX_ATTEMPTS, jobs::now_ms())?;
         if recovery.requeued + recovery.abandoned + recovery.cancelled > 0 {
             tracing::warn!(
@@ -255,6 +261,35 @@ pub async fn serve(
     served
 }
 
+/// What the process says on stderr before it dies of SIGBUS.
+const SIGBUS_MESSAGE: &[u8] =
+    b"roimesh: fatal: SIGBUS, a memory-mapped file could not be read or extended \
+(SQLite's shared-memory index in the data directory, most often because its filesystem is full); \
+the jobs are safe in the database and resume at the next start\n";
+
+/// A bus error (a mapped page the filesystem cannot back: SQLite maps its
+/// WAL index, `jobs.db-shm`) cannot be recovered from, but it must not
+/// kill the server without a word: the handler writes one line to stderr
+/// (`write` is async-signal-safe) and dies of the same signal.
+#[cfg(unix)]
+fn report_fatal_bus_errors() {
+    extern "C" fn on_bus_error(signal: libc::c_int) {
+        // SAFETY: only async-signal-safe calls: write, signal, raise.
+        unsafe {
+            libc::write(2, SIGBUS_MESSAGE.as_ptr().cast(), SIGBUS_MESSAGE.len());
+            libc::signal(signal, libc::SIG_DFL);
+            libc::raise(signal);
+        }
+    }
+    // SAFETY: the handler above only makes async-signal-safe calls.
+    unsafe {
+        libc::signal(
+            libc::SIGBUS,
+            on_bus_error as extern "C" fn(libc::c_int) as libc::sighandler_t,
+        );
+    }
+}
+
 /// `roimesh serve`: binds, prints the address, serves until Ctrl-C or SIGTERM.
 pub async fn run(config: ServiceConfig) -> Result<(), ServiceError> {
     // A write past the file-size limit must fail with EFBIG (and be reported
@@ -264,6 +299,8 @@ pub async fn run(config: ServiceConfig) -> Result<(), ServiceError> {
     unsafe {
         libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
     }
+    #[cfg(unix)]
+    report_fatal_bus_errors();
     let addr = config.bind;
     let (router, handle) = build_app(config).await?;
     let listener = tokio::net::TcpListener::bind(addr)

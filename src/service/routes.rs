@@ -26,6 +26,7 @@ use std::convert::Infallible;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::broadcast;
+use tokio::sync::OwnedSemaphorePermit;
 use tower::ServiceExt;
 use uuid::Uuid;
 
@@ -229,12 +230,19 @@ fn queue_full() -> ApiError {
 
 enum Body2 {
     Multipart(Multipart),
-    Json(Bytes),
+    /// A JSON body is parsed in memory: its bytes hold their size from the
+    /// upload budget until the submission is done with.
+    Json(Bytes, OwnedSemaphorePermit),
 }
 
 async fn read_submission(state: &AppState, request: Request) -> Result<Body2, ApiError> {
     let limit = state.config.max_upload_bytes;
     check_content_length(request.headers(), limit)?;
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
     let content_type = request
         .headers()
         .get(header::CONTENT_TYPE)
@@ -247,9 +255,16 @@ async fn read_submission(state: &AppState, request: Request) -> Result<Body2, Ap
             .map(Body2::Multipart)
             .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))
     } else if content_type.starts_with("application/json") {
+        // The declared length, or the whole limit without one, held before
+        // reading: a request never waits for more while holding some, so
+        // requests cannot deadlock on the budget.
+        let held = state
+            .upload_memory
+            .hold(declared.unwrap_or(limit as u64))
+            .await;
         Bytes::from_request(request, state)
             .await
-            .map(Body2::Json)
+            .map(|bytes| Body2::Json(bytes, held))
             .map_err(|e| {
                 if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
                     ApiError::too_large(limit)
@@ -445,11 +460,13 @@ async fn submit_mesh_inner(
         return Err(queue_full());
     }
     let max_budget = state.config.max_node_budget;
-    let submission = match read_submission(&state, request).await? {
-        Body2::Multipart(m) => {
-            jobs::mesh_from_multipart(m, max_budget, state.config.max_upload_bytes).await?
-        }
-        Body2::Json(bytes) => jobs::mesh_from_json(&bytes, max_budget)?,
+    let incoming = state.data.incoming();
+    let (submission, _held) = match read_submission(&state, request).await? {
+        Body2::Multipart(m) => (
+            jobs::mesh_from_multipart(m, max_budget, spool(&state, &incoming)).await?,
+            None,
+        ),
+        Body2::Json(bytes, held) => (jobs::mesh_from_json(&bytes, max_budget)?, Some(held)),
     };
     let idempotency = key.map(|key| Idempotency {
         key,
@@ -459,10 +476,11 @@ async fn submit_mesh_inner(
         return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
     }
     let memory_limit = state.config.job_memory_limit();
+    let spooled = submission.spooled_len();
     check_and_accept(
         state,
         &tenant,
-        submission,
+        (submission, spooled),
         move |executor, submission| {
             let (surface, _) = jobs::check_mesh(executor, submission)?;
             jobs::check_memory(
@@ -486,11 +504,13 @@ async fn submit_repair_inner(
     if known.is_none() && state.queue_full() {
         return Err(queue_full());
     }
-    let submission = match read_submission(&state, request).await? {
-        Body2::Multipart(m) => {
-            jobs::repair_from_multipart(m, state.config.max_upload_bytes).await?
-        }
-        Body2::Json(bytes) => jobs::repair_from_json(&bytes)?,
+    let incoming = state.data.incoming();
+    let (submission, _held) = match read_submission(&state, request).await? {
+        Body2::Multipart(m) => (
+            jobs::repair_from_multipart(m, spool(&state, &incoming)).await?,
+            None,
+        ),
+        Body2::Json(bytes, held) => (jobs::repair_from_json(&bytes)?, Some(held)),
     };
     let idempotency = key.map(|key| Idempotency {
         key,
@@ -499,10 +519,11 @@ async fn submit_repair_inner(
     if let (Some((id, fingerprint)), Some(key)) = (&known, &idempotency) {
         return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
     }
+    let spooled = submission.spooled_len();
     check_and_accept(
         state,
         &tenant,
-        submission,
+        (submission, spooled),
         |executor, submission| jobs::check_repair(executor, submission).map(drop),
         jobs::persist_repair,
         idempotency,
@@ -510,13 +531,23 @@ async fn submit_repair_inner(
     .await
 }
 
+fn spool<'a>(state: &'a AppState, incoming: &'a std::path::Path) -> jobs::Spool<'a> {
+    jobs::Spool {
+        dir: incoming,
+        budget: &state.upload_memory,
+        limit: state.config.max_upload_bytes,
+    }
+}
+
 /// What every submission does once parsed: the fast checks and the writing of
 /// its inputs, both off the async threads and bounded by the check permits,
-/// then the 202. Inputs that could not be written leave no job behind.
+/// then the 202. Inputs that could not be written leave no job behind. A
+/// check reads the spooled files back, so it holds their size (`spooled`)
+/// from the upload budget while it runs.
 async fn check_and_accept<S: Send + 'static>(
     state: AppState,
     tenant: &Tenant,
-    submission: S,
+    (submission, spooled): (S, u64),
     check: impl FnOnce(&dyn JobExecutor, &S) -> Result<(), ApiError> + Send + 'static,
     persist: fn(&DataDir, Uuid, &S) -> std::io::Result<JobSpec>,
     idempotency: Option<Idempotency>,
@@ -526,10 +557,12 @@ async fn check_and_accept<S: Send + 'static>(
         .acquire()
         .await
         .map_err(ApiError::internal)?;
+    let held = (spooled > 0).then_some(state.upload_memory.hold(spooled).await);
     let id = Uuid::new_v4();
     let task_state = state.clone();
     let spec = run_blocking(move || {
         check(task_state.executor.as_ref(), &submission)?;
+        drop(held);
         persist(&task_state.data, id, &submission).map_err(|e| {
             let _ = task_state.data.remove_job(id);
             ApiError::storage(&format!("cannot persist the inputs of job {id}"), &e)
@@ -1073,6 +1106,79 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
 mod tests {
     use super::*;
     use std::collections::BTreeSet;
+
+    /// The string literals that follow each of `markers` in `source`.
+    fn literals_after(source: &str, markers: &[&str]) -> BTreeSet<String> {
+        let mut found = BTreeSet::new();
+        for marker in markers {
+            for (at, _) in source.match_indices(marker) {
+                let rest = source[at + marker.len()..].trim_start();
+                if let Some(quoted) = rest.strip_prefix('"') {
+                    let end = quoted.find('"').unwrap_or(0);
+                    found.insert(quoted[..end].to_string());
+                }
+            }
+        }
+        found
+    }
+
+    #[test]
+    fn every_error_code_the_service_gives_is_in_the_openapi_list() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(root.join("api/openapi.yaml")).unwrap();
+        let doc: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+        let listed: BTreeSet<String> = doc["components"]["schemas"]["Problem"]["properties"]
+            ["code"]["enum"]
+            .as_sequence()
+            .expect("the Problem code enum")
+            .iter()
+            .filter_map(|v| v.as_str().map(str::to_string))
+            .collect();
+        let mut given = BTreeSet::new();
+        for entry in std::fs::read_dir(root.join("src/service")).unwrap() {
+            let path = entry.unwrap().path();
+            let source = std::fs::read_to_string(&path).unwrap();
+            // Only the code, not its tests (which build errors of their own).
+            let source = source.split("#[cfg(test)]").next().unwrap();
+            let codes = literals_after(
+                source,
+                &[
+                    "unprocessable(",
+                    "bad_request(",
+                    "InputError::new(",
+                    "code: \"",
+                    "error_code = '",
+                ],
+            );
+            given.extend(codes);
+            for (at, _) in source.match_indices("ApiError::new(") {
+                let call = &source[at..];
+                // ApiError::new(StatusCode::X, "code", ...)
+                if let Some(comma) = call.find(',') {
+                    let rest = call[comma + 1..].trim_start();
+                    if let Some(quoted) = rest.strip_prefix('"') {
+                        given.insert(quoted[..quoted.find('"').unwrap()].to_string());
+                    }
+                }
+            }
+        }
+        let pipeline = std::fs::read_to_string(root.join("src/pipeline/mod.rs")).unwrap();
+        let codes = pipeline
+            .split("fn code(&self)")
+            .nth(1)
+            .expect("PipelineError::code");
+        given.extend(literals_after(
+            &codes[..codes.find("\n    }").unwrap()],
+            &["=> "],
+        ));
+        given.retain(|code| !code.is_empty());
+        assert!(given.len() > 30, "the scan finds the codes: {given:?}");
+        let missing: Vec<_> = given.difference(&listed).collect();
+        assert!(
+            missing.is_empty(),
+            "codes missing from api/openapi.yaml: {missing:?}"
+        );
+    }
 
     #[test]
     fn the_openapi_fitting_options_have_the_code_s_fields_and_defaults() {

@@ -208,6 +208,10 @@ pub trait JobStore: Send + Sync + 'static {
     fn request_cancel(&self, id: Uuid) -> Result<bool, StoreError>;
     /// Puts a running job back in the queue (graceful shutdown); false when it was not running.
     fn requeue(&self, id: Uuid) -> Result<bool, StoreError>;
+    /// Puts a running job back in the queue after a transient failure (a
+    /// full disk), its attempt counted and the reason kept in its error
+    /// until it is claimed again; false when it was not running.
+    fn retry_later(&self, id: Uuid, code: &str, message: &str) -> Result<bool, StoreError>;
     /// After a crash: jobs whose cancellation was requested are cancelled;
     /// other running jobs go back to the queue, or fail once they have been
     /// started `max_attempts` times (a job that kills the server must not
@@ -522,7 +526,8 @@ impl JobStore for SqliteStore {
             // oldest. One tenant's full queue then delays another tenant's
             // job by one run at most, not by the whole queue.
             let sql = format!(
-                "UPDATE jobs SET status = 'running', started_at = ?1, attempts = attempts + 1 \
+                "UPDATE jobs SET status = 'running', started_at = ?1, attempts = attempts + 1, \
+                 error_code = NULL, error_message = NULL \
                  WHERE seq = (SELECT q.seq FROM jobs q WHERE q.status = 'queued' ORDER BY \
                    (SELECT COUNT(*) FROM jobs r WHERE r.tenant = q.tenant AND r.status = 'running'), \
                    COALESCE((SELECT MAX(s.started_at) FROM jobs s WHERE s.tenant = q.tenant), 0), \
@@ -584,6 +589,17 @@ impl JobStore for SqliteStore {
                 "UPDATE jobs SET status = 'queued', started_at = NULL, attempts = MAX(attempts - 1, 0) \
                  WHERE id = ?1 AND status = 'running'",
                 params![id.to_string()],
+            )?;
+            Ok(changed == 1)
+        })
+    }
+
+    fn retry_later(&self, id: Uuid, code: &str, message: &str) -> Result<bool, StoreError> {
+        self.write(|conn| {
+            let changed = conn.execute(
+                "UPDATE jobs SET status = 'queued', started_at = NULL, error_code = ?2, error_message = ?3 \
+                 WHERE id = ?1 AND status = 'running'",
+                params![id.to_string(), code, message],
             )?;
             Ok(changed == 1)
         })

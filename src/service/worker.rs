@@ -13,12 +13,13 @@ use super::files::{write_atomically, DataDir};
 use super::jobs::{mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
 use super::metrics::Metrics;
 use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore};
+use super::uploads::MemoryBudget;
 use crate::pipeline::{CancelToken, MeshRequest, PipelineError, Progress, RepairRequest, RoiSpec};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{broadcast, watch, Notify, Semaphore};
+use tokio::sync::{broadcast, watch, Notify, OwnedSemaphorePermit, Semaphore};
 use uuid::Uuid;
 
 /// A job started this many times without finishing (the server died each
@@ -99,9 +100,14 @@ pub struct Shared {
 
     wake: Notify,
     stopping: AtomicBool,
+    /// Set when a job could not write for want of space: no job starts
+    /// before this instant, nor while the data directory is not ready.
+    storage_pause: Mutex<Option<Instant>>,
     workers_alive: AtomicUsize,
     /// Bounds the blocking threads that check submissions (parsing can be heavy).
     pub check_permits: Semaphore,
+    /// Upload bytes in memory at once (`--upload-memory`).
+    pub upload_memory: MemoryBudget,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -119,6 +125,7 @@ impl Shared {
         queued: usize,
     ) -> Shared {
         let permits = config.worker_count() * 2;
+        let upload_memory = MemoryBudget::new(config.upload_memory);
         Shared {
             config,
             store,
@@ -131,8 +138,10 @@ impl Shared {
             queued: AtomicUsize::new(queued),
             wake: Notify::new(),
             stopping: AtomicBool::new(false),
+            storage_pause: Mutex::new(None),
             workers_alive: AtomicUsize::new(0),
             check_permits: Semaphore::new(permits),
+            upload_memory,
             admission: tokio::sync::Mutex::new(()),
         }
     }
@@ -175,6 +184,36 @@ impl Shared {
     /// Wakes one idle worker.
     pub fn wake_worker(&self) {
         self.wake.notify_one();
+    }
+
+    /// Holds every job back for `backoff`, then until the data directory
+    /// has room again (`--min-free-space`, writable).
+    pub fn pause_for_storage(&self, backoff: Duration) {
+        let until = Instant::now() + backoff;
+        let mut pause = lock(&self.storage_pause);
+        *pause = Some(pause.map_or(until, |p| p.max(until)));
+    }
+
+    /// Whether jobs may start: false while a storage pause lasts. Clears the
+    /// pause once its backoff is over and the data directory is ready.
+    fn storage_allows_jobs(&self) -> bool {
+        let Some(until) = *lock(&self.storage_pause) else {
+            return true;
+        };
+        if Instant::now() < until {
+            return false;
+        }
+        match super::files::storage_ready(self.data.root(), self.config.min_free_space as u64) {
+            Ok(()) => {
+                *lock(&self.storage_pause) = None;
+                tracing::info!("the data directory has room again; jobs start again");
+                true
+            }
+            Err(why) => {
+                tracing::debug!("jobs wait for storage: {why}");
+                false
+            }
+        }
     }
 
     pub fn stopping(&self) -> bool {
@@ -303,6 +342,17 @@ pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
         if shared.stopping() || *stop.borrow() {
             break;
         }
+        let gate = shared.clone();
+        if !blocking(move || gate.storage_allows_jobs())
+            .await
+            .unwrap_or(false)
+        {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                _ = stop.changed() => {}
+            }
+            continue;
+        }
         let store = shared.store.clone();
         match blocking(move || store.claim_next(now_ms())).await {
             Ok(Ok(Some(job))) => {
@@ -412,39 +462,40 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     tracing::info!(job = %id, kind = kind.as_str(), attempt = job.attempts, "job started");
     let started = Instant::now();
     let progress = progress_for(shared.clone(), id, kind, live.clone(), token.clone());
+    let attempts = job.attempts;
+    let inputs = input_bytes(shared, &job);
+    let inputs_held = shared.upload_memory.hold(inputs).await;
     let task_shared = shared.clone();
-    let mut handle = spawn_job_thread(move || execute(&task_shared, &job, &progress));
+    let mut handle = spawn_job_thread(move || execute(&task_shared, &job, &progress, inputs_held));
 
     let joined = tokio::select! {
         joined = &mut handle => Some(joined.unwrap_or_else(|_| Err("the job thread ended without an answer".to_string()))),
         _ = tokio::time::sleep(shared.config.job_timeout) => None,
     };
-    let (finish, requeue) = match joined {
+    let finish = match joined {
         Some(joined) => {
             let reason = lock(&live).reason;
             match joined {
-                Ok(Ok(summary)) => (Finish::Succeeded { summary }, false),
+                Ok(Ok(summary)) => Finish::Succeeded { summary },
                 Ok(Err(Failure::Cancelled)) if reason == Some(CancelReason::Shutdown) => {
-                    (Finish::Cancelled, true)
+                    return requeue(shared, id).await;
                 }
-                Ok(Err(Failure::Cancelled)) => (Finish::Cancelled, false),
-                Ok(Err(Failure::Failed { code, message })) => {
-                    (Finish::Failed { code, message }, false)
-                }
+                Ok(Err(Failure::Cancelled)) => Finish::Cancelled,
+                Ok(Err(Failure::Failed { code, message })) => Finish::Failed { code, message },
                 Ok(Err(Failure::StorageFull(why))) => {
                     // Its partial results are never served: a re-run clears them.
                     let _ = std::fs::remove_dir_all(shared.data.result(id));
-                    (
-                        Finish::Failed {
-                            code: "storage_full".to_string(),
-                            message: format!("the server's disk is full; the results could not be written ({why}); submit the job again once there is room"),
-                        },
-                        false,
-                    )
+                    if attempts < MAX_ATTEMPTS {
+                        return retry_when_there_is_room(shared, id, attempts, &why).await;
+                    }
+                    Finish::Failed {
+                        code: "storage_full".to_string(),
+                        message: format!("the server's disk is full; the results could not be written in {attempts} attempts ({why}); submit the job again once there is room"),
+                    }
                 }
                 Err(cause) => match internal_failure(&format!("job {id} panicked"), cause) {
-                    Failure::Failed { code, message } => (Finish::Failed { code, message }, false),
-                    _ => (Finish::Cancelled, false),
+                    Failure::Failed { code, message } => Finish::Failed { code, message },
+                    _ => Finish::Cancelled,
                 },
             }
         }
@@ -466,26 +517,69 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
             return;
         }
     };
-    if requeue {
-        let store = shared.store.clone();
-        match blocking(move || store.requeue(id)).await {
-            Ok(Ok(true)) => {
-                shared.queued.fetch_add(1, Ordering::SeqCst);
-                tracing::info!(job = %id, "job returned to the queue for the next start");
-                shared.emit(
-                    id,
-                    EventKind::Status {
-                        status: JobStatus::Queued,
-                        error: None,
-                    },
-                );
-            }
-            other => tracing::error!(job = %id, "cannot return the job to the queue: {other:?}"),
-        }
-        shared.forget_live(id);
-        return;
-    }
     record_finish(shared, id, kind, &finish, started, &live).await;
+    shared.forget_live(id);
+}
+
+/// Puts a job stopped by a shutdown back in the queue for the next start.
+async fn requeue(shared: &Arc<Shared>, id: Uuid) {
+    let store = shared.store.clone();
+    match blocking(move || store.requeue(id)).await {
+        Ok(Ok(true)) => {
+            shared.queued.fetch_add(1, Ordering::SeqCst);
+            tracing::info!(job = %id, "job returned to the queue for the next start");
+            shared.emit(
+                id,
+                EventKind::Status {
+                    status: JobStatus::Queued,
+                    error: None,
+                },
+            );
+        }
+        other => tracing::error!(job = %id, "cannot return the job to the queue: {other:?}"),
+    }
+    shared.forget_live(id);
+}
+
+/// A job that could not write its results for want of space goes back to
+/// the queue (the attempt counted), and no job starts until the backoff
+/// (2 s, 4 s, ... by attempt) is over and the data directory has room.
+async fn retry_when_there_is_room(shared: &Arc<Shared>, id: Uuid, attempts: u32, why: &str) {
+    let backoff = Duration::from_secs(1 << attempts.min(6));
+    shared.pause_for_storage(backoff);
+    let message = format!(
+        "the server's disk is full; the results could not be written ({why}); the job runs again once there is room (attempt {attempts} of {MAX_ATTEMPTS})"
+    );
+    // The store's own write may fail on the same full disk: it is tried
+    // again until it holds (no job starts meanwhile); a stop leaves the job
+    // running in the store, and the next start puts it back in the queue.
+    loop {
+        let store = shared.store.clone();
+        let stored = message.clone();
+        match blocking(move || store.retry_later(id, "storage_full", &stored)).await {
+            Ok(Ok(changed)) => {
+                if changed {
+                    shared.queued.fetch_add(1, Ordering::SeqCst);
+                    tracing::warn!(job = %id, attempts, "job waits for storage: {why}");
+                    shared.emit(
+                        id,
+                        EventKind::Status {
+                            status: JobStatus::Queued,
+                            error: Some(("storage_full".to_string(), message)),
+                        },
+                    );
+                }
+                break;
+            }
+            other => {
+                tracing::error!(job = %id, "cannot return the job to the queue: {other:?}");
+                if shared.stopping() {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_secs(2)).await;
+            }
+        }
+    }
     shared.forget_live(id);
 }
 
@@ -584,7 +678,37 @@ fn progress_for(
 }
 
 /// Reads the inputs, runs the pipeline, writes the results; on a blocking thread.
-fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<String, Failure> {
+/// The bytes of a job's input files: what reading them holds from the
+/// upload budget (a file that cannot be read counts 0 and fails in `execute`).
+fn input_bytes(shared: &Shared, job: &JobRecord) -> u64 {
+    let Ok(spec) = serde_json::from_str::<JobSpec>(&job.spec) else {
+        return 0;
+    };
+    let input = shared.data.input(job.id);
+    let files: Vec<&str> = match &spec {
+        JobSpec::Mesh(spec) => std::iter::once(spec.surface.file.as_str())
+            .chain(spec.rois.iter().filter_map(|roi| match roi {
+                StoredRoi::File(file) => Some(file.file.as_str()),
+                StoredRoi::Shape { .. } => None,
+            }))
+            .collect(),
+        JobSpec::Repair(spec) => vec![spec.mesh.file.as_str()],
+    };
+    files
+        .iter()
+        .filter_map(|file| std::fs::metadata(input.join(file)).ok())
+        .map(|m| m.len())
+        .sum()
+}
+
+/// Runs a job; `inputs_held` (its input files' size held from the upload
+/// budget) is given back once they are parsed.
+fn execute(
+    shared: &Shared,
+    job: &JobRecord,
+    progress: &Progress,
+    inputs_held: OwnedSemaphorePermit,
+) -> Result<String, Failure> {
     let spec: JobSpec = serde_json::from_str(&job.spec)
         .map_err(|e| internal_failure(&format!("job {} has a malformed spec", job.id), e))?;
     let input = shared.data.input(job.id);
@@ -618,6 +742,7 @@ fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<Stri
                     ),
                 });
             }
+            drop(inputs_held);
             let request = MeshRequest {
                 surface,
                 rois,
@@ -635,6 +760,7 @@ fn execute(shared: &Shared, job: &JobRecord, progress: &Progress) -> Result<Stri
                 )
             })?;
             let mesh = executor.read_volume(&read(&spec.mesh.file)?, format)?;
+            drop(inputs_held);
             executor.repair(
                 &RepairRequest {
                     mesh,
