@@ -1276,3 +1276,43 @@ async fn six_concurrent_200_mb_uploads_stream_to_disk_in_bounded_memory() {
     );
     drop(server);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bus_error_ends_the_server_with_a_line_saying_why() {
+    use std::os::unix::process::ExitStatusExt;
+    use tokio::io::AsyncBufReadExt;
+    let data = tempfile::tempdir().unwrap();
+    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
+        .arg(data.path())
+        .env_remove("ROIMESH_TOKENS")
+        .env("ROIMESH_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .unwrap();
+    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next_line().await.unwrap().unwrap();
+    assert!(first.starts_with("roimesh: listening on "), "{first}");
+    // What the kernel sends when a mapped page of a full filesystem is touched.
+    // SAFETY: kill only signals the child this test started.
+    assert_eq!(
+        unsafe { libc::kill(child.id().unwrap() as i32, libc::SIGBUS) },
+        0
+    );
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .await
+        .unwrap();
+    let status = child.wait().await.unwrap();
+    assert_eq!(status.signal(), Some(libc::SIGBUS), "{status:?}");
+    assert!(
+        stderr.contains("roimesh: fatal: SIGBUS") && stderr.contains("filesystem is full"),
+        "{stderr}"
+    );
+}

@@ -552,12 +552,14 @@ async fn check_and_accept<S: Send + 'static>(
     persist: fn(&DataDir, Uuid, &S) -> std::io::Result<JobSpec>,
     idempotency: Option<Idempotency>,
 ) -> Result<Response, ApiError> {
+    // The budget first, then a check permit, as a JSON body (held since it
+    // was read) does: one order for every request, so no deadlock.
+    let held = (spooled > 0).then_some(state.upload_memory.hold(spooled).await);
     let _permit = state
         .check_permits
         .acquire()
         .await
         .map_err(ApiError::internal)?;
-    let held = (spooled > 0).then_some(state.upload_memory.hold(spooled).await);
     let id = Uuid::new_v4();
     let task_state = state.clone();
     let spec = run_blocking(move || {
