@@ -283,10 +283,7 @@ pub fn surface_distances(
         let [a, b, c] = surface.triangle(t);
         Point::from((a.coords + b.coords + c.coords) / 3.0)
     }));
-    let to_boundary: Vec<f64> = samples
-        .par_iter()
-        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.2))
-        .collect();
+    let to_boundary = index.distances_from(&samples);
     (
         distance_stats(&to_surface, diag),
         distance_stats(&to_boundary, diag),
@@ -316,12 +313,16 @@ pub fn hausdorff_within(
         })
         .reduce(|| 0.0, f64::max);
     let index = Bvh::build(&boundary_surface(mesh));
-    let to_boundary = surface
+    let inside: Vec<Point> = surface
         .vertices
         .par_iter()
         .filter(|p| region(p))
-        .map(|p| index.closest_point(p).map_or(f64::INFINITY, |c| c.2))
-        .reduce(|| 0.0, f64::max);
+        .copied()
+        .collect();
+    let to_boundary = index
+        .distances_from(&inside)
+        .into_iter()
+        .fold(0.0, f64::max);
     to_surface.max(to_boundary) / diag
 }
 

@@ -101,11 +101,15 @@ fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
     surface.sample_in_box(bx, side / ERROR_DETAIL, |tri| triangles.push(*tri));
     for tri in &triangles {
         let polygon = clip_to_box(tri, bx);
-        if polygon.len() < 3 {
+        if polygon.len < 3 {
             continue;
         }
         // Coordinates relative to the box centre keep the moments well conditioned.
-        let p: Vec<V3> = polygon.iter().map(|v| v - centre).collect();
+        let mut p = polygon;
+        for v in &mut p.vertices[..p.len] {
+            *v -= centre;
+        }
+        let p = p.as_slice();
         let mut polygon_area = 0.0;
         for k in 1..p.len() - 1 {
             let (a, b, c) = (p[0], p[k], p[k + 1]);
@@ -121,7 +125,7 @@ fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
         area += polygon_area;
         let normal = (tri[1] - tri[0]).cross(&(tri[2] - tri[0]));
         facets.push((polygon_area, normal.normalize()));
-        vertices.extend(p);
+        vertices.extend_from_slice(p);
     }
     if area <= 1e-24 * side * side {
         return (0.0, 0.0);
@@ -155,17 +159,38 @@ fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
     (deviation, fold)
 }
 
+/// A convex polygon of at most 9 vertices: a triangle clipped by six planes
+/// gains at most one vertex per plane. Fixed storage: the error of a leaf
+/// clips tens of triangles, and it is computed for every surface leaf.
+struct Polygon {
+    vertices: [V3; 9],
+    len: usize,
+}
+
+impl Polygon {
+    fn as_slice(&self) -> &[V3] {
+        &self.vertices[..self.len]
+    }
+}
+
 /// The triangle clipped to the closed box (Sutherland–Hodgman against the six
 /// face planes): a convex polygon of at most 9 vertices, empty when it misses.
-fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Vec<V3> {
-    let mut polygon: Vec<V3> = tri.to_vec();
-    let mut next = Vec::with_capacity(9);
+fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Polygon {
+    let mut polygon = Polygon {
+        vertices: [V3::zeros(); 9],
+        len: 3,
+    };
+    polygon.vertices[..3].copy_from_slice(tri);
+    let mut next = Polygon {
+        vertices: [V3::zeros(); 9],
+        len: 0,
+    };
     for axis in 0..3 {
         for (bound, keep_below) in [(bx.min[axis], false), (bx.max[axis], true)] {
-            if polygon.is_empty() {
+            if polygon.len == 0 {
                 return polygon;
             }
-            next.clear();
+            next.len = 0;
             let inside = |v: &V3| {
                 if keep_below {
                     v[axis] <= bound
@@ -173,18 +198,21 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Vec<V3> {
                     v[axis] >= bound
                 }
             };
-            for i in 0..polygon.len() {
-                let a = polygon[i];
-                let b = polygon[(i + 1) % polygon.len()];
+            let n = polygon.len;
+            for i in 0..n {
+                let a = polygon.vertices[i];
+                let b = polygon.vertices[(i + 1) % n];
                 let (ia, ib) = (inside(&a), inside(&b));
                 if ia {
-                    next.push(a);
+                    next.vertices[next.len] = a;
+                    next.len += 1;
                 }
                 if ia != ib {
                     let t = (bound - a[axis]) / (b[axis] - a[axis]);
                     let mut x = a + (b - a) * t;
                     x[axis] = bound;
-                    next.push(x);
+                    next.vertices[next.len] = x;
+                    next.len += 1;
                 }
             }
             std::mem::swap(&mut polygon, &mut next);
@@ -728,7 +756,8 @@ mod tests {
             V3::new(0.0, 3.0, 0.0),
         ];
         let bx = Aabb::new(V3::new(0.0, 0.0, -1.0), V3::new(1.0, 1.0, 1.0));
-        let polygon = clip_to_box(&tri, &bx);
+        let clipped = clip_to_box(&tri, &bx);
+        let polygon = clipped.as_slice();
         let area: f64 = (1..polygon.len() - 1)
             .map(|k| {
                 0.5 * (polygon[k] - polygon[0])
@@ -740,7 +769,7 @@ mod tests {
         // (1,1) is inside the triangle (1/2 + 1/3 < 1).
         assert!((area - 1.0).abs() < 1e-12, "{area}");
         let far = Aabb::new(V3::new(5.0, 5.0, -1.0), V3::new(6.0, 6.0, 1.0));
-        assert!(clip_to_box(&tri, &far).is_empty());
+        assert_eq!(clip_to_box(&tri, &far).len, 0);
     }
 }
 

@@ -436,6 +436,36 @@ impl Bvh {
         self.closest_point_within(p, f64::INFINITY)
     }
 
+    /// The distance from each of `points` to the nearest triangle (infinite
+    /// when there is none): what [`Bvh::closest_point`] gives each, found
+    /// faster when the points come in a coherent order (a surface's vertices,
+    /// its triangles' centroids). The distance to a set is 1-Lipschitz, so
+    /// the previous point's distance plus the step to the next bounds the
+    /// next one, and its search starts pruned to that radius.
+    pub fn distances_from(&self, points: &[Point]) -> Vec<f64> {
+        const RUN: usize = 256;
+        points
+            .par_chunks(RUN)
+            .flat_map_iter(|run| {
+                let mut previous: Option<(Point, f64)> = None;
+                run.iter()
+                    .map(|p| {
+                        let bound = previous.map(|(q, d)| {
+                            // Rounding margin: the bound must never cut the true answer.
+                            (d + (p - q).norm()) * (1.0 + 1e-9) + 1e-300
+                        });
+                        let found = bound
+                            .and_then(|r| self.closest_point_within(p, r))
+                            .or_else(|| self.closest_point(p));
+                        let d = found.map_or(f64::INFINITY, |c| c.2);
+                        previous = d.is_finite().then_some((*p, d));
+                        d
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
     /// [`Bvh::closest_point`] if it is within `radius` of `p`, else `None`;
     /// boxes farther than `radius` are pruned from the start.
     pub fn closest_point_within(&self, p: &Point, radius: f64) -> Option<(Point, u32, f64)> {
@@ -445,9 +475,14 @@ impl Bvh {
         let q = p.coords;
         // No triangle yet: any one within the radius beats this.
         let mut best = (V3::zeros(), u32::MAX, radius * radius);
-        // Depth-first, nearer child first, pruning boxes farther than the best so far.
-        let mut stack: Vec<u32> = vec![0];
-        while let Some(i) = stack.pop() {
+        // Depth-first, nearer child first, pruning boxes farther than the best
+        // so far. A fixed stack: a level adds one entry, and the Morton keys
+        // give the tree at most 64 levels (no allocation per query).
+        let mut stack = [0u32; 66];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let i = stack[top];
             let node = &self.nodes[i as usize];
             // `>`, not `>=`: a box at the best distance may hold a tie with a lower index.
             if node.bounds.distance_squared(&q) > best.2 {
@@ -467,13 +502,14 @@ impl Bvh {
                 let right = node.first_or_right;
                 let dl = self.nodes[left as usize].bounds.distance_squared(&q);
                 let dr = self.nodes[right as usize].bounds.distance_squared(&q);
-                if dl < dr {
-                    stack.push(right);
-                    stack.push(left);
+                let (near, far) = if dl < dr {
+                    (left, right)
                 } else {
-                    stack.push(left);
-                    stack.push(right);
-                }
+                    (right, left)
+                };
+                stack[top] = far;
+                stack[top + 1] = near;
+                top += 2;
             }
         }
         (best.1 != u32::MAX).then(|| (Point::from(best.0), best.1, best.2.sqrt()))
@@ -1110,6 +1146,31 @@ pub fn triangle_box_overlap(tri: &[V3; 3], centre: &V3, half: &V3) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn distances_from_coherent_points_are_the_closest_points_distances() {
+        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
+        let bvh = Bvh::build(&surface);
+        // A coherent run (the sphere's vertices scaled out), then jumps.
+        let mut points: Vec<Point> = surface
+            .vertices
+            .iter()
+            .map(|v| Point::from(v.coords * 1.3))
+            .collect();
+        points.extend((0..500).map(|i| {
+            let t = i as f64 * 0.7;
+            Point::new(3.0 * t.sin(), 2.0 * (1.3 * t).cos(), (0.4 * t).sin())
+        }));
+        let fast = bvh.distances_from(&points);
+        for (p, d) in points.iter().zip(&fast) {
+            let exact = bvh.closest_point(p).unwrap().2;
+            assert_eq!(*d, exact, "at {p:?}");
+        }
+        assert!(Bvh::build(&TriangleSurface::new(vec![], vec![]))
+            .distances_from(&points[..3])
+            .iter()
+            .all(|d| d.is_infinite()));
+    }
 
     #[test]
     fn closest_point_on_a_triangle_with_coincident_corners_is_finite() {
