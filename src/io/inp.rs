@@ -1,50 +1,90 @@
-//! Abaqus input deck (`.inp`): `*NODE`, `*ELEMENT` per type, `*ELSET` per
-//! type and region, `*NSET` of the boundary nodes.
+//! Abaqus / CalculiX input deck (`.inp`): `*NODE`, `*ELEMENT` per type,
+//! `*ELSET` per type and region, `*NSET`s and element-face `*SURFACE`s of
+//! the boundary, split into the RoI's part and the rest.
 //!
-//! Node order: Abaqus numbers C3D4, C3D5, C3D6 and C3D8 with the first face
+//! Node order: Abaqus numbers C3D4, C3D6 and C3D8 with the first face
 //! (1-2-3 or 1-2-3-4) ordered so that its right-hand normal points into the
-//! element, towards node 4 / the apex 5 / face 4-5-6 / face 5-6-7-8 (Abaqus
-//! Analysis User's Guide, "Three-dimensional solid element library"); that
-//! is exactly VTK's convention for tetra, pyramid, wedge and hexahedron (and
-//! meshio converts between the two without permutation). The permutation
-//! tables below are therefore the identity, kept explicit so that the choice
-//! is visible and testable.
+//! element, towards node 4 / face 4-5-6 / face 5-6-7-8 (Abaqus Analysis
+//! User's Guide, "Three-dimensional solid element library"; CalculiX's
+//! manual, section 6.2); that is exactly VTK's convention for tetra, wedge
+//! and hexahedron. Neither solver has a 5-node pyramid (CalculiX stops at
+//! "C3D5 is an unknown element type"), so a pyramid is written as the
+//! collapsed brick both accept: C3D8 with nodes 1-4 its base and 5-8 all its
+//! apex; the reader turns such a brick back into a pyramid (and still reads
+//! C3D5). The permutation tables below are the identity, kept explicit so
+//! that the choice is visible and testable.
 //!
 //! Element ids are the cell index + 1 and node ids the node index + 1, so the
 //! reader restores the original order. Sets written: one per type
 //! (HEXAHEDRON, PRISM, PYRAMID, TETRAHEDRON, also given on `*ELEMENT`), ROI,
-//! REST, ON_BOUNDARY, one per type and region (e.g. HEXAHEDRON_ROI), and the
-//! node set BOUNDARY; empty sets are left out.
+//! REST, ON_BOUNDARY, one per type and region (e.g. HEXAHEDRON_ROI); the node
+//! sets BOUNDARY, BOUNDARY_ROI and BOUNDARY_REST (the nodes of the boundary
+//! faces of RoI cells / of the other cells; a node on the line between them
+//! is in both); the surfaces SURFACE_ROI and SURFACE_REST (`TYPE=ELEMENT`,
+//! one `element, Sn` line per boundary face, Abaqus' face numbers). Empty
+//! sets are left out.
 
 use super::text::{parse_f64, Cursor};
 use super::{assemble, MeshReadError, Tags, VolumeFormat};
-use crate::mesh::{Cell, CellKind, Point, Region, VolumeMesh};
+use crate::mesh::{Cell, CellKind, FaceIndex, Point, Region, VolumeMesh};
 use std::collections::HashMap;
 use std::io::Write;
 
 const F: VolumeFormat = VolumeFormat::Inp;
 
+/// The element type written for a cell kind (a pyramid is a collapsed brick).
 fn abaqus_type(kind: CellKind) -> &'static str {
     match kind {
         CellKind::Tetrahedron => "C3D4",
-        CellKind::Pyramid => "C3D5",
+        CellKind::Pyramid => "C3D8",
         CellKind::Prism => "C3D6",
         CellKind::Hexahedron => "C3D8",
     }
 }
 
-/// Abaqus node position k holds VTK node `ABAQUS_FROM_VTK[k]` (identity; see the module doc).
+/// Abaqus node position k holds VTK node `abaqus_from_vtk(kind)[k]`
+/// (identity but for the pyramid's apex repeated as nodes 5-8; see the module doc).
 fn abaqus_from_vtk(kind: CellKind) -> &'static [usize] {
     match kind {
         CellKind::Tetrahedron => &[0, 1, 2, 3],
-        CellKind::Pyramid => &[0, 1, 2, 3, 4],
+        CellKind::Pyramid => &[0, 1, 2, 3, 4, 4, 4, 4],
         CellKind::Prism => &[0, 1, 2, 3, 4, 5],
         CellKind::Hexahedron => &[0, 1, 2, 3, 4, 5, 6, 7],
     }
 }
 
+/// Abaqus' face number of each face of [`CellKind::faces`] (C3D4: S1 1-2-3,
+/// S2 1-4-2, S3 2-4-3, S4 3-4-1; C3D6: S1 1-2-3, S2 4-6-5, S3 1-4-5-2,
+/// S4 2-5-6-3, S5 3-6-4-1; C3D8: S1 1-2-3-4, S2 5-8-7-6, S3 1-5-6-2,
+/// S4 2-6-7-3, S5 3-7-8-4, S6 4-8-5-1). A pyramid's triangles are the
+/// collapsed brick's side faces S3-S6; its top S2 is a point, never a face.
+fn abaqus_face(kind: CellKind) -> &'static [u8] {
+    match kind {
+        CellKind::Tetrahedron => &[1, 2, 3, 4],
+        CellKind::Pyramid => &[1, 3, 4, 5, 6],
+        CellKind::Prism => &[1, 2, 3, 4, 5],
+        CellKind::Hexahedron => &[1, 2, 3, 4, 5, 6],
+    }
+}
+
 fn set_name(kind: CellKind) -> String {
     kind.name().to_ascii_uppercase()
+}
+
+/// A coordinate in at most 20 characters, the widest field CalculiX reads
+/// (a longer one stops it at "*ERROR reading *NODE"): the shortest exact
+/// form when it fits, else as many significant digits as fit (14 with a
+/// two-digit exponent, 13 with a three-digit one).
+fn coordinate(x: f64) -> String {
+    let exact = format!("{x:?}");
+    if exact.len() <= 20 {
+        return exact;
+    }
+    (1..=16)
+        .rev()
+        .map(|digits| format!("{x:.digits$e}"))
+        .find(|s| s.len() <= 20)
+        .unwrap_or(exact)
 }
 
 fn write_ids(out: &mut impl Write, ids: &[usize]) -> std::io::Result<()> {
@@ -61,7 +101,14 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     writeln!(out, "roimesh volume mesh")?;
     writeln!(out, "*NODE")?;
     for (i, p) in mesh.points.iter().enumerate() {
-        writeln!(out, "{}, {:?}, {:?}, {:?}", i + 1, p.x, p.y, p.z)?;
+        writeln!(
+            out,
+            "{}, {}, {}, {}",
+            i + 1,
+            coordinate(p.x),
+            coordinate(p.y),
+            coordinate(p.z)
+        )?;
     }
     for kind in CellKind::ALL {
         let of_kind: Vec<usize> = (0..mesh.cells.len())
@@ -116,6 +163,39 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
             .map(|&n| n as usize + 1)
             .collect();
         write_ids(out, &ids)?;
+    }
+    write_boundary_by_region(mesh, out)
+}
+
+/// The boundary faces of the RoI's cells and of the others: a node set and
+/// an element-face surface each (what a solver fixes or loads).
+fn write_boundary_by_region(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+    let faces = FaceIndex::new(mesh);
+    for (region, tag) in [(Region::Roi, "ROI"), (Region::Rest, "REST")] {
+        let mut nodes = Vec::new();
+        let mut surface = Vec::new();
+        for (c, cell) in mesh.cells.iter().enumerate() {
+            if cell.tags.region != region {
+                continue;
+            }
+            for (f, local) in cell.kind.faces().iter().enumerate() {
+                if faces.used_once(c, f) {
+                    surface.push((c + 1, abaqus_face(cell.kind)[f]));
+                    nodes.extend(local.iter().map(|&l| cell.nodes()[l] as usize + 1));
+                }
+            }
+        }
+        if surface.is_empty() {
+            continue;
+        }
+        nodes.sort_unstable();
+        nodes.dedup();
+        writeln!(out, "*NSET, NSET=BOUNDARY_{tag}")?;
+        write_ids(out, &nodes)?;
+        writeln!(out, "*SURFACE, NAME=SURFACE_{tag}, TYPE=ELEMENT")?;
+        for (element, face) in surface {
+            writeln!(out, "{element}, S{face}")?;
+        }
     }
     Ok(())
 }
@@ -274,32 +354,48 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                     }
                     continue;
                 };
-                let want = 1 + kind.node_count();
+                // C3D5 (older decks) has 5 nodes, a collapsed C3D8 pyramid 8.
+                let declared = match kind {
+                    CellKind::Hexahedron => 8,
+                    other => other.node_count(),
+                };
+                let want = 1 + declared;
                 if pending.len() > want {
                     return Err(err(format!(
-                        "a {} needs {} node ids, found {}",
-                        abaqus_type(*kind),
-                        kind.node_count(),
+                        "a C3D{declared} needs {declared} node ids, found {}",
                         pending.len() - 1
                     )));
                 }
                 if pending.len() == want {
                     let id = pending[0];
                     let abaqus = &pending[1..];
-                    let mut vtk = vec![0u64; kind.node_count()];
-                    for (k, &v) in abaqus_from_vtk(*kind).iter().enumerate() {
-                        vtk[v] = abaqus[k];
-                    }
-                    elements.push((id, *kind, vtk));
+                    // A brick whose top face is one node is a pyramid.
+                    let kind = match kind {
+                        CellKind::Hexahedron
+                            if abaqus[4..].iter().all(|&n| n == abaqus[4])
+                                && !abaqus[..4].contains(&abaqus[4]) =>
+                        {
+                            CellKind::Pyramid
+                        }
+                        other => *other,
+                    };
+                    let vtk = if kind == CellKind::Pyramid {
+                        abaqus[..5].to_vec()
+                    } else {
+                        let mut vtk = vec![0u64; kind.node_count()];
+                        for (k, &v) in abaqus_from_vtk(kind).iter().enumerate() {
+                            vtk[v] = abaqus[k];
+                        }
+                        vtk
+                    };
+                    elements.push((id, kind, vtk));
                     if !elset.is_empty() {
                         elsets.entry(elset.clone()).or_default().push(id);
                     }
                     pending.clear();
                 } else if !continued {
                     return Err(err(format!(
-                        "a {} needs {} node ids, found {}",
-                        abaqus_type(*kind),
-                        kind.node_count(),
+                        "a C3D{declared} needs {declared} node ids, found {}",
                         pending.len().saturating_sub(1)
                     )));
                 }
@@ -434,6 +530,157 @@ mod tests {
             assert!(text.contains("*NSET, NSET=BOUNDARY"));
             assert_eq!(read(&out).unwrap(), mesh);
         }
+    }
+
+    #[test]
+    fn a_pyramid_is_written_as_a_collapsed_brick_and_read_back_as_a_pyramid() {
+        let mesh = mixed_mesh();
+        let mut out = Vec::new();
+        write(&mesh, &mut out).unwrap();
+        let text = String::from_utf8(out.clone()).unwrap();
+        assert!(!text.contains("C3D5"), "no solver has a 5-node pyramid");
+        assert!(
+            text.contains("*ELEMENT, TYPE=C3D8, ELSET=PYRAMID\n3, 5, 6, 7, 8, 11, 11, 11, 11\n"),
+            "{text}"
+        );
+        assert_eq!(read(&out).unwrap(), mesh);
+        // Decks written before still read.
+        let old = text.replace(
+            "*ELEMENT, TYPE=C3D8, ELSET=PYRAMID\n3, 5, 6, 7, 8, 11, 11, 11, 11\n",
+            "*ELEMENT, TYPE=C3D5, ELSET=PYRAMID\n3, 5, 6, 7, 8, 11\n",
+        );
+        assert_eq!(read(old.as_bytes()).unwrap(), mesh);
+        // A brick with another repeated node is not a pyramid: still refused.
+        let bent = text.replace(
+            "3, 5, 6, 7, 8, 11, 11, 11, 11",
+            "3, 5, 6, 7, 8, 11, 11, 11, 5",
+        );
+        assert!(read(bent.as_bytes()).is_err());
+    }
+
+    /// The nodes of Abaqus face `Sn` of an element, from the manual's table
+    /// (independent of [`abaqus_face`]), as sorted node ids.
+    fn manual_face(abaqus_nodes: &[usize], face: u8) -> Vec<usize> {
+        let table: &[&[usize]] = match abaqus_nodes.len() {
+            4 => &[&[1, 2, 3], &[1, 4, 2], &[2, 4, 3], &[3, 4, 1]],
+            6 => &[
+                &[1, 2, 3],
+                &[4, 6, 5],
+                &[1, 4, 5, 2],
+                &[2, 5, 6, 3],
+                &[3, 6, 4, 1],
+            ],
+            _ => &[
+                &[1, 2, 3, 4],
+                &[5, 8, 7, 6],
+                &[1, 5, 6, 2],
+                &[2, 6, 7, 3],
+                &[3, 7, 8, 4],
+                &[4, 8, 5, 1],
+            ],
+        };
+        let mut nodes: Vec<usize> = table[face as usize - 1]
+            .iter()
+            .map(|&k| abaqus_nodes[k - 1])
+            .collect();
+        nodes.sort_unstable();
+        nodes.dedup();
+        nodes
+    }
+
+    #[test]
+    fn the_boundary_surfaces_name_every_boundary_face_once_by_its_abaqus_number() {
+        for mesh in [mixed_mesh(), hex_block(3)] {
+            let mut out = Vec::new();
+            write(&mesh, &mut out).unwrap();
+            let text = String::from_utf8(out).unwrap();
+            // Element id -> its Abaqus node list, from the deck itself.
+            let mut elements = HashMap::new();
+            let mut in_elements = false;
+            let mut surfaces: Vec<(String, Vec<(usize, u8)>)> = Vec::new();
+            for line in text.lines() {
+                if line.starts_with('*') {
+                    in_elements = line.starts_with("*ELEMENT");
+                    if let Some(name) = line.strip_prefix("*SURFACE, NAME=") {
+                        surfaces.push((name.split(',').next().unwrap().to_string(), vec![]));
+                    } else if !line.starts_with("*SURFACE") {
+                        if let Some(last) = surfaces.last_mut() {
+                            if last.0 != "done" {
+                                surfaces.push(("done".into(), vec![]));
+                            }
+                        }
+                    }
+                    continue;
+                }
+                let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+                if in_elements {
+                    let ids: Vec<usize> = fields.iter().map(|f| f.parse().unwrap()).collect();
+                    elements.insert(ids[0], ids[1..].to_vec());
+                } else if let Some((name, faces)) = surfaces.last_mut() {
+                    if name != "done" {
+                        let face = fields[1].strip_prefix('S').unwrap().parse().unwrap();
+                        faces.push((fields[0].parse().unwrap(), face));
+                    }
+                }
+            }
+            surfaces.retain(|(name, _)| name != "done");
+            let names: Vec<&str> = surfaces.iter().map(|(n, _)| n.as_str()).collect();
+            assert_eq!(names, ["SURFACE_ROI", "SURFACE_REST"]);
+            let mut written: Vec<Vec<usize>> = surfaces
+                .iter()
+                .flat_map(|(name, faces)| {
+                    let elements = &elements;
+                    let mesh = &mesh;
+                    faces.iter().map(move |&(e, f)| {
+                        let region = if name == "SURFACE_ROI" {
+                            Region::Roi
+                        } else {
+                            Region::Rest
+                        };
+                        assert_eq!(mesh.cells[e - 1].tags.region, region);
+                        manual_face(&elements[&e], f)
+                    })
+                })
+                .collect();
+            let mut expected: Vec<Vec<usize>> = mesh
+                .boundary_faces()
+                .into_iter()
+                .map(|f| {
+                    let mut ids: Vec<usize> = f.iter().map(|&n| n as usize + 1).collect();
+                    ids.sort_unstable();
+                    ids
+                })
+                .collect();
+            written.sort();
+            expected.sort();
+            assert_eq!(
+                written, expected,
+                "each boundary face once, by the manual's face numbers"
+            );
+            assert!(
+                text.contains("*NSET, NSET=BOUNDARY_ROI")
+                    && text.contains("*NSET, NSET=BOUNDARY_REST")
+            );
+        }
+    }
+
+    #[test]
+    fn coordinates_fit_calculix_s_twenty_characters() {
+        for x in [
+            0.0,
+            1.5,
+            -2.563375911535104e-6,
+            14.599143750736934,
+            -1.234567890123456e-100,
+            1.2345678901234567e300,
+            f64::MIN_POSITIVE,
+        ] {
+            let text = coordinate(x);
+            assert!(text.len() <= 20, "{text}");
+            let back: f64 = text.parse().unwrap();
+            assert!((back - x).abs() <= 1e-12 * x.abs(), "{x} -> {text}");
+        }
+        assert_eq!(coordinate(14.599143750736934), "14.599143750736934");
     }
 
     #[test]
