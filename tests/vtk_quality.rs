@@ -92,6 +92,77 @@ fn scaled_jacobian_of_every_cell_equals_vtk() {
     }
 }
 
+/// The values of the ASCII `DataArray` called `name` in a VTU text.
+fn vtu_array(text: &str, name: &str) -> Vec<f64> {
+    let open = format!(r#"Name="{name}""#);
+    let start = text
+        .find(&open)
+        .unwrap_or_else(|| panic!("no array {name}"));
+    let body = &text[start..];
+    let body = &body[body.find('>').unwrap() + 1..body.find("</DataArray>").unwrap()];
+    body.split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect()
+}
+
+/// The values of the legacy VTK FIELD array called `name`.
+fn legacy_field(text: &str, name: &str) -> Vec<f64> {
+    let mut lines = text
+        .lines()
+        .skip_while(|l| !l.starts_with(&format!("{name} 1 ")));
+    let header = lines.next().unwrap_or_else(|| panic!("no field {name}"));
+    let count: usize = header.split_whitespace().nth(2).unwrap().parse().unwrap();
+    lines
+        .take(count)
+        .map(|l| l.trim().parse().unwrap())
+        .collect()
+}
+
+#[test]
+fn the_written_scaled_jacobian_field_equals_vtk_mesh_quality_per_cell() {
+    // What ParaView colours by: the arrays in our VTU and legacy VTK files,
+    // against vtkMeshQuality's numbers for the same cells.
+    for name in FIXTURES {
+        let (fixture, mesh) = load(name);
+        let mut vtu = Vec::new();
+        roimesh::io::write_vtu_with(&mesh, roimesh::io::VtuEncoding::Ascii, &mut vtu).unwrap();
+        let vtu = String::from_utf8(vtu).unwrap();
+        let mut legacy = Vec::new();
+        roimesh::io::write_volume(&mesh, roimesh::io::VolumeFormat::Vtk, &mut legacy).unwrap();
+        let legacy = String::from_utf8(legacy).unwrap();
+        let inverted = |sj: &[f64]| sj.iter().filter(|&&v| v <= 0.0).count();
+        for written in [
+            vtu_array(&vtu, "scaled_jacobian"),
+            legacy_field(&legacy, "scaled_jacobian"),
+        ] {
+            assert_eq!(written.len(), fixture.scaled_jacobian.len(), "{name}");
+            for (i, (ours, vtk)) in written.iter().zip(&fixture.scaled_jacobian).enumerate() {
+                assert!(
+                    (ours - vtk).abs() <= 1e-6,
+                    "{name} cell {i}: written {ours}, VTK {vtk}"
+                );
+            }
+            assert_eq!(
+                inverted(&written),
+                inverted(&fixture.scaled_jacobian),
+                "{name}"
+            );
+        }
+        let valid = vtu_array(&vtu, "valid");
+        let cells = evaluate_cells(&mesh, DEFAULT_POOR_THRESHOLD);
+        for (v, q) in valid.iter().zip(&cells) {
+            assert_eq!(*v == 1.0, q.min_det_j > 0.0, "{name}");
+        }
+        for field in ["jacobian_ratio", "aspect_ratio"] {
+            assert_eq!(
+                vtu_array(&vtu, field),
+                legacy_field(&legacy, field),
+                "{name} {field}"
+            );
+        }
+    }
+}
+
 #[test]
 fn volume_of_every_cell_equals_vtk_cell_size_filter() {
     for name in FIXTURES {

@@ -2,7 +2,9 @@
 //!
 //! Written as ASCII version 3.0 (the layout every VTK, ParaView and meshio
 //! reads): POINTS double, CELLS with per-cell counts, CELL_TYPES, then
-//! CELL_DATA `region`/`on_boundary` (FIELD arrays) and POINT_DATA `boundary` (int scalars).
+//! CELL_DATA `region`, `on_boundary`, `valid` and the quality fields
+//! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` (FIELD arrays; see
+//! [`super::CellFields`]) and POINT_DATA `boundary` (int scalars).
 //!
 //! Read: ASCII and BINARY (big-endian, as the format prescribes), versions
 //! before 5 (`CELLS n size` with counts) and 5.x (`OFFSETS`/`CONNECTIVITY`),
@@ -40,8 +42,9 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     }
     // Two cell arrays go in a FIELD: VTK's legacy reader keeps only the first
     // SCALARS of a section unless ReadAllScalars is set, but reads every FIELD array.
+    let fields = super::CellFields::of(mesh);
     writeln!(out, "CELL_DATA {}", mesh.cells.len())?;
-    writeln!(out, "FIELD FieldData 2")?;
+    writeln!(out, "FIELD FieldData 6")?;
     writeln!(out, "region 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
         writeln!(out, "{}", (c.tags.region == Region::Roi) as u8)?;
@@ -49,6 +52,16 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     writeln!(out, "on_boundary 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
         writeln!(out, "{}", c.tags.on_boundary as u8)?;
+    }
+    writeln!(out, "valid 1 {} int", mesh.cells.len())?;
+    for v in &fields.valid {
+        writeln!(out, "{v}")?;
+    }
+    for (name, values) in fields.reals() {
+        writeln!(out, "{name} 1 {} double", mesh.cells.len())?;
+        for x in values {
+            writeln!(out, "{x:?}")?;
+        }
     }
     writeln!(out, "POINT_DATA {}", mesh.points.len())?;
     writeln!(out, "SCALARS boundary int 1\nLOOKUP_TABLE default")?;

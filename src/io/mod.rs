@@ -159,6 +159,84 @@ pub enum MeshReadError {
     },
 }
 
+/// The per-cell quality fields every writer that can carry them exports
+/// (ParaView colours by them): Verdict's scaled Jacobian, the Jacobian ratio
+/// (3.2.1), the ARC (3.3.6) and validity (every corner det J > 0), computed
+/// by [`crate::quality::evaluate_cells`]. A non-finite value (a degenerate
+/// cell's ratio) is written as ±`f64::MAX`: text readers (VTK's legacy one)
+/// cannot parse `inf`.
+pub(crate) struct CellFields {
+    pub scaled_jacobian: Vec<f64>,
+    pub jacobian_ratio: Vec<f64>,
+    pub aspect_ratio: Vec<f64>,
+    pub valid: Vec<u8>,
+}
+
+impl CellFields {
+    pub(crate) fn of(mesh: &VolumeMesh) -> CellFields {
+        let finite = |x: f64| {
+            if x.is_finite() {
+                x
+            } else if x.is_nan() {
+                -f64::MAX
+            } else {
+                f64::MAX.copysign(x)
+            }
+        };
+        use rayon::prelude::*;
+        // A writer is handed any mesh, even one whose nodes are out of
+        // range (the readers' own tests write such): those cells are not
+        // measured (NaN, written as -MAX, invalid) instead of panicking.
+        let cells: Vec<crate::quality::CellQuality> = mesh
+            .cells
+            .par_iter()
+            .map(|cell| {
+                if cell
+                    .nodes()
+                    .iter()
+                    .all(|&n| (n as usize) < mesh.points.len())
+                {
+                    let corners = mesh.cell_points(cell);
+                    crate::quality::evaluate_cell(
+                        cell.kind,
+                        corners.points(),
+                        crate::quality::DEFAULT_POOR_THRESHOLD,
+                    )
+                } else {
+                    crate::quality::CellQuality {
+                        kind: cell.kind,
+                        volume: f64::NAN,
+                        min_det_j: f64::NAN,
+                        jacobian_ratio: f64::NAN,
+                        scaled_jacobian: f64::NAN,
+                        aspect_ratio: f64::NAN,
+                        worst_warping_factor: f64::NAN,
+                        class: crate::quality::CellClass::Invalid,
+                    }
+                }
+            })
+            .collect();
+        CellFields {
+            scaled_jacobian: cells.iter().map(|q| finite(q.scaled_jacobian)).collect(),
+            jacobian_ratio: cells.iter().map(|q| finite(q.jacobian_ratio)).collect(),
+            aspect_ratio: cells.iter().map(|q| finite(q.aspect_ratio)).collect(),
+            valid: cells
+                .iter()
+                .map(|q| (q.class != crate::quality::CellClass::Invalid) as u8)
+                .collect(),
+        }
+    }
+
+    /// The real-valued fields by name, in the order they are written.
+    pub(crate) fn reals(&self) -> [(&'static str, &[f64]); 3] {
+        [
+            ("scaled_jacobian", &self.scaled_jacobian),
+            ("jacobian_ratio", &self.jacobian_ratio),
+            ("aspect_ratio", &self.aspect_ratio),
+        ]
+    }
+}
+
 /// Writes a mesh in a format.
 pub fn write_volume(
     mesh: &VolumeMesh,

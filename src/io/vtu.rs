@@ -5,8 +5,10 @@
 //! ParaView and VTK then read every array with one `memcpy`-like pass, no
 //! base64 decoding and no inflating, which is the fastest to open (at the
 //! price of larger files than VTK's zlib default). Arrays: Float64 points,
-//! Int64 connectivity/offsets, UInt8 types; CellData `region` (0 rest, 1 RoI)
-//! and `on_boundary` (0/1), PointData `boundary` (0/1).
+//! Int64 connectivity/offsets, UInt8 types; CellData `region` (0 rest, 1 RoI),
+//! `on_boundary` (0/1), `valid` (0/1) and the Float64 quality fields
+//! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` ([`super::CellFields`]),
+//! PointData `boundary` (0/1).
 //!
 //! Read: ASCII, inline base64 binary, appended raw and appended base64, each
 //! optionally zlib-compressed (vtkZLibDataCompressor blocks), UInt32 or UInt64
@@ -104,8 +106,9 @@ pub fn write_vtu_with(
         connectivity.extend(c.nodes().iter().map(|&n| n as i64));
         offsets.push(connectivity.len() as i64);
     }
+    let fields = super::CellFields::of(mesh);
     // (section, name, components, data)
-    let arrays: Vec<(&str, &str, usize, Array)> = vec![
+    let mut arrays: Vec<(&str, &str, usize, Array)> = vec![
         (
             "PointData",
             "boundary",
@@ -134,6 +137,13 @@ pub fn write_vtu_with(
                     .collect(),
             ),
         ),
+        ("CellData", "valid", 1, Array::U8(fields.valid.clone())),
+    ];
+    let quality = fields
+        .reals()
+        .map(|(name, values)| ("CellData", name, 1, Array::F64(values.to_vec())));
+    arrays.extend(quality);
+    arrays.extend([
         (
             "Points",
             "Points",
@@ -148,7 +158,7 @@ pub fn write_vtu_with(
             1,
             Array::U8(mesh.cells.iter().map(|c| c.kind.vtk_type()).collect()),
         ),
-    ];
+    ]);
     writeln!(out, r#"<?xml version="1.0"?>"#)?;
     writeln!(
         out,
