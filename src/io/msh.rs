@@ -10,7 +10,10 @@
 //! triangle/quadrangle elements of surface entity 1. Element tags are the cell
 //! index + 1 (boundary faces follow), node tags the node index + 1, so a reader
 //! restores the original order. The boundary node set read back is the set of
-//! nodes of the "boundary" faces (MSH has no node sets of its own).
+//! nodes of the "boundary" faces (MSH has no node sets of its own). After
+//! the elements: one `$ElementData` view per quality field (`valid`,
+//! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio`) and a `$NodeData`
+//! view `on_boundary`; the reader skips them.
 
 use super::text::{parse_f64, Cursor};
 use super::{assemble, MeshReadError, Tags, VolumeFormat};
@@ -156,7 +159,37 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
         }
     }
     writeln!(out, "$EndElements")?;
-    Ok(())
+    write_cell_fields(mesh, out)
+}
+
+/// The quality fields ([`super::CellFields`]) as `$ElementData` views over
+/// the volume elements (tags = cell index + 1), and the boundary nodes as a
+/// `$NodeData` view `on_boundary` (0/1): Gmsh opens each as a post-processing
+/// view to colour by.
+fn write_cell_fields(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+    let fields = super::CellFields::of(mesh);
+    // String tag: the name; real tag: the time; integer tags: time step,
+    // components, entries (the format's "ElementData" section).
+    let header = |out: &mut dyn Write, name: &str, entries: usize| {
+        writeln!(out, "1\n\"{name}\"\n1\n0\n3\n0\n1\n{entries}")
+    };
+    let valid: Vec<f64> = fields.valid.iter().map(|&v| v as f64).collect();
+    let mut views: Vec<(&str, &[f64])> = vec![("valid", &valid)];
+    views.extend(fields.reals());
+    for (name, values) in views {
+        writeln!(out, "$ElementData")?;
+        header(out, name, values.len())?;
+        for (i, v) in values.iter().enumerate() {
+            writeln!(out, "{} {v:?}", i + 1)?;
+        }
+        writeln!(out, "$EndElementData")?;
+    }
+    writeln!(out, "$NodeData")?;
+    header(out, "on_boundary", mesh.points.len())?;
+    for (i, b) in mesh.boundary_mask().into_iter().enumerate() {
+        writeln!(out, "{} {}", i + 1, b as u8)?;
+    }
+    writeln!(out, "$EndNodeData")
 }
 
 /// Writes Gmsh MSH 2.2 ASCII (for tools that only read the old format): the
@@ -627,6 +660,29 @@ fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
 mod tests {
     use super::*;
     use crate::io::samples::{hex_block, mixed_mesh};
+
+    #[test]
+    fn quality_views_follow_the_elements_and_the_reader_skips_them() {
+        let mesh = mixed_mesh();
+        let mut out = Vec::new();
+        write(&mesh, &mut out).unwrap();
+        let text = String::from_utf8(out.clone()).unwrap();
+        let cells = crate::quality::evaluate_cells(&mesh, crate::quality::DEFAULT_POOR_THRESHOLD);
+        let view = |name: &str| -> Vec<f64> {
+            let at = text.find(&format!("\n\"{name}\"\n")).unwrap();
+            text[at + 1..]
+                .lines()
+                .skip(7)
+                .take_while(|l| !l.starts_with('$'))
+                .map(|l| l.split_whitespace().nth(1).unwrap().parse().unwrap())
+                .collect()
+        };
+        let sj: Vec<f64> = cells.iter().map(|q| q.scaled_jacobian).collect();
+        assert_eq!(view("scaled_jacobian"), sj);
+        assert_eq!(view("valid"), vec![1.0; 4]);
+        assert_eq!(view("on_boundary").len(), mesh.points.len());
+        assert_eq!(read(&out).unwrap(), mesh);
+    }
 
     #[test]
     fn msh41_round_trip_keeps_order_and_tags() {
