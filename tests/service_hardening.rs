@@ -50,22 +50,10 @@ async fn problem(r: reqwest::Response, status: u16, code: &str) -> String {
 }
 
 async fn wait_done(client: &reqwest::Client, base: &str, id: &str) -> Value {
-    let start = Instant::now();
-    loop {
-        let job: Value = client
-            .get(format!("{base}/v1/jobs/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
-            return job;
-        }
-        assert!(start.elapsed() < DONE, "{job}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_for(client, base, id, |job| {
+        ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or(""))
+    })
+    .await
 }
 
 fn mesh_parts(budget: usize, options: Value) -> Vec<(&'static str, Part)> {
@@ -969,14 +957,7 @@ async fn wait_for(
 ) -> Value {
     let start = Instant::now();
     loop {
-        let job: Value = client
-            .get(format!("{base}/v1/jobs/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let job = get_job(client, base, id).await;
         if done(&job) {
             return job;
         }
@@ -1155,14 +1136,7 @@ async fn on_a_full_filesystem_jobs_wait_and_run_again_once_there_is_room() {
     };
     assert_eq!(status, 503, "{ready}");
     tokio::time::sleep(Duration::from_secs(4)).await;
-    let still: Value = client
-        .get(format!("{base}/v1/jobs/{id}"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let still = get_job(&client, &base, id.as_str()).await;
     assert!(waiting_for_storage(&still), "{still}");
     assert_eq!(
         still["attempts"], 1,
@@ -1280,21 +1254,13 @@ async fn six_concurrent_200_mb_uploads_stream_to_disk_in_bounded_memory() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_bus_error_ends_the_server_with_a_line_saying_why() {
     use std::os::unix::process::ExitStatusExt;
-    use tokio::io::AsyncBufReadExt;
     let data = tempfile::tempdir().unwrap();
-    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
-        .arg(data.path())
-        .env_remove("ROIMESH_TOKENS")
-        .env("ROIMESH_LOG", "warn")
-        .stdout(std::process::Stdio::piped())
+    let mut child = server_command(data.path(), &[])
         .stderr(std::process::Stdio::piped())
-        .kill_on_drop(true)
         .spawn()
         .unwrap();
-    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let first = lines.next_line().await.unwrap().unwrap();
-    assert!(first.starts_with("roimesh: listening on "), "{first}");
+    let base = listening_on(&mut child).await;
+    healthy(&reqwest::Client::new(), &base).await;
     // What the kernel sends when a mapped page of a full filesystem is touched.
     // SAFETY: kill only signals the child this test started.
     assert_eq!(

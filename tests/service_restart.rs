@@ -14,17 +14,6 @@ async fn start_server(data_dir: &std::path::Path) -> (Child, String) {
     start_server_with(data_dir, &["--workers", "1"]).await
 }
 
-async fn job(client: &reqwest::Client, base: &str, id: &str) -> Value {
-    client
-        .get(format!("{base}/v1/jobs/{id}"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap()
-}
-
 async fn submit(client: &reqwest::Client, base: &str, surface: String, budget: usize) -> String {
     let (content_type, body) = curl_form(&[
         ("surface", file("sphere.off", surface)),
@@ -56,7 +45,7 @@ async fn a_job_killed_mid_run_completes_after_a_restart() {
     let queued = submit(&client, &base, sphere_off(), SMALL_BUDGET).await;
     let start = Instant::now();
     loop {
-        let state = job(&client, &base, &long).await;
+        let state = get_job(&client, &base, &long).await;
         if state["status"] == "running" {
             break;
         }
@@ -75,7 +64,7 @@ async fn a_job_killed_mid_run_completes_after_a_restart() {
     for id in [&long, &queued] {
         let start = Instant::now();
         let done = loop {
-            let state = job(&client, &base, id).await;
+            let state = get_job(&client, &base, id).await;
             if ["succeeded", "failed", "cancelled"].contains(&state["status"].as_str().unwrap()) {
                 break state;
             }
@@ -84,13 +73,13 @@ async fn a_job_killed_mid_run_completes_after_a_restart() {
         };
         assert_eq!(done["status"], "succeeded", "{done}");
     }
-    let long_job = job(&client, &base, &long).await;
+    let long_job = get_job(&client, &base, &long).await;
     assert_eq!(
         long_job["attempts"], 2,
         "the interrupted run was re-run: {long_job}"
     );
     println!("the re-run job: {}", long_job["summary"]);
-    assert_eq!(job(&client, &base, &queued).await["attempts"], 1);
+    assert_eq!(get_job(&client, &base, &queued).await["attempts"], 1);
 
     let bytes = client
         .get(format!("{base}/v1/jobs/{long}/mesh?format=vtu"))
@@ -141,7 +130,7 @@ async fn sigterm_puts_the_running_job_back_and_healthcheck_follows_the_server() 
         .await
         .unwrap();
     let start = Instant::now();
-    while job(&client, &base, &long).await["status"] != "running" {
+    while get_job(&client, &base, &long).await["status"] != "running" {
         assert!(start.elapsed() < Duration::from_secs(60));
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
@@ -175,7 +164,7 @@ async fn sigterm_puts_the_running_job_back_and_healthcheck_follows_the_server() 
     let (mut server, base) = start_server(data.path()).await;
     let start = Instant::now();
     let done = loop {
-        let state = job(&client, &base, &long).await;
+        let state = get_job(&client, &base, &long).await;
         if state["status"] != "queued" && state["status"] != "running" {
             break state;
         }

@@ -107,14 +107,11 @@ impl TestApp {
     }
 }
 
-/// Starts the `roimesh serve` binary on a free port over `data_dir` with
-/// `args` besides; returns the child (killed when dropped) and its base URL.
-pub async fn start_server_with(
-    data_dir: &std::path::Path,
-    args: &[&str],
-) -> (tokio::process::Child, String) {
-    use tokio::io::AsyncBufReadExt;
-    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_roimesh"))
+/// The `roimesh serve` command on a free port over `data_dir` with `args`
+/// besides, stdout piped (its first line names the address), killed when dropped.
+pub fn server_command(data_dir: &std::path::Path, args: &[&str]) -> tokio::process::Command {
+    let mut command = tokio::process::Command::new(env!("CARGO_BIN_EXE_roimesh"));
+    command
         .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
         .arg(data_dir)
         .args(args)
@@ -122,10 +119,13 @@ pub async fn start_server_with(
         .env_remove("ROIMESH_AUTH_TOKENS_FILE")
         .env("ROIMESH_LOG", "warn")
         .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .kill_on_drop(true)
-        .spawn()
-        .expect("the roimesh binary starts");
+        .kill_on_drop(true);
+    command
+}
+
+/// The base URL a started server prints on its first line.
+pub async fn listening_on(child: &mut tokio::process::Child) -> String {
+    use tokio::io::AsyncBufReadExt;
     let stdout = child.stdout.take().expect("stdout");
     let mut lines = tokio::io::BufReader::new(stdout).lines();
     let first = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
@@ -133,11 +133,36 @@ pub async fn start_server_with(
         .expect("the server prints its address")
         .expect("stdout readable")
         .expect("a first line");
-    let base = first
+    first
         .strip_prefix("roimesh: listening on ")
         .unwrap_or_else(|| panic!("unexpected first line `{first}`"))
-        .to_string();
+        .to_string()
+}
+
+/// Starts the `roimesh serve` binary on a free port over `data_dir` with
+/// `args` besides; returns the child (killed when dropped) and its base URL.
+pub async fn start_server_with(
+    data_dir: &std::path::Path,
+    args: &[&str],
+) -> (tokio::process::Child, String) {
+    let mut child = server_command(data_dir, args)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("the roimesh binary starts");
+    let base = listening_on(&mut child).await;
     (child, base)
+}
+
+/// A job's JSON as `GET /v1/jobs/{id}` gives it.
+pub async fn get_job(client: &reqwest::Client, base: &str, id: &str) -> serde_json::Value {
+    client
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
 }
 
 /// The peak resident memory of a process (Linux `VmHWM`), in bytes.
