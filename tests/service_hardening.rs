@@ -1282,3 +1282,51 @@ async fn a_bus_error_ends_the_server_with_a_line_saying_why() {
         "{stderr}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn json_bodies_hold_the_upload_budget_without_deadlock_and_unsized_ones_are_bounded() {
+    // A budget of 1 MiB and a JSON body larger than it, so it holds all of
+    // it: the submission must still be checked and answered (it asks for
+    // nothing more while holding it; an earlier version asked for 1 KiB more
+    // and waited for ever).
+    let app = spawn_app(|c| c.upload_memory = 1 << 20).await;
+    let (v, t) = icosphere([0.0; 3], 10.0, 2);
+    let mut body = json!({
+        "surface": {"vertices": v, "triangles": t},
+        "rois": [serde_json::from_str::<Value>(ROI).unwrap()],
+        "node_budget": 2000,
+    })
+    .to_string();
+    body.push_str(&" ".repeat((1 << 20) + 4096 - body.len()));
+    let r = tokio::time::timeout(
+        Duration::from_secs(20),
+        app.client
+            .post(app.url("/v1/jobs"))
+            .header("content-type", "application/json")
+            .body(body)
+            .send(),
+    )
+    .await
+    .expect("answered, not stuck on the budget")
+    .unwrap();
+    assert_eq!(r.status(), 202);
+    // Without Content-Length a JSON body may be at most 16 MiB.
+    let chunk = axum::body::Bytes::from(vec![b' '; 1 << 20]);
+    let chunks = std::iter::once(axum::body::Bytes::from_static(b"{"))
+        .chain(std::iter::repeat_n(chunk, 17))
+        .map(Ok::<_, std::io::Error>);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            chunks,
+        )))
+        .send()
+        .await
+        .unwrap();
+    let detail = problem(r, 413, "payload_too_large").await;
+    assert!(detail.contains("Content-Length"), "{detail}");
+    healthy(&app.client, &app.base).await;
+    app.stop().await;
+}

@@ -376,12 +376,9 @@ pub async fn mesh_from_multipart(
                         format,
                     }));
                 } else {
-                    let text = uploads::text(field, &name, limit).await.map_err(|e| {
-                        if e.code == "invalid_multipart" {
-                            ApiError::unprocessable("invalid_roi", format!("region of interest {index} is neither a surface file nor JSON text"))
-                        } else {
-                            e
-                        }
+                    let bytes = uploads::text_bytes(field, &name, limit).await?;
+                    let text = String::from_utf8(bytes).map_err(|_| {
+                        ApiError::unprocessable("invalid_roi", format!("region of interest {index} is neither a surface file nor JSON text"))
                     })?;
                     match parse_json_text("roi", &text)? {
                         Value::Array(items) => {

@@ -281,12 +281,16 @@ fn report_fatal_bus_errors() {
             libc::raise(signal);
         }
     }
-    // SAFETY: the handler above only makes async-signal-safe calls.
+    // On the alternate signal stack std sets up for its own fault handler
+    // (SA_ONSTACK), once (SA_RESETHAND: the re-raised signal then kills).
+    // SAFETY: the handler above only makes async-signal-safe calls; the
+    // struct is zeroed and then filled as sigaction(2) describes.
     unsafe {
-        libc::signal(
-            libc::SIGBUS,
-            on_bus_error as extern "C" fn(libc::c_int) as libc::sighandler_t,
-        );
+        let mut action: libc::sigaction = std::mem::zeroed();
+        action.sa_sigaction = on_bus_error as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        action.sa_flags = libc::SA_ONSTACK | libc::SA_RESETHAND;
+        libc::sigemptyset(&mut action.sa_mask);
+        libc::sigaction(libc::SIGBUS, &action, std::ptr::null_mut());
     }
 }
 

@@ -255,13 +255,18 @@ async fn read_submission(state: &AppState, request: Request) -> Result<Body2, Ap
             .map(Body2::Multipart)
             .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))
     } else if content_type.starts_with("application/json") {
-        // The declared length, or the whole limit without one, held before
-        // reading: a request never waits for more while holding some, so
-        // requests cannot deadlock on the budget.
-        let held = state
-            .upload_memory
-            .hold(declared.unwrap_or(limit as u64))
-            .await;
+        // The declared length held before reading (a request never waits for
+        // more while holding some, so requests cannot deadlock on the
+        // budget); a body without one holds, and may be, at most
+        // UNSIZED_JSON_LIMIT, so a slow sender cannot hold the whole budget.
+        let Some(declared) = declared else {
+            let cap = UNSIZED_JSON_LIMIT.min(limit);
+            let held = state.upload_memory.hold(cap as u64).await;
+            return read_unsized(request.into_body(), cap, limit)
+                .await
+                .map(|bytes| Body2::Json(bytes, held));
+        };
+        let held = state.upload_memory.hold(declared).await;
         Bytes::from_request(request, state)
             .await
             .map(|bytes| Body2::Json(bytes, held))
@@ -279,6 +284,33 @@ async fn read_submission(state: &AppState, request: Request) -> Result<Body2, Ap
             format!("send multipart/form-data or application/json, not `{content_type}`"),
         ))
     }
+}
+
+/// A JSON body sent without a length (chunked, or HTTP/2) is at most this
+/// large; a larger one needs `Content-Length` or a form (413 says so).
+const UNSIZED_JSON_LIMIT: usize = 16 << 20;
+
+/// Reads a body of at most `cap` bytes (`limit` is --max-upload-bytes).
+async fn read_unsized(body: Body, cap: usize, limit: usize) -> Result<Bytes, ApiError> {
+    let mut bytes = Vec::new();
+    let mut stream = body.into_data_stream();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| {
+            ApiError::bad_request("invalid_body", format!("cannot read the body: {e}"))
+        })?;
+        if bytes.len() + chunk.len() > cap {
+            if cap == limit {
+                return Err(ApiError::too_large(limit));
+            }
+            return Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload_too_large",
+                format!("a JSON body without Content-Length may be at most {UNSIZED_JSON_LIMIT} bytes; send its length, or the files as multipart/form-data"),
+            ));
+        }
+        bytes.extend_from_slice(&chunk);
+    }
+    Ok(Bytes::from(bytes))
 }
 
 /// Removes the inputs of a submission that gets no job (an upload can be
@@ -554,7 +586,12 @@ async fn check_and_accept<S: Send + 'static>(
 ) -> Result<Response, ApiError> {
     // The budget first, then a check permit, as a JSON body (held since it
     // was read) does: one order for every request, so no deadlock.
-    let held = (spooled > 0).then_some(state.upload_memory.hold(spooled).await);
+    // Not `then_some`: it would wait for the budget even with nothing spooled.
+    let held = if spooled > 0 {
+        Some(state.upload_memory.hold(spooled).await)
+    } else {
+        None
+    };
     let _permit = state
         .check_permits
         .acquire()

@@ -158,8 +158,22 @@ pub async fn spool(
     Ok(spooled)
 }
 
-/// A text field, refused past [`MAX_TEXT_FIELD`] bytes without reading on.
-pub async fn text(mut field: Field<'_>, name: &str, limit: usize) -> Result<String, ApiError> {
+/// A text field as UTF-8, refused past [`MAX_TEXT_FIELD`] bytes.
+pub async fn text(field: Field<'_>, name: &str, limit: usize) -> Result<String, ApiError> {
+    String::from_utf8(text_bytes(field, name, limit).await?).map_err(|_| {
+        ApiError::bad_request(
+            "invalid_multipart",
+            format!("the form field `{name}` is not UTF-8 text"),
+        )
+    })
+}
+
+/// A text field's bytes, refused past [`MAX_TEXT_FIELD`] bytes without reading on.
+pub async fn text_bytes(
+    mut field: Field<'_>,
+    name: &str,
+    limit: usize,
+) -> Result<Vec<u8>, ApiError> {
     let mut bytes = Vec::new();
     while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
         if bytes.len() + chunk.len() > MAX_TEXT_FIELD {
@@ -171,12 +185,7 @@ pub async fn text(mut field: Field<'_>, name: &str, limit: usize) -> Result<Stri
         }
         bytes.extend_from_slice(&chunk);
     }
-    String::from_utf8(bytes).map_err(|_| {
-        ApiError::bad_request(
-            "invalid_multipart",
-            format!("the form field `{name}` is not UTF-8 text"),
-        )
-    })
+    Ok(bytes)
 }
 
 /// An uploaded file's content: in memory (JSON bodies and inline arrays)

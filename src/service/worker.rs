@@ -485,6 +485,15 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                 Ok(Err(Failure::StorageFull(why))) => {
                     // Its partial results are never served: a re-run clears them.
                     let _ = std::fs::remove_dir_all(shared.data.result(id));
+                    // A client's cancel or a shutdown, asked meanwhile, wins over a retry.
+                    if reason == Some(CancelReason::Client) {
+                        record_finish(shared, id, kind, &Finish::Cancelled, started, &live).await;
+                        shared.forget_live(id);
+                        return;
+                    }
+                    if reason == Some(CancelReason::Shutdown) {
+                        return requeue(shared, id).await;
+                    }
                     if attempts < MAX_ATTEMPTS {
                         return retry_when_there_is_room(shared, id, attempts, &why).await;
                     }
@@ -551,9 +560,10 @@ async fn retry_when_there_is_room(shared: &Arc<Shared>, id: Uuid, attempts: u32,
         "the server's disk is full; the results could not be written ({why}); the job runs again once there is room (attempt {attempts} of {MAX_ATTEMPTS})"
     );
     // The store's own write may fail on the same full disk: it is tried
-    // again until it holds (no job starts meanwhile); a stop leaves the job
-    // running in the store, and the next start puts it back in the queue.
-    loop {
+    // again (no job starts meanwhile) for a minute; a stop, or a store that
+    // still refuses, leaves the job running in the store, and the next
+    // start puts it back in the queue.
+    for attempt in 1.. {
         let store = shared.store.clone();
         let stored = message.clone();
         match blocking(move || store.retry_later(id, "storage_full", &stored)).await {
@@ -572,8 +582,8 @@ async fn retry_when_there_is_room(shared: &Arc<Shared>, id: Uuid, attempts: u32,
                 break;
             }
             other => {
-                tracing::error!(job = %id, "cannot return the job to the queue: {other:?}");
-                if shared.stopping() {
+                tracing::error!(job = %id, attempt, "cannot return the job to the queue: {other:?}");
+                if shared.stopping() || attempt == 30 {
                     break;
                 }
                 tokio::time::sleep(Duration::from_secs(2)).await;
