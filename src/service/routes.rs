@@ -450,6 +450,29 @@ async fn known_key(
 
 // ---------------------------------------------------------------- submissions
 
+/// What a submission's `Idempotency-Key` makes of it.
+enum Keyed {
+    /// The key names a job already: answer with it (`true` when the same request).
+    Replay(Uuid, bool),
+    /// A new job, recorded under its key if it has one.
+    New(Option<Idempotency>),
+}
+
+fn keyed(
+    key: Option<String>,
+    known: Option<(Uuid, String)>,
+    fingerprint: impl FnOnce() -> String,
+) -> Keyed {
+    let Some(key) = key else {
+        return Keyed::New(None);
+    };
+    let fingerprint = fingerprint();
+    match known {
+        Some((id, original)) => Keyed::Replay(id, original == fingerprint),
+        None => Keyed::New(Some(Idempotency { key, fingerprint })),
+    }
+}
+
 /// Counts a submission's outcome: accepted by kind, refused by its code.
 fn count_submission(
     state: &AppState,
@@ -500,13 +523,10 @@ async fn submit_mesh_inner(
         ),
         Body2::Json(bytes, held) => (jobs::mesh_from_json(&bytes, max_budget)?, Some(held)),
     };
-    let idempotency = key.map(|key| Idempotency {
-        key,
-        fingerprint: submission.fingerprint(),
-    });
-    if let (Some((id, fingerprint)), Some(key)) = (&known, &idempotency) {
-        return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
-    }
+    let idempotency = match keyed(key, known, || submission.fingerprint()) {
+        Keyed::Replay(id, same_request) => return replay(&state, &tenant, id, same_request).await,
+        Keyed::New(idempotency) => idempotency,
+    };
     let memory_limit = state.config.job_memory_limit();
     let spooled = submission.spooled_len();
     check_and_accept(
@@ -544,13 +564,10 @@ async fn submit_repair_inner(
         ),
         Body2::Json(bytes, held) => (jobs::repair_from_json(&bytes)?, Some(held)),
     };
-    let idempotency = key.map(|key| Idempotency {
-        key,
-        fingerprint: submission.fingerprint(),
-    });
-    if let (Some((id, fingerprint)), Some(key)) = (&known, &idempotency) {
-        return replay(&state, &tenant, *id, *fingerprint == key.fingerprint).await;
-    }
+    let idempotency = match keyed(key, known, || submission.fingerprint()) {
+        Keyed::Replay(id, same_request) => return replay(&state, &tenant, id, same_request).await,
+        Keyed::New(idempotency) => idempotency,
+    };
     let spooled = submission.spooled_len();
     check_and_accept(
         state,
