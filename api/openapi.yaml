@@ -154,7 +154,7 @@ paths:
                   contentMediaType: application/octet-stream
                 mesh_format:
                   type: string
-                  enum: [vtu, vtk, msh, inp]
+                  enum: [vtu, vtk, msh, inp, feb]
                 options:
                   type: string
                   description: JSON of RepairOptions.
@@ -280,6 +280,11 @@ paths:
       summary: The resulting volume mesh
       description: |
         `?format=` wins, else the best match of `Accept` among the media types below, else VTU.
+        Every format carries the cell tags (region, per-RoI id, on-boundary), and VTU, legacy
+        VTK and MSH the quality fields (scaled Jacobian, Jacobian ratio, aspect ratio, valid)
+        and, for a repair, each node's displacement; each file's header names its units, the
+        roimesh version and the job id. INP and FEB are solver decks (CalculiX/Abaqus, FEBio
+        4.0) with element sets per region and RoI and the boundary's node sets and surfaces.
         Every answer carries `ETag` and `Last-Modified`; `Range` gives a part (206) and
         `If-None-Match` with the current tag a 304, so an interrupted download resumes.
         Like every `/v1` answer, it carries `Cache-Control: no-store` (patient anatomy).
@@ -289,7 +294,7 @@ paths:
           in: query
           schema:
             type: string
-            enum: [vtu, vtk, msh, inp]
+            enum: [vtu, vtk, msh, inp, feb]
       responses:
         '200':
           description: The mesh file.
@@ -304,6 +309,9 @@ paths:
               schema:
                 type: string
             application/vnd.abaqus.inp:
+              schema:
+                type: string
+            application/vnd.febio.feb+xml:
               schema:
                 type: string
         '400':
@@ -691,6 +699,14 @@ components:
             The surface error (model units) the refinement of a layered mesh aims at far from the
             RoIs, a quarter of it inside and near them, within its share of the budget. Omitted or
             `null`: 0.5% of the surface's bounding-box diagonal.
+        units:
+          type: [string, 'null']
+          pattern: '^[A-Za-z0-9µ./_^-]{1,32}$'
+          description: >-
+            The length unit of the coordinates (`mm`, `m`, ...), written with the roimesh version
+            and the job id into every mesh file's header or field data and into the report's
+            `provenance`; it changes nothing else. Omitted or `null`: `unknown`. Anything else
+            than 1 to 32 letters, digits, µ and `. / _ ^ -`: 422 invalid_options.
     FitOptions:
       type: object
       additionalProperties: false
@@ -797,6 +813,14 @@ components:
           type: string
           enum: [fixed, slide]
           default: slide
+        units:
+          type: [string, 'null']
+          pattern: '^[A-Za-z0-9µ./_^-]{1,32}$'
+          description: >-
+            The length unit of the coordinates (`mm`, `m`, ...), written with the roimesh version
+            and the job id into every mesh file's header or field data and into the report's
+            `provenance`; it changes nothing else. Omitted or `null`: `unknown`. Anything else
+            than 1 to 32 letters, digits, µ and `. / _ ^ -`: 422 invalid_options.
     RepairSubmission:
       type: object
       required: [mesh]
@@ -808,7 +832,7 @@ components:
           properties:
             format:
               type: string
-              enum: [vtu, vtk, msh, inp]
+              enum: [vtu, vtk, msh, inp, feb]
             content:
               type: string
             content_base64:

@@ -18,7 +18,7 @@ fn main() -> std::io::Result<()> {
     for (name, mesh) in [("mixed", mixed_mesh()), ("block", hex_block(4))] {
         for format in VolumeFormat::ALL {
             let path = dir.join(format!("{name}.{}", format.extension()));
-            write_volume_file(&mesh, &path)?;
+            write_volume_file(&mesh, &Default::default(), &path)?;
             println!("{}", path.display());
         }
         let path = dir.join(format!("{name}_v22.msh"));

@@ -1,6 +1,7 @@
 //! The `roimesh` command line: `quality`, `mesh`, `repair`, `serve`.
 
 use clap::{Parser, Subcommand};
+use roimesh::pipeline::{BoundaryMode, RepairOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -38,7 +39,7 @@ enum Command {
         /// The most nodes the final mesh may have.
         #[arg(long)]
         node_budget: usize,
-        /// The volume mesh to write (.vtu, .vtk, .msh or .inp).
+        /// The volume mesh to write (.vtu, .vtk, .msh, .inp or .feb).
         #[arg(long)]
         output: PathBuf,
         /// Where to write the JSON report (stages, cell types, RoI share, warnings).
@@ -77,14 +78,18 @@ enum Command {
         /// bounding-box diagonal).
         #[arg(long)]
         surface_tolerance: Option<f64>,
+        /// The length unit of the surface's coordinates (mm, m, ...), written
+        /// into the mesh file and the report (default: unknown).
+        #[arg(long)]
+        units: Option<String>,
     },
     /// Repair a registered volume mesh (thesis 3.2): every cell valid, then every
     /// Jacobian ratio below the threshold; writes the mesh and a JSON report.
     Repair {
-        /// The volume mesh to repair (.vtu, .vtk, .msh or .inp).
+        /// The volume mesh to repair (.vtu, .vtk, .msh, .inp or .feb).
         #[arg(long)]
         input: PathBuf,
-        /// The repaired mesh to write (.vtu, .vtk, .msh or .inp).
+        /// The repaired mesh to write (.vtu, .vtk, .msh, .inp or .feb).
         #[arg(long)]
         output: PathBuf,
         /// Jacobian ratio at or above which a cell is poor (ANSYS: 30; down to 1.5).
@@ -99,6 +104,10 @@ enum Command {
         /// Where to write the JSON report (tables before/after, regions, displacement).
         #[arg(long)]
         report: Option<PathBuf>,
+        /// The length unit of the mesh's coordinates, written into the
+        /// repaired mesh and the report (default: unknown).
+        #[arg(long)]
+        units: Option<String>,
     },
     /// Run the HTTP meshing service (see api/openapi.yaml).
     Serve(roimesh::service::ServiceConfig),
@@ -137,6 +146,7 @@ fn main() -> ExitCode {
             keep_roi_nodes_in_roi,
             surface_share,
             surface_tolerance,
+            units,
         } => mesh(MeshArgs {
             surface,
             rois,
@@ -159,6 +169,7 @@ fn main() -> ExitCode {
                 }),
                 surface_share,
                 surface_tolerance,
+                units,
             },
         }),
         Command::Repair {
@@ -168,7 +179,21 @@ fn main() -> ExitCode {
             fix_boundary,
             slide_boundary: _,
             report,
-        } => repair(&input, &output, threshold, fix_boundary, report.as_deref()),
+            units,
+        } => repair(
+            &input,
+            &output,
+            RepairOptions {
+                threshold,
+                boundary: if fix_boundary {
+                    BoundaryMode::Fixed
+                } else {
+                    BoundaryMode::Slide
+                },
+                units,
+            },
+            report.as_deref(),
+        ),
         Command::Serve(config) => serve(config),
         Command::Healthcheck { bind } => {
             roimesh::service::healthcheck(bind, std::time::Duration::from_secs(3))
@@ -233,7 +258,7 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
     use roimesh::surface::read_surface;
     if roimesh::io::VolumeFormat::from_path(&args.output).is_none() {
         return Err(format!(
-            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh, .inp or .feb)",
             args.output.display()
         ));
     }
@@ -261,9 +286,9 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         options: args.options,
     };
     let outcome = run_mesh(&request, &Progress::silent()).map_err(|e| e.to_string())?;
-    roimesh::io::write_volume_file(&outcome.mesh, &args.output)
+    roimesh::io::write_volume_file(&outcome.mesh, &outcome.annotations, &args.output)
         .map_err(|e| format!("{}: {e}", args.output.display()))?;
-    let json = serde_json::to_string_pretty(&outcome.report).map_err(|e| e.to_string())?;
+    let json = report_json(&outcome.report, &outcome.annotations)?;
     match &args.report {
         Some(path) => {
             std::fs::write(path, json + "\n").map_err(|e| format!("{}: {e}", path.display()))?
@@ -287,6 +312,18 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// The report as pretty JSON with the provenance the mesh file carries.
+fn report_json(
+    report: &impl serde::Serialize,
+    notes: &roimesh::io::Annotations,
+) -> Result<String, String> {
+    let mut value = serde_json::to_value(report).map_err(|e| e.to_string())?;
+    if let Some(object) = value.as_object_mut() {
+        object.insert("provenance".into(), notes.provenance_json());
+    }
+    serde_json::to_string_pretty(&value).map_err(|e| e.to_string())
+}
+
 /// This process's peak resident memory (VmHWM), in MB; 0 where /proc has none.
 fn peak_memory_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -303,16 +340,13 @@ fn peak_memory_mb() -> f64 {
 fn repair(
     input: &std::path::Path,
     output: &std::path::Path,
-    threshold: f64,
-    fix_boundary: bool,
+    options: RepairOptions,
     report: Option<&std::path::Path>,
 ) -> Result<(), String> {
-    use roimesh::pipeline::{
-        repair::run_repair, BoundaryMode, Progress, RepairOptions, RepairRequest,
-    };
+    use roimesh::pipeline::{repair::run_repair, Progress, RepairRequest};
     if roimesh::io::VolumeFormat::from_path(output).is_none() {
         return Err(format!(
-            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+            "{}: unknown volume mesh extension (use .vtu, .vtk, .msh, .inp or .feb)",
             output.display()
         ));
     }
@@ -320,21 +354,11 @@ fn repair(
         roimesh::io::MeshReadError::Io { .. } => e.to_string(),
         _ => format!("cannot read {}: {e}", input.display()),
     })?;
-    let request = RepairRequest {
-        mesh,
-        options: RepairOptions {
-            threshold,
-            boundary: if fix_boundary {
-                BoundaryMode::Fixed
-            } else {
-                BoundaryMode::Slide
-            },
-        },
-    };
+    let request = RepairRequest { mesh, options };
     let outcome = run_repair(&request, &Progress::silent()).map_err(|e| e.to_string())?;
-    roimesh::io::write_volume_file(&outcome.mesh, output)
+    roimesh::io::write_volume_file(&outcome.mesh, &outcome.annotations, output)
         .map_err(|e| format!("{}: {e}", output.display()))?;
-    let json = serde_json::to_string_pretty(&outcome.report).map_err(|e| e.to_string())?;
+    let json = report_json(&outcome.report, &outcome.annotations)?;
     match report {
         Some(path) => {
             std::fs::write(path, json + "\n").map_err(|e| format!("{}: {e}", path.display()))?

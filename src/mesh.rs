@@ -165,8 +165,28 @@ pub enum Region {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct CellTags {
     pub region: Region,
+    /// Which region of interest the cell belongs to: 0 for none (the rest),
+    /// k ≥ 1 for the k-th RoI given (`--roi` order, from 1); a cell that
+    /// meets several carries the first. Nonzero exactly when `region` is
+    /// [`Region::Roi`] (see [`CellTags::in_roi`]).
+    pub roi_id: u8,
     /// The cell has a face on the mesh boundary.
     pub on_boundary: bool,
+}
+
+impl CellTags {
+    /// The tags of a cell of RoI `roi_id` (0: of no RoI, the rest).
+    pub fn in_roi(roi_id: u8) -> CellTags {
+        CellTags {
+            region: if roi_id == 0 {
+                Region::Rest
+            } else {
+                Region::Roi
+            },
+            roi_id,
+            on_boundary: false,
+        }
+    }
 }
 
 /// One cell: its kind and its node indices (the first `kind.node_count()` of `nodes`).
@@ -421,6 +441,27 @@ impl VolumeMesh {
     /// The boundary faces (used by one cell), oriented outwards, as global node ids, in cell order.
     pub fn boundary_faces(&self) -> Vec<Vec<u32>> {
         self.boundary_faces_with(&FaceIndex::new(self))
+    }
+
+    /// The boundary faces as [`VolumeMesh::boundary_faces`] gives them, each
+    /// with the index of the cell it bounds.
+    pub fn boundary_faces_and_cells(&self) -> Vec<(u32, Vec<u32>)> {
+        let faces = FaceIndex::new(self);
+        self.cells
+            .par_iter()
+            .enumerate()
+            .flat_map_iter(|(c, cell)| {
+                let faces = &faces;
+                cell.kind
+                    .faces()
+                    .iter()
+                    .enumerate()
+                    .filter(move |&(f, _)| faces.used_once(c, f))
+                    .map(move |(_, local)| {
+                        (c as u32, local.iter().map(|&l| cell.nodes()[l]).collect())
+                    })
+            })
+            .collect()
     }
 
     /// [`VolumeMesh::boundary_faces`] with the face index of the current cells.

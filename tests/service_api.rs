@@ -63,7 +63,7 @@ async fn a_curl_upload_runs_to_success_and_every_format_downloads() {
             ("surface", file("sphere.off", sphere_off())),
             ("roi", text(ROI_SPHERE)),
             ("node_budget", text(SMALL_BUDGET.to_string())),
-            ("options", text(r#"{"cube_root": true}"#)),
+            ("options", text(r#"{"cube_root": true, "units": "mm"}"#)),
         ],
     )
     .await;
@@ -92,6 +92,11 @@ async fn a_curl_upload_runs_to_success_and_every_format_downloads() {
         ("vtk", "application/vnd.vtk.legacy", "# vtk DataFile"),
         ("msh", "application/vnd.gmsh.msh", "$MeshFormat"),
         ("inp", "application/vnd.abaqus.inp", "*NODE"),
+        (
+            "feb",
+            "application/vnd.febio.feb+xml",
+            "<febio_spec version=\"4.0\">",
+        ),
     ] {
         let by_query = app
             .client
@@ -122,13 +127,20 @@ async fn a_curl_upload_runs_to_success_and_every_format_downloads() {
             bytes,
             "{format}: the same file either way"
         );
-        if format == "vtu" {
-            let mesh = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu)
-                .expect("the VTU reads back");
-            assert_eq!(mesh.points.len() as u64, nodes);
-            assert_eq!(mesh.cells.len() as u64, cells);
-            assert!(mesh.check_topology().is_ok());
-        }
+        // Every file names its units, the release and the job in its header.
+        let head: String = text.lines().take(12).collect::<Vec<_>>().join("\n");
+        assert!(
+            head.contains("mm")
+                && head.contains(&id)
+                && head.contains(roimesh::io::ROIMESH_VERSION),
+            "{format}: {head}"
+        );
+        let volume_format = roimesh::io::VolumeFormat::from_extension(format).unwrap();
+        let mesh = roimesh::io::read_volume(&bytes, volume_format)
+            .unwrap_or_else(|e| panic!("the {format} file reads back: {e}"));
+        assert_eq!(mesh.points.len() as u64, nodes, "{format}");
+        assert_eq!(mesh.cells.len() as u64, cells, "{format}");
+        assert!(mesh.check_topology().is_ok());
     }
     let default = app
         .client
@@ -161,6 +173,12 @@ async fn a_curl_upload_runs_to_success_and_every_format_downloads() {
     assert!(
         report.as_object().is_some_and(|o| !o.is_empty()),
         "{report}"
+    );
+    assert_eq!(report["provenance"]["units"], "mm", "{report}");
+    assert_eq!(report["provenance"]["job_id"], id.as_str());
+    assert_eq!(
+        report["provenance"]["roimesh_version"],
+        roimesh::io::ROIMESH_VERSION
     );
     app.stop().await;
 }
@@ -671,6 +689,15 @@ async fn bad_inputs_get_the_validators_message_and_the_server_keeps_serving() {
             "invalid_options",
         ),
         (
+            "units with markup",
+            vec![
+                ("surface", file("sphere.off", sphere.clone())),
+                ("node_budget", text("2000")),
+                ("options", text(r#"{"units": "<mm>"}"#)),
+            ],
+            "invalid_options",
+        ),
+        (
             "typo field",
             vec![
                 ("surface", file("sphere.off", sphere.clone())),
@@ -895,6 +922,36 @@ async fn a_repair_job_untangles_a_registered_mesh_and_reports_before_and_after()
     let repaired = roimesh::io::read_volume(&bytes, roimesh::io::VolumeFormat::Vtu).unwrap();
     let table = roimesh::repair::JacobianTable::of(&repaired, 30.0);
     assert_eq!(table.invalid_cells, 0);
+    assert!(
+        String::from_utf8_lossy(&bytes).contains(r#"Name="displacement" NumberOfComponents="3""#)
+    );
+    // Each node's displacement, repaired − input, as the legacy file's vectors.
+    let legacy = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}/mesh?format=vtk")))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let input =
+        roimesh::io::read_volume(folded.as_bytes(), roimesh::io::VolumeFormat::Vtk).unwrap();
+    let vectors: Vec<f64> = legacy
+        .split("VECTORS displacement double\n")
+        .nth(1)
+        .expect("a displacement vector per node")
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(vectors.len(), 3 * input.points.len());
+    for (i, (a, b)) in input.points.iter().zip(&repaired.points).enumerate() {
+        let d = b - a;
+        for k in 0..3 {
+            assert!((vectors[3 * i + k] - d[k]).abs() < 1e-12, "node {i}");
+        }
+    }
+    assert!(vectors.iter().any(|&v| v != 0.0), "the repair moved nodes");
 
     // JSON with the file content; a broken mesh is refused with the reader's message.
     let r = app

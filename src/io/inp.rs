@@ -17,7 +17,8 @@
 //! Element ids are the cell index + 1 and node ids the node index + 1, so the
 //! reader restores the original order. Sets written: one per type
 //! (HEXAHEDRON, PRISM, PYRAMID, TETRAHEDRON, also given on `*ELEMENT`), ROI,
-//! REST, ON_BOUNDARY, one per type and region (e.g. HEXAHEDRON_ROI); the node
+//! REST, ON_BOUNDARY, one per RoI (ROI_1, ROI_2, ...), one per type and
+//! region (e.g. HEXAHEDRON_ROI); the node
 //! sets BOUNDARY, BOUNDARY_ROI and BOUNDARY_REST (the nodes of the boundary
 //! faces of RoI cells / of the other cells; a node on the line between them
 //! is in both); the surfaces SURFACE_ROI and SURFACE_REST (`TYPE=ELEMENT`,
@@ -96,9 +97,16 @@ fn write_ids(out: &mut impl Write, ids: &[usize]) -> std::io::Result<()> {
     Ok(())
 }
 
-pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+pub(super) fn write(
+    mesh: &VolumeMesh,
+    notes: &super::Annotations,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     writeln!(out, "*HEADING")?;
-    writeln!(out, "roimesh volume mesh")?;
+    writeln!(out, "{}", notes.title())?;
+    for (key, value) in notes.provenance() {
+        writeln!(out, "** {key}: {value}")?;
+    }
     writeln!(out, "*NODE")?;
     for (i, p) in mesh.points.iter().enumerate() {
         writeln!(
@@ -143,6 +151,12 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
         ("REST".into(), ids(&|c| c.tags.region == Region::Rest)),
         ("ON_BOUNDARY".into(), ids(&|c| c.tags.on_boundary)),
     ];
+    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
+    roi_ids.sort_unstable();
+    roi_ids.dedup();
+    for k in roi_ids.into_iter().filter(|&k| k > 0) {
+        sets.push((format!("ROI_{k}"), ids(&|c| c.tags.roi_id == k)));
+    }
     for kind in CellKind::ALL {
         for (region, tag) in [(Region::Roi, "ROI"), (Region::Rest, "REST")] {
             sets.push((
@@ -489,6 +503,26 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
             .map(|r| if r { Region::Roi } else { Region::Rest })
             .collect()
     });
+    // Each RoI's own set ROI_<k>; a cell in several keeps the first.
+    let mut roi_sets: Vec<(u8, &Vec<u64>)> = elsets
+        .iter()
+        .filter_map(|(name, ids)| {
+            let k: u8 = name.strip_prefix("ROI_")?.parse().ok()?;
+            (k > 0).then_some((k, ids))
+        })
+        .collect();
+    roi_sets.sort_unstable_by_key(|&(k, _)| std::cmp::Reverse(k));
+    let roi_id = (!roi_sets.is_empty()).then(|| {
+        let mut id = vec![0u8; elements.len()];
+        for (k, ids) in roi_sets {
+            for e in ids {
+                if let Some(&p) = position.get(e) {
+                    id[p] = k;
+                }
+            }
+        }
+        id
+    });
     let on_boundary = flags(elsets.get("ON_BOUNDARY"));
     let boundary = nsets.get("BOUNDARY").map(|ids| {
         let mut mask = vec![false; nodes.len()];
@@ -509,6 +543,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         cells,
         Tags {
             region: region.or_else(|| Some(vec![Region::Rest; elements.len()])),
+            roi_id,
             on_boundary,
             boundary_nodes: boundary,
         },
@@ -524,7 +559,7 @@ mod tests {
     fn round_trip_with_sets() {
         for mesh in [mixed_mesh(), hex_block(3)] {
             let mut out = Vec::new();
-            write(&mesh, &mut out).unwrap();
+            write(&mesh, &Default::default(), &mut out).unwrap();
             let text = String::from_utf8(out.clone()).unwrap();
             assert!(text.contains("*ELSET, ELSET=ROI"));
             assert!(text.contains("*NSET, NSET=BOUNDARY"));
@@ -536,7 +571,7 @@ mod tests {
     fn a_pyramid_is_written_as_a_collapsed_brick_and_read_back_as_a_pyramid() {
         let mesh = mixed_mesh();
         let mut out = Vec::new();
-        write(&mesh, &mut out).unwrap();
+        write(&mesh, &Default::default(), &mut out).unwrap();
         let text = String::from_utf8(out.clone()).unwrap();
         assert!(!text.contains("C3D5"), "no solver has a 5-node pyramid");
         assert!(
@@ -592,7 +627,7 @@ mod tests {
     fn the_boundary_surfaces_name_every_boundary_face_once_by_its_abaqus_number() {
         for mesh in [mixed_mesh(), hex_block(3)] {
             let mut out = Vec::new();
-            write(&mesh, &mut out).unwrap();
+            write(&mesh, &Default::default(), &mut out).unwrap();
             let text = String::from_utf8(out).unwrap();
             // Element id -> its Abaqus node list, from the deck itself.
             let mut elements = HashMap::new();

@@ -2,13 +2,13 @@
 //!
 //! Written as ASCII version 3.0 (the layout every VTK, ParaView and meshio
 //! reads): POINTS double, CELLS with per-cell counts, CELL_TYPES, then
-//! CELL_DATA `region`, `on_boundary`, `valid` and the quality fields
+//! CELL_DATA `region`, `roi_id`, `on_boundary`, `valid` and the quality fields
 //! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` (FIELD arrays; see
 //! [`super::CellFields`]) and POINT_DATA `boundary` (int scalars).
 //!
 //! Read: ASCII and BINARY (big-endian, as the format prescribes), versions
 //! before 5 (`CELLS n size` with counts) and 5.x (`OFFSETS`/`CONNECTIVITY`),
-//! SCALARS and FIELD arrays (named `region`, `on_boundary`, `boundary` are
+//! SCALARS and FIELD arrays (named `region`, `roi_id`, `on_boundary`, `boundary` are
 //! restored, the rest skipped), METADATA blocks skipped.
 
 use super::text::{parse_f64, Cursor};
@@ -18,9 +18,16 @@ use std::io::Write;
 
 const F: VolumeFormat = VolumeFormat::Vtk;
 
-pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+pub(super) fn write(
+    mesh: &VolumeMesh,
+    notes: &super::Annotations,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     writeln!(out, "# vtk DataFile Version 3.0")?;
-    writeln!(out, "roimesh volume mesh")?;
+    // Units and provenance in the title line (at most 256 characters): a
+    // string FIELD array would be VTK's way, but meshio cannot read one.
+    let title: String = notes.title().chars().take(255).collect();
+    writeln!(out, "{title}")?;
     writeln!(out, "ASCII")?;
     writeln!(out, "DATASET UNSTRUCTURED_GRID")?;
     writeln!(out, "POINTS {} double", mesh.points.len())?;
@@ -44,10 +51,14 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     // SCALARS of a section unless ReadAllScalars is set, but reads every FIELD array.
     let fields = super::CellFields::of(mesh);
     writeln!(out, "CELL_DATA {}", mesh.cells.len())?;
-    writeln!(out, "FIELD FieldData 6")?;
+    writeln!(out, "FIELD FieldData 7")?;
     writeln!(out, "region 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
         writeln!(out, "{}", (c.tags.region == Region::Roi) as u8)?;
+    }
+    writeln!(out, "roi_id 1 {} int", mesh.cells.len())?;
+    for c in &mesh.cells {
+        writeln!(out, "{}", c.tags.roi_id)?;
     }
     writeln!(out, "on_boundary 1 {} int", mesh.cells.len())?;
     for c in &mesh.cells {
@@ -67,6 +78,12 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
     writeln!(out, "SCALARS boundary int 1\nLOOKUP_TABLE default")?;
     for b in mesh.boundary_mask() {
         writeln!(out, "{}", b as u8)?;
+    }
+    if let Some(displacement) = notes.displacement_of(mesh) {
+        writeln!(out, "VECTORS displacement double")?;
+        for d in displacement {
+            writeln!(out, "{:?} {:?} {:?}", d.x, d.y, d.z)?;
+        }
     }
     Ok(())
 }
@@ -95,6 +112,24 @@ impl<'a> Reader<'a> {
 
     fn count(&mut self, what: &str) -> Result<u64, MeshReadError> {
         self.cur.parse::<u64>(what)
+    }
+
+    /// Skips a string array's `count` values: one line each in ASCII files.
+    fn skip_strings(&mut self, count: u64, what: &str) -> Result<(), MeshReadError> {
+        if self.binary {
+            return Err(self.cur.err(format!(
+                "{what}: string arrays in BINARY files are not supported; write the file as ASCII"
+            )));
+        }
+        self.cur.skip_line();
+        for _ in 0..count {
+            if self.cur.line_text().is_none() {
+                return Err(self
+                    .cur
+                    .err(format!("{what}: the file ends inside its {count} strings")));
+            }
+        }
+        Ok(())
     }
 
     /// `count` values of type `ty`, as f64 (exact for every integer a mesh uses).
@@ -218,9 +253,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
     let mut types: Option<Vec<i64>> = None;
     let mut cells_at = String::new();
     let mut attach = Attach::None;
-    let mut region: Option<Vec<f64>> = None;
-    let mut on_boundary: Option<Vec<f64>> = None;
-    let mut boundary: Option<Vec<f64>> = None;
+    let mut found = Found::default();
 
     while let Some(tok) = r.cur.token() {
         let kw = String::from_utf8_lossy(tok).to_ascii_uppercase();
@@ -337,15 +370,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 };
                 let v = r.values(n.saturating_mul(ncomp), &ty, &name)?;
                 r.skip_metadata();
-                store(
-                    &name,
-                    ncomp,
-                    v,
-                    attach,
-                    &mut region,
-                    &mut on_boundary,
-                    &mut boundary,
-                );
+                store(&name, ncomp, v, attach, &mut found);
             }
             "COLOR_SCALARS" => {
                 let _name = r.word("the array name")?;
@@ -371,17 +396,15 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                     let ncomp = r.count("the component count")?;
                     let ntuples = r.count("the tuple count")?;
                     let ty = r.word("the field array type")?.to_string();
+                    if ty == "string" {
+                        // Provenance and such: one encoded string per line, skipped.
+                        r.skip_strings(ncomp.saturating_mul(ntuples), &name)?;
+                        r.skip_metadata();
+                        continue;
+                    }
                     let v = r.values(ncomp.saturating_mul(ntuples), &ty, &name)?;
                     r.skip_metadata();
-                    store(
-                        &name,
-                        ncomp,
-                        v,
-                        attach,
-                        &mut region,
-                        &mut on_boundary,
-                        &mut boundary,
-                    );
+                    store(&name, ncomp, v, attach, &mut found);
                 }
             }
             "METADATA" => {
@@ -437,6 +460,20 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         v.filter(|v| v.len() == n_cells)
             .map(|v| kept.iter().map(|&c| v[c]).collect::<Vec<f64>>())
     };
+    let roi_id = match per_cell(found.roi_id) {
+        Some(v) => Some(
+            v.into_iter()
+                .map(|x| {
+                    super::roi_id_of(x).ok_or_else(|| MeshReadError::Syntax {
+                        format: F,
+                        at: "CELL_DATA roi_id".into(),
+                        message: format!("roi_id {x} is not an integer from 0 to 255"),
+                    })
+                })
+                .collect::<Result<Vec<u8>, _>>()?,
+        ),
+        None => None,
+    };
     let n_points = coords.len() / 3;
     let points: Vec<Point> = coords
         .chunks_exact(3)
@@ -447,31 +484,36 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         points,
         cells,
         Tags {
-            region: per_cell(region).map(|v| v.into_iter().map(super::region_of).collect()),
-            on_boundary: per_cell(on_boundary).map(|v| v.into_iter().map(|x| x != 0.0).collect()),
-            boundary_nodes: boundary
+            region: per_cell(found.region).map(|v| v.into_iter().map(super::region_of).collect()),
+            roi_id,
+            on_boundary: per_cell(found.on_boundary)
+                .map(|v| v.into_iter().map(|x| x != 0.0).collect()),
+            boundary_nodes: found
+                .boundary
                 .filter(|v| v.len() == n_points)
                 .map(|v| v.into_iter().map(|x| x != 0.0).collect()),
         },
     )
 }
 
-fn store(
-    name: &str,
-    ncomp: u64,
-    v: Vec<f64>,
-    attach: Attach,
-    region: &mut Option<Vec<f64>>,
-    on_boundary: &mut Option<Vec<f64>>,
-    boundary: &mut Option<Vec<f64>>,
-) {
+/// The tag arrays found so far (the last of a name wins).
+#[derive(Default)]
+struct Found {
+    region: Option<Vec<f64>>,
+    roi_id: Option<Vec<f64>>,
+    on_boundary: Option<Vec<f64>>,
+    boundary: Option<Vec<f64>>,
+}
+
+fn store(name: &str, ncomp: u64, v: Vec<f64>, attach: Attach, found: &mut Found) {
     if ncomp != 1 {
         return;
     }
     match (attach, name) {
-        (Attach::Cells(_), "region") => *region = Some(v),
-        (Attach::Cells(_), "on_boundary") => *on_boundary = Some(v),
-        (Attach::Points(_), "boundary") => *boundary = Some(v),
+        (Attach::Cells(_), "region") => found.region = Some(v),
+        (Attach::Cells(_), "roi_id") => found.roi_id = Some(v),
+        (Attach::Cells(_), "on_boundary") => found.on_boundary = Some(v),
+        (Attach::Points(_), "boundary") => found.boundary = Some(v),
         _ => {}
     }
 }
@@ -485,7 +527,7 @@ mod tests {
     fn ascii_round_trip() {
         let mesh = mixed_mesh();
         let mut out = Vec::new();
-        write(&mesh, &mut out).unwrap();
+        write(&mesh, &Default::default(), &mut out).unwrap();
         assert_eq!(read(&out).unwrap(), mesh);
     }
 

@@ -1,4 +1,4 @@
-//! Volume mesh formats: VTU (VTK XML), legacy VTK, Gmsh MSH, Abaqus INP.
+//! Volume mesh formats: VTU (VTK XML), legacy VTK, Gmsh MSH, Abaqus INP, FEBio FEB.
 //!
 //! Writers export the cell tags (region, on_boundary) and the boundary node
 //! set in each format's own way; readers restore them when present and
@@ -7,6 +7,7 @@
 //! allocates on the word of a header alone, and checks the topology
 //! ([`VolumeMesh::check_topology`]) before returning.
 
+mod feb;
 mod inp;
 mod legacy;
 mod msh;
@@ -14,7 +15,7 @@ pub mod samples;
 mod text;
 mod vtu;
 
-use crate::mesh::{Cell, CellKind, Region, TopologyError, VolumeMesh};
+use crate::mesh::{Cell, CellKind, CellTags, Region, TopologyError, VolumeMesh};
 use std::io::Write;
 use std::path::Path;
 
@@ -33,14 +34,17 @@ pub enum VolumeFormat {
     Msh,
     /// Abaqus input deck (`.inp`).
     Inp,
+    /// FEBio 4.0 input deck (`.feb`).
+    Feb,
 }
 
 impl VolumeFormat {
-    pub const ALL: [VolumeFormat; 4] = [
+    pub const ALL: [VolumeFormat; 5] = [
         VolumeFormat::Vtu,
         VolumeFormat::Vtk,
         VolumeFormat::Msh,
         VolumeFormat::Inp,
+        VolumeFormat::Feb,
     ];
 
     pub fn from_extension(ext: &str) -> Option<VolumeFormat> {
@@ -49,6 +53,7 @@ impl VolumeFormat {
             "vtk" => Some(VolumeFormat::Vtk),
             "msh" => Some(VolumeFormat::Msh),
             "inp" => Some(VolumeFormat::Inp),
+            "feb" => Some(VolumeFormat::Feb),
             _ => None,
         }
     }
@@ -66,6 +71,7 @@ impl VolumeFormat {
             VolumeFormat::Vtk => "vtk",
             VolumeFormat::Msh => "msh",
             VolumeFormat::Inp => "inp",
+            VolumeFormat::Feb => "feb",
         }
     }
 
@@ -80,6 +86,7 @@ impl VolumeFormat {
             VolumeFormat::Vtk => "application/vnd.vtk",
             VolumeFormat::Msh => "model/x.gmsh-msh",
             VolumeFormat::Inp => "text/x.abaqus-inp",
+            VolumeFormat::Feb => "application/vnd.febio.feb+xml",
         }
     }
 
@@ -95,6 +102,8 @@ impl VolumeFormat {
             Some(VolumeFormat::Vtk)
         } else if head.starts_with(b"$MeshFormat") {
             Some(VolumeFormat::Msh)
+        } else if head.starts_with(b"<") && contains(head, b"<febio_spec") {
+            Some(VolumeFormat::Feb)
         } else if head.starts_with(b"<") && contains(head, b"<VTKFile") {
             Some(VolumeFormat::Vtu)
         } else if head.starts_with(b"*") || head.starts_with(b"**") {
@@ -112,6 +121,7 @@ impl std::fmt::Display for VolumeFormat {
             VolumeFormat::Vtk => "legacy VTK",
             VolumeFormat::Msh => "Gmsh MSH",
             VolumeFormat::Inp => "Abaqus INP",
+            VolumeFormat::Feb => "FEBio FEB",
         })
     }
 }
@@ -133,7 +143,7 @@ pub enum MeshReadError {
     #[error("cannot read {path}: {message}")]
     Io { path: String, message: String },
 
-    #[error("cannot tell the format of {path}: use the extension .vtu, .vtk, .msh or .inp")]
+    #[error("cannot tell the format of {path}: use the extension .vtu, .vtk, .msh, .inp or .feb")]
     UnknownFormat { path: String },
 
     #[error("{format} error at {at}: {message}")]
@@ -237,18 +247,116 @@ impl CellFields {
     }
 }
 
-/// Writes a mesh in a format.
+/// The roimesh release that writes the files, named in each.
+pub const ROIMESH_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// What a written mesh says about itself besides its cells and tags: every
+/// writer puts the units and the provenance (roimesh version, job id) in its
+/// header or field data, and the displacement, where given, as a point vector.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Annotations {
+    /// The length unit of the coordinates (see [`check_units`]); `None` is
+    /// written as `unknown`: the input's, whatever it was.
+    pub units: Option<String>,
+    /// The service job that made the mesh.
+    pub job_id: Option<String>,
+    /// Per node, its position in this mesh minus its position in the mesh
+    /// it came from (a repair's input); one entry per node.
+    pub displacement: Option<Vec<nalgebra::Vector3<f64>>>,
+}
+
+impl Annotations {
+    /// The units as written: the given ones or `unknown`.
+    pub fn units_or_unknown(&self) -> &str {
+        self.units.as_deref().unwrap_or("unknown")
+    }
+
+    /// The displacement when it has one entry per node of `mesh` (a writer
+    /// handed a mismatched one leaves it out rather than write a broken file).
+    pub(crate) fn displacement_of(&self, mesh: &VolumeMesh) -> Option<&[nalgebra::Vector3<f64>]> {
+        self.displacement
+            .as_deref()
+            .filter(|d| d.len() == mesh.points.len())
+    }
+
+    /// `key value` pairs of the provenance, in the order written.
+    pub(crate) fn provenance(&self) -> Vec<(&'static str, &str)> {
+        let mut pairs = vec![
+            ("roimesh_version", ROIMESH_VERSION),
+            ("units", self.units_or_unknown()),
+        ];
+        if let Some(job) = &self.job_id {
+            pairs.push(("job_id", job));
+        }
+        pairs
+    }
+
+    /// The provenance as a JSON object, for reports.
+    pub fn provenance_json(&self) -> serde_json::Value {
+        serde_json::Value::Object(
+            self.provenance()
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), serde_json::Value::String(v.to_string())))
+                .collect(),
+        )
+    }
+
+    /// One line for headers: `roimesh 0.1.0 volume mesh, units mm, job <id>`.
+    pub(crate) fn title(&self) -> String {
+        let mut title = format!(
+            "roimesh {ROIMESH_VERSION} volume mesh, units {}",
+            self.units_or_unknown()
+        );
+        if let Some(job) = &self.job_id {
+            title.push_str(", job ");
+            title.push_str(job);
+        }
+        title
+    }
+}
+
+/// Why a `units` value was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("units must be 1 to 32 characters of letters, digits, µ and . / _ - ^ (for example mm, m, cm, um), got {0:?}")]
+pub struct InvalidUnits(pub String);
+
+/// Checks a `units` value: short, and made of characters every format can
+/// carry as they are (no quote, no markup, no space, no line break).
+pub fn check_units(units: &str) -> Result<(), InvalidUnits> {
+    let ok = (1..=32).contains(&units.chars().count())
+        && units
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, 'µ' | '.' | '/' | '_' | '-' | '^'));
+    if ok {
+        Ok(())
+    } else {
+        Err(InvalidUnits(units.chars().take(40).collect()))
+    }
+}
+
+/// Writes a mesh in a format, with no units or provenance but the version.
 pub fn write_volume(
     mesh: &VolumeMesh,
     format: VolumeFormat,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
+    write_volume_annotated(mesh, format, &Annotations::default(), out)
+}
+
+/// Writes a mesh in a format with its [`Annotations`].
+pub fn write_volume_annotated(
+    mesh: &VolumeMesh,
+    format: VolumeFormat,
+    notes: &Annotations,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     let mut buffered = std::io::BufWriter::with_capacity(1 << 16, out);
     match format {
-        VolumeFormat::Vtu => vtu::write(mesh, VtuEncoding::AppendedRaw, &mut buffered)?,
-        VolumeFormat::Vtk => legacy::write(mesh, &mut buffered)?,
-        VolumeFormat::Msh => msh::write(mesh, &mut buffered)?,
-        VolumeFormat::Inp => inp::write(mesh, &mut buffered)?,
+        VolumeFormat::Vtu => vtu::write(mesh, VtuEncoding::AppendedRaw, notes, &mut buffered)?,
+        VolumeFormat::Vtk => legacy::write(mesh, notes, &mut buffered)?,
+        VolumeFormat::Msh => msh::write(mesh, notes, &mut buffered)?,
+        VolumeFormat::Inp => inp::write(mesh, notes, &mut buffered)?,
+        VolumeFormat::Feb => feb::write(mesh, notes, &mut buffered)?,
     }
     buffered.flush()
 }
@@ -256,12 +364,16 @@ pub fn write_volume(
 /// Writes a mesh to `path` (format from its extension) atomically: into a
 /// temporary file in the same directory, synced, then renamed over `path`, so
 /// a reader never sees half a file and a crash leaves the old one intact.
-pub fn write_volume_file(mesh: &VolumeMesh, path: &Path) -> std::io::Result<()> {
+pub fn write_volume_file(
+    mesh: &VolumeMesh,
+    notes: &Annotations,
+    path: &Path,
+) -> std::io::Result<()> {
     let format = VolumeFormat::from_path(path).ok_or_else(|| {
         std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
             format!(
-                "{}: unknown volume mesh extension (use .vtu, .vtk, .msh or .inp)",
+                "{}: unknown volume mesh extension (use .vtu, .vtk, .msh, .inp or .feb)",
                 path.display()
             ),
         )
@@ -281,7 +393,7 @@ pub fn write_volume_file(mesh: &VolumeMesh, path: &Path) -> std::io::Result<()> 
     ));
     let result = (|| {
         let mut file = std::fs::File::create(&tmp)?;
-        write_volume(mesh, format, &mut file)?;
+        write_volume_annotated(mesh, format, notes, &mut file)?;
         file.sync_all()?;
         std::fs::rename(&tmp, path)?;
         // The rename is durable once the directory entry is synced.
@@ -305,6 +417,7 @@ pub fn read_volume(bytes: &[u8], format: VolumeFormat) -> Result<VolumeMesh, Mes
         VolumeFormat::Vtk => legacy::read(bytes),
         VolumeFormat::Msh => msh::read(bytes),
         VolumeFormat::Inp => inp::read(bytes),
+        VolumeFormat::Feb => feb::read(bytes),
     }
 }
 
@@ -326,6 +439,9 @@ pub fn read_volume_file(path: &Path) -> Result<VolumeMesh, MeshReadError> {
 #[derive(Default)]
 pub(crate) struct Tags {
     pub region: Option<Vec<Region>>,
+    /// Per-RoI ids (0 rest, k the k-th RoI); when present they decide the
+    /// region too.
+    pub roi_id: Option<Vec<u8>>,
     pub on_boundary: Option<Vec<bool>>,
     pub boundary_nodes: Option<Vec<bool>>,
 }
@@ -354,6 +470,20 @@ pub(crate) fn assemble(
         }
         for (c, r) in mesh.cells.iter_mut().zip(region) {
             c.tags.region = *r;
+            // A file that tells RoI from rest but not which RoI has one.
+            c.tags.roi_id = u8::from(*r == Region::Roi);
+        }
+    }
+    if let Some(ids) = &tags.roi_id {
+        if ids.len() != n {
+            return Err(syntax("roi_id", ids.len(), n));
+        }
+        for (c, &id) in mesh.cells.iter_mut().zip(ids) {
+            let on_boundary = c.tags.on_boundary;
+            c.tags = CellTags {
+                on_boundary,
+                ..CellTags::in_roi(id)
+            };
         }
     }
     match (&tags.on_boundary, &tags.boundary_nodes) {
@@ -374,6 +504,11 @@ pub(crate) fn assemble(
         _ => mesh.mark_boundary(),
     }
     Ok(mesh)
+}
+
+/// A `roi_id` value read from a file: an integer in 0..=255.
+pub(crate) fn roi_id_of(value: f64) -> Option<u8> {
+    (value.fract() == 0.0 && (0.0..=255.0).contains(&value)).then_some(value as u8)
 }
 
 /// What a 0/1 tag value means as a region.

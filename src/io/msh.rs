@@ -3,17 +3,20 @@
 //! Gmsh's first-order tetrahedron (4), hexahedron (5), prism (6) and pyramid (7)
 //! number their nodes as VTK does, so no permutation is needed.
 //!
-//! Layout written: physical volumes "rest" (1), "roi" (2) and "on_boundary" (3),
-//! physical surface "boundary" (4). One volume entity per (region, on_boundary)
-//! combination carries the region group plus "on_boundary" where it applies,
-//! so both cell tags survive a round trip; the boundary faces, outward, are
+//! Layout written: physical volumes "rest" (1), "roi" (2, every RoI), one
+//! "roi_<k>" (100 + k) per RoI present and "on_boundary" (3), physical
+//! surface "boundary" (4). One volume entity per (RoI id, on_boundary)
+//! combination carries the region group, its RoI's group and "on_boundary"
+//! where it applies, so every cell tag survives a round trip; the boundary faces, outward, are
 //! triangle/quadrangle elements of surface entity 1. Element tags are the cell
 //! index + 1 (boundary faces follow), node tags the node index + 1, so a reader
 //! restores the original order. The boundary node set read back is the set of
 //! nodes of the "boundary" faces (MSH has no node sets of its own). After
 //! the elements: one `$ElementData` view per quality field (`valid`,
 //! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio`) and a `$NodeData`
-//! view `on_boundary`; the reader skips them.
+//! view `on_boundary` (and `displacement`, 3 components, for a repaired
+//! mesh); the reader skips them. Units and provenance go in `$Comments`
+//! (`roimesh_version 0.1.0`, `units mm`, `job_id ...`, one per line).
 
 use super::text::{parse_f64, Cursor};
 use super::{assemble, MeshReadError, Tags, VolumeFormat};
@@ -37,9 +40,28 @@ fn gmsh_type(kind: CellKind) -> u32 {
     }
 }
 
-/// Volume entity tag of a cell: 1 + region bit + 2·on_boundary bit.
+/// Physical tag of RoI k's group `roi_<k>`.
+const PHYS_ROI_BASE: i64 = 100;
+
+/// Volume entity tag of a cell: 1 + on_boundary bit + 2·roi_id (one entity
+/// per combination, each carrying its groups).
 fn entity_of(cell: &Cell) -> i64 {
-    1 + (cell.tags.region == Region::Roi) as i64 + 2 * cell.tags.on_boundary as i64
+    1 + cell.tags.on_boundary as i64 + 2 * i64::from(cell.tags.roi_id)
+}
+
+/// The physical groups of a volume entity ([`entity_of`]): the region's
+/// (`rest` or `roi`), the RoI's own `roi_<k>`, and `on_boundary` where the
+/// entity's cells have a boundary face.
+fn groups_of(entity: i64) -> Vec<i64> {
+    let (on_boundary, roi_id) = ((entity - 1) & 1 == 1, (entity - 1) / 2);
+    let mut groups = vec![if roi_id > 0 { PHYS_ROI } else { PHYS_REST }];
+    if roi_id > 0 {
+        groups.push(PHYS_ROI_BASE + roi_id);
+    }
+    if on_boundary {
+        groups.push(PHYS_ON_BOUNDARY);
+    }
+    groups
 }
 
 fn bbox(points: &[Point]) -> [f64; 6] {
@@ -56,18 +78,42 @@ fn bbox(points: &[Point]) -> [f64; 6] {
     b
 }
 
-pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
-    let faces = mesh.boundary_faces();
-    writeln!(out, "$MeshFormat\n4.1 0 8\n$EndMeshFormat")?;
-    writeln!(out, "$PhysicalNames\n4")?;
-    writeln!(out, "3 {PHYS_REST} \"rest\"\n3 {PHYS_ROI} \"roi\"\n3 {PHYS_ON_BOUNDARY} \"on_boundary\"\n2 {PHYS_BOUNDARY} \"boundary\"")?;
-    writeln!(out, "$EndPhysicalNames")?;
-
-    let mut used = [false; 4];
-    for c in &mesh.cells {
-        used[(entity_of(c) - 1) as usize] = true;
+pub(super) fn write(
+    mesh: &VolumeMesh,
+    notes: &super::Annotations,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
+    let faces_and_cells = mesh.boundary_faces_and_cells();
+    // Triangles first, then quadrangles: the order their element tags take.
+    let mut faces: Vec<&Vec<u32>> = Vec::with_capacity(faces_and_cells.len());
+    let mut face_cells: Vec<u32> = Vec::with_capacity(faces_and_cells.len());
+    for size in [3, 4] {
+        for (cell, face) in faces_and_cells.iter().filter(|(_, f)| f.len() == size) {
+            faces.push(face);
+            face_cells.push(*cell);
+        }
     }
-    let volumes: Vec<i64> = (1..=4).filter(|&e| used[(e - 1) as usize]).collect();
+    writeln!(out, "$MeshFormat\n4.1 0 8\n$EndMeshFormat")?;
+    // Units and provenance: the format's own place for free text (readers,
+    // Gmsh's among them, skip a section they do not know).
+    writeln!(out, "$Comments")?;
+    for (key, value) in notes.provenance() {
+        writeln!(out, "{key} {value}")?;
+    }
+    writeln!(out, "$EndComments")?;
+    let mut volumes: Vec<i64> = mesh.cells.iter().map(entity_of).collect();
+    volumes.sort_unstable();
+    volumes.dedup();
+    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
+    roi_ids.sort_unstable();
+    roi_ids.dedup();
+    roi_ids.retain(|&k| k > 0);
+    writeln!(out, "$PhysicalNames\n{}", 4 + roi_ids.len())?;
+    writeln!(out, "3 {PHYS_REST} \"rest\"\n3 {PHYS_ROI} \"roi\"\n3 {PHYS_ON_BOUNDARY} \"on_boundary\"\n2 {PHYS_BOUNDARY} \"boundary\"")?;
+    for k in &roi_ids {
+        writeln!(out, "3 {} \"roi_{k}\"", PHYS_ROI_BASE + i64::from(*k))?;
+    }
+    writeln!(out, "$EndPhysicalNames")?;
     let [x0, y0, z0, x1, y1, z1] = bbox(&mesh.points);
     writeln!(out, "$Entities")?;
     writeln!(
@@ -83,22 +129,16 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
         )?;
     }
     for &e in &volumes {
-        let region = if (e - 1) & 1 == 1 {
-            PHYS_ROI
-        } else {
-            PHYS_REST
-        };
-        if (e - 1) & 2 == 2 {
-            writeln!(
-                out,
-                "{e} {x0:?} {y0:?} {z0:?} {x1:?} {y1:?} {z1:?} 2 {region} {PHYS_ON_BOUNDARY} 0"
-            )?;
-        } else {
-            writeln!(
-                out,
-                "{e} {x0:?} {y0:?} {z0:?} {x1:?} {y1:?} {z1:?} 1 {region} 0"
-            )?;
+        let groups = groups_of(e);
+        write!(
+            out,
+            "{e} {x0:?} {y0:?} {z0:?} {x1:?} {y1:?} {z1:?} {}",
+            groups.len()
+        )?;
+        for g in groups {
+            write!(out, " {g}")?;
         }
+        writeln!(out, " 0")?;
     }
     writeln!(out, "$EndEntities")?;
 
@@ -127,8 +167,8 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
         });
         blocks[b].1.push(i);
     }
-    let tris: Vec<&Vec<u32>> = faces.iter().filter(|f| f.len() == 3).collect();
-    let quads: Vec<&Vec<u32>> = faces.iter().filter(|f| f.len() == 4).collect();
+    let tris: Vec<&Vec<u32>> = faces.iter().copied().filter(|f| f.len() == 3).collect();
+    let quads: Vec<&Vec<u32>> = faces.iter().copied().filter(|f| f.len() == 4).collect();
     let n_blocks = blocks.len() + usize::from(!tris.is_empty()) + usize::from(!quads.is_empty());
     let total = mesh.cells.len() + faces.len();
     writeln!(out, "$Elements")?;
@@ -159,14 +199,34 @@ pub(super) fn write(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<
         }
     }
     writeln!(out, "$EndElements")?;
-    write_cell_fields(mesh, out)
+    write_cell_fields(mesh, &face_cells, out)?;
+    if let Some(displacement) = notes.displacement_of(mesh) {
+        writeln!(out, "$NodeData")?;
+        writeln!(
+            out,
+            "1\n\"displacement\"\n1\n0\n3\n0\n3\n{}",
+            mesh.points.len()
+        )?;
+        for (i, d) in displacement.iter().enumerate() {
+            writeln!(out, "{} {:?} {:?} {:?}", i + 1, d.x, d.y, d.z)?;
+        }
+        writeln!(out, "$EndNodeData")?;
+    }
+    Ok(())
 }
 
 /// The quality fields ([`super::CellFields`]) as `$ElementData` views over
-/// the volume elements (tags = cell index + 1), and the boundary nodes as a
-/// `$NodeData` view `on_boundary` (0/1): Gmsh opens each as a post-processing
-/// view to colour by.
-fn write_cell_fields(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
+/// every element: the volume elements (tags = cell index + 1) and then each
+/// boundary face with the value of the cell it bounds (`face_cells`, in the
+/// faces' tag order), so the boundary shows the quality under it and
+/// readers that want a value per element (meshio) find one; the boundary
+/// nodes as a `$NodeData` view `on_boundary` (0/1). Gmsh opens each as a
+/// post-processing view to colour by.
+fn write_cell_fields(
+    mesh: &VolumeMesh,
+    face_cells: &[u32],
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     let fields = super::CellFields::of(mesh);
     // String tag: the name; real tag: the time; integer tags: time step,
     // components, entries (the format's "ElementData" section).
@@ -178,9 +238,12 @@ fn write_cell_fields(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result
     views.extend(fields.reals());
     for (name, values) in views {
         writeln!(out, "$ElementData")?;
-        header(out, name, values.len())?;
+        header(out, name, values.len() + face_cells.len())?;
         for (i, v) in values.iter().enumerate() {
             writeln!(out, "{} {v:?}", i + 1)?;
+        }
+        for (k, &cell) in face_cells.iter().enumerate() {
+            writeln!(out, "{} {:?}", values.len() + k + 1, values[cell as usize])?;
         }
         writeln!(out, "$EndElementData")?;
     }
@@ -583,6 +646,16 @@ fn elements22(cur: &mut Cursor, d: &mut Decoded) -> Result<(), MeshReadError> {
     expect_end(cur, "$EndElements")
 }
 
+/// k of a physical group named `roi_<k>` (1 ≤ k ≤ 255).
+fn roi_number(name: &str) -> Option<u8> {
+    let k: u8 = name
+        .to_ascii_lowercase()
+        .strip_prefix("roi_")?
+        .parse()
+        .ok()?;
+    (k > 0).then_some(k)
+}
+
 fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
     let syntax = |m: String| MeshReadError::Syntax {
         format: F,
@@ -615,6 +688,11 @@ fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
         .any(|c| c.3.iter().any(|p| name(p).is_some()));
     let mut cells = Vec::with_capacity(d.cells.len());
     let mut region = Vec::with_capacity(d.cells.len());
+    let mut roi_id = Vec::with_capacity(d.cells.len());
+    let per_roi = d
+        .names
+        .iter()
+        .any(|(&(dim, _), n)| dim == 3 && roi_number(n).is_some());
     let mut on_boundary = Vec::with_capacity(d.cells.len());
     let has_on_boundary_group = d
         .names
@@ -631,6 +709,7 @@ fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
         } else {
             Region::Rest
         });
+        roi_id.push(names.iter().find_map(|n| roi_number(n)).unwrap_or(0));
         let ob = names.iter().any(|n| n == "on_boundary");
         on_boundary.push(ob);
     }
@@ -650,6 +729,7 @@ fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
         cells,
         Tags {
             region: named.then_some(region),
+            roi_id: per_roi.then_some(roi_id),
             on_boundary: (boundary.is_some()).then_some(on_boundary),
             boundary_nodes: boundary,
         },
@@ -665,7 +745,7 @@ mod tests {
     fn quality_views_follow_the_elements_and_the_reader_skips_them() {
         let mesh = mixed_mesh();
         let mut out = Vec::new();
-        write(&mesh, &mut out).unwrap();
+        write(&mesh, &Default::default(), &mut out).unwrap();
         let text = String::from_utf8(out.clone()).unwrap();
         let cells = crate::quality::evaluate_cells(&mesh, crate::quality::DEFAULT_POOR_THRESHOLD);
         let view = |name: &str| -> Vec<f64> {
@@ -677,9 +757,21 @@ mod tests {
                 .map(|l| l.split_whitespace().nth(1).unwrap().parse().unwrap())
                 .collect()
         };
-        let sj: Vec<f64> = cells.iter().map(|q| q.scaled_jacobian).collect();
+        // The volume elements, then each boundary face with its cell's value.
+        let mut sj: Vec<f64> = cells.iter().map(|q| q.scaled_jacobian).collect();
+        let mut owners: Vec<(usize, u32)> = mesh
+            .boundary_faces_and_cells()
+            .into_iter()
+            .map(|(c, f)| (f.len(), c))
+            .collect();
+        owners.sort_by_key(|&(size, _)| size);
+        sj.extend(
+            owners
+                .iter()
+                .map(|&(_, c)| cells[c as usize].scaled_jacobian),
+        );
         assert_eq!(view("scaled_jacobian"), sj);
-        assert_eq!(view("valid"), vec![1.0; 4]);
+        assert_eq!(view("valid"), vec![1.0; sj.len()]);
         assert_eq!(view("on_boundary").len(), mesh.points.len());
         assert_eq!(read(&out).unwrap(), mesh);
     }
@@ -688,7 +780,7 @@ mod tests {
     fn msh41_round_trip_keeps_order_and_tags() {
         for mesh in [mixed_mesh(), hex_block(3)] {
             let mut out = Vec::new();
-            write(&mesh, &mut out).unwrap();
+            write(&mesh, &Default::default(), &mut out).unwrap();
             assert_eq!(read(&out).unwrap(), mesh);
         }
     }

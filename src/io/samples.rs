@@ -1,12 +1,12 @@
 //! Small meshes built in code, for round-trip tests, fuzz seeds and the
 //! sample files checked with VTK (`examples/write_samples.rs`).
 
-use crate::mesh::{Cell, CellTags, Point, Region, VolumeMesh};
+use crate::mesh::{Cell, CellTags, Point, VolumeMesh};
 
 /// A conforming mixed mesh with one cell of each kind, all valid (positive
 /// volume in VTK's convention): a unit hexahedron, a prism on its x = 1 face,
 /// a pyramid on its top face and a tetrahedron on one of the pyramid's
-/// triangles. The hexahedron and the pyramid are tagged RoI; the boundary is
+/// triangles. The hexahedron is in RoI 1 and the pyramid in RoI 2; the boundary is
 /// marked from the faces used once (here every cell touches it).
 pub fn mixed_mesh() -> VolumeMesh {
     let p = Point::new;
@@ -24,14 +24,10 @@ pub fn mixed_mesh() -> VolumeMesh {
         p(0.5, 0.5, 1.6),
         p(0.5, -0.6, 1.3),
     ];
-    let roi = CellTags {
-        region: Region::Roi,
-        on_boundary: false,
-    };
     let cells = vec![
-        Cell::hex([0, 1, 2, 3, 4, 5, 6, 7]).with_tags(roi),
+        Cell::hex([0, 1, 2, 3, 4, 5, 6, 7]).with_tags(CellTags::in_roi(1)),
         Cell::prism([1, 5, 8, 2, 6, 9]),
-        Cell::pyramid([4, 5, 6, 7, 10]).with_tags(roi),
+        Cell::pyramid([4, 5, 6, 7, 10]).with_tags(CellTags::in_roi(2)),
         Cell::tet([4, 5, 10, 11]),
     ];
     let mut mesh = VolumeMesh::new(points, cells);
@@ -40,7 +36,8 @@ pub fn mixed_mesh() -> VolumeMesh {
 }
 
 /// A block of `n`×`n`×`n` unit hexahedra with an interior (cells not on the
-/// boundary) and every eighth cell in the RoI; for tests that need interior
+/// boundary) and every eighth cell in a RoI (RoI 1 or 2 by the parity of
+/// its x index); for tests that need interior
 /// cells and nodes.
 pub fn hex_block(n: u32) -> VolumeMesh {
     let id = |i: u32, j: u32, k: u32| (k * (n + 1) + j) * (n + 1) + i;
@@ -66,15 +63,12 @@ pub fn hex_block(n: u32) -> VolumeMesh {
                     id(i + 1, j + 1, k + 1),
                     id(i, j + 1, k + 1),
                 ]);
-                let region = if (i + j + k) % 8 == 0 {
-                    Region::Roi
+                let roi_id = if (i + j + k) % 8 == 0 {
+                    1 + (i % 2) as u8
                 } else {
-                    Region::Rest
+                    0
                 };
-                cells.push(c.with_tags(CellTags {
-                    region,
-                    on_boundary: false,
-                }));
+                cells.push(c.with_tags(CellTags::in_roi(roi_id)));
             }
         }
     }

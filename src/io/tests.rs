@@ -36,10 +36,7 @@ fn every_format_round_trips_each_cell_kind_alone_and_odd_tags() {
     }
     // Tags that disagree with the topology (as a repaired mesh may carry) survive too.
     let mut mesh = hex_block(2);
-    mesh.cells[3].tags = CellTags {
-        region: Region::Roi,
-        on_boundary: false,
-    };
+    mesh.cells[3].tags = CellTags::in_roi(3);
     let topological = mesh.boundary_nodes.clone();
     mesh.boundary_nodes.retain(|&n| n % 3 != 0);
     for format in VolumeFormat::ALL {
@@ -86,7 +83,7 @@ fn files_are_written_atomically_and_read_back_by_extension_or_content() {
     let mesh = mixed_mesh();
     for format in VolumeFormat::ALL {
         let path = dir.path().join(format!("mesh.{}", format.extension()));
-        write_volume_file(&mesh, &path).unwrap();
+        write_volume_file(&mesh, &Default::default(), &path).unwrap();
         assert_eq!(read_volume_file(&path).unwrap(), mesh);
         let renamed = dir.path().join(format!("mesh_{}.data", format.name()));
         std::fs::rename(&path, &renamed).unwrap();
@@ -103,7 +100,7 @@ fn files_are_written_atomically_and_read_back_by_extension_or_content() {
         .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
         .collect();
     assert!(leftovers.is_empty());
-    assert!(write_volume_file(&mesh, &dir.path().join("mesh.xyz")).is_err());
+    assert!(write_volume_file(&mesh, &Default::default(), &dir.path().join("mesh.xyz")).is_err());
     assert!(matches!(
         read_volume_file(&dir.path().join("missing.vtu")),
         Err(MeshReadError::Io { .. })
@@ -147,5 +144,63 @@ fn empty_and_garbage_inputs_are_typed_errors() {
         ] {
             assert!(read_volume(input, format).is_err(), "{format} {input:?}");
         }
+    }
+}
+
+#[test]
+fn every_format_carries_the_units_version_and_job_and_reads_back_the_same_mesh() {
+    let mesh = mixed_mesh();
+    let notes = Annotations {
+        units: Some("mm".into()),
+        job_id: Some("0d6f-42".into()),
+        displacement: Some(
+            (0..mesh.points.len())
+                .map(|i| nalgebra::Vector3::new(i as f64, 0.5, -0.25))
+                .collect(),
+        ),
+    };
+    for format in VolumeFormat::ALL {
+        let mut out = Vec::new();
+        write_volume_annotated(&mesh, format, &notes, &mut out).unwrap();
+        let text = String::from_utf8_lossy(&out).into_owned();
+        let head: String = text.lines().take(12).collect::<Vec<_>>().join("\n");
+        assert!(
+            head.contains(ROIMESH_VERSION) && head.contains("mm") && head.contains("0d6f-42"),
+            "{format}: {head}"
+        );
+        assert_eq!(read_volume(&out, format).unwrap(), mesh, "{format}");
+        // The displacement, where the format has point vectors.
+        match format {
+            VolumeFormat::Vtu => {
+                assert!(text.contains(r#"Name="displacement" NumberOfComponents="3""#))
+            }
+            VolumeFormat::Vtk => {
+                assert!(text.contains("VECTORS displacement double\n0.0 0.5 -0.25\n1.0 0.5 -0.25\n"))
+            }
+            VolumeFormat::Msh => {
+                assert!(text.contains("\"displacement\"\n1\n0\n3\n0\n3\n12\n1 0.0 0.5 -0.25\n"))
+            }
+            VolumeFormat::Inp | VolumeFormat::Feb => {}
+        }
+    }
+    // Unstated units are "unknown"; a displacement of the wrong length is left out.
+    let unknown = Annotations {
+        displacement: Some(vec![nalgebra::Vector3::zeros(); 3]),
+        ..Annotations::default()
+    };
+    let mut out = Vec::new();
+    write_volume_annotated(&mesh, VolumeFormat::Vtk, &unknown, &mut out).unwrap();
+    let text = String::from_utf8(out).unwrap();
+    assert!(text.lines().nth(1).unwrap().contains("units unknown"));
+    assert!(!text.contains("displacement"));
+}
+
+#[test]
+fn units_are_short_plain_words() {
+    for ok in ["mm", "m", "cm", "µm", "in", "mm^3", "voxel_0.5mm"] {
+        assert_eq!(check_units(ok), Ok(()), "{ok}");
+    }
+    for bad in ["", "mm mm", "<b>", "m\"", "a--b\n", &"m".repeat(33)] {
+        assert!(check_units(bad).is_err(), "{bad:?}");
     }
 }

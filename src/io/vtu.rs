@@ -6,6 +6,7 @@
 //! base64 decoding and no inflating, which is the fastest to open (at the
 //! price of larger files than VTK's zlib default). Arrays: Float64 points,
 //! Int64 connectivity/offsets, UInt8 types; CellData `region` (0 rest, 1 RoI),
+//! `roi_id` (0 rest, k the k-th RoI),
 //! `on_boundary` (0/1), `valid` (0/1) and the Float64 quality fields
 //! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` ([`super::CellFields`]),
 //! PointData `boundary` (0/1).
@@ -85,18 +86,19 @@ impl Array {
 }
 
 /// Writes VTU with the default encoding (appended raw).
-pub(super) fn write(
+/// Writes VTU with a chosen encoding and no annotations but the version.
+pub fn write_vtu_with(
     mesh: &VolumeMesh,
     encoding: VtuEncoding,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
-    write_vtu_with(mesh, encoding, out)
+    write(mesh, encoding, &super::Annotations::default(), out)
 }
 
-/// Writes VTU with a chosen encoding.
-pub fn write_vtu_with(
+pub(super) fn write(
     mesh: &VolumeMesh,
     encoding: VtuEncoding,
+    notes: &super::Annotations,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
     let mask = mesh.boundary_mask();
@@ -128,6 +130,12 @@ pub fn write_vtu_with(
         ),
         (
             "CellData",
+            "roi_id",
+            1,
+            Array::U8(mesh.cells.iter().map(|c| c.tags.roi_id).collect()),
+        ),
+        (
+            "CellData",
             "on_boundary",
             1,
             Array::U8(
@@ -139,6 +147,17 @@ pub fn write_vtu_with(
         ),
         ("CellData", "valid", 1, Array::U8(fields.valid.clone())),
     ];
+    if let Some(displacement) = notes.displacement_of(mesh) {
+        arrays.insert(
+            1,
+            (
+                "PointData",
+                "displacement",
+                3,
+                Array::F64(displacement.iter().flat_map(|d| [d.x, d.y, d.z]).collect()),
+            ),
+        );
+    }
     let quality = fields
         .reals()
         .map(|(name, values)| ("CellData", name, 1, Array::F64(values.to_vec())));
@@ -160,6 +179,10 @@ pub fn write_vtu_with(
         ),
     ]);
     writeln!(out, r#"<?xml version="1.0"?>"#)?;
+    // Units and provenance in a comment: VTK's string field data would say
+    // it to ParaView, but meshio cannot read a VTU that has any ("Illegal
+    // data type 'String'"). "--" may not appear inside a comment.
+    writeln!(out, "<!-- {} -->", notes.title().replace("--", "- -"))?;
     writeln!(
         out,
         r#"<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">"#
@@ -446,6 +469,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
     let mut points: Vec<Point> = Vec::new();
     let mut cells = Vec::new();
     let mut region: Option<Vec<Region>> = Some(Vec::new());
+    let mut roi_id: Option<Vec<u8>> = Some(Vec::new());
     let mut on_boundary: Option<Vec<bool>> = Some(Vec::new());
     let mut boundary: Option<Vec<bool>> = Some(Vec::new());
     for (p, &(n_points, n_cells)) in pieces.iter().enumerate() {
@@ -533,6 +557,19 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
             (Some(v), Some(r)) => r.extend(v.iter().map(|&x| super::region_of(x))),
             _ => region = None,
         }
+        match (cell_flags("roi_id")?, roi_id.as_mut()) {
+            (Some(v), Some(r)) => {
+                for &x in &v {
+                    r.push(super::roi_id_of(x).ok_or_else(|| {
+                        syntax(
+                            "CellData roi_id",
+                            format!("roi_id {x} is not an integer from 0 to 255"),
+                        )
+                    })?);
+                }
+            }
+            _ => roi_id = None,
+        }
         match (cell_flags("on_boundary")?, on_boundary.as_mut()) {
             (Some(v), Some(r)) => r.extend(v.iter().map(|&x| x != 0.0)),
             _ => on_boundary = None,
@@ -565,6 +602,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         cells,
         Tags {
             region,
+            roi_id,
             on_boundary,
             boundary_nodes: boundary,
         },

@@ -11,7 +11,7 @@
 use super::finalize::Finalized;
 use super::lattice::{node_key, node_of_key, KeyMap, Lattice, LatticePoint};
 use super::tree::Class;
-use crate::mesh::{Cell, CellTags, Point, Region, VolumeMesh};
+use crate::mesh::{Cell, CellTags, Point, VolumeMesh};
 use crate::pipeline::{PipelineError, Progress};
 use crate::transition::{decompose, HangingPattern, CENTRE};
 use rayon::prelude::*;
@@ -71,14 +71,12 @@ pub fn assemble(
         .enumerate()
         .flat_map_iter(|(leaf, ((o, info), &pattern))| {
             let decomposition = decompose(HangingPattern(pattern)).expect("checked above");
-            let tags = CellTags {
-                region: if info.roi != 0 {
-                    Region::Roi
-                } else {
-                    Region::Rest
-                },
-                on_boundary: false,
-            };
+            // The lowest RoI bit the leaf meets names its RoI (bit i is RoI i + 1).
+            let tags = CellTags::in_roi(if info.roi == 0 {
+                0
+            } else {
+                info.roi.trailing_zeros() as u8 + 1
+            });
             let ids = &ids;
             decomposition.cells.iter().map(move |local| {
                 let mut nodes = [0u32; 8];

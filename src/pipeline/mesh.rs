@@ -445,7 +445,14 @@ pub fn run_mesh(
         warnings,
     };
     progress.report("quality", 1.0)?;
-    Ok(Outcome { mesh, report })
+    Ok(Outcome {
+        mesh,
+        report,
+        annotations: crate::io::Annotations {
+            units: request.options.units.clone(),
+            ..Default::default()
+        },
+    })
 }
 
 /// What validation changed in the input, said where a client reads first:

@@ -64,6 +64,10 @@ pub struct MeshOptions {
     /// them), within its share of the budget. Absent:
     /// [`DEFAULT_SURFACE_TOLERANCE`] of the surface's bounding-box diagonal.
     pub surface_tolerance: Option<f64>,
+    /// The length unit of the surface's coordinates (`mm`, `m`, ...), carried
+    /// into every output's header or field data and the report; the mesh is
+    /// the same whatever it says. Absent: `unknown` (the input's, unstated).
+    pub units: Option<String>,
 }
 
 impl Default for MeshOptions {
@@ -74,7 +78,19 @@ impl Default for MeshOptions {
             fit: Some(crate::fit::FitOptions::default()),
             surface_share: None,
             surface_tolerance: None,
+            units: None,
         }
+    }
+}
+
+/// Checks an optional `units` option (see [`crate::io::check_units`]).
+fn check_units_option(units: &Option<String>) -> Result<(), PipelineError> {
+    match units {
+        Some(u) => crate::io::check_units(u).map_err(|e| PipelineError::InvalidOption {
+            field: "units",
+            message: e.to_string(),
+        }),
+        None => Ok(()),
     }
 }
 
@@ -240,7 +256,7 @@ impl MeshOptions {
         if let Some(fit) = &self.fit {
             crate::fit::check_options(fit)?;
         }
-        Ok(())
+        check_units_option(&self.units)
     }
 }
 
@@ -270,6 +286,8 @@ pub struct RepairOptions {
     pub threshold: f64,
     /// What boundary nodes may do.
     pub boundary: BoundaryMode,
+    /// The length unit of the mesh's coordinates, as in [`MeshOptions::units`].
+    pub units: Option<String>,
 }
 
 impl Default for RepairOptions {
@@ -277,7 +295,24 @@ impl Default for RepairOptions {
         RepairOptions {
             threshold: 30.0,
             boundary: BoundaryMode::Slide,
+            units: None,
         }
+    }
+}
+
+impl RepairOptions {
+    /// Checks the fields serde's types do not bound.
+    pub fn check(&self) -> Result<(), PipelineError> {
+        if !(self.threshold.is_finite() && self.threshold >= 1.0) {
+            return Err(PipelineError::InvalidOption {
+                field: "threshold",
+                message: format!(
+                    "must be a Jacobian ratio of at least 1, got {}",
+                    self.threshold
+                ),
+            });
+        }
+        check_units_option(&self.units)
     }
 }
 
@@ -304,6 +339,9 @@ pub struct RepairRequest {
 pub struct Outcome<R> {
     pub mesh: VolumeMesh,
     pub report: R,
+    /// What the writers add to the mesh: the units and, for a repair, each
+    /// node's displacement (repaired − input).
+    pub annotations: crate::io::Annotations,
 }
 
 /// Why a run failed. `code()` is stable and is what the service reports.

@@ -10,6 +10,7 @@ pub fn run_repair(
     request: &RepairRequest,
     progress: &Progress,
 ) -> Result<Outcome<RepairReport>, PipelineError> {
+    request.options.check()?;
     let settings = RepairSettings {
         threshold: request.options.threshold,
         boundary: match request.options.boundary {
@@ -24,7 +25,32 @@ pub fn run_repair(
         RepairError::Topology(t) => PipelineError::InvalidMesh(t.to_string()),
         other => PipelineError::Failed(other.to_string()),
     })?;
-    Ok(Outcome { mesh, report })
+    let annotations = crate::io::Annotations {
+        units: request.options.units.clone(),
+        job_id: None,
+        displacement: displacement(&request.mesh, &mesh),
+    };
+    Ok(Outcome {
+        mesh,
+        report,
+        annotations,
+    })
+}
+
+/// Each node's displacement from `input` to `repaired` (the same nodes,
+/// moved); `None` when their node counts differ.
+pub fn displacement(
+    input: &crate::mesh::VolumeMesh,
+    repaired: &crate::mesh::VolumeMesh,
+) -> Option<Vec<nalgebra::Vector3<f64>>> {
+    (input.points.len() == repaired.points.len()).then(|| {
+        input
+            .points
+            .iter()
+            .zip(&repaired.points)
+            .map(|(a, b)| b - a)
+            .collect()
+    })
 }
 
 /// Why a finished repair is not a valid mesh, if it is not: the invalid
@@ -62,6 +88,7 @@ mod tests {
             options: RepairOptions {
                 threshold: 5.0,
                 boundary: BoundaryMode::Fixed,
+                units: Some("mm".into()),
             },
         };
         let outcome = run_repair(&request, &Progress::silent()).unwrap();

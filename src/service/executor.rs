@@ -16,14 +16,16 @@ pub enum MeshFormat {
     Vtk,
     Msh,
     Inp,
+    Feb,
 }
 
 impl MeshFormat {
-    pub const ALL: [MeshFormat; 4] = [
+    pub const ALL: [MeshFormat; 5] = [
         MeshFormat::Vtu,
         MeshFormat::Vtk,
         MeshFormat::Msh,
         MeshFormat::Inp,
+        MeshFormat::Feb,
     ];
 
     pub const fn extension(self) -> &'static str {
@@ -32,6 +34,7 @@ impl MeshFormat {
             MeshFormat::Vtk => "vtk",
             MeshFormat::Msh => "msh",
             MeshFormat::Inp => "inp",
+            MeshFormat::Feb => "feb",
         }
     }
 
@@ -42,6 +45,7 @@ impl MeshFormat {
             MeshFormat::Vtk => "application/vnd.vtk.legacy",
             MeshFormat::Msh => "application/vnd.gmsh.msh",
             MeshFormat::Inp => "application/vnd.abaqus.inp",
+            MeshFormat::Feb => "application/vnd.febio.feb+xml",
         }
     }
 
@@ -79,6 +83,9 @@ impl InputError {
 #[derive(Clone, Debug)]
 pub struct JobResult {
     pub mesh: VolumeMesh,
+    /// What the writers add (units, a repair's displacement); the worker
+    /// adds the job id.
+    pub annotations: crate::io::Annotations,
     pub report: serde_json::Value,
     /// The run ended but its result must not be called a success (a repair
     /// that left invalid cells): the job fails with this error, and its
@@ -103,6 +110,7 @@ pub trait JobExecutor: Send + Sync + 'static {
         &self,
         mesh: &VolumeMesh,
         format: MeshFormat,
+        notes: &crate::io::Annotations,
         out: &mut dyn Write,
     ) -> std::io::Result<()>;
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
@@ -146,9 +154,10 @@ impl JobExecutor for PipelineExecutor {
         &self,
         mesh: &VolumeMesh,
         format: MeshFormat,
+        notes: &crate::io::Annotations,
         mut out: &mut dyn Write,
     ) -> std::io::Result<()> {
-        crate::io::write_volume(mesh, format.into(), &mut out)
+        crate::io::write_volume_annotated(mesh, format.into(), notes, &mut out)
     }
 
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {
@@ -156,6 +165,7 @@ impl JobExecutor for PipelineExecutor {
         Ok(JobResult {
             report: report_json(&outcome.report)?,
             mesh: outcome.mesh,
+            annotations: outcome.annotations,
             failure: None,
         })
     }
@@ -171,6 +181,7 @@ impl JobExecutor for PipelineExecutor {
             failure: crate::pipeline::repair::unrepaired(&outcome.report)
                 .map(|message| InputError::new("unrepaired_cells", message)),
             mesh: outcome.mesh,
+            annotations: outcome.annotations,
         })
     }
 }
@@ -187,6 +198,7 @@ impl From<MeshFormat> for crate::io::VolumeFormat {
             MeshFormat::Vtk => crate::io::VolumeFormat::Vtk,
             MeshFormat::Msh => crate::io::VolumeFormat::Msh,
             MeshFormat::Inp => crate::io::VolumeFormat::Inp,
+            MeshFormat::Feb => crate::io::VolumeFormat::Feb,
         }
     }
 }

@@ -212,6 +212,9 @@ fn parse_repair_options(value: Value) -> Result<RepairOptions, ApiError> {
             ),
         ));
     }
+    options
+        .check()
+        .map_err(|e| ApiError::unprocessable("invalid_options", format!("`options`: {e}")))?;
     Ok(options)
 }
 
@@ -474,7 +477,7 @@ fn volume_format(format: &str) -> Result<MeshFormat, ApiError> {
     MeshFormat::from_extension(format).ok_or_else(|| {
         ApiError::unprocessable(
             "unknown_format",
-            format!("`{format}` is not a volume mesh format; use vtu, vtk, msh or inp"),
+            format!("`{format}` is not a volume mesh format; use vtu, vtk, msh, inp or feb"),
         )
     })
 }

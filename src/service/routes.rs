@@ -927,7 +927,7 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshForma
         return MeshFormat::from_extension(name).ok_or_else(|| {
             ApiError::bad_request(
                 "unknown_format",
-                format!("`format` is one of vtu, vtk, msh, inp, not `{name}`"),
+                format!("`format` is one of vtu, vtk, msh, inp, feb, not `{name}`"),
             )
         });
     }
@@ -1380,5 +1380,29 @@ mod tests {
             negotiate(Some("stl"), None).unwrap_err().code,
             "unknown_format"
         );
+    }
+
+    #[test]
+    fn the_openapi_download_lists_every_format_and_media_type() {
+        let doc: serde_yaml::Value = serde_yaml::from_str(OPENAPI).unwrap();
+        let get = &doc["paths"]["/v1/jobs/{id}/mesh"]["get"];
+        let listed: Vec<&str> = get["parameters"][0]["schema"]["enum"]
+            .as_sequence()
+            .expect("the format enum")
+            .iter()
+            .filter_map(|v| v.as_str())
+            .collect();
+        let ours: Vec<&str> = MeshFormat::ALL.iter().map(|f| f.extension()).collect();
+        assert_eq!(listed, ours);
+        let media = get["responses"]["200"]["content"]
+            .as_mapping()
+            .expect("the download's media types");
+        for format in MeshFormat::ALL {
+            assert!(
+                media.contains_key(format.media_type()),
+                "{}",
+                format.media_type()
+            );
+        }
     }
 }

@@ -781,12 +781,17 @@ fn execute(
         }
     };
     let run_seconds = started.elapsed().as_secs_f64();
+    let mut outcome = outcome;
+    outcome.annotations.job_id = Some(job.id.to_string());
+    if let Some(report) = outcome.report.as_object_mut() {
+        report.insert("provenance".into(), outcome.annotations.provenance_json());
+    }
     let steps = MeshFormat::ALL.len() + 1;
     for (i, format) in MeshFormat::ALL.into_iter().enumerate() {
         progress.report("writing", i as f64 / steps as f64)?;
         let path = result.join(format!("mesh.{}", format.extension()));
         write_atomically(&path, |out| {
-            executor.write_volume(&outcome.mesh, format, out)
+            executor.write_volume(&outcome.mesh, format, &outcome.annotations, out)
         })
         .map_err(|e| write_failure(&format!("cannot write {}", path.display()), e))?;
     }
