@@ -1,7 +1,9 @@
-//! Every format roimesh writes, opened by the reference tool of its field
+//! Every format roimesh writes that a reference tool reads, opened by it
 //! (issue 18): VTK 9 for VTU and legacy VTK (with vtkMeshQuality's scaled
 //! Jacobian beside ours), Gmsh's Python API for MSH (one physical group per
-//! RoI, the rest and the boundary), meshio for all it reads. The tools are
+//! RoI, the rest and the boundary), meshio for VTU, VTK, MSH and INP. (No
+//! tool at hand reads FEBio decks: `tests/solver_decks.rs` checks them
+//! against FEBio's documented rules and shape functions; CalculiX runs the INP.) The tools are
 //! Python packages (`vtk`, `gmsh`, `meshio` from PyPI, installed by
 //! `.ci/run`); `scripts/read_back.py` reads the files and prints what it
 //! sees, the assertions are here. Without the packages the test is skipped,

@@ -454,6 +454,25 @@ fn the_febio_deck_has_febio_s_node_orders_sets_and_outward_surfaces() {
         (volume - our_volume).abs() < 1e-9 * our_volume,
         "FEBio's volume {volume} against ours {our_volume}"
     );
+    // FEBio's own rules (its reader, FEBioMeshSection4.cpp): element ids
+    // unique and increasing within a block, no set named as a block (a
+    // block is a set of its name already), no empty set, no `--` in a comment.
+    let mut ids: Vec<usize> = deck.elements.iter().map(|e| e.2).collect();
+    for pair in deck.elements.windows(2).filter(|w| w[0].0 == w[1].0) {
+        assert!(pair[0].2 < pair[1].2, "ids decrease within {}", pair[0].0);
+    }
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids.len(), deck.elements.len(), "element ids are unique");
+    for (name, members) in &deck.element_sets {
+        assert!(!members.is_empty(), "empty element set {name}");
+        assert!(
+            deck.elements.iter().all(|e| &e.0 != name),
+            "set {name} is also a block"
+        );
+    }
+    assert!(deck.node_sets.values().all(|m| !m.is_empty()));
+    assert!(deck.comments.iter().all(|c| !c.contains("--")));
     // Every block is a domain of a defined material.
     let blocks: std::collections::BTreeSet<&String> = deck.elements.iter().map(|e| &e.0).collect();
     assert_eq!(blocks.len(), deck.domains.len());

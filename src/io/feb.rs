@@ -70,7 +70,7 @@ pub(super) fn write(
 ) -> std::io::Result<()> {
     writeln!(out, r#"<?xml version="1.0" encoding="ISO-8859-1"?>"#)?;
     // "--" may not appear inside an XML comment.
-    let title = notes.title().replace("--", "- -");
+    let title = notes.comment();
     writeln!(
         out,
         "<!-- {title}. The materials are placeholders (E = 1, v = 0.45): set them, add Boundary and Loads, then run febio4. -->"
@@ -309,6 +309,8 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
     let mut node_sets: HashMap<String, Vec<u64>> = HashMap::new();
     // The current Elements block's kind: None inside a skipped (shell) block.
     let mut block: Option<Option<CellKind>> = None;
+    // Inside <Nodes>: a <node> elsewhere (MeshData's NodeData) is not a node.
+    let mut in_nodes = false;
     let mut holder = Holder::None;
     let mut holder_at = 0u64;
     let mut text = String::new();
@@ -347,7 +349,11 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                         block = (!empty).then_some(kind);
                         Holder::None
                     }
-                    "node" => Holder::Node(id_of(e, at, "a node")?),
+                    "Nodes" => {
+                        in_nodes = !empty;
+                        Holder::None
+                    }
+                    "node" if in_nodes => Holder::Node(id_of(e, at, "a node")?),
                     "elem" => match block {
                         Some(Some(_)) => Holder::Elem(id_of(e, at, "an element")?),
                         Some(None) => Holder::Other,
@@ -362,6 +368,12 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                     holder_at = at;
                     text.clear();
                 }
+            }
+            Event::GeneralRef(_) if !matches!(holder, Holder::None | Holder::Other) => {
+                return Err(syntax(
+                    at,
+                    "an entity reference (&...;) inside mesh data: write the numbers and commas as they are",
+                ));
             }
             Event::Text(ref t) if !matches!(holder, Holder::None | Holder::Other) => {
                 let raw = std::str::from_utf8(t.as_bytes())
@@ -406,8 +418,10 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                     }
                     Holder::None | Holder::Other => {}
                 }
-                if e.name().as_ref() == "Elements" {
-                    block = None;
+                match e.name().as_ref() {
+                    "Elements" => block = None,
+                    "Nodes" => in_nodes = false,
+                    _ => {}
                 }
                 text.clear();
             }
@@ -560,6 +574,31 @@ mod tests {
     }
 
     #[test]
+    fn mesh_data_nodes_are_not_mesh_nodes_and_a_disagreeing_set_is_refused() {
+        let mut text = written(&mixed_mesh());
+        text = text.replace(
+            "</MeshDomains>",
+            r#"</MeshDomains>
+  <MeshData>
+    <NodeData name="t" node_set="boundary"><node lid="1">1.5</node></NodeData>
+  </MeshData>"#,
+        );
+        assert_eq!(read(text.as_bytes()).unwrap(), mixed_mesh());
+        // The hexahedron (element 1) in RoI 1 but taken out of the roi set.
+        let moved = text.replace(
+            r#"<ElementSet name="roi">1,3</ElementSet>"#,
+            r#"<ElementSet name="roi">3</ElementSet>"#,
+        );
+        assert_ne!(moved, text);
+        let e = read(moved.as_bytes()).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("cell 0: its region is rest but its roi_id is 1"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn solids_it_does_not_know_are_refused_and_shells_skipped() {
         let deck = r#"<febio_spec version="4.0"><Mesh><Nodes><node id="1">0,0,0</node></Nodes>
             <Elements type="tet10" name="a"><elem id="1">1,1,1,1,1,1,1,1,1,1</elem></Elements></Mesh></febio_spec>"#;
@@ -595,6 +634,10 @@ mod tests {
                 "3 nodes",
             ),
             (r#"<febio_spec version="4.0"><Mesh"#, "malformed"),
+            (
+                r#"<febio_spec version="4.0"><Mesh><Nodes><node id="1">0&#44;0,0</node></Nodes></Mesh></febio_spec>"#,
+                "entity reference",
+            ),
         ] {
             let e = read(deck.as_bytes()).unwrap_err();
             assert!(e.to_string().contains(expect), "{deck}: {e}");

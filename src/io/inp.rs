@@ -542,7 +542,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         nodes.into_iter().map(|(_, p)| p).collect(),
         cells,
         Tags {
-            region: region.or_else(|| Some(vec![Region::Rest; elements.len()])),
+            region,
             roi_id,
             on_boundary,
             boundary_nodes: boundary,

@@ -4,7 +4,8 @@
 //! reads): POINTS double, CELLS with per-cell counts, CELL_TYPES, then
 //! CELL_DATA `region`, `roi_id`, `on_boundary`, `valid` and the quality fields
 //! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` (FIELD arrays; see
-//! [`super::CellFields`]) and POINT_DATA `boundary` (int scalars).
+//! [`super::CellFields`]) and POINT_DATA `boundary` (int scalars) and, for
+//! a repaired mesh, VECTORS `displacement`. Units and provenance: the title line.
 //!
 //! Read: ASCII and BINARY (big-endian, as the format prescribes), versions
 //! before 5 (`CELLS n size` with counts) and 5.x (`OFFSETS`/`CONNECTIVITY`),

@@ -1,6 +1,6 @@
 //! Volume mesh formats: VTU (VTK XML), legacy VTK, Gmsh MSH, Abaqus INP, FEBio FEB.
 //!
-//! Writers export the cell tags (region, on_boundary) and the boundary node
+//! Writers export the cell tags (region, roi_id, on_boundary) and the boundary node
 //! set in each format's own way; readers restore them when present and
 //! otherwise recompute the boundary with [`VolumeMesh::mark_boundary`]. Every
 //! reader returns typed errors with a line or byte offset, never panics, never
@@ -251,8 +251,9 @@ impl CellFields {
 pub const ROIMESH_VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// What a written mesh says about itself besides its cells and tags: every
-/// writer puts the units and the provenance (roimesh version, job id) in its
-/// header or field data, and the displacement, where given, as a point vector.
+/// writer puts the units and the provenance (roimesh version, job id when
+/// there is one) in its header, and VTU, legacy VTK and MSH the
+/// displacement, where given, as a point vector.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Annotations {
     /// The length unit of the coordinates (see [`check_units`]); `None` is
@@ -271,6 +272,16 @@ impl Annotations {
         self.units.as_deref().unwrap_or("unknown")
     }
 
+    /// The units and job id as a header may hold them: the fields are
+    /// public, so a caller may have skipped [`check_units`]; anything but
+    /// printable ASCII (a line break would end a legacy VTK title or start
+    /// an INP keyword) becomes `_`.
+    fn printable(text: &str) -> String {
+        text.chars()
+            .map(|c| if c.is_ascii_graphic() { c } else { '_' })
+            .collect()
+    }
+
     /// The displacement when it has one entry per node of `mesh` (a writer
     /// handed a mismatched one leaves it out rather than write a broken file).
     pub(crate) fn displacement_of(&self, mesh: &VolumeMesh) -> Option<&[nalgebra::Vector3<f64>]> {
@@ -280,13 +291,13 @@ impl Annotations {
     }
 
     /// `key value` pairs of the provenance, in the order written.
-    pub(crate) fn provenance(&self) -> Vec<(&'static str, &str)> {
+    pub(crate) fn provenance(&self) -> Vec<(&'static str, String)> {
         let mut pairs = vec![
-            ("roimesh_version", ROIMESH_VERSION),
-            ("units", self.units_or_unknown()),
+            ("roimesh_version", ROIMESH_VERSION.to_string()),
+            ("units", Self::printable(self.units_or_unknown())),
         ];
         if let Some(job) = &self.job_id {
-            pairs.push(("job_id", job));
+            pairs.push(("job_id", Self::printable(job)));
         }
         pairs
     }
@@ -305,28 +316,43 @@ impl Annotations {
     pub(crate) fn title(&self) -> String {
         let mut title = format!(
             "roimesh {ROIMESH_VERSION} volume mesh, units {}",
-            self.units_or_unknown()
+            Self::printable(self.units_or_unknown())
         );
         if let Some(job) = &self.job_id {
             title.push_str(", job ");
-            title.push_str(job);
+            title.push_str(&Self::printable(job));
         }
         title
+    }
+
+    /// [`Annotations::title`] as the text of an XML comment, which may not
+    /// hold `--`: a space goes between two dashes.
+    pub(crate) fn comment(&self) -> String {
+        let mut text = String::new();
+        for c in self.title().chars() {
+            if c == '-' && text.ends_with('-') {
+                text.push(' ');
+            }
+            text.push(c);
+        }
+        text
     }
 }
 
 /// Why a `units` value was refused.
 #[derive(Debug, thiserror::Error, PartialEq)]
-#[error("units must be 1 to 32 characters of letters, digits, µ and . / _ - ^ (for example mm, m, cm, um), got {0:?}")]
+#[error("units must be 1 to 32 ASCII letters, digits and . / _ - ^, no two dashes together (for example mm, m, cm, um), got {0:?}")]
 pub struct InvalidUnits(pub String);
 
 /// Checks a `units` value: short, and made of characters every format can
-/// carry as they are (no quote, no markup, no space, no line break).
+/// carry as they are (ASCII: Abaqus' heading and FEBio's ISO-8859-1 decks;
+/// no quote, markup, space or line break; no `--`, which ends an XML comment).
 pub fn check_units(units: &str) -> Result<(), InvalidUnits> {
     let ok = (1..=32).contains(&units.chars().count())
+        && !units.contains("--")
         && units
             .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, 'µ' | '.' | '/' | '_' | '-' | '^'));
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '/' | '_' | '-' | '^'));
     if ok {
         Ok(())
     } else {
@@ -477,6 +503,21 @@ pub(crate) fn assemble(
     if let Some(ids) = &tags.roi_id {
         if ids.len() != n {
             return Err(syntax("roi_id", ids.len(), n));
+        }
+        // A file edited by hand (a region repainted in ParaView, a cell moved
+        // between sets) may tell two stories: refuse it rather than pick one.
+        if let Some(region) = &tags.region {
+            if let Some(cell) = (0..n).find(|&c| (region[c] == Region::Roi) != (ids[c] != 0)) {
+                return Err(MeshReadError::Syntax {
+                    format,
+                    at: "cell/point data".into(),
+                    message: format!(
+                        "cell {cell}: its region is {} but its roi_id is {}; make them agree (roi_id 0 is the rest)",
+                        if region[cell] == Region::Roi { "roi" } else { "rest" },
+                        ids[cell]
+                    ),
+                });
+            }
         }
         for (c, &id) in mesh.cells.iter_mut().zip(ids) {
             let on_boundary = c.tags.on_boundary;

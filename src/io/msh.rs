@@ -256,12 +256,24 @@ fn write_cell_fields(
 }
 
 /// Writes Gmsh MSH 2.2 ASCII (for tools that only read the old format): the
-/// element's first tag is its physical group (1 rest, 2 roi; boundary faces 4),
-/// the second its entity.
+/// element's first tag is its physical group (1 rest, 100 + k RoI k named
+/// `roi_<k>`; boundary faces 4), the second its entity.
 pub fn write_msh22(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
     let faces = mesh.boundary_faces();
+    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
+    roi_ids.sort_unstable();
+    roi_ids.dedup();
+    roi_ids.retain(|&k| k > 0);
     writeln!(out, "$MeshFormat\n2.2 0 8\n$EndMeshFormat")?;
-    writeln!(out, "$PhysicalNames\n3\n3 {PHYS_REST} \"rest\"\n3 {PHYS_ROI} \"roi\"\n2 {PHYS_BOUNDARY} \"boundary\"\n$EndPhysicalNames")?;
+    writeln!(out, "$PhysicalNames\n{}", 2 + roi_ids.len())?;
+    writeln!(
+        out,
+        "3 {PHYS_REST} \"rest\"\n2 {PHYS_BOUNDARY} \"boundary\""
+    )?;
+    for k in &roi_ids {
+        writeln!(out, "3 {} \"roi_{k}\"", PHYS_ROI_BASE + i64::from(*k))?;
+    }
+    writeln!(out, "$EndPhysicalNames")?;
     writeln!(out, "$Nodes\n{}", mesh.points.len())?;
     for (i, p) in mesh.points.iter().enumerate() {
         writeln!(out, "{} {:?} {:?} {:?}", i + 1, p.x, p.y, p.z)?;
@@ -272,8 +284,8 @@ pub fn write_msh22(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<(
         mesh.cells.len() + faces.len()
     )?;
     for (i, c) in mesh.cells.iter().enumerate() {
-        let phys = if c.tags.region == Region::Roi {
-            PHYS_ROI
+        let phys = if c.tags.roi_id > 0 {
+            PHYS_ROI_BASE + i64::from(c.tags.roi_id)
         } else {
             PHYS_REST
         };
@@ -704,11 +716,13 @@ fn build(mut d: Decoded) -> Result<VolumeMesh, MeshReadError> {
             .ok_or_else(|| syntax(format!("element {tag} has the wrong number of nodes")))?;
         cells.push(cell);
         let names: Vec<String> = phys.iter().filter_map(name).collect();
-        region.push(if names.iter().any(|n| n == "roi") {
-            Region::Roi
-        } else {
-            Region::Rest
-        });
+        region.push(
+            if names.iter().any(|n| n == "roi" || roi_number(n).is_some()) {
+                Region::Roi
+            } else {
+                Region::Rest
+            },
+        );
         roi_id.push(names.iter().find_map(|n| roi_number(n)).unwrap_or(0));
         let ob = names.iter().any(|n| n == "on_boundary");
         on_boundary.push(ob);

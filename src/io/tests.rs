@@ -197,10 +197,38 @@ fn every_format_carries_the_units_version_and_job_and_reads_back_the_same_mesh()
 
 #[test]
 fn units_are_short_plain_words() {
-    for ok in ["mm", "m", "cm", "µm", "in", "mm^3", "voxel_0.5mm"] {
+    for ok in ["mm", "m", "cm", "um", "in", "mm^3", "voxel_0.5mm", "m-s"] {
         assert_eq!(check_units(ok), Ok(()), "{ok}");
     }
-    for bad in ["", "mm mm", "<b>", "m\"", "a--b\n", &"m".repeat(33)] {
+    for bad in [
+        "",
+        "mm mm",
+        "<b>",
+        "m\"",
+        "a--b",
+        "m---",
+        "µm",
+        "m\n",
+        &"m".repeat(33),
+    ] {
         assert!(check_units(bad).is_err(), "{bad:?}");
+    }
+    // Written without the check, dashes and line breaks still make a
+    // well-formed comment and a one-line title.
+    let notes = Annotations {
+        units: Some("m---\n*NODE".into()),
+        job_id: Some("a--b".into()),
+        displacement: None,
+    };
+    let comment = notes.comment();
+    assert!(
+        !comment.contains("--") && !comment.ends_with('-'),
+        "{comment}"
+    );
+    assert!(!notes.title().contains('\n'), "{}", notes.title());
+    for format in [VolumeFormat::Vtu, VolumeFormat::Feb] {
+        let mut out = Vec::new();
+        write_volume_annotated(&mixed_mesh(), format, &notes, &mut out).unwrap();
+        assert_eq!(read_volume(&out, format).unwrap(), mixed_mesh(), "{format}");
     }
 }

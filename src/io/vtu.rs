@@ -9,7 +9,8 @@
 //! `roi_id` (0 rest, k the k-th RoI),
 //! `on_boundary` (0/1), `valid` (0/1) and the Float64 quality fields
 //! `scaled_jacobian`, `jacobian_ratio`, `aspect_ratio` ([`super::CellFields`]),
-//! PointData `boundary` (0/1).
+//! PointData `boundary` (0/1) and, for a repaired mesh, `displacement`
+//! (Float64 × 3). Units and provenance: an XML comment after the declaration.
 //!
 //! Read: ASCII, inline base64 binary, appended raw and appended base64, each
 //! optionally zlib-compressed (vtkZLibDataCompressor blocks), UInt32 or UInt64
@@ -182,7 +183,7 @@ pub(super) fn write(
     // Units and provenance in a comment: VTK's string field data would say
     // it to ParaView, but meshio cannot read a VTU that has any ("Illegal
     // data type 'String'"). "--" may not appear inside a comment.
-    writeln!(out, "<!-- {} -->", notes.title().replace("--", "- -"))?;
+    writeln!(out, "<!-- {} -->", notes.comment())?;
     writeln!(
         out,
         r#"<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">"#
