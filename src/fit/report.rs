@@ -283,12 +283,21 @@ pub fn surface_distances(
         let [a, b, c] = surface.triangle(t);
         Point::from((a.coords + b.coords + c.coords) / 3.0)
     }));
-    let to_boundary = index.distances_from(&samples);
-    (
-        distance_stats(&to_surface, diag),
-        distance_stats(&to_boundary, diag),
-    )
+    // The largest distance over every sample; the mean over at most about
+    // MEAN_SAMPLES of them, evenly strided, so a finely tessellated input
+    // does not cost more than a coarse one (the mean of a smooth distance
+    // over 65k points is as good as over 600k).
+    let stride = samples.len().div_ceil(MEAN_SAMPLES).max(1);
+    let (largest, strided) = index.max_and_strided_distances(&samples, stride);
+    let mut to_boundary = distance_stats(&strided, diag);
+    to_boundary.max = largest;
+    to_boundary.max_relative = largest / diag;
+    (distance_stats(&to_surface, diag), to_boundary)
 }
+
+/// The most input samples (vertices and centroids) the mean distance from
+/// Ω_s to the mesh boundary is taken over; the largest takes them all.
+pub const MEAN_SAMPLES: usize = 1 << 16;
 
 /// The two-sided distance between the mesh boundary and Ω_s within a region,
 /// over Ω_s's diagonal: from the mesh's boundary nodes in the region to Ω_s,
@@ -319,10 +328,7 @@ pub fn hausdorff_within(
         .filter(|p| region(p))
         .copied()
         .collect();
-    let to_boundary = index
-        .distances_from(&inside)
-        .into_iter()
-        .fold(0.0, f64::max);
+    let (to_boundary, _) = index.max_and_strided_distances(&inside, usize::MAX);
     to_surface.max(to_boundary) / diag
 }
 

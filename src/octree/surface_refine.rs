@@ -181,6 +181,14 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Polygon {
         len: 3,
     };
     polygon.vertices[..3].copy_from_slice(tri);
+    // A triangle inside the closed box is its own clip (every plane keeps
+    // every vertex and cuts no edge): most of a leaf's sampled triangles.
+    if tri
+        .iter()
+        .all(|v| (0..3).all(|k| v[k] >= bx.min[k] && v[k] <= bx.max[k]))
+    {
+        return polygon;
+    }
     let mut next = Polygon {
         vertices: [V3::zeros(); 9],
         len: 0,

@@ -466,6 +466,49 @@ impl Bvh {
             .collect()
     }
 
+    /// The largest distance from `points` to the surface (exactly what the
+    /// largest of [`Bvh::distances_from`] is), and the distances of every
+    /// `stride`-th point (the first, the `stride + 1`-th, ...; for a mean).
+    /// Points in a coherent order are skipped when the 1-Lipschitz bound
+    /// from the previous one (its distance, or its bound, plus the step)
+    /// cannot beat the largest distance found so far in their run, so a
+    /// densely sampled surface costs about `points.len() / stride` queries.
+    pub fn max_and_strided_distances(&self, points: &[Point], stride: usize) -> (f64, Vec<f64>) {
+        const RUN: usize = 256;
+        let stride = stride.max(1);
+        let runs: Vec<(f64, Vec<f64>)> = points
+            .par_chunks(RUN)
+            .enumerate()
+            .map(|(r, run)| {
+                let mut largest = 0.0f64;
+                let mut kept = Vec::new();
+                // The previous point and an upper bound of its distance.
+                let mut previous: Option<(Point, f64)> = None;
+                for (j, p) in run.iter().enumerate() {
+                    let wanted = (r * RUN + j).is_multiple_of(stride);
+                    // Rounding margin: the bound must never fall below the true distance.
+                    let bound = previous.map(|(q, d)| (d + (p - q).norm()) * (1.0 + 1e-9) + 1e-300);
+                    if let Some(b) = bound.filter(|&b| !wanted && b <= largest) {
+                        previous = Some((*p, b));
+                        continue;
+                    }
+                    let found = bound
+                        .and_then(|b| self.closest_point_within(p, b))
+                        .or_else(|| self.closest_point(p));
+                    let d = found.map_or(f64::INFINITY, |c| c.2);
+                    largest = largest.max(d);
+                    previous = d.is_finite().then_some((*p, d));
+                    if wanted {
+                        kept.push(d);
+                    }
+                }
+                (largest, kept)
+            })
+            .collect();
+        let largest = runs.iter().map(|r| r.0).fold(0.0, f64::max);
+        (largest, runs.into_iter().flat_map(|r| r.1).collect())
+    }
+
     /// [`Bvh::closest_point`] if it is within `radius` of `p`, else `None`;
     /// boxes farther than `radius` are pruned from the start.
     pub fn closest_point_within(&self, p: &Point, radius: f64) -> Option<(Point, u32, f64)> {
@@ -1170,6 +1213,35 @@ mod tests {
             .distances_from(&points[..3])
             .iter()
             .all(|d| d.is_infinite()));
+    }
+
+    #[test]
+    fn the_largest_distance_skipping_points_is_the_largest_of_every_query() {
+        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
+        let bvh = Bvh::build(&surface);
+        // A fine coherent walk around the sphere at varying height, then jumps.
+        let mut points: Vec<Point> = (0..5000)
+            .map(|i| {
+                let t = i as f64 * 0.01;
+                let r = 1.2 + 0.3 * (7.0 * t).sin();
+                Point::new(r * t.cos(), r * t.sin(), 0.2 * (3.0 * t).cos())
+            })
+            .collect();
+        points.extend((0..500).map(|i| {
+            let t = i as f64 * 0.7;
+            Point::new(3.0 * t.sin(), 2.0 * (1.3 * t).cos(), (0.4 * t).sin())
+        }));
+        let every = bvh.distances_from(&points);
+        let largest = every.iter().copied().fold(0.0, f64::max);
+        for stride in [1, 3, 1000, usize::MAX] {
+            let (found, kept) = bvh.max_and_strided_distances(&points, stride);
+            assert_eq!(found, largest, "stride {stride}");
+            let wanted: Vec<f64> = every.iter().copied().step_by(stride).collect();
+            assert_eq!(kept, wanted, "stride {stride}");
+        }
+        let (none, _) =
+            Bvh::build(&TriangleSurface::new(vec![], vec![])).max_and_strided_distances(&points, 1);
+        assert!(none.is_infinite());
     }
 
     #[test]
