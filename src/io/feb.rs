@@ -27,7 +27,7 @@
 //! Read back: nodes, the four solid types (other solids refused, shells
 //! skipped), and the sets above when present.
 
-use super::{assemble, MeshReadError, Tags, VolumeFormat};
+use super::{assemble, MeshReadError, VolumeFormat};
 use crate::mesh::{Cell, CellKind, FaceIndex, Point, Region, VolumeMesh};
 use std::collections::HashMap;
 use std::io::Write;
@@ -242,12 +242,7 @@ fn syntax(at: u64, message: impl Into<String>) -> MeshReadError {
     }
 }
 
-fn attr(e: &quick_xml::events::BytesStart, key: &str) -> Option<String> {
-    e.attributes()
-        .flatten()
-        .find(|a| a.key.as_ref() == key)
-        .map(|a| a.value.to_string())
-}
+use super::xml_attr as attr;
 
 /// What the text being read belongs to.
 #[derive(Clone, Debug, PartialEq)]
@@ -475,67 +470,21 @@ fn build(
             .collect::<Result<_, _>>()?;
         cells.push(Cell::new(*kind, &local).expect("node count checked"));
     }
-    let flags = |name: &str| {
-        element_sets.get(name).map(|ids| {
-            let mut f = vec![false; elements.len()];
-            for id in ids {
-                if let Some(&p) = position.get(id) {
-                    f[p] = true;
-                }
-            }
-            f
-        })
-    };
-    let region = flags("roi").map(|f| {
-        f.into_iter()
-            .map(|r| if r { Region::Roi } else { Region::Rest })
-            .collect()
-    });
-    // Each RoI's set roi_<k>; a cell in several keeps the first.
-    let mut roi_sets: Vec<(u8, &Vec<u64>)> = element_sets
-        .iter()
-        .filter_map(|(name, ids)| {
-            let k: u8 = name.strip_prefix("roi_")?.parse().ok()?;
-            (k > 0).then_some((k, ids))
-        })
-        .collect();
-    roi_sets.sort_unstable_by_key(|&(k, _)| std::cmp::Reverse(k));
-    let roi_id = (!roi_sets.is_empty()).then(|| {
-        let mut id = vec![0u8; elements.len()];
-        for (k, ids) in roi_sets {
-            for e in ids {
-                if let Some(&p) = position.get(e) {
-                    id[p] = k;
-                }
-            }
-        }
-        id
-    });
-    let on_boundary = flags("on_boundary");
-    let boundary = node_sets.get("boundary").map(|ids| {
-        let mut mask = vec![false; nodes.len()];
-        for id in ids {
-            if let Some(&i) = index.get(id) {
-                mask[i as usize] = true;
-            }
-        }
-        mask
-    });
-    let (on_boundary, boundary) = match (on_boundary, boundary) {
-        (Some(a), Some(b)) => (Some(a), Some(b)),
-        _ => (None, None),
-    };
-    assemble(
-        F,
-        nodes.into_iter().map(|(_, p)| p).collect(),
-        cells,
-        Tags {
-            region,
-            roi_id,
-            on_boundary,
-            boundary_nodes: boundary,
+    let tags = super::tags_from_sets(
+        &super::SetNames {
+            roi: "roi",
+            roi_prefix: "roi_",
+            on_boundary: "on_boundary",
+            boundary: "boundary",
         },
-    )
+        &element_sets,
+        &node_sets,
+        &position,
+        &index,
+        elements.len(),
+        nodes.len(),
+    );
+    assemble(F, nodes.into_iter().map(|(_, p)| p).collect(), cells, tags)
 }
 
 #[cfg(test)]

@@ -26,7 +26,7 @@
 //! sets are left out.
 
 use super::text::{parse_f64, Cursor};
-use super::{assemble, MeshReadError, Tags, VolumeFormat};
+use super::{assemble, MeshReadError, VolumeFormat};
 use crate::mesh::{Cell, CellKind, FaceIndex, Point, Region, VolumeMesh};
 use std::collections::HashMap;
 use std::io::Write;
@@ -487,67 +487,21 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
                 .ok_or_else(|| cur.err(format!("element {id}: wrong node count")))?,
         );
     }
-    let flags = |set: Option<&Vec<u64>>| {
-        set.map(|ids| {
-            let mut f = vec![false; elements.len()];
-            for id in ids {
-                if let Some(&p) = position.get(id) {
-                    f[p] = true;
-                }
-            }
-            f
-        })
-    };
-    let region = flags(elsets.get("ROI")).map(|f| {
-        f.into_iter()
-            .map(|r| if r { Region::Roi } else { Region::Rest })
-            .collect()
-    });
-    // Each RoI's own set ROI_<k>; a cell in several keeps the first.
-    let mut roi_sets: Vec<(u8, &Vec<u64>)> = elsets
-        .iter()
-        .filter_map(|(name, ids)| {
-            let k: u8 = name.strip_prefix("ROI_")?.parse().ok()?;
-            (k > 0).then_some((k, ids))
-        })
-        .collect();
-    roi_sets.sort_unstable_by_key(|&(k, _)| std::cmp::Reverse(k));
-    let roi_id = (!roi_sets.is_empty()).then(|| {
-        let mut id = vec![0u8; elements.len()];
-        for (k, ids) in roi_sets {
-            for e in ids {
-                if let Some(&p) = position.get(e) {
-                    id[p] = k;
-                }
-            }
-        }
-        id
-    });
-    let on_boundary = flags(elsets.get("ON_BOUNDARY"));
-    let boundary = nsets.get("BOUNDARY").map(|ids| {
-        let mut mask = vec![false; nodes.len()];
-        for id in ids {
-            if let Some(&i) = index.get(id) {
-                mask[i as usize] = true;
-            }
-        }
-        mask
-    });
-    let (on_boundary, boundary) = match (on_boundary, boundary) {
-        (Some(a), Some(b)) => (Some(a), Some(b)),
-        _ => (None, None),
-    };
-    assemble(
-        F,
-        nodes.into_iter().map(|(_, p)| p).collect(),
-        cells,
-        Tags {
-            region,
-            roi_id,
-            on_boundary,
-            boundary_nodes: boundary,
+    let tags = super::tags_from_sets(
+        &super::SetNames {
+            roi: "ROI",
+            roi_prefix: "ROI_",
+            on_boundary: "ON_BOUNDARY",
+            boundary: "BOUNDARY",
         },
-    )
+        &elsets,
+        &nsets,
+        &position,
+        &index,
+        elements.len(),
+        nodes.len(),
+    );
+    assemble(F, nodes.into_iter().map(|(_, p)| p).collect(), cells, tags)
 }
 
 #[cfg(test)]

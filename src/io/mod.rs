@@ -472,6 +472,99 @@ pub(crate) struct Tags {
     pub boundary_nodes: Option<Vec<bool>>,
 }
 
+/// The names a solver deck gives the sets roimesh writes (INP's `*ELSET`
+/// and `*NSET`, FEBio's `ElementSet` and `NodeSet`).
+pub(crate) struct SetNames {
+    /// The element set of every RoI cell.
+    pub roi: &'static str,
+    /// RoI k's element set is this prefix and k.
+    pub roi_prefix: &'static str,
+    pub on_boundary: &'static str,
+    /// The node set of the boundary.
+    pub boundary: &'static str,
+}
+
+/// The tags named sets give to `cells` cells and `nodes` nodes:
+/// `element_position` maps an element id to its cell index, `node_index` a
+/// node id to its index; ids a set names but the
+/// deck does not define are ignored. Each RoI's set `<prefix>k` gives the
+/// RoI id (a cell in several keeps the first); the boundary is taken only
+/// when both its element and node sets are there.
+pub(crate) fn tags_from_sets(
+    names: &SetNames,
+    element_sets: &std::collections::HashMap<String, Vec<u64>>,
+    node_sets: &std::collections::HashMap<String, Vec<u64>>,
+    element_position: &std::collections::HashMap<u64, usize>,
+    node_index: &std::collections::HashMap<u64, u32>,
+    cells: usize,
+    nodes: usize,
+) -> Tags {
+    let flags = |set: Option<&Vec<u64>>| {
+        set.map(|ids| {
+            let mut f = vec![false; cells];
+            for id in ids {
+                if let Some(&p) = element_position.get(id) {
+                    f[p] = true;
+                }
+            }
+            f
+        })
+    };
+    let region = flags(element_sets.get(names.roi)).map(|f| {
+        f.into_iter()
+            .map(|r| if r { Region::Roi } else { Region::Rest })
+            .collect()
+    });
+    let mut roi_sets: Vec<(u8, &Vec<u64>)> = element_sets
+        .iter()
+        .filter_map(|(name, ids)| {
+            let k: u8 = name.strip_prefix(names.roi_prefix)?.parse().ok()?;
+            (k > 0).then_some((k, ids))
+        })
+        .collect();
+    // Highest first, so that the lowest RoI a cell is in is written last.
+    roi_sets.sort_unstable_by_key(|&(k, _)| std::cmp::Reverse(k));
+    let roi_id = (!roi_sets.is_empty()).then(|| {
+        let mut id = vec![0u8; cells];
+        for (k, ids) in roi_sets {
+            for e in ids {
+                if let Some(&p) = element_position.get(e) {
+                    id[p] = k;
+                }
+            }
+        }
+        id
+    });
+    let on_boundary = flags(element_sets.get(names.on_boundary));
+    let boundary = node_sets.get(names.boundary).map(|ids| {
+        let mut mask = vec![false; nodes];
+        for id in ids {
+            if let Some(&i) = node_index.get(id) {
+                mask[i as usize] = true;
+            }
+        }
+        mask
+    });
+    let (on_boundary, boundary_nodes) = match (on_boundary, boundary) {
+        (Some(a), Some(b)) => (Some(a), Some(b)),
+        _ => (None, None),
+    };
+    Tags {
+        region,
+        roi_id,
+        on_boundary,
+        boundary_nodes,
+    }
+}
+
+/// The value of an XML attribute.
+pub(crate) fn xml_attr(e: &quick_xml::events::BytesStart, key: &str) -> Option<String> {
+    e.attributes()
+        .flatten()
+        .find(|a| a.key.as_ref() == key)
+        .map(|a| a.value.to_string())
+}
+
 /// Assembles what a reader decoded: checks the topology first (so that no
 /// later step indexes out of range), then applies the tags or recomputes the
 /// boundary when the file did not carry it.

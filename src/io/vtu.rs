@@ -308,12 +308,7 @@ fn syntax(at: impl std::fmt::Display, message: impl Into<String>) -> MeshReadErr
     }
 }
 
-fn attr(e: &quick_xml::events::BytesStart, key: &str) -> Option<String> {
-    e.attributes()
-        .flatten()
-        .find(|a| a.key.as_ref() == key)
-        .map(|a| a.value.to_string())
-}
+use super::xml_attr as attr;
 
 pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
     use quick_xml::events::Event;
