@@ -79,7 +79,9 @@ pub struct FitReport {
     pub surface_diagonal: f64,
     /// Mesh boundary nodes → Ω_s.
     pub boundary_to_surface: SurfaceDistance,
-    /// Ω_s (its vertices and triangle centroids) → the mesh boundary faces.
+    /// Ω_s (its vertices and triangle centroids) → the mesh boundary faces:
+    /// the largest over every sample, the mean over at most [`MEAN_SAMPLES`]
+    /// of them, evenly strided.
     pub surface_to_boundary: SurfaceDistance,
     /// The two-sided (Hausdorff) distance, over the diagonal.
     pub hausdorff_relative: f64,
