@@ -94,39 +94,71 @@ fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
     let mut area = 0.0;
     let mut first = V3::zeros();
     let mut second = Matrix3::zeros();
-    let mut vertices: Vec<V3> = Vec::new();
-    // Each clipped triangle's area and unit normal, for the fold test.
-    let mut facets: Vec<(f64, V3)> = Vec::new();
-    let mut triangles: Vec<[V3; 3]> = Vec::new();
-    surface.sample_in_box(bx, side / ERROR_DETAIL, |tri| triangles.push(*tri));
-    for tri in &triangles {
-        let polygon = clip_to_box(tri, bx);
-        if polygon.len < 3 {
-            continue;
-        }
-        // Coordinates relative to the box centre keep the moments well conditioned.
-        let mut p = polygon;
-        for v in &mut p.vertices[..p.len] {
-            *v -= centre;
-        }
-        let p = p.as_slice();
-        let mut polygon_area = 0.0;
-        for k in 1..p.len() - 1 {
-            let (a, b, c) = (p[0], p[k], p[k + 1]);
-            let t = 0.5 * (b - a).cross(&(c - a)).norm();
-            let s = a + b + c;
-            polygon_area += t;
-            first += s * (t / 3.0);
-            // ∫ x xᵀ dA over a triangle = A/12 · (Σ vᵢvᵢᵀ + s sᵀ).
-            second +=
-                (a * a.transpose() + b * b.transpose() + c * c.transpose() + s * s.transpose())
-                    * (t / 12.0);
-        }
-        area += polygon_area;
-        let normal = (tri[1] - tri[0]).cross(&(tri[2] - tri[0]));
-        facets.push((polygon_area, normal.normalize()));
-        vertices.extend_from_slice(p);
-    }
+    SCRATCH.with(|scratch| {
+        let (vertices, facets) = &mut *scratch.borrow_mut();
+        vertices.clear();
+        facets.clear();
+        surface.sample_in_box(bx, side / ERROR_DETAIL, |tri| {
+            // Coordinates relative to the box centre keep the moments well conditioned.
+            let whole;
+            let mut clipped;
+            let p: &[V3] = if inside_box(tri, bx) {
+                // Its own clip (most of a leaf's sampled triangles).
+                whole = tri.map(|v| v - centre);
+                &whole
+            } else {
+                clipped = clip_to_box(tri, bx);
+                if clipped.len < 3 {
+                    return;
+                }
+                for v in &mut clipped.vertices[..clipped.len] {
+                    *v -= centre;
+                }
+                clipped.as_slice()
+            };
+            let mut polygon_area = 0.0;
+            for k in 1..p.len() - 1 {
+                let (a, b, c) = (p[0], p[k], p[k + 1]);
+                let t = 0.5 * (b - a).cross(&(c - a)).norm();
+                let s = a + b + c;
+                polygon_area += t;
+                first += s * (t / 3.0);
+                // ∫ x xᵀ dA over a triangle = A/12 · (Σ vᵢvᵢᵀ + s sᵀ).
+                second +=
+                    (a * a.transpose() + b * b.transpose() + c * c.transpose() + s * s.transpose())
+                        * (t / 12.0);
+            }
+            area += polygon_area;
+            let normal = (tri[1] - tri[0]).cross(&(tri[2] - tri[0]));
+            facets.push((polygon_area, normal.normalize()));
+            vertices.extend_from_slice(p);
+        });
+        deviation_and_fold(area, first, second, vertices, facets, side)
+    })
+}
+
+/// Clipped polygon vertices, and facets as (area, unit normal).
+type Scratch = (Vec<V3>, Vec<(f64, V3)>);
+
+thread_local! {
+    /// [`plane_deviation`]'s clipped vertices and facets, kept between calls:
+    /// it runs for every surface leaf, and a fresh buffer each time cost
+    /// more than the geometry at high face counts.
+    static SCRATCH: std::cell::RefCell<Scratch> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// The deviation and fold of [`plane_deviation`] from the clipped surface's
+/// moments (area, ∫x, ∫xxᵀ about the box centre), its polygons' vertices
+/// (relative to the centre) and its facets (area, unit normal).
+fn deviation_and_fold(
+    area: f64,
+    first: V3,
+    second: Matrix3<f64>,
+    vertices: &[V3],
+    facets: &[(f64, V3)],
+    side: f64,
+) -> (f64, f64) {
     if area <= 1e-24 * side * side {
         return (0.0, 0.0);
     }
@@ -162,6 +194,7 @@ fn plane_deviation(surface: &Bvh, bx: &Aabb) -> (f64, f64) {
 /// A convex polygon of at most 9 vertices: a triangle clipped by six planes
 /// gains at most one vertex per plane. Fixed storage: the error of a leaf
 /// clips tens of triangles, and it is computed for every surface leaf.
+#[derive(Clone, Copy)]
 struct Polygon {
     vertices: [V3; 9],
     len: usize,
@@ -182,23 +215,23 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Polygon {
     };
     polygon.vertices[..3].copy_from_slice(tri);
     // A triangle inside the closed box is its own clip (every plane keeps
-    // every vertex and cuts no edge): most of a leaf's sampled triangles.
-    if tri
-        .iter()
-        .all(|v| (0..3).all(|k| v[k] >= bx.min[k] && v[k] <= bx.max[k]))
-    {
+    // every vertex and cuts no edge).
+    if inside_box(tri, bx) {
         return polygon;
     }
-    let mut next = Polygon {
+    let mut spare = Polygon {
         vertices: [V3::zeros(); 9],
         len: 0,
     };
+    // Each plane reads one polygon and writes the other; swapping the
+    // references, not the 9-vertex arrays, between planes.
+    let (mut from, mut to) = (&mut polygon, &mut spare);
     for axis in 0..3 {
         for (bound, keep_below) in [(bx.min[axis], false), (bx.max[axis], true)] {
-            if polygon.len == 0 {
-                return polygon;
+            if from.len == 0 {
+                return *from;
             }
-            next.len = 0;
+            to.len = 0;
             let inside = |v: &V3| {
                 if keep_below {
                     v[axis] <= bound
@@ -206,27 +239,34 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Polygon {
                     v[axis] >= bound
                 }
             };
-            let n = polygon.len;
+            let n = from.len;
             for i in 0..n {
-                let a = polygon.vertices[i];
-                let b = polygon.vertices[(i + 1) % n];
+                let a = from.vertices[i];
+                let b = from.vertices[(i + 1) % n];
                 let (ia, ib) = (inside(&a), inside(&b));
                 if ia {
-                    next.vertices[next.len] = a;
-                    next.len += 1;
+                    to.vertices[to.len] = a;
+                    to.len += 1;
                 }
                 if ia != ib {
                     let t = (bound - a[axis]) / (b[axis] - a[axis]);
                     let mut x = a + (b - a) * t;
                     x[axis] = bound;
-                    next.vertices[next.len] = x;
-                    next.len += 1;
+                    to.vertices[to.len] = x;
+                    to.len += 1;
                 }
             }
-            std::mem::swap(&mut polygon, &mut next);
+            std::mem::swap(&mut from, &mut to);
         }
     }
-    polygon
+    *from
+}
+
+/// Whether the triangle lies in the closed box.
+#[inline]
+fn inside_box(tri: &[V3; 3], bx: &Aabb) -> bool {
+    tri.iter()
+        .all(|v| (0..3).all(|k| v[k] >= bx.min[k] && v[k] <= bx.max[k]))
 }
 
 /// What the refinement aims at besides the budget: the surface stages (see

@@ -10,7 +10,6 @@ use crate::octree::surface_refine::RefinePlan;
 use crate::octree::{Class, Domain, Lattice};
 use crate::quality::report::{QualityReport, TypeReport};
 use crate::roi::Roi;
-use crate::surface::bvh::Bvh;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -277,11 +276,12 @@ pub fn run_mesh(
         .enumerate()
         .map(|(i, spec)| Roi::from_spec(spec, i))
         .collect::<Result<_, _>>()?;
-    let bvh = Bvh::build(surface);
+    // Validation built it over this very surface.
+    let bvh = request.surface.index();
     let bounds = bvh.bounds();
     let domain = Domain {
         lattice: Lattice::new(bounds.min, bounds.max, request.options.uses_cube_root()),
-        surface: &bvh,
+        surface: bvh,
         rois: &rois,
     };
     let surface_stage = StageReport {
@@ -344,7 +344,7 @@ pub fn run_mesh(
         Some((mut fitted, mut report)) => {
             if !rois.is_empty() {
                 report.hausdorff_in_roi_relative = Some(crate::fit::report::hausdorff_within(
-                    &fitted, surface, &bvh, &in_roi,
+                    &fitted, surface, bvh, &in_roi,
                 ));
             }
             fitted.mark_boundary();

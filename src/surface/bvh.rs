@@ -106,6 +106,10 @@ struct Node {
     count: u32,
 }
 
+/// The points [`Bvh::max_and_strided_distances`] measures first, evenly
+/// spread, for a lower bound of their largest distance.
+pub const LARGEST_SEEDS: usize = 4096;
+
 /// The BVH: triangles reordered into leaf order, plus the node array.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Bvh {
@@ -314,12 +318,15 @@ impl Bvh {
                 // leftmost leaf on: take the first that overlaps the box.
                 let (first, count) = self.subtree_slots(index);
                 let limit = if small { 1 } else { count };
+                // A node inside the box holds only triangles inside it: no test.
+                let inside = (0..3)
+                    .all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k]);
                 let mut taken = 0;
                 for slot in first..first + count {
                     if taken == limit {
                         break;
                     }
-                    if triangle_box_overlap(&self.corners[slot], &centre, &half) {
+                    if inside || triangle_box_overlap(&self.corners[slot], &centre, &half) {
                         visit(&self.corners[slot]);
                         taken += 1;
                     }
@@ -469,44 +476,106 @@ impl Bvh {
     /// The largest distance from `points` to the surface (exactly what the
     /// largest of [`Bvh::distances_from`] is), and the distances of every
     /// `stride`-th point (the first, the `stride + 1`-th, ...; for a mean).
-    /// Points in a coherent order are skipped when the 1-Lipschitz bound
-    /// from the previous one (its distance, or its bound, plus the step)
-    /// cannot beat the largest distance found so far in their run, so a
-    /// densely sampled surface costs about `points.len() / stride` queries.
+    ///
+    /// Only the largest is wanted of most points, so most need no closest
+    /// point. First the strided points and [`LARGEST_SEEDS`] evenly spread
+    /// ones are measured: their largest distance L is a lower bound of the
+    /// answer, and on a surface sampled finely it is close to it. Then a
+    /// point needs nothing when a bound of its distance is at most the
+    /// largest found so far (≥ L): the previous point's bound plus the step
+    /// (the distance to a set is 1-Lipschitz), or else the distance to a
+    /// triangle found within that radius (a search that stops at the first). Only a
+    /// point farther than every bound gets its closest point, and it raises
+    /// the largest. The cost follows the surface's size over the distances'
+    /// spread, not the number of points.
     pub fn max_and_strided_distances(&self, points: &[Point], stride: usize) -> (f64, Vec<f64>) {
         const RUN: usize = 256;
         let stride = stride.max(1);
-        let runs: Vec<(f64, Vec<f64>)> = points
+        let spread = points.len().div_ceil(LARGEST_SEEDS).max(1);
+        let distance = |p: &Point| self.closest_point(p).map_or(f64::INFINITY, |c| c.2);
+        let measured: Vec<(usize, f64)> = (0..points.len())
+            .into_par_iter()
+            .filter(|i| i % stride == 0 || i % spread == 0)
+            .map(|i| (i, distance(&points[i])))
+            .collect();
+        let lower = measured.iter().map(|m| m.1).fold(0.0, f64::max);
+        let kept: Vec<f64> = measured
+            .iter()
+            .filter(|(i, _)| i % stride == 0)
+            .map(|m| m.1)
+            .collect();
+        let largest = points
             .par_chunks(RUN)
-            .enumerate()
-            .map(|(r, run)| {
-                let mut largest = 0.0f64;
-                let mut kept = Vec::new();
+            .map(|run| {
+                let mut largest = lower;
                 // The previous point and an upper bound of its distance.
                 let mut previous: Option<(Point, f64)> = None;
-                for (j, p) in run.iter().enumerate() {
-                    let wanted = (r * RUN + j).is_multiple_of(stride);
+                for p in run {
                     // Rounding margin: the bound must never fall below the true distance.
                     let bound = previous.map(|(q, d)| (d + (p - q).norm()) * (1.0 + 1e-9) + 1e-300);
-                    if let Some(b) = bound.filter(|&b| !wanted && b <= largest) {
+                    if let Some(b) = bound.filter(|&b| b <= largest) {
                         previous = Some((*p, b));
                         continue;
                     }
-                    let found = bound
-                        .and_then(|b| self.closest_point_within(p, b))
-                        .or_else(|| self.closest_point(p));
-                    let d = found.map_or(f64::INFINITY, |c| c.2);
+                    if let Some(b) = self.distance_bound_within(p, largest) {
+                        previous = Some((*p, b));
+                        continue;
+                    }
+                    let d = distance(p);
                     largest = largest.max(d);
                     previous = d.is_finite().then_some((*p, d));
-                    if wanted {
-                        kept.push(d);
-                    }
                 }
-                (largest, kept)
+                largest
             })
-            .collect();
-        let largest = runs.iter().map(|r| r.0).fold(0.0, f64::max);
-        (largest, runs.into_iter().flat_map(|r| r.1).collect())
+            .reduce(|| lower, f64::max);
+        (largest, kept)
+    }
+
+    /// The distance to some triangle strictly within `radius` of `p` (by a
+    /// relative 1e-12, so that a point whose closest distance rounds to the
+    /// radius is never counted as within it), `None` when there is none: an
+    /// upper bound of `p`'s distance. Stops at the first such triangle, the
+    /// nearer child first, so the bound is usually close to the distance.
+    pub fn distance_bound_within(&self, p: &Point, radius: f64) -> Option<f64> {
+        if self.corners.is_empty() || radius.is_nan() || radius <= 0.0 {
+            return None;
+        }
+        let q = p.coords;
+        let limit = radius * radius * (1.0 - 1e-12);
+        let mut stack = [0u32; 66];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let i = stack[top];
+            let node = &self.nodes[i as usize];
+            if node.bounds.distance_squared(&q) >= limit {
+                continue;
+            }
+            if node.count > 0 {
+                let first = node.first_or_right as usize;
+                let nearest = self.corners[first..first + node.count as usize]
+                    .iter()
+                    .map(|tri| (closest_on_triangle(&q, tri) - q).norm_squared())
+                    .fold(f64::INFINITY, f64::min);
+                if nearest < limit {
+                    return Some(nearest.sqrt());
+                }
+            } else {
+                let left = i + 1;
+                let right = node.first_or_right;
+                let dl = self.nodes[left as usize].bounds.distance_squared(&q);
+                let dr = self.nodes[right as usize].bounds.distance_squared(&q);
+                let (near, far) = if dl < dr {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
+                stack[top] = far;
+                stack[top + 1] = near;
+                top += 2;
+            }
+        }
+        None
     }
 
     /// [`Bvh::closest_point`] if it is within `radius` of `p`, else `None`;
@@ -1242,6 +1311,30 @@ mod tests {
         let (none, _) =
             Bvh::build(&TriangleSurface::new(vec![], vec![])).max_and_strided_distances(&points, 1);
         assert!(none.is_infinite());
+    }
+
+    #[test]
+    fn a_bound_within_a_radius_is_found_exactly_when_the_closest_is_nearer() {
+        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 2);
+        let bvh = Bvh::build(&surface);
+        for i in 0..400 {
+            let t = i as f64 * 0.37;
+            let p = Point::new(2.0 * t.sin(), 1.5 * (0.7 * t).cos(), 1.2 * (1.3 * t).sin());
+            let d = bvh.closest_point(&p).unwrap().2;
+            for r in [0.5 * d, 0.999 * d, 1.001 * d + 1e-9, 2.0 * d + 0.1] {
+                let bound = bvh.distance_bound_within(&p, r);
+                assert_eq!(bound.is_some(), d < r * (1.0 - 1e-9), "{p:?} d {d} r {r}");
+                if let Some(b) = bound {
+                    assert!(b >= d && b < r, "{p:?} d {d} r {r} bound {b}");
+                }
+            }
+            assert_eq!(bvh.distance_bound_within(&p, 0.0), None);
+        }
+        let empty = Bvh::build(&TriangleSurface::new(vec![], vec![]));
+        assert_eq!(
+            empty.distance_bound_within(&Point::origin(), f64::INFINITY),
+            None
+        );
     }
 
     #[test]

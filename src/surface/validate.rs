@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 type V3 = nalgebra::Vector3<f64>;
 
@@ -61,16 +61,40 @@ pub struct SurfaceReport {
 ///
 /// Only [`validate`] makes one (the fields are private), so a function taking
 /// a `ValidSurface` needs no check of its own: the guarantee is in the type.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone)]
 pub struct ValidSurface {
     surface: TriangleSurface,
     report: SurfaceReport,
+    /// The BVH the self-intersection check built over the final surface,
+    /// kept for the mesher's spatial queries: at 400k triangles a build
+    /// costs as much as meshing a coarse surface's whole background.
+    index: Arc<Bvh>,
+}
+
+impl std::fmt::Debug for ValidSurface {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ValidSurface")
+            .field("surface", &self.surface)
+            .field("report", &self.report)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Equal surfaces have equal indices (the BVH is a function of the surface).
+impl PartialEq for ValidSurface {
+    fn eq(&self, other: &Self) -> bool {
+        self.surface == other.surface && self.report == other.report
+    }
 }
 
 impl ValidSurface {
     /// The validated (merged, compacted, outward-oriented) surface.
     pub fn surface(&self) -> &TriangleSurface {
         &self.surface
+    }
+    /// The BVH over [`ValidSurface::surface`] (what `Bvh::build` of it gives).
+    pub fn index(&self) -> &Bvh {
+        &self.index
     }
     /// What validation found and did.
     pub fn report(&self) -> &SurfaceReport {
@@ -194,7 +218,8 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
 
     let surface = TriangleSurface::new(vertices, triangles);
     // Last: the costliest check, after the cheaper ones that name more specific problems.
-    check_self_intersection(&surface, diagonal)?;
+    let index = Arc::new(Bvh::build(&surface));
+    check_self_intersection(&surface, &index, diagonal)?;
     let report = SurfaceReport {
         vertices: surface.vertices.len(),
         triangles: surface.triangles.len(),
@@ -213,7 +238,11 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
         bbox_diagonal: diagonal,
         merge_distance,
     };
-    Ok(ValidSurface { surface, report })
+    Ok(ValidSurface {
+        surface,
+        report,
+        index,
+    })
 }
 
 fn check_finite(vertices: &[Point]) -> Result<(), SurfaceError> {
@@ -516,14 +545,17 @@ impl Contacts {
 /// overlapping pairs of boxes it must pass over, 99% of them neighbours.
 /// A surface of long thin triangles whose boxes all overlap (a tube
 /// tessellated lengthwise, say) makes the pairs, and the cost, quadratic.
-fn check_self_intersection(surface: &TriangleSurface, diagonal: f64) -> Result<(), SurfaceError> {
+fn check_self_intersection(
+    surface: &TriangleSurface,
+    bvh: &Bvh,
+    diagonal: f64,
+) -> Result<(), SurfaceError> {
     let tolerance = INTERSECTION_TOLERANCE * diagonal;
     let normals: Vec<V3> = (0..surface.triangles.len())
         .into_par_iter()
         .map(|t| unit_normal(&surface.triangle(t).map(|p| p.coords)))
         .collect();
     let contacts = Contacts::default();
-    let bvh = Bvh::build(surface);
     bvh.for_each_overlapping_pair(tolerance, &surface.triangles, |i, j, p, q| {
         let (ni, nj) = (&normals[i as usize], &normals[j as usize]);
         if let Some(contact) = crossing_contact(p, ni, q, nj, tolerance) {
