@@ -370,6 +370,15 @@ pub enum TopologyError {
 }
 
 impl VolumeMesh {
+    /// The distinct RoI ids of the cells, ascending, without 0 (the rest).
+    pub fn roi_ids(&self) -> Vec<u8> {
+        let mut ids: Vec<u8> = self.cells.iter().map(|c| c.tags.roi_id).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids.retain(|&k| k > 0);
+        ids
+    }
+
     pub fn new(points: Vec<Point>, cells: Vec<Cell>) -> VolumeMesh {
         VolumeMesh {
             points,

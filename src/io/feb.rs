@@ -34,6 +34,15 @@ use std::io::Write;
 
 const F: VolumeFormat = VolumeFormat::Feb;
 
+/// FEBio's names for the sets roimesh writes (and reads back).
+const FEB_SETS: super::SetNames = super::SetNames {
+    roi: "roi",
+    rest: "rest",
+    roi_prefix: "roi_",
+    on_boundary: "on_boundary",
+    boundary: "boundary",
+};
+
 /// FEBio's element type name for a cell kind.
 fn feb_type(kind: CellKind) -> &'static str {
     match kind {
@@ -138,23 +147,7 @@ pub(super) fn write(
             }
         }
     }
-    let members = |f: &dyn Fn(&Cell) -> bool| -> Vec<usize> {
-        (0..mesh.cells.len())
-            .filter(|&i| f(&mesh.cells[i]))
-            .map(|i| i + 1)
-            .collect()
-    };
-    let mut element_sets: Vec<(String, Vec<usize>)> = vec![
-        ("roi".into(), members(&|c| c.tags.region == Region::Roi)),
-        ("rest".into(), members(&|c| c.tags.region == Region::Rest)),
-        ("on_boundary".into(), members(&|c| c.tags.on_boundary)),
-    ];
-    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
-    roi_ids.sort_unstable();
-    roi_ids.dedup();
-    for k in roi_ids.into_iter().filter(|&k| k > 0) {
-        element_sets.push((format!("roi_{k}"), members(&|c| c.tags.roi_id == k)));
-    }
+    let element_sets = super::region_sets(mesh, &FEB_SETS);
     for (name, ids) in element_sets.into_iter().filter(|(_, ids)| !ids.is_empty()) {
         writeln!(
             out,
@@ -471,12 +464,7 @@ fn build(
         cells.push(Cell::new(*kind, &local).expect("node count checked"));
     }
     let tags = super::tags_from_sets(
-        &super::SetNames {
-            roi: "roi",
-            roi_prefix: "roi_",
-            on_boundary: "on_boundary",
-            boundary: "boundary",
-        },
+        &FEB_SETS,
         &element_sets,
         &node_sets,
         &position,

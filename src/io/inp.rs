@@ -33,6 +33,15 @@ use std::io::Write;
 
 const F: VolumeFormat = VolumeFormat::Inp;
 
+/// The INP deck's names for the sets roimesh writes (and reads back).
+const INP_SETS: super::SetNames = super::SetNames {
+    roi: "ROI",
+    rest: "REST",
+    roi_prefix: "ROI_",
+    on_boundary: "ON_BOUNDARY",
+    boundary: "BOUNDARY",
+};
+
 /// The element type written for a cell kind (a pyramid is a collapsed brick).
 fn abaqus_type(kind: CellKind) -> &'static str {
     match kind {
@@ -146,17 +155,7 @@ pub(super) fn write(
             .map(|i| i + 1)
             .collect()
     };
-    let mut sets: Vec<(String, Vec<usize>)> = vec![
-        ("ROI".into(), ids(&|c| c.tags.region == Region::Roi)),
-        ("REST".into(), ids(&|c| c.tags.region == Region::Rest)),
-        ("ON_BOUNDARY".into(), ids(&|c| c.tags.on_boundary)),
-    ];
-    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
-    roi_ids.sort_unstable();
-    roi_ids.dedup();
-    for k in roi_ids.into_iter().filter(|&k| k > 0) {
-        sets.push((format!("ROI_{k}"), ids(&|c| c.tags.roi_id == k)));
-    }
+    let mut sets = super::region_sets(mesh, &INP_SETS);
     for kind in CellKind::ALL {
         for (region, tag) in [(Region::Roi, "ROI"), (Region::Rest, "REST")] {
             sets.push((
@@ -488,12 +487,7 @@ pub(super) fn read(bytes: &[u8]) -> Result<VolumeMesh, MeshReadError> {
         );
     }
     let tags = super::tags_from_sets(
-        &super::SetNames {
-            roi: "ROI",
-            roi_prefix: "ROI_",
-            on_boundary: "ON_BOUNDARY",
-            boundary: "BOUNDARY",
-        },
+        &INP_SETS,
         &elsets,
         &nsets,
         &position,

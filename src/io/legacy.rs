@@ -22,6 +22,7 @@ const F: VolumeFormat = VolumeFormat::Vtk;
 pub(super) fn write(
     mesh: &VolumeMesh,
     notes: &super::Annotations,
+    fields: &super::CellFields,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
     writeln!(out, "# vtk DataFile Version 3.0")?;
@@ -50,7 +51,6 @@ pub(super) fn write(
     }
     // Two cell arrays go in a FIELD: VTK's legacy reader keeps only the first
     // SCALARS of a section unless ReadAllScalars is set, but reads every FIELD array.
-    let fields = super::CellFields::of(mesh);
     writeln!(out, "CELL_DATA {}", mesh.cells.len())?;
     writeln!(out, "FIELD FieldData 7")?;
     writeln!(out, "region 1 {} int", mesh.cells.len())?;
@@ -528,7 +528,7 @@ mod tests {
     fn ascii_round_trip() {
         let mesh = mixed_mesh();
         let mut out = Vec::new();
-        write(&mesh, &Default::default(), &mut out).unwrap();
+        super::super::write_volume(&mesh, VolumeFormat::Vtk, &mut out).unwrap();
         assert_eq!(read(&out).unwrap(), mesh);
     }
 

@@ -376,15 +376,47 @@ pub fn write_volume_annotated(
     notes: &Annotations,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
-    let mut buffered = std::io::BufWriter::with_capacity(1 << 16, out);
-    match format {
-        VolumeFormat::Vtu => vtu::write(mesh, VtuEncoding::AppendedRaw, notes, &mut buffered)?,
-        VolumeFormat::Vtk => legacy::write(mesh, notes, &mut buffered)?,
-        VolumeFormat::Msh => msh::write(mesh, notes, &mut buffered)?,
-        VolumeFormat::Inp => inp::write(mesh, notes, &mut buffered)?,
-        VolumeFormat::Feb => feb::write(mesh, notes, &mut buffered)?,
+    VolumeWriter::new(mesh, notes).write(format, out)
+}
+
+/// A mesh and its annotations to be written in several formats: the
+/// per-cell quality fields that VTU, VTK and MSH carry are evaluated once,
+/// by the first of them written, not once per format.
+pub struct VolumeWriter<'a> {
+    mesh: &'a VolumeMesh,
+    notes: &'a Annotations,
+    fields: std::sync::OnceLock<CellFields>,
+}
+
+impl<'a> VolumeWriter<'a> {
+    pub fn new(mesh: &'a VolumeMesh, notes: &'a Annotations) -> VolumeWriter<'a> {
+        VolumeWriter {
+            mesh,
+            notes,
+            fields: std::sync::OnceLock::new(),
+        }
     }
-    buffered.flush()
+
+    /// Writes the mesh in `format`, buffered.
+    pub fn write(&self, format: VolumeFormat, out: &mut impl Write) -> std::io::Result<()> {
+        let (mesh, notes) = (self.mesh, self.notes);
+        let fields = || self.fields.get_or_init(|| CellFields::of(mesh));
+        let mut buffered = std::io::BufWriter::with_capacity(1 << 16, out);
+        match format {
+            VolumeFormat::Vtu => vtu::write(
+                mesh,
+                VtuEncoding::AppendedRaw,
+                notes,
+                fields(),
+                &mut buffered,
+            )?,
+            VolumeFormat::Vtk => legacy::write(mesh, notes, fields(), &mut buffered)?,
+            VolumeFormat::Msh => msh::write(mesh, notes, fields(), &mut buffered)?,
+            VolumeFormat::Inp => inp::write(mesh, notes, &mut buffered)?,
+            VolumeFormat::Feb => feb::write(mesh, notes, &mut buffered)?,
+        }
+        buffered.flush()
+    }
 }
 
 /// Writes a mesh to `path` (format from its extension) atomically: into a
@@ -477,11 +509,40 @@ pub(crate) struct Tags {
 pub(crate) struct SetNames {
     /// The element set of every RoI cell.
     pub roi: &'static str,
+    /// The element set of every cell outside the RoIs.
+    pub rest: &'static str,
     /// RoI k's element set is this prefix and k.
     pub roi_prefix: &'static str,
     pub on_boundary: &'static str,
     /// The node set of the boundary.
     pub boundary: &'static str,
+}
+
+/// The element sets a deck carries for the regions, in this order: every
+/// RoI cell, the rest, the cells on the boundary, then one per RoI id; each
+/// as 1-based cell ids (the decks number elements from 1 in cell order).
+pub(crate) fn region_sets(mesh: &VolumeMesh, names: &SetNames) -> Vec<(String, Vec<usize>)> {
+    let members = |f: &dyn Fn(&Cell) -> bool| -> Vec<usize> {
+        (0..mesh.cells.len())
+            .filter(|&i| f(&mesh.cells[i]))
+            .map(|i| i + 1)
+            .collect()
+    };
+    let mut sets: Vec<(String, Vec<usize>)> = vec![
+        (names.roi.into(), members(&|c| c.tags.region == Region::Roi)),
+        (
+            names.rest.into(),
+            members(&|c| c.tags.region == Region::Rest),
+        ),
+        (names.on_boundary.into(), members(&|c| c.tags.on_boundary)),
+    ];
+    for k in mesh.roi_ids() {
+        sets.push((
+            format!("{}{k}", names.roi_prefix),
+            members(&|c| c.tags.roi_id == k),
+        ));
+    }
+    sets
 }
 
 /// The tags named sets give to `cells` cells and `nodes` nodes:

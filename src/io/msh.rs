@@ -81,6 +81,7 @@ fn bbox(points: &[Point]) -> [f64; 6] {
 pub(super) fn write(
     mesh: &VolumeMesh,
     notes: &super::Annotations,
+    fields: &super::CellFields,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
     let faces_and_cells = mesh.boundary_faces_and_cells();
@@ -104,10 +105,7 @@ pub(super) fn write(
     let mut volumes: Vec<i64> = mesh.cells.iter().map(entity_of).collect();
     volumes.sort_unstable();
     volumes.dedup();
-    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
-    roi_ids.sort_unstable();
-    roi_ids.dedup();
-    roi_ids.retain(|&k| k > 0);
+    let roi_ids = mesh.roi_ids();
     writeln!(out, "$PhysicalNames\n{}", 4 + roi_ids.len())?;
     writeln!(out, "3 {PHYS_REST} \"rest\"\n3 {PHYS_ROI} \"roi\"\n3 {PHYS_ON_BOUNDARY} \"on_boundary\"\n2 {PHYS_BOUNDARY} \"boundary\"")?;
     for k in &roi_ids {
@@ -199,7 +197,7 @@ pub(super) fn write(
         }
     }
     writeln!(out, "$EndElements")?;
-    write_cell_fields(mesh, &face_cells, out)?;
+    write_cell_fields(mesh, fields, &face_cells, out)?;
     if let Some(displacement) = notes.displacement_of(mesh) {
         writeln!(out, "$NodeData")?;
         writeln!(
@@ -224,10 +222,10 @@ pub(super) fn write(
 /// post-processing view to colour by.
 fn write_cell_fields(
     mesh: &VolumeMesh,
+    fields: &super::CellFields,
     face_cells: &[u32],
     out: &mut impl Write,
 ) -> std::io::Result<()> {
-    let fields = super::CellFields::of(mesh);
     // String tag: the name; real tag: the time; integer tags: time step,
     // components, entries (the format's "ElementData" section).
     let header = |out: &mut dyn Write, name: &str, entries: usize| {
@@ -260,10 +258,7 @@ fn write_cell_fields(
 /// `roi_<k>`; boundary faces 4), the second its entity.
 pub fn write_msh22(mesh: &VolumeMesh, out: &mut impl Write) -> std::io::Result<()> {
     let faces = mesh.boundary_faces();
-    let mut roi_ids: Vec<u8> = mesh.cells.iter().map(|c| c.tags.roi_id).collect();
-    roi_ids.sort_unstable();
-    roi_ids.dedup();
-    roi_ids.retain(|&k| k > 0);
+    let roi_ids = mesh.roi_ids();
     writeln!(out, "$MeshFormat\n2.2 0 8\n$EndMeshFormat")?;
     writeln!(out, "$PhysicalNames\n{}", 2 + roi_ids.len())?;
     writeln!(
@@ -759,7 +754,7 @@ mod tests {
     fn quality_views_follow_the_elements_and_the_reader_skips_them() {
         let mesh = mixed_mesh();
         let mut out = Vec::new();
-        write(&mesh, &Default::default(), &mut out).unwrap();
+        super::super::write_volume(&mesh, VolumeFormat::Msh, &mut out).unwrap();
         let text = String::from_utf8(out.clone()).unwrap();
         let cells = crate::quality::evaluate_cells(&mesh, crate::quality::DEFAULT_POOR_THRESHOLD);
         let view = |name: &str| -> Vec<f64> {
@@ -794,7 +789,7 @@ mod tests {
     fn msh41_round_trip_keeps_order_and_tags() {
         for mesh in [mixed_mesh(), hex_block(3)] {
             let mut out = Vec::new();
-            write(&mesh, &Default::default(), &mut out).unwrap();
+            super::super::write_volume(&mesh, VolumeFormat::Msh, &mut out).unwrap();
             assert_eq!(read(&out).unwrap(), mesh);
         }
     }

@@ -93,13 +93,15 @@ pub fn write_vtu_with(
     encoding: VtuEncoding,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
-    write(mesh, encoding, &super::Annotations::default(), out)
+    let fields = super::CellFields::of(mesh);
+    write(mesh, encoding, &super::Annotations::default(), &fields, out)
 }
 
 pub(super) fn write(
     mesh: &VolumeMesh,
     encoding: VtuEncoding,
     notes: &super::Annotations,
+    fields: &super::CellFields,
     out: &mut impl Write,
 ) -> std::io::Result<()> {
     let mask = mesh.boundary_mask();
@@ -109,7 +111,6 @@ pub(super) fn write(
         connectivity.extend(c.nodes().iter().map(|&n| n as i64));
         offsets.push(connectivity.len() as i64);
     }
-    let fields = super::CellFields::of(mesh);
     // (section, name, components, data)
     let mut arrays: Vec<(&str, &str, usize, Array)> = vec![
         (

@@ -108,9 +108,8 @@ pub trait JobExecutor: Send + Sync + 'static {
     /// apart from a broken writer).
     fn write_volume(
         &self,
-        mesh: &VolumeMesh,
+        writer: &crate::io::VolumeWriter,
         format: MeshFormat,
-        notes: &crate::io::Annotations,
         out: &mut dyn Write,
     ) -> std::io::Result<()>;
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
@@ -152,12 +151,11 @@ impl JobExecutor for PipelineExecutor {
 
     fn write_volume(
         &self,
-        mesh: &VolumeMesh,
+        writer: &crate::io::VolumeWriter,
         format: MeshFormat,
-        notes: &crate::io::Annotations,
         mut out: &mut dyn Write,
     ) -> std::io::Result<()> {
-        crate::io::write_volume_annotated(mesh, format.into(), notes, &mut out)
+        writer.write(format.into(), &mut out)
     }
 
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {

@@ -787,13 +787,12 @@ fn execute(
         report.insert("provenance".into(), outcome.annotations.provenance_json());
     }
     let steps = MeshFormat::ALL.len() + 1;
+    let writer = crate::io::VolumeWriter::new(&outcome.mesh, &outcome.annotations);
     for (i, format) in MeshFormat::ALL.into_iter().enumerate() {
         progress.report("writing", i as f64 / steps as f64)?;
         let path = result.join(format!("mesh.{}", format.extension()));
-        write_atomically(&path, |out| {
-            executor.write_volume(&outcome.mesh, format, &outcome.annotations, out)
-        })
-        .map_err(|e| write_failure(&format!("cannot write {}", path.display()), e))?;
+        write_atomically(&path, |out| executor.write_volume(&writer, format, out))
+            .map_err(|e| write_failure(&format!("cannot write {}", path.display()), e))?;
     }
     progress.report("writing", (steps - 1) as f64 / steps as f64)?;
     write_atomically(&result.join("report.json"), |out| {
