@@ -561,21 +561,35 @@ impl Bvh {
                     return Some(nearest.sqrt());
                 }
             } else {
-                let left = i + 1;
-                let right = node.first_or_right;
-                let dl = self.nodes[left as usize].bounds.distance_squared(&q);
-                let dr = self.nodes[right as usize].bounds.distance_squared(&q);
-                let (near, far) = if dl < dr {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                top = self.push_children_nearer_last(&mut stack, top, i, &q);
             }
         }
         None
+    }
+
+    /// Pushes inner node `i`'s two children onto a depth-first stack, the
+    /// one whose box is nearer to `q` last (so it is searched first); the
+    /// new top.
+    #[inline]
+    fn push_children_nearer_last(
+        &self,
+        stack: &mut [u32; 66],
+        top: usize,
+        i: u32,
+        q: &V3,
+    ) -> usize {
+        let left = i + 1;
+        let right = self.nodes[i as usize].first_or_right;
+        let dl = self.nodes[left as usize].bounds.distance_squared(q);
+        let dr = self.nodes[right as usize].bounds.distance_squared(q);
+        let (near, far) = if dl < dr {
+            (left, right)
+        } else {
+            (right, left)
+        };
+        stack[top] = far;
+        stack[top + 1] = near;
+        top + 2
     }
 
     /// [`Bvh::closest_point`] if it is within `radius` of `p`, else `None`;
@@ -610,18 +624,7 @@ impl Bvh {
                     }
                 }
             } else {
-                let left = i + 1;
-                let right = node.first_or_right;
-                let dl = self.nodes[left as usize].bounds.distance_squared(&q);
-                let dr = self.nodes[right as usize].bounds.distance_squared(&q);
-                let (near, far) = if dl < dr {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                top = self.push_children_nearer_last(&mut stack, top, i, &q);
             }
         }
         (best.1 != u32::MAX).then(|| (Point::from(best.0), best.1, best.2.sqrt()))
