@@ -319,6 +319,10 @@ impl Bvh {
                 let (first, count) = self.subtree_slots(index);
                 let limit = if small { 1 } else { count };
                 // A node inside the box holds only triangles inside it: no test.
+                // (Not quite what the test says at the box's faces: it works
+                // about the box centre, and a triangle lying exactly in a face
+                // can round to just outside; such a triangle is in the closed
+                // box, so taking it is the right answer.)
                 let inside = (0..3)
                     .all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k]);
                 let mut taken = 0;

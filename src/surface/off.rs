@@ -185,6 +185,8 @@ fn body(
                 pos: 0,
                 line: p.line,
             };
+            // Only the records the header wants: junk after the last face is not read.
+            let records = records.min(wanted - p.record);
             let vertex_records = n_vertices.saturating_sub(p.record).min(records);
             let mut vertices = Vec::with_capacity(vertex_records as usize);
             let mut triangles = Vec::with_capacity((records - vertex_records) as usize);
@@ -204,20 +206,18 @@ fn body(
             Ok((vertices, triangles))
         })
         .collect();
-    let mut vertices = Vec::new();
-    let mut triangles = Vec::new();
+    // One allocation each for the whole surface, each piece freed once copied.
+    let mut vertices = Vec::with_capacity(next_record.min(n_vertices) as usize);
+    let mut triangles = Vec::with_capacity(
+        parsed
+            .iter()
+            .map(|p| p.as_ref().map_or(0, |r| r.1.len()))
+            .sum(),
+    );
     for piece in parsed {
         let (v, t) = piece?;
-        if vertices.is_empty() {
-            vertices = v;
-        } else {
-            vertices.extend_from_slice(&v);
-        }
-        if triangles.is_empty() {
-            triangles = t;
-        } else {
-            triangles.extend_from_slice(&t);
-        }
+        vertices.extend_from_slice(&v);
+        triangles.extend_from_slice(&t);
     }
     if next_record < n_vertices {
         return Err(err(
