@@ -149,18 +149,12 @@ pub(super) fn write(
             writeln!(out)?;
         }
     }
-    let ids = |f: &dyn Fn(&Cell) -> bool| -> Vec<usize> {
-        (0..mesh.cells.len())
-            .filter(|&i| f(&mesh.cells[i]))
-            .map(|i| i + 1)
-            .collect()
-    };
     let mut sets = super::region_sets(mesh, &INP_SETS);
     for kind in CellKind::ALL {
         for (region, tag) in [(Region::Roi, "ROI"), (Region::Rest, "REST")] {
             sets.push((
                 format!("{}_{tag}", set_name(kind)),
-                ids(&|c| c.kind == kind && c.tags.region == region),
+                super::cell_ids(mesh, &|c| c.kind == kind && c.tags.region == region),
             ));
         }
     }

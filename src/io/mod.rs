@@ -522,12 +522,7 @@ pub(crate) struct SetNames {
 /// RoI cell, the rest, the cells on the boundary, then one per RoI id; each
 /// as 1-based cell ids (the decks number elements from 1 in cell order).
 pub(crate) fn region_sets(mesh: &VolumeMesh, names: &SetNames) -> Vec<(String, Vec<usize>)> {
-    let members = |f: &dyn Fn(&Cell) -> bool| -> Vec<usize> {
-        (0..mesh.cells.len())
-            .filter(|&i| f(&mesh.cells[i]))
-            .map(|i| i + 1)
-            .collect()
-    };
+    let members = |f: &dyn Fn(&Cell) -> bool| cell_ids(mesh, f);
     let mut sets: Vec<(String, Vec<usize>)> = vec![
         (names.roi.into(), members(&|c| c.tags.region == Region::Roi)),
         (
@@ -543,6 +538,15 @@ pub(crate) fn region_sets(mesh: &VolumeMesh, names: &SetNames) -> Vec<(String, V
         ));
     }
     sets
+}
+
+/// The 1-based ids (cell index + 1, as the decks number elements) of the
+/// cells that pass `f`.
+pub(crate) fn cell_ids(mesh: &VolumeMesh, f: &dyn Fn(&Cell) -> bool) -> Vec<usize> {
+    (0..mesh.cells.len())
+        .filter(|&i| f(&mesh.cells[i]))
+        .map(|i| i + 1)
+        .collect()
 }
 
 /// The tags named sets give to `cells` cells and `nodes` nodes:

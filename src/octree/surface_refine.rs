@@ -214,11 +214,6 @@ fn clip_to_box(tri: &[V3; 3], bx: &Aabb) -> Polygon {
         len: 3,
     };
     polygon.vertices[..3].copy_from_slice(tri);
-    // A triangle inside the closed box is its own clip (every plane keeps
-    // every vertex and cuts no edge).
-    if inside_box(tri, bx) {
-        return polygon;
-    }
     let mut spare = Polygon {
         vertices: [V3::zeros(); 9],
         len: 0,

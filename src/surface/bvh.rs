@@ -488,9 +488,9 @@ impl Bvh {
     /// point needs nothing when a bound of its distance is at most the
     /// largest found so far (≥ L): the previous point's bound plus the step
     /// (the distance to a set is 1-Lipschitz), or else the distance to a
-    /// triangle found within that radius (a search that stops at the first). Only a
-    /// point farther than every bound gets its closest point, and it raises
-    /// the largest. The cost follows the surface's size over the distances'
+    /// triangle found within that radius (a search that stops at the
+    /// first). Only a point farther than every bound gets its closest
+    /// point, and it raises the largest. The cost follows the surface's size over the distances'
     /// spread, not the number of points.
     pub fn max_and_strided_distances(&self, points: &[Point], stride: usize) -> (f64, Vec<f64>) {
         const RUN: usize = 256;
