@@ -483,7 +483,7 @@ components:
           schema:
             $ref: '#/components/schemas/Problem'
     Busy:
-      description: Too busy (queue full), not ready, or no room on the server's disk (507 `storage_full`, nothing stored); retry after the given seconds.
+      description: Too busy (queue full), not ready, the job database unreachable (503 `store_unavailable`, nothing stored or changed), or no room on the server's disk (507 `storage_full`, nothing stored); retry after the given seconds.
       headers:
         Retry-After:
           schema:
@@ -895,6 +895,7 @@ components:
             - job_finished
             - job_not_finished
             - not_ready
+            - store_unavailable
             - storage_full
             - storage_read_only
             - cancelled

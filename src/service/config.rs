@@ -18,6 +18,8 @@ pub const DEFAULT_HEADER_READ_TIMEOUT: &str = "10s";
 pub const DEFAULT_IDLE_TIMEOUT: &str = "3m";
 pub const DEFAULT_RETENTION: &str = "7d";
 pub const DEFAULT_MIN_FREE_SPACE: &str = "256MiB";
+pub const DEFAULT_LEASE: &str = "30s";
+pub const DEFAULT_DATABASE_CONNECTIONS: u32 = 16;
 
 /// How the service runs. Build it from the command line (it is a `clap::Args`)
 /// or with [`ServiceConfig::new`] and field updates.
@@ -93,6 +95,25 @@ pub struct ServiceConfig {
     /// (without it, a non-loopback `--bind` needs tokens: patient data).
     #[arg(long, env = "ROIMESH_NO_AUTH")]
     pub no_auth: bool,
+    /// The job store on PostgreSQL (`postgres://user@host:5432/db`), shared
+    /// by every replica of the service; without it the store is SQLite in
+    /// the data directory. The replicas must then share the data directory
+    /// too (a volume every replica mounts at the same path).
+    #[arg(long, env = "ROIMESH_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
+    /// This replica's name in the job leases, unique among the replicas
+    /// (default: host name, process id and a random suffix). A replica
+    /// restarted under its old name takes its interrupted jobs back at once.
+    #[arg(long, env = "ROIMESH_REPLICA_ID")]
+    pub replica_id: Option<String>,
+    /// With --database-url: how long a replica's claim on a running job
+    /// lasts without renewal (renewed every quarter of it, at most every
+    /// 500 ms); the jobs of a replica that died run again elsewhere after it.
+    #[arg(long, env = "ROIMESH_LEASE", default_value = DEFAULT_LEASE, value_parser = parse_duration)]
+    pub lease: Duration,
+    /// With --database-url: pooled connections to the database at most.
+    #[arg(long, env = "ROIMESH_DATABASE_CONNECTIONS", default_value_t = DEFAULT_DATABASE_CONNECTIONS)]
+    pub database_connections: u32,
     /// Tokens as `token:tenant,token:tenant`, only from the environment
     /// (ROIMESH_TOKENS) so that they never show in a process list.
     #[arg(skip = std::env::var("ROIMESH_TOKENS").ok())]
@@ -122,8 +143,33 @@ impl ServiceConfig {
             max_job_memory: None,
             auth_tokens_file: None,
             no_auth: false,
+            database_url: None,
+            replica_id: None,
+            lease: parse_duration(DEFAULT_LEASE).expect("valid default"),
+            database_connections: DEFAULT_DATABASE_CONNECTIONS,
             tokens: None,
         }
+    }
+
+    /// This replica's name: the configured one, else host, process id and
+    /// a random suffix (a name is one process at a time).
+    pub fn replica_name(&self) -> String {
+        self.replica_id.clone().unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .ok()
+                .filter(|h| !h.is_empty())
+                .unwrap_or_else(|| "roimesh".to_string());
+            let suffix = uuid::Uuid::new_v4().simple().to_string();
+            format!("{host}-{}-{}", std::process::id(), &suffix[..6])
+        })
+    }
+
+    /// How often a replica renews its leases and looks for expired ones:
+    /// a quarter of the lease, between 100 ms and 500 ms (a cancel sent to
+    /// another replica reaches the job within about this).
+    pub fn lease_tick(&self) -> Duration {
+        (self.lease / 4).clamp(Duration::from_millis(100), Duration::from_millis(500))
     }
 
     /// The number of workers: the configured one, else the number of cores.

@@ -186,6 +186,16 @@ impl ApiError {
     /// A store error as the client sees it: a full disk under the database
     /// is a 507 `storage_full` like a full data directory.
     pub fn from_store(e: super::store::StoreError) -> ApiError {
+        if e.is_unavailable() {
+            // Nothing was accepted or changed: the client may simply retry.
+            tracing::warn!("{e}");
+            return ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "store_unavailable",
+                "the job database cannot be reached; nothing was changed, retry later",
+            )
+            .with_retry_after(2);
+        }
         if let super::store::StoreError::Sqlite(rusqlite::Error::SqliteFailure(failure, _)) = &e {
             if failure.code == rusqlite::ErrorCode::DiskFull {
                 return ApiError::storage(

@@ -14,6 +14,7 @@
 use std::fs::{self, File};
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 use uuid::Uuid;
 
 #[derive(Clone, Debug)]
@@ -37,12 +38,17 @@ impl DataDir {
     }
 
     /// Removes the uploads a stopped process was still receiving (none of
-    /// them was acknowledged); returns how many.
-    pub fn clear_incoming(&self) -> io::Result<usize> {
+    /// them was acknowledged); returns how many. With `older_than`, only
+    /// those last written that long ago (other processes sharing the
+    /// directory may be receiving the others).
+    pub fn clear_incoming(&self, older_than: Option<Duration>) -> io::Result<usize> {
         let mut removed = 0;
         for entry in fs::read_dir(self.incoming())? {
             let path = entry?.path();
-            if path.extension().is_some_and(|e| e == "part") && fs::remove_file(&path).is_ok() {
+            if path.extension().is_some_and(|e| e == "part")
+                && is_older(&path, older_than)
+                && fs::remove_file(&path).is_ok()
+            {
                 removed += 1;
             }
         }
@@ -81,8 +87,9 @@ impl DataDir {
         }
     }
 
-    /// The job directories on disk (names that are UUIDs).
-    pub fn job_ids_on_disk(&self) -> io::Result<Vec<Uuid>> {
+    /// The job directories on disk (names that are UUIDs); with
+    /// `older_than`, only those not modified for that long.
+    pub fn job_ids_on_disk(&self, older_than: Option<Duration>) -> io::Result<Vec<Uuid>> {
         let mut ids = Vec::new();
         for entry in fs::read_dir(self.jobs())? {
             let entry = entry?;
@@ -90,12 +97,23 @@ impl DataDir {
                 .file_name()
                 .to_str()
                 .and_then(|n| Uuid::parse_str(n).ok())
+                .filter(|_| is_older(&entry.path(), older_than))
             {
                 ids.push(id);
             }
         }
         Ok(ids)
     }
+}
+
+/// Whether `path` was last modified at least `age` ago (`None`: any age).
+fn is_older(path: &Path, age: Option<Duration>) -> bool {
+    let Some(age) = age else { return true };
+    fs::metadata(path)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.elapsed().ok())
+        .is_some_and(|elapsed| elapsed >= age)
 }
 
 /// Writes `path` atomically: temp file in the same directory, fsync, rename, fsync of the directory.

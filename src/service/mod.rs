@@ -21,6 +21,7 @@ pub mod executor;
 pub mod files;
 pub mod jobs;
 pub mod metrics;
+pub mod pg_store;
 pub mod retention;
 pub mod routes;
 pub mod server;
@@ -113,56 +114,13 @@ pub async fn build_app_with(
             config.bind
         )));
     }
-    let data_dir = config.data_dir.clone();
-    let (data, store, queued) = worker::blocking(move || -> Result<_, ServiceError> {
-        let data = files::DataDir::create(&data_dir).map_err(|source| ServiceError::DataDir {
-            path: data_dir.display().to_string(),
-            source,
-        })?;
-        let store = SqliteStore::open(&data.database(), 4)?;
-        match data.clear_incoming() {
-            Ok(0) => {}
-            Ok(n) => tracing::warn!(uploads = n, "removed uploads cut short by the last stop"),
-            Err(e) => tracing::warn!("cannot clear {}: {e}", data.incoming().display()),
-        }
-        let recovery = store.recover(worker::MAX_ATTEMPTS, jobs::now_ms())?;
-        if recovery.requeued + recovery.abandoned + recovery.cancelled > 0 {
-            tracing::warn!(
-                requeued = recovery.requeued,
-                abandoned = recovery.abandoned,
-                cancelled = recovery.cancelled,
-                "recovered jobs interrupted by the last stop"
-            );
-        }
-        // Directories without a job row: inputs of a submission that never
-        // got its 202, or files of a deleted job whose removal was cut short.
-        let known: std::collections::HashSet<_> = store.all_ids()?.into_iter().collect();
-        for id in data
-            .job_ids_on_disk()
-            .map_err(|source| ServiceError::DataDir {
-                path: data.jobs().display().to_string(),
-                source,
-            })?
-        {
-            if !known.contains(&id) {
-                let _ = data.remove_job(id);
-            }
-        }
-        let queued = store
-            .counts()?
-            .into_iter()
-            .find(|(s, _)| *s == store::JobStatus::Queued)
-            .map_or(0, |(_, n)| n as usize);
-        Ok((data, store, queued))
-    })
-    .await
-    .map_err(ServiceError::Startup)??;
-
-    // Status polls are answered from memory; SQLite stays the durable record.
-    let store = CachedStore::new(store, cached::DEFAULT_FINISHED_CAPACITY);
+    let startup = config.clone();
+    let (data, store, queued) = worker::blocking(move || open_data_and_store(&startup))
+        .await
+        .map_err(ServiceError::Startup)??;
     let shared = Arc::new(Shared::new(
         config.clone(),
-        Arc::new(store),
+        store,
         executor,
         data,
         tokens,
@@ -182,6 +140,12 @@ pub async fn build_app_with(
         shared.clone(),
         stop_rx.clone(),
     )));
+    if shared.store.is_shared() {
+        workers.push(tokio::spawn(worker::lease_loop(
+            shared.clone(),
+            stop_rx.clone(),
+        )));
+    }
     let router = router(shared.clone());
     Ok((
         router,
@@ -191,6 +155,87 @@ pub async fn build_app_with(
             workers,
         },
     ))
+}
+
+/// How long start-up waits for PostgreSQL to answer (replicas may start
+/// before their database).
+const DATABASE_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// With a shared store, files in the data directory that other replicas may
+/// be writing (an upload being received, a job's inputs just before its row
+/// is committed) are left alone until they are this old.
+const SHARED_FILES_GRACE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Opens the data directory and the job store (PostgreSQL with
+/// `--database-url`, else SQLite in the data directory), recovers the jobs
+/// interrupted by the last stop and clears what it left behind. Returns the
+/// number of queued jobs (for the single-process queue count).
+fn open_data_and_store(
+    config: &ServiceConfig,
+) -> Result<(files::DataDir, Arc<dyn JobStore>, usize), ServiceError> {
+    let data =
+        files::DataDir::create(&config.data_dir).map_err(|source| ServiceError::DataDir {
+            path: config.data_dir.display().to_string(),
+            source,
+        })?;
+    let (store, grace): (Arc<dyn JobStore>, _) = match &config.database_url {
+        Some(url) => {
+            let options = pg_store::PgOptions {
+                url: url.clone(),
+                replica: config.replica_name(),
+                lease: config.lease,
+                connections: config.database_connections,
+                connect_timeout: std::time::Duration::from_secs(3),
+            };
+            let store = pg_store::PgStore::open(&options, DATABASE_WAIT)?;
+            tracing::info!(
+                replica = store.replica(),
+                "job store: PostgreSQL, shared by the replicas"
+            );
+            // Other replicas read and write the same rows: no memory mirror.
+            (Arc::new(store), Some(SHARED_FILES_GRACE))
+        }
+        None => {
+            let store = SqliteStore::open(&data.database(), 4)?;
+            // Status polls are answered from memory; SQLite stays the durable record.
+            let store = CachedStore::new(store, cached::DEFAULT_FINISHED_CAPACITY);
+            (Arc::new(store), None)
+        }
+    };
+    match data.clear_incoming(grace) {
+        Ok(0) => {}
+        Ok(n) => tracing::warn!(uploads = n, "removed uploads cut short by the last stop"),
+        Err(e) => tracing::warn!("cannot clear {}: {e}", data.incoming().display()),
+    }
+    let recovery = store.recover(worker::MAX_ATTEMPTS, jobs::now_ms())?;
+    if recovery.requeued + recovery.abandoned + recovery.cancelled > 0 {
+        tracing::warn!(
+            requeued = recovery.requeued,
+            abandoned = recovery.abandoned,
+            cancelled = recovery.cancelled,
+            "recovered jobs interrupted by the last stop"
+        );
+    }
+    // Directories without a job row: inputs of a submission that never
+    // got its 202, or files of a deleted job whose removal was cut short.
+    let known: std::collections::HashSet<_> = store.all_ids()?.into_iter().collect();
+    for id in data
+        .job_ids_on_disk(grace)
+        .map_err(|source| ServiceError::DataDir {
+            path: data.jobs().display().to_string(),
+            source,
+        })?
+    {
+        if !known.contains(&id) {
+            let _ = data.remove_job(id);
+        }
+    }
+    let queued = store
+        .counts()?
+        .into_iter()
+        .find(|(s, _)| *s == store::JobStatus::Queued)
+        .map_or(0, |(_, n)| n as usize);
+    Ok((data, store, queued))
 }
 
 /// The router over the route table, with auth on `/v1`, limits, tracing,

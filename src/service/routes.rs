@@ -5,10 +5,11 @@ use super::auth::Tenant;
 use super::error::ApiError;
 use super::executor::{JobExecutor, MeshFormat};
 use super::files::DataDir;
-use super::jobs::{self, job_view, now_ms, JobSpec};
+use super::jobs::{self, job_view, now_ms, JobSpec, ProgressView};
 use super::metrics::Snapshot;
 use super::store::{
-    Idempotency, Inserted, JobRecord, JobStatus, ListQuery, NewJob, IDEMPOTENCY_WINDOW_MS,
+    Admitted, Idempotency, Inserted, JobRecord, JobStatus, ListQuery, NewJob, QueueLimits,
+    IDEMPOTENCY_WINDOW_MS,
 };
 use super::worker::{blocking, CancelReason, EventKind, JobEvent, Shared};
 use axum::body::{Body, Bytes};
@@ -192,7 +193,7 @@ async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobReco
             let store = state.store.clone();
             run_blocking(move || store.get(id))
                 .await?
-                .map_err(ApiError::internal)?
+                .map_err(ApiError::from_store)?
         }
     };
     match record {
@@ -202,10 +203,24 @@ async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobReco
 }
 
 fn view(state: &AppState, record: &JobRecord) -> Value {
-    let live = (record.status == JobStatus::Running)
-        .then(|| state.live_progress(record.id))
-        .flatten();
-    job_view(record, live)
+    job_view(record, progress_of(state, record))
+}
+
+/// A running job's progress: from memory when this process runs it, else
+/// as the replica running it last stored it (shared store).
+fn progress_of(state: &AppState, record: &JobRecord) -> Option<ProgressView> {
+    if record.status != JobStatus::Running {
+        return None;
+    }
+    state.live_progress(record.id).or_else(|| {
+        record
+            .progress
+            .as_ref()
+            .map(|(stage, fraction)| ProgressView {
+                stage: Some(stage.clone()),
+                fraction: *fraction,
+            })
+    })
 }
 
 fn check_content_length(headers: &HeaderMap, limit: usize) -> Result<(), ApiError> {
@@ -328,43 +343,26 @@ async fn accept(
     spec: JobSpec,
     idempotency: Option<Idempotency>,
 ) -> Result<Response, ApiError> {
+    if state.store.is_shared() {
+        return accept_shared(state, tenant, id, spec, idempotency).await;
+    }
     let _admission = state.admission.lock().await;
     if let Some(limit) = state.tenant_queue_limit() {
         let store = state.store.clone();
         let name = tenant.0.clone();
         let queued = run_blocking(move || store.queued_count(&name))
             .await?
-            .map_err(ApiError::internal)?;
+            .map_err(ApiError::from_store)?;
         if queued >= limit {
             discard_inputs(state, id).await;
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "tenant_queue_full",
-                format!("this tenant has {queued} jobs queued, its share of the queue (--tenant-queue-share); retry later"),
-            )
-            .with_retry_after(5));
+            return Err(tenant_queue_full(queued));
         }
     }
     if !state.try_reserve() {
         discard_inputs(state, id).await;
         return Err(queue_full());
     }
-    let record = JobRecord {
-        seq: 0,
-        id,
-        tenant: tenant.0.clone(),
-        kind: spec.kind(),
-        status: JobStatus::Queued,
-        spec: serde_json::to_string(&spec).map_err(ApiError::internal)?,
-        created_at: now_ms(),
-        started_at: None,
-        finished_at: None,
-        attempts: 0,
-        error_code: None,
-        error_message: None,
-        summary: None,
-        cancel_requested: false,
-    };
+    let record = new_record(tenant, id, &spec)?;
     let new = NewJob {
         id,
         tenant: record.tenant.clone(),
@@ -399,10 +397,99 @@ async fn accept(
     }
     state.wake_worker();
     tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
-    let location = HeaderValue::from_str(&format!("/v1/jobs/{id}")).map_err(ApiError::internal)?;
-    let mut response = (StatusCode::ACCEPTED, Json(job_view(&record, None))).into_response();
+    accepted(&record)
+}
+
+/// [`accept`] with a store shared by several replicas: the store checks the
+/// queue limits and inserts in one transaction ([`JobStore::admit`]).
+async fn accept_shared(
+    state: &AppState,
+    tenant: &Tenant,
+    id: Uuid,
+    spec: JobSpec,
+    idempotency: Option<Idempotency>,
+) -> Result<Response, ApiError> {
+    let record = new_record(tenant, id, &spec)?;
+    let new = NewJob {
+        id,
+        tenant: record.tenant.clone(),
+        kind: record.kind,
+        spec: record.spec.clone(),
+        created_at: record.created_at,
+    };
+    let limits = QueueLimits {
+        capacity: state.config.queue_capacity,
+        tenant: state.tenant_queue_limit(),
+    };
+    let store = state.store.clone();
+    let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
+    let admitted = run_blocking(move || store.admit(&new, idempotency.as_ref(), since, &limits))
+        .await
+        .and_then(|r| r.map_err(ApiError::from_store));
+    match admitted {
+        Ok(Admitted::Inserted(Inserted::New)) => {}
+        Ok(Admitted::Inserted(Inserted::Existing {
+            id: original,
+            same_request,
+        })) => {
+            discard_inputs(state, id).await;
+            return replay(state, tenant, original, same_request).await;
+        }
+        Ok(Admitted::QueueFull { .. }) => {
+            discard_inputs(state, id).await;
+            return Err(queue_full());
+        }
+        Ok(Admitted::TenantFull { queued }) => {
+            discard_inputs(state, id).await;
+            return Err(tenant_queue_full(queued));
+        }
+        Err(e) => {
+            discard_inputs(state, id).await;
+            return Err(e);
+        }
+    }
+    state.wake_worker();
+    tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
+    accepted(&record)
+}
+
+/// The 202 of an accepted job, with its `Location`.
+fn accepted(record: &JobRecord) -> Result<Response, ApiError> {
+    let location =
+        HeaderValue::from_str(&format!("/v1/jobs/{}", record.id)).map_err(ApiError::internal)?;
+    let mut response = (StatusCode::ACCEPTED, Json(job_view(record, None))).into_response();
     response.headers_mut().insert(header::LOCATION, location);
     Ok(response)
+}
+
+/// The row of a job about to be inserted.
+fn new_record(tenant: &Tenant, id: Uuid, spec: &JobSpec) -> Result<JobRecord, ApiError> {
+    Ok(JobRecord {
+        seq: 0,
+        id,
+        tenant: tenant.0.clone(),
+        kind: spec.kind(),
+        status: JobStatus::Queued,
+        spec: serde_json::to_string(spec).map_err(ApiError::internal)?,
+        created_at: now_ms(),
+        started_at: None,
+        finished_at: None,
+        attempts: 0,
+        error_code: None,
+        error_message: None,
+        summary: None,
+        cancel_requested: false,
+        progress: None,
+    })
+}
+
+fn tenant_queue_full(queued: usize) -> ApiError {
+    ApiError::new(
+        StatusCode::TOO_MANY_REQUESTS,
+        "tenant_queue_full",
+        format!("this tenant has {queued} jobs queued, its share of the queue (--tenant-queue-share); retry later"),
+    )
+    .with_retry_after(5)
 }
 
 /// The answer to a retried submission: the job its key named (200, with
@@ -444,7 +531,7 @@ async fn known_key(
     let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
     let known = run_blocking(move || store.find_idempotent(&tenant, &lookup, since))
         .await?
-        .map_err(ApiError::internal)?;
+        .map_err(ApiError::from_store)?;
     Ok((Some(key), known))
 }
 
@@ -702,7 +789,7 @@ async fn list_jobs(
     let store = state.store.clone();
     let mut records = run_blocking(move || store.list(&query))
         .await?
-        .map_err(ApiError::internal)?;
+        .map_err(ApiError::from_store)?;
     let next_cursor = if records.len() > limit {
         records.truncate(limit);
         records.last().map(|r| format!("s{}", r.seq))
@@ -713,9 +800,15 @@ async fn list_jobs(
     Ok(Json(json!({ "jobs": jobs, "next_cursor": next_cursor })))
 }
 
-/// Waits (briefly) for a job's terminal event.
-async fn wait_for_end(mut rx: broadcast::Receiver<JobEvent>, id: Uuid, within: Duration) -> bool {
-    let wait = async {
+/// Waits (briefly) for a job's terminal event; with a shared store, also
+/// for the store to show it ended (another replica may run the job).
+async fn wait_for_end(
+    state: &AppState,
+    mut rx: broadcast::Receiver<JobEvent>,
+    id: Uuid,
+    within: Duration,
+) -> bool {
+    let events = async {
         loop {
             match rx.recv().await {
                 Ok(event) if event.id == id && event.is_terminal() => return true,
@@ -724,8 +817,32 @@ async fn wait_for_end(mut rx: broadcast::Receiver<JobEvent>, id: Uuid, within: D
             }
         }
     };
+    let store_shows_end = async {
+        if !state.store.is_shared() {
+            return std::future::pending().await;
+        }
+        loop {
+            tokio::time::sleep(SHARED_POLL).await;
+            let store = state.store.clone();
+            if let Ok(Ok(Some(record))) = blocking(move || store.get(id)).await {
+                if record.status.is_terminal() {
+                    return true;
+                }
+            }
+        }
+    };
+    let wait = async {
+        tokio::select! {
+            ended = events => ended,
+            ended = store_shows_end => ended,
+        }
+    };
     tokio::time::timeout(within, wait).await.unwrap_or(false)
 }
+
+/// How often a request following a job that may run on another replica
+/// (an event stream, a cancel waiting for the end) reads it from a shared store.
+const SHARED_POLL: Duration = Duration::from_millis(200);
 
 /// `DELETE /v1/jobs/{id}`: removes a finished job and its files (204). A job
 /// still queued or running is a 409: deleting is not cancelling, so that a
@@ -750,7 +867,7 @@ async fn delete_job(
     let store = state.store.clone();
     let deleted = run_blocking(move || store.delete_finished(id))
         .await?
-        .map_err(ApiError::internal)?;
+        .map_err(ApiError::from_store)?;
     if !deleted {
         return Err(ApiError::not_found("job"));
     }
@@ -793,7 +910,7 @@ async fn cancel_job(
         let store = state.store.clone();
         let cancelled = run_blocking(move || store.cancel_queued(id, now_ms()))
             .await?
-            .map_err(ApiError::internal)?;
+            .map_err(ApiError::from_store)?;
         if cancelled {
             state.release_slot();
             state.emit(
@@ -813,9 +930,14 @@ async fn cancel_job(
     let store = state.store.clone();
     run_blocking(move || store.request_cancel(id))
         .await?
-        .map_err(ApiError::internal)?;
-    state.request_cancel(id, CancelReason::Client);
-    let ended = wait_for_end(rx, id, Duration::from_secs(2)).await;
+        .map_err(ApiError::from_store)?;
+    // With a shared store the job may run on another replica, which finds
+    // the cancellation when it next renews its lease; a job claimed here but
+    // not yet registered finds it the same way.
+    if !state.store.is_shared() || state.is_live(id) {
+        state.request_cancel(id, CancelReason::Client);
+    }
+    let ended = wait_for_end(&state, rx, id, Duration::from_secs(2)).await;
     let record = load_job(&state, &tenant, id).await?;
     if record.status.is_terminal() {
         if !ended {
@@ -855,6 +977,60 @@ fn record_status_event(record: &JobRecord) -> Event {
     status_event(record.id, record.status, error)
 }
 
+/// How often an event stream reads its job from a shared store when another
+/// replica runs it (its progress is stored at each lease renewal).
+const SHARED_EVENTS_POLL: Duration = Duration::from_millis(500);
+
+/// What an event stream follows a job with: this process' events, and with
+/// a shared store the job's row, for what other replicas do.
+struct Follow {
+    rx: broadcast::Receiver<JobEvent>,
+    state: AppState,
+    /// The last status and stored progress sent.
+    status: JobStatus,
+    progress: Option<(String, f64)>,
+    poll: Option<tokio::time::Interval>,
+}
+
+impl Follow {
+    /// The next event the job's row shows that was not sent yet: a new
+    /// status first, then new progress. Nothing while this process runs the
+    /// job (its own events say it all) or the store does not answer.
+    async fn changes_in_store(&mut self, id: Uuid) -> Option<JobEvent> {
+        if self.state.is_live(id) {
+            return None;
+        }
+        let store = self.state.store.clone();
+        let record = blocking(move || store.get(id)).await.ok()?.ok()??;
+        if record.status != self.status {
+            self.status = record.status;
+            let error = record
+                .error_code
+                .clone()
+                .map(|code| (code, record.error_message.clone().unwrap_or_default()));
+            return Some(JobEvent {
+                id,
+                kind: EventKind::Status {
+                    status: record.status,
+                    error,
+                },
+            });
+        }
+        if record.status == JobStatus::Running && record.progress != self.progress {
+            self.progress = record.progress.clone();
+            let (stage, fraction) = record.progress?;
+            return Some(JobEvent {
+                id,
+                kind: EventKind::Progress(ProgressView {
+                    stage: Some(stage),
+                    fraction,
+                }),
+            });
+        }
+        None
+    }
+}
+
 async fn job_events(
     State(state): State<AppState>,
     Extension(tenant): Extension<Tenant>,
@@ -867,26 +1043,45 @@ async fn job_events(
     let mut first = vec![record_status_event(&record)];
     // A job that is running but has not reported a stage yet has no
     // progress to show: a progress event always names its stage.
-    if let Some(p) = (record.status == JobStatus::Running)
-        .then(|| state.live_progress(id))
-        .flatten()
-        .filter(|p| p.stage.is_some())
-    {
+    if let Some(p) = progress_of(&state, &record).filter(|p| p.stage.is_some()) {
         first.push(to_sse(&JobEvent {
             id,
             kind: EventKind::Progress(p),
         }));
     }
-    let follow = (!record.status.is_terminal()).then_some((rx, state.clone()));
+    let follow = (!record.status.is_terminal()).then(|| Follow {
+        rx,
+        state: state.clone(),
+        status: record.status,
+        progress: record.progress.clone(),
+        poll: state.store.is_shared().then(|| {
+            let mut poll = tokio::time::interval(SHARED_EVENTS_POLL);
+            poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            poll
+        }),
+    });
     let rest = stream::unfold(follow, move |follow| async move {
-        let (mut rx, state) = follow?;
+        let mut follow = follow?;
         loop {
-            match rx.recv().await {
-                Ok(event) if event.id != id => continue,
-                Ok(event) => {
+            let polled = match follow.poll.as_mut() {
+                Some(poll) => tokio::select! {
+                    event = follow.rx.recv() => Err(event),
+                    _ = poll.tick() => Ok(()),
+                },
+                None => Err(follow.rx.recv().await),
+            };
+            match polled {
+                Ok(()) => {
+                    if let Some(event) = follow.changes_in_store(id).await {
+                        let next = (!event.is_terminal()).then_some(follow);
+                        return Some((to_sse(&event), next));
+                    }
+                }
+                Err(Ok(event)) if event.id != id => continue,
+                Err(Ok(event)) => {
                     // A job put back in the queue by a stopping server ends
                     // the stream too, so the graceful shutdown can finish.
-                    let requeued = state.stopping()
+                    let requeued = follow.state.stopping()
                         && matches!(
                             event.kind,
                             EventKind::Status {
@@ -894,18 +1089,21 @@ async fn job_events(
                                 ..
                             }
                         );
-                    let next = (!event.is_terminal() && !requeued).then_some((rx, state));
+                    if let EventKind::Status { status, .. } = &event.kind {
+                        follow.status = *status;
+                    }
+                    let next = (!event.is_terminal() && !requeued).then_some(follow);
                     return Some((to_sse(&event), next));
                 }
-                Err(broadcast::error::RecvError::Lagged(_)) => {
+                Err(Err(broadcast::error::RecvError::Lagged(_))) => {
                     // Missed events: the store has the truth.
-                    let store = state.store.clone();
+                    let store = follow.state.store.clone();
                     let record = blocking(move || store.get(id)).await.ok()?.ok()??;
                     if record.status.is_terminal() {
                         return Some((record_status_event(&record), None));
                     }
                 }
-                Err(broadcast::error::RecvError::Closed) => return None,
+                Err(Err(broadcast::error::RecvError::Closed)) => return None,
             }
         }
     });
@@ -1126,23 +1324,50 @@ async fn readyz(State(state): State<AppState>) -> Result<Json<Value>, ApiError> 
     if let Err(why) = run_blocking(move || super::files::storage_ready(&root, min_free)).await? {
         return Err(not_ready(why));
     }
+    let queue_depth = match state.store.is_shared() {
+        true => queue_depth_in_store(&state)
+            .await
+            .map_err(|e| not_ready(format!("the job store does not answer: {}", e.detail)))?,
+        false => state.queue_depth(),
+    };
     Ok(Json(json!({
         "status": "ready",
         "workers": workers,
         "running": state.running(),
-        "queue_depth": state.queue_depth(),
+        "queue_depth": queue_depth,
         "queue_capacity": state.config.queue_capacity,
     })))
+}
+
+fn queued_in(counts: &[(JobStatus, u64)]) -> usize {
+    counts
+        .iter()
+        .find(|(s, _)| *s == JobStatus::Queued)
+        .map_or(0, |(_, n)| *n as usize)
+}
+
+/// The queued jobs of every replica (shared store).
+async fn queue_depth_in_store(state: &AppState) -> Result<usize, ApiError> {
+    let store = state.store.clone();
+    let counts = run_blocking(move || store.counts())
+        .await?
+        .map_err(ApiError::from_store)?;
+    Ok(queued_in(&counts))
 }
 
 async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
     let store = state.store.clone();
     let jobs_by_status = run_blocking(move || store.counts())
         .await?
-        .map_err(ApiError::internal)?;
+        .map_err(ApiError::from_store)?;
+    // A shared queue's depth is the store's, not this replica's count.
+    let queue_depth = match state.store.is_shared() {
+        true => queued_in(&jobs_by_status),
+        false => state.queue_depth(),
+    };
     let text = state.metrics.render(&Snapshot {
         jobs_by_status,
-        queue_depth: state.queue_depth(),
+        queue_depth,
         queue_capacity: state.config.queue_capacity,
         running: state.running(),
         workers: state.config.worker_count(),

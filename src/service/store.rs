@@ -5,8 +5,9 @@
 //! Every state change is one conditional `UPDATE` (`... WHERE status = 'queued'`),
 //! so two parties racing for a job (a worker claiming it, a client cancelling
 //! it) cannot both win; with PostgreSQL the claim becomes
-//! `SELECT ... FOR UPDATE SKIP LOCKED`. The methods block: async callers go
-//! through `tokio::task::spawn_blocking`.
+//! `SELECT ... FOR UPDATE SKIP LOCKED` ([`super::pg_store::PgStore`], shared
+//! by several replicas, each holding its running jobs under a lease). The
+//! methods block: async callers go through `tokio::task::spawn_blocking`.
 
 use rusqlite::{params, Connection, OpenFlags, OptionalExtension, Row};
 use serde::{Deserialize, Serialize};
@@ -103,6 +104,9 @@ pub struct JobRecord {
     /// A client asked to cancel the job while it ran. Persisted so that a
     /// restart cancels the job instead of running it again.
     pub cancel_requested: bool,
+    /// The stage and fraction the replica running the job last stored
+    /// (shared stores only: a single process answers from its memory).
+    pub progress: Option<(String, f64)>,
 }
 
 /// A job to insert: queued, never started.
@@ -168,8 +172,68 @@ pub struct Recovery {
 pub enum StoreError {
     #[error("job database: {0}")]
     Sqlite(#[from] rusqlite::Error),
+    #[error("job database: {0}")]
+    Postgres(#[from] postgres::Error),
+    /// No connection could be had (the database is down or unreachable).
+    #[error("job database unreachable: {0}")]
+    Unavailable(String),
     #[error("job database holds a malformed row: {0}")]
     Corrupt(String),
+}
+
+impl StoreError {
+    /// The database could not be reached (as opposed to refusing a
+    /// statement): the request may succeed when retried later.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            StoreError::Unavailable(_) => true,
+            // A closed connection, an I/O error without a database error
+            // code (refused, reset, timed out), a connection exception
+            // (SQLSTATE class 08) or a server shutting down or starting up
+            // (57P01-57P03, as during a restart).
+            StoreError::Postgres(e) => {
+                e.is_closed()
+                    || e.code().is_none_or(|code| {
+                        let code = code.code();
+                        code.starts_with("08") || matches!(code, "57P01" | "57P02" | "57P03")
+                    })
+            }
+            _ => false,
+        }
+    }
+}
+
+/// What a replica holds one of its running jobs under.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Lease {
+    /// Still this replica's; `cancel_requested` as stored.
+    Held { cancel_requested: bool },
+    /// Taken over (expired and reclaimed) or ended elsewhere: the run must
+    /// stop and its result be discarded.
+    Lost,
+}
+
+/// The queue limits a submission is admitted under.
+#[derive(Clone, Copy, Debug)]
+pub struct QueueLimits {
+    /// Queued jobs of all tenants at most.
+    pub capacity: usize,
+    /// Queued jobs of one tenant at most (`None`: no per-tenant limit).
+    pub tenant: Option<usize>,
+}
+
+/// What [`JobStore::admit`] did.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Admitted {
+    Inserted(Inserted),
+    /// The whole queue is full: nothing was inserted.
+    QueueFull {
+        queued: usize,
+    },
+    /// The tenant's share is full: nothing was inserted.
+    TenantFull {
+        queued: usize,
+    },
 }
 
 /// Job metadata storage. Implementations must make each method atomic.
@@ -233,6 +297,70 @@ pub trait JobStore: Send + Sync + 'static {
     /// callers use it to skip the blocking thread on the hot path.
     fn peek(&self, _id: Uuid) -> Option<JobRecord> {
         None
+    }
+    /// Whether other processes share the store (replicas of the service).
+    /// Then the queue limits are the store's to enforce ([`JobStore::admit`]),
+    /// running jobs are held under leases ([`JobStore::renew`],
+    /// [`JobStore::reap_expired`]) and state changes made elsewhere are
+    /// found by reading the store.
+    fn is_shared(&self) -> bool {
+        false
+    }
+    /// Inserts the job (under its idempotency key, if any) only if the
+    /// queue limits allow it, in one transaction that no other admission
+    /// interleaves with. Shared stores implement it; the default, for a
+    /// store one process owns, relies on that process admitting one job at
+    /// a time and is not atomic across processes.
+    fn admit(
+        &self,
+        job: &NewJob,
+        key: Option<&Idempotency>,
+        since: i64,
+        limits: &QueueLimits,
+    ) -> Result<Admitted, StoreError> {
+        let queued = self
+            .counts()?
+            .into_iter()
+            .find(|(s, _)| *s == JobStatus::Queued)
+            .map_or(0, |(_, n)| n as usize);
+        if queued >= limits.capacity {
+            return Ok(Admitted::QueueFull { queued });
+        }
+        if let Some(limit) = limits.tenant {
+            let queued = self.queued_count(&job.tenant)?;
+            if queued >= limit {
+                return Ok(Admitted::TenantFull { queued });
+            }
+        }
+        Ok(Admitted::Inserted(match key {
+            Some(key) => self.insert_once(job, key, since)?,
+            None => self.insert(job).map(|()| Inserted::New)?,
+        }))
+    }
+    /// Extends this process's leases on its running jobs and stores their
+    /// progress; says for each job whether it is still held. A store one
+    /// process owns has no leases: every job is held.
+    fn renew(
+        &self,
+        running: &[(Uuid, Option<(String, f64)>)],
+    ) -> Result<Vec<(Uuid, Lease)>, StoreError> {
+        Ok(running
+            .iter()
+            .map(|(id, _)| {
+                (
+                    *id,
+                    Lease::Held {
+                        cancel_requested: false,
+                    },
+                )
+            })
+            .collect())
+    }
+    /// Running jobs whose lease expired (their replica died or lost the
+    /// database) are recovered as [`JobStore::recover`] does at a start.
+    /// Nothing to do for a store one process owns.
+    fn reap_expired(&self, _max_attempts: u32, _now: i64) -> Result<Recovery, StoreError> {
+        Ok(Recovery::default())
     }
 }
 
@@ -373,6 +501,7 @@ fn record_from_row(row: &Row<'_>) -> rusqlite::Result<Result<JobRecord, StoreErr
             error_message: row.get(11)?,
             summary: row.get(12)?,
             cancel_requested: row.get(13)?,
+            progress: None,
         })
     })();
     Ok(parsed)

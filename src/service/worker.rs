@@ -12,7 +12,7 @@ use super::executor::{InputError, JobExecutor, MeshFormat};
 use super::files::{write_atomically, DataDir};
 use super::jobs::{mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
 use super::metrics::Metrics;
-use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore};
+use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore, Lease};
 use super::uploads::MemoryBudget;
 use crate::pipeline::{CancelToken, MeshRequest, PipelineError, Progress, RepairRequest, RoiSpec};
 use std::collections::HashMap;
@@ -35,6 +35,9 @@ pub enum CancelReason {
     Timeout,
     /// The server is stopping; the job goes back to the queue.
     Shutdown,
+    /// A shared store says another replica holds the job now (this one's
+    /// lease expired): the run stops and its outcome is discarded.
+    LeaseLost,
 }
 
 /// The in-memory state of a running job.
@@ -255,6 +258,27 @@ impl Shared {
         job.cancel.cancel();
     }
 
+    /// Whether this process runs the job (or has claimed it and is about to).
+    pub fn is_live(&self, id: Uuid) -> bool {
+        lock(&self.live).contains_key(&id)
+    }
+
+    /// The jobs this process runs, with their progress: what it renews its
+    /// leases on in a shared store.
+    fn live_snapshot(&self) -> Vec<(Uuid, Option<(String, f64)>)> {
+        let entries: Vec<(Uuid, Arc<Mutex<LiveJob>>)> = lock(&self.live)
+            .iter()
+            .map(|(id, job)| (*id, job.clone()))
+            .collect();
+        entries
+            .into_iter()
+            .map(|(id, job)| {
+                let job = lock(&job);
+                (id, job.stage.clone().map(|stage| (stage, job.fraction)))
+            })
+            .collect()
+    }
+
     /// Drops a live entry left by [`Shared::request_cancel`] for a job that had already ended.
     pub fn forget_live(&self, id: Uuid) {
         lock(&self.live).remove(&id);
@@ -335,6 +359,78 @@ pub fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
         .unwrap_or_else(|| "(no message)".to_string())
 }
 
+/// How often an idle worker looks for jobs queued by other replicas.
+const SHARED_IDLE_POLL: Duration = Duration::from_millis(250);
+
+/// With a shared store, every [`super::config::ServiceConfig::lease_tick`]:
+/// renews the leases of this replica's running jobs (storing their progress
+/// for the other replicas), stops those whose cancellation another replica
+/// recorded or whose lease was taken over, and recovers the jobs of
+/// replicas whose leases expired.
+pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    let mut ticks = tokio::time::interval(shared.config.lease_tick());
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut reachable = true;
+    loop {
+        tokio::select! {
+            _ = ticks.tick() => {}
+            _ = stop.changed() => return,
+        }
+        if *stop.borrow() {
+            return;
+        }
+        let running = shared.live_snapshot();
+        let store = shared.store.clone();
+        let renewed = blocking(move || {
+            let leases = store.renew(&running)?;
+            let reaped = store.reap_expired(MAX_ATTEMPTS, now_ms())?;
+            Ok::<_, super::store::StoreError>((leases, reaped))
+        })
+        .await;
+        match renewed {
+            Ok(Ok((leases, reaped))) => {
+                if !reachable {
+                    tracing::info!("the job database answers again");
+                    reachable = true;
+                }
+                for (id, lease) in leases {
+                    match lease {
+                        Lease::Held {
+                            cancel_requested: true,
+                        } => shared.request_cancel(id, CancelReason::Client),
+                        Lease::Held { .. } => {}
+                        Lease::Lost => {
+                            tracing::warn!(job = %id, "lease lost: another replica runs the job now; this run stops and its outcome is discarded");
+                            shared.request_cancel(id, CancelReason::LeaseLost);
+                        }
+                    }
+                }
+                let recovered = reaped.requeued + reaped.abandoned + reaped.cancelled;
+                if recovered > 0 {
+                    tracing::warn!(
+                        requeued = reaped.requeued,
+                        abandoned = reaped.abandoned,
+                        cancelled = reaped.cancelled,
+                        "recovered the jobs of a replica whose leases expired"
+                    );
+                    for _ in 0..reaped.requeued {
+                        shared.wake_worker();
+                    }
+                }
+            }
+            Ok(Err(e)) => {
+                // Jobs keep running meanwhile; a lease that expires before
+                // the database answers again is found lost at the next renewal.
+                if reachable {
+                    tracing::warn!("cannot renew the job leases: {e}");
+                    reachable = false;
+                }
+            }
+            Err(panic) => tracing::error!("renewing the job leases panicked: {panic}"),
+        }
+    }
+}
+
 /// One worker: claim, run, repeat, until shutdown.
 pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     shared.workers_alive.fetch_add(1, Ordering::SeqCst);
@@ -360,11 +456,17 @@ pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
                 run_job(&shared, job).await;
             }
             Ok(Ok(None)) => {
-                // The timer is a safety net: a wake-up can only be missed if
-                // another process (a future shared store) queued the job.
+                // Submissions to this process wake a worker at once; the
+                // timer finds the jobs other replicas queued (shared store)
+                // and is a safety net otherwise.
+                let idle = if shared.store.is_shared() {
+                    SHARED_IDLE_POLL
+                } else {
+                    Duration::from_secs(1)
+                };
                 tokio::select! {
                     _ = shared.wake.notified() => {}
-                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = tokio::time::sleep(idle) => {}
                     _ = stop.changed() => {}
                 }
             }
@@ -473,6 +575,11 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
         _ = tokio::time::sleep(shared.config.job_timeout) => None,
     };
     let finish = match joined {
+        Some(_) if lock(&live).reason == Some(CancelReason::LeaseLost) => {
+            tracing::warn!(job = %id, "the run ended after its lease was lost; its outcome is discarded");
+            shared.forget_live(id);
+            return;
+        }
         Some(joined) => {
             let reason = lock(&live).reason;
             match joined {
@@ -617,14 +724,34 @@ async fn record_finish(
     shared
         .metrics
         .observe_job(kind.as_str(), status.as_str(), started.elapsed());
-    let store = shared.store.clone();
-    let stored = finish.clone();
-    match blocking(move || store.finish(id, &stored, now_ms())).await {
-        Ok(Ok(true)) => {}
-        Ok(Ok(false)) => {
-            tracing::warn!(job = %id, "the job was no longer running when it finished")
+    // A shared database that does not answer is asked again for as long
+    // as the lease lasts: the run's outcome is not thrown away for an
+    // outage shorter than that (after it, another replica re-runs the job).
+    let deadline = Instant::now() + shared.config.lease;
+    loop {
+        let store = shared.store.clone();
+        let stored = finish.clone();
+        match blocking(move || store.finish(id, &stored, now_ms())).await {
+            Ok(Ok(true)) => break,
+            Ok(Ok(false)) if shared.store.is_shared() => {
+                // Not ours any more: the replica that took the job over
+                // records its own outcome, and tells its own streams.
+                tracing::warn!(job = %id, "the job's lease was taken over before it finished here; this outcome is discarded");
+                return;
+            }
+            Ok(Ok(false)) => {
+                tracing::warn!(job = %id, "the job was no longer running when it finished");
+                break;
+            }
+            Ok(Err(e)) if e.is_unavailable() && Instant::now() < deadline => {
+                tracing::warn!(job = %id, "cannot record the end of the job yet: {e}");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            other => {
+                tracing::error!(job = %id, "cannot record the end of the job: {other:?}");
+                break;
+            }
         }
-        other => tracing::error!(job = %id, "cannot record the end of the job: {other:?}"),
     }
     let error = match finish {
         Finish::Failed { code, message } => Some((code.clone(), message.clone())),
