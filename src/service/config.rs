@@ -266,6 +266,37 @@ pub fn parse_bytes(text: &str) -> Result<usize, String> {
 mod tests {
     use super::*;
 
+    /// The settings `docker-compose.yml` gives the replicas are real ones,
+    /// and it mounts the volume and maps the port the image uses.
+    #[test]
+    fn the_compose_example_fits_the_settings_and_the_image() {
+        use clap::Args;
+        let compose = include_str!("../../docker-compose.yml");
+        let dockerfile = include_str!("../../Dockerfile");
+        let command = ServiceConfig::augment_args(clap::Command::new("serve"));
+        let mut known: Vec<String> = command
+            .get_arguments()
+            .filter_map(|a| a.get_env())
+            .map(|e| e.to_string_lossy().into_owned())
+            .collect();
+        known.push("ROIMESH_TOKENS".into());
+        let used: Vec<&str> = compose
+            .lines()
+            .filter_map(|l| l.trim().split(':').next())
+            .filter(|k| k.starts_with("ROIMESH_"))
+            .collect();
+        assert!(used.contains(&"ROIMESH_DATABASE_URL"));
+        for name in used {
+            assert!(known.iter().any(|k| k == name), "{name} is not a setting");
+        }
+        assert!(dockerfile.contains("ROIMESH_DATA_DIR=/data"));
+        assert!(compose.contains("roimesh-data:/data"));
+        assert!(
+            dockerfile.contains("ROIMESH_BIND=0.0.0.0:8080") && dockerfile.contains("EXPOSE 8080")
+        );
+        assert!(compose.contains(":8080\""));
+    }
+
     #[test]
     fn durations_and_sizes_parse_with_their_units() {
         assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));

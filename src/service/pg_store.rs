@@ -509,11 +509,13 @@ impl JobStore for PgStore {
         Ok(changed == 1)
     }
 
-    /// At a replica's start: the jobs whose lease expired, and those a
-    /// previous process under this replica's name held (it is gone: a name
-    /// is one process at a time), recovered at once.
+    /// At a replica's start: the jobs a previous process under this
+    /// replica's name held, recovered at once (it is gone: a name is one
+    /// process at a time). Other replicas' expired leases are left to the
+    /// lease loop, which waits until the database has answered it for a
+    /// lease's time.
     fn recover(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError> {
-        self.recover_leases(max_attempts, now, Some(&self.replica))
+        self.recover_leases(max_attempts, now, Some(&self.replica), false)
     }
 
     fn delete_finished(&self, id: Uuid) -> Result<bool, StoreError> {
@@ -610,24 +612,27 @@ impl JobStore for PgStore {
     }
 
     fn reap_expired(&self, max_attempts: u32, now: i64) -> Result<Recovery, StoreError> {
-        self.recover_leases(max_attempts, now, None)
+        self.recover_leases(max_attempts, now, None, true)
     }
 }
 
 impl PgStore {
     /// Recovers, in one transaction and as SQLite's start-up recovery does,
-    /// the running jobs whose lease expired or that `owner` held: cancelled
-    /// if a cancel was asked, failed after `max_attempts` starts, else back
-    /// in the queue.
+    /// the running jobs that `owner` held, and with `expired` those whose
+    /// lease expired: cancelled if a cancel was asked, failed after
+    /// `max_attempts` starts, else back in the queue.
     fn recover_leases(
         &self,
         max_attempts: u32,
         now: i64,
         owner: Option<&str>,
+        expired: bool,
     ) -> Result<Recovery, StoreError> {
         let max_attempts = i32::try_from(max_attempts).unwrap_or(i32::MAX);
-        let lost =
-            |owner: usize| format!("(lease_expires_at < {DB_NOW_MS} OR lease_owner = ${owner})");
+        let lost = |owner: usize| match expired {
+            true => format!("(lease_expires_at < {DB_NOW_MS} OR lease_owner = ${owner})"),
+            false => format!("lease_owner = ${owner}"),
+        };
         let mut conn = self.conn()?;
         let mut tx = conn.transaction()?;
         // `queued` too: a stopping replica may have put a job back in the
@@ -689,10 +694,13 @@ pub struct ScratchDatabase {
 
 impl ScratchDatabase {
     /// Creates `roimesh_scratch_<random>` on the server `admin_url` names.
+    /// May be called from async code (the client runs on a thread of its own).
     pub fn create(admin_url: &str) -> Result<ScratchDatabase, StoreError> {
         let name = format!("roimesh_scratch_{}", Uuid::new_v4().simple());
-        let mut admin = postgres::Client::connect(admin_url, NoTls)?;
-        admin.batch_execute(&format!("CREATE DATABASE {name}"))?;
+        off_runtime(|| {
+            let mut admin = postgres::Client::connect(admin_url, NoTls)?;
+            admin.batch_execute(&format!("CREATE DATABASE {name}"))
+        })?;
         // The URL with its path (the database) replaced, query kept.
         let (base, query) = admin_url.split_once('?').unwrap_or((admin_url, ""));
         let authority_end = base
@@ -724,7 +732,9 @@ impl ScratchDatabase {
                 panic!("{test}: {TEST_DATABASE_ENV} is not set, and CI needs the PostgreSQL tests")
             }
             Err(_) => {
-                eprintln!("{test}: skipped: set {TEST_DATABASE_ENV} to a PostgreSQL server to run it");
+                eprintln!(
+                    "{test}: skipped: set {TEST_DATABASE_ENV} to a PostgreSQL server to run it"
+                );
                 None
             }
         }
@@ -733,13 +743,20 @@ impl ScratchDatabase {
 
 impl Drop for ScratchDatabase {
     fn drop(&mut self) {
-        if let Ok(mut admin) = postgres::Client::connect(&self.admin, NoTls) {
-            let _ = admin.batch_execute(&format!(
-                "DROP DATABASE IF EXISTS {} WITH (FORCE)",
-                self.name
-            ));
-        }
+        let (admin, name) = (&self.admin, &self.name);
+        off_runtime(|| {
+            if let Ok(mut admin) = postgres::Client::connect(admin, NoTls) {
+                let _ =
+                    admin.batch_execute(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"));
+            }
+        });
     }
+}
+
+/// Runs `f` on a thread of its own: the synchronous client starts a
+/// runtime, which Tokio forbids on a thread that drives async tasks.
+fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    std::thread::scope(|s| s.spawn(f).join()).unwrap_or_else(|p| std::panic::resume_unwind(p))
 }
 
 #[cfg(test)]
@@ -841,7 +858,10 @@ mod tests {
         let done = Finish::Succeeded {
             summary: "{}".into(),
         };
-        assert!(!other.finish(id, &done, 5).unwrap(), "a non-holder ended the job");
+        assert!(
+            !other.finish(id, &done, 5).unwrap(),
+            "a non-holder ended the job"
+        );
         assert!(!other.requeue(id).unwrap());
         assert!(holder.finish(id, &done, 5).unwrap());
         assert_eq!(a.get(id).unwrap().unwrap().status, JobStatus::Succeeded);
@@ -955,7 +975,9 @@ mod tests {
                     let limits = &limits;
                     s.spawn(move || {
                         let tenant = if i % 2 == 0 { "even" } else { "odd" };
-                        store.admit(&job(tenant, i as i64), None, 0, limits).unwrap()
+                        store
+                            .admit(&job(tenant, i as i64), None, 0, limits)
+                            .unwrap()
                     })
                 })
                 .collect();
@@ -994,7 +1016,13 @@ mod tests {
         assert_eq!(new, 1, "{keyed:?}");
         assert!(keyed.iter().all(|o| matches!(
             o,
-            Admitted::Inserted(Inserted::New | Inserted::Existing { same_request: true, .. })
+            Admitted::Inserted(
+                Inserted::New
+                    | Inserted::Existing {
+                        same_request: true,
+                        ..
+                    }
+            )
         )));
         assert_eq!(stores[1].queued_count("keyed").unwrap(), 1);
     }

@@ -258,6 +258,18 @@ impl Shared {
         job.cancel.cancel();
     }
 
+    /// Cancels a job this process runs; unlike [`Shared::request_cancel`]
+    /// creates no entry, so a verdict about a run that has just ended
+    /// leaves nothing behind.
+    fn cancel_if_live(&self, id: Uuid, reason: CancelReason) {
+        let Some(entry) = lock(&self.live).get(&id).cloned() else {
+            return;
+        };
+        let mut job = lock(&entry);
+        job.reason.get_or_insert(reason);
+        job.cancel.cancel();
+    }
+
     /// Whether this process runs the job (or has claimed it and is about to).
     pub fn is_live(&self, id: Uuid) -> bool {
         lock(&self.live).contains_key(&id)
@@ -359,6 +371,9 @@ pub fn panic_message(panic: Box<dyn std::any::Any + Send>) -> String {
         .unwrap_or_else(|| "(no message)".to_string())
 }
 
+/// How long a run's end is offered to a shared database that does not answer.
+const SHARED_FINISH_PATIENCE: Duration = Duration::from_secs(600);
+
 /// How often an idle worker looks for jobs queued by other replicas.
 const SHARED_IDLE_POLL: Duration = Duration::from_millis(250);
 
@@ -370,7 +385,12 @@ const SHARED_IDLE_POLL: Duration = Duration::from_millis(250);
 pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     let mut ticks = tokio::time::interval(shared.config.lease_tick());
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut reachable = true;
+    let lease = shared.config.lease;
+    // Since when the database has answered every tick. Expired leases are
+    // recovered only after it has for a whole lease: after an outage that
+    // cut every replica off, the replicas that are alive renew first, and
+    // only the jobs of those that are not are taken over.
+    let mut answering_since: Option<Instant> = None;
     loop {
         tokio::select! {
             _ = ticks.tick() => {}
@@ -381,28 +401,35 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
         }
         let running = shared.live_snapshot();
         let store = shared.store.clone();
+        let may_reap = answering_since.is_some_and(|since| since.elapsed() >= lease);
         let renewed = blocking(move || {
             let leases = store.renew(&running)?;
-            let reaped = store.reap_expired(MAX_ATTEMPTS, now_ms())?;
+            let reaped = match may_reap {
+                true => store.reap_expired(MAX_ATTEMPTS, now_ms())?,
+                false => Default::default(),
+            };
             Ok::<_, super::store::StoreError>((leases, reaped))
         })
         .await;
         match renewed {
             Ok(Ok((leases, reaped))) => {
-                if !reachable {
-                    tracing::info!("the job database answers again");
-                    reachable = true;
+                if answering_since.is_none() {
+                    tracing::info!("the job database answers");
+                    answering_since = Some(Instant::now());
                 }
                 for (id, lease) in leases {
                     match lease {
                         Lease::Held {
                             cancel_requested: true,
-                        } => shared.request_cancel(id, CancelReason::Client),
+                        } => shared.cancel_if_live(id, CancelReason::Client),
                         Lease::Held { .. } => {}
-                        Lease::Lost => {
+                        // Also what a run that ended since the snapshot
+                        // gets (its row is no longer running): nothing to stop.
+                        Lease::Lost if shared.is_live(id) => {
                             tracing::warn!(job = %id, "lease lost: another replica runs the job now; this run stops and its outcome is discarded");
-                            shared.request_cancel(id, CancelReason::LeaseLost);
+                            shared.cancel_if_live(id, CancelReason::LeaseLost);
                         }
+                        Lease::Lost => {}
                     }
                 }
                 let recovered = reaped.requeued + reaped.abandoned + reaped.cancelled;
@@ -419,11 +446,10 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
                 }
             }
             Ok(Err(e)) => {
-                // Jobs keep running meanwhile; a lease that expires before
+                // Jobs keep running meanwhile; a lease taken over before
                 // the database answers again is found lost at the next renewal.
-                if reachable {
+                if answering_since.take().is_some() {
                     tracing::warn!("cannot renew the job leases: {e}");
-                    reachable = false;
                 }
             }
             Err(panic) => tracing::error!("renewing the job leases panicked: {panic}"),
@@ -724,15 +750,25 @@ async fn record_finish(
     shared
         .metrics
         .observe_job(kind.as_str(), status.as_str(), started.elapsed());
-    // A shared database that does not answer is asked again for as long
-    // as the lease lasts: the run's outcome is not thrown away for an
-    // outage shorter than that (after it, another replica re-runs the job).
-    let deadline = Instant::now() + shared.config.lease;
+    // A database that does not answer is asked again: for a lease's time
+    // with SQLite, and with a shared store until it answers (ten minutes at
+    // most, a lease once stopping): the lease is renewed as soon as it does,
+    // before any replica may take the job over, so an outage does not make
+    // the job run twice.
+    let asked = Instant::now();
+    let patience = |shared: &Shared| match shared.store.is_shared() && !shared.stopping() {
+        true => SHARED_FINISH_PATIENCE,
+        false => shared.config.lease,
+    };
+    let mut recorded = false;
     loop {
         let store = shared.store.clone();
         let stored = finish.clone();
         match blocking(move || store.finish(id, &stored, now_ms())).await {
-            Ok(Ok(true)) => break,
+            Ok(Ok(true)) => {
+                recorded = true;
+                break;
+            }
             Ok(Ok(false)) if shared.store.is_shared() => {
                 // Not ours any more: the replica that took the job over
                 // records its own outcome, and tells its own streams.
@@ -743,7 +779,7 @@ async fn record_finish(
                 tracing::warn!(job = %id, "the job was no longer running when it finished");
                 break;
             }
-            Ok(Err(e)) if e.is_unavailable() && Instant::now() < deadline => {
+            Ok(Err(e)) if e.is_unavailable() && asked.elapsed() < patience(shared) => {
                 tracing::warn!(job = %id, "cannot record the end of the job yet: {e}");
                 tokio::time::sleep(Duration::from_millis(500)).await;
             }
@@ -752,6 +788,11 @@ async fn record_finish(
                 break;
             }
         }
+    }
+    if !recorded && shared.store.is_shared() {
+        // Still running in the store: its lease expires and a replica runs
+        // it again; nothing is announced that the store does not hold.
+        return;
     }
     let error = match finish {
         Finish::Failed { code, message } => Some((code.clone(), message.clone())),
