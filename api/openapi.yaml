@@ -387,7 +387,8 @@ paths:
   /readyz:
     get:
       operationId: readyz
-      summary: Readiness (the store answers, every worker runs)
+      summary: Readiness (the store answers, every worker runs, the data directory has room)
+      description: With a shared PostgreSQL store (`--database-url`), 503 while the database cannot be reached; `queue_depth` is then the whole store's, every replica's queued jobs.
       security: []
       tags: [operations]
       responses:

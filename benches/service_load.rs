@@ -3,7 +3,8 @@
 //! prints the latency percentiles.
 //!
 //! `cargo bench --bench service_load -- --clients 100 --seconds 10
-//! --interval-ms 20` (also `--budget 60000`, `--jobs 0`). A positive interval
+//! --interval-ms 20` (also `--budget 60000`, `--jobs 0`; with
+//! `ROIMESH_DATABASE_URL` set, on the PostgreSQL store). A positive interval
 //! is a poller that waits that long between polls; the clients' phases are
 //! spread evenly over one interval, as independent pollers are (started in
 //! step they would arrive as one burst of 100 requests per interval). With
@@ -93,6 +94,17 @@ async fn main() {
     let data = tempfile::tempdir().expect("temp dir");
     let mut config = ServiceConfig::new(data.path());
     config.queue_capacity = 1000;
+    // `ROIMESH_DATABASE_URL=postgres://…` measures a replica on the shared
+    // PostgreSQL store (every poll a database read), the default SQLite.
+    config.database_url = std::env::var("ROIMESH_DATABASE_URL").ok();
+    eprintln!(
+        "store: {}",
+        if config.database_url.is_some() {
+            "PostgreSQL (--database-url)"
+        } else {
+            "SQLite"
+        }
+    );
     let workers = config.worker_count();
     // The server gets a runtime of its own, as `roimesh serve` has: sharing
     // the clients' runtime would queue its tasks behind theirs.

@@ -49,7 +49,10 @@ async fn start_replica(data: &Path, database: &str, name: &str, extra: &[&str]) 
         .append(true)
         .open(&log)
         .unwrap();
-    let mut args = vec!["--replica-id", name, "--lease", LEASE, "--workers", "1"];
+    let mut args = vec!["--replica-id", name, "--workers", "1"];
+    if !extra.contains(&"--lease") {
+        args.extend_from_slice(&["--lease", LEASE]);
+    }
     args.extend_from_slice(extra);
     let mut child = server_command(data, &args)
         .env("ROIMESH_DATABASE_URL", database)
@@ -547,8 +550,10 @@ async fn ride_out(
 ) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let a = start_replica(&data, url, "a", &[]).await;
-    let b = start_replica(&data, url, "b", &[]).await;
+    // Leases longer than the outage: no replica has to stop its runs, and
+    // none may be taken over.
+    let a = start_replica(&data, url, "a", &["--lease", "20s"]).await;
+    let b = start_replica(&data, url, "b", &["--lease", "20s"]).await;
     let client = reqwest::Client::new();
     let mut ids = vec![submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await];
     for i in 0..4 {
@@ -616,18 +621,17 @@ async fn ride_out(
         })
         .await;
         assert_eq!(job["status"], "succeeded", "{job}");
-        let ends: usize = [&a, &b]
+        // Started once and ended once: the outage made no job run twice.
+        let all: Vec<_> = [&a, &b]
             .iter()
-            .map(|r| {
-                runs(r)
-                    .iter()
-                    .filter(|(job, m, s)| {
-                        job == id && m == "job ended" && s.as_deref() == Some("succeeded")
-                    })
-                    .count()
-            })
-            .sum();
-        assert_eq!(ends, 1, "job {id}");
+            .flat_map(|r| runs(r))
+            .filter(|(job, ..)| job == id)
+            .collect();
+        let started = all.iter().filter(|(_, m, _)| m == "job started").count();
+        let ended: Vec<_> = all.iter().filter(|(_, m, _)| m == "job ended").collect();
+        assert_eq!(started, 1, "job {id}: {all:?}");
+        assert_eq!(ended.len(), 1, "job {id}: {all:?}");
+        assert_eq!(ended[0].2.as_deref(), Some("succeeded"));
     }
 }
 
@@ -686,4 +690,50 @@ async fn tenants_and_idempotency_keys_hold_across_replicas() {
         .await
         .unwrap();
     assert_eq!(mine.status(), 200);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_stopped_with_sigterm_exits_cleanly_and_its_job_runs_on_another() {
+    let Some(db) = ScratchDatabase::for_test("replicas: SIGTERM") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let mut a = start_replica(&data, &db.url, "a", &[]).await;
+    let client = reqwest::Client::new();
+    let id = submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await;
+    wait_for(
+        &client,
+        &a,
+        &id,
+        Duration::from_secs(60),
+        status_is("running"),
+    )
+    .await;
+    let b = start_replica(&data, &db.url, "b", &[]).await;
+    // An event stream on a about the job: the stop must not wait for it.
+    let events = client
+        .get(a.url(&format!("/v1/jobs/{id}/events")))
+        .send()
+        .await
+        .unwrap();
+    let pid = a.child.id().expect("pid").to_string();
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let exit = tokio::time::timeout(Duration::from_secs(30), a.child.wait())
+        .await
+        .expect("the replica stops after SIGTERM")
+        .unwrap();
+    assert!(exit.success(), "{exit:?}");
+    drop(events);
+    // Back in the queue at once (not after a lease): b runs it.
+    let done = wait_for(&client, &b, &id, Duration::from_secs(180), |job| {
+        job["status"] != "queued" && job["status"] != "running"
+    })
+    .await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert!(started_on(&b, &id));
 }

@@ -157,6 +157,9 @@ pub async fn build_app_with(
     ))
 }
 
+/// The shortest `--lease` with a shared store.
+const MIN_LEASE: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// How long start-up waits for PostgreSQL to answer (replicas may start
 /// before their database).
 const DATABASE_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
@@ -179,6 +182,15 @@ fn open_data_and_store(
             source,
         })?;
     let (store, grace): (Arc<dyn JobStore>, _) = match &config.database_url {
+        // Renewed every 100-500 ms, a lease under a second would lapse
+        // between renewals of a healthy replica.
+        Some(_) if config.lease < MIN_LEASE => {
+            return Err(ServiceError::Startup(format!(
+                "--lease {:.3} s is shorter than the {} s a lease needs to outlast its renewals",
+                config.lease.as_secs_f64(),
+                MIN_LEASE.as_secs()
+            )))
+        }
         Some(url) => {
             let options = pg_store::PgOptions {
                 url: url.clone(),

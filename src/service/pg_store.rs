@@ -71,6 +71,7 @@ const MIGRATIONS: &[(i32, &str)] = &[(
     CREATE INDEX roimesh_jobs_by_tenant_status ON roimesh_jobs (tenant, status);
     CREATE INDEX roimesh_jobs_by_tenant_start ON roimesh_jobs (tenant, started_at);
     CREATE INDEX roimesh_jobs_leases ON roimesh_jobs (lease_expires_at) WHERE status = 'running';
+    CREATE INDEX roimesh_jobs_cancel_requested ON roimesh_jobs (status) WHERE cancel_requested;
     CREATE TABLE roimesh_idempotency (
         tenant TEXT NOT NULL,
         key TEXT NOT NULL,
@@ -87,6 +88,9 @@ const ADMISSION_LOCK: i64 = 0x726f_696d_6164_6d69;
 
 /// The database's clock in milliseconds: leases are timed by it alone.
 const DB_NOW_MS: &str = "(EXTRACT(EPOCH FROM clock_timestamp()) * 1000)::BIGINT";
+/// The same, fixed for a whole transaction (a lease must not expire
+/// between two statements of one recovery).
+const TX_NOW_MS: &str = "(EXTRACT(EPOCH FROM transaction_timestamp()) * 1000)::BIGINT";
 
 const COLUMNS: &str = "seq, id, tenant, kind, status, spec, created_at, started_at, finished_at, \
                        attempts, error_code, error_message, summary, cancel_requested, \
@@ -110,9 +114,30 @@ pub struct PgOptions {
 
 /// The job store on PostgreSQL; see the module docs.
 pub struct PgStore {
-    pool: Pool,
+    /// `None` only while being dropped.
+    pool: Option<Pool>,
+    /// Connections of their own for the lease renewals, so that a burst of
+    /// status reads cannot make a lease lapse.
+    lease_pool: Option<Pool>,
+    /// Holds the session lock on this replica's name for the life of the
+    /// process: a second process under the same name is refused.
+    name_lock: Option<std::sync::Mutex<postgres::Client>>,
     replica: String,
     lease_ms: i64,
+}
+
+impl Drop for PgStore {
+    fn drop(&mut self) {
+        // The synchronous client starts a runtime as it closes, which Tokio
+        // forbids on a thread that drives async tasks (the service drops its
+        // store there at the end of a graceful stop).
+        let (pool, lease_pool, name_lock) = (
+            self.pool.take(),
+            self.lease_pool.take(),
+            self.name_lock.take(),
+        );
+        off_runtime(move || drop((pool, lease_pool, name_lock)));
+    }
 }
 
 fn unavailable(e: impl std::fmt::Display) -> StoreError {
@@ -126,33 +151,56 @@ impl PgStore {
     pub fn open(options: &PgOptions, wait: Duration) -> Result<PgStore, StoreError> {
         let mut config = postgres::Config::from_str(&options.url)
             .map_err(|e| StoreError::Unavailable(format!("--database-url: {e}")))?;
+        // A connection that stops answering (a half-open TCP connection, a
+        // server gone without a word) fails within a few seconds rather than
+        // hanging a lease renewal for minutes; no statement runs longer than
+        // STATEMENT_TIMEOUT.
         config
             .connect_timeout(options.connect_timeout)
             .keepalives(true)
-            .keepalives_idle(Duration::from_secs(30))
+            .keepalives_idle(Duration::from_secs(5))
+            .keepalives_interval(Duration::from_secs(1))
+            .keepalives_retries(3)
+            .tcp_user_timeout(options.connect_timeout.max(Duration::from_secs(1)))
+            .options(&format!(
+                "-c statement_timeout={}",
+                STATEMENT_TIMEOUT.as_millis()
+            ))
             .application_name(&format!("roimesh {}", options.replica));
         let deadline = Instant::now() + wait;
-        loop {
-            match migrate(&config) {
-                Ok(()) => break,
+        let name_lock = loop {
+            let attempt = migrate(&config).and_then(|()| lock_name(&config, &options.replica));
+            match attempt {
+                Ok(Some(client)) => break client,
+                Ok(None) if Instant::now() < deadline => {
+                    // A rolling restart: the previous process under this
+                    // name is still stopping.
+                    std::thread::sleep(Duration::from_millis(500));
+                }
+                Ok(None) => {
+                    return Err(StoreError::NameInUse(options.replica.clone()));
+                }
                 Err(e) if e.is_unavailable() && Instant::now() < deadline => {
                     tracing::warn!("the job database does not answer yet: {e}");
                     std::thread::sleep(Duration::from_millis(500));
                 }
                 Err(e) => return Err(e),
             }
-        }
-        let manager = PostgresConnectionManager::new(config, NoTls);
+        };
         // Unchecked: connections are made as statements need them, so a
         // database that goes away later makes calls fail (and recover), not
         // the pool.
-        let pool = r2d2::Pool::builder()
-            .max_size(options.connections.max(1))
-            .min_idle(Some(1))
-            .connection_timeout(options.connect_timeout)
-            .build_unchecked(manager);
+        let pool = |size: u32| {
+            r2d2::Pool::builder()
+                .max_size(size)
+                .min_idle(Some(1))
+                .connection_timeout(options.connect_timeout)
+                .build_unchecked(PostgresConnectionManager::new(config.clone(), NoTls))
+        };
         Ok(PgStore {
-            pool,
+            pool: Some(pool(options.connections.max(1))),
+            lease_pool: Some(pool(2)),
+            name_lock: Some(std::sync::Mutex::new(name_lock)),
             replica: options.replica.clone(),
             lease_ms: i64::try_from(options.lease.as_millis()).unwrap_or(i64::MAX / 4),
         })
@@ -164,8 +212,40 @@ impl PgStore {
     }
 
     fn conn(&self) -> Result<Connection, StoreError> {
-        self.pool.get().map_err(unavailable)
+        self.pool
+            .as_ref()
+            .expect("pool until dropped")
+            .get()
+            .map_err(unavailable)
     }
+
+    fn lease_conn(&self) -> Result<Connection, StoreError> {
+        self.lease_pool
+            .as_ref()
+            .expect("pool until dropped")
+            .get()
+            .map_err(unavailable)
+    }
+}
+
+/// No statement may run longer (the longest, a claim over a long queue,
+/// takes milliseconds).
+const STATEMENT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// A connection holding the session lock on the replica's name, or `None`
+/// when another process holds it.
+fn lock_name(
+    config: &postgres::Config,
+    replica: &str,
+) -> Result<Option<postgres::Client>, StoreError> {
+    let mut client = config.connect(NoTls)?;
+    let locked: bool = client
+        .query_one(
+            "SELECT pg_try_advisory_lock(hashtext('roimesh replica ' || $1))",
+            &[&replica],
+        )?
+        .get(0);
+    Ok(locked.then_some(client))
 }
 
 /// Applies the missing migrations on a connection of its own, so the
@@ -573,6 +653,9 @@ impl JobStore for PgStore {
         running: &[(Uuid, Option<(String, f64)>)],
     ) -> Result<Vec<(Uuid, Lease)>, StoreError> {
         if running.is_empty() {
+            // Still a round trip: the caller counts a renewal as the
+            // database answering.
+            self.lease_conn()?.execute("SELECT 1", &[])?;
             return Ok(Vec::new());
         }
         let ids: Vec<Uuid> = running.iter().map(|(id, _)| *id).collect();
@@ -593,7 +676,7 @@ impl JobStore for PgStore {
                AND roimesh_jobs.lease_owner = $1 \
              RETURNING roimesh_jobs.id, roimesh_jobs.cancel_requested"
         );
-        let rows = self.conn()?.query(
+        let rows = self.lease_conn()?.query(
             sql.as_str(),
             &[&self.replica, &self.lease_ms, &ids, &stages, &fractions],
         )?;
@@ -630,10 +713,10 @@ impl PgStore {
     ) -> Result<Recovery, StoreError> {
         let max_attempts = i32::try_from(max_attempts).unwrap_or(i32::MAX);
         let lost = |owner: usize| match expired {
-            true => format!("(lease_expires_at < {DB_NOW_MS} OR lease_owner = ${owner})"),
+            true => format!("(lease_expires_at < {TX_NOW_MS} OR lease_owner = ${owner})"),
             false => format!("lease_owner = ${owner}"),
         };
-        let mut conn = self.conn()?;
+        let mut conn = self.lease_conn()?;
         let mut tx = conn.transaction()?;
         // `queued` too: a stopping replica may have put a job back in the
         // queue just as its cancellation was recorded.

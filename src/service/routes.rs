@@ -443,6 +443,17 @@ async fn accept_shared(
             discard_inputs(state, id).await;
             return Err(tenant_queue_full(queued));
         }
+        Err(e) if e.code == "store_unavailable" => {
+            // The connection may have failed after the commit: the job may
+            // exist, so its inputs stay (the start-up sweep removes those
+            // of jobs that do not, after an hour).
+            return Err(ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "store_unavailable",
+                "the job database cannot be reached; the job may or may not have been accepted: retry with the same Idempotency-Key to be sure of one job",
+            )
+            .with_retry_after(2));
+        }
         Err(e) => {
             discard_inputs(state, id).await;
             return Err(e);
@@ -597,8 +608,9 @@ async fn submit_mesh_inner(
     request: Request,
 ) -> Result<Response, ApiError> {
     let (key, known) = known_key(&state, &tenant, request.headers()).await?;
-    // Refuse early when full; the slot itself is taken at commit time.
-    if known.is_none() && state.queue_full() {
+    // Refuse early when full; the slot itself is taken at commit time (a
+    // shared store's queue is the store's to count, at admission).
+    if known.is_none() && !state.store.is_shared() && state.queue_full() {
         return Err(queue_full());
     }
     let max_budget = state.config.max_node_budget;
@@ -640,7 +652,7 @@ async fn submit_repair_inner(
     request: Request,
 ) -> Result<Response, ApiError> {
     let (key, known) = known_key(&state, &tenant, request.headers()).await?;
-    if known.is_none() && state.queue_full() {
+    if known.is_none() && !state.store.is_shared() && state.queue_full() {
         return Err(queue_full());
     }
     let incoming = state.data.incoming();
@@ -906,36 +918,21 @@ async fn cancel_job(
         JobStatus::Queued | JobStatus::Running => {}
     }
     let rx = state.events.subscribe();
-    if record.status == JobStatus::Queued {
-        let store = state.store.clone();
-        let cancelled = run_blocking(move || store.cancel_queued(id, now_ms()))
-            .await?
-            .map_err(ApiError::from_store)?;
-        if cancelled {
-            state.release_slot();
-            state.emit(
-                id,
-                EventKind::Status {
-                    status: JobStatus::Cancelled,
-                    error: Some(("cancelled".into(), "the job was cancelled".into())),
-                },
-            );
-            let record = load_job(&state, &tenant, id).await?;
-            return Ok((StatusCode::OK, Json(view(&state, &record))).into_response());
+    // With a shared store a running job may go back to the queue (its
+    // replica stopped or died) between the two attempts below: try again.
+    let mut status = record.status;
+    for _ in 0..3 {
+        let cancelled = cancel_once(&state, &tenant, id, status).await?;
+        if let Some(response) = cancelled.0 {
+            return Ok(response);
         }
-        // A worker claimed it in the meantime: cancel the run instead.
-    }
-    // Durable before it is acted on: a restart then cancels the job instead
-    // of running it again. False when the run ended meanwhile (nothing to cancel).
-    let store = state.store.clone();
-    run_blocking(move || store.request_cancel(id))
-        .await?
-        .map_err(ApiError::from_store)?;
-    // With a shared store the job may run on another replica, which finds
-    // the cancellation when it next renews its lease; a job claimed here but
-    // not yet registered finds it the same way.
-    if !state.store.is_shared() || state.is_live(id) {
-        state.request_cancel(id, CancelReason::Client);
+        if cancelled.1 {
+            break;
+        }
+        status = load_job(&state, &tenant, id).await?.status;
+        if status.is_terminal() {
+            break;
+        }
     }
     let ended = wait_for_end(&state, rx, id, Duration::from_secs(2)).await;
     let record = load_job(&state, &tenant, id).await?;
@@ -949,6 +946,53 @@ async fn cancel_job(
         // Still stopping: the client can follow it on /events.
         Ok((StatusCode::ACCEPTED, Json(view(&state, &record))).into_response())
     }
+}
+
+/// One attempt at cancelling: a queued job is cancelled at once (its
+/// response returned); a running one has its cancellation recorded and
+/// passed to its run (`true` when the store took it: it was running).
+async fn cancel_once(
+    state: &AppState,
+    tenant: &Tenant,
+    id: Uuid,
+    status: JobStatus,
+) -> Result<(Option<Response>, bool), ApiError> {
+    if status == JobStatus::Queued {
+        let store = state.store.clone();
+        let cancelled = run_blocking(move || store.cancel_queued(id, now_ms()))
+            .await?
+            .map_err(ApiError::from_store)?;
+        if cancelled {
+            state.release_slot();
+            state.emit(
+                id,
+                EventKind::Status {
+                    status: JobStatus::Cancelled,
+                    error: Some(("cancelled".into(), "the job was cancelled".into())),
+                },
+            );
+            let record = load_job(state, tenant, id).await?;
+            return Ok((
+                Some((StatusCode::OK, Json(view(state, &record))).into_response()),
+                true,
+            ));
+        }
+        // A worker claimed it in the meantime: cancel the run instead.
+    }
+    // Durable before it is acted on: a restart then cancels the job instead
+    // of running it again. False when the job was not running (it ended, or
+    // went back to the queue).
+    let store = state.store.clone();
+    let recorded = run_blocking(move || store.request_cancel(id))
+        .await?
+        .map_err(ApiError::from_store)?;
+    // With a shared store the job may run on another replica, which finds
+    // the cancellation when it next renews its lease; a job claimed here but
+    // not yet registered finds it the same way.
+    if !state.store.is_shared() || state.is_live(id) {
+        state.request_cancel(id, CancelReason::Client);
+    }
+    Ok((None, recorded || !state.store.is_shared()))
 }
 
 // ---------------------------------------------------------------- events
@@ -1071,6 +1115,9 @@ async fn job_events(
                 None => Err(follow.rx.recv().await),
             };
             match polled {
+                // A stopping server ends the streams of jobs other replicas
+                // run, so that the graceful shutdown can finish.
+                Ok(()) if follow.state.stopping() && !follow.state.is_live(id) => return None,
                 Ok(()) => {
                     if let Some(event) = follow.changes_in_store(id).await {
                         let next = (!event.is_terminal()).then_some(follow);

@@ -177,6 +177,11 @@ pub enum StoreError {
     /// No connection could be had (the database is down or unreachable).
     #[error("job database unreachable: {0}")]
     Unavailable(String),
+    /// Another running process holds this replica's name.
+    #[error(
+        "the replica name `{0}` is in use by another running process (--replica-id must be unique)"
+    )]
+    NameInUse(String),
     #[error("job database holds a malformed row: {0}")]
     Corrupt(String),
 }
@@ -191,13 +196,29 @@ impl StoreError {
             // code (refused, reset, timed out), a connection exception
             // (SQLSTATE class 08) or a server shutting down or starting up
             // (57P01-57P03, as during a restart).
-            StoreError::Postgres(e) => {
-                e.is_closed()
-                    || e.code().is_none_or(|code| {
-                        let code = code.code();
-                        code.starts_with("08") || matches!(code, "57P01" | "57P02" | "57P03")
-                    })
-            }
+            StoreError::Postgres(e) => match e.code() {
+                Some(code) => {
+                    let code = code.code();
+                    code.starts_with("08") || matches!(code, "57P01" | "57P02" | "57P03")
+                }
+                // Without a code: unreachable only if the connection failed
+                // (not a conversion or row-count error, which a retry
+                // would meet again).
+                None => {
+                    use std::error::Error;
+                    let message = e.to_string();
+                    e.is_closed()
+                        || e.source().is_some_and(|s| s.is::<std::io::Error>())
+                        || [
+                            "error connecting",
+                            "error communicating",
+                            "timeout waiting",
+                            "connection closed",
+                        ]
+                        .iter()
+                        .any(|m| message.starts_with(m))
+                }
+            },
             _ => false,
         }
     }

@@ -49,6 +49,8 @@ pub struct LiveJob {
     pub fraction: f64,
     stage_started: Instant,
     sent_fraction: f64,
+    /// Its end is in the store: lease verdicts no longer concern it.
+    recorded: bool,
 }
 
 impl LiveJob {
@@ -60,9 +62,13 @@ impl LiveJob {
             fraction: 0.0,
             stage_started: Instant::now(),
             sent_fraction: -1.0,
+            recorded: false,
         }
     }
 }
+
+/// One running job as a lease renewal sees it.
+type LiveEntry = (Uuid, Arc<Mutex<LiveJob>>);
 
 /// What the event streams receive.
 #[derive(Clone, Debug, PartialEq)]
@@ -258,16 +264,22 @@ impl Shared {
         job.cancel.cancel();
     }
 
-    /// Cancels a job this process runs; unlike [`Shared::request_cancel`]
-    /// creates no entry, so a verdict about a run that has just ended
-    /// leaves nothing behind.
-    fn cancel_if_live(&self, id: Uuid, reason: CancelReason) {
-        let Some(entry) = lock(&self.live).get(&id).cloned() else {
-            return;
-        };
-        let mut job = lock(&entry);
+    /// Cancels the run `entry` of a lease renewal's snapshot, if it is still
+    /// the job's live run and its end is not recorded yet: a verdict about a
+    /// run that has just ended, or about an earlier run of a job claimed here
+    /// again since, touches nothing. Returns whether it cancelled.
+    fn cancel_run(&self, (id, entry): &LiveEntry, reason: CancelReason) -> bool {
+        let current = lock(&self.live).get(id).cloned();
+        if !current.is_some_and(|c| Arc::ptr_eq(&c, entry)) {
+            return false;
+        }
+        let mut job = lock(entry);
+        if job.recorded {
+            return false;
+        }
         job.reason.get_or_insert(reason);
         job.cancel.cancel();
+        true
     }
 
     /// Whether this process runs the job (or has claimed it and is about to).
@@ -277,17 +289,10 @@ impl Shared {
 
     /// The jobs this process runs, with their progress: what it renews its
     /// leases on in a shared store.
-    fn live_snapshot(&self) -> Vec<(Uuid, Option<(String, f64)>)> {
-        let entries: Vec<(Uuid, Arc<Mutex<LiveJob>>)> = lock(&self.live)
+    fn live_snapshot(&self) -> Vec<LiveEntry> {
+        lock(&self.live)
             .iter()
             .map(|(id, job)| (*id, job.clone()))
-            .collect();
-        entries
-            .into_iter()
-            .map(|(id, job)| {
-                let job = lock(&job);
-                (id, job.stage.clone().map(|stage| (stage, job.fraction)))
-            })
             .collect()
     }
 
@@ -383,7 +388,8 @@ const SHARED_IDLE_POLL: Duration = Duration::from_millis(250);
 /// recorded or whose lease was taken over, and recovers the jobs of
 /// replicas whose leases expired.
 pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
-    let mut ticks = tokio::time::interval(shared.config.lease_tick());
+    let tick = shared.config.lease_tick();
+    let mut ticks = tokio::time::interval(tick);
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let lease = shared.config.lease;
     // Since when the database has answered every tick. Expired leases are
@@ -391,17 +397,30 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     // cut every replica off, the replicas that are alive renew first, and
     // only the jobs of those that are not are taken over.
     let mut answering_since: Option<Instant> = None;
+    // When the last renewal that the database took was sent: its leases
+    // last until then + `lease` on the database's clock, at the latest.
+    let mut renewed_at = Instant::now();
     loop {
         tokio::select! {
             _ = ticks.tick() => {}
-            _ = stop.changed() => return,
+            // On a stop the leases are kept until every worker has let go
+            // of its job (returned it to the queue or recorded its end).
+            _ = stop.changed(), if !*stop.borrow() => {}
         }
-        if *stop.borrow() {
+        if *stop.borrow() && shared.workers_alive() == 0 {
             return;
         }
-        let running = shared.live_snapshot();
+        let entries = shared.live_snapshot();
+        let running: Vec<(Uuid, Option<(String, f64)>)> = entries
+            .iter()
+            .map(|(id, job)| {
+                let job = lock(job);
+                (*id, job.stage.clone().map(|stage| (stage, job.fraction)))
+            })
+            .collect();
         let store = shared.store.clone();
         let may_reap = answering_since.is_some_and(|since| since.elapsed() >= lease);
+        let sent = Instant::now();
         let renewed = blocking(move || {
             let leases = store.renew(&running)?;
             let reaped = match may_reap {
@@ -413,23 +432,27 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
         .await;
         match renewed {
             Ok(Ok((leases, reaped))) => {
+                renewed_at = sent;
                 if answering_since.is_none() {
                     tracing::info!("the job database answers");
                     answering_since = Some(Instant::now());
                 }
-                for (id, lease) in leases {
+                for ((id, lease), entry) in leases.into_iter().zip(&entries) {
+                    debug_assert_eq!(id, entry.0);
                     match lease {
                         Lease::Held {
                             cancel_requested: true,
-                        } => shared.cancel_if_live(id, CancelReason::Client),
-                        Lease::Held { .. } => {}
-                        // Also what a run that ended since the snapshot
-                        // gets (its row is no longer running): nothing to stop.
-                        Lease::Lost if shared.is_live(id) => {
-                            tracing::warn!(job = %id, "lease lost: another replica runs the job now; this run stops and its outcome is discarded");
-                            shared.cancel_if_live(id, CancelReason::LeaseLost);
+                        } => {
+                            shared.cancel_run(entry, CancelReason::Client);
                         }
-                        Lease::Lost => {}
+                        Lease::Held { .. } => {}
+                        // Also what a run gets whose end was recorded since
+                        // the snapshot: `cancel_run` then does nothing.
+                        Lease::Lost => {
+                            if shared.cancel_run(entry, CancelReason::LeaseLost) {
+                                tracing::warn!(job = %id, "lease lost: another replica runs the job now; this run stops and its outcome is discarded");
+                            }
+                        }
                     }
                 }
                 let recovered = reaped.requeued + reaped.abandoned + reaped.cancelled;
@@ -446,10 +469,18 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
                 }
             }
             Ok(Err(e)) => {
-                // Jobs keep running meanwhile; a lease taken over before
-                // the database answers again is found lost at the next renewal.
                 if answering_since.take().is_some() {
                     tracing::warn!("cannot renew the job leases: {e}");
+                }
+                // Cut off from the database for nearly a lease: the leases
+                // may lapse and another replica run the jobs, so this one
+                // stops them (at their next checkpoint) rather than race it.
+                if renewed_at.elapsed() + tick >= lease {
+                    for entry in &entries {
+                        if shared.cancel_run(entry, CancelReason::LeaseLost) {
+                            tracing::warn!(job = %entry.0, "the job database has not answered for a lease: this run stops; the job runs again once a replica can reach it");
+                        }
+                    }
                 }
             }
             Err(panic) => tracing::error!("renewing the job leases panicked: {panic}"),
@@ -750,11 +781,11 @@ async fn record_finish(
     shared
         .metrics
         .observe_job(kind.as_str(), status.as_str(), started.elapsed());
-    // A database that does not answer is asked again: for a lease's time
-    // with SQLite, and with a shared store until it answers (ten minutes at
-    // most, a lease once stopping): the lease is renewed as soon as it does,
-    // before any replica may take the job over, so an outage does not make
-    // the job run twice.
+    // A shared database that does not answer is asked again until it does
+    // (ten minutes at most, a lease once stopping): the lease is renewed as
+    // soon as it answers, before any replica may take the job over, so an
+    // outage does not make the job run twice. (SQLite's errors are never
+    // "unavailable": it is asked once.)
     let asked = Instant::now();
     let patience = |shared: &Shared| match shared.store.is_shared() && !shared.stopping() {
         true => SHARED_FINISH_PATIENCE,
@@ -767,6 +798,7 @@ async fn record_finish(
         match blocking(move || store.finish(id, &stored, now_ms())).await {
             Ok(Ok(true)) => {
                 recorded = true;
+                lock(live).recorded = true;
                 break;
             }
             Ok(Ok(false)) if shared.store.is_shared() => {
