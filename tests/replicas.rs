@@ -198,6 +198,10 @@ async fn a_job_submitted_on_one_replica_is_followed_and_downloaded_on_another() 
         .collect();
     assert_eq!(ran_on.len(), 1, "{ran_on:?}");
     eprintln!("the job ran on {ran_on:?}, followed on b");
+    // Its results are in its run's own directory on the shared volume.
+    let run = data.join(format!("jobs/{id}/runs/1-{}", ran_on[0]));
+    assert!(run.join("mesh.vtu").is_file() && run.join("report.json").is_file());
+    assert!(!data.join(format!("jobs/{id}/result")).exists());
     // Polled and downloaded on both: the same state, the same bytes.
     let on_b = get_job(&client, &b.base, &id).await;
     assert_eq!(on_b["status"], "succeeded");

@@ -159,6 +159,7 @@ impl ServiceConfig {
                 .map(|h| h.trim().to_string())
                 .ok()
                 .filter(|h| !h.is_empty())
+                .map(|h| h.chars().take(40).collect::<String>())
                 .unwrap_or_else(|| "roimesh".to_string());
             let suffix = uuid::Uuid::new_v4().simple().to_string();
             format!("{host}-{}-{}", std::process::id(), &suffix[..6])

@@ -4,6 +4,8 @@
 //! data-dir/jobs.db                 the job store
 //! data-dir/jobs/{id}/input/...     the uploaded inputs, written before the 202
 //! data-dir/jobs/{id}/result/...    mesh.{vtu,vtk,msh,inp} and report.json
+//! data-dir/jobs/{id}/runs/{n}-{replica}/...  the same, per run, with a
+//!                                  shared store (the row names the run)
 //! data-dir/incoming/*.part         uploads being received (renamed into a
 //!                                  job's input once it is accepted)
 //! ```
@@ -77,6 +79,25 @@ impl DataDir {
 
     pub fn result(&self, id: Uuid) -> PathBuf {
         self.job(id).join("result")
+    }
+
+    /// Where one run of a job writes its results with a shared store: a
+    /// directory of its own (the `attempts`-th start, by `replica`), so that
+    /// a run that outlived its lease never writes into the results of the
+    /// run that took the job over.
+    pub fn run_result(&self, id: Uuid, attempts: u32, replica: &str) -> PathBuf {
+        self.job(id)
+            .join("runs")
+            .join(format!("{attempts}-{replica}"))
+    }
+
+    /// The results of a job that ended: its recording run's directory with
+    /// a shared store, else `result/`.
+    pub fn result_of(&self, record: &super::store::JobRecord) -> PathBuf {
+        match &record.finished_by {
+            Some(replica) => self.run_result(record.id, record.attempts, replica),
+            None => self.result(record.id),
+        }
     }
 
     /// Removes a job's files; a missing directory is not an error.

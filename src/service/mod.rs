@@ -192,9 +192,21 @@ fn open_data_and_store(
             )))
         }
         Some(url) => {
+            let replica = config.replica_name();
+            // It names a directory of every run's results.
+            if replica.is_empty()
+                || replica.len() > 64
+                || !replica
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+            {
+                return Err(ServiceError::Startup(format!(
+                    "--replica-id `{replica}`: 1 to 64 of A-Z, a-z, 0-9, `.`, `_`, `-`"
+                )));
+            }
             let options = pg_store::PgOptions {
                 url: url.clone(),
-                replica: config.replica_name(),
+                replica,
                 lease: config.lease,
                 connections: config.database_connections,
                 connect_timeout: std::time::Duration::from_secs(3),

@@ -64,7 +64,8 @@ const MIGRATIONS: &[(i32, &str)] = &[(
         lease_owner TEXT,
         lease_expires_at BIGINT,
         progress_stage TEXT,
-        progress_fraction DOUBLE PRECISION
+        progress_fraction DOUBLE PRECISION,
+        finished_by TEXT
     );
     CREATE INDEX roimesh_jobs_by_tenant ON roimesh_jobs (tenant, seq);
     CREATE INDEX roimesh_jobs_by_status ON roimesh_jobs (status, seq);
@@ -94,7 +95,7 @@ const TX_NOW_MS: &str = "(EXTRACT(EPOCH FROM transaction_timestamp()) * 1000)::B
 
 const COLUMNS: &str = "seq, id, tenant, kind, status, spec, created_at, started_at, finished_at, \
                        attempts, error_code, error_message, summary, cancel_requested, \
-                       progress_stage, progress_fraction";
+                       progress_stage, progress_fraction, finished_by";
 
 /// How a replica connects and holds its jobs.
 #[derive(Clone, Debug)]
@@ -296,6 +297,7 @@ fn record(row: &Row) -> Result<JobRecord, StoreError> {
     let attempts: i32 = row.try_get(9)?;
     let stage: Option<String> = row.try_get(14)?;
     let fraction: Option<f64> = row.try_get(15)?;
+    let finished_by: Option<String> = row.try_get(16)?;
     Ok(JobRecord {
         seq: row.try_get(0)?,
         id: row.try_get(1)?,
@@ -314,6 +316,7 @@ fn record(row: &Row) -> Result<JobRecord, StoreError> {
         summary: row.try_get(12)?,
         cancel_requested: row.try_get(13)?,
         progress: stage.zip(fraction),
+        finished_by,
     })
 }
 
@@ -545,7 +548,7 @@ impl JobStore for PgStore {
         };
         let changed = self.conn()?.execute(
             "UPDATE roimesh_jobs SET status = $2, finished_at = $3, error_code = $4, error_message = $5, \
-             summary = $6, lease_owner = NULL, lease_expires_at = NULL \
+             summary = $6, finished_by = lease_owner, lease_owner = NULL, lease_expires_at = NULL \
              WHERE id = $1 AND status = 'running' AND lease_owner = $7",
             &[&id, &status, &now, &code, &message, &summary, &self.replica],
         )?;
@@ -646,6 +649,10 @@ impl JobStore for PgStore {
 
     fn is_shared(&self) -> bool {
         true
+    }
+
+    fn replica(&self) -> Option<&str> {
+        Some(&self.replica)
     }
 
     fn renew(

@@ -491,6 +491,7 @@ fn new_record(tenant: &Tenant, id: Uuid, spec: &JobSpec) -> Result<JobRecord, Ap
         summary: None,
         cancel_requested: false,
         progress: None,
+        finished_by: None,
     })
 }
 
@@ -1290,7 +1291,7 @@ async fn download_mesh(
     }
     let path = state
         .data
-        .result(id)
+        .result_of(&record)
         .join(format!("mesh.{}", format.extension()));
     file_response(
         path,
@@ -1312,14 +1313,14 @@ async fn download_report(
     // A run that ended but was refused (a repair leaving invalid cells)
     // keeps its report: it says what is wrong.
     let refused = record.status == JobStatus::Failed
-        && tokio::fs::try_exists(state.data.result(id).join("report.json"))
+        && tokio::fs::try_exists(state.data.result_of(&record).join("report.json"))
             .await
             .unwrap_or(false);
     if record.status != JobStatus::Succeeded && !refused {
         return Err(not_succeeded(&record, "report"));
     }
     file_response(
-        state.data.result(id).join("report.json"),
+        state.data.result_of(&record).join("report.json"),
         "application/json",
         None,
         &headers,

@@ -107,6 +107,10 @@ pub struct JobRecord {
     /// The stage and fraction the replica running the job last stored
     /// (shared stores only: a single process answers from its memory).
     pub progress: Option<(String, f64)>,
+    /// The replica whose run recorded the job's end (shared stores only):
+    /// its results are in that run's own directory
+    /// ([`super::files::DataDir::result_of`]).
+    pub finished_by: Option<String>,
 }
 
 /// A job to insert: queued, never started.
@@ -327,6 +331,10 @@ pub trait JobStore: Send + Sync + 'static {
     fn is_shared(&self) -> bool {
         false
     }
+    /// This process's name in a shared store's leases.
+    fn replica(&self) -> Option<&str> {
+        None
+    }
     /// Inserts the job (under its idempotency key, if any) only if the
     /// queue limits allow it, in one transaction that no other admission
     /// interleaves with. Shared stores implement it; the default, for a
@@ -523,6 +531,7 @@ fn record_from_row(row: &Row<'_>) -> rusqlite::Result<Result<JobRecord, StoreErr
             summary: row.get(12)?,
             cancel_requested: row.get(13)?,
             progress: None,
+            finished_by: None,
         })
     })();
     Ok(parsed)

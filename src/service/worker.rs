@@ -603,6 +603,14 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let id = job.id;
     let kind = job.kind;
     let live = shared.register_live(id);
+    // A shared store's run that ends unrecorded (its lease lost) leaves no
+    // files behind; the replica that took the job over writes its own.
+    let run_results = result_dir(shared, &job);
+    let discard = |recorded: bool| {
+        if !recorded && shared.store.is_shared() {
+            let _ = std::fs::remove_dir_all(&run_results);
+        }
+    };
     if job.cancel_requested {
         // Put back in the queue by a stop just as a client cancelled it.
         shared.request_cancel(id, CancelReason::Client);
@@ -634,6 +642,7 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let finish = match joined {
         Some(_) if lock(&live).reason == Some(CancelReason::LeaseLost) => {
             tracing::warn!(job = %id, "the run ended after its lease was lost; its outcome is discarded");
+            discard(false);
             shared.forget_live(id);
             return;
         }
@@ -648,10 +657,13 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                 Ok(Err(Failure::Failed { code, message })) => Finish::Failed { code, message },
                 Ok(Err(Failure::StorageFull(why))) => {
                     // Its partial results are never served: a re-run clears them.
-                    let _ = std::fs::remove_dir_all(shared.data.result(id));
+                    let _ = std::fs::remove_dir_all(&run_results);
                     // A client's cancel or a shutdown, asked meanwhile, wins over a retry.
                     if reason == Some(CancelReason::Client) {
-                        record_finish(shared, id, kind, &Finish::Cancelled, started, &live).await;
+                        discard(
+                            record_finish(shared, id, kind, &Finish::Cancelled, started, &live)
+                                .await,
+                        );
                         shared.forget_live(id);
                         return;
                     }
@@ -684,13 +696,14 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                     limit.as_secs_f64()
                 ),
             };
-            record_finish(shared, id, kind, &finish, started, &live).await;
+            let recorded = record_finish(shared, id, kind, &finish, started, &live).await;
             let _ = handle.await;
+            discard(recorded);
             shared.forget_live(id);
             return;
         }
     };
-    record_finish(shared, id, kind, &finish, started, &live).await;
+    discard(record_finish(shared, id, kind, &finish, started, &live).await);
     shared.forget_live(id);
 }
 
@@ -764,7 +777,7 @@ async fn record_finish(
     finish: &Finish,
     started: Instant,
     live: &Arc<Mutex<LiveJob>>,
-) {
+) -> bool {
     let status = match finish {
         Finish::Succeeded { .. } => JobStatus::Succeeded,
         Finish::Failed { .. } => JobStatus::Failed,
@@ -805,7 +818,7 @@ async fn record_finish(
                 // Not ours any more: the replica that took the job over
                 // records its own outcome, and tells its own streams.
                 tracing::warn!(job = %id, "the job's lease was taken over before it finished here; this outcome is discarded");
-                return;
+                return false;
             }
             Ok(Ok(false)) => {
                 tracing::warn!(job = %id, "the job was no longer running when it finished");
@@ -824,7 +837,7 @@ async fn record_finish(
     if !recorded && shared.store.is_shared() {
         // Still running in the store: its lease expires and a replica runs
         // it again; nothing is announced that the store does not hold.
-        return;
+        return false;
     }
     let error = match finish {
         Finish::Failed { code, message } => Some((code.clone(), message.clone())),
@@ -833,6 +846,7 @@ async fn record_finish(
     };
     tracing::info!(job = %id, status = status.as_str(), seconds = started.elapsed().as_secs_f64(), "job ended");
     shared.emit(id, EventKind::Status { status, error });
+    true
 }
 
 /// The progress sink of one run: live state, stage timings, throttled events.
@@ -911,6 +925,15 @@ fn input_bytes(shared: &Shared, job: &JobRecord) -> u64 {
         .sum()
 }
 
+/// Where this run writes its results: its own directory with a shared
+/// store, else the job's `result/`.
+fn result_dir(shared: &Shared, job: &JobRecord) -> std::path::PathBuf {
+    match shared.store.replica() {
+        Some(replica) => shared.data.run_result(job.id, job.attempts, replica),
+        None => shared.data.result(job.id),
+    }
+}
+
 /// Runs a job; `inputs_held` (its input files' size held from the upload
 /// budget) is given back once they are parsed.
 fn execute(
@@ -922,7 +945,7 @@ fn execute(
     let spec: JobSpec = serde_json::from_str(&job.spec)
         .map_err(|e| internal_failure(&format!("job {} has a malformed spec", job.id), e))?;
     let input = shared.data.input(job.id);
-    let result = shared.data.result(job.id);
+    let result = result_dir(shared, job);
     // A re-run starts clean: files of an interrupted attempt are never served.
     if let Err(e) = std::fs::remove_dir_all(&result) {
         if e.kind() != std::io::ErrorKind::NotFound {
