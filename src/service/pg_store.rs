@@ -34,6 +34,7 @@ use super::store::{
     Admitted, Finish, Idempotency, Inserted, JobKind, JobRecord, JobStatus, JobStore, Lease,
     ListQuery, NewJob, QueueLimits, Recovery, StoreError,
 };
+use postgres::types::Type;
 use postgres::{NoTls, Row};
 use r2d2_postgres::PostgresConnectionManager;
 use std::str::FromStr;
@@ -191,10 +192,14 @@ impl PgStore {
         // Unchecked: connections are made as statements need them, so a
         // database that goes away later makes calls fail (and recover), not
         // the pool.
+        // No test query at each checkout (a round trip per status poll):
+        // `conn` skips connections the client already knows are closed, and
+        // r2d2 drops those that broke in use.
         let pool = |size: u32| {
             r2d2::Pool::builder()
                 .max_size(size)
                 .min_idle(Some(1))
+                .test_on_check_out(false)
                 .connection_timeout(options.connect_timeout)
                 .build_unchecked(PostgresConnectionManager::new(config.clone(), NoTls))
         };
@@ -213,20 +218,28 @@ impl PgStore {
     }
 
     fn conn(&self) -> Result<Connection, StoreError> {
-        self.pool
-            .as_ref()
-            .expect("pool until dropped")
-            .get()
-            .map_err(unavailable)
+        open_connection(self.pool.as_ref())
     }
 
     fn lease_conn(&self) -> Result<Connection, StoreError> {
-        self.lease_pool
-            .as_ref()
-            .expect("pool until dropped")
-            .get()
-            .map_err(unavailable)
+        open_connection(self.lease_pool.as_ref())
     }
+}
+
+/// A pooled connection not known to be closed (after a server restart the
+/// pool holds only closed ones: each is returned, dropped as broken, and a
+/// new one made).
+fn open_connection(pool: Option<&Pool>) -> Result<Connection, StoreError> {
+    let pool = pool.expect("pool until dropped");
+    for _ in 0..=pool.max_size() {
+        let conn = pool.get().map_err(unavailable)?;
+        if !conn.is_closed() {
+            return Ok(conn);
+        }
+    }
+    Err(StoreError::Unavailable(
+        "every connection to the job database was closed".into(),
+    ))
 }
 
 /// No statement may run longer (the longest, a claim over a long queue,
@@ -473,9 +486,10 @@ impl JobStore for PgStore {
     }
 
     fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError> {
+        // Typed: one round trip, no prepared statement (the status poll).
         let sql = format!("SELECT {COLUMNS} FROM roimesh_jobs WHERE id = $1");
         self.conn()?
-            .query_opt(sql.as_str(), &[&id])?
+            .query_typed_opt(sql.as_str(), &[(&id, Type::UUID)])?
             .map(|row| record(&row))
             .transpose()
     }
@@ -485,21 +499,30 @@ impl JobStore for PgStore {
         let limit = i64::try_from(query.limit).unwrap_or(i64::MAX);
         let mut conn = self.conn()?;
         let rows = match query.status {
-            Some(status) => conn.query(
+            Some(status) => conn.query_typed(
                 format!(
                     "SELECT {COLUMNS} FROM roimesh_jobs WHERE tenant = $1 AND status = $2 AND seq < $3 \
                      ORDER BY seq DESC LIMIT $4"
                 )
                 .as_str(),
-                &[&query.tenant, &status.as_str(), &before, &limit],
+                &[
+                    (&query.tenant, Type::TEXT),
+                    (&status.as_str(), Type::TEXT),
+                    (&before, Type::INT8),
+                    (&limit, Type::INT8),
+                ],
             )?,
-            None => conn.query(
+            None => conn.query_typed(
                 format!(
                     "SELECT {COLUMNS} FROM roimesh_jobs WHERE tenant = $1 AND seq < $2 \
                      ORDER BY seq DESC LIMIT $3"
                 )
                 .as_str(),
-                &[&query.tenant, &before, &limit],
+                &[
+                    (&query.tenant, Type::TEXT),
+                    (&before, Type::INT8),
+                    (&limit, Type::INT8),
+                ],
             )?,
         };
         records(&rows)
@@ -527,9 +550,14 @@ impl JobStore for PgStore {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
-        let rows = self
-            .conn()?
-            .query(sql.as_str(), &[&now, &self.replica, &self.lease_ms])?;
+        let rows = self.conn()?.query_typed(
+            sql.as_str(),
+            &[
+                (&now, Type::INT8),
+                (&self.replica, Type::TEXT),
+                (&self.lease_ms, Type::INT8),
+            ],
+        )?;
         Ok(records(&rows)?.pop())
     }
 
@@ -620,7 +648,7 @@ impl JobStore for PgStore {
     }
 
     fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
-        let rows = self.conn()?.query(
+        let rows = self.conn()?.query_typed(
             "SELECT status, COUNT(*) FROM roimesh_jobs GROUP BY status",
             &[],
         )?;
@@ -643,7 +671,7 @@ impl JobStore for PgStore {
     }
 
     fn ping(&self) -> Result<(), StoreError> {
-        self.conn()?.execute("SELECT 1", &[])?;
+        self.conn()?.simple_query("SELECT 1")?;
         Ok(())
     }
 
@@ -662,7 +690,7 @@ impl JobStore for PgStore {
         if running.is_empty() {
             // Still a round trip: the caller counts a renewal as the
             // database answering.
-            self.lease_conn()?.execute("SELECT 1", &[])?;
+            self.lease_conn()?.simple_query("SELECT 1")?;
             return Ok(Vec::new());
         }
         let ids: Vec<Uuid> = running.iter().map(|(id, _)| *id).collect();
@@ -683,9 +711,15 @@ impl JobStore for PgStore {
                AND roimesh_jobs.lease_owner = $1 \
              RETURNING roimesh_jobs.id, roimesh_jobs.cancel_requested"
         );
-        let rows = self.lease_conn()?.query(
+        let rows = self.lease_conn()?.query_typed(
             sql.as_str(),
-            &[&self.replica, &self.lease_ms, &ids, &stages, &fractions],
+            &[
+                (&self.replica, Type::TEXT),
+                (&self.lease_ms, Type::INT8),
+                (&ids, Type::UUID_ARRAY),
+                (&stages, Type::TEXT_ARRAY),
+                (&fractions, Type::FLOAT8_ARRAY),
+            ],
         )?;
         let held: std::collections::HashMap<Uuid, bool> =
             rows.iter().map(|row| (row.get(0), row.get(1))).collect();
