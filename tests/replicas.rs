@@ -103,46 +103,35 @@ async fn submit(
     surface: &str,
     budget: usize,
 ) -> String {
-    let (content_type, body) = curl_form(&[
+    let parts = [
         ("surface", file("sphere.off", surface.to_string())),
         ("roi", text(ROI_SPHERE)),
         ("node_budget", text(budget.to_string())),
-    ]);
-    let r = client
-        .post(replica.url("/v1/jobs"))
-        .header("content-type", content_type)
-        .body(body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
-    r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string()
+    ];
+    submit_form(client, &replica.base, &parts).await
 }
 
-/// Polls the job on `replica` until `done` says so; panics after `within`.
-async fn wait_for(
-    client: &reqwest::Client,
-    replica: &Replica,
-    id: &str,
-    within: Duration,
-    done: impl Fn(&Value) -> bool,
-) -> Value {
-    let start = Instant::now();
-    loop {
-        let job = get_job(client, &replica.base, id).await;
-        if done(&job) {
-            return job;
-        }
-        assert!(
-            start.elapsed() < within,
-            "job {id} on {}: {job}",
-            replica.name
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+/// Submits a job of a few seconds to `replica` and waits until it runs.
+async fn running_job(client: &reqwest::Client, replica: &Replica) -> String {
+    let id = submit(client, replica, &big_sphere_off(), RUNNING_BUDGET).await;
+    wait_for(
+        client,
+        &replica.base,
+        &id,
+        Duration::from_secs(60),
+        status_is("running"),
+    )
+    .await;
+    id
+}
+
+/// A scratch database and a data directory for the replicas of one test
+/// (`None`: skipped).
+fn cluster(test: &str) -> Option<(ScratchDatabase, tempfile::TempDir, PathBuf)> {
+    let db = ScratchDatabase::for_test(test)?;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    Some((db, dir, data))
 }
 
 fn status_is(status: &'static str) -> impl Fn(&Value) -> bool {
@@ -158,11 +147,9 @@ fn whole_vtu(bytes: &[u8]) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_submitted_on_one_replica_is_followed_and_downloaded_on_another() {
-    let Some(db) = ScratchDatabase::for_test("replicas: followed on another") else {
+    let Some((db, _dir, data)) = cluster("replicas: followed on another") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let a = start_replica(&data, &db.url, "a", &[]).await;
     let b = start_replica(&data, &db.url, "b", &[]).await;
     let client = reqwest::Client::new();
@@ -234,11 +221,9 @@ async fn a_job_submitted_on_one_replica_is_followed_and_downloaded_on_another() 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_hundred_jobs_across_three_replicas_each_run_once() {
-    let Some(db) = ScratchDatabase::for_test("replicas: 300 jobs") else {
+    let Some((db, _dir, data)) = cluster("replicas: 300 jobs") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let mut replicas = Vec::new();
     for name in ["a", "b", "c"] {
         replicas.push(start_replica(&data, &db.url, name, &["--queue-capacity", "400"]).await);
@@ -258,9 +243,13 @@ async fn three_hundred_jobs_across_three_replicas_each_run_once() {
         .await;
     for (i, id) in ids.iter().enumerate() {
         let replica = &replicas[(i + 1) % 3];
-        wait_for(&client, replica, id, Duration::from_secs(300), |job| {
-            job["status"] != "queued" && job["status"] != "running"
-        })
+        wait_for(
+            &client,
+            &replica.base,
+            id,
+            Duration::from_secs(300),
+            |job| job["status"] != "queued" && job["status"] != "running",
+        )
         .await;
     }
     let seconds = started.elapsed().as_secs_f64();
@@ -301,23 +290,13 @@ async fn three_hundred_jobs_across_three_replicas_each_run_once() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_replica_killed_mid_run_loses_its_jobs_to_another_after_the_lease() {
-    let Some(db) = ScratchDatabase::for_test("replicas: SIGKILL") else {
+    let Some((db, _dir, data)) = cluster("replicas: SIGKILL") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let mut a = start_replica(&data, &db.url, "a", &[]).await;
     let client = reqwest::Client::new();
-    let first = submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await;
+    let first = running_job(&client, &a).await;
     let second = submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await;
-    wait_for(
-        &client,
-        &a,
-        &first,
-        Duration::from_secs(60),
-        status_is("running"),
-    )
-    .await;
     // b starts while a runs the first job: its start-up leaves a's lease alone.
     let b = start_replica(&data, &db.url, "b", &[]).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -362,7 +341,7 @@ async fn a_replica_killed_mid_run_loses_its_jobs_to_another_after_the_lease() {
     assert_eq!(r.status(), 200);
     assert!(whole_vtu(&r.bytes().await.unwrap()));
     // The job a had queued but not started runs too.
-    let other = wait_for(&client, &b, &second, Duration::from_secs(180), |job| {
+    let other = wait_for(&client, &b.base, &second, Duration::from_secs(180), |job| {
         job["status"] != "queued" && job["status"] != "running"
     })
     .await;
@@ -375,22 +354,12 @@ async fn a_replica_killed_mid_run_loses_its_jobs_to_another_after_the_lease() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancel_sent_to_one_replica_stops_the_job_on_another_within_two_seconds() {
-    let Some(db) = ScratchDatabase::for_test("replicas: cancel") else {
+    let Some((db, _dir, data)) = cluster("replicas: cancel") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let a = start_replica(&data, &db.url, "a", &[]).await;
     let client = reqwest::Client::new();
-    let id = submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await;
-    wait_for(
-        &client,
-        &a,
-        &id,
-        Duration::from_secs(60),
-        status_is("running"),
-    )
-    .await;
+    let id = running_job(&client, &a).await;
     let b = start_replica(&data, &db.url, "b", &[]).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     assert!(started_on(&a, &id) && !started_on(&b, &id));
@@ -403,7 +372,7 @@ async fn a_cancel_sent_to_one_replica_stops_the_job_on_another_within_two_second
     assert!(matches!(r.status().as_u16(), 200 | 202), "{}", r.status());
     wait_for(
         &client,
-        &b,
+        &b.base,
         &id,
         Duration::from_secs(2),
         status_is("cancelled"),
@@ -565,7 +534,7 @@ async fn ride_out(
     }
     wait_for(
         &client,
-        &a,
+        &a.base,
         &ids[0],
         Duration::from_secs(60),
         status_is("running"),
@@ -620,7 +589,7 @@ async fn ride_out(
     ids.push(submit(&client, &b, &sphere_off(), SMALL_BUDGET).await);
     // Every accepted job succeeds, exactly once.
     for id in &ids {
-        let job = wait_for(&client, &b, id, Duration::from_secs(180), |job| {
+        let job = wait_for(&client, &b.base, id, Duration::from_secs(180), |job| {
             job["status"] != "queued" && job["status"] != "running"
         })
         .await;
@@ -641,11 +610,9 @@ async fn ride_out(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tenants_and_idempotency_keys_hold_across_replicas() {
-    let Some(db) = ScratchDatabase::for_test("replicas: tenants and keys") else {
+    let Some((db, dir, data)) = cluster("replicas: tenants and keys") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let tokens = dir.path().join("tokens");
     std::fs::write(&tokens, "token-one:one\ntoken-two:two\n").unwrap();
     let tokens = tokens.to_str().unwrap();
@@ -698,22 +665,12 @@ async fn tenants_and_idempotency_keys_hold_across_replicas() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_replica_stopped_with_sigterm_exits_cleanly_and_its_job_runs_on_another() {
-    let Some(db) = ScratchDatabase::for_test("replicas: SIGTERM") else {
+    let Some((db, _dir, data)) = cluster("replicas: SIGTERM") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
     let mut a = start_replica(&data, &db.url, "a", &[]).await;
     let client = reqwest::Client::new();
-    let id = submit(&client, &a, &big_sphere_off(), RUNNING_BUDGET).await;
-    wait_for(
-        &client,
-        &a,
-        &id,
-        Duration::from_secs(60),
-        status_is("running"),
-    )
-    .await;
+    let id = running_job(&client, &a).await;
     let b = start_replica(&data, &db.url, "b", &[]).await;
     // An event stream on a about the job: the stop must not wait for it.
     let events = client
@@ -734,7 +691,7 @@ async fn a_replica_stopped_with_sigterm_exits_cleanly_and_its_job_runs_on_anothe
     assert!(exit.success(), "{exit:?}");
     drop(events);
     // Back in the queue at once (not after a lease): b runs it.
-    let done = wait_for(&client, &b, &id, Duration::from_secs(180), |job| {
+    let done = wait_for(&client, &b.base, &id, Duration::from_secs(180), |job| {
         job["status"] != "queued" && job["status"] != "running"
     })
     .await;

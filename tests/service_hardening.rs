@@ -16,21 +16,6 @@ const ROI: &str = r#"{"type": "sphere", "centre": [0, 0, 0], "radius": 4}"#;
 /// The most a server may hold at its peak in these tests.
 const MEMORY_CEILING: u64 = 1 << 30;
 
-async fn post_form(
-    client: &reqwest::Client,
-    url: String,
-    parts: &[(&str, Part)],
-) -> reqwest::Response {
-    let (content_type, body) = curl_form(parts);
-    client
-        .post(url)
-        .header("content-type", content_type)
-        .body(body)
-        .send()
-        .await
-        .expect("the server answers")
-}
-
 async fn healthy(client: &reqwest::Client, base: &str) {
     let r = tokio::time::timeout(
         Duration::from_secs(5),
@@ -50,7 +35,7 @@ async fn problem(r: reqwest::Response, status: u16, code: &str) -> String {
 }
 
 async fn wait_done(client: &reqwest::Client, base: &str, id: &str) -> Value {
-    wait_for(client, base, id, |job| {
+    wait_for(client, base, id, DONE, |job| {
         ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or(""))
     })
     .await
@@ -939,33 +924,6 @@ fn set_file_size_limit(pid: u32, bytes: u64) {
     assert_eq!(set, 0, "prlimit: {}", std::io::Error::last_os_error());
 }
 
-async fn submit(client: &reqwest::Client, base: &str, parts: &[(&str, Part)]) -> String {
-    let r = post_form(client, format!("{base}/v1/jobs"), parts).await;
-    assert_eq!(r.status(), 202);
-    r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string()
-}
-
-/// Polls a job until `done` says so of its JSON.
-async fn wait_for(
-    client: &reqwest::Client,
-    base: &str,
-    id: &str,
-    done: impl Fn(&Value) -> bool,
-) -> Value {
-    let start = Instant::now();
-    loop {
-        let job = get_job(client, base, id).await;
-        if done(&job) {
-            return job;
-        }
-        assert!(start.elapsed() < DONE, "{job}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
 fn waiting_for_storage(job: &Value) -> bool {
     job["status"] == "queued" && job["error"]["code"] == "storage_full"
 }
@@ -1021,8 +979,8 @@ async fn a_full_disk_is_a_clear_error_and_the_server_recovers_when_there_is_room
     // A job whose results outgrow the limit waits in the queue with the
     // reason, runs again after a backoff, and after its third attempt fails
     // with that code, not as an internal error.
-    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
-    let waiting = wait_for(&client, &base, &id, waiting_for_storage).await;
+    let id = submit_form(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    let waiting = wait_for(&client, &base, &id, DONE, waiting_for_storage).await;
     assert_eq!(waiting["attempts"], 1, "{waiting}");
     assert!(
         waiting["error"]["message"]
@@ -1038,8 +996,8 @@ async fn a_full_disk_is_a_clear_error_and_the_server_recovers_when_there_is_room
     assert_eq!(job["attempts"], 3, "{job}");
     healthy(&client, &base).await;
     // Room comes back while a job waits: it runs again by itself and succeeds.
-    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
-    wait_for(&client, &base, &id, waiting_for_storage).await;
+    let id = submit_form(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    wait_for(&client, &base, &id, DONE, waiting_for_storage).await;
     set_file_size_limit(pid, u64::MAX);
     let job = wait_done(&client, &base, &id).await;
     assert_eq!(job["status"], "succeeded", "{job}");
@@ -1125,8 +1083,8 @@ async fn on_a_full_filesystem_jobs_wait_and_run_again_once_there_is_room() {
     let client = reqwest::Client::new();
     // Room for the inputs and the database, not for the results.
     disk.fill_to(1_500_000);
-    let id = submit(&client, &base, &mesh_parts(12_000, json!({}))).await;
-    let waiting = wait_for(&client, &base, &id, waiting_for_storage).await;
+    let id = submit_form(&client, &base, &mesh_parts(12_000, json!({}))).await;
+    let waiting = wait_for(&client, &base, &id, DONE, waiting_for_storage).await;
     assert_eq!(waiting["attempts"], 1, "{waiting}");
     // Fuller still: not ready, and the job stays queued past its backoff.
     disk.fill_to(200_000);
@@ -1170,8 +1128,18 @@ async fn readiness_fails_while_the_data_directory_is_nearly_full() {
     assert!(body["detail"].as_str().unwrap().contains("free"), "{body}");
     healthy(&app.client, &app.base).await;
     app.stop().await;
+    // Ready once its workers have started (on a loaded machine, a moment
+    // after the app is built).
     let app = spawn_app(|_| {}).await;
-    assert_eq!(app.get_json("/readyz").await.0, 200);
+    let start = std::time::Instant::now();
+    loop {
+        let (status, body) = app.get_json("/readyz").await;
+        if status == 200 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "{body}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     app.stop().await;
 }
 

@@ -562,18 +562,7 @@ impl JobStore for PgStore {
     }
 
     fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError> {
-        let (status, code, message, summary) = match finish {
-            Finish::Succeeded { summary } => ("succeeded", None, None, Some(summary.as_str())),
-            Finish::Failed { code, message } => {
-                ("failed", Some(code.as_str()), Some(message.as_str()), None)
-            }
-            Finish::Cancelled => (
-                "cancelled",
-                Some("cancelled"),
-                Some("the job was cancelled"),
-                None,
-            ),
-        };
+        let (status, code, message, summary) = finish.columns();
         let changed = self.conn()?.execute(
             "UPDATE roimesh_jobs SET status = $2, finished_at = $3, error_code = $4, error_message = $5, \
              summary = $6, finished_by = lease_owner, lease_owner = NULL, lease_expires_at = NULL \
@@ -885,6 +874,7 @@ fn off_runtime<T: Send>(f: impl FnOnce() -> T + Send) -> T {
 
 #[cfg(test)]
 mod tests {
+    use super::super::store::tests::job;
     use super::*;
 
     fn options(url: &str, replica: &str, lease_ms: u64) -> PgOptions {
@@ -894,16 +884,6 @@ mod tests {
             lease: Duration::from_millis(lease_ms),
             connections: 4,
             connect_timeout: Duration::from_secs(3),
-        }
-    }
-
-    fn job(tenant: &str, created_at: i64) -> NewJob {
-        NewJob {
-            id: Uuid::new_v4(),
-            tenant: tenant.to_string(),
-            kind: JobKind::Mesh,
-            spec: "{}".to_string(),
-            created_at,
         }
     }
 

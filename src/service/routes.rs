@@ -363,13 +363,7 @@ async fn accept(
         return Err(queue_full());
     }
     let record = new_record(tenant, id, &spec)?;
-    let new = NewJob {
-        id,
-        tenant: record.tenant.clone(),
-        kind: record.kind,
-        spec: record.spec.clone(),
-        created_at: record.created_at,
-    };
+    let new = NewJob::from(&record);
     let store = state.store.clone();
     let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
     let inserted = run_blocking(move || match &idempotency {
@@ -410,13 +404,7 @@ async fn accept_shared(
     idempotency: Option<Idempotency>,
 ) -> Result<Response, ApiError> {
     let record = new_record(tenant, id, &spec)?;
-    let new = NewJob {
-        id,
-        tenant: record.tenant.clone(),
-        kind: record.kind,
-        spec: record.spec.clone(),
-        created_at: record.created_at,
-    };
+    let new = NewJob::from(&record);
     let limits = QueueLimits {
         capacity: state.config.queue_capacity,
         tenant: state.tenant_queue_limit(),

@@ -151,6 +151,36 @@ pub enum Finish {
     Cancelled,
 }
 
+impl Finish {
+    /// The row's `(status, error_code, error_message, summary)`.
+    pub fn columns(&self) -> (&str, Option<&str>, Option<&str>, Option<&str>) {
+        match self {
+            Finish::Succeeded { summary } => ("succeeded", None, None, Some(summary.as_str())),
+            Finish::Failed { code, message } => {
+                ("failed", Some(code.as_str()), Some(message.as_str()), None)
+            }
+            Finish::Cancelled => (
+                "cancelled",
+                Some("cancelled"),
+                Some("the job was cancelled"),
+                None,
+            ),
+        }
+    }
+}
+
+impl From<&JobRecord> for NewJob {
+    fn from(record: &JobRecord) -> NewJob {
+        NewJob {
+            id: record.id,
+            tenant: record.tenant.clone(),
+            kind: record.kind,
+            spec: record.spec.clone(),
+            created_at: record.created_at,
+        }
+    }
+}
+
 /// One page of a tenant's jobs, newest first.
 #[derive(Clone, Debug)]
 pub struct ListQuery {
@@ -699,18 +729,7 @@ impl JobStore for SqliteStore {
     }
 
     fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError> {
-        let (status, code, message, summary) = match finish {
-            Finish::Succeeded { summary } => ("succeeded", None, None, Some(summary.as_str())),
-            Finish::Failed { code, message } => {
-                ("failed", Some(code.as_str()), Some(message.as_str()), None)
-            }
-            Finish::Cancelled => (
-                "cancelled",
-                Some("cancelled"),
-                Some("the job was cancelled"),
-                None,
-            ),
-        };
+        let (status, code, message, summary) = finish.columns();
         self.write(|conn| {
             let changed = conn.execute(
                 "UPDATE jobs SET status = ?2, finished_at = ?3, error_code = ?4, error_message = ?5, summary = ?6 \
@@ -867,10 +886,11 @@ impl JobStore for SqliteStore {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn job(tenant: &str, created_at: i64) -> NewJob {
+    /// A queued mesh job of `tenant` (for the stores' tests).
+    pub(crate) fn job(tenant: &str, created_at: i64) -> NewJob {
         NewJob {
             id: Uuid::new_v4(),
             tenant: tenant.to_string(),

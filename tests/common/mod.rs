@@ -329,3 +329,48 @@ pub fn big_sphere_off() -> String {
 
 /// A budget large enough that a job on [`big_sphere_off`] runs for a while.
 pub const LONG_BUDGET: usize = 40_000;
+
+/// POSTs a multipart form to `url`.
+pub async fn post_form(
+    client: &reqwest::Client,
+    url: String,
+    parts: &[(&str, Part)],
+) -> reqwest::Response {
+    let (content_type, body) = curl_form(parts);
+    client
+        .post(url)
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .expect("the server answers")
+}
+
+/// Submits a meshing job as a multipart form; asserts the 202 and returns its id.
+pub async fn submit_form(client: &reqwest::Client, base: &str, parts: &[(&str, Part)]) -> String {
+    let r = post_form(client, format!("{base}/v1/jobs"), parts).await;
+    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap_or_default());
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Polls a job until `done` says so of its JSON; panics after `within`.
+pub async fn wait_for(
+    client: &reqwest::Client,
+    base: &str,
+    id: &str,
+    within: Duration,
+    done: impl Fn(&Value) -> bool,
+) -> Value {
+    let start = Instant::now();
+    loop {
+        let job = get_job(client, base, id).await;
+        if done(&job) {
+            return job;
+        }
+        assert!(start.elapsed() < within, "job {id} on {base}: {job}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
