@@ -167,7 +167,7 @@ const DATABASE_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
 /// With a shared store, files in the data directory that other replicas may
 /// be writing (an upload being received, a job's inputs just before its row
 /// is committed) are left alone until they are this old.
-const SHARED_FILES_GRACE: std::time::Duration = std::time::Duration::from_secs(3600);
+pub const SHARED_FILES_GRACE: std::time::Duration = std::time::Duration::from_secs(3600);
 
 /// Opens the data directory and the job store (PostgreSQL with
 /// `--database-url`, else SQLite in the data directory), recovers the jobs
@@ -240,26 +240,43 @@ fn open_data_and_store(
             "recovered jobs interrupted by the last stop"
         );
     }
-    // Directories without a job row: inputs of a submission that never
-    // got its 202, or files of a deleted job whose removal was cut short.
-    let known: std::collections::HashSet<_> = store.all_ids()?.into_iter().collect();
-    for id in data
-        .job_ids_on_disk(grace)
-        .map_err(|source| ServiceError::DataDir {
-            path: data.jobs().display().to_string(),
-            source,
-        })?
-    {
-        if !known.contains(&id) {
-            let _ = data.remove_job(id);
-        }
-    }
+    remove_orphans(&data, store.as_ref(), grace).map_err(|source| ServiceError::DataDir {
+        path: data.jobs().display().to_string(),
+        source,
+    })?;
     let queued = store
         .counts()?
         .into_iter()
         .find(|(s, _)| *s == store::JobStatus::Queued)
         .map_or(0, |(_, n)| n as usize);
     Ok((data, store, queued))
+}
+
+/// Removes the job directories without a job row (inputs of a submission
+/// that never got its 202, files of a deleted job whose removal was cut
+/// short) not modified for `grace` (with a shared store: another replica
+/// may be about to commit the row); returns how many.
+pub fn remove_orphans(
+    data: &files::DataDir,
+    store: &dyn JobStore,
+    grace: Option<std::time::Duration>,
+) -> std::io::Result<usize> {
+    let candidates = data.job_ids_on_disk(grace)?;
+    if candidates.is_empty() {
+        return Ok(0);
+    }
+    let known: std::collections::HashSet<_> = store
+        .all_ids()
+        .map_err(std::io::Error::other)?
+        .into_iter()
+        .collect();
+    let mut removed = 0;
+    for id in candidates {
+        if !known.contains(&id) && data.remove_job(id).is_ok() {
+            removed += 1;
+        }
+    }
+    Ok(removed)
 }
 
 /// The router over the route table, with auth on `/v1`, limits, tracing,
@@ -444,5 +461,29 @@ pub fn healthcheck(addr: SocketAddr, timeout: std::time::Duration) -> Result<(),
         Ok(())
     } else {
         Err(format!("unhealthy: `{status_line}`"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn directories_without_a_job_are_removed_once_past_their_grace() {
+        let root = tempfile::tempdir().unwrap();
+        let data = files::DataDir::create(root.path()).unwrap();
+        let store = SqliteStore::open(&data.database(), 1).unwrap();
+        let kept = store::tests::job("t", 1);
+        store.insert(&kept).unwrap();
+        let orphan = uuid::Uuid::new_v4();
+        for id in [kept.id, orphan] {
+            std::fs::create_dir_all(data.input(id)).unwrap();
+        }
+        // Young: another replica may be about to commit its row.
+        let grace = Some(std::time::Duration::from_secs(3600));
+        assert_eq!(remove_orphans(&data, &store, grace).unwrap(), 0);
+        assert!(data.job(orphan).exists());
+        assert_eq!(remove_orphans(&data, &store, None).unwrap(), 1);
+        assert!(!data.job(orphan).exists() && data.job(kept.id).exists());
     }
 }

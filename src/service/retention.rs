@@ -17,7 +17,24 @@ pub fn sweep_interval(retention: Duration) -> Duration {
 
 /// Removes every finished job that ended more than `retention` ago, row
 /// first (so it is never served again), then its files. Returns how many.
+/// With a shared store also what replicas left behind meanwhile: uploads
+/// cut short and job directories without a row (an admission whose answer
+/// was lost keeps its inputs), once they are an hour old.
 pub fn sweep(shared: &Shared, retention: Duration) -> usize {
+    if shared.store.is_shared() {
+        let grace = Some(super::SHARED_FILES_GRACE);
+        if let Err(e) = shared.data.clear_incoming(grace) {
+            tracing::warn!("retention: cannot clear the uploads cut short: {e}");
+        }
+        match super::remove_orphans(&shared.data, shared.store.as_ref(), grace) {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(
+                removed = n,
+                "retention: job directories without a job removed"
+            ),
+            Err(e) => tracing::warn!("retention: cannot remove job directories without a job: {e}"),
+        }
+    }
     let now = super::jobs::now_ms();
     let cutoff = now - retention.as_millis().min(i64::MAX as u128) as i64;
     if let Err(e) = shared
