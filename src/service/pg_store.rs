@@ -1132,6 +1132,30 @@ mod tests {
     }
 
     #[test]
+    fn tenants_take_turns_whichever_replica_claims() {
+        let Some(db) = ScratchDatabase::for_test("tenants_take_turns") else {
+            return;
+        };
+        let a = PgStore::open(&options(&db.url, "a", 30_000), Duration::ZERO).unwrap();
+        let b = PgStore::open(&options(&db.url, "b", 30_000), Duration::ZERO).unwrap();
+        // One tenant fills the queue first; another's job comes last.
+        let busy: Vec<NewJob> = (0..5).map(|i| job("busy", i)).collect();
+        for j in &busy {
+            a.insert(j).unwrap();
+        }
+        let late = job("late", 10);
+        b.insert(&late).unwrap();
+        let first = a.claim_next(11).unwrap().unwrap();
+        assert_eq!(first.id, busy[0].id);
+        // The other replica's next claim goes to the tenant with nothing
+        // running, not to the busy tenant's next job.
+        let second = b.claim_next(12).unwrap().unwrap();
+        assert_eq!(second.id, late.id);
+        let third = a.claim_next(13).unwrap().unwrap();
+        assert_eq!(third.id, busy[1].id);
+    }
+
+    #[test]
     fn an_unreachable_database_is_reported_as_unavailable() {
         // Nothing listens on port 1: no server is needed for this one.
         let url = "postgres://postgres@127.0.0.1:1/none";
