@@ -164,8 +164,11 @@ impl PgStore {
             .keepalives_interval(Duration::from_secs(1))
             .keepalives_retries(3)
             .tcp_user_timeout(options.connect_timeout.max(Duration::from_secs(1)))
+            // The server's side of each session gives up on a dead client
+            // as fast (else a crashed replica's name lock lingers for the
+            // system's two-hour keepalive default).
             .options(&format!(
-                "-c statement_timeout={}",
+                "-c statement_timeout={} -c tcp_keepalives_idle=5 -c tcp_keepalives_interval=1 -c tcp_keepalives_count=3",
                 STATEMENT_TIMEOUT.as_millis()
             ))
             .application_name(&format!("roimesh {}", options.replica));
@@ -192,20 +195,21 @@ impl PgStore {
         // Unchecked: connections are made as statements need them, so a
         // database that goes away later makes calls fail (and recover), not
         // the pool.
-        // No test query at each checkout (a round trip per status poll):
-        // `conn` skips connections the client already knows are closed, and
-        // r2d2 drops those that broke in use.
-        let pool = |size: u32| {
+        // The main pool skips r2d2's test query at each checkout (a round
+        // trip per status poll): reads are tried again on another connection
+        // when theirs turns out closed (`read`), and writes check theirs
+        // first (`conn`). The lease pool keeps the test.
+        let pool = |size: u32, test: bool| {
             r2d2::Pool::builder()
                 .max_size(size)
                 .min_idle(Some(1))
-                .test_on_check_out(false)
+                .test_on_check_out(test)
                 .connection_timeout(options.connect_timeout)
                 .build_unchecked(PostgresConnectionManager::new(config.clone(), NoTls))
         };
         Ok(PgStore {
-            pool: Some(pool(options.connections.max(1))),
-            lease_pool: Some(pool(2)),
+            pool: Some(pool(options.connections.max(1), false)),
+            lease_pool: Some(pool(2, true)),
             name_lock: Some(std::sync::Mutex::new(name_lock)),
             replica: options.replica.clone(),
             lease_ms: i64::try_from(options.lease.as_millis()).unwrap_or(i64::MAX / 4),
@@ -217,29 +221,48 @@ impl PgStore {
         &self.replica
     }
 
+    /// A connection for a write: checked with an empty query first, since
+    /// a write is not tried again (it might have been applied). An idle
+    /// pooled connection does not learn by itself that the server went
+    /// away; a failed check marks it closed and r2d2 drops it.
     fn conn(&self) -> Result<Connection, StoreError> {
-        open_connection(self.pool.as_ref())
+        let pool = self.pool.as_ref().expect("pool until dropped");
+        for _ in 0..=pool.max_size() {
+            let mut conn = pool.get().map_err(unavailable)?;
+            if conn.simple_query("").is_ok() {
+                return Ok(conn);
+            }
+        }
+        Err(StoreError::Unavailable(
+            "no connection to the job database answers".into(),
+        ))
+    }
+
+    /// Runs a read, again on another connection while the one it had turns
+    /// out closed (after a server restart every pooled connection is).
+    fn read<T>(
+        &self,
+        f: impl Fn(&mut Connection) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        let pool = self.pool.as_ref().expect("pool until dropped");
+        for _ in 0..pool.max_size() {
+            let mut conn = pool.get().map_err(unavailable)?;
+            match f(&mut conn) {
+                Err(e) if e.is_unavailable() && conn.is_closed() => continue,
+                other => return other,
+            }
+        }
+        let mut conn = pool.get().map_err(unavailable)?;
+        f(&mut conn)
     }
 
     fn lease_conn(&self) -> Result<Connection, StoreError> {
-        open_connection(self.lease_pool.as_ref())
+        self.lease_pool
+            .as_ref()
+            .expect("pool until dropped")
+            .get()
+            .map_err(unavailable)
     }
-}
-
-/// A pooled connection not known to be closed (after a server restart the
-/// pool holds only closed ones: each is returned, dropped as broken, and a
-/// new one made).
-fn open_connection(pool: Option<&Pool>) -> Result<Connection, StoreError> {
-    let pool = pool.expect("pool until dropped");
-    for _ in 0..=pool.max_size() {
-        let conn = pool.get().map_err(unavailable)?;
-        if !conn.is_closed() {
-            return Ok(conn);
-        }
-    }
-    Err(StoreError::Unavailable(
-        "every connection to the job database was closed".into(),
-    ))
 }
 
 /// No statement may run longer (the longest, a claim over a long queue,
@@ -466,14 +489,16 @@ impl JobStore for PgStore {
         key: &str,
         since: i64,
     ) -> Result<Option<(Uuid, String)>, StoreError> {
-        keyed_job(&mut *self.conn()?, tenant, key, since)
+        self.read(|conn| keyed_job(&mut **conn, tenant, key, since))
     }
 
     fn queued_count(&self, tenant: &str) -> Result<usize, StoreError> {
-        let row = self.conn()?.query_one(
-            "SELECT COUNT(*) FROM roimesh_jobs WHERE tenant = $1 AND status = 'queued'",
-            &[&tenant],
-        )?;
+        let row = self.read(|conn| {
+            Ok(conn.query_typed_one(
+                "SELECT COUNT(*) FROM roimesh_jobs WHERE tenant = $1 AND status = 'queued'",
+                &[(&tenant, Type::TEXT)],
+            )?)
+        })?;
         Ok(count(&row, 0))
     }
 
@@ -488,17 +513,17 @@ impl JobStore for PgStore {
     fn get(&self, id: Uuid) -> Result<Option<JobRecord>, StoreError> {
         // Typed: one round trip, no prepared statement (the status poll).
         let sql = format!("SELECT {COLUMNS} FROM roimesh_jobs WHERE id = $1");
-        self.conn()?
-            .query_typed_opt(sql.as_str(), &[(&id, Type::UUID)])?
-            .map(|row| record(&row))
-            .transpose()
+        self.read(|conn| {
+            conn.query_typed_opt(sql.as_str(), &[(&id, Type::UUID)])?
+                .map(|row| record(&row))
+                .transpose()
+        })
     }
 
     fn list(&self, query: &ListQuery) -> Result<Vec<JobRecord>, StoreError> {
         let before = query.before_seq.unwrap_or(i64::MAX);
         let limit = i64::try_from(query.limit).unwrap_or(i64::MAX);
-        let mut conn = self.conn()?;
-        let rows = match query.status {
+        let rows = self.read(|conn| Ok(match query.status {
             Some(status) => conn.query_typed(
                 format!(
                     "SELECT {COLUMNS} FROM roimesh_jobs WHERE tenant = $1 AND status = $2 AND seq < $3 \
@@ -524,7 +549,7 @@ impl JobStore for PgStore {
                     (&limit, Type::INT8),
                 ],
             )?,
-        };
+        }))?;
         records(&rows)
     }
 
@@ -562,14 +587,17 @@ impl JobStore for PgStore {
     }
 
     fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError> {
-        let (status, code, message, summary) = finish.columns();
-        let changed = self.conn()?.execute(
-            "UPDATE roimesh_jobs SET status = $2, finished_at = $3, error_code = $4, error_message = $5, \
-             summary = $6, finished_by = lease_owner, lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $1 AND status = 'running' AND lease_owner = $7",
-            &[&id, &status, &now, &code, &message, &summary, &self.replica],
-        )?;
-        Ok(changed == 1)
+        self.finish_where(id, None, finish, now)
+    }
+
+    fn finish_run(
+        &self,
+        id: Uuid,
+        attempt: u32,
+        finish: &Finish,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        self.finish_where(id, Some(attempt), finish, now)
     }
 
     fn cancel_queued(&self, id: Uuid, now: i64) -> Result<bool, StoreError> {
@@ -637,10 +665,12 @@ impl JobStore for PgStore {
     }
 
     fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
-        let rows = self.conn()?.query_typed(
-            "SELECT status, COUNT(*) FROM roimesh_jobs GROUP BY status",
-            &[],
-        )?;
+        let rows = self.read(|conn| {
+            Ok(conn.query_typed(
+                "SELECT status, COUNT(*) FROM roimesh_jobs GROUP BY status",
+                &[],
+            )?)
+        })?;
         let mut counts: Vec<(JobStatus, u64)> = JobStatus::ALL.iter().map(|&s| (s, 0)).collect();
         for row in rows {
             let status: String = row.get(0);
@@ -655,13 +685,12 @@ impl JobStore for PgStore {
     }
 
     fn all_ids(&self) -> Result<Vec<Uuid>, StoreError> {
-        let rows = self.conn()?.query("SELECT id FROM roimesh_jobs", &[])?;
+        let rows = self.read(|conn| Ok(conn.query_typed("SELECT id FROM roimesh_jobs", &[])?))?;
         Ok(rows.iter().map(|row| row.get(0)).collect())
     }
 
     fn ping(&self) -> Result<(), StoreError> {
-        self.conn()?.simple_query("SELECT 1")?;
-        Ok(())
+        self.read(|conn| Ok(conn.simple_query("SELECT 1").map(drop)?))
     }
 
     fn is_shared(&self) -> bool {
@@ -730,6 +759,27 @@ impl JobStore for PgStore {
 }
 
 impl PgStore {
+    /// Ends a running job this replica holds (with `attempt`, only if it is
+    /// still that start's run); records which replica's run it was.
+    fn finish_where(
+        &self,
+        id: Uuid,
+        attempt: Option<u32>,
+        finish: &Finish,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        let (status, code, message, summary) = finish.columns();
+        let attempt = attempt.map(|a| i32::try_from(a).unwrap_or(i32::MAX));
+        let changed = self.conn()?.execute(
+            "UPDATE roimesh_jobs SET status = $2, finished_at = $3, error_code = $4, error_message = $5, \
+             summary = $6, finished_by = lease_owner, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $1 AND status = 'running' AND lease_owner = $7 \
+               AND ($8::INTEGER IS NULL OR attempts = $8)",
+            &[&id, &status, &now, &code, &message, &summary, &self.replica, &attempt],
+        )?;
+        Ok(changed == 1)
+    }
+
     /// Recovers, in one transaction and as SQLite's start-up recovery does,
     /// the running jobs that `owner` held, and with `expired` those whose
     /// lease expired: cancelled if a cancel was asked, failed after

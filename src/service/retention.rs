@@ -15,26 +15,30 @@ pub fn sweep_interval(retention: Duration) -> Duration {
     (retention / 10).clamp(Duration::from_secs(1), Duration::from_secs(60))
 }
 
+/// With a shared store, what replicas leave behind while they run: uploads
+/// cut short and job directories without a row (an admission whose answer
+/// was lost keeps its inputs), removed once an hour old.
+pub fn sweep_leftovers(shared: &Shared) {
+    let grace = Some(super::SHARED_FILES_GRACE);
+    if let Err(e) = shared.data.clear_incoming(grace) {
+        tracing::warn!("retention: cannot clear the uploads cut short: {e}");
+    }
+    match super::remove_orphans(&shared.data, shared.store.as_ref(), grace) {
+        Ok(0) => {}
+        Ok(n) => tracing::info!(
+            removed = n,
+            "retention: job directories without a job removed"
+        ),
+        Err(e) => tracing::warn!("retention: cannot remove job directories without a job: {e}"),
+    }
+}
+
+/// How often [`sweep_leftovers`] runs (it lists every job directory).
+const LEFTOVERS_INTERVAL: Duration = Duration::from_secs(600);
+
 /// Removes every finished job that ended more than `retention` ago, row
 /// first (so it is never served again), then its files. Returns how many.
-/// With a shared store also what replicas left behind meanwhile: uploads
-/// cut short and job directories without a row (an admission whose answer
-/// was lost keeps its inputs), once they are an hour old.
 pub fn sweep(shared: &Shared, retention: Duration) -> usize {
-    if shared.store.is_shared() {
-        let grace = Some(super::SHARED_FILES_GRACE);
-        if let Err(e) = shared.data.clear_incoming(grace) {
-            tracing::warn!("retention: cannot clear the uploads cut short: {e}");
-        }
-        match super::remove_orphans(&shared.data, shared.store.as_ref(), grace) {
-            Ok(0) => {}
-            Ok(n) => tracing::info!(
-                removed = n,
-                "retention: job directories without a job removed"
-            ),
-            Err(e) => tracing::warn!("retention: cannot remove job directories without a job: {e}"),
-        }
-    }
     let now = super::jobs::now_ms();
     let cutoff = now - retention.as_millis().min(i64::MAX as u128) as i64;
     if let Err(e) = shared
@@ -80,6 +84,7 @@ pub async fn retention_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>
     let retention = shared.config.retention;
     let mut ticks = tokio::time::interval(sweep_interval(retention));
     ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut leftovers_swept = std::time::Instant::now();
     loop {
         tokio::select! {
             _ = ticks.tick() => {}
@@ -88,8 +93,19 @@ pub async fn retention_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>
         if *stop.borrow() {
             return;
         }
+        let leftovers = shared.store.is_shared() && leftovers_swept.elapsed() >= LEFTOVERS_INTERVAL;
+        if leftovers {
+            leftovers_swept = std::time::Instant::now();
+        }
         let task = shared.clone();
-        match blocking(move || sweep(&task, retention)).await {
+        match blocking(move || {
+            if leftovers {
+                sweep_leftovers(&task);
+            }
+            sweep(&task, retention)
+        })
+        .await
+        {
             Ok(0) => {}
             Ok(n) => tracing::info!(removed = n, "retention: expired jobs removed"),
             Err(e) => tracing::error!("retention sweep panicked: {e}"),

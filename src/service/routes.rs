@@ -433,8 +433,8 @@ async fn accept_shared(
         }
         Err(e) if e.code == "store_unavailable" => {
             // The connection may have failed after the commit: the job may
-            // exist, so its inputs stay (the retention pass removes those of
-            // jobs that do not, after an hour).
+            // exist, so its inputs stay (a sweep every ten minutes removes
+            // those of jobs that do not, after an hour).
             return Err(ApiError::new(
                 StatusCode::SERVICE_UNAVAILABLE,
                 "store_unavailable",

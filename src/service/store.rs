@@ -321,6 +321,18 @@ pub trait JobStore: Send + Sync + 'static {
     fn claim_next(&self, now: i64) -> Result<Option<JobRecord>, StoreError>;
     /// Ends a running job; false when it was no longer running.
     fn finish(&self, id: Uuid, finish: &Finish, now: i64) -> Result<bool, StoreError>;
+    /// [`JobStore::finish`] by the run that was the job's `attempt`-th
+    /// start: a shared store refuses it when another run holds the job now
+    /// (even one on the same replica); a store one process owns needs no more.
+    fn finish_run(
+        &self,
+        id: Uuid,
+        _attempt: u32,
+        finish: &Finish,
+        now: i64,
+    ) -> Result<bool, StoreError> {
+        self.finish(id, finish, now)
+    }
     /// Cancels a queued job; false when it was no longer queued.
     fn cancel_queued(&self, id: Uuid, now: i64) -> Result<bool, StoreError>;
     /// Records that a client asked to cancel a running job; false when it was not running.

@@ -405,7 +405,11 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
             _ = ticks.tick() => {}
             // On a stop the leases are kept until every worker has let go
             // of its job (returned it to the queue or recorded its end).
-            _ = stop.changed(), if !*stop.borrow() => {}
+            changed = stop.changed(), if !*stop.borrow() => {
+                if changed.is_err() {
+                    return;
+                }
+            }
         }
         if *stop.borrow() && shared.workers_alive() == 0 {
             return;
@@ -421,15 +425,29 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
         let store = shared.store.clone();
         let may_reap = answering_since.is_some_and(|since| since.elapsed() >= lease);
         let sent = Instant::now();
-        let renewed = blocking(move || {
-            let leases = store.renew(&running)?;
-            let reaped = match may_reap {
-                true => store.reap_expired(MAX_ATTEMPTS, now_ms())?,
-                false => Default::default(),
+        // A renewal that hangs must not outlast the leases it renews: past
+        // what is left of them it counts as failed (and the runs stop).
+        let left = lease.saturating_sub(renewed_at.elapsed() + tick);
+        let renewal = blocking(move || {
+            let leases = store.renew(&running);
+            let reaped = match (may_reap, &leases) {
+                (true, Ok(_)) => store.reap_expired(MAX_ATTEMPTS, now_ms()),
+                _ => Ok(Default::default()),
             };
-            Ok::<_, super::store::StoreError>((leases, reaped))
-        })
-        .await;
+            (leases, reaped)
+        });
+        let renewed = match tokio::time::timeout(left.max(tick), renewal).await {
+            Ok(Ok((leases, reaped))) => {
+                if let Err(e) = &reaped {
+                    tracing::warn!("cannot recover the jobs of expired leases: {e}");
+                }
+                Ok(leases.map(|leases| (leases, reaped.unwrap_or_default())))
+            }
+            Ok(Err(panic)) => Err(panic),
+            Err(_) => Ok(Err(super::store::StoreError::Unavailable(
+                "the lease renewal did not answer in time".into(),
+            ))),
+        };
         match renewed {
             Ok(Ok((leases, reaped))) => {
                 renewed_at = sent;
@@ -491,6 +509,15 @@ pub async fn lease_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
 /// One worker: claim, run, repeat, until shutdown.
 pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     shared.workers_alive.fetch_add(1, Ordering::SeqCst);
+    // Counted down however the task ends (a panic too), so that a stop
+    // waiting for the workers to let go is not kept waiting.
+    struct Alive<'a>(&'a AtomicUsize);
+    impl Drop for Alive<'_> {
+        fn drop(&mut self) {
+            self.0.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+    let _alive = Alive(&shared.workers_alive);
     loop {
         if shared.stopping() || *stop.borrow() {
             break;
@@ -508,6 +535,15 @@ pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
         }
         let store = shared.store.clone();
         match blocking(move || store.claim_next(now_ms())).await {
+            Ok(Ok(Some(job))) if shared.store.is_shared() && shared.is_live(job.id) => {
+                // An earlier run of this job is still here, past its lease
+                // (a replica took the job over and it came back): two runs
+                // must not share one entry. Back to the queue for another.
+                tracing::warn!(job = %job.id, "claimed a job whose earlier run is still stopping here; returned to the queue");
+                let (store, id) = (shared.store.clone(), job.id);
+                let _ = blocking(move || store.requeue(id)).await;
+                tokio::time::sleep(SHARED_IDLE_POLL).await;
+            }
             Ok(Ok(Some(job))) => {
                 shared.release_slot();
                 run_job(&shared, job).await;
@@ -537,7 +573,6 @@ pub async fn worker_loop(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
             }
         }
     }
-    shared.workers_alive.fetch_sub(1, Ordering::SeqCst);
 }
 
 /// Why a run did not succeed.
@@ -606,8 +641,9 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     // A shared store's run that ends unrecorded (its lease lost) leaves no
     // files behind; the replica that took the job over writes its own.
     let run_results = result_dir(shared, &job);
-    let discard = |recorded: bool| {
-        if !recorded && shared.store.is_shared() {
+    let attempt = job.attempts;
+    let discard = |recorded: Recorded| {
+        if recorded == Recorded::No && shared.store.is_shared() {
             let _ = std::fs::remove_dir_all(&run_results);
         }
     };
@@ -642,7 +678,7 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
     let finish = match joined {
         Some(_) if lock(&live).reason == Some(CancelReason::LeaseLost) => {
             tracing::warn!(job = %id, "the run ended after its lease was lost; its outcome is discarded");
-            discard(false);
+            discard(Recorded::No);
             shared.forget_live(id);
             return;
         }
@@ -661,8 +697,15 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                     // A client's cancel or a shutdown, asked meanwhile, wins over a retry.
                     if reason == Some(CancelReason::Client) {
                         discard(
-                            record_finish(shared, id, kind, &Finish::Cancelled, started, &live)
-                                .await,
+                            record_finish(
+                                shared,
+                                (id, attempt),
+                                kind,
+                                &Finish::Cancelled,
+                                started,
+                                &live,
+                            )
+                            .await,
                         );
                         shared.forget_live(id);
                         return;
@@ -696,14 +739,15 @@ async fn run_job(shared: &Arc<Shared>, job: JobRecord) {
                     limit.as_secs_f64()
                 ),
             };
-            let recorded = record_finish(shared, id, kind, &finish, started, &live).await;
+            let recorded =
+                record_finish(shared, (id, attempt), kind, &finish, started, &live).await;
             let _ = handle.await;
             discard(recorded);
             shared.forget_live(id);
             return;
         }
     };
-    discard(record_finish(shared, id, kind, &finish, started, &live).await);
+    discard(record_finish(shared, (id, attempt), kind, &finish, started, &live).await);
     shared.forget_live(id);
 }
 
@@ -770,14 +814,25 @@ async fn retry_when_there_is_room(shared: &Arc<Shared>, id: Uuid, attempts: u32,
     shared.forget_live(id);
 }
 
+/// Whether a run's end is in the store.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Recorded {
+    Yes,
+    /// No: another run holds the job (shared store); this run's files go.
+    No,
+    /// A call may have committed without its answer arriving: the files
+    /// stay (the row may name them), nothing is announced.
+    Unknown,
+}
+
 async fn record_finish(
     shared: &Arc<Shared>,
-    id: Uuid,
+    (id, attempt): (Uuid, u32),
     kind: JobKind,
     finish: &Finish,
     started: Instant,
     live: &Arc<Mutex<LiveJob>>,
-) -> bool {
+) -> Recorded {
     let status = match finish {
         Finish::Succeeded { .. } => JobStatus::Succeeded,
         Finish::Failed { .. } => JobStatus::Failed,
@@ -805,11 +860,33 @@ async fn record_finish(
         false => shared.config.lease,
     };
     let mut recorded = false;
+    // An earlier call failed in a way that may have come after its commit.
+    let mut uncertain = false;
     loop {
         let store = shared.store.clone();
         let stored = finish.clone();
-        match blocking(move || store.finish(id, &stored, now_ms())).await {
+        match blocking(move || store.finish_run(id, attempt, &stored, now_ms())).await {
             Ok(Ok(true)) => {
+                recorded = true;
+                lock(live).recorded = true;
+                break;
+            }
+            Ok(Ok(false)) if shared.store.is_shared() && uncertain => {
+                // Refused now: either the earlier call committed, or the job
+                // was taken over. The row says which.
+                let store = shared.store.clone();
+                let row = blocking(move || store.get(id)).await;
+                let mine = matches!(&row, Ok(Ok(Some(r))) if r.attempts == attempt
+                    && r.finished_by.as_deref() == shared.store.replica()
+                    && r.status.is_terminal());
+                if !mine {
+                    tracing::warn!(job = %id, "the job's lease was taken over before it finished here; this outcome is discarded");
+                    return if matches!(row, Ok(Ok(_))) {
+                        Recorded::No
+                    } else {
+                        Recorded::Unknown
+                    };
+                }
                 recorded = true;
                 lock(live).recorded = true;
                 break;
@@ -818,7 +895,7 @@ async fn record_finish(
                 // Not ours any more: the replica that took the job over
                 // records its own outcome, and tells its own streams.
                 tracing::warn!(job = %id, "the job's lease was taken over before it finished here; this outcome is discarded");
-                return false;
+                return Recorded::No;
             }
             Ok(Ok(false)) => {
                 tracing::warn!(job = %id, "the job was no longer running when it finished");
@@ -826,18 +903,25 @@ async fn record_finish(
             }
             Ok(Err(e)) if e.is_unavailable() && asked.elapsed() < patience(shared) => {
                 tracing::warn!(job = %id, "cannot record the end of the job yet: {e}");
+                uncertain = true;
                 tokio::time::sleep(Duration::from_millis(500)).await;
             }
             other => {
                 tracing::error!(job = %id, "cannot record the end of the job: {other:?}");
+                uncertain |= matches!(&other, Ok(Err(e)) if e.is_unavailable());
                 break;
             }
         }
     }
     if !recorded && shared.store.is_shared() {
-        // Still running in the store: its lease expires and a replica runs
-        // it again; nothing is announced that the store does not hold.
-        return false;
+        // Still running in the store (or ended by a call whose answer was
+        // lost): nothing is announced that the store may not hold; a run
+        // that may be recorded keeps its files.
+        return if uncertain {
+            Recorded::Unknown
+        } else {
+            Recorded::No
+        };
     }
     let error = match finish {
         Finish::Failed { code, message } => Some((code.clone(), message.clone())),
@@ -846,7 +930,7 @@ async fn record_finish(
     };
     tracing::info!(job = %id, status = status.as_str(), seconds = started.elapsed().as_secs_f64(), "job ended");
     shared.emit(id, EventKind::Status { status, error });
-    true
+    Recorded::Yes
 }
 
 /// The progress sink of one run: live state, stage timings, throttled events.
