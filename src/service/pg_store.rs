@@ -671,17 +671,7 @@ impl JobStore for PgStore {
                 &[],
             )?)
         })?;
-        let mut counts: Vec<(JobStatus, u64)> = JobStatus::ALL.iter().map(|&s| (s, 0)).collect();
-        for row in rows {
-            let status: String = row.get(0);
-            let n: i64 = row.get(1);
-            let status = JobStatus::parse(&status)
-                .ok_or_else(|| StoreError::Corrupt(format!("job status `{status}`")))?;
-            if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == status) {
-                slot.1 = u64::try_from(n).unwrap_or(0);
-            }
-        }
-        Ok(counts)
+        super::store::status_counts(rows.iter().map(|row| (row.get(0), row.get(1))))
     }
 
     fn all_ids(&self) -> Result<Vec<Uuid>, StoreError> {

@@ -291,6 +291,22 @@ pub enum Admitted {
     },
 }
 
+/// Every status with its count, from `(status, count)` rows (statuses
+/// without a row count 0).
+pub fn status_counts(
+    rows: impl IntoIterator<Item = (String, i64)>,
+) -> Result<Vec<(JobStatus, u64)>, StoreError> {
+    let mut counts: Vec<(JobStatus, u64)> = JobStatus::ALL.iter().map(|&s| (s, 0)).collect();
+    for (status, n) in rows {
+        let status = JobStatus::parse(&status)
+            .ok_or_else(|| StoreError::Corrupt(format!("job status `{status}`")))?;
+        if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == status) {
+            slot.1 = u64::try_from(n).unwrap_or(0);
+        }
+    }
+    Ok(counts)
+}
+
 /// Job metadata storage. Implementations must make each method atomic.
 pub trait JobStore: Send + Sync + 'static {
     fn insert(&self, job: &NewJob) -> Result<(), StoreError>;
@@ -859,17 +875,7 @@ impl JobStore for SqliteStore {
             let rows = stmt.query_map([], |row| {
                 Ok((row.get::<_, String>(0)?, row.get::<_, i64>(1)?))
             })?;
-            let mut counts: Vec<(JobStatus, u64)> =
-                JobStatus::ALL.iter().map(|&s| (s, 0)).collect();
-            for row in rows {
-                let (status, n) = row?;
-                let status = JobStatus::parse(&status)
-                    .ok_or_else(|| StoreError::Corrupt(format!("job status `{status}`")))?;
-                if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == status) {
-                    slot.1 = u64::try_from(n).unwrap_or(0);
-                }
-            }
-            Ok(counts)
+            status_counts(rows.collect::<Result<Vec<_>, _>>()?)
         })
     }
 
