@@ -411,9 +411,14 @@ async fn accept_shared(
     };
     let store = state.store.clone();
     let since = now_ms() - IDEMPOTENCY_WINDOW_MS;
-    let admitted = run_blocking(move || store.admit(&new, idempotency.as_ref(), since, &limits))
-        .await
-        .and_then(|r| r.map_err(ApiError::from_store));
+    let admitted =
+        match run_blocking(move || store.admit(&new, idempotency.as_ref(), since, &limits)).await {
+            Ok(admitted) => admitted,
+            Err(panicked) => {
+                discard_inputs(state, id).await;
+                return Err(panicked);
+            }
+        };
     match admitted {
         Ok(Admitted::Inserted(Inserted::New)) => {}
         Ok(Admitted::Inserted(Inserted::Existing {
@@ -431,7 +436,7 @@ async fn accept_shared(
             discard_inputs(state, id).await;
             return Err(tenant_queue_full(queued));
         }
-        Err(e) if e.code == "store_unavailable" => {
+        Err(e) if e.is_unavailable() => {
             // The connection may have failed after the commit: the job may
             // exist, so its inputs stay (a sweep every ten minutes removes
             // those of jobs that do not, after an hour).
@@ -444,7 +449,7 @@ async fn accept_shared(
         }
         Err(e) => {
             discard_inputs(state, id).await;
-            return Err(e);
+            return Err(ApiError::from_store(e));
         }
     }
     state.wake_worker();
