@@ -277,25 +277,29 @@ fn a_folded_sphere_is_fitted() {
     );
 }
 
-// Measured (20k nodes): Hausdorff 1.22%, volume −6.7%: the tube (radius
-// 0.15 around a 1.0 ring) is three to four cells across outside the RoI and
-// its cross-section there is a polygon of few sides. Valid and good cells;
-// the volume bound is what it is today (issue 15 asks for 3%).
+// Measured (20k nodes): Hausdorff 0.86%, volume −2.4%, RoI share 0.61. The
+// tube (radius 0.15 around a 1.0 ring) is three to four cells across at the
+// thin-part stage's leaves, which layer into cross-sections of eight
+// boundary nodes (6.9% short, Hausdorff 1.22%); the volume shortfall's
+// refinement halves the leaves along most of it.
 #[test]
-fn a_thin_torus_is_fitted_with_valid_cells() {
+fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
     let req = request(
         shapes::torus(1.0, 0.15, 96, 24),
         ball([1.0, 0.0, 0.0], 0.3),
         20_000,
     );
-    fitted(
+    let (r, _) = fitted(
         "torus",
         &req,
         Bounds {
-            hausdorff: 0.02,
-            volume: 0.1,
+            hausdorff: 0.01,
+            volume: 0.03,
         },
     );
+    // The refinement for the volume leaves the RoI most of the nodes (the
+    // peer C++ implementation: 0.40 at 16k nodes, 0.79 at 62k).
+    assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
 }
 
 #[test]

@@ -314,38 +314,173 @@ pub fn missed_vertices(
     mesh: &VolumeMesh,
     surface: &crate::surface::TriangleSurface,
 ) -> Vec<(Point, f64)> {
-    let boundary = super::report::boundary_surface(mesh);
-    if boundary.triangles.is_empty() {
+    let Some(boundary) = BoundaryEdges::of(mesh) else {
         return Vec::new();
-    }
-    let mut edge = vec![(0.0f64, 0u32); mesh.points.len()];
-    for t in &boundary.triangles {
-        for k in 0..3 {
-            let (a, b) = (t[k] as usize, t[(k + 1) % 3] as usize);
-            let l = (mesh.points[a] - mesh.points[b]).norm();
-            edge[a].0 += l;
-            edge[a].1 += 1;
-            edge[b].0 += l;
-            edge[b].1 += 1;
-        }
-    }
-    let index = crate::surface::bvh::Bvh::build(&boundary);
+    };
     let step = surface.vertices.len().div_ceil(MISS_SAMPLES).max(1);
     surface
         .vertices
         .par_iter()
         .step_by(step)
         .filter_map(|p| {
-            let (_, t, d) = index.closest_point(p)?;
-            let local = boundary.triangles[t as usize]
-                .iter()
-                .map(|&n| {
-                    let (sum, count) = edge[n as usize];
-                    sum / f64::from(count.max(1))
-                })
-                .fold(0.0, f64::max);
+            let (_, t, d) = boundary.index.closest_point(p)?;
+            let local = boundary.local_edge(t);
             (d > MISS_FACTOR * local).then_some((*p, 0.5 * local))
         })
+        .collect()
+}
+
+/// A layered mesh's boundary as triangles, with its spatial index and each
+/// node's mean boundary edge length.
+struct BoundaryEdges {
+    surface: crate::surface::TriangleSurface,
+    index: crate::surface::bvh::Bvh,
+    mean_edge: Vec<f64>,
+}
+
+impl BoundaryEdges {
+    /// `None` when the mesh has no boundary.
+    fn of(mesh: &VolumeMesh) -> Option<BoundaryEdges> {
+        let surface = super::report::boundary_surface(mesh);
+        if surface.triangles.is_empty() {
+            return None;
+        }
+        let mut edge = vec![(0.0f64, 0u32); mesh.points.len()];
+        for t in &surface.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k] as usize, t[(k + 1) % 3] as usize);
+                let l = (mesh.points[a] - mesh.points[b]).norm();
+                edge[a].0 += l;
+                edge[a].1 += 1;
+                edge[b].0 += l;
+                edge[b].1 += 1;
+            }
+        }
+        let mean_edge = edge
+            .into_iter()
+            .map(|(sum, count)| sum / f64::from(count.max(1)))
+            .collect();
+        let index = crate::surface::bvh::Bvh::build(&surface);
+        Some(BoundaryEdges {
+            surface,
+            index,
+            mean_edge,
+        })
+    }
+
+    /// The longest mean edge length among the nodes of boundary triangle `t`.
+    fn local_edge(&self, t: u32) -> f64 {
+        self.surface.triangles[t as usize]
+            .iter()
+            .map(|&n| self.mean_edge[n as usize])
+            .fold(0.0, f64::max)
+    }
+}
+
+/// A layered mesh enclosing less of Ω than this share of its volume gets
+/// finer leaves where it falls short (see [`volume_shortfall`]) ...
+pub const SHORTFALL_TRIGGER: f64 = 0.03;
+/// ... enough of them to bring the shortfall down to about this share.
+pub const SHORTFALL_AIM: f64 = 0.01;
+
+/// Where a layered mesh encloses too little of Ω, the points of Ω_s to
+/// resolve with half the local boundary edge, as [`missed_vertices`] gives
+/// them; empty when the mesh's volume is within [`SHORTFALL_TRIGGER`] of
+/// the volume inside Ω_s.
+///
+/// Why: every boundary node of a layered mesh is on Ω_s, so its boundary
+/// is a set of chords, inside a convex stretch of Ω_s by the chords'
+/// sagitta. Where Ω is a tube a few cells thick the core around its axis is
+/// one or two cells wide and the chords few: a cross-section with eight
+/// boundary nodes is an octagon, 10% short of the disc, whatever tolerance
+/// the surface stage met (its error is the sagitta, a few percent of the
+/// tube's radius). Half the leaf size there gives a core of several cells
+/// and about twenty nodes around (1–2% short). The volume between Ω_s and
+/// the boundary where Ω_s lies outside it is ∫ gap dA over those parts of
+/// Ω_s; the vertices with the largest gaps are taken first until they hold
+/// the share of that volume the mesh is short by beyond
+/// [`SHORTFALL_AIM`]. Concave stretches (a sulcus the boundary bridges)
+/// add volume and are not counted: a mesh whose bridged folds make up for
+/// its chords is not short.
+pub fn volume_shortfall(
+    mesh: &VolumeMesh,
+    surface: &crate::surface::TriangleSurface,
+) -> Vec<(Point, f64)> {
+    let enclosed = super::report::enclosed_volume(surface);
+    let volume: f64 = mesh
+        .cells
+        .par_iter()
+        .map(|c| super::measure::cell_volume(c.kind, mesh.cell_points(c).points()))
+        .sum();
+    let shortfall = (enclosed - volume) / enclosed;
+    if !shortfall.is_finite() || shortfall <= SHORTFALL_TRIGGER {
+        return Vec::new();
+    }
+    let Some(boundary) = BoundaryEdges::of(mesh) else {
+        return Vec::new();
+    };
+    // A third of each incident triangle's area per vertex.
+    let mut area = vec![0.0f64; surface.vertices.len()];
+    for (t, tri) in surface.triangles.iter().enumerate() {
+        let [a, b, c] = surface.triangle(t);
+        let third = (b - a).cross(&(c - a)).norm() / 6.0;
+        for &v in tri {
+            area[v as usize] += third;
+        }
+    }
+    let step = surface.vertices.len().div_ceil(MISS_SAMPLES).max(1);
+    // (volume element, gap, point, needed leaf side) of the vertices
+    // outside the mesh.
+    let mut outside: Vec<(f64, f64, Point, f64)> = surface
+        .vertices
+        .par_iter()
+        .enumerate()
+        .step_by(step)
+        .filter_map(|(v, p)| {
+            let (q, t, gap) = boundary.index.closest_point(p)?;
+            let [a, b, c] = boundary.surface.triangle(t as usize);
+            let outward = (b - a).cross(&(c - a));
+            ((p - q).dot(&outward) > 0.0).then(|| {
+                (
+                    gap * area[v] * step as f64,
+                    gap,
+                    *p,
+                    0.5 * boundary.local_edge(t),
+                )
+            })
+        })
+        .collect();
+    let outside_volume: f64 = outside.iter().map(|o| o.0).sum();
+    if outside_volume <= 0.0 {
+        return Vec::new();
+    }
+    let wanted = outside_volume * ((shortfall - SHORTFALL_AIM) / shortfall).clamp(0.0, 1.0);
+    // Largest gaps first, and among them those on the coarsest leaves: a
+    // leaf split costs about the same whatever its size, so the volume won
+    // per node grows with it.
+    outside.sort_by(|x, y| (y.1 * y.3).total_cmp(&(x.1 * x.3)));
+    let mut taken = 0.0;
+    // One point per cube of half its leaf side is enough to have the leaves
+    // there split (the thin-part stage tests every point against every
+    // candidate leaf).
+    let mut seen = std::collections::HashSet::new();
+    outside
+        .into_iter()
+        .take_while(|o| {
+            let more = taken < wanted;
+            taken += o.0;
+            more
+        })
+        .filter(|(_, _, p, side)| {
+            let cube = 0.5 * side;
+            seen.insert((
+                side.to_bits(),
+                (p.x / cube).floor() as i64,
+                (p.y / cube).floor() as i64,
+                (p.z / cube).floor() as i64,
+            ))
+        })
+        .map(|(_, _, p, side)| (p, side))
         .collect()
 }
 

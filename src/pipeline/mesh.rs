@@ -518,24 +518,77 @@ fn octree_and_fit(
         return Ok((octree, None, 1));
     };
     let (octree, prepared, attempts) = if layered {
-        layer_budget(domain, surface, budget, background, plan, progress)?
+        layer_budget(
+            domain,
+            surface,
+            budget,
+            background,
+            plan.clone(),
+            None,
+            progress,
+        )?
     } else {
-        fit_budget(domain, budget, background, plan, progress)?
+        fit_budget(domain, budget, background, plan.clone(), progress)?
     };
     let Some((prepared, prepared_at)) = prepared else {
         return Ok((octree, None, attempts));
     };
-    let started = Instant::now() - prepared_at;
-    let fitted = crate::fit::fit_prepared(
-        prepared.with_node_limit(budget),
+    let fit = |prepared: crate::fit::Prepared, prepared_at, progress: &Progress| {
+        crate::fit::fit_prepared(
+            prepared.with_node_limit(budget),
+            surface,
+            domain.surface,
+            fit_options,
+            focus,
+            progress,
+            Instant::now() - prepared_at,
+        )
+    };
+    let fitted = fit(prepared, prepared_at, progress)?;
+    if !layered {
+        return Ok((octree, Some(fitted), attempts));
+    }
+    // A layered mesh short of Ω's volume (a tube a few cells thick: its
+    // cross-sections are polygons of few sides) is built again with finer
+    // leaves where its boundary falls inside Ω_s the most, if the budget
+    // allows, and kept if it is less short.
+    let short = crate::fit::layer::volume_shortfall(&fitted.0, surface);
+    if short.is_empty() {
+        return Ok((octree, Some(fitted), attempts));
+    }
+    let Some((resolved_plan, staged)) =
+        resolve_shortfall(domain, budget, background, &plan, &short, progress)?
+    else {
+        return Ok((octree, Some(fitted), attempts));
+    };
+    let quiet = progress.unreported();
+    let (again, prepared, more) = layer_budget(
+        domain,
         surface,
-        domain.surface,
-        fit_options,
-        focus,
-        progress,
-        started,
+        budget,
+        background,
+        resolved_plan,
+        Some(staged),
+        &quiet,
     )?;
-    Ok((octree, Some(fitted), attempts))
+    let Some((prepared, prepared_at)) = prepared else {
+        return Ok((octree, Some(fitted), attempts));
+    };
+    let refitted = fit(prepared, prepared_at, &quiet)?;
+    let (first, second) = (&fitted.1, &refitted.1);
+    tracing::debug!(
+        points = short.len(),
+        first = first.volume_error,
+        second = second.volume_error,
+        "fit: layered mesh short of the volume; built again finer there"
+    );
+    if second.volume_error.abs() < first.volume_error.abs()
+        && (second.targets_met || !first.targets_met)
+    {
+        Ok((again, Some(refitted), attempts + more))
+    } else {
+        Ok((octree, Some(fitted), attempts + more))
+    }
 }
 
 /// The bounding-box diagonal of the surface, the unit of relative tolerances.
@@ -562,6 +615,7 @@ fn layer_budget(
     budget: usize,
     background: Option<u8>,
     mut plan: RefinePlan,
+    staged: Option<crate::octree::refine::Staged>,
     progress: &Progress,
 ) -> Result<
     (
@@ -574,7 +628,10 @@ fn layer_budget(
     use crate::octree::refine::{refine_before_rois, refine_rois};
     // The stages before the RoIs are built once, their share taken of the
     // user's budget; only the RoI stage runs again at each octree budget.
-    let mut staged = refine_before_rois(domain, budget, background, &plan, &uses_centre, progress)?;
+    let mut staged = match staged {
+        Some(staged) => staged,
+        None => refine_before_rois(domain, budget, background, &plan, &uses_centre, progress)?,
+    };
     let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
     let mut octree_budget = budget;
     // Octree budgets known to give a layered mesh within / above the budget.
@@ -684,6 +741,76 @@ fn layer_budget(
         ))),
     }
 }
+
+/// The stages before the RoIs may take at most this share of the budget
+/// with a volume shortfall resolved (see [`resolve_shortfall`]): the rest
+/// is the RoI's.
+const SHORTFALL_MAX_SHARE: f64 = 0.7;
+
+/// The stages before the RoIs built again with the points of a layered
+/// mesh's volume shortfall resolved (`short`, largest gaps first), or with
+/// the first half of them when all of them would take more than
+/// [`SHORTFALL_MAX_SHARE`] of the budget; `None` when neither fits, and
+/// the mesh stays as it was.
+fn resolve_shortfall(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    plan: &RefinePlan,
+    short: &[(crate::mesh::Point, f64)],
+    progress: &Progress,
+) -> Result<Option<(RefinePlan, crate::octree::refine::Staged)>, PipelineError> {
+    let most = SHORTFALL_MAX_SHARE * budget as f64;
+    // Without the flatness stage, to see what a prefix of the points costs;
+    // the flatness stage then gets what is left of its share.
+    let thin_plan = |points: &[(crate::mesh::Point, f64)]| {
+        let mut p = plan.clone();
+        p.resolve = Some(std::sync::Arc::new(points.to_vec()));
+        p.share = 0.0;
+        p
+    };
+    let build = |plan: &RefinePlan| match crate::octree::refine::refine_before_rois(
+        domain,
+        budget,
+        background,
+        plan,
+        &uses_centre,
+        &progress.unreported(),
+    ) {
+        Ok(staged) => Ok(Some(staged)),
+        Err(PipelineError::BudgetTooSmall { .. }) => Ok(None),
+        Err(other) => Err(other),
+    };
+    // The longest prefix within `most`: all of them, else a bisection.
+    let (mut fits, mut too_many) = (0, short.len() + 1);
+    let mut best: Option<(RefinePlan, crate::octree::refine::Staged)> = None;
+    let mut take = short.len();
+    for _ in 0..SHORTFALL_TRIALS {
+        let candidate = thin_plan(&short[..take]);
+        match build(&candidate)? {
+            Some(staged) if staged.nodes() as f64 <= most => {
+                fits = take;
+                best = Some((candidate, staged));
+            }
+            _ => too_many = take,
+        }
+        take = (fits + too_many) / 2;
+        if take <= fits {
+            break;
+        }
+    }
+    let Some((mut resolved_plan, thin)) = best else {
+        return Ok(None);
+    };
+    resolved_plan.share = plan.share.min((most - thin.nodes() as f64) / budget as f64);
+    if resolved_plan.share <= 0.0 {
+        return Ok(Some((resolved_plan, thin)));
+    }
+    Ok(build(&resolved_plan)?.map(|staged| (resolved_plan, staged)))
+}
+
+/// Stage builds [`resolve_shortfall`] makes at most to find how many points fit.
+const SHORTFALL_TRIALS: usize = 4;
 
 /// The progress an attempt of a budget search hands its octree stages: they
 /// report once, the first time; a rebuild reports the search's own.
