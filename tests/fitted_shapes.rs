@@ -277,7 +277,7 @@ fn a_folded_sphere_is_fitted() {
     );
 }
 
-// Measured (20k nodes): Hausdorff 0.86%, volume −2.4%, RoI share 0.61. The
+// Measured (20k nodes): Hausdorff 0.91%, volume −2.3%, RoI share 0.59. The
 // tube (radius 0.15 around a 1.0 ring) is three to four cells across at the
 // thin-part stage's leaves, which layer into cross-sections of eight
 // boundary nodes (6.9% short, Hausdorff 1.22%); the volume shortfall's

@@ -561,8 +561,9 @@ fn octree_and_fit(
     else {
         return Ok((octree, Some(fitted), attempts));
     };
+    // The first mesh stands whatever befalls the second, but a cancel.
     let quiet = progress.unreported();
-    let (again, prepared, more) = layer_budget(
+    let second = layer_budget(
         domain,
         surface,
         budget,
@@ -570,11 +571,18 @@ fn octree_and_fit(
         resolved_plan,
         Some(staged),
         &quiet,
-    )?;
-    let Some((prepared, prepared_at)) = prepared else {
-        return Ok((octree, Some(fitted), attempts));
+    )
+    .and_then(|(again, prepared, more)| match prepared {
+        Some((prepared, prepared_at)) => {
+            fit(prepared, prepared_at, &quiet).map(|refitted| Some((again, refitted, more)))
+        }
+        None => Ok(None),
+    });
+    let (again, refitted, more) = match second {
+        Ok(Some(second)) => second,
+        Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
+        Ok(None) | Err(_) => return Ok((octree, Some(fitted), attempts)),
     };
-    let refitted = fit(prepared, prepared_at, &quiet)?;
     let (first, second) = (&fitted.1, &refitted.1);
     tracing::debug!(
         points = short.len(),
@@ -748,10 +756,10 @@ fn layer_budget(
 const SHORTFALL_MAX_SHARE: f64 = 0.7;
 
 /// The stages before the RoIs built again with the points of a layered
-/// mesh's volume shortfall resolved (`short`, largest gaps first), or with
-/// the first half of them when all of them would take more than
-/// [`SHORTFALL_MAX_SHARE`] of the budget; `None` when neither fits, and
-/// the mesh stays as it was.
+/// mesh's volume shortfall resolved (`short`, first things first): all of
+/// them, or the longest prefix a bisection finds that keeps those stages
+/// within [`SHORTFALL_MAX_SHARE`] of the budget; `None` when not even a
+/// few fit, and the mesh stays as it was.
 fn resolve_shortfall(
     domain: &Domain,
     budget: usize,
@@ -786,6 +794,9 @@ fn resolve_shortfall(
     let mut best: Option<(RefinePlan, crate::octree::refine::Staged)> = None;
     let mut take = short.len();
     for _ in 0..SHORTFALL_TRIALS {
+        if take == 0 {
+            break;
+        }
         let candidate = thin_plan(&short[..take]);
         match build(&candidate)? {
             Some(staged) if staged.nodes() as f64 <= most => {
