@@ -140,6 +140,8 @@ fn a_sphere_is_fitted_within_a_percent() {
     }
     // Most of the budget goes to the RoI, far more than its share of the volume (4%).
     assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
+    // Within the volume at the first build.
+    assert_eq!(r.fit.as_ref().unwrap().volume_rebuild, None);
 }
 
 // Measured (20k nodes): Hausdorff 0.26%, volume −0.99%, RoI share 0.76.
@@ -300,6 +302,13 @@ fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
     // The refinement for the volume leaves the RoI most of the nodes (the
     // peer C++ implementation: 0.40 at 16k nodes, 0.79 at 62k).
     assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
+    // Built twice: the first mesh was 6.9% short.
+    let rebuild = r.fit.as_ref().and_then(|f| f.volume_rebuild);
+    let rebuild = rebuild.expect("the torus is built again for its volume");
+    assert!(
+        rebuild.kept && rebuild.first_volume_error < -0.03 && rebuild.points > 0,
+        "{rebuild:?}"
+    );
 }
 
 #[test]

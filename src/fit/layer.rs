@@ -472,9 +472,11 @@ pub fn volume_shortfall(
             more
         })
         .filter(|(_, _, p, side)| {
-            let cube = 0.5 * side;
+            // Sides within a factor of two ask for the same leaf level.
+            let level = side.log2().floor();
+            let cube = 0.5 * level.exp2();
             seen.insert((
-                side.to_bits(),
+                level as i32,
                 (p.x / cube).floor() as i64,
                 (p.y / cube).floor() as i64,
                 (p.z / cube).floor() as i64,

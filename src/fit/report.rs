@@ -59,6 +59,22 @@ pub struct SurfaceDistance {
     pub mean_relative: f64,
 }
 
+/// A second build of a layered mesh short of Ω's volume.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VolumeRebuild {
+    /// The first mesh's volume error ((mesh − Ω) / Ω).
+    pub first_volume_error: f64,
+    /// The second mesh's; `None` when the budget left no room for the
+    /// finer leaves (or their build failed) and the first mesh stands.
+    pub second_volume_error: Option<f64>,
+    /// Points of Ω_s whose leaves were split for the second build (with
+    /// those of parts the first build missed).
+    pub points: usize,
+    /// Whether the second mesh is the one returned (less short, and
+    /// meeting the quality targets if the first did).
+    pub kept: bool,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FitReport {
     pub strategy: FitStrategy,
@@ -69,6 +85,10 @@ pub struct FitReport {
     /// Boundary nodes put on the input's vertices (strategy `layer`).
     #[serde(default)]
     pub captured: Option<super::capture::CaptureCounts>,
+    /// The mesh was built a second time for being short of Ω's volume
+    /// (strategy `layer`, see [`super::layer::volume_shortfall`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub volume_rebuild: Option<VolumeRebuild>,
     /// The quality stage's schedule, step by step ([`super::schedule`]).
     #[serde(default)]
     pub schedule: Vec<super::schedule::StepRecord>,
@@ -354,6 +374,7 @@ pub(crate) fn build(
         split: inputs.split,
         layer: None,
         captured: None,
+        volume_rebuild: None,
         schedule: Vec::new(),
         nodes: mesh.points.len(),
         cells: mesh.cells.len(),

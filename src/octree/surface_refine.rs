@@ -456,11 +456,15 @@ const ERROR_DETAIL: f64 = 4.0;
 struct Thickness<'d, 'a> {
     domain: &'d Domain<'a>,
     known: KeyMap<f64>,
-    resolve: &'d [(crate::mesh::Point, f64)],
+    /// The points to resolve, sorted by x: a leaf looks only at those in
+    /// its slab of x (thousands of points against tens of thousands of leaves).
+    resolve: Vec<(crate::mesh::Point, f64)>,
 }
 
 impl<'d, 'a> Thickness<'d, 'a> {
-    fn new(domain: &'d Domain<'a>, resolve: &'d [(crate::mesh::Point, f64)]) -> Self {
+    fn new(domain: &'d Domain<'a>, resolve: &[(crate::mesh::Point, f64)]) -> Self {
+        let mut resolve = resolve.to_vec();
+        resolve.sort_by(|a, b| a.0.x.total_cmp(&b.0.x));
         Thickness {
             domain,
             known: KeyMap::default(),
@@ -474,9 +478,13 @@ impl<'d, 'a> Thickness<'d, 'a> {
             return false;
         }
         let bx = self.domain.lattice.bounds(o);
-        self.resolve.iter().any(|(p, needed)| {
-            side > *needed && (0..3).all(|a| bx.min[a] <= p[a] && p[a] <= bx.max[a])
-        })
+        let first = self.resolve.partition_point(|(p, _)| p.x < bx.min.x);
+        self.resolve[first..]
+            .iter()
+            .take_while(|(p, _)| p.x <= bx.max.x)
+            .any(|(p, needed)| {
+                side > *needed && (1..3).all(|a| bx.min[a] <= p[a] && p[a] <= bx.max[a])
+            })
     }
 
     /// The surface leaves among `leaves` thicker than [`THICKNESS_PER_CELL`]
@@ -498,7 +506,7 @@ impl<'d, 'a> Thickness<'d, 'a> {
             .collect();
         self.known.extend(missing);
         candidates
-            .into_iter()
+            .into_par_iter()
             .filter(|o| {
                 let side = self.domain.lattice.octant_extent(o.level).max();
                 side > THICKNESS_PER_CELL * self.known[&o.key()] || self.must_resolve(o, side)

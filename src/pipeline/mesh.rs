@@ -517,15 +517,12 @@ fn octree_and_fit(
         )?;
         return Ok((octree, None, 1));
     };
+    // The layered search leaves in `plan` the parts it refined because a
+    // first mesh missed them.
+    let mut plan = plan;
     let (octree, prepared, attempts) = if layered {
         layer_budget(
-            domain,
-            surface,
-            budget,
-            background,
-            plan.clone(),
-            None,
-            progress,
+            domain, surface, budget, background, &mut plan, None, progress,
         )?
     } else {
         fit_budget(domain, budget, background, plan.clone(), progress)?
@@ -556,11 +553,23 @@ fn octree_and_fit(
     if short.is_empty() {
         return Ok((octree, Some(fitted), attempts));
     }
-    let Some((resolved_plan, staged)) =
+    let first = fitted.1.volume_error;
+    let unbuilt = |mut fitted: (crate::mesh::VolumeMesh, crate::fit::FitReport)| {
+        fitted.1.volume_rebuild = Some(crate::fit::report::VolumeRebuild {
+            first_volume_error: first,
+            second_volume_error: None,
+            points: 0,
+            kept: false,
+        });
+        fitted
+    };
+    progress.report("volume rebuild", 0.0)?;
+    let Some((mut resolved_plan, staged)) =
         resolve_shortfall(domain, budget, background, &plan, &short, progress)?
     else {
-        return Ok((octree, Some(fitted), attempts));
+        return Ok((octree, Some(unbuilt(fitted)), attempts));
     };
+    let resolved_points = resolved_plan.resolve.as_ref().map_or(0, |r| r.len());
     // The first mesh stands whatever befalls the second, but a cancel.
     let quiet = progress.unreported();
     let second = layer_budget(
@@ -568,7 +577,7 @@ fn octree_and_fit(
         surface,
         budget,
         background,
-        resolved_plan,
+        &mut resolved_plan,
         Some(staged),
         &quiet,
     )
@@ -581,20 +590,34 @@ fn octree_and_fit(
     let (again, refitted, more) = match second {
         Ok(Some(second)) => second,
         Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
-        Ok(None) | Err(_) => return Ok((octree, Some(fitted), attempts)),
+        Ok(None) | Err(_) => return Ok((octree, Some(unbuilt(fitted)), attempts)),
     };
-    let (first, second) = (&fitted.1, &refitted.1);
+    progress.report("volume rebuild", 1.0)?;
+    let second = refitted.1.volume_error;
     tracing::debug!(
         points = short.len(),
-        first = first.volume_error,
-        second = second.volume_error,
+        first,
+        second,
         "fit: layered mesh short of the volume; built again finer there"
     );
-    if second.volume_error.abs() < first.volume_error.abs()
-        && (second.targets_met || !first.targets_met)
-    {
+    // Less short, no worse in quality, and no farther from Ω_s than a
+    // tenth more (the flatness stage may have had less of the budget).
+    let kept = second.abs() < first.abs()
+        && (refitted.1.targets_met || !fitted.1.targets_met)
+        && refitted.1.hausdorff_relative <= SHORTFALL_HAUSDORFF_SLACK * fitted.1.hausdorff_relative;
+    let rebuild = Some(crate::fit::report::VolumeRebuild {
+        first_volume_error: first,
+        second_volume_error: Some(second),
+        points: resolved_points,
+        kept,
+    });
+    if kept {
+        let mut refitted = refitted;
+        refitted.1.volume_rebuild = rebuild;
         Ok((again, Some(refitted), attempts + more))
     } else {
+        let mut fitted = fitted;
+        fitted.1.volume_rebuild = rebuild;
         Ok((octree, Some(fitted), attempts + more))
     }
 }
@@ -622,7 +645,7 @@ fn layer_budget(
     surface: &crate::surface::TriangleSurface,
     budget: usize,
     background: Option<u8>,
-    mut plan: RefinePlan,
+    plan: &mut RefinePlan,
     staged: Option<crate::octree::refine::Staged>,
     progress: &Progress,
 ) -> Result<
@@ -638,7 +661,7 @@ fn layer_budget(
     // user's budget; only the RoI stage runs again at each octree budget.
     let mut staged = match staged {
         Some(staged) => staged,
-        None => refine_before_rois(domain, budget, background, &plan, &uses_centre, progress)?,
+        None => refine_before_rois(domain, budget, background, plan, &uses_centre, progress)?,
     };
     let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
     let mut octree_budget = budget;
@@ -681,7 +704,7 @@ fn layer_budget(
                     domain,
                     budget,
                     background,
-                    &plan,
+                    plan,
                     &uses_centre,
                     &progress.unreported(),
                 )?;
@@ -750,6 +773,10 @@ fn layer_budget(
     }
 }
 
+/// A mesh built again for its volume is kept only if its Hausdorff
+/// distance is at most this multiple of the first one's.
+const SHORTFALL_HAUSDORFF_SLACK: f64 = 1.1;
+
 /// The stages before the RoIs may take at most this share of the budget
 /// with a volume shortfall resolved (see [`resolve_shortfall`]): the rest
 /// is the RoI's.
@@ -757,9 +784,10 @@ const SHORTFALL_MAX_SHARE: f64 = 0.7;
 
 /// The stages before the RoIs built again with the points of a layered
 /// mesh's volume shortfall resolved (`short`, first things first): all of
-/// them, or the longest prefix a bisection finds that keeps those stages
-/// within [`SHORTFALL_MAX_SHARE`] of the budget; `None` when not even a
-/// few fit, and the mesh stays as it was.
+/// them, or the longest prefix a bisection of [`SHORTFALL_TRIALS`] builds
+/// finds that keeps those stages within [`SHORTFALL_MAX_SHARE`] of the
+/// budget; `None` when not even the first eighth of them fits, and the
+/// mesh stays as it was.
 fn resolve_shortfall(
     domain: &Domain,
     budget: usize,
@@ -771,9 +799,11 @@ fn resolve_shortfall(
     let most = SHORTFALL_MAX_SHARE * budget as f64;
     // Without the flatness stage, to see what a prefix of the points costs;
     // the flatness stage then gets what is left of its share.
+    // The parts the first search refined because it missed them stay in.
+    let earlier: &[(crate::mesh::Point, f64)] = plan.resolve.as_deref().map_or(&[], |r| r);
     let thin_plan = |points: &[(crate::mesh::Point, f64)]| {
         let mut p = plan.clone();
-        p.resolve = Some(std::sync::Arc::new(points.to_vec()));
+        p.resolve = Some(std::sync::Arc::new([earlier, points].concat()));
         p.share = 0.0;
         p
     };
@@ -786,8 +816,9 @@ fn resolve_shortfall(
         &progress.unreported(),
     ) {
         Ok(staged) => Ok(Some(staged)),
-        Err(PipelineError::BudgetTooSmall { .. }) => Ok(None),
-        Err(other) => Err(other),
+        // A second build is an improvement, never a reason to fail.
+        Err(PipelineError::Cancelled) => Err(PipelineError::Cancelled),
+        Err(_) => Ok(None),
     };
     // The longest prefix within `most`: all of them, else a bisection.
     let (mut fits, mut too_many) = (0, short.len() + 1);
