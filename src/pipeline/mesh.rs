@@ -681,7 +681,7 @@ fn layer_budget(
             &stages,
         )?;
         let octree_nodes = refined.node_count;
-        let mut octree = octree_mesh_of(domain, refined, &plan, None, &stages)?;
+        let mut octree = octree_mesh_of(domain, refined, plan, None, &stages)?;
         let prepare_start = Instant::now();
         let hints = std::mem::take(&mut octree.hints);
         let prepared =
