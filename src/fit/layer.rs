@@ -402,17 +402,14 @@ pub const SHORTFALL_AIM: f64 = 0.01;
 /// [`SHORTFALL_AIM`]. Concave stretches (a sulcus the boundary bridges)
 /// add volume and are not counted: a mesh whose bridged folds make up for
 /// its chords is not short.
+///
+/// `volume_error` is the fit report's ((mesh − Ω) / Ω), already measured.
 pub fn volume_shortfall(
     mesh: &VolumeMesh,
     surface: &crate::surface::TriangleSurface,
+    volume_error: f64,
 ) -> Vec<(Point, f64)> {
-    let enclosed = super::report::enclosed_volume(surface);
-    let volume: f64 = mesh
-        .cells
-        .par_iter()
-        .map(|c| super::measure::cell_volume(c.kind, mesh.cell_points(c).points()))
-        .sum();
-    let shortfall = (enclosed - volume) / enclosed;
+    let shortfall = -volume_error;
     if !shortfall.is_finite() || shortfall <= SHORTFALL_TRIGGER {
         return Vec::new();
     }
@@ -461,8 +458,8 @@ pub fn volume_shortfall(
     outside.sort_by(|x, y| (y.1 * y.3).total_cmp(&(x.1 * x.3)));
     let mut taken = 0.0;
     // One point per cube of half its leaf side is enough to have the leaves
-    // there split (the thin-part stage tests every point against every
-    // candidate leaf).
+    // there split (each candidate leaf of the thin-part stage scans the
+    // points in its slab).
     let mut seen = std::collections::HashSet::new();
     outside
         .into_iter()

@@ -549,7 +549,7 @@ fn octree_and_fit(
     // cross-sections are polygons of few sides) is built again with finer
     // leaves where its boundary falls inside Ω_s the most, if the budget
     // allows, and kept if it is less short.
-    let short = crate::fit::layer::volume_shortfall(&fitted.0, surface);
+    let short = crate::fit::layer::volume_shortfall(&fitted.0, surface, fitted.1.volume_error);
     if short.is_empty() {
         return Ok((octree, Some(fitted), attempts));
     }
