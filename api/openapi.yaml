@@ -790,7 +790,7 @@ components:
           $ref: '#/components/schemas/InlineSurface'
         rois:
           type: array
-          maxItems: 64
+          maxItems: 32
           items:
             $ref: '#/components/schemas/RoiSpec'
         roi:

@@ -17,6 +17,7 @@ pub mod pipeline;
 pub mod quality;
 pub mod repair;
 pub mod roi;
+pub mod run;
 pub mod service;
 pub mod surface;
 pub mod transition;

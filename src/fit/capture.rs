@@ -16,8 +16,8 @@
 //! refinement to resolve. Captured nodes are returned so that relocation
 //! afterwards leaves them where they are.
 
+use super::measure::local_min_quality;
 use super::report::boundary_surface;
-use super::untangle::local_min_quality;
 use super::FitOptions;
 use crate::mesh::{Point, VolumeMesh};
 use crate::surface::bvh::Bvh;
@@ -141,8 +141,8 @@ pub fn capture_vertices(
 mod tests {
     use super::*;
     use crate::fit::layer::{build, Hints, Source, DEFAULT_CLEARANCE};
+    use crate::fit::measure::cell_quality;
     use crate::fit::testing;
-    use crate::fit::untangle::cell_quality;
 
     #[test]
     fn a_bump_the_boundary_misses_gets_a_node_and_nothing_gets_worse() {

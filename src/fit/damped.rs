@@ -3,7 +3,8 @@
 //! displacement, their neighbours 50% of that, and so on for a few rings: an
 //! artificial compression that spares the projected cells from becoming slivers.
 
-use super::{node_neighbours, FitOptions};
+use super::topology::node_neighbours;
+use super::FitOptions;
 use crate::mesh::{Point, VolumeMesh};
 use nalgebra::Vector3;
 

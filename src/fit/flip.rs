@@ -50,13 +50,16 @@
 //! adjacency (node → cells) is built once per call and kept up to date by
 //! every flip, so a flip costs the size of its nodes' neighbourhoods.
 
-use super::untangle::{self, cell_quality, QualityOutcome};
+use super::measure::cell_quality;
+use super::report::{FlipCounts, QualityOutcome};
+use super::topology::tet_nodes;
+use super::untangle;
 use super::{report, FitOptions};
+use crate::fit::FitError;
 use crate::mesh::{Cell, CellKind, Point, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use super::query::SurfaceQuery;
 
@@ -84,54 +87,6 @@ pub const MAX_BOUNDARY_FOLD_DEGREES: f64 = 10.0;
 /// A flip must raise the local minimum quality by more than this, so float
 /// noise never counts as progress and passes end.
 const MIN_GAIN: f64 = 1e-9;
-
-/// How many flips of each kind were made.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct FlipCounts {
-    /// Two tetrahedra around an interior face → three around an edge.
-    pub two_three: usize,
-    /// Three tetrahedra around an interior edge → two.
-    pub three_two: usize,
-    /// Interior edges of degree 4..=[`MAX_RING`] removed.
-    pub edge_removals: usize,
-    /// Boundary edges removed (two tetrahedra: the 2-2 flip).
-    pub boundary: usize,
-    /// Inner nodes removed by collapsing one of their edges.
-    #[serde(default)]
-    pub collapses: usize,
-    /// Boundary slivers removed ([`super::peel`]).
-    #[serde(default)]
-    pub peeled: usize,
-    /// Edges split at a new inner node ([`super::steiner`]).
-    #[serde(default)]
-    pub edge_splits: usize,
-    /// Passes over the poor tetrahedra.
-    pub passes: usize,
-}
-
-impl FlipCounts {
-    /// The flips of every kind.
-    pub fn total(&self) -> usize {
-        self.two_three
-            + self.three_two
-            + self.edge_removals
-            + self.boundary
-            + self.collapses
-            + self.peeled
-            + self.edge_splits
-    }
-
-    pub(crate) fn add(&mut self, other: FlipCounts) {
-        self.two_three += other.two_three;
-        self.three_two += other.three_two;
-        self.edge_removals += other.edge_removals;
-        self.boundary += other.boundary;
-        self.collapses += other.collapses;
-        self.peeled += other.peeled;
-        self.edge_splits += other.edge_splits;
-        self.passes += other.passes;
-    }
-}
 
 /// Which flip a candidate is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -172,11 +127,6 @@ fn is_even_permutation(tet: [u32; 4], order: [u32; 4]) -> bool {
         }
     }
     inversions % 2 == 0
-}
-
-pub(super) fn tet_nodes(cell: &Cell) -> [u32; 4] {
-    let n = cell.nodes();
-    [n[0], n[1], n[2], n[3]]
 }
 
 /// The mesh under flipping: cells that die are marked, new ones appended.
@@ -779,7 +729,7 @@ pub fn flip_tetrahedra(
     options: &FitOptions,
     boundary_flips: bool,
     progress: &Progress,
-) -> Result<FlipCounts, PipelineError> {
+) -> Result<FlipCounts, FitError> {
     let mut counts = FlipCounts::default();
     mesh.mark_boundary();
     let cells = {
@@ -816,7 +766,7 @@ pub fn improve_with_flips(
     options: &FitOptions,
     progress: &Progress,
     first: QualityOutcome,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     if !report::inverted_cells(mesh).is_empty() {
         return Ok(first);
     }
@@ -836,7 +786,7 @@ pub fn flip_rounds(
     options: &FitOptions,
     progress: &Progress,
     first: QualityOutcome,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let mut outcome = first;
     // A round's relocation mends the neighbourhoods of the flips; most of
     // its gain comes in the first sweeps (measured on the cortex), and the

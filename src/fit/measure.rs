@@ -8,7 +8,8 @@ pub use crate::quality::aspect_ratio::aspect_ratio;
 pub use crate::quality::scaled_jacobian::scaled_jacobian;
 pub use crate::quality::volume::cell_volume;
 
-use crate::mesh::Point;
+use super::FitOptions;
+use crate::mesh::{CellKind, NodeCells, Point, VolumeMesh};
 use crate::quality::aspect_ratio::TET_ARC_NORMALISER;
 
 const SQRT_2: f64 = std::f64::consts::SQRT_2;
@@ -95,6 +96,40 @@ pub fn tet_scaled_jacobian_and_aspect_ratio(p: &[Point]) -> (f64, f64) {
         mean * mean.sqrt() / (TET_ARC_NORMALISER * det / 6.0)
     };
     (sj, arc)
+}
+
+/// The quality the stage maximises: the scaled Jacobian, and for a
+/// tetrahedron also `target · max_aspect_ratio / ARC`, so that a cell meets
+/// the target exactly when it has both the scaled Jacobian and the ARC asked for.
+pub fn cell_quality(kind: CellKind, pts: &[Point], options: &FitOptions) -> f64 {
+    if kind == CellKind::Tetrahedron {
+        let (sj, arc) = tet_scaled_jacobian_and_aspect_ratio(pts);
+        if arc.is_finite() {
+            return sj.min(options.min_scaled_jacobian * options.max_aspect_ratio / arc);
+        }
+        return sj.min(0.0);
+    }
+    if kind == CellKind::Pyramid {
+        return pyramid_signed_scaled_jacobian(pts);
+    }
+    scaled_jacobian(kind, pts)
+}
+
+/// The lowest [`cell_quality`] of the cells around node `v`.
+pub fn local_min_quality(
+    mesh: &VolumeMesh,
+    node_cells: &NodeCells,
+    v: u32,
+    options: &FitOptions,
+) -> f64 {
+    node_cells
+        .of(v)
+        .iter()
+        .map(|&c| {
+            let cell = &mesh.cells[c as usize];
+            cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 #[cfg(test)]

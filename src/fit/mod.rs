@@ -15,6 +15,7 @@
 
 pub mod capture;
 pub mod damped;
+pub mod error;
 pub mod flip;
 pub mod layer;
 pub mod measure;
@@ -26,6 +27,7 @@ pub mod report;
 pub mod schedule;
 pub mod split;
 pub mod steiner;
+pub mod topology;
 pub mod untangle;
 
 #[cfg(test)]
@@ -33,13 +35,14 @@ pub(crate) mod testing;
 #[cfg(test)]
 mod tests;
 
+pub use error::FitError;
 pub use passes::hold_back::HeldBack;
 pub use passes::release::{Released, RELEASED_TOLERANCE};
 pub use query::{ClosestPoint, SurfaceQuery};
 pub use report::{FitReport, KindStats, SurfaceDistance};
 
 use crate::mesh::{Region, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 use rayon::prelude::*;
@@ -151,7 +154,7 @@ pub fn fit_to_surface(
     surface: &TriangleSurface,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<(VolumeMesh, FitReport), PipelineError> {
+) -> Result<(VolumeMesh, FitReport), FitError> {
     let index = Bvh::build(surface);
     fit_to_surface_with(mesh, surface, &index, options, progress)
 }
@@ -164,12 +167,10 @@ pub fn fit_to_surface_with(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<(VolumeMesh, FitReport), PipelineError> {
+) -> Result<(VolumeMesh, FitReport), FitError> {
     let started = Instant::now();
     if surface.triangles.is_empty() {
-        return Err(PipelineError::InvalidSurface(
-            "the surface to fit has no triangles".into(),
-        ));
+        return Err(FitError::EmptySurface);
     }
     check_options(options)?;
     let prepared = match options.strategy {
@@ -237,9 +238,8 @@ impl Prepared {
 
 /// Step 1 of the stage: checks the mesh and splits the cells that will move
 /// into tetrahedra (see [`split`]).
-pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, PipelineError> {
-    mesh.check_topology()
-        .map_err(|e| PipelineError::InvalidMesh(e.to_string()))?;
+pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, FitError> {
+    mesh.check_topology()?;
     let before = report::kind_stats(&mesh);
     mesh.mark_boundary();
     let to_split = split::cells_on_boundary(&mesh);
@@ -261,13 +261,11 @@ pub fn prepare_layer(
     mesh: VolumeMesh,
     query: &dyn SurfaceQuery,
     hints: &layer::Hints,
-) -> Result<Prepared, PipelineError> {
-    mesh.check_topology()
-        .map_err(|e| PipelineError::InvalidMesh(e.to_string()))?;
+) -> Result<Prepared, FitError> {
+    mesh.check_topology()?;
     let before = report::kind_stats(&mesh);
     let source = layer::Source::new(mesh, query, layer::DEFAULT_CLEARANCE, hints);
-    let layered = layer::build(&source, query, TARGET_SPREAD_PASSES, &[])
-        .map_err(|e| PipelineError::Failed(format!("surface fitting: {e}")))?;
+    let layered = layer::build(&source, query, TARGET_SPREAD_PASSES, &[])?;
     Ok(Prepared {
         mesh: layered.mesh,
         before,
@@ -293,7 +291,7 @@ pub fn fit_prepared(
     focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
     progress: &Progress,
     started: Instant,
-) -> Result<(VolumeMesh, FitReport), PipelineError> {
+) -> Result<(VolumeMesh, FitReport), FitError> {
     let Prepared {
         mut mesh,
         before,
@@ -303,9 +301,7 @@ pub fn fit_prepared(
         layer: layer_preparation,
     } = prepared;
     if surface.triangles.is_empty() {
-        return Err(PipelineError::InvalidSurface(
-            "the surface to fit has no triangles".into(),
-        ));
+        return Err(FitError::EmptySurface);
     }
     check_options(options)?;
     progress.report("fit", 0.1)?;
@@ -415,11 +411,11 @@ pub fn fit_prepared(
     } = run;
     let inverted = report::inverted_cells(&mesh);
     if let Some(&first) = inverted.first() {
-        return Err(PipelineError::Failed(format!(
-            "surface fitting left {} inverted cell(s) (first: cell {first}, a {}) that the quality stage could not untangle",
-            inverted.len(),
-            mesh.cells[first].kind.name()
-        )));
+        return Err(FitError::Inverted {
+            count: inverted.len(),
+            first,
+            kind: mesh.cells[first].kind.name(),
+        });
     }
     progress.report("fit", 0.9)?;
     let timings = report::FitTimings {
@@ -460,9 +456,9 @@ pub fn fit_prepared(
 /// The outcome of `first` followed by `then`: their work added, `first`'s
 /// state before, `then`'s after.
 pub(crate) fn merged(
-    first: untangle::QualityOutcome,
-    mut then: untangle::QualityOutcome,
-) -> untangle::QualityOutcome {
+    first: report::QualityOutcome,
+    mut then: report::QualityOutcome,
+) -> report::QualityOutcome {
     then.sweeps += first.sweeps;
     then.relocations += first.relocations;
     then.poor_before = first.poor_before;
@@ -471,14 +467,21 @@ pub(crate) fn merged(
     then
 }
 
+/// The largest `max_steps` an option may ask for (the OpenAPI spec's bound).
+pub const MAX_STEPS: usize = 1000;
+/// The largest `relaxation_rings`.
+pub const MAX_RELAXATION_RINGS: usize = 1000;
+/// The largest `damping_rings`.
+pub const MAX_DAMPING_RINGS: usize = 64;
+/// The largest `max_quality_sweeps`.
+pub const MAX_QUALITY_SWEEPS: usize = 10_000;
+
 /// Refuses options out of range, naming the field.
-pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
-    let bad = |field: &str, why: &str| {
-        Err(PipelineError::Failed(format!(
-            "invalid fitting option {field}: {why}"
-        )))
+pub fn check_options(options: &FitOptions) -> Result<(), FitError> {
+    let bad = |field: &'static str, message: &'static str| {
+        Err(FitError::InvalidOption { field, message })
     };
-    if options.max_steps == 0 || options.max_steps > 1000 {
+    if options.max_steps == 0 || options.max_steps > MAX_STEPS {
         return bad("max_steps", "must be in 1..=1000");
     }
     if !(options.damping >= 0.0 && options.damping <= 1.0) {
@@ -493,11 +496,14 @@ pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
     if options.max_aspect_ratio.is_nan() || options.max_aspect_ratio < 1.0 {
         return bad("max_aspect_ratio", "must be ≥ 1");
     }
-    if options.relaxation_rings > 1000 {
+    if options.relaxation_rings > MAX_RELAXATION_RINGS {
         return bad("relaxation_rings", "must be in 0..=1000");
     }
-    if options.damping_rings > 64 || options.max_quality_sweeps > 10_000 {
-        return bad("damping_rings / max_quality_sweeps", "too large");
+    if options.damping_rings > MAX_DAMPING_RINGS {
+        return bad("damping_rings", "must be in 0..=64");
+    }
+    if options.max_quality_sweeps > MAX_QUALITY_SWEEPS {
+        return bad("max_quality_sweeps", "must be in 0..=10000");
     }
     if !(options.capture_tolerance >= 0.0 && options.capture_tolerance < 0.5) {
         return bad("capture_tolerance", "must be in [0, 0.5)");
@@ -509,14 +515,14 @@ pub fn check_options(options: &FitOptions) -> Result<(), PipelineError> {
 pub fn project_boundary(
     mesh: &VolumeMesh,
     query: &dyn SurfaceQuery,
-) -> Result<Vec<(u32, crate::mesh::Point)>, PipelineError> {
+) -> Result<Vec<(u32, crate::mesh::Point)>, FitError> {
     mesh.boundary_nodes
         .par_iter()
         .map(|&n| {
             query
                 .closest_point(&mesh.points[n as usize])
                 .map(|c| (n, c.point))
-                .ok_or_else(|| PipelineError::InvalidSurface("the surface is empty".into()))
+                .ok_or(FitError::EmptySurface)
         })
         .collect()
 }
@@ -700,21 +706,4 @@ fn roi_interior_nodes(mesh: &VolumeMesh) -> Vec<bool> {
     (0..mesh.points.len())
         .map(|n| used[n] && all_roi[n] && !boundary[n])
         .collect()
-}
-
-/// The nodes joined to each node by a cell edge, sorted.
-pub(crate) fn node_neighbours(mesh: &VolumeMesh) -> Vec<Vec<u32>> {
-    let mut out = vec![Vec::new(); mesh.points.len()];
-    for cell in &mesh.cells {
-        let nodes = cell.nodes();
-        for &[a, b] in cell.kind.edges() {
-            out[nodes[a] as usize].push(nodes[b]);
-            out[nodes[b] as usize].push(nodes[a]);
-        }
-    }
-    for list in &mut out {
-        list.sort_unstable();
-        list.dedup();
-    }
-    out
 }

@@ -22,7 +22,7 @@
 //! as a new boundary node, when every other cell of that node is then valid
 //! and better than the removed one.
 
-use super::untangle::cell_quality;
+use super::measure::cell_quality;
 use super::FitOptions;
 use crate::mesh::{CellKind, Point, VolumeMesh};
 use rustc_hash::FxHashMap as HashMap;

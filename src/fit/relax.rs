@@ -23,11 +23,12 @@
 //! every row summing its elements in a fixed order, and every dot product
 //! sums fixed-size chunks in order, so results do not depend on the thread count.
 
-use super::split::cut_quad;
-use super::untangle::cell_quality;
+use super::measure::cell_quality;
+use super::topology::cut_quad;
 use super::FitOptions;
+use crate::fit::FitError;
 use crate::mesh::{Cell, CellKind, Point, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -191,7 +192,7 @@ fn conjugate_gradients(
     b: &[Vector3<f64>],
     x: &mut [Vector3<f64>],
     progress: &Progress,
-) -> Result<usize, PipelineError> {
+) -> Result<usize, FitError> {
     let n = b.len();
     let b_norm = dot(b, b).sqrt();
     if b_norm == 0.0 {
@@ -219,9 +220,10 @@ fn conjugate_gradients(
         }
         let pap = a.multiply_dot(&p, &mut ap);
         if pap <= 0.0 || !pap.is_finite() {
-            return Err(PipelineError::Failed(format!(
-                "relaxation: the stiffness matrix is not positive definite (pᵀAp = {pap:e} at iteration {iteration})"
-            )));
+            return Err(FitError::NotPositiveDefinite {
+                curvature: pap,
+                iteration,
+            });
         }
         let alpha = rz / pap;
         let partial: Vec<(f64, f64)> = x
@@ -250,9 +252,9 @@ fn conjugate_gradients(
             .zip(&z)
             .for_each(|(pi, zi)| *pi = zi + *pi * beta);
     }
-    Err(PipelineError::Failed(format!(
-        "relaxation: conjugate gradients did not converge in {CG_MAX_ITERATIONS} iterations"
-    )))
+    Err(FitError::NotConverged {
+        iterations: CG_MAX_ITERATIONS,
+    })
 }
 
 /// A model tetrahedron's shape-function gradients and volume at a step's start.
@@ -356,7 +358,7 @@ pub fn relax(
     pinned: &[bool],
     options: &FitOptions,
     progress: &Progress,
-) -> Result<RelaxationStats, PipelineError> {
+) -> Result<RelaxationStats, FitError> {
     let clock = std::time::Instant::now();
     let n = mesh.points.len();
     let mut tets: Vec<[u32; 4]> = Vec::with_capacity(mesh.cells.len() * 6);

@@ -3,8 +3,8 @@
 use super::measure::{aspect_ratio, cell_volume, scaled_jacobian};
 use super::query::SurfaceQuery;
 use super::relax::RelaxationStats;
-use super::split::{cut_quad, SplitCounts};
-use super::untangle::QualityOutcome;
+use super::split::SplitCounts;
+use super::topology::cut_quad;
 use super::{FitOptions, FitStrategy};
 use crate::mesh::{CellKind, Point, VolumeMesh};
 use crate::quality::jacobian::is_inverted;
@@ -404,5 +404,71 @@ pub(crate) fn build(
         target_max_aspect_ratio: options.max_aspect_ratio,
         seconds: inputs.seconds,
         timings: inputs.timings,
+    }
+}
+
+/// What the quality stage did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct QualityOutcome {
+    pub sweeps: usize,
+    /// Node moves accepted.
+    pub relocations: usize,
+    /// Cells below the target before and after.
+    pub poor_before: usize,
+    pub poor_after: usize,
+    /// The lowest cell quality (scaled Jacobian, or the tetrahedron's ARC
+    /// expressed on the same scale) before and after.
+    pub worst_before: f64,
+    pub worst_after: f64,
+    /// The flips of the rounds after the relocation (see [`super::flip`]).
+    #[serde(default)]
+    pub flips: FlipCounts,
+}
+
+/// How many flips of each kind were made.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FlipCounts {
+    /// Two tetrahedra around an interior face → three around an edge.
+    pub two_three: usize,
+    /// Three tetrahedra around an interior edge → two.
+    pub three_two: usize,
+    /// Interior edges of degree 4..=[`super::flip::MAX_RING`] removed.
+    pub edge_removals: usize,
+    /// Boundary edges removed (two tetrahedra: the 2-2 flip).
+    pub boundary: usize,
+    /// Inner nodes removed by collapsing one of their edges.
+    #[serde(default)]
+    pub collapses: usize,
+    /// Boundary slivers removed ([`super::peel`]).
+    #[serde(default)]
+    pub peeled: usize,
+    /// Edges split at a new inner node ([`super::steiner`]).
+    #[serde(default)]
+    pub edge_splits: usize,
+    /// Passes over the poor tetrahedra.
+    pub passes: usize,
+}
+
+impl FlipCounts {
+    /// The flips of every kind.
+    pub fn total(&self) -> usize {
+        self.two_three
+            + self.three_two
+            + self.edge_removals
+            + self.boundary
+            + self.collapses
+            + self.peeled
+            + self.edge_splits
+    }
+
+    pub(crate) fn add(&mut self, other: FlipCounts) {
+        self.two_three += other.two_three;
+        self.three_two += other.three_two;
+        self.edge_removals += other.edge_removals;
+        self.boundary += other.boundary;
+        self.collapses += other.collapses;
+        self.peeled += other.peeled;
+        self.edge_splits += other.edge_splits;
+        self.passes += other.passes;
     }
 }

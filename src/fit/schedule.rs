@@ -14,10 +14,11 @@ use super::layer::{LayerCounts, Source};
 use super::passes;
 use super::query::SurfaceQuery;
 use super::report::inverted_cells;
-use super::untangle::QualityOutcome;
+use super::report::QualityOutcome;
 use super::{FitOptions, HeldBack, Released};
+use crate::fit::FitError;
 use crate::mesh::{Point, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -197,7 +198,7 @@ impl Run<'_> {
     }
 
     /// Relocation ([`super::untangle::improve`]) with the run's options.
-    pub fn relocate(&mut self) -> Result<QualityOutcome, PipelineError> {
+    pub fn relocate(&mut self) -> Result<QualityOutcome, FitError> {
         super::untangle::improve(
             &mut self.mesh,
             self.surface,
@@ -208,10 +209,7 @@ impl Run<'_> {
     }
 
     /// Flips and relocation on the poor cells ([`super::flip::improve_with_flips`]) after `outcome`.
-    pub fn polish_from(
-        &mut self,
-        outcome: QualityOutcome,
-    ) -> Result<QualityOutcome, PipelineError> {
+    pub fn polish_from(&mut self, outcome: QualityOutcome) -> Result<QualityOutcome, FitError> {
         super::flip::improve_with_flips(
             &mut self.mesh,
             self.surface,
@@ -241,7 +239,7 @@ fn holds(when: When, run: &Run, inverted: usize) -> bool {
     }
 }
 
-fn execute(pass: Pass, run: &mut Run) -> Result<usize, PipelineError> {
+fn execute(pass: Pass, run: &mut Run) -> Result<usize, FitError> {
     match pass {
         Pass::Relocate => passes::relocate::run(run),
         Pass::RelocateFew => passes::relocate::run_few(run),
@@ -260,7 +258,7 @@ fn execute(pass: Pass, run: &mut Run) -> Result<usize, PipelineError> {
 }
 
 /// Runs `schedule` on `run`, recording every step.
-pub(crate) fn run(run: &mut Run, schedule: &[Step]) -> Result<Vec<StepRecord>, PipelineError> {
+pub(crate) fn run(run: &mut Run, schedule: &[Step]) -> Result<Vec<StepRecord>, FitError> {
     let mut records = Vec::with_capacity(schedule.len());
     let mut inverted = inverted_cells(&run.mesh).len();
     for s in schedule {

@@ -18,6 +18,7 @@
 //! inwards. A pyramid whose base is cut needs no centre: it becomes two
 //! tetrahedra.
 
+use super::topology::cut_quad;
 use crate::mesh::{face_key, Cell, CellKind, FaceIndex, FaceKey, Point, VolumeMesh};
 use nalgebra::Vector3;
 use rustc_hash::{FxHashMap, FxHashSet};
@@ -33,17 +34,6 @@ pub struct SplitCounts {
     pub centre_nodes: usize,
     /// Face centre nodes added on inner faces whose nodes are all on the boundary.
     pub face_centre_nodes: usize,
-}
-
-/// The two triangles of quadrilateral `q` (cyclic, oriented) cut along the
-/// diagonal through its smallest id; both keep the quadrilateral's orientation.
-pub fn cut_quad(q: [u32; 4]) -> [[u32; 3]; 2] {
-    let k = (0..4).min_by_key(|&i| q[i]).expect("four nodes");
-    let a = q[k];
-    let b = q[(k + 1) % 4];
-    let c = q[(k + 2) % 4];
-    let d = q[(k + 3) % 4];
-    [[a, b, c], [a, c, d]]
 }
 
 /// The tetrahedron of an outward-oriented triangle face coned to an inner apex.

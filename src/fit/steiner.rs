@@ -25,7 +25,7 @@
 //! its two crossing edges; for a flat cap, the edges of its base). Each split adds one node, so the caller gives the most it may add
 //! (the node budget).
 
-use super::flip::tet_nodes;
+use super::topology::tet_nodes;
 use crate::mesh::{Cell, CellKind, Point, VolumeMesh};
 use rustc_hash::FxHashSet;
 

@@ -3,6 +3,7 @@
 use super::passes::hold_back::hold_back;
 use super::passes::release::release_tangles;
 use super::testing::{self, Shape};
+use super::topology::node_neighbours;
 use super::*;
 use crate::mesh::Point;
 use crate::quality::jacobian::corner_determinants;
@@ -189,18 +190,18 @@ fn options_read_from_json_and_bad_ones_are_refused() {
     let empty = crate::surface::TriangleSurface::default();
     let err =
         fit_to_surface(mesh, &empty, &FitOptions::default(), &Progress::silent()).unwrap_err();
-    assert_eq!(err.code(), "invalid_surface");
+    assert_eq!(err, FitError::EmptySurface);
 }
 
 #[test]
 fn a_cancelled_job_stops() {
     let shape = testing::sphere(centre(), 1.0);
     let mesh = testing::lattice_around(&shape, 0.2);
-    let token = crate::pipeline::CancelToken::new();
+    let token = crate::run::CancelToken::new();
     token.cancel();
     let progress = Progress::new(|_, _| {}, token);
     let err = fit_to_surface(mesh, &shape.surface, &FitOptions::default(), &progress).unwrap_err();
-    assert_eq!(err.code(), "cancelled");
+    assert_eq!(err, FitError::Cancelled);
 }
 #[test]
 fn damped_projection_fits_a_thin_tilted_plate() {

@@ -14,17 +14,17 @@
 //! colour are independent, so they are relocated in parallel from the same
 //! positions and the result does not depend on the thread count.
 
-use super::measure::{
-    pyramid_signed_scaled_jacobian, scaled_jacobian, tet_scaled_jacobian_and_aspect_ratio,
-};
+use super::measure::cell_quality;
 use super::query::{triangle_normal, SurfaceQuery};
-use super::{node_neighbours, FitOptions};
-use crate::mesh::{CellKind, CellPoints, FaceIndex, NodeCells, Point, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use super::report::QualityOutcome;
+use super::topology::node_neighbours;
+use super::FitOptions;
+use crate::fit::FitError;
+use crate::mesh::{CellPoints, FaceIndex, NodeCells, Point, VolumeMesh};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 /// Laplacian passes over the inner nodes near poor cells before optimising.
 const LAPLACIAN_PASSES: usize = 4;
@@ -32,58 +32,6 @@ const LAPLACIAN_PASSES: usize = 4;
 /// How sharply the soft minimum of the relocation follows the minimum: cells
 /// more than about 1/SHARPNESS above the worst hardly count.
 const SOFT_MIN_SHARPNESS: f64 = 30.0;
-
-/// What the quality stage did.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct QualityOutcome {
-    pub sweeps: usize,
-    /// Node moves accepted.
-    pub relocations: usize,
-    /// Cells below the target before and after.
-    pub poor_before: usize,
-    pub poor_after: usize,
-    /// The lowest cell quality (scaled Jacobian, or the tetrahedron's ARC
-    /// expressed on the same scale) before and after.
-    pub worst_before: f64,
-    pub worst_after: f64,
-    /// The flips of the rounds after the relocation (see [`super::flip`]).
-    #[serde(default)]
-    pub flips: super::flip::FlipCounts,
-}
-
-/// The quality the stage maximises: the scaled Jacobian, and for a
-/// tetrahedron also `target · max_aspect_ratio / ARC`, so that a cell meets
-/// the target exactly when it has both the scaled Jacobian and the ARC asked for.
-pub fn cell_quality(kind: CellKind, pts: &[Point], options: &FitOptions) -> f64 {
-    if kind == CellKind::Tetrahedron {
-        let (sj, arc) = tet_scaled_jacobian_and_aspect_ratio(pts);
-        if arc.is_finite() {
-            return sj.min(options.min_scaled_jacobian * options.max_aspect_ratio / arc);
-        }
-        return sj.min(0.0);
-    }
-    if kind == CellKind::Pyramid {
-        return pyramid_signed_scaled_jacobian(pts);
-    }
-    scaled_jacobian(kind, pts)
-}
-
-/// The lowest [`cell_quality`] of the cells around node `v`.
-pub fn local_min_quality(
-    mesh: &VolumeMesh,
-    node_cells: &NodeCells,
-    v: u32,
-    options: &FitOptions,
-) -> f64 {
-    node_cells
-        .of(v)
-        .iter()
-        .map(|&c| {
-            let cell = &mesh.cells[c as usize];
-            cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
-        })
-        .fold(f64::INFINITY, f64::min)
-}
 
 struct Context<'a> {
     node_cells: NodeCells,
@@ -108,7 +56,7 @@ pub fn improve(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let mode = RelocationMode {
         released: &[],
         leash: 0.0,
@@ -127,7 +75,7 @@ pub fn improve_around_fixed(
     options: &FitOptions,
     progress: &Progress,
     fixed: &[bool],
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let mode = RelocationMode {
         released: &[],
         leash: 0.0,
@@ -151,7 +99,7 @@ pub fn improve_releasing(
     progress: &Progress,
     released: &[bool],
     leash: f64,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let mode = RelocationMode {
         released,
         leash,
@@ -169,7 +117,7 @@ pub fn improve_without_laplacian(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let mode = RelocationMode {
         released: &[],
         leash: 0.0,
@@ -195,7 +143,7 @@ fn relocate_nodes(
     options: &FitOptions,
     progress: &Progress,
     mode: RelocationMode,
-) -> Result<QualityOutcome, PipelineError> {
+) -> Result<QualityOutcome, FitError> {
     let RelocationMode {
         released,
         leash,

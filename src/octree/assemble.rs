@@ -12,7 +12,8 @@ use super::finalize::Finalized;
 use super::lattice::{node_key, node_of_key, KeyMap, Lattice, LatticePoint};
 use super::tree::Class;
 use crate::mesh::{Cell, CellTags, Point, VolumeMesh};
-use crate::pipeline::{PipelineError, Progress};
+use crate::octree::OctreeError;
+use crate::run::Progress;
 use crate::transition::{decompose, HangingPattern, CENTRE};
 use rayon::prelude::*;
 
@@ -41,7 +42,7 @@ pub fn assemble(
     lattice: &Lattice,
     finalized: &Finalized,
     progress: &Progress,
-) -> Result<Assembled, PipelineError> {
+) -> Result<Assembled, OctreeError> {
     progress.report("transitions", 0.0)?;
     let mut keys: Vec<u64> = finalized.nodes.iter().copied().collect();
     keys.par_sort_unstable();
@@ -58,10 +59,11 @@ pub fn assemble(
         .zip(finalized.patterns.par_iter())
         .find_map_first(|(leaf, &p)| decompose(HangingPattern(p)).err().map(|e| (leaf, e)))
     {
-        return Err(PipelineError::Failed(format!(
-            "octant at {:?} level {}: transition refused: {e}",
-            o.origin, o.level
-        )));
+        return Err(OctreeError::TransitionRefused {
+            origin: o.origin,
+            level: o.level,
+            reason: e,
+        });
     }
     // One flat, ordered collection of (cell, leaf): no per-leaf vectors.
     let cells_and_leaves: Vec<(Cell, u32)> = finalized
@@ -105,10 +107,10 @@ pub fn assemble(
         .find(|(c, _)| c.nodes().contains(&MISSING_NODE))
     {
         let (o, _) = &finalized.leaves[*leaf as usize];
-        return Err(PipelineError::Failed(format!(
-            "octant at {:?} level {}: a template point is not a node",
-            o.origin, o.level
-        )));
+        return Err(OctreeError::TemplatePointMissing {
+            origin: o.origin,
+            level: o.level,
+        });
     }
     let mut points: Vec<Point> = keys
         .par_iter()

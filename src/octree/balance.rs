@@ -12,7 +12,7 @@
 
 use super::lattice::{Octant, LATTICE};
 use super::tree::{Domain, Tree};
-use crate::pipeline::{Cancelled, Progress};
+use crate::run::{Cancelled, Progress};
 use rayon::prelude::*;
 
 /// The 26 neighbour sample points of a leaf: one lattice point inside each

@@ -18,7 +18,7 @@
 
 use super::lattice::{node_key, node_of_key, KeyMap, KeySet, Octant, LATTICE};
 use super::tree::{Class, LeafInfo, Tree};
-use crate::pipeline::{Cancelled, Progress};
+use crate::run::{Cancelled, Progress};
 use rayon::prelude::*;
 use std::sync::OnceLock;
 

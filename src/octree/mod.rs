@@ -29,5 +29,39 @@ mod tests;
 mod tests_mesh;
 
 pub use lattice::{Lattice, Octant, LATTICE, MAX_LEVEL};
+
+use crate::run::Cancelled;
+use crate::transition::TransitionError;
+
+/// Why the octree stages (refinement, balance, transitions) could not give a mesh.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OctreeError {
+    #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
+    BudgetTooSmall { budget: usize, minimum: usize },
+    #[error("a background level of {level} leaves at least {minimum} cells inside the domain, more than the node budget of {budget}: choose a coarser options.background_level")]
+    LevelTooFine {
+        level: u32,
+        budget: usize,
+        minimum: usize,
+    },
+    /// A leaf's hanging nodes form a pattern no template fills (the
+    /// balance let a 2-irregular leaf through).
+    #[error("octant at {origin:?} level {level}: transition refused: {reason}")]
+    TransitionRefused {
+        origin: [u32; 3],
+        level: u8,
+        reason: TransitionError,
+    },
+    #[error("octant at {origin:?} level {level}: a template point is not a node")]
+    TemplatePointMissing { origin: [u32; 3], level: u8 },
+    #[error("the job was cancelled")]
+    Cancelled,
+}
+
+impl From<Cancelled> for OctreeError {
+    fn from(_: Cancelled) -> Self {
+        OctreeError::Cancelled
+    }
+}
 pub use refine::{refine, Refined, StageFigures};
 pub use tree::{Class, Domain, LeafInfo, Tree};

@@ -24,7 +24,8 @@ use super::finalize::{finalize, Finalized};
 use super::lattice::{Octant, MAX_LEVEL};
 use super::surface_refine::{refine_surface, refine_thin_parts, RefinePlan, SurfaceFigures};
 use super::tree::{Class, Domain, LeafInfo, Tree};
-use crate::pipeline::{PipelineError, Progress};
+use crate::octree::OctreeError;
+use crate::run::Progress;
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -80,7 +81,7 @@ pub(super) fn evaluate(
     tree: Tree,
     finalize_progress: &Progress,
     centre: CentreRule,
-) -> Result<State, PipelineError> {
+) -> Result<State, OctreeError> {
     let finalized = finalize(&tree, finalize_progress)?;
     let count = finalized.node_count(centre);
     Ok(State {
@@ -110,7 +111,7 @@ fn uniform_to(
     level: u8,
     budget: Option<usize>,
     progress: &Progress,
-) -> Result<(), PipelineError> {
+) -> Result<(), OctreeError> {
     let mut created_all = Vec::new();
     loop {
         progress.checkpoint()?;
@@ -132,7 +133,7 @@ fn uniform_to(
                 .count()
                 .saturating_mul(8);
             if inside_after > budget && inside_after > UNGUARDED_LEAVES {
-                return Err(PipelineError::LevelTooFine {
+                return Err(OctreeError::LevelTooFine {
                     level: u32::from(level),
                     budget,
                     minimum: inside_after,
@@ -158,7 +159,7 @@ pub fn refine(
     surface: &RefinePlan,
     centre: CentreRule,
     progress: &Progress,
-) -> Result<Refined, PipelineError> {
+) -> Result<Refined, OctreeError> {
     let staged = refine_before_rois(domain, budget, background, surface, centre, progress)?;
     refine_rois(
         domain,
@@ -200,7 +201,7 @@ pub fn refine_before_rois(
     surface: &RefinePlan,
     centre: CentreRule,
     progress: &Progress,
-) -> Result<Staged, PipelineError> {
+) -> Result<Staged, OctreeError> {
     let start = Instant::now();
     let mut stages = Vec::new();
     let mut trials = 0;
@@ -221,7 +222,7 @@ pub fn refine_before_rois(
         trials += 1;
     }
     if state.count > budget {
-        return Err(PipelineError::BudgetTooSmall {
+        return Err(OctreeError::BudgetTooSmall {
             budget,
             minimum: state.count,
         });
@@ -301,7 +302,7 @@ pub fn refine_rois(
     lag: u8,
     centre: CentreRule,
     progress: &Progress,
-) -> Result<Refined, PipelineError> {
+) -> Result<Refined, OctreeError> {
     let Staged {
         mut state,
         mut stages,
@@ -310,7 +311,7 @@ pub fn refine_rois(
         surface,
     } = staged;
     if state.count > budget {
-        return Err(PipelineError::BudgetTooSmall {
+        return Err(OctreeError::BudgetTooSmall {
             budget,
             minimum: state.count,
         });
@@ -364,7 +365,7 @@ pub fn refine_rois(
             .map(|(_, o, i)| domain.classify_children(i, o))
             .collect();
         // The tree with the first `p` candidates split, grown from the accepted `base` (prefix `from`).
-        let grow = |base: &Tree, from: usize, p: usize| -> Result<State, PipelineError> {
+        let grow = |base: &Tree, from: usize, p: usize| -> Result<State, OctreeError> {
             let mut tree = base.clone();
             let mut created = Vec::new();
             for (k, (_, o, _)) in candidates.iter().enumerate().take(p).skip(from) {

@@ -14,7 +14,7 @@ use super::assemble::Assembled;
 use super::finalize::Finalized;
 use super::tree::Class;
 use crate::mesh::{packed_face_key, Cell, CellKind, Point};
-use crate::pipeline::{Cancelled, Progress};
+use crate::run::{Cancelled, Progress};
 use crate::surface::bvh::{Aabb, Bvh};
 use nalgebra::Vector3;
 use rayon::prelude::*;

@@ -31,7 +31,8 @@ use super::balance::balance;
 use super::lattice::{KeyMap, Octant};
 use super::refine::{evaluate, CentreRule, State, FINEST_LEAF_LEVEL};
 use super::tree::{Class, Domain, LeafInfo, Tree};
-use crate::pipeline::{PipelineError, Progress};
+use crate::octree::OctreeError;
+use crate::run::Progress;
 use crate::surface::bvh::{Aabb, Bvh};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -289,8 +290,8 @@ pub struct RefinePlan {
     pub roi_rim_lag: u8,
     /// Points of Ω_s a mesh of an earlier plan missed, each with the leaf
     /// side it needs there: the thin-part stage splits the surface leaves
-    /// holding them until they are that small (see
-    /// `crate::pipeline::mesh`'s layered budget search).
+    /// holding them until they are that small (the pipeline's layered
+    /// budget search fills it).
     pub resolve: Option<std::sync::Arc<Vec<(crate::mesh::Point, f64)>>>,
 }
 
@@ -315,8 +316,8 @@ impl RefinePlan {
 
 /// A surface leaf is split until its longest side is at most this share of
 /// the thickness of Ω behind it, so that the part holds a layer of cells
-/// whose nodes all keep their distance from Ω_s (the fitting's core, see
-/// `crate::fit::layer`): a plate three cells thick has one such layer whatever
+/// whose nodes all keep their distance from Ω_s (the core the fitting
+/// stage's buffer layer keeps): a plate three cells thick has one such layer whatever
 /// its position against the lattice.
 pub const THICKNESS_PER_CELL: f64 = 1.0 / 3.0;
 
@@ -524,7 +525,7 @@ pub(super) fn refine_thin_parts(
     resolve: &[(crate::mesh::Point, f64)],
     centre: CentreRule,
     progress: &Progress,
-) -> Result<(State, usize), PipelineError> {
+) -> Result<(State, usize), OctreeError> {
     let mut thickness = Thickness::new(domain, resolve);
     let mut tree = base.tree;
     let frontier = thickness.too_coarse(&tree.leaves());
@@ -612,7 +613,7 @@ fn split_above(
     leaf_limit: usize,
     centre: CentreRule,
     progress: &Progress,
-) -> Result<Option<(State, usize)>, PipelineError> {
+) -> Result<Option<(State, usize)>, OctreeError> {
     let domain = errors.domain;
     let mut tree = base.tree.clone();
     let leaves = tree.leaves();
@@ -668,7 +669,7 @@ fn split_recursively(
     mut frontier: Vec<Octant>,
     progress: &Progress,
     mut next: impl FnMut(&Tree, &[Octant], &[(Octant, LeafInfo)]) -> Option<Vec<Octant>>,
-) -> Result<Option<(Vec<Octant>, usize)>, PipelineError> {
+) -> Result<Option<(Vec<Octant>, usize)>, OctreeError> {
     let mut created_all = Vec::new();
     let mut splits = 0;
     while !frontier.is_empty() {
@@ -697,7 +698,7 @@ pub(super) fn refine_surface(
     tolerance: Option<f64>,
     centre: CentreRule,
     progress: &Progress,
-) -> Result<(State, SurfaceFigures), PipelineError> {
+) -> Result<(State, SurfaceFigures), OctreeError> {
     let mut errors = Errors::new(domain, tolerance);
     let (all_due, lowest) = errors.floor();
     let error_before = errors.largest(&base.tree);
@@ -951,7 +952,7 @@ mod tests_support {
             None,
             &super::RefinePlan::share(share),
             &no_centres,
-            &crate::pipeline::Progress::silent(),
+            &crate::run::Progress::silent(),
         )
         .unwrap()
     }

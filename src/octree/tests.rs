@@ -5,8 +5,10 @@ use super::refine::{refine, Refined, DEFAULT_MIN_BACKGROUND_LEVEL};
 use super::test_shapes;
 use super::tree::Domain;
 use super::Lattice;
-use crate::pipeline::{PipelineError, Progress, RoiSpec};
+use crate::octree::OctreeError;
 use crate::roi::Roi;
+use crate::roi::RoiSpec;
+use crate::run::Progress;
 use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 
@@ -19,7 +21,7 @@ pub(crate) fn run(
     rois: &[RoiSpec],
     budget: usize,
     background: Option<u8>,
-) -> Result<Refined, PipelineError> {
+) -> Result<Refined, OctreeError> {
     let bvh = Bvh::build(surface);
     let rois: Vec<Roi> = rois
         .iter()
@@ -103,7 +105,7 @@ fn too_small_a_budget_is_refused_with_the_background_minimum() {
         .node_count;
     assert!(minimum > 100, "{minimum}");
     match run(&s, &[small_ball()], minimum - 1, None) {
-        Err(PipelineError::BudgetTooSmall { budget, minimum: m }) => {
+        Err(OctreeError::BudgetTooSmall { budget, minimum: m }) => {
             assert_eq!(budget, minimum - 1);
             assert_eq!(m, minimum);
         }

@@ -7,16 +7,13 @@ use crate::octree::assemble::{assemble, uses_centre};
 use crate::octree::refine::{refine, StageFigures};
 use crate::octree::removal::{remove_outside_cells, RemovalRule};
 use crate::octree::surface_refine::RefinePlan;
-use crate::octree::{Class, Domain, Lattice};
+use crate::octree::{Class, Domain, Lattice, OctreeError};
 use crate::quality::report::{QualityReport, TypeReport};
-use crate::roi::Roi;
+use crate::roi::{Roi, MAX_ROIS};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::time::Instant;
-
-/// The most RoIs one request may have (one bit each in the octree's leaves).
-pub const MAX_ROIS: usize = 32;
 
 /// One stage of the run, as the thesis' table 4.9: nodes, elements and time
 /// after the stage.
@@ -216,10 +213,11 @@ fn octree_mesh_of(
     let mesh = assembled.mesh;
     if mesh.points.len() > budget {
         // The refinement counted exactly these nodes; this is a bug guard, not a fallback.
-        return Err(PipelineError::Failed(format!(
-            "the mesh has {} nodes, above the budget of {budget} the refinement planned for",
-            mesh.points.len(),
-        )));
+        return Err(PipelineError::OverBudget {
+            mesh: "octree mesh",
+            nodes: mesh.points.len(),
+            budget,
+        });
     }
     let rois_missing = (0..domain.rois.len())
         .filter(|&i| {
@@ -303,12 +301,13 @@ pub fn run_mesh(
         // A buffer layer that cannot be untangled is the rare case of a
         // shape the cells are too coarse for; the split-and-project fitting
         // always ends valid (its last line holds nodes back), so it takes over.
-        Err(PipelineError::Failed(why))
-            if request
-                .options
-                .fit
-                .as_ref()
-                .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer) =>
+        Err(why)
+            if why.is_meshing_failure()
+                && request
+                    .options
+                    .fit
+                    .as_ref()
+                    .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer) =>
         {
             let mut options = request.options.clone();
             if let Some(fit) = options.fit.as_mut() {
@@ -359,10 +358,11 @@ pub fn run_mesh(
         None => (mesh, None),
     };
     if mesh.points.len() > budget {
-        return Err(PipelineError::Failed(format!(
-            "the fitted mesh has {} nodes, above the budget of {budget}",
-            mesh.points.len()
-        )));
+        return Err(PipelineError::OverBudget {
+            mesh: "fitted mesh",
+            nodes: mesh.points.len(),
+            budget,
+        });
     }
 
     let mut in_roi = vec![false; mesh.points.len()];
@@ -583,7 +583,7 @@ fn octree_and_fit(
     )
     .and_then(|(again, prepared, more)| match prepared {
         Some((prepared, prepared_at)) => {
-            fit(prepared, prepared_at, &quiet).map(|refitted| Some((again, refitted, more)))
+            Ok(fit(prepared, prepared_at, &quiet).map(|refitted| Some((again, refitted, more)))?)
         }
         None => Ok(None),
     });
@@ -767,9 +767,11 @@ fn layer_budget(
     }
     match best {
         Some((octree, prepared, at)) => Ok((octree, Some((prepared, at)), attempts)),
-        None => Err(PipelineError::Failed(format!(
-            "no octree mesh within {attempts} attempts keeps the budget of {budget} nodes once layered for fitting"
-        ))),
+        None => Err(PipelineError::NoMeshWithinBudget {
+            attempts,
+            budget,
+            after: "layered for fitting",
+        }),
     }
 }
 
@@ -817,7 +819,7 @@ fn resolve_shortfall(
     ) {
         Ok(staged) => Ok(Some(staged)),
         // A second build is an improvement, never a reason to fail.
-        Err(PipelineError::Cancelled) => Err(PipelineError::Cancelled),
+        Err(OctreeError::Cancelled) => Err(PipelineError::Cancelled),
         Err(_) => Ok(None),
     };
     // The longest prefix within `most`: all of them, else a bisection.
@@ -977,9 +979,11 @@ fn fit_budget(
     }
     match best {
         Some((octree, prepared, at)) => Ok((octree, Some((prepared, at)), attempts)),
-        None => Err(PipelineError::Failed(format!(
-            "no octree mesh within {attempts} attempts keeps the budget of {budget} nodes once the boundary cells are split for fitting"
-        ))),
+        None => Err(PipelineError::NoMeshWithinBudget {
+            attempts,
+            budget,
+            after: "the boundary cells are split for fitting",
+        }),
     }
 }
 

@@ -3,33 +3,20 @@
 //! registered mesh. The service and the CLI call only this module.
 
 pub mod mesh;
-pub mod progress;
 pub mod repair;
 
-pub use progress::{CancelToken, Cancelled, Progress};
+// The facade the service and the command line use: the base types and
+// the RoI spec live with the stages that need them.
+pub use crate::roi::{RoiSpec, MAX_ROIS};
+pub use crate::run::{CancelToken, Cancelled, Progress};
 
+use crate::fit::FitError;
 use crate::mesh::VolumeMesh;
-use crate::surface::{TriangleSurface, ValidSurface};
+use crate::octree::OctreeError;
+use crate::repair::RepairError;
+use crate::roi::RoiError;
+use crate::surface::ValidSurface;
 use serde::{Deserialize, Serialize};
-
-/// A region of interest as a user gives it.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "lowercase")]
-pub enum RoiSpec {
-    /// An axis-aligned box from `min` to `max`.
-    Box { min: [f64; 3], max: [f64; 3] },
-    /// A ball (a tumour).
-    Sphere { centre: [f64; 3], radius: f64 },
-    /// All points within `radius` of the segment `a`–`b` (a surgical trajectory).
-    Capsule {
-        a: [f64; 3],
-        b: [f64; 3],
-        radius: f64,
-    },
-    /// A closed triangle surface (the thesis' convex polyhedron, or any closed surface).
-    #[serde(skip)]
-    Surface(TriangleSurface),
-}
 
 /// Options of a meshing run; every field has a sensible default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -345,6 +332,11 @@ pub struct Outcome<R> {
 }
 
 /// Why a run failed. `code()` is stable and is what the service reports.
+///
+/// Each stage fails with its own typed error ([`OctreeError`], [`FitError`],
+/// [`RepairError`], [`RoiError`]); the conversions below keep the variants
+/// a caller matches on (a budget too small, a bad RoI, a cancel) and wrap
+/// the rest whole.
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
     #[error("invalid surface: {0}")]
@@ -366,8 +358,36 @@ pub enum PipelineError {
     },
     #[error("invalid mesh: {0}")]
     InvalidMesh(String),
-    #[error("{0}")]
-    Failed(String),
+    /// The octree stages' other failures (a leaf no template fills).
+    #[error(transparent)]
+    Octree(OctreeError),
+    /// The fitting stage's failures.
+    #[error(transparent)]
+    Fit(FitError),
+    /// The repair engine refused the mesh or its settings.
+    #[error(transparent)]
+    Repair(RepairError),
+    /// The budget search ran out of attempts before a mesh kept the budget
+    /// once the stage after the octree (`after`) had added its nodes.
+    #[error(
+        "no octree mesh within {attempts} attempts keeps the budget of {budget} nodes once {after}"
+    )]
+    NoMeshWithinBudget {
+        attempts: usize,
+        budget: usize,
+        after: &'static str,
+    },
+    /// A mesh over the budget its stage planned for: a broken invariant,
+    /// reported rather than returned.
+    #[error("the {mesh} has {nodes} nodes, above the budget of {budget}")]
+    OverBudget {
+        mesh: &'static str,
+        nodes: usize,
+        budget: usize,
+    },
+    /// The run's report could not be turned into JSON.
+    #[error("the report does not serialise: {0}")]
+    Report(#[from] serde_json::Error),
     #[error("the job was cancelled")]
     Cancelled,
 }
@@ -375,6 +395,54 @@ pub enum PipelineError {
 impl From<Cancelled> for PipelineError {
     fn from(_: Cancelled) -> Self {
         PipelineError::Cancelled
+    }
+}
+
+impl From<RoiError> for PipelineError {
+    fn from(RoiError { index, message }: RoiError) -> Self {
+        PipelineError::InvalidRoi { index, message }
+    }
+}
+
+impl From<OctreeError> for PipelineError {
+    fn from(e: OctreeError) -> Self {
+        match e {
+            OctreeError::BudgetTooSmall { budget, minimum } => {
+                PipelineError::BudgetTooSmall { budget, minimum }
+            }
+            OctreeError::LevelTooFine {
+                level,
+                budget,
+                minimum,
+            } => PipelineError::LevelTooFine {
+                level,
+                budget,
+                minimum,
+            },
+            OctreeError::Cancelled => PipelineError::Cancelled,
+            other => PipelineError::Octree(other),
+        }
+    }
+}
+
+impl From<FitError> for PipelineError {
+    fn from(e: FitError) -> Self {
+        match e {
+            FitError::Cancelled => PipelineError::Cancelled,
+            FitError::EmptySurface => PipelineError::InvalidSurface(e.to_string()),
+            FitError::InvalidMesh(t) => PipelineError::InvalidMesh(t.to_string()),
+            other => PipelineError::Fit(other),
+        }
+    }
+}
+
+impl From<RepairError> for PipelineError {
+    fn from(e: RepairError) -> Self {
+        match e {
+            RepairError::Cancelled => PipelineError::Cancelled,
+            RepairError::Topology(t) => PipelineError::InvalidMesh(t.to_string()),
+            other => PipelineError::Repair(other),
+        }
     }
 }
 
@@ -387,10 +455,22 @@ impl PipelineError {
             PipelineError::BudgetTooSmall { .. } | PipelineError::LevelTooFine { .. } => {
                 "budget_too_small"
             }
-            PipelineError::InvalidOption { .. } => "invalid_options",
+            PipelineError::InvalidOption { .. }
+            | PipelineError::Fit(FitError::InvalidOption { .. }) => "invalid_options",
             PipelineError::InvalidMesh(_) => "invalid_mesh",
-            PipelineError::Failed(_) => "meshing_failed",
+            PipelineError::Octree(_)
+            | PipelineError::Fit(_)
+            | PipelineError::Repair(_)
+            | PipelineError::NoMeshWithinBudget { .. }
+            | PipelineError::OverBudget { .. }
+            | PipelineError::Report(_) => "meshing_failed",
             PipelineError::Cancelled => "cancelled",
         }
+    }
+
+    /// Whether the run failed in the meshing itself (not on its input, its
+    /// options or a cancel): the failures another fitting strategy may avoid.
+    pub fn is_meshing_failure(&self) -> bool {
+        self.code() == "meshing_failed"
     }
 }

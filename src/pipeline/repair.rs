@@ -2,7 +2,7 @@
 //! [`crate::repair`], mapping the request's options and errors.
 
 use super::{BoundaryMode, Outcome, PipelineError, Progress, RepairRequest};
-use crate::repair::{repair, BoundaryNodes, RepairError, RepairReport, RepairSettings};
+use crate::repair::{repair, BoundaryNodes, RepairReport, RepairSettings};
 
 /// Repairs the registered mesh of `request`: validity first, then quality below
 /// `request.options.threshold`; the report holds the thesis' tables 4.2–4.7.
@@ -20,11 +20,7 @@ pub fn run_repair(
         ..RepairSettings::default()
     };
     let mut mesh = request.mesh.clone();
-    let report = repair(&mut mesh, &settings, progress).map_err(|e| match e {
-        RepairError::Cancelled => PipelineError::Cancelled,
-        RepairError::Topology(t) => PipelineError::InvalidMesh(t.to_string()),
-        other => PipelineError::Failed(other.to_string()),
-    })?;
+    let report = repair(&mut mesh, &settings, progress)?;
     let annotations = crate::io::Annotations {
         units: request.options.units.clone(),
         job_id: None,

@@ -29,9 +29,9 @@ pub mod synthetic;
 mod tests;
 
 use crate::mesh::{Cell, NodeCells, Point, VolumeMesh};
-use crate::pipeline::progress::{Cancelled, Progress};
 use crate::quality::jacobian::{cell_jacobian_ratio, corner_determinants};
 use crate::quality::warping::warping_factor;
+use crate::run::{Cancelled, Progress};
 use boundary::{constraint_for, Constraint};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

@@ -357,7 +357,7 @@ fn locked_nodes_and_bad_settings() {
             ..
         })
     ));
-    let token = crate::pipeline::CancelToken::new();
+    let token = crate::run::CancelToken::new();
     token.cancel();
     let cancelled = Progress::new(|_, _| {}, token);
     assert_eq!(

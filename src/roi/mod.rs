@@ -6,12 +6,43 @@
 //! for the octree: does the closed box meet the region?
 
 use crate::mesh::Point;
-use crate::pipeline::{PipelineError, RoiSpec};
 use crate::surface::bvh::{Aabb, Bvh};
 use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
 
 type V3 = Vector3<f64>;
+
+/// The most RoIs one request may have: a leaf of the octree keeps the RoIs
+/// it meets as one bit each of a `u32`.
+pub const MAX_ROIS: usize = 32;
+
+/// A region of interest as a user gives it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum RoiSpec {
+    /// An axis-aligned box from `min` to `max`.
+    Box { min: [f64; 3], max: [f64; 3] },
+    /// A ball (a tumour).
+    Sphere { centre: [f64; 3], radius: f64 },
+    /// All points within `radius` of the segment `a`–`b` (a surgical trajectory).
+    Capsule {
+        a: [f64; 3],
+        b: [f64; 3],
+        radius: f64,
+    },
+    /// A closed triangle surface (the thesis' convex polyhedron, or any closed surface).
+    #[serde(skip)]
+    Surface(TriangleSurface),
+}
+
+/// A RoI refused, naming it by its place in the request.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("invalid region of interest {index}: {message}")]
+pub struct RoiError {
+    pub index: usize,
+    pub message: String,
+}
 
 /// A region of interest ready for queries.
 #[derive(Clone, Debug)]
@@ -45,8 +76,8 @@ fn finite(v: &[f64]) -> bool {
 
 impl Roi {
     /// Checks a user's RoI; `index` names it in errors.
-    pub fn from_spec(spec: &RoiSpec, index: usize) -> Result<Roi, PipelineError> {
-        let bad = |message: String| PipelineError::InvalidRoi { index, message };
+    pub fn from_spec(spec: &RoiSpec, index: usize) -> Result<Roi, RoiError> {
+        let bad = |message: String| RoiError { index, message };
         match spec {
             RoiSpec::Box { min, max } => {
                 if !finite(min) || !finite(max) {
@@ -546,7 +577,7 @@ mod tests {
             3,
         )
         .unwrap_err();
-        assert!(matches!(err, PipelineError::InvalidRoi { index: 3, .. }));
+        assert!(matches!(err, RoiError { index: 3, .. }));
         let err = Roi::from_spec(
             &RoiSpec::Box {
                 min: [0.0; 3],
@@ -555,6 +586,6 @@ mod tests {
             1,
         )
         .unwrap_err();
-        assert!(matches!(err, PipelineError::InvalidRoi { index: 1, .. }));
+        assert!(matches!(err, RoiError { index: 1, .. }));
     }
 }

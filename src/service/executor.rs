@@ -185,8 +185,7 @@ impl JobExecutor for PipelineExecutor {
 }
 
 fn report_json(report: &impl serde::Serialize) -> Result<serde_json::Value, PipelineError> {
-    serde_json::to_value(report)
-        .map_err(|e| PipelineError::Failed(format!("the report does not serialise: {e}")))
+    Ok(serde_json::to_value(report)?)
 }
 
 impl From<MeshFormat> for crate::io::VolumeFormat {

@@ -23,8 +23,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use uuid::Uuid;
 
-/// More RoIs than this in one job is refused (each costs a pass over the octree).
-pub const MAX_ROIS: usize = 64;
+/// More RoIs than the pipeline takes is refused before the job is queued.
+pub use crate::pipeline::MAX_ROIS;
 
 /// An uploaded file: its content and its format (the lower-case extension).
 #[derive(Debug)]

@@ -2,11 +2,11 @@
 //! ([`crate::fit::capture`]), then relocation around them (they stay).
 
 use crate::fit::schedule::Run;
+use crate::fit::FitError;
 use crate::fit::{capture, report, untangle};
-use crate::pipeline::PipelineError;
 
 /// The vertices captured (0 when capture is off or none needed it).
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     if run.options.capture_tolerance <= 0.0 {
         return Ok(0);
     }

@@ -3,9 +3,10 @@
 //! rounds on a copy; the best round is kept if it raised the minimum.
 
 use crate::fit::schedule::Run;
+use crate::fit::FitError;
 use crate::fit::{flip, report, steiner, untangle, FitOptions, SurfaceQuery};
 use crate::mesh::VolumeMesh;
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 use rayon::prelude::*;
 
@@ -15,7 +16,7 @@ use rayon::prelude::*;
 pub(crate) const SPLIT_ROUNDS: usize = 3;
 
 /// The edges split in the round kept (0: none kept).
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let options = run.options;
     let mut quality = run.quality();
     let mut trial = run.mesh.clone();
@@ -27,8 +28,11 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
             .into_par_iter()
             .filter(|&c| {
                 let cell = &trial.cells[c];
-                untangle::cell_quality(cell.kind, trial.cell_points(cell).points(), options)
-                    < options.min_scaled_jacobian
+                crate::fit::measure::cell_quality(
+                    cell.kind,
+                    trial.cell_points(cell).points(),
+                    options,
+                ) < options.min_scaled_jacobian
             })
             .collect();
         let Some((split, again)) = split_and_relocate(
@@ -83,7 +87,7 @@ pub(crate) fn split_and_relocate(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<Option<(usize, untangle::QualityOutcome)>, PipelineError> {
+) -> Result<Option<(usize, report::QualityOutcome)>, FitError> {
     let room = node_limit.saturating_sub(mesh.points.len());
     let split = steiner::split_edges(mesh, cells, room);
     if split == 0 {

@@ -6,14 +6,15 @@
 
 use super::release::Released;
 use crate::fit::schedule::Run;
-use crate::fit::{flip, report, untangle, FitOptions, SurfaceQuery};
+use crate::fit::FitError;
+use crate::fit::{flip, report, FitOptions, SurfaceQuery};
 use crate::mesh::VolumeMesh;
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 
 /// The flips and collapses made when the trial untangled the mesh (then
 /// kept), else 0.
-pub(crate) fn run(run: &mut Run, release: bool) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run, release: bool) -> Result<usize, FitError> {
     let quality = run.quality();
     let Some((trial, outcome, released)) = flip_trial(
         &run.mesh,
@@ -52,10 +53,10 @@ pub(crate) fn flip_trial(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-    quality: &untangle::QualityOutcome,
+    quality: &report::QualityOutcome,
     release: bool,
     node_limit: usize,
-) -> Result<Option<(VolumeMesh, untangle::QualityOutcome, Released)>, PipelineError> {
+) -> Result<Option<(VolumeMesh, report::QualityOutcome, Released)>, FitError> {
     let mut trial = mesh.clone();
     let mut outcome = flip::flip_rounds(
         &mut trial,

@@ -3,11 +3,11 @@
 //! plate thinner than the cells), then the flips.
 
 use crate::fit::schedule::Run;
-use crate::pipeline::PipelineError;
+use crate::fit::FitError;
 
 /// What the flips did (0 when the options allow no more sweeps than the
 /// first relocation had, or the flips left the mesh tangled).
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     if run.options.max_quality_sweeps <= super::relocate::SWEEPS_BEFORE_FLIPS
         || run.fitted_points.len() != run.mesh.points.len()
     {

@@ -1,14 +1,15 @@
 //! `hold_back`: the last line of the split method (see [`hold_back`]).
 
 use crate::fit::schedule::Run;
-use crate::fit::{report, untangle, FitOptions};
+use crate::fit::FitError;
+use crate::fit::{report, FitOptions};
 use crate::mesh::VolumeMesh;
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The nodes held back, then relocation.
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     if run.prepared_points.len() != run.mesh.points.len() {
         // The connectivity changed since the preparation (flips kept): no
         // walk from the prepared positions is possible.
@@ -68,7 +69,7 @@ pub(crate) fn hold_back(
     prepared: &[crate::mesh::Point],
     options: &FitOptions,
     progress: &Progress,
-) -> Result<HeldBack, PipelineError> {
+) -> Result<HeldBack, FitError> {
     let node_cells = mesh.node_cells();
     let n = mesh.points.len();
     let fitted = mesh.points.clone();
@@ -92,13 +93,17 @@ pub(crate) fn hold_back(
         .into_par_iter()
         .map(|c| {
             let cell = &mesh.cells[c];
-            let q = untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options);
+            let q = crate::fit::measure::cell_quality(
+                cell.kind,
+                mesh.cell_points(cell).points(),
+                options,
+            );
             q.min(HOLD_BACK_MIN_QUALITY * options.min_scaled_jacobian)
         })
         .collect();
     let below_floor = |mesh: &VolumeMesh, c: u32| {
         let cell = &mesh.cells[c as usize];
-        untangle::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
+        crate::fit::measure::cell_quality(cell.kind, mesh.cell_points(cell).points(), options)
             < floor[c as usize]
             || crate::quality::jacobian::is_inverted(cell.kind, mesh.cell_points(cell).points())
     };
@@ -110,9 +115,7 @@ pub(crate) fn hold_back(
         }
     };
     if !report::inverted_cells(mesh).is_empty() {
-        return Err(PipelineError::Failed(
-            "surface fitting: the prepared mesh has an inverted cell".into(),
-        ));
+        return Err(FitError::PreparedInverted);
     }
     // The walk needs as many rounds as steps, plus a few for nodes that
     // were held up and catch up once their neighbours have moved.
@@ -157,9 +160,7 @@ pub(crate) fn hold_back(
             if undone.is_empty() {
                 // Every node of an inverted cell is where the previous,
                 // valid, step left it: cannot happen unless that step was not.
-                return Err(PipelineError::Failed(
-                    "surface fitting: holding back left a cell inverted".into(),
-                ));
+                return Err(FitError::HoldBackInverted);
             }
             for &v in &undone {
                 let v = v as usize;

@@ -2,16 +2,16 @@
 //! and flips, which can make the next sliver peelable (the step repeats).
 
 use crate::fit::schedule::Run;
+use crate::fit::FitError;
 use crate::fit::{peel, report, untangle, FitOptions, SurfaceQuery};
 use crate::mesh::VolumeMesh;
-use crate::pipeline::PipelineError;
 use rayon::prelude::*;
 
 /// A boundary node this close to Ω_s (share of the mesh's diagonal) is on it.
 const ON_SURFACE_TOLERANCE: f64 = 1e-4;
 
 /// The cells peeled (0: none could be).
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let peeled = peel_slivers(&mut run.mesh, run.query, run.options);
     if peeled == 0 {
         return Ok(0);

@@ -2,10 +2,10 @@
 //! ([`crate::fit::flip::improve_with_flips`]), the minimum never falling.
 
 use crate::fit::schedule::Run;
-use crate::pipeline::PipelineError;
+use crate::fit::FitError;
 
 /// The flips made.
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let before = run.quality();
     let flips_before = before.flips;
     let outcome = run.polish_from(before)?;

@@ -9,12 +9,12 @@
 //! layer stands on the smoother faces behind them.
 
 use crate::fit::schedule::Run;
+use crate::fit::FitError;
 use crate::fit::{layer, report, TARGET_SPREAD_PASSES};
-use crate::pipeline::PipelineError;
 
 /// 1 when the layer was rebuilt, 0 when it could not be (no layer, or the
 /// rebuilt mesh would exceed the node limit).
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let inverted = report::inverted_cells(&run.mesh);
     let node_limit = run.node_limit;
     let Some(state) = run.layer.as_mut() else {
@@ -36,8 +36,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
         run.query,
         TARGET_SPREAD_PASSES,
         &state.excluded,
-    )
-    .map_err(|e| PipelineError::Failed(format!("surface fitting: {e}")))?;
+    )?;
     if rebuilt.mesh.points.len() > node_limit {
         return Ok(0);
     }

@@ -2,15 +2,16 @@
 //! undo let off it on a leash (see [`release_tangles`]).
 
 use crate::fit::schedule::Run;
+use crate::fit::FitError;
 use crate::fit::{report, untangle, FitOptions, SurfaceQuery};
 use crate::mesh::VolumeMesh;
-use crate::pipeline::{PipelineError, Progress};
+use crate::run::Progress;
 use crate::surface::TriangleSurface;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The boundary nodes released.
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let (outcome, stats) = release_tangles(
         &mut run.mesh,
         run.surface,
@@ -60,11 +61,11 @@ pub(crate) fn release_tangles(
     query: &dyn SurfaceQuery,
     options: &FitOptions,
     progress: &Progress,
-) -> Result<(untangle::QualityOutcome, Released), PipelineError> {
-    let neighbours = crate::fit::node_neighbours(mesh);
+) -> Result<(report::QualityOutcome, Released), FitError> {
+    let neighbours = crate::fit::topology::node_neighbours(mesh);
     let boundary = mesh.boundary_mask();
     let mut out = Released::default();
-    let mut outcome = untangle::QualityOutcome::default();
+    let mut outcome = report::QualityOutcome::default();
     for (rings, leash) in RELEASE_ROUNDS {
         let inverted = report::inverted_cells(mesh);
         if inverted.is_empty() {
@@ -143,7 +144,7 @@ fn return_to_surface(
 ) {
     let node_cells = mesh.node_cells();
     let local_min = |mesh: &VolumeMesh, v: usize| {
-        untangle::local_min_quality(mesh, &node_cells, v as u32, options)
+        crate::fit::measure::local_min_quality(mesh, &node_cells, v as u32, options)
     };
     for _ in 0..4 {
         let mut moved = 0;

@@ -3,8 +3,8 @@
 
 use crate::fit::schedule::Run;
 use crate::fit::untangle;
+use crate::fit::FitError;
 use crate::fit::FitOptions;
-use crate::pipeline::PipelineError;
 
 /// The relocation sweeps of the split method before its first flips: past
 /// them the relocation only nibbles at cells that need new connectivity (on
@@ -17,7 +17,7 @@ use crate::pipeline::PipelineError;
 pub(crate) const SWEEPS_BEFORE_FLIPS: usize = 4;
 
 /// Relocation with the options' budget of sweeps; the nodes moved.
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let outcome = run.relocate()?;
     let moved = outcome.relocations;
     run.absorb(outcome);
@@ -25,7 +25,7 @@ pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
 }
 
 /// Relocation for [`SWEEPS_BEFORE_FLIPS`] sweeps at most.
-pub(crate) fn run_few(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run_few(run: &mut Run) -> Result<usize, FitError> {
     let few = FitOptions {
         max_quality_sweeps: run.options.max_quality_sweeps.min(SWEEPS_BEFORE_FLIPS),
         ..run.options.clone()

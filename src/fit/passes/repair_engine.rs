@@ -4,19 +4,15 @@
 //! now; then relocation.
 
 use crate::fit::schedule::Run;
-use crate::pipeline::PipelineError;
+use crate::fit::FitError;
 
 /// The nodes the engine moved.
-pub(crate) fn run(run: &mut Run) -> Result<usize, PipelineError> {
+pub(crate) fn run(run: &mut Run) -> Result<usize, FitError> {
     let settings = crate::repair::RepairSettings {
         boundary: crate::repair::BoundaryNodes::Slide,
         ..crate::repair::RepairSettings::default()
     };
-    let repaired =
-        crate::repair::repair(&mut run.mesh, &settings, run.progress).map_err(|e| match e {
-            crate::repair::RepairError::Cancelled => PipelineError::Cancelled,
-            other => PipelineError::Failed(format!("repair after fitting: {other}")),
-        })?;
+    let repaired = crate::repair::repair(&mut run.mesh, &settings, run.progress)?;
     let moved = repaired.displacement.nodes_moved;
     run.repair = Some(repaired);
     let outcome = run.relocate()?;
