@@ -49,9 +49,10 @@ paths:
                   description: The surface format when the file name has no extension.
                 roi:
                   type: array
+                  maxItems: 32
                   description: |
                     Regions of interest, repeatable: a closed surface file, or a JSON RoiSpec
-                    (or a JSON array of them) as a text field.
+                    (or a JSON array of them) as a text field; at most 32 in all.
                   items:
                     type: string
                 node_budget:
@@ -663,6 +664,7 @@ components:
         background_level:
           type: [integer, 'null']
           minimum: 0
+          maximum: 8
           description: >-
             Octree level outside the RoIs (root = 0). Default: 3 for a mesh fitted by a buffer
             layer (refined wherever the domain is thinner than three cells), else chosen from the

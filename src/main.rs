@@ -18,7 +18,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Print the quality report of a volume mesh (VTU, VTK, MSH) as JSON on stdout.
+    /// Print the quality report of a volume mesh (VTU, VTK, MSH, INP, FEB) as JSON on stdout.
     Quality {
         /// The volume mesh file.
         mesh: PathBuf,
@@ -70,7 +70,8 @@ enum Command {
         #[arg(long)]
         keep_roi_nodes_in_roi: bool,
         /// Share of the budget (0..1) the surface refinement may use at most
-        /// (default: 0.3 fitted, 0 with --no-fit).
+        /// (default: 0.25 for the layer, 0.3 for the other strategies, 0 with
+        /// --no-fit).
         #[arg(long)]
         surface_share: Option<f64>,
         /// Surface error (model units) the refinement aims at far from the

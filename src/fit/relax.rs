@@ -40,19 +40,16 @@ const POISSON: f64 = 0.3;
 /// little more): every step then cost seven solves. What more steps and
 /// redos buy is fewer inverted cells for the quality stage; since that stage
 /// splits the edges it cannot otherwise mend, its result no longer depends on
-/// them. On the cortex at 60k nodes (MAX_STEP × redos: tetrahedra inverted
-/// after the relaxation, its time, minimum scaled Jacobian after the stage):
-/// 5 × 3: 872, 1.4 s, 0.250; 5 × 1: 916, 0.7 s, 0.250; 3 × 1: 949, 0.43 s,
-/// 0.250; 2 × 1 (the default): 973, 0.3 s, 0.250; projection alone: 1,867.
+/// them: more steps and redos cost several times the time for the same
+/// final quality (figures: docs/benchmarks.md, "Figures behind code comments").
 const MAX_REDOS: usize = 1;
 /// How much a degrading element's Young's modulus rises per redo ("for
 /// example by a factor of two", 3.3.7).
 const STIFFENING_FACTOR: f64 = 2.0;
 /// The solve's relative residual. A step moves nodes by a fraction of a
 /// cell, and the quality stage follows: 1e-3 leaves node errors of about
-/// 1e-3 of that move (0.3% of the largest move on the compressed blocks of
-/// the tests) in half the iterations of 1e-4 (cortex at 60k nodes, 3 steps:
-/// 949 inverted tetrahedra after the relaxation at 1e-3 and at 1e-2).
+/// 1e-3 of that move in half the iterations of 1e-4, with as many inverted
+/// cells after the relaxation as 1e-2 (figures: docs/benchmarks.md, "Figures behind code comments").
 const CG_TOLERANCE: f64 = 1e-3;
 const CG_MAX_ITERATIONS: usize = 5000;
 
@@ -185,7 +182,7 @@ fn dot(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
 /// the iterations. Each iteration is three parallel passes (the product
 /// with its dot product; the updates of x, r and z with theirs; the new
 /// direction) instead of the textbook loop's eight; the product dominates
-/// either way (about 1.3 ms an iteration on the cortex at 60k nodes).
+/// either way.
 fn conjugate_gradients(
     a: &BlockCsr<'_>,
     preconditioner: &[Matrix3<f64>],

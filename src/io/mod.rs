@@ -47,8 +47,14 @@ impl VolumeFormat {
         VolumeFormat::Feb,
     ];
 
+    /// The format of a file extension, with or without its dot, in any case.
     pub fn from_extension(ext: &str) -> Option<VolumeFormat> {
-        match ext.to_ascii_lowercase().as_str() {
+        match ext
+            .trim()
+            .trim_start_matches('.')
+            .to_ascii_lowercase()
+            .as_str()
+        {
             "vtu" => Some(VolumeFormat::Vtu),
             "vtk" => Some(VolumeFormat::Vtk),
             "msh" => Some(VolumeFormat::Msh),
@@ -73,6 +79,25 @@ impl VolumeFormat {
             VolumeFormat::Inp => "inp",
             VolumeFormat::Feb => "feb",
         }
+    }
+
+    /// The media type served and matched against `Accept` (vendor types:
+    /// none of these formats has a registered one).
+    pub const fn media_type(self) -> &'static str {
+        match self {
+            VolumeFormat::Vtu => "application/vnd.vtk.vtu+xml",
+            VolumeFormat::Vtk => "application/vnd.vtk.legacy",
+            VolumeFormat::Msh => "application/vnd.gmsh.msh",
+            VolumeFormat::Inp => "application/vnd.abaqus.inp",
+            VolumeFormat::Feb => "application/vnd.febio.feb+xml",
+        }
+    }
+
+    pub fn from_media_type(media_type: &str) -> Option<VolumeFormat> {
+        let media_type = media_type.trim().to_ascii_lowercase();
+        VolumeFormat::ALL
+            .into_iter()
+            .find(|f| f.media_type() == media_type)
     }
 
     pub const fn extension(self) -> &'static str {

@@ -160,24 +160,20 @@ mod fit_setting {
 pub const DEFAULT_SURFACE_TOLERANCE: f64 = 0.005;
 
 /// The share of the budget the surface refinement of a layered mesh may use
-/// at most, when the request does not say. Chosen on the cortex with its
-/// RoI at the peer's node counts (3.6k / 17k / 103k): 0.15 kept 46 / 78 /
-/// 86% of the nodes in the RoI with a Hausdorff distance of 1.7 / 2.4 /
-/// 1.3% of the diagonal, 0.25 kept 43 / 73 / 79% at 2.8 / 2.2 / 0.9%; on the
-/// test shapes at 5k–20k nodes 0.25 halved the volume errors of 0.15. The
-/// cortex's tolerance is met at none of these budgets: the share bounds.
+/// at most, when the request does not say: a smaller share keeps a few
+/// more nodes in the RoI but leaves the boundary farther from Ω_s and thin
+/// shapes short of their volume; on the cortex the tolerance is met at none
+/// of the peer's budgets, so the share is what bounds the stage (the
+/// figures behind the choice: docs/benchmarks.md, "Figures behind code comments").
 pub const DEFAULT_LAYER_SURFACE_SHARE: f64 = 0.25;
 
 /// The surface-feature refinement's share of the budget when the mesh is
 /// fitted and the request does not say.
 ///
-/// Chosen on the cortex with its RoI, every boundary node on its closest
-/// point of Ω_s (what the cells allow, whatever the fitting then untangles):
-/// surface-to-boundary distance at 17k / 50k nodes 4.34% / 4.34% of the
-/// diagonal with share 0, 2.89% / 1.50% with 0.3, 2.54% / 0.93% with 0.5;
-/// the RoI's node share falls from 0.67 / 0.83 to 0.48 / 0.61 with 0.3 and
-/// 0.34 / 0.44 with 0.5. 0.3 keeps most of the RoI's share (the thesis'
-/// 66.8%) and reaches the 2% of issue 4 at 50k nodes.
+/// Without surface leaves the boundary cannot come near Ω_s whatever the
+/// fitting does; 0.3 keeps most of the RoI's share of the nodes (the
+/// thesis' 66.8%) and brings the boundary within 2% of the diagonal at
+/// 50k nodes on the cortex (figures: docs/benchmarks.md, "Figures behind code comments").
 pub const DEFAULT_FITTED_SURFACE_SHARE: f64 = 0.3;
 
 impl MeshOptions {

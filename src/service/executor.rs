@@ -4,63 +4,11 @@
 //! [`PipelineExecutor`]; the trait keeps the worker independent of the
 //! library's internals and of the job store.
 
+use crate::io::VolumeFormat;
 use crate::mesh::VolumeMesh;
 use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
 use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface, ValidSurface};
 use std::io::Write;
-
-/// The volume mesh formats a job result can be downloaded in.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum MeshFormat {
-    Vtu,
-    Vtk,
-    Msh,
-    Inp,
-    Feb,
-}
-
-impl MeshFormat {
-    pub const ALL: [MeshFormat; 5] = [
-        MeshFormat::Vtu,
-        MeshFormat::Vtk,
-        MeshFormat::Msh,
-        MeshFormat::Inp,
-        MeshFormat::Feb,
-    ];
-
-    pub const fn extension(self) -> &'static str {
-        match self {
-            MeshFormat::Vtu => "vtu",
-            MeshFormat::Vtk => "vtk",
-            MeshFormat::Msh => "msh",
-            MeshFormat::Inp => "inp",
-            MeshFormat::Feb => "feb",
-        }
-    }
-
-    /// The media type served and matched against `Accept` (vendor types: none are registered).
-    pub const fn media_type(self) -> &'static str {
-        match self {
-            MeshFormat::Vtu => "application/vnd.vtk.vtu+xml",
-            MeshFormat::Vtk => "application/vnd.vtk.legacy",
-            MeshFormat::Msh => "application/vnd.gmsh.msh",
-            MeshFormat::Inp => "application/vnd.abaqus.inp",
-            MeshFormat::Feb => "application/vnd.febio.feb+xml",
-        }
-    }
-
-    pub fn from_extension(ext: &str) -> Option<MeshFormat> {
-        let ext = ext.trim().trim_start_matches('.').to_ascii_lowercase();
-        MeshFormat::ALL.into_iter().find(|f| f.extension() == ext)
-    }
-
-    pub fn from_media_type(media_type: &str) -> Option<MeshFormat> {
-        let media_type = media_type.trim().to_ascii_lowercase();
-        MeshFormat::ALL
-            .into_iter()
-            .find(|f| f.media_type() == media_type)
-    }
-}
 
 /// A rejected input: a stable code and the validator's message.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -103,13 +51,13 @@ pub trait JobExecutor: Send + Sync + 'static {
     /// Validates a surface given as arrays.
     fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError>;
     /// Parses a volume mesh file and checks its topology.
-    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError>;
+    fn read_volume(&self, bytes: &[u8], format: VolumeFormat) -> Result<VolumeMesh, InputError>;
     /// Writes a volume mesh (the I/O error kept whole: a full disk is told
     /// apart from a broken writer).
     fn write_volume(
         &self,
         writer: &crate::io::VolumeWriter,
-        format: MeshFormat,
+        format: VolumeFormat,
         out: &mut dyn Write,
     ) -> std::io::Result<()>;
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError>;
@@ -141,8 +89,8 @@ impl JobExecutor for PipelineExecutor {
         validate(surface).map_err(|e| InputError::new("invalid_surface", e.to_string()))
     }
 
-    fn read_volume(&self, bytes: &[u8], format: MeshFormat) -> Result<VolumeMesh, InputError> {
-        let mesh = crate::io::read_volume(bytes, format.into())
+    fn read_volume(&self, bytes: &[u8], format: VolumeFormat) -> Result<VolumeMesh, InputError> {
+        let mesh = crate::io::read_volume(bytes, format)
             .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
         mesh.check_topology()
             .map_err(|e| InputError::new("invalid_mesh", e.to_string()))?;
@@ -152,10 +100,10 @@ impl JobExecutor for PipelineExecutor {
     fn write_volume(
         &self,
         writer: &crate::io::VolumeWriter,
-        format: MeshFormat,
+        format: VolumeFormat,
         mut out: &mut dyn Write,
     ) -> std::io::Result<()> {
-        writer.write(format.into(), &mut out)
+        writer.write(format, &mut out)
     }
 
     fn mesh(&self, request: &MeshRequest, progress: &Progress) -> Result<JobResult, PipelineError> {
@@ -186,16 +134,4 @@ impl JobExecutor for PipelineExecutor {
 
 fn report_json(report: &impl serde::Serialize) -> Result<serde_json::Value, PipelineError> {
     Ok(serde_json::to_value(report)?)
-}
-
-impl From<MeshFormat> for crate::io::VolumeFormat {
-    fn from(format: MeshFormat) -> crate::io::VolumeFormat {
-        match format {
-            MeshFormat::Vtu => crate::io::VolumeFormat::Vtu,
-            MeshFormat::Vtk => crate::io::VolumeFormat::Vtk,
-            MeshFormat::Msh => crate::io::VolumeFormat::Msh,
-            MeshFormat::Inp => crate::io::VolumeFormat::Inp,
-            MeshFormat::Feb => crate::io::VolumeFormat::Feb,
-        }
-    }
 }

@@ -8,10 +8,11 @@
 //! input directory and the job row is committed before the 202 goes out.
 
 use super::error::ApiError;
-use super::executor::{InputError, JobExecutor, MeshFormat};
+use super::executor::{InputError, JobExecutor};
 use super::files::DataDir;
 use super::store::{JobKind, JobRecord, JobStatus};
 use super::uploads::{self, multipart_error, Content, MemoryBudget};
+use crate::io::VolumeFormat;
 use crate::mesh::{Point, VolumeMesh};
 use crate::pipeline::{MeshOptions, RepairOptions, RoiSpec};
 use crate::surface::ValidSurface;
@@ -77,7 +78,7 @@ pub struct MeshSubmission {
 #[derive(Debug)]
 pub struct RepairSubmission {
     pub mesh: RawFile,
-    pub format: MeshFormat,
+    pub format: VolumeFormat,
     pub options: RepairOptions,
 }
 
@@ -473,8 +474,8 @@ pub fn mesh_from_json(body: &[u8], max_budget: usize) -> Result<MeshSubmission, 
     })
 }
 
-fn volume_format(format: &str) -> Result<MeshFormat, ApiError> {
-    MeshFormat::from_extension(format).ok_or_else(|| {
+fn volume_format(format: &str) -> Result<VolumeFormat, ApiError> {
+    VolumeFormat::from_extension(format).ok_or_else(|| {
         ApiError::unprocessable(
             "unknown_format",
             format!("`{format}` is not a volume mesh format; use vtu, vtk, msh, inp or feb"),
@@ -793,13 +794,13 @@ pub fn check_mesh(
     Ok((surface, rois))
 }
 
-/// Peak memory of a meshing run per node of its budget, measured on the
-/// cortex (`roimesh mesh` prints its peak: 102 MB at 94k nodes, 347 MB at
-/// 384k, 823 MB at 984k, fitting on), with a margin of a fifth.
+/// Peak memory of a meshing run per node of its budget: the peak
+/// `roimesh mesh` prints on the cortex from 94k to 984k nodes, fitting on,
+/// with a margin of a fifth (figures: docs/benchmarks.md, "Figures behind code comments").
 pub const BYTES_PER_NODE: usize = 1024;
-/// ... per input triangle (the cortex subdivided to 403k triangles takes
-/// 80 MB more than the original at the same budget: the validation's maps
-/// and the BVH), with the same margin.
+/// ... per input triangle (the validation's maps and the BVH: the cortex
+/// subdivided to 403k triangles against the original at the same budget),
+/// with the same margin.
 pub const BYTES_PER_TRIANGLE: usize = 256;
 /// ... and the process' share that does not grow with the job.
 pub const BYTES_PER_JOB: usize = 32 << 20;
@@ -890,7 +891,7 @@ pub fn persist_repair(
     id: Uuid,
     submission: &RepairSubmission,
 ) -> std::io::Result<JobSpec> {
-    let name = format!("mesh.{}", submission.format.extension());
+    let name = format!("mesh.{}", submission.format.name());
     submission
         .mesh
         .content
@@ -898,7 +899,7 @@ pub fn persist_repair(
     Ok(JobSpec::Repair(RepairSpec {
         mesh: StoredFile {
             file: name,
-            format: submission.format.extension().to_string(),
+            format: submission.format.name().to_string(),
         },
         options: submission.options.clone(),
     }))

@@ -3,7 +3,7 @@
 
 use super::auth::Tenant;
 use super::error::ApiError;
-use super::executor::{JobExecutor, MeshFormat};
+use super::executor::JobExecutor;
 use super::files::DataDir;
 use super::jobs::{self, job_view, now_ms, JobSpec, ProgressView};
 use super::metrics::Snapshot;
@@ -12,6 +12,7 @@ use super::store::{
     IDEMPOTENCY_WINDOW_MS,
 };
 use super::worker::{blocking, CancelReason, EventKind, JobEvent, Shared};
+use crate::io::VolumeFormat;
 use axum::body::{Body, Bytes};
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
@@ -1161,9 +1162,9 @@ struct MeshParams {
 }
 
 /// `?format=` wins; else the best `Accept` match; else VTU.
-pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshFormat, ApiError> {
+pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<VolumeFormat, ApiError> {
     if let Some(name) = format {
-        return MeshFormat::from_extension(name).ok_or_else(|| {
+        return VolumeFormat::from_extension(name).ok_or_else(|| {
             ApiError::bad_request(
                 "unknown_format",
                 format!("`format` is one of vtu, vtk, msh, inp, feb, not `{name}`"),
@@ -1171,9 +1172,9 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshForma
         });
     }
     let Some(accept) = accept.filter(|a| !a.trim().is_empty()) else {
-        return Ok(MeshFormat::Vtu);
+        return Ok(VolumeFormat::Vtu);
     };
-    let mut best: Option<(f64, MeshFormat)> = None;
+    let mut best: Option<(f64, VolumeFormat)> = None;
     for range in accept.split(',') {
         let mut parts = range.split(';');
         let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
@@ -1185,8 +1186,8 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshForma
             continue;
         }
         let candidate = match media.as_str() {
-            "*/*" | "application/*" => Some(MeshFormat::Vtu),
-            other => MeshFormat::from_media_type(other),
+            "*/*" | "application/*" => Some(VolumeFormat::Vtu),
+            other => VolumeFormat::from_media_type(other),
         };
         if let Some(f) = candidate {
             if best.is_none_or(|(bq, _)| q > bq) {
@@ -1200,7 +1201,7 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<MeshForma
             "not_acceptable",
             format!(
                 "no acceptable format in `{accept}`; the mesh is served as {}",
-                MeshFormat::ALL.map(|f| f.media_type()).join(", ")
+                VolumeFormat::ALL.map(|f| f.media_type()).join(", ")
             ),
         )
     })
@@ -1285,11 +1286,11 @@ async fn download_mesh(
     let path = state
         .data
         .result_of(&record)
-        .join(format!("mesh.{}", format.extension()));
+        .join(format!("mesh.{}", format.name()));
     file_response(
         path,
         format.media_type(),
-        Some(format!("{id}.{}", format.extension())),
+        Some(format!("{id}.{}", format.name())),
         &headers,
     )
     .await
@@ -1429,6 +1430,11 @@ mod tests {
     use super::*;
     use std::collections::BTreeSet;
 
+    /// api/openapi.yaml as JSON values (the document the routes serve).
+    fn openapi() -> serde_json::Value {
+        serde_saphyr::from_str(OPENAPI).expect("api/openapi.yaml is YAML")
+    }
+
     /// The string literals that follow each of `markers` in `source`.
     fn literals_after(source: &str, markers: &[&str]) -> BTreeSet<String> {
         let mut found = BTreeSet::new();
@@ -1447,11 +1453,10 @@ mod tests {
     #[test]
     fn every_error_code_the_service_gives_is_in_the_openapi_list() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-        let text = std::fs::read_to_string(root.join("api/openapi.yaml")).unwrap();
-        let doc: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+        let doc = openapi();
         let listed: BTreeSet<String> = doc["components"]["schemas"]["Problem"]["properties"]
             ["code"]["enum"]
-            .as_sequence()
+            .as_array()
             .expect("the Problem code enum")
             .iter()
             .filter_map(|v| v.as_str().map(str::to_string))
@@ -1503,18 +1508,79 @@ mod tests {
     }
 
     #[test]
+    fn the_openapi_bounds_are_the_limits_the_code_enforces() {
+        let doc = openapi();
+        let schemas = &doc["components"]["schemas"];
+        let fit = &schemas["FitOptions"]["properties"];
+        let options = &schemas["MeshOptions"]["properties"];
+        let multipart = &doc["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
+            ["multipart/form-data"]["schema"]["properties"];
+        let list = doc["paths"]["/v1/jobs"]["get"]["parameters"]
+            .as_array()
+            .expect("the job list's parameters")
+            .iter()
+            .find(|p| p["name"] == "limit")
+            .expect("the limit parameter")["schema"]
+            .clone();
+        let bounds = [
+            (
+                "MeshSubmission.rois maxItems",
+                &schemas["MeshSubmission"]["properties"]["rois"]["maxItems"],
+                crate::pipeline::MAX_ROIS,
+            ),
+            (
+                "multipart roi maxItems",
+                &multipart["roi"]["maxItems"],
+                crate::pipeline::MAX_ROIS,
+            ),
+            (
+                "FitOptions.max_steps",
+                &fit["max_steps"]["maximum"],
+                crate::fit::MAX_STEPS,
+            ),
+            (
+                "FitOptions.relaxation_rings",
+                &fit["relaxation_rings"]["maximum"],
+                crate::fit::MAX_RELAXATION_RINGS,
+            ),
+            (
+                "FitOptions.damping_rings",
+                &fit["damping_rings"]["maximum"],
+                crate::fit::MAX_DAMPING_RINGS,
+            ),
+            (
+                "FitOptions.max_quality_sweeps",
+                &fit["max_quality_sweeps"]["maximum"],
+                crate::fit::MAX_QUALITY_SWEEPS,
+            ),
+            (
+                "MeshOptions.background_level",
+                &options["background_level"]["maximum"],
+                crate::pipeline::MAX_BACKGROUND_LEVEL as usize,
+            ),
+            ("list limit maximum", &list["maximum"], MAX_PAGE),
+            ("list limit default", &list["default"], DEFAULT_PAGE),
+        ];
+        for (what, spec, code) in bounds {
+            assert_eq!(
+                spec.as_u64(),
+                Some(code as u64),
+                "{what}: spec {spec}, code {code}"
+            );
+        }
+    }
+
+    #[test]
     fn the_openapi_fitting_options_have_the_code_s_fields_and_defaults() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml");
-        let text = std::fs::read_to_string(&path).expect("api/openapi.yaml exists");
-        let doc: serde_yaml::Value = serde_yaml::from_str(&text).expect("api/openapi.yaml is YAML");
+        let doc = openapi();
         let schema = &doc["components"]["schemas"]["FitOptions"]["properties"];
         let defaults = serde_json::to_value(crate::fit::FitOptions::default()).unwrap();
         let fields = defaults.as_object().unwrap();
         let documented: BTreeSet<String> = schema
-            .as_mapping()
+            .as_object()
             .expect("FitOptions properties")
             .keys()
-            .filter_map(|k| k.as_str().map(str::to_string))
+            .cloned()
             .collect();
         assert_eq!(
             documented,
@@ -1523,15 +1589,14 @@ mod tests {
         );
         for (name, value) in fields {
             let spec = &schema[name.as_str()]["default"];
-            let spec: serde_json::Value = serde_yaml::from_value(spec.clone()).unwrap();
             let same = match (spec.as_f64(), value.as_f64()) {
                 (Some(a), Some(b)) => a == b,
-                _ => &spec == value,
+                _ => spec == value,
             };
             assert!(same, "FitOptions.{name}: spec {spec}, code {value}");
         }
         let strategies: Vec<String> = schema["strategy"]["enum"]
-            .as_sequence()
+            .as_array()
             .unwrap()
             .iter()
             .filter_map(|v| v.as_str().map(str::to_string))
@@ -1548,7 +1613,7 @@ mod tests {
         let options = serde_json::to_value(crate::pipeline::MeshOptions::default()).unwrap();
         for name in options.as_object().unwrap().keys() {
             assert!(
-                mesh[name.as_str()].is_mapping(),
+                mesh[name.as_str()].is_object(),
                 "MeshOptions.{name} documented"
             );
         }
@@ -1556,24 +1621,22 @@ mod tests {
 
     #[test]
     fn the_openapi_document_lists_exactly_the_served_routes() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api/openapi.yaml");
-        let text = std::fs::read_to_string(&path).expect("api/openapi.yaml exists");
-        let doc: serde_yaml::Value = serde_yaml::from_str(&text).expect("api/openapi.yaml is YAML");
+        let doc = openapi();
         assert_eq!(
             doc["openapi"].as_str().map(|v| v.starts_with("3.1")),
             Some(true),
             "OpenAPI 3.1"
         );
         let mut documented = BTreeSet::new();
-        for (path, item) in doc["paths"].as_mapping().expect("paths") {
-            let path = path.as_str().expect("path key").to_string();
-            for (method, operation) in item.as_mapping().expect("path item") {
-                let method = method.as_str().expect("method").to_ascii_uppercase();
+        for (path, item) in doc["paths"].as_object().expect("paths") {
+            let path = path.to_string();
+            for (method, operation) in item.as_object().expect("path item") {
+                let method = method.to_ascii_uppercase();
                 if ["GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"]
                     .contains(&method.as_str())
                 {
                     assert!(
-                        operation["responses"].is_mapping(),
+                        operation["responses"].is_object(),
                         "{method} {path} documents its responses"
                     );
                     assert!(
@@ -1601,7 +1664,7 @@ mod tests {
         // Every problem code the handlers use is listed in the spec's enum.
         let codes: BTreeSet<String> = doc["components"]["schemas"]["Problem"]["properties"]["code"]
             ["enum"]
-            .as_sequence()
+            .as_array()
             .expect("Problem.code enum")
             .iter()
             .filter_map(|v| v.as_str().map(str::to_string))
@@ -1626,17 +1689,17 @@ mod tests {
     fn the_format_parameter_wins_then_the_best_accept_match() {
         assert_eq!(
             negotiate(Some("msh"), Some("application/vnd.abaqus.inp")).unwrap(),
-            MeshFormat::Msh
+            VolumeFormat::Msh
         );
-        assert_eq!(negotiate(None, None).unwrap(), MeshFormat::Vtu);
-        assert_eq!(negotiate(None, Some("*/*")).unwrap(), MeshFormat::Vtu);
+        assert_eq!(negotiate(None, None).unwrap(), VolumeFormat::Vtu);
+        assert_eq!(negotiate(None, Some("*/*")).unwrap(), VolumeFormat::Vtu);
         assert_eq!(
             negotiate(
                 None,
                 Some("application/vnd.vtk.legacy;q=0.5, application/vnd.gmsh.msh")
             )
             .unwrap(),
-            MeshFormat::Msh
+            VolumeFormat::Msh
         );
         assert_eq!(
             negotiate(None, Some("text/html")).unwrap_err().status,
@@ -1650,20 +1713,20 @@ mod tests {
 
     #[test]
     fn the_openapi_download_lists_every_format_and_media_type() {
-        let doc: serde_yaml::Value = serde_yaml::from_str(OPENAPI).unwrap();
+        let doc = openapi();
         let get = &doc["paths"]["/v1/jobs/{id}/mesh"]["get"];
         let listed: Vec<&str> = get["parameters"][0]["schema"]["enum"]
-            .as_sequence()
+            .as_array()
             .expect("the format enum")
             .iter()
             .filter_map(|v| v.as_str())
             .collect();
-        let ours: Vec<&str> = MeshFormat::ALL.iter().map(|f| f.extension()).collect();
+        let ours: Vec<&str> = VolumeFormat::ALL.iter().map(|f| f.name()).collect();
         assert_eq!(listed, ours);
         let media = get["responses"]["200"]["content"]
-            .as_mapping()
+            .as_object()
             .expect("the download's media types");
-        for format in MeshFormat::ALL {
+        for format in VolumeFormat::ALL {
             assert!(
                 media.contains_key(format.media_type()),
                 "{}",

@@ -8,12 +8,13 @@
 //! broadcast channel that the event streams listen to.
 
 use super::config::ServiceConfig;
-use super::executor::{InputError, JobExecutor, MeshFormat};
+use super::executor::{InputError, JobExecutor};
 use super::files::{write_atomically, DataDir};
 use super::jobs::{mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
 use super::metrics::Metrics;
 use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore, Lease};
 use super::uploads::MemoryBudget;
+use crate::io::VolumeFormat;
 use crate::pipeline::{CancelToken, MeshRequest, PipelineError, Progress, RepairRequest, RoiSpec};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -1070,7 +1071,7 @@ fn execute(
         }
         JobSpec::Repair(spec) => {
             progress.report("reading", 0.0)?;
-            let format = MeshFormat::from_extension(&spec.mesh.format).ok_or_else(|| {
+            let format = VolumeFormat::from_extension(&spec.mesh.format).ok_or_else(|| {
                 internal_failure(
                     "a stored repair job has an unknown format",
                     &spec.mesh.format,
@@ -1093,9 +1094,9 @@ fn execute(
     if let Some(report) = outcome.report.as_object_mut() {
         report.insert("provenance".into(), outcome.annotations.provenance_json());
     }
-    let steps = MeshFormat::ALL.len() + 1;
+    let steps = VolumeFormat::ALL.len() + 1;
     let writer = crate::io::VolumeWriter::new(&outcome.mesh, &outcome.annotations);
-    for (i, format) in MeshFormat::ALL.into_iter().enumerate() {
+    for (i, format) in VolumeFormat::ALL.into_iter().enumerate() {
         progress.report("writing", i as f64 / steps as f64)?;
         let path = result.join(format!("mesh.{}", format.extension()));
         write_atomically(&path, |out| executor.write_volume(&writer, format, out))

@@ -783,9 +783,9 @@ const PARALLEL_PAIR_DEPTH: u32 = 12;
 
 /// Subtrees of at most this many triangles are paired by testing all their
 /// triangles' boxes rather than by descending to the leaves: at the bottom
-/// levels the node tests cost as much as the box tests they would save
-/// (8 measured ~5% faster than descending to the 4-triangle leaves on a
-/// 400k-triangle cortex; 16 no faster than 8).
+/// levels the node tests cost as much as the box tests they would save (8
+/// is a little faster than descending to the 4-triangle leaves, 16 no
+/// faster than 8; figures: docs/benchmarks.md, "Figures behind code comments").
 const PAIR_BLOCK: usize = 8;
 
 /// The state of one [`Bvh::for_each_overlapping_pair`] descent.
@@ -807,8 +807,7 @@ where
     F: Fn(u32, u32, &[V3; 3], &[V3; 3]) + Sync,
 {
     /// Do the triangles in slots `i` and `j` share a vertex? Asked before the
-    /// box test: of the pairs it meets, most do (and are dropped sooner),
-    /// 15% faster on a 400k-triangle cortex than the other way round.
+    /// box test: of the pairs it meets, most do (and are dropped sooner).
     #[inline]
     fn adjacent(&self, i: usize, j: usize) -> bool {
         let (a, b) = (&self.ids[i], &self.ids[j]);

@@ -33,7 +33,7 @@ pub(super) fn parse(bytes: &[u8]) -> Result<TriangleSurface, SurfaceError> {
         surface.vertices.extend(
             mesh.positions
                 .chunks_exact(3)
-                .map(|c| Point::new(c[0] as f64, c[1] as f64, c[2] as f64)),
+                .map(|c| Point::new(c[0], c[1], c[2])),
         );
         for t in mesh.indices.chunks_exact(3) {
             let mut tri = [0u32; 3];

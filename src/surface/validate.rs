@@ -539,11 +539,9 @@ impl Contacts {
 /// surface). The count is exact and the pair named the lowest, so the error
 /// is the same on any thread count.
 ///
-/// Cost, measured on the cortex subdivided to 403,200 triangles, one core:
-/// the BVH build ~55 ms, the pair descent ~85–110 ms, the fans ~30 ms; it
-/// takes validation from ~58 ms to ~275 ms. The descent's work is the ~2.5M
-/// overlapping pairs of boxes it must pass over, 99% of them neighbours.
-/// A surface of long thin triangles whose boxes all overlap (a tube
+/// The check costs several times the rest of the validation (figures:
+/// docs/benchmarks.md, "Figures behind code comments"): the descent's work is the overlapping pairs of
+/// boxes it must pass over, nearly all of them neighbours. A surface of long thin triangles whose boxes all overlap (a tube
 /// tessellated lengthwise, say) makes the pairs, and the cost, quadratic.
 fn check_self_intersection(
     surface: &TriangleSurface,

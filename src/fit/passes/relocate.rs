@@ -7,13 +7,11 @@ use crate::fit::FitError;
 use crate::fit::FitOptions;
 
 /// The relocation sweeps of the split method before its first flips: past
-/// them the relocation only nibbles at cells that need new connectivity (on
-/// the cortex at 60k nodes, sweeps 6–22 took 45k → 33k poor cells, the
-/// first round of flips 33k → 329). The final minimum depends on the path
-/// chaotically (one sliver decides it), but 4 sweeps left the cortex at
-/// 0.250 / 0.237 / 0.250 / 0.250 / 0.250 / 0.223 (3.7k / 10k / 17k / 30k /
-/// 50k / 60k nodes) in 40% of the time of 60 sweeps (0.250 / – / 0.222 / –
-/// / 0.250 / 0.222); 6 and 8 sweeps each left one budget near 0.17–0.21.
+/// them the relocation only nibbles at cells that need new connectivity,
+/// which the first round of flips mends a hundred times faster. The final
+/// minimum depends on the path chaotically (one sliver decides it); 4
+/// sweeps did as well as 60 in 40% of the time, 6 and 8 worse at one
+/// budget each (figures: docs/benchmarks.md, "Figures behind code comments").
 pub(crate) const SWEEPS_BEFORE_FLIPS: usize = 4;
 
 /// Relocation with the options' budget of sweeps; the nodes moved.
