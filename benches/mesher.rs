@@ -192,7 +192,7 @@ fn main() {
         .expect("valid cortex")
         .into_surface();
     while fine.triangles.len() < 400_000 {
-        fine = roimesh::surface::shapes::subdivide(&fine);
+        fine = roimesh::shapes::subdivide(&fine);
     }
     let t = Instant::now();
     let checked = validate(fine.clone()).expect("valid subdivided cortex");

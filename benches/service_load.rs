@@ -24,7 +24,7 @@
 //! /proc/stat): the figures are only as quiet as the machine was.
 
 use roimesh::service::{build_app, ServiceConfig};
-use roimesh::surface::shapes::icosphere;
+use roimesh::shapes::icosphere;
 use roimesh::Point;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};

@@ -8,9 +8,10 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use roimesh::mesh::Point;
+use roimesh::shapes;
 use roimesh::surface::{
-    parse_surface, read_surface, shapes, to_binary_ply, to_binary_stl, to_off, validate,
-    SurfaceFormat, TriangleSurface,
+    parse_surface, read_surface, to_binary_ply, to_binary_stl, to_off, validate, SurfaceFormat,
+    TriangleSurface,
 };
 use std::hint::black_box;
 use std::path::PathBuf;

@@ -264,7 +264,7 @@ fn main() {
         let mut fine = surface.clone();
         for step in 0..4 {
             if step > 0 {
-                fine = roimesh::surface::shapes::subdivide(&fine);
+                fine = roimesh::shapes::subdivide(&fine);
             }
             let input = work.path().join(format!("cortex{step}.off"));
             write_off(&fine, &input);

@@ -8,6 +8,8 @@
 //! (surface representation) → [`repair`] → [`quality`] (measures, report) →
 //! [`io`] (formats). [`pipeline`] strings the stages together with progress and
 //! cancellation; [`service`] (HTTP jobs) sits on top and nothing below knows it.
+//! [`shapes`] builds the analytic test shapes (just above `surface`) that the
+//! tests, benches and examples mesh.
 
 pub mod fit;
 pub mod io;
@@ -19,6 +21,7 @@ pub mod repair;
 pub mod roi;
 pub mod run;
 pub mod service;
+pub mod shapes;
 pub mod surface;
 pub mod transition;
 

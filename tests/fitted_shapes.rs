@@ -13,7 +13,8 @@ use roimesh::pipeline::mesh::{run_mesh, MeshReport};
 use roimesh::pipeline::{MeshOptions, MeshRequest, PipelineError, Progress, RoiSpec};
 use roimesh::quality::jacobian::corner_determinants;
 use roimesh::quality::scaled_jacobian::scaled_jacobian;
-use roimesh::surface::{shapes, TriangleSurface};
+use roimesh::shapes;
+use roimesh::surface::TriangleSurface;
 
 fn request(surface: TriangleSurface, roi: RoiSpec, budget: usize) -> MeshRequest {
     MeshRequest {

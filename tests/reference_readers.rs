@@ -57,7 +57,7 @@ fn write(mesh: &VolumeMesh, notes: &Annotations, path: &Path) {
 /// A fitted sphere with two RoIs (balls at x = ±30): every cell kind, RoI
 /// ids 0, 1 and 2.
 fn two_roi_mesh() -> (VolumeMesh, Annotations) {
-    let sphere = roimesh::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 40.0, 3);
+    let sphere = roimesh::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 40.0, 3);
     let request = MeshRequest {
         surface: roimesh::surface::validate(sphere).unwrap(),
         rois: vec![

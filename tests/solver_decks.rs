@@ -76,7 +76,7 @@ fn calculix_solves_a_gravity_step_on_the_fitted_mixed_mesh() {
         return;
     };
     let work = tempfile::tempdir().unwrap();
-    let sphere = roimesh::surface::shapes::icosphere(roimesh::Point::new(0.0, 0.0, 0.0), 40.0, 3);
+    let sphere = roimesh::shapes::icosphere(roimesh::Point::new(0.0, 0.0, 0.0), 40.0, 3);
     let surface = work.path().join("organ.off");
     write_off(&sphere, &surface);
     let mesh_path = work.path().join("organ.inp");
@@ -381,7 +381,7 @@ fn parse_feb(text: &str) -> FebDeck {
 #[test]
 fn the_febio_deck_has_febio_s_node_orders_sets_and_outward_surfaces() {
     let work = tempfile::tempdir().unwrap();
-    let sphere = roimesh::surface::shapes::icosphere(roimesh::Point::new(0.0, 0.0, 0.0), 40.0, 3);
+    let sphere = roimesh::shapes::icosphere(roimesh::Point::new(0.0, 0.0, 0.0), 40.0, 3);
     let surface = work.path().join("organ.off");
     write_off(&sphere, &surface);
     let deck_path = work.path().join("organ.feb");

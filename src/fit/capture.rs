@@ -142,18 +142,18 @@ mod tests {
     use super::*;
     use crate::fit::layer::{build, Hints, Source, DEFAULT_CLEARANCE};
     use crate::fit::measure::cell_quality;
-    use crate::fit::testing;
+    use crate::shapes::{self, implicit};
 
     #[test]
     fn a_bump_the_boundary_misses_gets_a_node_and_nothing_gets_worse() {
-        let shape = testing::sphere(Point::origin(), 1.0);
+        let shape = implicit::sphere(Point::origin(), 1.0);
         let mut bumped = shape.surface.clone();
         // A vertex pushed out by 4% of the radius: a bump narrower than the
         // layer's faces (0.2 cells).
         let v = bumped.vertices.len() / 3;
         bumped.vertices[v] = Point::from(bumped.vertices[v].coords * 1.04);
         let bvh = Bvh::build(&bumped);
-        let mesh = testing::lattice_around(&shape, 0.2);
+        let mesh = shapes::lattice_around(&shape, 0.2);
         let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
         let mut mesh = build(&source, &bvh, 0, &[]).unwrap().mesh;
         let distance = |mesh: &VolumeMesh| {

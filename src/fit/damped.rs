@@ -66,7 +66,7 @@ pub fn damped_projection(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::testing::lattice_block;
+    use crate::shapes::lattice_block;
 
     #[test]
     fn rings_follow_half_of_the_ring_outside() {

@@ -832,7 +832,8 @@ pub fn flip_rounds(
 mod tests {
     use super::*;
     use crate::fit::measure::tet_volume;
-    use crate::fit::{split, testing};
+    use crate::fit::split;
+    use crate::shapes;
     use proptest::prelude::*;
 
     fn p(x: f64, y: f64, z: f64) -> Point {
@@ -1102,7 +1103,7 @@ mod tests {
     /// A block of hexahedra with some split into tetrahedra (and pyramids
     /// where a kept hexahedron meets a split one), inner nodes jittered.
     fn mixed_block(split_mask: &[bool], jitter: &[[f64; 3]]) -> VolumeMesh {
-        let mut mesh = testing::lattice_block(3, 3, 2);
+        let mut mesh = shapes::lattice_block(3, 3, 2);
         mesh.mark_boundary();
         split::split_cells(&mut mesh, split_mask);
         mesh.mark_boundary();

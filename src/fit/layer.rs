@@ -486,14 +486,14 @@ pub fn volume_shortfall(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::testing;
     use crate::quality::jacobian::corner_determinants;
+    use crate::shapes::{self, implicit};
     use crate::surface::bvh::Bvh;
 
     #[test]
     fn a_layer_on_a_lattice_ball_has_one_cell_per_core_face_and_no_inverted_cell() {
-        let shape = testing::sphere(Point::origin(), 1.0);
-        let mesh = testing::lattice_around(&shape, 0.2);
+        let shape = implicit::sphere(Point::origin(), 1.0);
+        let mesh = shapes::lattice_around(&shape, 0.2);
         let bvh = Bvh::build(&shape.surface);
         let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
         let layered = build(&source, &bvh, 0, &[]).unwrap();
@@ -537,8 +537,8 @@ mod tests {
 
     #[test]
     fn a_lattice_too_coarse_for_the_ball_has_no_core() {
-        let shape = testing::sphere(Point::origin(), 1.0);
-        let mesh = testing::lattice_around(&shape, 1.2);
+        let shape = implicit::sphere(Point::origin(), 1.0);
+        let mesh = shapes::lattice_around(&shape, 1.2);
         let bvh = Bvh::build(&shape.surface);
         let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
         assert_eq!(
@@ -549,15 +549,15 @@ mod tests {
 
     #[test]
     fn a_missed_part_is_found_and_a_covered_surface_has_none() {
-        let shape = testing::sphere(Point::origin(), 1.0);
+        let shape = implicit::sphere(Point::origin(), 1.0);
         let bvh = Bvh::build(&shape.surface);
-        let mesh = testing::lattice_around(&shape, 0.2);
+        let mesh = shapes::lattice_around(&shape, 0.2);
         let source = Source::new(mesh, &bvh, DEFAULT_CLEARANCE, &Hints::default());
         let layered = build(&source, &bvh, 0, &[]).unwrap();
         assert!(missed_vertices(&layered.mesh, &shape.surface).is_empty());
         // A second, far sphere the mesh does not reach: all of it is missed.
-        let far = testing::sphere(Point::new(5.0, 0.0, 0.0), 1.0);
-        let both = testing::union(shape, far);
+        let far = implicit::sphere(Point::new(5.0, 0.0, 0.0), 1.0);
+        let both = implicit::union(shape, far);
         let missed = missed_vertices(&layered.mesh, &both.surface);
         assert!(!missed.is_empty());
         assert!(missed.iter().all(|(p, _)| p.x > 3.0));

@@ -31,8 +31,6 @@ pub mod topology;
 pub mod untangle;
 
 #[cfg(test)]
-pub(crate) mod testing;
-#[cfg(test)]
 mod tests;
 
 pub use error::FitError;

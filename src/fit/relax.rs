@@ -652,7 +652,7 @@ pub fn relax(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::testing::lattice_block;
+    use crate::shapes::lattice_block;
 
     /// Scaling by 0.9 about the centre of an n×n×n block.
     fn shrunk(n: usize, p: &Point) -> Point {

@@ -187,7 +187,7 @@ pub fn cells_on_boundary(mesh: &VolumeMesh) -> Vec<bool> {
 mod tests {
     use super::*;
     use crate::fit::measure::cell_volume;
-    use crate::fit::testing::lattice_block;
+    use crate::shapes::lattice_block;
 
     #[test]
     fn quad_cut_is_the_same_from_both_sides() {

@@ -248,7 +248,7 @@ mod tests {
         // A 3×3×3 block of hexahedra cut into tetrahedra: every cell asks for
         // a split, so many split edges share a node within one call (the
         // stars must follow the earlier splits).
-        let mut mesh = crate::fit::testing::lattice_block(4, 4, 4);
+        let mut mesh = crate::shapes::lattice_block(4, 4, 4);
         let all = vec![true; mesh.cells.len()];
         crate::fit::split::split_cells(&mut mesh, &all);
         mesh.mark_boundary();

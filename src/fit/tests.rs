@@ -2,11 +2,12 @@
 
 use super::passes::hold_back::hold_back;
 use super::passes::release::release_tangles;
-use super::testing::{self, Shape};
 use super::topology::node_neighbours;
 use super::*;
 use crate::mesh::Point;
 use crate::quality::jacobian::corner_determinants;
+use crate::shapes;
+use crate::shapes::implicit::{self, Shape};
 use nalgebra::Vector3;
 
 struct Limits {
@@ -41,7 +42,7 @@ fn fit_and_check(
     limits: Option<Limits>,
     floor: Floor,
 ) -> FitReport {
-    let mesh = testing::lattice_around(shape, h);
+    let mesh = shapes::lattice_around(shape, h);
     let nodes = mesh.points.len();
     let options = FitOptions {
         strategy,
@@ -116,7 +117,7 @@ fn centre() -> Point {
 
 #[test]
 fn damped_projection_fits_a_sphere_grid() {
-    let shape = testing::sphere(centre(), 1.0);
+    let shape = implicit::sphere(centre(), 1.0);
     let report = fit_and_check(
         &shape,
         1.0 / 13.0,
@@ -130,7 +131,7 @@ fn damped_projection_fits_a_sphere_grid() {
 
 #[test]
 fn damped_projection_fits_a_torus() {
-    let shape = testing::torus(centre(), 1.0, 0.4, 96);
+    let shape = implicit::torus(centre(), 1.0, 0.4, 96);
     // Measured 0.226.
     fit_and_check(
         &shape,
@@ -143,9 +144,9 @@ fn damped_projection_fits_a_torus() {
 
 #[test]
 fn damped_projection_fits_two_bodies() {
-    let shape = testing::union(
-        testing::sphere(Point::new(-0.8, 0.0, 0.0), 0.7),
-        testing::sphere(Point::new(0.7, 0.3, 0.1), 0.5),
+    let shape = implicit::union(
+        implicit::sphere(Point::new(-0.8, 0.0, 0.0), 0.7),
+        implicit::sphere(Point::new(0.7, 0.3, 0.1), 0.5),
     );
     let report = fit_and_check(
         &shape,
@@ -159,7 +160,7 @@ fn damped_projection_fits_two_bodies() {
 
 #[test]
 fn an_inward_oriented_surface_fits_the_same() {
-    let mut shape = testing::sphere(centre(), 1.0);
+    let mut shape = implicit::sphere(centre(), 1.0);
     for t in &mut shape.surface.triangles {
         t.swap(1, 2);
     }
@@ -179,8 +180,8 @@ fn options_read_from_json_and_bad_ones_are_refused() {
     assert_eq!(options.strategy, FitStrategy::Relaxation);
     assert_eq!(options.max_steps, 8);
     assert!(serde_json::from_str::<FitOptions>(r#"{"strategy": "magic"}"#).is_err());
-    let shape = testing::sphere(centre(), 1.0);
-    let mesh = testing::lattice_around(&shape, 0.4);
+    let shape = implicit::sphere(centre(), 1.0);
+    let mesh = shapes::lattice_around(&shape, 0.4);
     let bad = FitOptions {
         max_steps: 0,
         ..FitOptions::default()
@@ -195,8 +196,8 @@ fn options_read_from_json_and_bad_ones_are_refused() {
 
 #[test]
 fn a_cancelled_job_stops() {
-    let shape = testing::sphere(centre(), 1.0);
-    let mesh = testing::lattice_around(&shape, 0.2);
+    let shape = implicit::sphere(centre(), 1.0);
+    let mesh = shapes::lattice_around(&shape, 0.2);
     let token = crate::run::CancelToken::new();
     token.cancel();
     let progress = Progress::new(|_, _| {}, token);
@@ -207,7 +208,7 @@ fn a_cancelled_job_stops() {
 fn damped_projection_fits_a_thin_tilted_plate() {
     // 2.7 cells thick; sharp edges, so no smooth-shape limits, but every
     // boundary node on it and the mesh valid.
-    let shape = testing::plate(centre(), Vector3::new(1.0, 0.7, 0.06), 0.3, 0.2, 8);
+    let shape = implicit::plate(centre(), Vector3::new(1.0, 0.7, 0.06), 0.3, 0.2, 8);
     // Measured 0.214.
     let report = fit_and_check(&shape, 0.045, FitStrategy::DampedProjection, None, TARGET);
     assert!(report.hausdorff_relative <= 0.03, "{report:?}");
@@ -216,7 +217,7 @@ fn damped_projection_fits_a_thin_tilted_plate() {
 
 #[test]
 fn damped_projection_fits_a_folded_phantom() {
-    let shape = testing::folded_phantom(centre(), 1.0);
+    let shape = implicit::folded_phantom(centre(), 1.0);
     // Measured 0.2225, ARC 4.32 (0.033 and 32.8 before the targets were
     // spread on Ω_s and untangling stopped inverting cells to lift others).
     let floor = TARGET;
@@ -231,7 +232,7 @@ fn damped_projection_fits_a_folded_phantom() {
 
 #[test]
 fn projection_and_relaxation_give_valid_meshes_too() {
-    let shape = testing::sphere(centre(), 1.0);
+    let shape = implicit::sphere(centre(), 1.0);
     // Measured 0.241 (relaxation) and 0.230 (projection).
     for strategy in [FitStrategy::Relaxation, FitStrategy::Projection] {
         let report = fit_and_check(&shape, 0.1, strategy, Some(SMOOTH), TARGET);
@@ -247,7 +248,7 @@ fn projection_and_relaxation_give_valid_meshes_too() {
 fn hold_back_returns_a_tangle_towards_the_valid_mesh() {
     // A lattice block split into tetrahedra, one inner node pushed through
     // its neighbours: the prepared positions are valid, the moved ones not.
-    let prepared = prepare(testing::lattice_block(8, 8, 8)).unwrap();
+    let prepared = prepare(shapes::lattice_block(8, 8, 8)).unwrap();
     let mut mesh = prepared.mesh;
     let valid = mesh.points.clone();
     let inner = (0..mesh.points.len())
@@ -293,8 +294,8 @@ fn spread_targets_stay_on_the_surface_and_crowd_less() {
     // Closest points of the staircase around the phantom's folds crowd on
     // their ridges; spreading keeps every target on Ω_s and lifts the
     // shortest boundary edge relative to the mean (measured 0.180 → 0.637).
-    let shape = testing::folded_phantom(centre(), 1.0);
-    let mut mesh = testing::lattice_around(&shape, 1.0 / 13.0);
+    let shape = implicit::folded_phantom(centre(), 1.0);
+    let mut mesh = shapes::lattice_around(&shape, 1.0 / 13.0);
     mesh.mark_boundary();
     let index = Bvh::build(&shape.surface);
     let mut targets = project_boundary(&mesh, &index).unwrap();
@@ -334,9 +335,9 @@ fn released_tangles_untangle_within_the_leash() {
     // A fitted phantom, then one boundary node pushed along the surface
     // across its neighbours: its cells invert. Released, they untangle, and
     // no node goes farther from Ω_s than the leash (0.3 of a mean edge).
-    let shape = testing::folded_phantom(centre(), 1.0);
+    let shape = implicit::folded_phantom(centre(), 1.0);
     let h = 0.2;
-    let prepared = prepare(testing::lattice_around(&shape, h)).unwrap();
+    let prepared = prepare(shapes::lattice_around(&shape, h)).unwrap();
     let mut mesh = prepared.mesh;
     let index = Bvh::build(&shape.surface);
     let options = FitOptions {

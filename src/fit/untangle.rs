@@ -668,7 +668,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::testing::lattice_block;
+    use crate::shapes::lattice_block;
 
     #[test]
     fn a_star_drops_a_position_below_its_floor_and_otherwise_gives_its_soft_minimum() {

@@ -22,8 +22,6 @@ pub mod surface_refine;
 pub mod tree;
 
 #[cfg(test)]
-pub(crate) mod test_shapes;
-#[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod tests_mesh;

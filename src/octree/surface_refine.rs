@@ -772,7 +772,7 @@ pub(super) fn refine_surface(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::octree::test_shapes;
+    use crate::shapes;
 
     #[test]
     fn a_flat_face_has_no_error_and_facing_sheets_count_as_a_fold() {
@@ -780,7 +780,10 @@ mod tests {
         // parallel sheets of opposite orientation and equal area, each 0.05
         // from their least-squares plane; the fold term (half the box's
         // longest side, 0.9) dominates.
-        let slab = test_shapes::cuboid([-1.0, -1.0, 0.0], [1.0, 1.0, 0.1]);
+        let slab = shapes::box_surface(
+            crate::mesh::Point::from([-1.0, -1.0, 0.0]),
+            crate::mesh::Point::from([1.0, 1.0, 0.1]),
+        );
         let bvh = Bvh::build(&slab);
         let across = Aabb::new(V3::new(-0.5, -0.3, -0.2), V3::new(0.4, 0.5, 0.3));
         let e = surface_error(&bvh, &across);
@@ -793,7 +796,10 @@ mod tests {
         // L of two legs of 1/2 (cross-section), symmetric about the diagonal,
         // so the best plane is at 45° through the mean (7/8, 7/8) and the
         // farthest points (corner and leg ends) are 1/(4√2) from it.
-        let cube = test_shapes::cuboid([-1.0; 3], [1.0; 3]);
+        let cube = shapes::box_surface(
+            crate::mesh::Point::from([-1.0; 3]),
+            crate::mesh::Point::from([1.0; 3]),
+        );
         let bvh = Bvh::build(&cube);
         let edge = Aabb::new(V3::new(0.5, -0.5, 0.5), V3::new(1.5, 0.5, 1.5));
         let e = surface_error(&bvh, &edge);
@@ -829,7 +835,7 @@ mod tests {
 mod stage_tests {
     use super::tests_support::*;
     use crate::octree::balance::is_balanced;
-    use crate::octree::test_shapes;
+    use crate::shapes;
 
     #[test]
     fn the_stage_refines_the_folded_cap_and_not_the_smooth_ball() {
@@ -869,7 +875,7 @@ mod stage_tests {
 
     #[test]
     fn a_smooth_sphere_spends_almost_nothing() {
-        let sphere = test_shapes::sphere([0.0; 3], 1.0);
+        let sphere = shapes::star_sphere([0.0; 3], 1.0);
         let r = run(&sphere, 12_000, 0.3);
         let figures = r.surface.as_ref().unwrap();
         eprintln!("sphere: {figures:?}");
@@ -878,7 +884,7 @@ mod stage_tests {
 
     #[test]
     fn the_budget_is_never_exceeded_and_the_share_is_kept() {
-        let phantom = test_shapes::folded_phantom();
+        let phantom = shapes::folded_star_phantom();
         for budget in [1_500, 6_000, 20_000] {
             let base = run(&phantom, budget, 0.0);
             for share in [0.1, 0.5, 1.0] {
@@ -911,7 +917,8 @@ mod tests_support {
     use crate::octree::lattice::Octant;
     use crate::octree::refine::{refine, Refined};
     use crate::octree::tree::{Class, Domain};
-    use crate::octree::{test_shapes, Lattice};
+    use crate::octree::Lattice;
+    use crate::shapes;
     use crate::surface::bvh::Bvh;
     use crate::surface::TriangleSurface;
 
@@ -922,7 +929,7 @@ mod tests_support {
     /// A unit ball whose northern cap (θ < π/4, z > 0.71) has 12 radial
     /// folds of 8% of the radius; the rest is smooth.
     pub fn ball_with_folded_cap() -> TriangleSurface {
-        test_shapes::star_shaped([0.0; 3], 64, 128, |theta: f64, phi: f64| {
+        shapes::star_shaped([0.0; 3], 64, 128, |theta: f64, phi: f64| {
             let cap = std::f64::consts::FRAC_PI_4;
             let w = if theta < cap {
                 (std::f64::consts::PI * theta / cap).sin()

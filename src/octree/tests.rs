@@ -2,13 +2,13 @@
 
 use super::balance::is_balanced;
 use super::refine::{refine, Refined, DEFAULT_MIN_BACKGROUND_LEVEL};
-use super::test_shapes;
 use super::tree::Domain;
 use super::Lattice;
 use crate::octree::OctreeError;
 use crate::roi::Roi;
 use crate::roi::RoiSpec;
 use crate::run::Progress;
+use crate::shapes;
 use crate::surface::bvh::Bvh;
 use crate::surface::TriangleSurface;
 
@@ -53,7 +53,7 @@ fn small_ball() -> RoiSpec {
 
 #[test]
 fn refined_tree_is_one_irregular_and_within_budget() {
-    let s = test_shapes::sphere([0.0; 3], 1.0);
+    let s = shapes::star_sphere([0.0; 3], 1.0);
     for budget in [3_000, 12_000, 40_000] {
         let r = run(&s, &[small_ball()], budget, None).unwrap();
         assert!(is_balanced(&r.tree), "budget {budget}");
@@ -69,7 +69,7 @@ fn refined_tree_is_one_irregular_and_within_budget() {
 
 #[test]
 fn roi_leaves_are_the_finest() {
-    let s = test_shapes::torus(1.0, 0.35);
+    let s = shapes::torus_48x24(1.0, 0.35);
     let roi = RoiSpec::Box {
         min: [0.6, -0.3, -0.4],
         max: [1.4, 0.3, 0.4],
@@ -97,7 +97,7 @@ fn roi_leaves_are_the_finest() {
 
 #[test]
 fn too_small_a_budget_is_refused_with_the_background_minimum() {
-    let s = test_shapes::sphere([0.0; 3], 1.0);
+    let s = shapes::star_sphere([0.0; 3], 1.0);
     // The minimum is the node count of the coarsest faithful mesh: the
     // default minimum background level alone, which a large budget reports.
     let minimum = run(&s, &[], 1_000_000, Some(DEFAULT_MIN_BACKGROUND_LEVEL))
@@ -116,7 +116,7 @@ fn too_small_a_budget_is_refused_with_the_background_minimum() {
 
 #[test]
 fn same_tree_whatever_the_thread_count() {
-    let s = test_shapes::folded_phantom();
+    let s = shapes::folded_star_phantom();
     let go = |threads| {
         rayon::ThreadPoolBuilder::new()
             .num_threads(threads)

@@ -994,7 +994,7 @@ mod tests {
     use crate::pipeline::{MeshOptions, RoiSpec};
     use crate::quality::jacobian::corner_determinants;
     use crate::quality::scaled_jacobian::scaled_jacobian;
-    use crate::surface::shapes;
+    use crate::shapes;
     use crate::surface::TriangleSurface;
 
     /// A unit-sphere-sized request; fitted ones with a background of level 4

@@ -1264,10 +1264,11 @@ pub fn triangle_box_overlap(tri: &[V3; 3], centre: &V3, half: &V3) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::shapes::{cube_surface, octahedron_sphere};
 
     #[test]
     fn distances_from_coherent_points_are_the_closest_points_distances() {
-        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
+        let surface = crate::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
         let bvh = Bvh::build(&surface);
         // A coherent run (the sphere's vertices scaled out), then jumps.
         let mut points: Vec<Point> = surface
@@ -1292,7 +1293,7 @@ mod tests {
 
     #[test]
     fn the_largest_distance_skipping_points_is_the_largest_of_every_query() {
-        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
+        let surface = crate::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 3);
         let bvh = Bvh::build(&surface);
         // A fine coherent walk around the sphere at varying height, then jumps.
         let mut points: Vec<Point> = (0..5000)
@@ -1321,7 +1322,7 @@ mod tests {
 
     #[test]
     fn a_bound_within_a_radius_is_found_exactly_when_the_closest_is_nearer() {
-        let surface = crate::surface::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 2);
+        let surface = crate::shapes::icosphere(Point::new(0.0, 0.0, 0.0), 1.0, 2);
         let bvh = Bvh::build(&surface);
         for i in 0..400 {
             let t = i as f64 * 0.37;
@@ -1376,71 +1377,6 @@ mod tests {
         }
     }
 
-    fn cube_surface(lo: f64, hi: f64) -> TriangleSurface {
-        let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
-        let v = vec![
-            p(lo, lo, lo),
-            p(hi, lo, lo),
-            p(hi, hi, lo),
-            p(lo, hi, lo),
-            p(lo, lo, hi),
-            p(hi, lo, hi),
-            p(hi, hi, hi),
-            p(lo, hi, hi),
-        ];
-        let t = vec![
-            [0, 2, 1],
-            [0, 3, 2],
-            [4, 5, 6],
-            [4, 6, 7],
-            [0, 1, 5],
-            [0, 5, 4],
-            [1, 2, 6],
-            [1, 6, 5],
-            [2, 3, 7],
-            [2, 7, 6],
-            [3, 0, 4],
-            [3, 4, 7],
-        ];
-        TriangleSurface::new(v, t)
-    }
-
-    /// An ico-like sphere by subdividing an octahedron and projecting.
-    fn sphere(radius: f64, levels: usize) -> TriangleSurface {
-        let mut v: Vec<V3> = vec![V3::x(), -V3::x(), V3::y(), -V3::y(), V3::z(), -V3::z()];
-        let mut t: Vec<[u32; 3]> = vec![
-            [0, 2, 4],
-            [2, 1, 4],
-            [1, 3, 4],
-            [3, 0, 4],
-            [2, 0, 5],
-            [1, 2, 5],
-            [3, 1, 5],
-            [0, 3, 5],
-        ];
-        for _ in 0..levels {
-            let mut mid = std::collections::HashMap::new();
-            let mut next = Vec::new();
-            for tri in &t {
-                let mut m = [0u32; 3];
-                for k in 0..3 {
-                    let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                    let key = (a.min(b), a.max(b));
-                    m[k] = *mid.entry(key).or_insert_with(|| {
-                        v.push(((v[a as usize] + v[b as usize]) * 0.5).normalize());
-                        (v.len() - 1) as u32
-                    });
-                }
-                next.push([tri[0], m[0], m[2]]);
-                next.push([m[0], tri[1], m[1]]);
-                next.push([m[2], m[1], tri[2]]);
-                next.push([m[0], m[1], m[2]]);
-            }
-            t = next;
-        }
-        TriangleSurface::new(v.into_iter().map(|p| Point::from(p * radius)).collect(), t)
-    }
-
     #[test]
     fn triangle_box_overlap_agrees_with_analytic_cases() {
         let tri = [
@@ -1476,7 +1412,7 @@ mod tests {
     #[test]
     fn overlap_query_matches_a_brute_force_scan() {
         // 32768 triangles: the parallel build path is taken at the top levels.
-        let s = sphere(1.0, 6);
+        let s = octahedron_sphere(1.0, 6);
         let bvh = Bvh::build(&s);
         assert!(s.triangles.len() > 2 * PARALLEL_BUILD);
         for k in 0..50 {
@@ -1502,8 +1438,8 @@ mod tests {
     fn the_pair_descent_finds_each_overlapping_pair_without_a_common_vertex_once() {
         // Two overlapping spheres (pairs across them, and within each), a
         // cube, and a sphere big enough for the parallel descent and blocks.
-        let mut two = sphere(1.0, 3);
-        let other = sphere(0.8, 3);
+        let mut two = octahedron_sphere(1.0, 3);
+        let other = octahedron_sphere(0.8, 3);
         let offset = two.vertices.len() as u32;
         two.vertices
             .extend(other.vertices.iter().map(|p| p + V3::new(0.9, 0.1, 0.0)));
@@ -1512,7 +1448,7 @@ mod tests {
         for (s, margin) in [
             (two, 0.0),
             (cube_surface(0.0, 1.0), 0.0),
-            (sphere(1.0, 5), 1e-3),
+            (octahedron_sphere(1.0, 5), 1e-3),
         ] {
             let bvh = Bvh::build(&s);
             let found = std::sync::Mutex::new(Vec::new());
@@ -1550,7 +1486,7 @@ mod tests {
 
     #[test]
     fn sampling_a_box_takes_every_triangle_at_no_detail_and_fewer_at_more() {
-        let s = sphere(1.0, 6);
+        let s = octahedron_sphere(1.0, 6);
         let bvh = Bvh::build(&s);
         let key = |t: &[V3; 3]| t.map(|p| [p.x, p.y, p.z].map(|x| (x * 1e9).round() as i64));
         for k in 0..20 {
@@ -1697,7 +1633,7 @@ mod tests {
 
     #[test]
     fn the_tree_is_the_same_on_any_thread_count_and_well_formed() {
-        let s = sphere(1.0, 6);
+        let s = octahedron_sphere(1.0, 6);
         let build = |threads| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -1715,7 +1651,7 @@ mod tests {
     fn clusters_far_below_the_morton_grid_still_answer_exactly() {
         // A big sphere plus 3000 tiny triangles within 1e-9 of one point: they
         // share one Morton code and are split by index alone.
-        let mut s = sphere(1.0, 3);
+        let mut s = octahedron_sphere(1.0, 3);
         for k in 0..3000u32 {
             let base = s.vertices.len() as u32;
             let o = 0.5 + f64::from(k) * 1e-13;
@@ -1760,7 +1696,7 @@ mod tests {
 
     #[test]
     fn closest_point_and_first_hit_on_a_sphere() {
-        let s = sphere(2.0, 4);
+        let s = octahedron_sphere(2.0, 4);
         let bvh = Bvh::build(&s);
         let (c, _, d) = bvh.closest_point(&Point::new(5.0, 0.0, 0.0)).unwrap();
         // (1,0,0)·2 is a vertex of the subdivided octahedron.
@@ -1777,7 +1713,7 @@ mod tests {
 
     #[test]
     fn the_bounded_closest_point_is_the_closest_point_or_none() {
-        let s = sphere(2.0, 3);
+        let s = octahedron_sphere(2.0, 3);
         let bvh = Bvh::build(&s);
         for k in 0..200 {
             let f = k as f64;
@@ -1825,7 +1761,7 @@ mod tests {
 
     #[test]
     fn inside_test_on_a_sphere_matches_the_radius() {
-        let s = sphere(1.0, 4);
+        let s = octahedron_sphere(1.0, 4);
         let bvh = Bvh::build(&s);
         let mut wrong = 0;
         for i in 0..1000 {

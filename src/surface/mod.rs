@@ -10,7 +10,6 @@ mod error;
 mod obj;
 mod off;
 mod ply;
-pub mod shapes;
 mod stl;
 mod validate;
 

@@ -446,7 +446,7 @@ mod tests {
 
     #[test]
     fn pieces_of_any_size_read_what_one_pass_reads_and_fail_where_it_fails() {
-        let s = crate::surface::shapes::icosphere(Point::new(0.5, -1.0, 2.0), 1.3, 1);
+        let s = crate::shapes::icosphere(Point::new(0.5, -1.0, 2.0), 1.3, 1);
         // Comments after data and on lines of their own, blank lines, and a
         // line of a non-breaking space (blank once trimmed), here and there.
         let mut text = String::new();
@@ -538,7 +538,7 @@ mod tests {
 
     #[test]
     fn to_off_reads_back_exactly() {
-        let s = crate::surface::shapes::folded_sphere(Point::new(0.1, 0.2, 0.3), 1.7, 0.2, 3, 2);
+        let s = crate::shapes::folded_sphere(Point::new(0.1, 0.2, 0.3), 1.7, 0.2, 3, 2);
         assert_eq!(parse(to_off(&s).as_bytes()).unwrap(), s);
     }
 

@@ -461,7 +461,8 @@ pub fn to_binary_ply(surface: &TriangleSurface) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::surface::{shapes, validate};
+    use crate::shapes;
+    use crate::surface::validate;
 
     const ASCII_TETRA: &str = "ply\nformat ascii 1.0\ncomment a tetrahedron\n\
         element vertex 4\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\n\

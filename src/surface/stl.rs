@@ -120,7 +120,8 @@ pub fn to_binary_stl(surface: &TriangleSurface) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::surface::{shapes, validate};
+    use crate::shapes;
+    use crate::surface::validate;
 
     #[test]
     fn binary_round_trip_of_a_sphere_merges_back_to_the_shared_vertices() {

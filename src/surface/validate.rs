@@ -1357,7 +1357,7 @@ fn ray_hits(origin: Point, dir: nalgebra::Vector3<f64>, [a, b, c]: [Point; 3]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::surface::shapes;
+    use crate::shapes;
 
     fn flipped(mut s: TriangleSurface) -> TriangleSurface {
         for t in &mut s.triangles {

@@ -225,7 +225,7 @@ pub fn text(value: impl Into<String>) -> Part {
 /// An icosphere: the icosahedron subdivided `levels` times, projected on the
 /// sphere; closed, manifold, triangles counter-clockwise seen from outside.
 pub fn icosphere(centre: [f64; 3], radius: f64, levels: u32) -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
-    let surface = roimesh::surface::shapes::icosphere(
+    let surface = roimesh::shapes::icosphere(
         roimesh::Point::new(centre[0], centre[1], centre[2]),
         radius,
         levels,

@@ -1,9 +1,8 @@
-//! Test shapes built in code: closed, 2-manifold, outward-oriented triangle
-//! surfaces with known volumes, for the tests of every stage (the project's
-//! tests never depend on files outside the repository).
+//! Closed, 2-manifold, outward-oriented triangle surfaces with known volumes,
+//! for the tests of every stage.
 
-use super::TriangleSurface;
 use crate::mesh::Point;
+use crate::surface::TriangleSurface;
 use nalgebra::Vector3;
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -69,7 +68,8 @@ pub fn icosphere(centre: Point, radius: f64, subdivisions: u32) -> TriangleSurfa
     )
 }
 
-fn unit_icosphere(subdivisions: u32) -> TriangleSurface {
+/// [`icosphere`] of radius 1 around the origin.
+pub(crate) fn unit_icosphere(subdivisions: u32) -> TriangleSurface {
     let t = (1.0 + 5f64.sqrt()) / 2.0;
     let mut vertices: Vec<Point> = [
         [-1.0, t, 0.0],
@@ -310,6 +310,188 @@ pub fn folded_sphere_volume(radius: f64, amplitude: f64, folds: u32) -> f64 {
     let k = folds as f64;
     radius.powi(3) / 3.0
         * (4.0 * PI + 3.0 * amplitude * amplitude * PI * (1.0 + 1.0 / (4.0 * k * k - 1.0)))
+}
+
+/// Flips every triangle when the enclosed volume is negative, so normals point out.
+fn outward(mut s: TriangleSurface) -> TriangleSurface {
+    let volume: f64 = (0..s.triangles.len())
+        .map(|t| {
+            let [a, b, c] = s.triangle(t);
+            a.coords.dot(&b.coords.cross(&c.coords))
+        })
+        .sum();
+    if volume < 0.0 {
+        for t in &mut s.triangles {
+            t.swap(1, 2);
+        }
+    }
+    s
+}
+
+/// A closed latitude–longitude grid around `centre` whose radius varies with
+/// direction: `radius(theta, phi)` in spherical coordinates (θ from +z), poles
+/// at θ = 0 and π, `rings` bands and `segments` meridians; made outward if
+/// needed. Unlike [`uv_sphere`], each pole's cap triangles are interleaved
+/// (north, south, north, …) before the bands and the vertices are
+/// `rad·sinθ·cosφ` rounded in that order, so even with a constant radius it is
+/// not bit-identical to [`uv_sphere`].
+pub fn star_shaped(
+    centre: [f64; 3],
+    rings: usize,
+    segments: usize,
+    radius: impl Fn(f64, f64) -> f64,
+) -> TriangleSurface {
+    let c = Point::new(centre[0], centre[1], centre[2]);
+    let mut v = vec![c + Vector3::new(0.0, 0.0, radius(0.0, 0.0))];
+    for r in 1..rings {
+        let theta = PI * r as f64 / rings as f64;
+        for s in 0..segments {
+            let phi = 2.0 * PI * s as f64 / segments as f64;
+            let rad = radius(theta, phi);
+            v.push(
+                c + Vector3::new(
+                    rad * theta.sin() * phi.cos(),
+                    rad * theta.sin() * phi.sin(),
+                    rad * theta.cos(),
+                ),
+            );
+        }
+    }
+    v.push(c - Vector3::new(0.0, 0.0, radius(PI, 0.0)));
+    let south = (v.len() - 1) as u32;
+    let ring = |r: usize, s: usize| (1 + (r - 1) * segments + s % segments) as u32;
+    let mut t = Vec::new();
+    for s in 0..segments {
+        t.push([0, ring(1, s), ring(1, s + 1)]);
+        t.push([south, ring(rings - 1, s + 1), ring(rings - 1, s)]);
+    }
+    for r in 1..rings - 1 {
+        for s in 0..segments {
+            t.push([ring(r, s), ring(r + 1, s), ring(r + 1, s + 1)]);
+            t.push([ring(r, s), ring(r + 1, s + 1), ring(r, s + 1)]);
+        }
+    }
+    outward(TriangleSurface::new(v, t))
+}
+
+/// A ball as a [`star_shaped`] grid of constant radius, 24 rings × 48
+/// segments (1106 vertices, 2208 triangles): the octree tests' sphere. Not
+/// bit-identical to `uv_sphere(centre, radius, 24, 48)` (see [`star_shaped`]).
+pub fn star_sphere(centre: [f64; 3], radius: f64) -> TriangleSurface {
+    star_shaped(centre, 24, 48, |_, _| radius)
+}
+
+/// A torus around the z axis, 48 segments around z and 24 around the tube:
+/// the same vertices and triangles as `torus(major, minor, 48, 24)`, but each
+/// quad's two triangles listed in the other order (the octree tests' torus).
+pub fn torus_48x24(major: f64, minor: f64) -> TriangleSurface {
+    let mut s = torus(major, minor, 48, 24);
+    for pair in s.triangles.chunks_exact_mut(2) {
+        pair.swap(0, 1);
+    }
+    outward(s)
+}
+
+/// Two disjoint [`star_sphere`] balls: radius 1 at (−1.5, 0, 0) and 0.8 at
+/// (1.6, 0.3, 0.1) (the octree tests' two bodies; [`two_spheres`] is the
+/// icosphere pair of equal radii).
+pub fn two_star_spheres() -> TriangleSurface {
+    let mut a = star_sphere([-1.5, 0.0, 0.0], 1.0);
+    let b = star_sphere([1.6, 0.3, 0.1], 0.8);
+    let offset = a.vertices.len() as u32;
+    a.vertices.extend(b.vertices);
+    a.triangles
+        .extend(b.triangles.iter().map(|t| t.map(|x| x + offset)));
+    a
+}
+
+/// A brain-like phantom around the origin: a [`star_shaped`] ball of radius
+/// about 1, 48 rings × 96 segments, with deep radial folds (sulci),
+/// r = 1 + 0.22·sin 6φ·sin²θ + 0.12·cos 5θ (the octree tests' phantom; unlike
+/// [`folded_sphere`], a latitude–longitude grid with a different modulation).
+pub fn folded_star_phantom() -> TriangleSurface {
+    star_shaped([0.0, 0.0, 0.0], 48, 96, |theta: f64, phi: f64| {
+        1.0 + 0.22 * (6.0 * phi).sin() * theta.sin().powi(2) + 0.12 * (5.0 * theta).cos()
+    })
+}
+
+/// A sphere around the origin from the octahedron, every triangle split in
+/// four `levels` times, new vertices projected onto the sphere: 8·4^levels
+/// triangles (the BVH tests' sphere; unlike [`icosphere`], its triangles are
+/// uneven — larger near the octahedron's faces' centres).
+pub fn octahedron_sphere(radius: f64, levels: usize) -> TriangleSurface {
+    let mut v: Vec<Vector3<f64>> = vec![
+        Vector3::x(),
+        -Vector3::x(),
+        Vector3::y(),
+        -Vector3::y(),
+        Vector3::z(),
+        -Vector3::z(),
+    ];
+    let mut t: Vec<[u32; 3]> = vec![
+        [0, 2, 4],
+        [2, 1, 4],
+        [1, 3, 4],
+        [3, 0, 4],
+        [2, 0, 5],
+        [1, 2, 5],
+        [3, 1, 5],
+        [0, 3, 5],
+    ];
+    for _ in 0..levels {
+        let mut mid = HashMap::new();
+        let mut next = Vec::new();
+        for tri in &t {
+            let mut m = [0u32; 3];
+            for k in 0..3 {
+                let (a, b) = (tri[k], tri[(k + 1) % 3]);
+                let key = (a.min(b), a.max(b));
+                m[k] = *mid.entry(key).or_insert_with(|| {
+                    v.push(((v[a as usize] + v[b as usize]) * 0.5).normalize());
+                    (v.len() - 1) as u32
+                });
+            }
+            next.push([tri[0], m[0], m[2]]);
+            next.push([m[0], tri[1], m[1]]);
+            next.push([m[2], m[1], tri[2]]);
+            next.push([m[0], m[1], m[2]]);
+        }
+        t = next;
+    }
+    TriangleSurface::new(v.into_iter().map(|p| Point::from(p * radius)).collect(), t)
+}
+
+/// The cube [lo, hi]³, 8 vertices and 12 triangles (the BVH tests' cube):
+/// unlike [`box_surface`], whose corner i has bit 0 = x, bit 1 = y, bit 2 = z,
+/// its vertices run counter-clockwise around the bottom face, then the top,
+/// and its triangles split the faces along other diagonals.
+pub fn cube_surface(lo: f64, hi: f64) -> TriangleSurface {
+    let p = |x: f64, y: f64, z: f64| Point::new(x, y, z);
+    let v = vec![
+        p(lo, lo, lo),
+        p(hi, lo, lo),
+        p(hi, hi, lo),
+        p(lo, hi, lo),
+        p(lo, lo, hi),
+        p(hi, lo, hi),
+        p(hi, hi, hi),
+        p(lo, hi, hi),
+    ];
+    let t = vec![
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
+    ];
+    TriangleSurface::new(v, t)
 }
 
 #[cfg(test)]
