@@ -2,6 +2,10 @@
 //! module of `src/` may name (`crate::x`) only the modules below it, so
 //! data flows one way and nothing below `pipeline` knows it or the
 //! service exists. A new import that breaks the rule fails this test.
+//!
+//! Test code (items under `#[cfg(test)]`, and the files of test modules)
+//! may also build its inputs from [`TEST_INPUTS`], which sits above the
+//! surface types it builds; nothing else.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -69,6 +73,10 @@ const ALLOWED: &[(&str, &[&str])] = &[
         ],
     ),
 ];
+
+/// What test code may import beyond its module's layer: the shapes built
+/// in code that every stage's tests take as input.
+const TEST_INPUTS: &str = "shapes";
 
 /// The source without comments and string literals, which may name any
 /// module (a doc link, an error message).
@@ -147,17 +155,85 @@ fn named_modules(source: &str) -> BTreeSet<String> {
     out
 }
 
-/// The imports of `module`'s source that break the rule.
-fn violations(module: &str, source: &str) -> Vec<String> {
+/// `code` (comments and strings removed) split into the code outside
+/// `#[cfg(test)]` items and the code inside them, with the names of the
+/// test modules declared as `#[cfg(test)] mod name;` (their files are test
+/// code whole).
+fn split_test_code(code: &str) -> (String, String, Vec<String>) {
+    let (mut main, mut test, mut test_modules) = (String::new(), String::new(), Vec::new());
+    let mut rest = code;
+    while let Some(at) = rest.find("#[cfg(test)]") {
+        main.push_str(&rest[..at]);
+        let item = &rest[at + "#[cfg(test)]".len()..];
+        let trimmed = item.trim_start();
+        let mod_decl = trimmed
+            .strip_prefix("pub(crate) ")
+            .or_else(|| trimmed.strip_prefix("pub "))
+            .unwrap_or(trimmed)
+            .strip_prefix("mod ");
+        // The item ends at its first `;` outside braces, or where the
+        // first brace it opens closes.
+        let mut depth = 0usize;
+        let mut end = item.len();
+        for (i, c) in item.char_indices() {
+            match c {
+                '{' => depth += 1,
+                '}' => {
+                    depth = depth.saturating_sub(1);
+                    if depth == 0 {
+                        end = i + 1;
+                        break;
+                    }
+                }
+                ';' if depth == 0 => {
+                    end = i + 1;
+                    break;
+                }
+                _ => {}
+            }
+        }
+        if let Some(decl) = mod_decl {
+            let name: String = decl
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
+            if decl[name.len()..].trim_start().starts_with(';') {
+                test_modules.push(name);
+            }
+        }
+        test.push_str(&item[..end]);
+        rest = &item[end..];
+    }
+    main.push_str(rest);
+    (main, test, test_modules)
+}
+
+/// The imports of `module`'s source that break the rule; `all_test` when
+/// the whole file is a test module.
+fn violations_in(module: &str, source: &str, all_test: bool) -> Vec<String> {
     let allowed: BTreeSet<&str> = ALLOWED
         .iter()
         .find(|(m, _)| *m == module)
         .map(|(_, a)| a.iter().copied().collect())
         .unwrap_or_else(|| panic!("module {module} has no row in ALLOWED: add it in its layer"));
-    named_modules(source)
-        .into_iter()
-        .filter(|named| named != module && !allowed.contains(named.as_str()))
-        .collect()
+    let code = code_only(source);
+    let (main, test, _) = if all_test {
+        (String::new(), code, Vec::new())
+    } else {
+        split_test_code(&code)
+    };
+    let above = |named: &String| named != module && !allowed.contains(named.as_str());
+    let mut out: BTreeSet<String> = named_modules(&main).into_iter().filter(above).collect();
+    out.extend(
+        named_modules(&test)
+            .into_iter()
+            .filter(|named| above(named) && named != TEST_INPUTS),
+    );
+    out.into_iter().collect()
+}
+
+fn violations(module: &str, source: &str) -> Vec<String> {
+    violations_in(module, source, false)
 }
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
@@ -177,6 +253,26 @@ fn every_module_imports_only_the_layers_below_it() {
     let mut files = Vec::new();
     rust_files(&src, &mut files);
     files.sort();
+    // The files of `#[cfg(test)] mod name;` declarations are test code.
+    let mut test_files = BTreeSet::new();
+    for file in &files {
+        let source = std::fs::read_to_string(file).unwrap();
+        let (_, _, modules) = split_test_code(&code_only(&source));
+        let stem = file.file_stem().unwrap().to_str().unwrap();
+        let dir = if ["mod", "lib", "main"].contains(&stem) {
+            file.parent().unwrap().to_path_buf()
+        } else {
+            file.with_extension("")
+        };
+        for name in modules {
+            test_files.insert(dir.join(format!("{name}.rs")));
+            test_files.insert(dir.join(&name).join("mod.rs"));
+        }
+    }
+    assert!(
+        test_files.iter().any(|f| f.ends_with("octree/tests.rs")),
+        "the walk finds the test modules"
+    );
     let mut broken = Vec::new();
     let mut checked = 0;
     for file in &files {
@@ -187,7 +283,7 @@ fn every_module_imports_only_the_layers_below_it() {
             continue;
         }
         let source = std::fs::read_to_string(file).unwrap();
-        for named in violations(module, &source) {
+        for named in violations_in(module, &source, test_files.contains(file)) {
             broken.push(format!(
                 "{} ({module}) imports crate::{named}",
                 relative.display()
@@ -237,4 +333,15 @@ fn the_check_sees_every_form_of_import() {
     assert!(violations("octree", fine).is_empty());
     // An identifier ending in `crate` is not the crate root.
     assert!(violations("octree", "use foocrate::pipeline;\n").is_empty());
+    // Test code may take the shapes as inputs, and nothing else above it.
+    let test = "fn f() {}\n#[cfg(test)]\nmod tests {\n    use crate::shapes::icosphere;\n    fn g() { let _ = crate::pipeline::mesh::run_mesh; }\n}\nfn h() { let _ = crate::shapes::torus; }\n";
+    assert_eq!(violations("surface", test), ["pipeline", "shapes"]);
+    assert!(violations_in("surface", "use crate::shapes::torus;\n", true).is_empty());
+    assert_eq!(
+        violations_in("octree", "use crate::service::jobs;\n", true),
+        ["service"]
+    );
+    let (_, _, modules) =
+        split_test_code("#[cfg(test)]\nmod tests_mesh;\n#[cfg(test)]\nmod inline { }\n");
+    assert_eq!(modules, ["tests_mesh"]);
 }
