@@ -797,6 +797,7 @@ components:
             $ref: '#/components/schemas/RoiSpec'
         roi:
           description: One RoI or an array (same as `rois`).
+          maxItems: 32
         node_budget:
           type: integer
           minimum: 1

@@ -1,14 +1,21 @@
 //! The layering rule of the README's layout, checked on the sources: each
-//! module of `src/` may name (`crate::x`) only the modules below it, so
-//! data flows one way and nothing below `pipeline` knows it or the
-//! service exists. A new import that breaks the rule fails this test.
+//! module of `src/` may name only the modules below it (by `crate::x`, or by
+//! `super::` chains that climb to the crate root), so data flows one way
+//! and nothing below `pipeline` knows it or the service exists. A new
+//! import that breaks the rule fails this test.
 //!
 //! Test code (items under `#[cfg(test)]`, and the files of test modules)
 //! may also build its inputs from [`TEST_INPUTS`], which sits above the
 //! surface types it builds; nothing else.
+//!
+//! The sources are read as Rust tokens (`proc-macro2`'s lexer), so comments,
+//! doc comments, strings and char literals never count, and paths inside
+//! macro calls (`matches!(e, crate::x::Y)`) do.
 
+use proc_macro2::{Delimiter, TokenStream, TokenTree};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
+use std::str::FromStr;
 
 /// Each top-level module and the modules it may import. Lower layers come
 /// first; `main.rs` is the command line and uses the library by its name.
@@ -78,162 +85,211 @@ const ALLOWED: &[(&str, &[&str])] = &[
 /// in code that every stage's tests take as input.
 const TEST_INPUTS: &str = "shapes";
 
-/// The source without comments and string literals, which may name any
-/// module (a doc link, an error message).
-fn code_only(source: &str) -> String {
-    let bytes = source.as_bytes();
-    let mut out = String::with_capacity(source.len());
+/// A top-level module a source names, and whether test code names it.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+struct Named {
+    module: String,
+    in_test: bool,
+}
+
+/// What one file's tokens name: the top-level modules its paths reach, and
+/// the test modules it declares (`#[cfg(test)] mod name;`), as module paths.
+#[derive(Default)]
+struct Scan {
+    named: BTreeSet<Named>,
+    test_modules: Vec<Vec<String>>,
+}
+
+fn ident(token: Option<&TokenTree>) -> Option<String> {
+    match token {
+        Some(TokenTree::Ident(i)) => Some(i.to_string()),
+        _ => None,
+    }
+}
+
+fn is_punct(token: Option<&TokenTree>, c: char) -> bool {
+    matches!(token, Some(TokenTree::Punct(p)) if p.as_char() == c)
+}
+
+/// Whether `tokens[at..]` starts with `::`.
+fn is_path_sep(tokens: &[TokenTree], at: usize) -> bool {
+    is_punct(tokens.get(at), ':') && is_punct(tokens.get(at + 1), ':')
+}
+
+/// The first segment of each path in a `{…}` group of a `use` tree.
+fn group_heads(group: &TokenStream) -> Vec<String> {
+    let tokens: Vec<TokenTree> = group.clone().into_iter().collect();
+    let mut heads = Vec::new();
+    let mut at_start = true;
+    for token in &tokens {
+        if is_punct(Some(token), ',') {
+            at_start = true;
+        } else if at_start {
+            if let Some(name) = ident(Some(token)) {
+                heads.push(name);
+            }
+            at_start = false;
+        }
+    }
+    heads
+}
+
+/// Whether an attribute's bracket group is `cfg(test)`.
+fn is_cfg_test(group: &TokenStream) -> bool {
+    let tokens: Vec<TokenTree> = group.clone().into_iter().collect();
+    match tokens.as_slice() {
+        [TokenTree::Ident(cfg), TokenTree::Group(args)] if cfg == "cfg" => {
+            let inner: Vec<TokenTree> = args.stream().into_iter().collect();
+            matches!(inner.as_slice(), [TokenTree::Ident(t)] if t == "test")
+        }
+        _ => false,
+    }
+}
+
+/// Scans `stream`, the body of module `module` (its path from the crate
+/// root); `in_test` when the stream is test code.
+fn scan_stream(stream: TokenStream, module: &[String], in_test: bool, out: &mut Scan) {
+    let tokens: Vec<TokenTree> = stream.into_iter().collect();
+    // `#[cfg(test)]` seen, its item not ended yet.
+    let mut item_test = false;
     let mut i = 0;
-    while i < bytes.len() {
-        if source[i..].starts_with("//") {
-            while i < bytes.len() && bytes[i] != b'\n' {
+    while i < tokens.len() {
+        let test = in_test || item_test;
+        match &tokens[i] {
+            TokenTree::Punct(p) if p.as_char() == '#' => {
+                let bracket = match tokens.get(i + 1) {
+                    Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Bracket => Some(g),
+                    // `#![…]`: an inner attribute.
+                    Some(TokenTree::Punct(b)) if b.as_char() == '!' => match tokens.get(i + 2) {
+                        Some(TokenTree::Group(g)) => {
+                            i += 1;
+                            Some(g)
+                        }
+                        _ => None,
+                    },
+                    _ => None,
+                };
+                if let Some(group) = bracket {
+                    if is_cfg_test(&group.stream()) {
+                        item_test = true;
+                    } else {
+                        scan_stream(group.stream(), module, test, out);
+                    }
+                    i += 2;
+                    continue;
+                }
                 i += 1;
             }
-        } else if source[i..].starts_with("/*") {
-            let end = source[i + 2..]
-                .find("*/")
-                .map_or(bytes.len(), |e| i + 2 + e + 2);
-            i = end;
-        } else if bytes[i] == b'"' {
-            i += 1;
-            while i < bytes.len() && bytes[i] != b'"' {
-                if bytes[i] == b'\\' {
+            TokenTree::Punct(p) if p.as_char() == ';' => {
+                item_test = false;
+                i += 1;
+            }
+            TokenTree::Ident(word) if word == "mod" => {
+                let Some(name) = ident(tokens.get(i + 1)) else {
                     i += 1;
-                }
-                i += 1;
-            }
-            i += 1;
-        } else if source[i..].starts_with("r#\"") {
-            let end = source[i + 3..]
-                .find("\"#")
-                .map_or(bytes.len(), |e| i + 3 + e + 2);
-            i = end;
-        } else {
-            let c = source[i..].chars().next().expect("in bounds");
-            // A char literal holding a quote must not open a string.
-            if c == '\'' && source[i..].starts_with("'\"'") {
-                i += 3;
-                continue;
-            }
-            out.push(c);
-            i += c.len_utf8();
-        }
-    }
-    out
-}
-
-/// The crate modules a source names: `crate::x…` and `crate::{x, y…}`.
-fn named_modules(source: &str) -> BTreeSet<String> {
-    let code = code_only(source);
-    let mut out = BTreeSet::new();
-    let ident = |s: &str| -> String {
-        s.chars()
-            .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
-            .collect()
-    };
-    for (at, _) in code.match_indices("crate::") {
-        let before = code[..at].chars().next_back();
-        if before.is_some_and(|c| c.is_ascii_alphanumeric() || c == '_' || c == '$') {
-            continue;
-        }
-        let rest = code[at + "crate::".len()..].trim_start();
-        if let Some(group) = rest.strip_prefix('{') {
-            let inner = &group[..group.find('}').unwrap_or(group.len())];
-            for part in inner.split(',') {
-                let name = ident(part.trim());
-                if !name.is_empty() {
-                    out.insert(name);
-                }
-            }
-        } else {
-            let name = ident(rest);
-            if !name.is_empty() {
-                out.insert(name);
-            }
-        }
-    }
-    out
-}
-
-/// `code` (comments and strings removed) split into the code outside
-/// `#[cfg(test)]` items and the code inside them, with the names of the
-/// test modules declared as `#[cfg(test)] mod name;` (their files are test
-/// code whole).
-fn split_test_code(code: &str) -> (String, String, Vec<String>) {
-    let (mut main, mut test, mut test_modules) = (String::new(), String::new(), Vec::new());
-    let mut rest = code;
-    while let Some(at) = rest.find("#[cfg(test)]") {
-        main.push_str(&rest[..at]);
-        let item = &rest[at + "#[cfg(test)]".len()..];
-        let trimmed = item.trim_start();
-        let mod_decl = trimmed
-            .strip_prefix("pub(crate) ")
-            .or_else(|| trimmed.strip_prefix("pub "))
-            .unwrap_or(trimmed)
-            .strip_prefix("mod ");
-        // The item ends at its first `;` outside braces, or where the
-        // first brace it opens closes.
-        let mut depth = 0usize;
-        let mut end = item.len();
-        for (i, c) in item.char_indices() {
-            match c {
-                '{' => depth += 1,
-                '}' => {
-                    depth = depth.saturating_sub(1);
-                    if depth == 0 {
-                        end = i + 1;
-                        break;
+                    continue;
+                };
+                let mut inner = module.to_vec();
+                inner.push(name);
+                match tokens.get(i + 2) {
+                    Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => {
+                        scan_stream(g.stream(), &inner, test, out);
+                        item_test = false;
+                        i += 3;
+                    }
+                    _ => {
+                        if test {
+                            out.test_modules.push(inner);
+                        }
+                        i += 2;
                     }
                 }
-                ';' if depth == 0 => {
-                    end = i + 1;
-                    break;
+            }
+            TokenTree::Ident(word) if word == "crate" && is_path_sep(&tokens, i + 1) => {
+                let heads = match tokens.get(i + 3) {
+                    Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => {
+                        group_heads(&g.stream())
+                    }
+                    other => ident(other).into_iter().collect(),
+                };
+                for head in heads {
+                    out.named.insert(Named {
+                        module: head,
+                        in_test: test,
+                    });
                 }
-                _ => {}
+                i += 3;
             }
-        }
-        if let Some(decl) = mod_decl {
-            let name: String = decl
-                .chars()
-                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
-                .collect();
-            if decl[name.len()..].trim_start().starts_with(';') {
-                test_modules.push(name);
+            TokenTree::Ident(word) if word == "super" => {
+                // `super::super::…::x`: once the chain climbs past the
+                // file's module path, `x` is a top-level module.
+                let mut climbs = 0;
+                let mut at = i;
+                while ident(tokens.get(at)).as_deref() == Some("super")
+                    && is_path_sep(&tokens, at + 1)
+                {
+                    climbs += 1;
+                    at += 3;
+                }
+                if climbs >= module.len() {
+                    let heads = match tokens.get(at) {
+                        Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => {
+                            group_heads(&g.stream())
+                        }
+                        other => ident(other).into_iter().collect(),
+                    };
+                    for head in heads {
+                        out.named.insert(Named {
+                            module: head,
+                            in_test: test,
+                        });
+                    }
+                }
+                i = at.max(i + 1);
             }
+            TokenTree::Group(g) => {
+                scan_stream(g.stream(), module, test, out);
+                // A brace group at item level ends the item (`fn`, `impl`,
+                // `mod`); a bracket or paren group does not.
+                if g.delimiter() == Delimiter::Brace {
+                    item_test = false;
+                }
+                i += 1;
+            }
+            _ => i += 1,
         }
-        test.push_str(&item[..end]);
-        rest = &item[end..];
     }
-    main.push_str(rest);
-    (main, test, test_modules)
 }
 
-/// The imports of `module`'s source that break the rule; `all_test` when
-/// the whole file is a test module.
-fn violations_in(module: &str, source: &str, all_test: bool) -> Vec<String> {
+fn scan(source: &str, module: &[String], all_test: bool) -> Scan {
+    let stream = TokenStream::from_str(source).expect("the source lexes");
+    let mut out = Scan::default();
+    scan_stream(stream, module, all_test, &mut out);
+    out
+}
+
+/// The imports of module `path` (its module path; the first segment is its
+/// layer) that break the rule; `all_test` when the whole file is test code.
+fn violations_in(path: &[&str], source: &str, all_test: bool) -> Vec<String> {
+    let top = path[0];
     let allowed: BTreeSet<&str> = ALLOWED
         .iter()
-        .find(|(m, _)| *m == module)
+        .find(|(m, _)| *m == top)
         .map(|(_, a)| a.iter().copied().collect())
-        .unwrap_or_else(|| panic!("module {module} has no row in ALLOWED: add it in its layer"));
-    let code = code_only(source);
-    let (main, test, _) = if all_test {
-        (String::new(), code, Vec::new())
-    } else {
-        split_test_code(&code)
-    };
-    let above = |named: &String| named != module && !allowed.contains(named.as_str());
-    let mut out: BTreeSet<String> = named_modules(&main).into_iter().filter(above).collect();
-    out.extend(
-        named_modules(&test)
-            .into_iter()
-            .filter(|named| above(named) && named != TEST_INPUTS),
-    );
-    out.into_iter().collect()
+        .unwrap_or_else(|| panic!("module {top} has no row in ALLOWED: add it in its layer"));
+    let path: Vec<String> = path.iter().map(|s| s.to_string()).collect();
+    let named: BTreeSet<String> = scan(source, &path, all_test)
+        .named
+        .into_iter()
+        .filter(|n| n.module != top && n.module != "self" && !allowed.contains(n.module.as_str()))
+        .filter(|n| !(n.in_test && n.module == TEST_INPUTS))
+        .map(|n| n.module)
+        .collect();
+    named.into_iter().collect()
 }
 
 fn violations(module: &str, source: &str) -> Vec<String> {
-    violations_in(module, source, false)
+    violations_in(&[module], source, false)
 }
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
@@ -247,47 +303,54 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     }
 }
 
+/// A file's module path from `src/`: `fit/passes/relocate.rs` is
+/// `fit::passes::relocate`, `fit/mod.rs` is `fit`.
+fn module_path(relative: &Path) -> Vec<String> {
+    let mut path: Vec<String> = relative
+        .with_extension("")
+        .components()
+        .map(|c| c.as_os_str().to_str().unwrap().to_string())
+        .collect();
+    if path.last().is_some_and(|last| last == "mod") {
+        path.pop();
+    }
+    path
+}
+
 #[test]
 fn every_module_imports_only_the_layers_below_it() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut files = Vec::new();
     rust_files(&src, &mut files);
     files.sort();
+    let sources: Vec<(Vec<String>, String)> = files
+        .iter()
+        .map(|f| {
+            (
+                module_path(f.strip_prefix(&src).unwrap()),
+                std::fs::read_to_string(f).unwrap(),
+            )
+        })
+        .collect();
     // The files of `#[cfg(test)] mod name;` declarations are test code.
-    let mut test_files = BTreeSet::new();
-    for file in &files {
-        let source = std::fs::read_to_string(file).unwrap();
-        let (_, _, modules) = split_test_code(&code_only(&source));
-        let stem = file.file_stem().unwrap().to_str().unwrap();
-        let dir = if ["mod", "lib", "main"].contains(&stem) {
-            file.parent().unwrap().to_path_buf()
-        } else {
-            file.with_extension("")
-        };
-        for name in modules {
-            test_files.insert(dir.join(format!("{name}.rs")));
-            test_files.insert(dir.join(&name).join("mod.rs"));
-        }
+    let mut test_modules = BTreeSet::new();
+    for (path, source) in &sources {
+        test_modules.extend(scan(source, path, false).test_modules);
     }
     assert!(
-        test_files.iter().any(|f| f.ends_with("octree/tests.rs")),
-        "the walk finds the test modules"
+        test_modules.contains(&vec!["octree".to_string(), "tests".to_string()]),
+        "the walk finds the test modules: {test_modules:?}"
     );
     let mut broken = Vec::new();
     let mut checked = 0;
-    for file in &files {
-        let relative = file.strip_prefix(&src).unwrap();
-        let first = relative.components().next().unwrap().as_os_str();
-        let module = first.to_str().unwrap().trim_end_matches(".rs");
-        if module == "lib" || module == "main" {
+    for (path, source) in &sources {
+        if ["lib", "main"].contains(&path[0].as_str()) {
             continue;
         }
-        let source = std::fs::read_to_string(file).unwrap();
-        for named in violations_in(module, &source, test_files.contains(file)) {
-            broken.push(format!(
-                "{} ({module}) imports crate::{named}",
-                relative.display()
-            ));
+        let all_test = (1..=path.len()).any(|n| test_modules.contains(&path[..n]));
+        let segments: Vec<&str> = path.iter().map(String::as_str).collect();
+        for named in violations_in(&segments, source, all_test) {
+            broken.push(format!("{} imports crate::{named}", path.join("::")));
         }
         checked += 1;
     }
@@ -306,42 +369,70 @@ fn every_module_imports_only_the_layers_below_it() {
 fn every_top_level_module_has_a_layer() {
     let lib =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs")).unwrap();
-    for line in code_only(&lib).lines() {
-        if let Some(name) = line.trim().strip_prefix("pub mod ") {
-            let name = name.trim_end_matches(';').trim();
+    let tokens: Vec<TokenTree> = TokenStream::from_str(&lib).unwrap().into_iter().collect();
+    let mut declared = 0;
+    for (i, token) in tokens.iter().enumerate() {
+        if ident(Some(token)).as_deref() == Some("mod") {
+            let name = ident(tokens.get(i + 1)).expect("a module name");
             assert!(
                 ALLOWED.iter().any(|(m, _)| *m == name),
                 "src/lib.rs declares `{name}`, which has no row in ALLOWED"
             );
+            declared += 1;
         }
     }
+    assert!(declared >= 12, "{declared} modules");
 }
 
 #[test]
 fn the_check_sees_every_form_of_import() {
     let upward = "use crate::pipeline::Progress;\n";
     assert_eq!(violations("octree", upward), ["pipeline"]);
-    let grouped = "use crate::{mesh::Point, service::jobs};\n";
+    let grouped = "use crate::{mesh::{Point, Cell}, service::jobs};\n";
     assert_eq!(violations("fit", grouped), ["service"]);
     let inline = "fn f() { let _ = crate::pipeline::mesh::run_mesh; }\n";
     assert_eq!(violations("repair", inline), ["pipeline"]);
-    // Comments, doc links and strings may name any module.
-    let quoted = "/// see [`crate::pipeline`]\n// crate::service\nconst S: &str = \"crate::service\";\n/* crate::pipeline */\n";
+    let spaced = "use crate :: pipeline :: Progress;\n";
+    assert_eq!(violations("octree", spaced), ["pipeline"]);
+    let in_macro =
+        "fn f(e: E) -> bool { matches!(e, crate::pipeline::PipelineError::Cancelled) }\n";
+    assert_eq!(violations("octree", in_macro), ["pipeline"]);
+    // `super` chains that climb to the crate root name a top-level module;
+    // shorter ones stay inside the file's own module.
+    let climbing = "use super::super::service::jobs;\nuse super::tree::Tree;\n";
+    assert_eq!(
+        violations_in(&["octree", "refine"], climbing, false),
+        ["service"]
+    );
+    assert!(violations_in(&["octree", "refine"], "use super::tree::Tree;\n", false).is_empty());
+    assert_eq!(violations("roi", "use super::pipeline::X;\n"), ["pipeline"]);
+    let nested = "mod inner { use super::super::pipeline::X; }\n";
+    assert_eq!(violations("roi", nested), ["pipeline"]);
+    // Comments, doc comments, strings, raw strings and chars never count.
+    let quoted = "/// see [`crate::pipeline`]\n// crate::service\nconst S: &str = \"crate::service\\\"\";\nconst R: &str = r##\"crate::pipeline\"##;\nconst C: char = '\"';\nconst D: char = '{';\n/* crate::pipeline */\n";
     assert!(violations("octree", quoted).is_empty());
-    // A module's own paths and the ones below it pass.
-    let fine = "use crate::octree::Lattice;\nuse crate::mesh::Point;\nuse crate::run::Progress;\n";
+    let fine = "use crate::octree::Lattice;\nuse crate::mesh::Point;\nuse crate::run::Progress;\nuse crate::{self as root};\n";
     assert!(violations("octree", fine).is_empty());
-    // An identifier ending in `crate` is not the crate root.
     assert!(violations("octree", "use foocrate::pipeline;\n").is_empty());
     // Test code may take the shapes as inputs, and nothing else above it.
     let test = "fn f() {}\n#[cfg(test)]\nmod tests {\n    use crate::shapes::icosphere;\n    fn g() { let _ = crate::pipeline::mesh::run_mesh; }\n}\nfn h() { let _ = crate::shapes::torus; }\n";
     assert_eq!(violations("surface", test), ["pipeline", "shapes"]);
-    assert!(violations_in("surface", "use crate::shapes::torus;\n", true).is_empty());
+    let test_fn = "#[cfg(test)]\nfn sample() -> [u8; 3] { let _ = crate::shapes::torus; [0; 3] }\nuse crate::shapes::icosphere;\n";
+    assert_eq!(violations("surface", test_fn), ["shapes"]);
+    let test_use = "#[cfg(test)]\nuse crate::shapes::torus;\nuse crate::shapes::icosphere;\n";
+    assert_eq!(violations("surface", test_use), ["shapes"]);
+    assert!(violations_in(&["surface", "tests"], "use crate::shapes::torus;\n", true).is_empty());
     assert_eq!(
-        violations_in("octree", "use crate::service::jobs;\n", true),
+        violations_in(&["octree", "tests"], "use crate::service::jobs;\n", true),
         ["service"]
     );
-    let (_, _, modules) =
-        split_test_code("#[cfg(test)]\nmod tests_mesh;\n#[cfg(test)]\nmod inline { }\n");
-    assert_eq!(modules, ["tests_mesh"]);
+    let declared = scan(
+        "#[cfg(test)]\nmod tests_mesh;\nmod stage;\n#[cfg(test)]\nmod inline { }\n",
+        &["octree".to_string()],
+        false,
+    );
+    assert_eq!(
+        declared.test_modules,
+        [vec!["octree".to_string(), "tests_mesh".to_string()]]
+    );
 }

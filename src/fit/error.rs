@@ -12,7 +12,7 @@ pub enum FitError {
     #[error("invalid fitting option {field}: {message}")]
     InvalidOption {
         field: &'static str,
-        message: &'static str,
+        message: String,
     },
     /// The surface to fit has no triangles.
     #[error("the surface to fit has no triangles")]

@@ -474,37 +474,52 @@ pub const MAX_DAMPING_RINGS: usize = 64;
 /// The largest `max_quality_sweeps`.
 pub const MAX_QUALITY_SWEEPS: usize = 10_000;
 
+/// The capture tolerance stays below half an edge: a node that far from a
+/// surface vertex could be captured by two.
+pub const MAX_CAPTURE_TOLERANCE: f64 = 0.5;
+
 /// Refuses options out of range, naming the field.
 pub fn check_options(options: &FitOptions) -> Result<(), FitError> {
-    let bad = |field: &'static str, message: &'static str| {
-        Err(FitError::InvalidOption { field, message })
-    };
+    let bad =
+        |field: &'static str, message: String| Err(FitError::InvalidOption { field, message });
     if options.max_steps == 0 || options.max_steps > MAX_STEPS {
-        return bad("max_steps", "must be in 1..=1000");
+        return bad("max_steps", format!("must be in 1..={MAX_STEPS}"));
     }
     if !(options.damping >= 0.0 && options.damping <= 1.0) {
-        return bad("damping", "must be in [0, 1]");
+        return bad("damping", "must be in [0, 1]".into());
     }
     if !(options.max_stiffness_factor >= 1.0 && options.max_stiffness_factor.is_finite()) {
-        return bad("max_stiffness_factor", "must be a finite number ≥ 1");
+        return bad("max_stiffness_factor", "must be a finite number ≥ 1".into());
     }
     if !(options.min_scaled_jacobian > -1.0 && options.min_scaled_jacobian < 1.0) {
-        return bad("min_scaled_jacobian", "must be in (-1, 1)");
+        return bad("min_scaled_jacobian", "must be in (-1, 1)".into());
     }
     if options.max_aspect_ratio.is_nan() || options.max_aspect_ratio < 1.0 {
-        return bad("max_aspect_ratio", "must be ≥ 1");
+        return bad("max_aspect_ratio", "must be ≥ 1".into());
     }
     if options.relaxation_rings > MAX_RELAXATION_RINGS {
-        return bad("relaxation_rings", "must be in 0..=1000");
+        return bad(
+            "relaxation_rings",
+            format!("must be in 0..={MAX_RELAXATION_RINGS}"),
+        );
     }
     if options.damping_rings > MAX_DAMPING_RINGS {
-        return bad("damping_rings", "must be in 0..=64");
+        return bad(
+            "damping_rings",
+            format!("must be in 0..={MAX_DAMPING_RINGS}"),
+        );
     }
     if options.max_quality_sweeps > MAX_QUALITY_SWEEPS {
-        return bad("max_quality_sweeps", "must be in 0..=10000");
+        return bad(
+            "max_quality_sweeps",
+            format!("must be in 0..={MAX_QUALITY_SWEEPS}"),
+        );
     }
-    if !(options.capture_tolerance >= 0.0 && options.capture_tolerance < 0.5) {
-        return bad("capture_tolerance", "must be in [0, 0.5)");
+    if !(options.capture_tolerance >= 0.0 && options.capture_tolerance < MAX_CAPTURE_TOLERANCE) {
+        return bad(
+            "capture_tolerance",
+            format!("must be in [0, {MAX_CAPTURE_TOLERANCE})"),
+        );
     }
     Ok(())
 }

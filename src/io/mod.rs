@@ -104,17 +104,6 @@ impl VolumeFormat {
         self.name()
     }
 
-    /// The media type served for downloads.
-    pub const fn mime_type(self) -> &'static str {
-        match self {
-            VolumeFormat::Vtu => "application/vnd.vtk.vtu",
-            VolumeFormat::Vtk => "application/vnd.vtk",
-            VolumeFormat::Msh => "model/x.gmsh-msh",
-            VolumeFormat::Inp => "text/x.abaqus-inp",
-            VolumeFormat::Feb => "application/vnd.febio.feb+xml",
-        }
-    }
-
     /// Guesses the format from the first bytes of a file.
     pub fn sniff(bytes: &[u8]) -> Option<VolumeFormat> {
         let head = &bytes[..bytes.len().min(4096)];

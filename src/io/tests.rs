@@ -73,7 +73,7 @@ fn formats_from_extensions_and_content() {
         let mut out = Vec::new();
         write_volume(&mesh, format, &mut out).unwrap();
         assert_eq!(VolumeFormat::sniff(&out), Some(format));
-        assert!(!format.mime_type().is_empty());
+        assert!(!format.media_type().is_empty());
     }
 }
 

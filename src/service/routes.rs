@@ -1529,6 +1529,11 @@ mod tests {
                 crate::pipeline::MAX_ROIS,
             ),
             (
+                "MeshSubmission.roi maxItems",
+                &schemas["MeshSubmission"]["properties"]["roi"]["maxItems"],
+                crate::pipeline::MAX_ROIS,
+            ),
+            (
                 "multipart roi maxItems",
                 &multipart["roi"]["maxItems"],
                 crate::pipeline::MAX_ROIS,
@@ -1568,6 +1573,17 @@ mod tests {
                 "{what}: spec {spec}, code {code}"
             );
         }
+        let capture = &fit["capture_tolerance"]["exclusiveMaximum"];
+        assert_eq!(
+            capture.as_f64(),
+            Some(crate::fit::MAX_CAPTURE_TOLERANCE),
+            "FitOptions.capture_tolerance: spec {capture}"
+        );
+        assert_eq!(
+            fit["max_steps"]["minimum"].as_u64(),
+            Some(1),
+            "FitOptions.max_steps minimum"
+        );
     }
 
     #[test]
