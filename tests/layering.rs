@@ -134,6 +134,18 @@ fn group_heads(group: &TokenStream) -> Vec<String> {
     heads
 }
 
+/// Records the top-level module(s) a path from the crate root names: the
+/// segment after `crate::`, or each path's first in a `{…}` group.
+fn record_heads(after_root: Option<&TokenTree>, in_test: bool, out: &mut Scan) {
+    let heads = match after_root {
+        Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => group_heads(&g.stream()),
+        other => ident(other).into_iter().collect(),
+    };
+    for module in heads {
+        out.named.insert(Named { module, in_test });
+    }
+}
+
 /// Whether an attribute's bracket group is `cfg(test)`.
 fn is_cfg_test(group: &TokenStream) -> bool {
     let tokens: Vec<TokenTree> = group.clone().into_iter().collect();
@@ -206,18 +218,7 @@ fn scan_stream(stream: TokenStream, module: &[String], in_test: bool, out: &mut 
                 }
             }
             TokenTree::Ident(word) if word == "crate" && is_path_sep(&tokens, i + 1) => {
-                let heads = match tokens.get(i + 3) {
-                    Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => {
-                        group_heads(&g.stream())
-                    }
-                    other => ident(other).into_iter().collect(),
-                };
-                for head in heads {
-                    out.named.insert(Named {
-                        module: head,
-                        in_test: test,
-                    });
-                }
+                record_heads(tokens.get(i + 3), test, out);
                 i += 3;
             }
             TokenTree::Ident(word) if word == "super" => {
@@ -232,18 +233,7 @@ fn scan_stream(stream: TokenStream, module: &[String], in_test: bool, out: &mut 
                     at += 3;
                 }
                 if climbs >= module.len() {
-                    let heads = match tokens.get(at) {
-                        Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Brace => {
-                            group_heads(&g.stream())
-                        }
-                        other => ident(other).into_iter().collect(),
-                    };
-                    for head in heads {
-                        out.named.insert(Named {
-                            module: head,
-                            in_test: test,
-                        });
-                    }
+                    record_heads(tokens.get(at), test, out);
                 }
                 i = at.max(i + 1);
             }

@@ -489,26 +489,13 @@ mod tests {
     }
 
     fn octahedron(scale: f64, centre: V3, inward: bool) -> TriangleSurface {
-        let v: Vec<Point> = [V3::x(), -V3::x(), V3::y(), -V3::y(), V3::z(), -V3::z()]
-            .iter()
-            .map(|p| Point::from(centre + p * scale))
-            .collect();
-        let mut t = vec![
-            [0, 2, 4],
-            [2, 1, 4],
-            [1, 3, 4],
-            [3, 0, 4],
-            [2, 0, 5],
-            [1, 2, 5],
-            [3, 1, 5],
-            [0, 3, 5],
-        ];
+        let mut s = crate::shapes::octahedron(Point::from(centre), scale);
         if inward {
-            for tri in &mut t {
+            for tri in &mut s.triangles {
                 tri.swap(1, 2);
             }
         }
-        TriangleSurface::new(v, t)
+        s
     }
 
     #[test]

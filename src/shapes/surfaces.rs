@@ -415,6 +415,36 @@ pub fn folded_star_phantom() -> TriangleSurface {
     })
 }
 
+/// The octahedron's outward triangles over its vertices +x, −x, +y, −y, +z, −z.
+const OCTAHEDRON_TRIANGLES: [[u32; 3]; 8] = [
+    [0, 2, 4],
+    [2, 1, 4],
+    [1, 3, 4],
+    [3, 0, 4],
+    [2, 0, 5],
+    [1, 2, 5],
+    [3, 1, 5],
+    [0, 3, 5],
+];
+
+/// The regular octahedron with its vertices `radius` from `centre` along
+/// each axis, outward: a convex polyhedron (the thesis' RoI) with eight faces.
+pub fn octahedron(centre: Point, radius: f64) -> TriangleSurface {
+    let centre = centre.coords;
+    let vertices = [
+        Vector3::x(),
+        -Vector3::x(),
+        Vector3::y(),
+        -Vector3::y(),
+        Vector3::z(),
+        -Vector3::z(),
+    ]
+    .iter()
+    .map(|p| Point::from(centre + p * radius))
+    .collect();
+    TriangleSurface::new(vertices, OCTAHEDRON_TRIANGLES.to_vec())
+}
+
 /// A sphere around the origin from the octahedron, every triangle split in
 /// four `levels` times, new vertices projected onto the sphere: 8·4^levels
 /// triangles (the BVH tests' sphere; unlike [`icosphere`], its triangles are
@@ -428,16 +458,7 @@ pub fn octahedron_sphere(radius: f64, levels: usize) -> TriangleSurface {
         Vector3::z(),
         -Vector3::z(),
     ];
-    let mut t: Vec<[u32; 3]> = vec![
-        [0, 2, 4],
-        [2, 1, 4],
-        [1, 3, 4],
-        [3, 0, 4],
-        [2, 0, 5],
-        [1, 2, 5],
-        [3, 1, 5],
-        [0, 3, 5],
-    ];
+    let mut t: Vec<[u32; 3]> = OCTAHEDRON_TRIANGLES.to_vec();
     for _ in 0..levels {
         let mut mid = HashMap::new();
         let mut next = Vec::new();
