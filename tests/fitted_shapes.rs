@@ -116,7 +116,8 @@ fn ball(centre: [f64; 3], radius: f64) -> RoiSpec {
     RoiSpec::Sphere { centre, radius }
 }
 
-// Measured (20k nodes): Hausdorff 0.28%, volume −0.60%, RoI share 0.71.
+// The figures at 20k nodes (this test prints them with --nocapture) are in
+// docs/benchmarks.md, dated.
 #[test]
 fn a_sphere_is_fitted_within_a_percent() {
     let req = request(
@@ -145,7 +146,8 @@ fn a_sphere_is_fitted_within_a_percent() {
     assert_eq!(r.fit.as_ref().unwrap().volume_rebuild, None);
 }
 
-// Measured (20k nodes): Hausdorff 0.26%, volume −0.99%, RoI share 0.76.
+// The figures at 20k nodes (this test prints them with --nocapture) are in
+// docs/benchmarks.md, dated.
 #[test]
 fn two_bodies_are_both_fitted() {
     let req = request(
@@ -190,8 +192,8 @@ fn an_inward_oriented_surface_is_fitted_like_the_outward_one() {
     assert_eq!(a.mesh, b.mesh);
 }
 
-// Measured (20k nodes): Hausdorff 2.66%, volume −1.12%: the layer cuts the
-// cube's edges and corners by less than a cell.
+// The layer cuts the cube's edges and corners by less than a cell (figures
+// at 20k nodes in docs/benchmarks.md).
 #[test]
 fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
     let req = request(
@@ -209,8 +211,8 @@ fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
     );
 }
 
-// Measured (20k nodes): Hausdorff 1.10%, volume −1.65%. Thin (the plate is
-// 0.16 thick in a 2 × 2 square): refined to three cells across it.
+// Thin (the plate is 0.16 thick in a 2 × 2 square): refined to three cells
+// across it (figures at 20k nodes in docs/benchmarks.md).
 #[test]
 fn a_plate_with_a_drilled_hole_is_fitted_within_three_percent() {
     let req = request(
@@ -262,7 +264,8 @@ fn a_plate_too_thin_for_the_budget_is_refused_with_its_minimum() {
     assert!(minimum > 5_000 && minimum < 20_000, "{minimum}");
 }
 
-// Measured (20k nodes): Hausdorff 1.25%, volume −1.10%.
+// The figures at 20k nodes (this test prints them with --nocapture) are in
+// docs/benchmarks.md, dated.
 #[test]
 fn a_folded_sphere_is_fitted() {
     let req = request(
@@ -280,8 +283,7 @@ fn a_folded_sphere_is_fitted() {
     );
 }
 
-// Measured (20k nodes): Hausdorff 0.91%, volume −2.3%, RoI share 0.59. The
-// tube (radius 0.15 around a 1.0 ring) is three to four cells across at the
+// The tube (radius 0.15 around a 1.0 ring) is three to four cells across at the
 // thin-part stage's leaves, which layer into cross-sections of eight
 // boundary nodes (6.9% short, Hausdorff 1.22%); the volume shortfall's
 // refinement halves the leaves along most of it.
