@@ -16,10 +16,14 @@
 //! minimum scaled Jacobian (Verdict's), worst tetrahedron aspect ratio.
 //! `ROIMESH_SIZES=1` adds the input-size series: the cortex subdivided from
 //! 6.3k to 403k triangles, fitted at the 17k budget, whole processes.
+//! `ROIMESH_SHAPE=torus` runs the same comparison on a thin torus built in
+//! code (`shapes::torus(1.0, 0.15, 96, 24)`, a ball RoI of radius 0.3 at
+//! (1, 0, 0)), the peer at levels 3, 4, 5 (without it, at the 9,924 /
+//! 16,124 / 61,963 nodes those gave).
 
 use roimesh::fit::measure::aspect_ratio;
 use roimesh::fit::report::{hausdorff_within, surface_distances};
-use roimesh::mesh::{CellKind, VolumeMesh};
+use roimesh::mesh::{CellKind, Point, VolumeMesh};
 use roimesh::quality::jacobian::is_inverted;
 use roimesh::quality::scaled_jacobian::scaled_jacobian;
 use roimesh::roi::Roi;
@@ -155,29 +159,63 @@ fn row(name: &str, seconds: f64, memory: f64, budget: usize, f: &Figures) -> Str
 }
 
 fn main() {
-    let Some(dir) = data_dir() else {
-        println!("versus_peer bench: cortex.off not found (set ROIMESH_DATA or put the data at ../shared/data); nothing measured");
-        return;
+    let work = tempfile::tempdir().expect("a temporary directory");
+    // The input pair, the peer's levels for it, and the node counts those
+    // levels gave when the peer is not run.
+    let (label, surface_path, roi_path, levels, peer_counts) = match std::env::var("ROIMESH_SHAPE")
+        .ok()
+        .as_deref()
+    {
+        None => {
+            let Some(dir) = data_dir() else {
+                println!("versus_peer bench: cortex.off not found (set ROIMESH_DATA or put the data at ../shared/data); nothing measured");
+                return;
+            };
+            (
+                "cortex + RoI",
+                dir.join("cortex.off"),
+                dir.join("cortex_roi.off"),
+                [5, 6, 7],
+                vec![3_563, 17_060, 103_361],
+            )
+        }
+        // A thin tube, built in code: the shape whose volume the layer
+        // lost before the volume rebuild (issue 15).
+        Some("torus") => {
+            let surface_path = work.path().join("torus.off");
+            write_off(&roimesh::shapes::torus(1.0, 0.15, 96, 24), &surface_path);
+            let roi_path = work.path().join("torus_roi.off");
+            let ball = roimesh::shapes::icosphere(Point::new(1.0, 0.0, 0.0), 0.3, 2);
+            write_off(&ball, &roi_path);
+            (
+                    "torus (tube 0.15 on a ring of 1.0, 96 × 24) + a ball RoI of radius 0.3 at (1, 0, 0)",
+                    surface_path,
+                    roi_path,
+                    [3, 4, 5],
+                    vec![9_924, 16_124, 61_963],
+                )
+        }
+        Some(other) => {
+            println!("versus_peer bench: ROIMESH_SHAPE={other} is not a shape here (unset for the cortex, or torus)");
+            return;
+        }
     };
     let ours = PathBuf::from(env!("CARGO_BIN_EXE_roimesh"));
     let repeats: usize = std::env::var("ROIMESH_REPEATS")
         .ok()
         .and_then(|r| r.parse().ok())
         .unwrap_or(3);
-    let surface_path = dir.join("cortex.off");
-    let roi_path = dir.join("cortex_roi.off");
-    let surface = validate(read_surface(&surface_path, None).expect("cortex.off"))
-        .expect("a valid cortex")
+    let surface = validate(read_surface(&surface_path, None).expect("the surface"))
+        .expect("a valid surface")
         .surface()
         .clone();
-    let roi_surface = read_surface(&roi_path, None).expect("cortex_roi.off");
+    let roi_surface = read_surface(&roi_path, None).expect("the RoI surface");
     let roi = Roi::from_spec(&roimesh::pipeline::RoiSpec::Surface(roi_surface.clone()), 0)
         .expect("a valid RoI");
     let bvh = Bvh::build(&surface);
-    let work = tempfile::tempdir().expect("a temporary directory");
     let peer = std::env::var("ROIMESH_PEER").ok().map(PathBuf::from);
     println!(
-        "cortex + RoI, whole processes, median of {repeats}; peer: {}",
+        "{label}, whole processes, median of {repeats}; peer: {}",
         peer.as_ref()
             .map_or("not run (set ROIMESH_PEER)".into(), |p| p
                 .display()
@@ -185,12 +223,12 @@ fn main() {
     );
     println!("| run | s | peak MB | nodes | cells | budget used | RoI share | Hausdorff | in RoI | volume | inverted | min SJ | worst tet ARC |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut budgets = vec![3_563, 17_060, 103_361];
+    let mut budgets = peer_counts;
     if let Some(peer) = &peer {
         let mdl = work.path().join("roi.mdl");
         write_mdl(&roi_surface, &mdl);
         budgets.clear();
-        for level in [5, 6, 7] {
+        for level in levels {
             let out = work.path().join(format!("peer{level}"));
             let run = median_run(repeats, || {
                 let mut c = Command::new(peer);
@@ -259,8 +297,8 @@ fn main() {
     }
     if std::env::var("ROIMESH_SIZES").is_ok() {
         println!("\ninput size, fitted at 17,060 nodes (whole processes, median of {repeats})");
-        println!("| triangles | s | peak MB | nodes | Hausdorff | min SJ |");
-        println!("|---|---|---|---|---|---|");
+        println!("| triangles | s | peak MB | nodes | Hausdorff | min SJ | --no-fit s |");
+        println!("|---|---|---|---|---|---|---|");
         let mut fine = surface.clone();
         for step in 0..4 {
             if step > 0 {
@@ -288,12 +326,25 @@ fn main() {
             };
             let mesh = roimesh::io::read_volume_file(&out).expect("our VTU");
             let f = figures(&mesh, &surface, &bvh, &roi);
+            // The octree alone: what reading and validating the input costs.
+            let unfitted = median_run(repeats, || {
+                let mut c = Command::new(&ours);
+                c.arg("mesh")
+                    .arg("--surface")
+                    .arg(&input)
+                    .arg("--roi")
+                    .arg(&roi_path)
+                    .args(["--node-budget", "17060", "--no-fit", "--output"])
+                    .arg(&out);
+                c
+            });
             println!(
-                "| {} | {seconds:.3} | {memory:.0} | {} | {:.2}% | {:.3} |",
+                "| {} | {seconds:.3} | {memory:.0} | {} | {:.2}% | {:.3} | {} |",
                 fine.triangles.len(),
                 f.nodes,
                 100.0 * f.hausdorff,
-                f.min_scaled_jacobian
+                f.min_scaled_jacobian,
+                unfitted.map_or("failed".into(), |(s, _)| format!("{s:.3}")),
             );
         }
     }
