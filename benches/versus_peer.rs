@@ -307,7 +307,7 @@ fn main() {
             let input = work.path().join(format!("cortex{step}.off"));
             write_off(&fine, &input);
             let out = work.path().join(format!("sized{step}.vtu"));
-            let run = median_run(repeats, || {
+            let mesh_at_17k = |extra: &[&str]| {
                 let mut c = Command::new(&ours);
                 c.arg("mesh")
                     .arg("--surface")
@@ -316,8 +316,13 @@ fn main() {
                     .arg(&roi_path)
                     .args(["--node-budget", "17060", "--output"])
                     .arg(&out)
-                    .arg("--report")
-                    .arg(work.path().join("report.json"));
+                    .args(extra);
+                c
+            };
+            let report = work.path().join("report.json");
+            let run = median_run(repeats, || {
+                let mut c = mesh_at_17k(&["--report"]);
+                c.arg(&report);
                 c
             });
             let Some((seconds, memory)) = run else {
@@ -327,17 +332,7 @@ fn main() {
             let mesh = roimesh::io::read_volume_file(&out).expect("our VTU");
             let f = figures(&mesh, &surface, &bvh, &roi);
             // The octree alone: what reading and validating the input costs.
-            let unfitted = median_run(repeats, || {
-                let mut c = Command::new(&ours);
-                c.arg("mesh")
-                    .arg("--surface")
-                    .arg(&input)
-                    .arg("--roi")
-                    .arg(&roi_path)
-                    .args(["--node-budget", "17060", "--no-fit", "--output"])
-                    .arg(&out);
-                c
-            });
+            let unfitted = median_run(repeats, || mesh_at_17k(&["--no-fit"]));
             println!(
                 "| {} | {seconds:.3} | {memory:.0} | {} | {:.2}% | {:.3} | {} |",
                 fine.triangles.len(),

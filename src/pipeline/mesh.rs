@@ -582,9 +582,9 @@ fn octree_and_fit(
         &quiet,
     )
     .and_then(|(again, prepared, more)| match prepared {
-        Some((prepared, prepared_at)) => {
-            Ok(fit(prepared, prepared_at, &quiet).map(|refitted| Some((again, refitted, more)))?)
-        }
+        Some((prepared, prepared_at)) => fit(prepared, prepared_at, &quiet)
+            .map(|refitted| Some((again, refitted, more)))
+            .map_err(PipelineError::from),
         None => Ok(None),
     });
     let (again, refitted, more) = match second {

@@ -415,6 +415,17 @@ pub fn folded_star_phantom() -> TriangleSurface {
     })
 }
 
+/// The octahedron's vertex directions, in the order its triangles name them
+/// (the negative ones with negative zeros, as `-Vector3::x()` has them).
+const OCTAHEDRON_AXES: [Vector3<f64>; 6] = [
+    Vector3::new(1.0, 0.0, 0.0),
+    Vector3::new(-1.0, -0.0, -0.0),
+    Vector3::new(0.0, 1.0, 0.0),
+    Vector3::new(-0.0, -1.0, -0.0),
+    Vector3::new(0.0, 0.0, 1.0),
+    Vector3::new(-0.0, -0.0, -1.0),
+];
+
 /// The octahedron's outward triangles over its vertices +x, −x, +y, −y, +z, −z.
 const OCTAHEDRON_TRIANGLES: [[u32; 3]; 8] = [
     [0, 2, 4],
@@ -431,17 +442,10 @@ const OCTAHEDRON_TRIANGLES: [[u32; 3]; 8] = [
 /// each axis, outward: a convex polyhedron (the thesis' RoI) with eight faces.
 pub fn octahedron(centre: Point, radius: f64) -> TriangleSurface {
     let centre = centre.coords;
-    let vertices = [
-        Vector3::x(),
-        -Vector3::x(),
-        Vector3::y(),
-        -Vector3::y(),
-        Vector3::z(),
-        -Vector3::z(),
-    ]
-    .iter()
-    .map(|p| Point::from(centre + p * radius))
-    .collect();
+    let vertices = OCTAHEDRON_AXES
+        .iter()
+        .map(|p| Point::from(centre + p * radius))
+        .collect();
     TriangleSurface::new(vertices, OCTAHEDRON_TRIANGLES.to_vec())
 }
 
@@ -450,14 +454,7 @@ pub fn octahedron(centre: Point, radius: f64) -> TriangleSurface {
 /// triangles (the BVH tests' sphere; unlike [`icosphere`], its triangles are
 /// uneven — larger near the octahedron's faces' centres).
 pub fn octahedron_sphere(radius: f64, levels: usize) -> TriangleSurface {
-    let mut v: Vec<Vector3<f64>> = vec![
-        Vector3::x(),
-        -Vector3::x(),
-        Vector3::y(),
-        -Vector3::y(),
-        Vector3::z(),
-        -Vector3::z(),
-    ];
+    let mut v: Vec<Vector3<f64>> = OCTAHEDRON_AXES.to_vec();
     let mut t: Vec<[u32; 3]> = OCTAHEDRON_TRIANGLES.to_vec();
     for _ in 0..levels {
         let mut mid = HashMap::new();
