@@ -13,6 +13,7 @@
 
 pub mod fit;
 pub mod io;
+pub mod labels;
 pub mod mesh;
 pub mod octree;
 pub mod pipeline;

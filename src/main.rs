@@ -29,13 +29,32 @@ enum Command {
     /// Mesh a closed surface with an octree refined in regions of interest
     /// under a hard node budget (thesis 3.3); writes the mesh and a JSON report.
     Mesh {
-        /// The closed organ surface (OFF, STL, OBJ, PLY).
+        /// The closed organ surface (OFF, STL, OBJ, PLY), or a label image
+        /// (NIfTI .nii/.nii.gz, NRRD .nrrd/.seg.nrrd) whose labels are the organ.
         #[arg(long)]
         surface: PathBuf,
-        /// A region of interest: a closed surface file, or `box:x0,y0,z0,x1,y1,z1`,
-        /// `sphere:x,y,z,r`, `capsule:x0,y0,z0,x1,y1,z1,r`. Repeat for several.
+        /// A region of interest: a closed surface file, `box:x0,y0,z0,x1,y1,z1`,
+        /// `sphere:x,y,z,r`, `capsule:x0,y0,z0,x1,y1,z1,r`, or with a label
+        /// image `label:17` (values or segment names, comma-separated).
+        /// Repeat for several.
         #[arg(long = "roi", required = true)]
         rois: Vec<String>,
+        /// With a label image: the labels that are the organ, values or
+        /// .seg.nrrd segment names, comma-separated (default: every non-zero label).
+        #[arg(long)]
+        labels: Option<String>,
+        /// With a label image: the world convention of the mesh (RAS, as
+        /// NIfTI; or LPS, as DICOM and 3D Slicer's files). RoI files and shapes
+        /// are taken in the same convention.
+        #[arg(long, default_value = "ras", value_parser = parse_coordinates)]
+        coordinates: roimesh::labels::Coordinates,
+        /// With a label image: steps of constrained smoothing of the surface
+        /// made from the labels (0: the voxel-edge midpoints, a staircase).
+        #[arg(long, default_value_t = roimesh::labels::ExtractOptions::default().smoothing_steps)]
+        smoothing_steps: usize,
+        /// With a label image: also write the surface made from it (.off, .stl or .ply).
+        #[arg(long)]
+        write_surface: Option<PathBuf>,
         /// The most nodes the final mesh may have.
         #[arg(long)]
         node_budget: usize,
@@ -136,6 +155,10 @@ fn main() -> ExitCode {
         Command::Mesh {
             surface,
             rois,
+            labels,
+            coordinates,
+            smoothing_steps,
+            write_surface,
             node_budget,
             output,
             report,
@@ -151,6 +174,15 @@ fn main() -> ExitCode {
         } => mesh(MeshArgs {
             surface,
             rois,
+            labels: LabelArgs {
+                labels,
+                extract: roimesh::labels::ExtractOptions {
+                    smoothing_steps,
+                    coordinates,
+                    ..roimesh::labels::ExtractOptions::default()
+                },
+                write_surface,
+            },
             node_budget,
             output,
             report,
@@ -248,13 +280,85 @@ impl From<FitStrategyArg> for roimesh::fit::FitStrategy {
 struct MeshArgs {
     surface: PathBuf,
     rois: Vec<String>,
+    labels: LabelArgs,
     node_budget: usize,
     output: PathBuf,
     report: Option<PathBuf>,
     options: roimesh::pipeline::MeshOptions,
 }
 
-fn mesh(args: MeshArgs) -> Result<(), String> {
+/// The label-image flags of `roimesh mesh`.
+struct LabelArgs {
+    labels: Option<String>,
+    extract: roimesh::labels::ExtractOptions,
+    write_surface: Option<PathBuf>,
+}
+
+fn parse_coordinates(text: &str) -> Result<roimesh::labels::Coordinates, String> {
+    roimesh::labels::Coordinates::parse(text)
+        .ok_or_else(|| format!("`{text}` is neither ras nor lps"))
+}
+
+/// The organ's surface and the label RoIs' surfaces from a label image, the
+/// surface written when asked; the report of the image for the mesh's report.
+fn label_input(
+    path: &std::path::Path,
+    args: &MeshArgs,
+) -> Result<
+    (
+        roimesh::surface::ValidSurface,
+        Vec<roimesh::surface::TriangleSurface>,
+        roimesh::labels::LabelImageReport,
+        Vec<String>,
+    ),
+    String,
+> {
+    use roimesh::labels::{LabelRef, LabelSelection};
+    let image = roimesh::pipeline::labels::read_label_image(path)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let organ = match &args.labels.labels {
+        Some(text) => {
+            LabelSelection(LabelRef::parse_list(text).map_err(|e| format!("--labels: {e}"))?)
+        }
+        None => LabelSelection::all(),
+    };
+    let mut label_rois = Vec::new();
+    for (i, text) in args.rois.iter().enumerate() {
+        if let Some(list) = text.strip_prefix("label:") {
+            let selection = LabelSelection(
+                LabelRef::parse_list(list).map_err(|e| format!("--roi {text}: {e}"))?,
+            );
+            label_rois.push((i, selection));
+        }
+    }
+    let made = roimesh::pipeline::labels::surfaces_from_labels(
+        &image,
+        &organ,
+        &label_rois,
+        &args.labels.extract,
+    )
+    .map_err(|e| format!("{}: {e}", path.display()))?;
+    if let Some(out) = &args.labels.write_surface {
+        let surface = made.surface.surface();
+        let bytes = match roimesh::surface::SurfaceFormat::from_path(out) {
+            Some(roimesh::surface::SurfaceFormat::Off) => {
+                roimesh::surface::to_off(surface).into_bytes()
+            }
+            Some(roimesh::surface::SurfaceFormat::Stl) => roimesh::surface::to_binary_stl(surface),
+            Some(roimesh::surface::SurfaceFormat::Ply) => roimesh::surface::to_binary_ply(surface),
+            _ => {
+                return Err(format!(
+                    "--write-surface {}: use .off, .stl or .ply",
+                    out.display()
+                ))
+            }
+        };
+        std::fs::write(out, bytes).map_err(|e| format!("{}: {e}", out.display()))?;
+    }
+    Ok((made.surface, made.rois, made.report, made.warnings))
+}
+
+fn mesh(mut args: MeshArgs) -> Result<(), String> {
     use roimesh::pipeline::{mesh::run_mesh, MeshRequest, Progress, RoiSpec};
     use roimesh::surface::read_surface;
     if roimesh::io::VolumeFormat::from_path(&args.output).is_none() {
@@ -263,13 +367,41 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
             args.output.display()
         ));
     }
-    let surface = read_surface(&args.surface, None).map_err(|e| e.to_string())?;
-    let surface = roimesh::surface::validate(surface)
-        .map_err(|e| format!("invalid surface {}: {e}", args.surface.display()))?;
+    let is_label_image = args
+        .surface
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(roimesh::labels::label_extension)
+        .is_some();
+    if !is_label_image && args.labels.labels.is_some() {
+        return Err(
+            "--labels needs a label image as --surface (.nii, .nii.gz, .nrrd, .seg.nrrd)".into(),
+        );
+    }
+    let (surface, mut label_rois, label_report, label_warnings) = if is_label_image {
+        let (surface, rois, report, warnings) = label_input(&args.surface.clone(), &args)?;
+        if args.options.units.is_none() {
+            args.options.units = Some("mm".into());
+        }
+        (surface, rois.into_iter(), Some(report), warnings)
+    } else {
+        let surface = read_surface(&args.surface, None).map_err(|e| e.to_string())?;
+        let surface = roimesh::surface::validate(surface)
+            .map_err(|e| format!("invalid surface {}: {e}", args.surface.display()))?;
+        (surface, Vec::new().into_iter(), None, Vec::new())
+    };
     let mut rois = Vec::new();
     for (i, text) in args.rois.iter().enumerate() {
         let spec = match roimesh::roi::parse_shape(text) {
             Some(shape) => shape.map_err(|e| format!("--roi {text}: {e}"))?,
+            None if text.starts_with("label:") => match label_rois.next() {
+                Some(surface) => RoiSpec::Surface(surface),
+                None => {
+                    return Err(format!(
+                        "--roi {text}: a label RoI needs a label image as --surface"
+                    ))
+                }
+            },
             None => {
                 let s = read_surface(std::path::Path::new(text), None)
                     .map_err(|e| format!("region of interest {i}: {e}"))?;
@@ -286,7 +418,9 @@ fn mesh(args: MeshArgs) -> Result<(), String> {
         node_budget: args.node_budget,
         options: args.options,
     };
-    let outcome = run_mesh(&request, &Progress::silent()).map_err(|e| e.to_string())?;
+    let mut outcome = run_mesh(&request, &Progress::silent()).map_err(|e| e.to_string())?;
+    outcome.report.label_image = label_report;
+    outcome.report.warnings.extend(label_warnings);
     roimesh::io::write_volume_file(&outcome.mesh, &outcome.annotations, &args.output)
         .map_err(|e| format!("{}: {e}", args.output.display()))?;
     let json = report_json(&outcome.report, &outcome.annotations)?;

@@ -46,11 +46,13 @@ const ALLOWED: &[(&str, &[&str])] = &[
         ],
     ),
     ("io", &["mesh", "quality", "surface"]),
+    ("labels", &["mesh", "run", "surface"]),
     (
         "pipeline",
         &[
             "fit",
             "io",
+            "labels",
             "mesh",
             "octree",
             "quality",

@@ -75,6 +75,9 @@ pub struct MeshReport {
     /// flipped components, enclosed volume).
     #[serde(default)]
     pub surface: Option<crate::surface::SurfaceReport>,
+    /// The label image the surface was made from (absent for a surface file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label_image: Option<crate::labels::LabelImageReport>,
     /// Problems that did not stop the run (a RoI that misses the domain, ...).
     pub warnings: Vec<String>,
 }
@@ -442,6 +445,7 @@ pub fn run_mesh(
         invalid_elements: quality.invalid_elements,
         fit: fit_report,
         surface: Some(surface_report),
+        label_image: None,
         warnings,
     };
     progress.report("quality", 1.0)?;

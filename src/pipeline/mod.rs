@@ -2,6 +2,7 @@
 //! → fitting → quality, with progress and cancellation; and the repair of a
 //! registered mesh. The service and the CLI call only this module.
 
+pub mod labels;
 pub mod mesh;
 pub mod repair;
 
@@ -339,6 +340,8 @@ pub enum PipelineError {
     InvalidSurface(String),
     #[error("invalid region of interest {index}: {message}")]
     InvalidRoi { index: usize, message: String },
+    #[error("invalid label image: {0}")]
+    LabelImage(#[from] crate::labels::LabelError),
     #[error("a node budget of {budget} is below the {minimum} nodes the coarsest faithful mesh of this domain needs")]
     BudgetTooSmall { budget: usize, minimum: usize },
     #[error("a background level of {level} leaves at least {minimum} cells inside the domain, more than the node budget of {budget}: choose a coarser options.background_level")]
@@ -448,6 +451,7 @@ impl PipelineError {
         match self {
             PipelineError::InvalidSurface(_) => "invalid_surface",
             PipelineError::InvalidRoi { .. } => "invalid_roi",
+            PipelineError::LabelImage(_) => "invalid_label_image",
             PipelineError::BudgetTooSmall { .. } | PipelineError::LevelTooFine { .. } => {
                 "budget_too_small"
             }

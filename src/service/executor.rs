@@ -6,6 +6,8 @@
 
 use crate::io::VolumeFormat;
 use crate::mesh::VolumeMesh;
+use crate::pipeline::labels::LabelSurfaces;
+use crate::pipeline::labels::{ExtractOptions, LabelSelection};
 use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
 use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface, ValidSurface};
 use std::io::Write;
@@ -48,6 +50,16 @@ pub trait JobExecutor: Send + Sync + 'static {
     /// Parses a surface file (`format` is its extension: off, stl, obj, ...)
     /// and validates it (closed, manifold, oriented).
     fn read_surface(&self, bytes: &[u8], format: &str) -> Result<ValidSurface, InputError>;
+    /// Reads a label image and makes the organ's surface from the `organ`
+    /// labels and one surface per label RoI (`(index, labels)`, the index
+    /// the request gave the RoI).
+    fn read_labels(
+        &self,
+        bytes: &[u8],
+        organ: &LabelSelection,
+        rois: &[(usize, LabelSelection)],
+        options: &ExtractOptions,
+    ) -> Result<LabelSurfaces, InputError>;
     /// Validates a surface given as arrays.
     fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError>;
     /// Parses a volume mesh file and checks its topology.
@@ -83,6 +95,24 @@ impl JobExecutor for PipelineExecutor {
         let surface = parse_surface(bytes, format)
             .map_err(|e| InputError::new("invalid_surface", format!("{format} surface: {e}")))?;
         self.validate_surface(surface)
+    }
+
+    fn read_labels(
+        &self,
+        bytes: &[u8],
+        organ: &LabelSelection,
+        rois: &[(usize, LabelSelection)],
+        options: &ExtractOptions,
+    ) -> Result<LabelSurfaces, InputError> {
+        let image = crate::pipeline::labels::parse_label_image(bytes)
+            .map_err(|e| InputError::new("invalid_label_image", e.to_string()))?;
+        crate::pipeline::labels::surfaces_from_labels(&image, organ, rois, options).map_err(|e| {
+            let code = match &e {
+                PipelineError::LabelImage(_) => "invalid_label_image",
+                other => other.code(),
+            };
+            InputError::new(code, e.to_string())
+        })
     }
 
     fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError> {

@@ -14,6 +14,7 @@ use super::store::{JobKind, JobRecord, JobStatus};
 use super::uploads::{self, multipart_error, Content, MemoryBudget};
 use crate::io::VolumeFormat;
 use crate::mesh::{Point, VolumeMesh};
+use crate::pipeline::labels::{label_extension, ExtractOptions, LabelRef, LabelSelection};
 use crate::pipeline::{MeshOptions, RepairOptions, RoiSpec};
 use crate::surface::ValidSurface;
 use axum::body::Bytes;
@@ -63,6 +64,8 @@ pub struct Spool<'a> {
 pub enum RawRoi {
     File(RawFile),
     Shape(RoiSpec),
+    /// Labels of the label image the surface is (`{"type": "label", "value": 17}`).
+    Label(LabelSelection),
 }
 
 /// A meshing submission as received, not yet checked.
@@ -72,6 +75,10 @@ pub struct MeshSubmission {
     pub rois: Vec<RawRoi>,
     pub node_budget: usize,
     pub options: MeshOptions,
+    /// With a label image: the labels that are the organ (empty: every non-zero one).
+    pub labels: LabelSelection,
+    /// With a label image: how its surface is made.
+    pub label_options: ExtractOptions,
 }
 
 /// A repair submission as received, not yet checked.
@@ -102,6 +109,7 @@ pub struct StoredFile {
 pub enum StoredRoi {
     File(StoredFile),
     Shape { shape: RoiSpec },
+    Label { labels: LabelSelection },
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -110,6 +118,11 @@ pub struct MeshSpec {
     pub rois: Vec<StoredRoi>,
     pub node_budget: usize,
     pub options: MeshOptions,
+    /// With a label image (absent in specs stored before label images were read).
+    #[serde(default)]
+    pub labels: LabelSelection,
+    #[serde(default)]
+    pub label_options: ExtractOptions,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -137,6 +150,9 @@ fn format_of(
 ) -> Result<String, ApiError> {
     if let Some(f) = explicit {
         return Ok(f.trim().trim_start_matches('.').to_ascii_lowercase());
+    }
+    if let Some(ext) = file_name.and_then(label_extension) {
+        return Ok(ext.to_string());
     }
     file_name
         .and_then(|n| n.rsplit_once('.'))
@@ -227,6 +243,9 @@ fn parse_json_text(field: &str, text: &str) -> Result<Value, ApiError> {
 
 /// A RoI given as JSON: a shape (`box`, `sphere`, `capsule`) or an inline surface (`"type": "surface"`).
 fn parse_roi_json(index: usize, value: Value) -> Result<RawRoi, ApiError> {
+    if value.get("type").and_then(Value::as_str) == Some("label") {
+        return parse_label_roi(index, value);
+    }
     if value.get("type").and_then(Value::as_str) == Some("surface") {
         let mut object = value;
         if let Some(map) = object.as_object_mut() {
@@ -243,6 +262,56 @@ fn parse_roi_json(index: usize, value: Value) -> Result<RawRoi, ApiError> {
                 format!("region of interest {index}: {e} (a RoI is {{\"type\": \"box\"|\"sphere\"|\"capsule\"|\"surface\", ...}})"),
             )
         })
+}
+
+/// `{"type": "label", "value": 17}`, `{"type": "label", "value": "Tumor"}` or
+/// `{"type": "label", "values": [17, 18]}`.
+fn parse_label_roi(index: usize, value: Value) -> Result<RawRoi, ApiError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct LabelRoi {
+        #[allow(dead_code)]
+        r#type: String,
+        value: Option<LabelRef>,
+        values: Option<Vec<LabelRef>>,
+    }
+    let bad = |message: String| {
+        ApiError::unprocessable(
+            "invalid_roi",
+            format!("region of interest {index}: {message}"),
+        )
+    };
+    let roi: LabelRoi = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+    match (roi.value, roi.values) {
+        (Some(v), None) => Ok(RawRoi::Label(LabelSelection(vec![v]))),
+        (None, Some(vs)) if !vs.is_empty() => Ok(RawRoi::Label(LabelSelection(vs))),
+        _ => Err(bad(
+            "a label RoI has `value` (a label or a segment name) or a non-empty `values`".into(),
+        )),
+    }
+}
+
+/// `labels`: `[3, 42]`, `["Brain"]`, or (in a multipart text field) `3,42`.
+fn parse_labels(value: Value) -> Result<LabelSelection, ApiError> {
+    let bad =
+        |message: String| ApiError::unprocessable("invalid_labels", format!("`labels`: {message}"));
+    match value {
+        Value::String(text) => LabelRef::parse_list(&text)
+            .map(LabelSelection)
+            .map_err(|e| bad(e.to_string())),
+        other => serde_json::from_value::<Vec<LabelRef>>(other)
+            .map(LabelSelection)
+            .map_err(|e| bad(format!("{e} (a list of label values or segment names)"))),
+    }
+}
+
+fn parse_label_options(value: Value) -> Result<ExtractOptions, ApiError> {
+    let options: ExtractOptions = serde_json::from_value(value)
+        .map_err(|e| ApiError::unprocessable("invalid_options", format!("`label_options`: {e}")))?;
+    options
+        .check()
+        .map_err(|m| ApiError::unprocessable("invalid_options", format!("`label_options`: {m}")))?;
+    Ok(options)
 }
 
 /// Inline surface JSON: `{"vertices": [[x,y,z],...], "triangles": [[a,b,c],...]}`
@@ -346,13 +415,16 @@ pub async fn mesh_from_multipart(
     max_budget: usize,
     spool: Spool<'_>,
 ) -> Result<MeshSubmission, ApiError> {
-    const KNOWN: &str = "surface, surface_format, roi (repeatable), node_budget, options";
+    const KNOWN: &str =
+        "surface, surface_format, roi (repeatable), node_budget, options, labels, label_options";
     let limit = spool.limit;
     let mut surface: Option<(Content, Option<String>)> = None;
     let mut surface_format: Option<String> = None;
     let mut rois = Vec::new();
     let mut budget: Option<String> = None;
     let mut options = MeshOptions::default();
+    let mut labels = LabelSelection::all();
+    let mut label_options = ExtractOptions::default();
     let mut seen = Vec::new();
     while let Some(field) = multipart
         .next_field()
@@ -400,6 +472,18 @@ pub async fn mesh_from_multipart(
                 let text = uploads::text(field, &name, limit).await?;
                 options = parse_mesh_options(parse_json_text("options", &text)?)?;
             }
+            "labels" => {
+                let text = uploads::text(field, &name, limit).await?;
+                labels = parse_labels(if text.trim_start().starts_with('[') {
+                    parse_json_text("labels", &text)?
+                } else {
+                    Value::String(text)
+                })?;
+            }
+            "label_options" => {
+                let text = uploads::text(field, &name, limit).await?;
+                label_options = parse_label_options(parse_json_text("label_options", &text)?)?;
+            }
             other => return Err(unknown_field(other, KNOWN)),
         }
     }
@@ -414,6 +498,8 @@ pub async fn mesh_from_multipart(
         rois,
         node_budget,
         options,
+        labels,
+        label_options,
     })
 }
 
@@ -428,11 +514,11 @@ pub fn mesh_from_json(body: &[u8], max_budget: usize) -> Result<MeshSubmission, 
             "the body must be a JSON object",
         ));
     };
-    const KNOWN: &str = "surface, rois (or roi), node_budget, options";
+    const KNOWN: &str = "surface, rois (or roi), node_budget, options, labels, label_options";
     if let Some(other) = map.keys().find(|k| {
         !matches!(
             k.as_str(),
-            "surface" | "rois" | "roi" | "node_budget" | "options"
+            "surface" | "rois" | "roi" | "node_budget" | "options" | "labels" | "label_options"
         )
     }) {
         return Err(unknown_field(other, KNOWN));
@@ -466,11 +552,21 @@ pub fn mesh_from_json(body: &[u8], max_budget: usize) -> Result<MeshSubmission, 
         Some(v) => parse_mesh_options(v)?,
         None => MeshOptions::default(),
     };
+    let labels = match map.remove("labels") {
+        Some(v) => parse_labels(v)?,
+        None => LabelSelection::all(),
+    };
+    let label_options = match map.remove("label_options") {
+        Some(v) => parse_label_options(v)?,
+        None => ExtractOptions::default(),
+    };
     Ok(MeshSubmission {
         surface,
         rois,
         node_budget,
         options,
+        labels,
+        label_options,
     })
 }
 
@@ -589,7 +685,7 @@ impl MeshSubmission {
     pub fn spooled_len(&self) -> u64 {
         let rois = self.rois.iter().map(|roi| match roi {
             RawRoi::File(file) => file.content.spooled_len(),
-            RawRoi::Shape(_) => 0,
+            RawRoi::Shape(_) | RawRoi::Label(_) => 0,
         });
         self.surface.content.spooled_len() + rois.sum::<u64>()
     }
@@ -610,10 +706,20 @@ impl MeshSubmission {
                         add(b"shape");
                         add(serde_json::to_string(shape).unwrap_or_default().as_bytes());
                     }
+                    RawRoi::Label(labels) => {
+                        add(b"label");
+                        add(serde_json::to_string(labels).unwrap_or_default().as_bytes());
+                    }
                 }
             }
             add(&(self.node_budget as u64).to_le_bytes());
             add(serde_json::to_string(&self.options)
+                .unwrap_or_default()
+                .as_bytes());
+            add(serde_json::to_string(&self.labels)
+                .unwrap_or_default()
+                .as_bytes());
+            add(serde_json::to_string(&self.label_options)
                 .unwrap_or_default()
                 .as_bytes());
         })
@@ -754,15 +860,31 @@ pub fn check_mesh(
             ),
         ));
     }
-    let surface = executor
-        .read_surface(&submission.surface.load()?, &submission.surface.format)
-        .map_err(input_error)?;
+    let label_rois: Vec<(usize, LabelSelection)> = submission
+        .rois
+        .iter()
+        .enumerate()
+        .filter_map(|(i, roi)| match roi {
+            RawRoi::Label(labels) => Some((i, labels.clone())),
+            _ => None,
+        })
+        .collect();
+    let (surface, mut label_surfaces, _, _) = read_mesh_surface(
+        executor,
+        &submission.surface.load()?,
+        &submission.surface.format,
+        (&submission.labels, &submission.label_options),
+        &label_rois,
+    )?;
     let domain = Bounds::of_points(&surface.surface().vertices)
         .ok_or_else(|| ApiError::unprocessable("invalid_surface", "the surface has no vertices"))?;
     let mut rois = Vec::with_capacity(submission.rois.len());
     for (index, roi) in submission.rois.iter().enumerate() {
         let spec = match roi {
             RawRoi::Shape(shape) => shape.clone(),
+            RawRoi::Label(_) => {
+                RoiSpec::Surface(label_surfaces.next().expect("one surface per label RoI"))
+            }
             RawRoi::File(file) => RoiSpec::Surface(
                 executor
                     .read_surface(&file.load()?, &file.format)
@@ -792,6 +914,56 @@ pub fn check_mesh(
         rois.push(spec);
     }
     Ok((surface, rois))
+}
+
+/// Whether a stored or uploaded surface format is a label image's.
+pub fn is_label_format(format: &str) -> bool {
+    crate::pipeline::labels::LABEL_EXTENSIONS.contains(&format)
+}
+
+/// The organ's surface, from a surface file or a label image, and (for a
+/// label image) the label RoIs' surfaces in order. Label RoIs or `labels`
+/// with a surface file are refused, naming the field.
+pub fn read_mesh_surface(
+    executor: &dyn JobExecutor,
+    bytes: &[u8],
+    format: &str,
+    (labels, label_options): (&LabelSelection, &ExtractOptions),
+    label_rois: &[(usize, LabelSelection)],
+) -> Result<
+    (
+        ValidSurface,
+        std::vec::IntoIter<crate::surface::TriangleSurface>,
+        Option<crate::pipeline::labels::LabelImageReport>,
+        Vec<String>,
+    ),
+    ApiError,
+> {
+    if is_label_format(format) {
+        let made = executor
+            .read_labels(bytes, labels, label_rois, label_options)
+            .map_err(input_error)?;
+        return Ok((
+            made.surface,
+            made.rois.into_iter(),
+            Some(made.report),
+            made.warnings,
+        ));
+    }
+    if let Some((index, _)) = label_rois.first() {
+        return Err(ApiError::unprocessable(
+            "invalid_roi",
+            format!("region of interest {index}: a label RoI needs a label image (.nii, .nii.gz, .nrrd, .seg.nrrd) as the surface"),
+        ));
+    }
+    if !labels.0.is_empty() || *label_options != ExtractOptions::default() {
+        return Err(ApiError::unprocessable(
+            "invalid_labels",
+            "`labels` and `label_options` apply to a label image (.nii, .nii.gz, .nrrd, .seg.nrrd) as the surface",
+        ));
+    }
+    let surface = executor.read_surface(bytes, format).map_err(input_error)?;
+    Ok((surface, Vec::new().into_iter(), None, Vec::new()))
 }
 
 /// Peak memory of a meshing run per node of its budget: the peak
@@ -865,6 +1037,9 @@ pub fn persist_mesh(
             RawRoi::Shape(shape) => StoredRoi::Shape {
                 shape: shape.clone(),
             },
+            RawRoi::Label(labels) => StoredRoi::Label {
+                labels: labels.clone(),
+            },
             RawRoi::File(file) => {
                 let name = format!("roi-{i}.{}", file.format);
                 file.content.persist(&input.join(&name))?;
@@ -883,6 +1058,8 @@ pub fn persist_mesh(
         rois,
         node_budget: submission.node_budget,
         options: submission.options.clone(),
+        labels: submission.labels.clone(),
+        label_options: submission.label_options.clone(),
     }))
 }
 
@@ -1112,12 +1289,17 @@ mod tests {
                     file: "roi-1.stl".into(),
                     format: "stl".into(),
                 }),
+                StoredRoi::Label {
+                    labels: LabelSelection(vec![LabelRef::Value(17)]),
+                },
             ],
             node_budget: 1234,
             options: MeshOptions {
                 background_level: Some(2),
                 ..MeshOptions::default()
             },
+            labels: LabelSelection(vec![LabelRef::Value(3), LabelRef::Name("Brain".into())]),
+            label_options: ExtractOptions::default(),
         });
         let text = serde_json::to_string(&spec).unwrap();
         assert_eq!(serde_json::from_str::<JobSpec>(&text).unwrap(), spec);

@@ -10,7 +10,7 @@
 use super::config::ServiceConfig;
 use super::executor::{InputError, JobExecutor};
 use super::files::{write_atomically, DataDir};
-use super::jobs::{mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
+use super::jobs::{is_label_format, mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
 use super::metrics::Metrics;
 use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore, Lease};
 use super::uploads::MemoryBudget;
@@ -998,7 +998,7 @@ fn input_bytes(shared: &Shared, job: &JobRecord) -> u64 {
         JobSpec::Mesh(spec) => std::iter::once(spec.surface.file.as_str())
             .chain(spec.rois.iter().filter_map(|roi| match roi {
                 StoredRoi::File(file) => Some(file.file.as_str()),
-                StoredRoi::Shape { .. } => None,
+                StoredRoi::Shape { .. } | StoredRoi::Label { .. } => None,
             }))
             .collect(),
         JobSpec::Repair(spec) => vec![spec.mesh.file.as_str()],
@@ -1047,12 +1047,44 @@ fn execute(
     let outcome = match spec {
         JobSpec::Mesh(spec) => {
             progress.report("reading", 0.0)?;
-            let surface =
-                executor.read_surface(&read(&spec.surface.file)?, &spec.surface.format)?;
+            let label_rois: Vec<(usize, crate::pipeline::labels::LabelSelection)> = spec
+                .rois
+                .iter()
+                .enumerate()
+                .filter_map(|(i, roi)| match roi {
+                    StoredRoi::Label { labels } => Some((i, labels.clone())),
+                    _ => None,
+                })
+                .collect();
+            let surface_bytes = read(&spec.surface.file)?;
+            let (surface, mut label_surfaces, label_image, label_warnings) =
+                if is_label_format(&spec.surface.format) {
+                    let made = executor.read_labels(
+                        &surface_bytes,
+                        &spec.labels,
+                        &label_rois,
+                        &spec.label_options,
+                    )?;
+                    (
+                        made.surface,
+                        made.rois.into_iter(),
+                        Some(made.report),
+                        made.warnings,
+                    )
+                } else {
+                    let surface = executor.read_surface(&surface_bytes, &spec.surface.format)?;
+                    (surface, Vec::new().into_iter(), None, Vec::new())
+                };
+            drop(surface_bytes);
             let mut rois = Vec::with_capacity(spec.rois.len());
             for roi in &spec.rois {
                 rois.push(match roi {
                     StoredRoi::Shape { shape } => shape.clone(),
+                    StoredRoi::Label { .. } => {
+                        RoiSpec::Surface(label_surfaces.next().ok_or_else(|| {
+                            InputError::new("invalid_roi", "a stored label RoI has no surface")
+                        })?)
+                    }
                     StoredRoi::File(file) => RoiSpec::Surface(
                         executor
                             .read_surface(&read(&file.file)?, &file.format)?
@@ -1061,13 +1093,28 @@ fn execute(
                 });
             }
             drop(inputs_held);
+            let mut options = spec.options;
+            if label_image.is_some() && options.units.is_none() {
+                // A label image's world is in millimetres (the readers convert to them).
+                options.units = Some("mm".into());
+            }
             let request = MeshRequest {
                 surface,
                 rois,
                 node_budget: spec.node_budget,
-                options: spec.options,
+                options,
             };
-            executor.mesh(&request, progress)?
+            let mut result = executor.mesh(&request, progress)?;
+            if let (Some(image), Some(report)) = (label_image, result.report.as_object_mut()) {
+                report.insert(
+                    "label_image".into(),
+                    serde_json::to_value(image).map_err(PipelineError::from)?,
+                );
+                if let Some(serde_json::Value::Array(warnings)) = report.get_mut("warnings") {
+                    warnings.extend(label_warnings.into_iter().map(serde_json::Value::String));
+                }
+            }
+            result
         }
         JobSpec::Repair(spec) => {
             progress.report("reading", 0.0)?;

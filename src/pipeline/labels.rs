@@ -1,0 +1,64 @@
+//! A label image as the input: the organ's surface and the label RoIs'
+//! surfaces made from it (see [`crate::labels`]), validated like any
+//! surface read from a file.
+
+use super::PipelineError;
+use crate::labels::extract_surface;
+use crate::surface::{validate, TriangleSurface, ValidSurface};
+
+pub use crate::labels::{
+    label_extension, looks_like_label_image, parse_label_image, read_label_image, Coordinates,
+    ExtractOptions, LabelError, LabelImage, LabelImageReport, LabelRef, LabelSelection,
+    LABEL_EXTENSIONS, MAX_LABEL_VOXELS,
+};
+
+/// The surfaces a label image gives.
+#[derive(Clone, Debug)]
+pub struct LabelSurfaces {
+    pub surface: ValidSurface,
+    /// One closed surface per label RoI asked for, in order.
+    pub rois: Vec<TriangleSurface>,
+    pub report: LabelImageReport,
+    pub warnings: Vec<String>,
+}
+
+/// Makes the organ's surface from the `organ` labels and one RoI surface per
+/// entry of `rois` (a label, or labels, of the same image). A RoI label the
+/// image lacks is [`PipelineError::InvalidRoi`] with `roi_index(i)` as its
+/// index, so the error names the RoI as the request numbered it.
+pub fn surfaces_from_labels(
+    image: &LabelImage,
+    organ: &LabelSelection,
+    rois: &[(usize, LabelSelection)],
+    options: &ExtractOptions,
+) -> Result<LabelSurfaces, PipelineError> {
+    options
+        .check()
+        .map_err(|message| PipelineError::InvalidOption {
+            field: "labels",
+            message,
+        })?;
+    let extraction = extract_surface(image, organ, options)?;
+    let mut warnings = extraction.warnings;
+    let surface = validate(extraction.surface).map_err(|e| {
+        PipelineError::InvalidSurface(format!("the surface of {}: {e}", organ.describe()))
+    })?;
+    let mut report = LabelImageReport::new(image, options, extraction.report);
+    let mut roi_surfaces = Vec::with_capacity(rois.len());
+    for (index, selection) in rois {
+        let roi =
+            extract_surface(image, selection, options).map_err(|e| PipelineError::InvalidRoi {
+                index: *index,
+                message: e.to_string(),
+            })?;
+        warnings.extend(roi.warnings);
+        report.rois.push(roi.report);
+        roi_surfaces.push(roi.surface);
+    }
+    Ok(LabelSurfaces {
+        surface,
+        rois: roi_surfaces,
+        report,
+        warnings,
+    })
+}
