@@ -314,8 +314,13 @@ fn label_input(
     String,
 > {
     use roimesh::labels::{LabelRef, LabelSelection};
+    let started = std::time::Instant::now();
     let image = roimesh::pipeline::labels::read_label_image(path)
         .map_err(|e| format!("{}: {e}", path.display()))?;
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "label image read"
+    );
     let organ = match &args.labels.labels {
         Some(text) => {
             LabelSelection(LabelRef::parse_list(text).map_err(|e| format!("--labels: {e}"))?)

@@ -258,7 +258,7 @@ fn a_ball_phantom_is_meshed_within_half_a_voxel() {
             radius: 5.0,
         },
         &[],
-        8000,
+        20_000,
     );
     check(
         &Analytic {
@@ -307,7 +307,7 @@ fn a_torus_phantom_is_meshed_within_half_a_voxel() {
             radius: 6.0,
         },
         &[],
-        12_000,
+        20_000,
     );
     check(
         &Analytic {
@@ -349,7 +349,7 @@ fn two_touching_labels_mesh_as_one_body_and_a_label_is_a_roi() {
             max: [1.0, 1.0, 1.0],
         },
         &[(1, LabelSelection(vec![LabelRef::Value(3)]))],
-        8000,
+        20_000,
     );
     assert_eq!(
         report.surface.as_ref().unwrap().components,
@@ -394,7 +394,7 @@ fn an_oblique_anisotropic_phantom_is_the_same_mesh_from_nifti_and_from_nrrd() {
                 radius: 4.0,
             },
             &[],
-            8000,
+            20_000,
         )
     };
     let (report, mesh) = from(write_nifti1(&image, true));

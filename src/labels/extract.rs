@@ -156,9 +156,13 @@ pub fn extract_surface(
         what: selection.describe(),
     })?;
     let voxels = indicator.inside.par_iter().filter(|&&b| b).count();
-
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: indicator"
+    );
     let (edges, mut triangles) = march(&indicator);
-    let from_ras = options.coordinates.from_ras();
+    tracing::debug!(seconds = started.elapsed().as_secs_f64(), "labels: marched");
+    let from_ras = options.coordinates.matrix_from_ras();
     let linear = from_ras * image.linear;
     let offset = from_ras * image.offset;
     // Each vertex's edge in world mm: from the centre `a` it starts at, along `e`.
@@ -184,17 +188,23 @@ pub fn extract_surface(
             share: options.min_component_share,
         });
     }
-    // The vertices the kept triangles use, renumbered.
-    let mut used = vec![u32::MAX; t.len()];
-    let mut kept = Vec::new();
-    for tri in triangles.iter_mut() {
-        for v in tri.iter_mut() {
-            if used[*v as usize] == u32::MAX {
-                used[*v as usize] = kept.len() as u32;
-                kept.push(*v as usize);
-            }
-            *v = used[*v as usize];
+    // The vertices the kept triangles use, renumbered in key order (every
+    // vertex is used unless a component was dropped).
+    let mut used = vec![false; t.len()];
+    for tri in triangles.iter() {
+        for &v in tri {
+            used[v as usize] = true;
         }
+    }
+    let kept: Vec<usize> = (0..t.len()).filter(|&v| used[v]).collect();
+    if kept.len() < t.len() {
+        let mut new_index = vec![u32::MAX; t.len()];
+        for (n, &v) in kept.iter().enumerate() {
+            new_index[v] = n as u32;
+        }
+        triangles
+            .par_iter_mut()
+            .for_each(|tri| *tri = tri.map(|v| new_index[v as usize]));
     }
     let origins: Vec<Vector3<f64>> = kept.iter().map(|&v| origins[v]).collect();
     let directions: Vec<Vector3<f64>> = kept.iter().map(|&v| directions[v]).collect();
@@ -202,32 +212,55 @@ pub fn extract_surface(
     t.fill(0.5);
 
     let neighbours = Neighbours::of(&triangles, kept.len());
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: neighbours"
+    );
+    // The smoothing reads every neighbour's position 80 times: in f32 (to
+    // 0.01 µm on a 200 mm organ) it moves half the memory; `t` stays f64.
+    let origins32: Vec<Vector3<f32>> = origins.iter().map(|o| o.cast::<f32>()).collect();
+    let directions32: Vec<Vector3<f32>> = directions.iter().map(|d| d.cast::<f32>()).collect();
+    let mut positions: Vec<Vector3<f32>> = (0..t.len())
+        .into_par_iter()
+        .map(|v| origins32[v] + directions32[v] * t[v] as f32)
+        .collect();
+    let mut next = positions.clone();
     for _ in 0..options.smoothing_steps {
         for factor in [TAUBIN_LAMBDA, TAUBIN_MU] {
-            let next: Vec<f64> = (0..t.len())
-                .into_par_iter()
-                .map(|v| {
+            // Reads `positions`, writes `t` and `next`, then the two swap.
+            t.par_iter_mut()
+                .zip(next.par_iter_mut())
+                .with_min_len(1 << 12)
+                .enumerate()
+                .for_each(|(v, (tv, out))| {
                     let around = neighbours.of_vertex(v);
-                    let p = origins[v] + directions[v] * t[v];
                     let mean = around
                         .iter()
-                        .map(|&w| origins[w as usize] + directions[w as usize] * t[w as usize])
-                        .sum::<Vector3<f64>>()
-                        / around.len() as f64;
-                    let e = directions[v];
-                    let step = factor * (mean - p).dot(&e) / e.norm_squared();
-                    (t[v] + step).clamp(MIN_EDGE_FRACTION, 1.0 - MIN_EDGE_FRACTION)
-                })
-                .collect();
-            t = next;
+                        .map(|&w| positions[w as usize])
+                        .sum::<Vector3<f32>>()
+                        / around.len() as f32;
+                    let e = directions32[v];
+                    let step = factor * f64::from((mean - positions[v]).dot(&e) / e.norm_squared());
+                    *tv = (*tv + step).clamp(MIN_EDGE_FRACTION, 1.0 - MIN_EDGE_FRACTION);
+                    *out = origins32[v] + e * *tv as f32;
+                });
+            std::mem::swap(&mut positions, &mut next);
         }
     }
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: smoothed"
+    );
     if image.linear.determinant() < 0.0 {
         triangles.par_iter_mut().for_each(|tri| tri.swap(1, 2));
     }
     let voxel_volume = image.linear.determinant().abs();
     let target = voxels as f64 * voxel_volume - dropped.1;
     match_volume(&mut t, &origins, &directions, &triangles, target);
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: volume matched"
+    );
     let vertices: Vec<Point> = (0..t.len())
         .into_par_iter()
         .map(|v| Point::from(origins[v] + directions[v] * t[v]))
@@ -389,17 +422,54 @@ fn march(indicator: &Indicator) -> (Vec<u64>, Vec<[u32; 3]>) {
         })
         .collect();
     let keyed: Vec<[u64; 3]> = slabs.into_iter().flatten().collect();
-    let mut keys: Vec<u64> = keyed
-        .par_iter()
-        .flat_map_iter(|t| t.iter().copied())
+    // Every edge of the subdivision is (p, p + d) for a grid point p and one
+    // of the seven forward directions d (any d is a subset step 0 ⊂ d of
+    // some chain), so the vertices are the edges whose ends differ, listed
+    // plane by plane in key order without a sort.
+    let plane = nx * ny;
+    let per_plane: Vec<Vec<u64>> = (0..nz)
+        .into_par_iter()
+        .map(|z| {
+            let mut keys = Vec::new();
+            for y in 0..ny {
+                for x in 0..nx {
+                    let point = indicator.index(x, y, z);
+                    let here = indicator.inside[point];
+                    for d in 1u8..8 {
+                        let o = corner(d);
+                        let (a, b, c) = (x + o[0], y + o[1], z + o[2]);
+                        if a < nx
+                            && b < ny
+                            && c < nz
+                            && indicator.inside[indicator.index(a, b, c)] != here
+                        {
+                            keys.push(((point as u64) << 3) | d as u64);
+                        }
+                    }
+                }
+            }
+            keys
+        })
         .collect();
-    keys.par_sort_unstable();
-    keys.dedup();
+    let mut offsets = Vec::with_capacity(nz + 1);
+    offsets.push(0usize);
+    for keys in &per_plane {
+        offsets.push(offsets.last().copied().unwrap_or(0) + keys.len());
+    }
     let triangles: Vec<[u32; 3]> = keyed
         .par_iter()
-        .map(|t| t.map(|k| keys.binary_search(&k).expect("every key was collected") as u32))
+        .with_min_len(1 << 12)
+        .map(|t| {
+            t.map(|k| {
+                let z = (k >> 3) as usize / plane;
+                let rank = per_plane[z]
+                    .binary_search(&k)
+                    .expect("every triangle's edge crosses");
+                (offsets[z] + rank) as u32
+            })
+        })
         .collect();
-    (keys, triangles)
+    (per_plane.into_iter().flatten().collect(), triangles)
 }
 
 /// The triangles of one tetrahedron, oriented from its inside corners to its
@@ -498,33 +568,49 @@ struct Neighbours {
 }
 
 impl Neighbours {
+    /// Each corner lists the triangle's other two corners; an interior edge
+    /// is listed from both its triangles, so each vertex's short list is
+    /// sorted and deduplicated on its own.
     fn of(triangles: &[[u32; 3]], vertices: usize) -> Neighbours {
-        let mut pairs: Vec<(u32, u32)> = triangles
-            .par_iter()
-            .flat_map_iter(|t| {
-                [
-                    (t[0], t[1]),
-                    (t[1], t[0]),
-                    (t[1], t[2]),
-                    (t[2], t[1]),
-                    (t[2], t[0]),
-                    (t[0], t[2]),
-                ]
-            })
-            .collect();
-        pairs.par_sort_unstable();
-        pairs.dedup();
-        let mut start = vec![0usize; vertices + 1];
-        for &(a, _) in &pairs {
-            start[a as usize + 1] += 1;
+        let mut count = vec![0usize; vertices + 1];
+        for t in triangles {
+            for &v in t {
+                count[v as usize + 1] += 2;
+            }
         }
         for v in 0..vertices {
-            start[v + 1] += start[v];
+            count[v + 1] += count[v];
         }
-        Neighbours {
-            start,
-            list: pairs.into_iter().map(|(_, b)| b).collect(),
+        let mut fill = count.clone();
+        let mut raw = vec![0u32; count[vertices]];
+        for t in triangles {
+            for (i, &v) in t.iter().enumerate() {
+                let at = &mut fill[v as usize];
+                raw[*at] = t[(i + 1) % 3];
+                raw[*at + 1] = t[(i + 2) % 3];
+                *at += 2;
+            }
         }
+        // Sorted and deduplicated in place, list by list.
+        let mut start = Vec::with_capacity(vertices + 1);
+        start.push(0);
+        let mut write = 0;
+        for v in 0..vertices {
+            let list = &mut raw[count[v]..count[v + 1]];
+            list.sort_unstable();
+            let mut last = u32::MAX;
+            for read in count[v]..count[v + 1] {
+                let w = raw[read];
+                if w != last {
+                    raw[write] = w;
+                    write += 1;
+                    last = w;
+                }
+            }
+            start.push(write);
+        }
+        raw.truncate(write);
+        Neighbours { start, list: raw }
     }
 
     fn of_vertex(&self, v: usize) -> &[u32] {
@@ -560,20 +646,23 @@ fn drop_small_components(
     }
     let roots: Vec<u32> = (0..n as u32).map(|v| find(&mut parent, v)).collect();
     let centre = positions.iter().sum::<Vector3<f64>>() / n.max(1) as f64;
-    let mut volume: std::collections::HashMap<u32, f64> = std::collections::HashMap::new();
+    let mut volume = vec![0.0f64; n];
     for t in triangles.iter() {
         let [a, b, c] = t.map(|v| positions[v as usize] - centre);
-        *volume.entry(roots[t[0] as usize]).or_default() += a.dot(&b.cross(&c)) / 6.0;
+        volume[roots[t[0] as usize] as usize] += a.dot(&b.cross(&c)) / 6.0;
     }
-    let largest = volume.values().fold(0.0f64, |m, v| m.max(v.abs()));
-    let keep = |root: u32| volume[&root].abs() >= share * largest;
-    let dropped: Vec<u32> = volume.keys().copied().filter(|&r| !keep(r)).collect();
-    let dropped_volume: f64 = dropped.iter().map(|r| volume[r].abs()).sum();
+    let components: Vec<u32> = (0..n as u32).filter(|&v| roots[v as usize] == v).collect();
+    let largest = components
+        .iter()
+        .fold(0.0f64, |m, &r| m.max(volume[r as usize].abs()));
+    let keep = |root: u32| volume[root as usize].abs() >= share * largest;
+    let dropped: Vec<u32> = components.iter().copied().filter(|&r| !keep(r)).collect();
+    let dropped_volume: f64 = dropped.iter().map(|&r| volume[r as usize].abs()).sum();
     if !dropped.is_empty() {
         triangles.retain(|t| keep(roots[t[0] as usize]));
     }
     (
-        volume.len() - dropped.len(),
+        components.len() - dropped.len(),
         (dropped.len(), dropped_volume),
     )
 }

@@ -85,7 +85,7 @@ pub enum Coordinates {
 
 impl Coordinates {
     /// The matrix from RAS to this convention (a rotation by π about z for LPS).
-    pub(crate) fn from_ras(self) -> Matrix3<f64> {
+    pub(crate) fn matrix_from_ras(self) -> Matrix3<f64> {
         match self {
             Coordinates::Ras => Matrix3::identity(),
             Coordinates::Lps => Matrix3::from_diagonal(&Vector3::new(-1.0, -1.0, 1.0)),
@@ -544,10 +544,11 @@ impl LabelImage {
     }
 }
 
-/// Writes the first layer as a NIfTI-1 image of 32-bit labels (sform, mm,
-/// little-endian), gzipped when `gzip`.
+/// Writes the first layer as a NIfTI-1 image (sform, mm, little-endian) of
+/// the narrowest type that holds its labels (uint8, int16 or int32, as the
+/// segmentation tools write them), gzipped when `gzip`.
 pub fn write_nifti1(image: &LabelImage, gzip: bool) -> Vec<u8> {
-    let bytes = nifti::write_nifti1_i32(image.dims, &image.layers[0], &image.linear, &image.offset);
+    let bytes = nifti::write_nifti1(image.dims, &image.layers[0], &image.linear, &image.offset);
     if gzip {
         gzip_bytes(&bytes)
     } else {
@@ -558,8 +559,8 @@ pub fn write_nifti1(image: &LabelImage, gzip: bool) -> Vec<u8> {
 /// Writes the first layer as a NRRD image of 32-bit labels in `space`
 /// (the map converted from RAS), gzip-encoded when `gzip`.
 pub fn write_nrrd(image: &LabelImage, space: Coordinates, gzip: bool) -> Vec<u8> {
-    let linear = space.from_ras() * image.linear;
-    let origin = space.from_ras() * image.offset;
+    let linear = space.matrix_from_ras() * image.linear;
+    let origin = space.matrix_from_ras() * image.offset;
     let vector = |v: nalgebra::VectorView3<f64>| format!("({:?},{:?},{:?})", v[0], v[1], v[2]);
     let mut header = format!(
         "NRRD0004\ntype: int32\ndimension: 3\nspace: {}\nsizes: {} {} {}\nspace directions: {} {} {}\nkinds: domain domain domain\nendian: little\nencoding: {}\nspace origin: {}\n",

@@ -455,9 +455,10 @@ pub(super) fn parse_gzipped(bytes: &[u8]) -> Result<LabelImage, LabelError> {
     image(&header, &data)
 }
 
-/// A NIfTI-1 image of 32-bit labels: little-endian, millimetres, the map in
-/// the sform (code 2, aligned to another image), qform code 0.
-pub(super) fn write_nifti1_i32(
+/// A NIfTI-1 image of labels in the narrowest of uint8, int16 and int32:
+/// little-endian, millimetres, the map in the sform (code 2, aligned to
+/// another image), qform code 0.
+pub(super) fn write_nifti1(
     dims: [usize; 3],
     labels: &[i32],
     linear: &Matrix3<f64>,
@@ -473,8 +474,18 @@ pub(super) fn write_nifti1_i32(
     for n in 4..8 {
         put(40 + 2 * n, &1i16.to_le_bytes());
     }
-    put(70, &8i16.to_le_bytes());
-    put(72, &32i16.to_le_bytes());
+    let (lo, hi) = labels
+        .iter()
+        .fold((0, 0), |(lo, hi), &v| (v.min(lo), v.max(hi)));
+    let (datatype, bits): (i16, i16) = if lo >= 0 && hi <= 255 {
+        (2, 8)
+    } else if lo >= i16::MIN as i32 && hi <= i16::MAX as i32 {
+        (4, 16)
+    } else {
+        (8, 32)
+    };
+    put(70, &datatype.to_le_bytes());
+    put(72, &bits.to_le_bytes());
     put(76, &1f32.to_le_bytes());
     for c in 0..3 {
         put(80 + 4 * c, &(linear.column(c).norm() as f32).to_le_bytes());
@@ -491,9 +502,13 @@ pub(super) fn write_nifti1_i32(
     }
     put(344, b"n+1\0");
     h.extend_from_slice(&[0u8; 4]);
-    h.reserve(labels.len() * 4);
-    for v in labels {
-        h.extend_from_slice(&v.to_le_bytes());
+    h.reserve(labels.len() * bits as usize / 8);
+    for &v in labels {
+        match bits {
+            8 => h.push(v as u8),
+            16 => h.extend_from_slice(&(v as i16).to_le_bytes()),
+            _ => h.extend_from_slice(&v.to_le_bytes()),
+        }
     }
     h
 }

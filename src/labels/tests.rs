@@ -331,9 +331,13 @@ fn bad_nifti_headers_are_typed_errors_naming_the_field() {
     let err = parse_label_image(&pair).unwrap_err();
     assert!(err.to_string().contains(".hdr/.img pair"), "{err}");
 
-    let mut floats = good.clone();
+    let mut floats = good[..352].to_vec();
     set(&mut floats, 70, &16i16.to_le_bytes());
-    set(&mut floats, 352 + 4 * 5, &f32::NAN.to_le_bytes());
+    set(&mut floats, 72, &32i16.to_le_bytes());
+    for v in 0..64 {
+        let value = if v == 5 { f32::NAN } else { 1.0 };
+        floats.extend_from_slice(&value.to_le_bytes());
+    }
     let err = parse_label_image(&floats).unwrap_err();
     assert!(
         matches!(
@@ -460,4 +464,35 @@ fn a_layered_segmentation_keeps_its_segments_apart() {
     );
     let b = LabelSelection(vec![LabelRef::parse("B")]);
     assert_eq!(b.resolve(&image).unwrap(), vec![(1, 1)]);
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(256))]
+
+    /// Valid files with bytes overwritten or cut short: a typed error or an
+    /// image, never a panic.
+    #[test]
+    fn damaged_label_images_never_panic(
+        which in 0usize..4,
+        edits in proptest::collection::vec((0usize..4096, proptest::num::u8::ANY), 0..8),
+        cut in 0usize..5000,
+    ) {
+        let image = ball_image([9, 8, 7], oblique([1.0, 1.2, 1.5]), Vector3::zeros(), Vector3::new(4.0, 4.0, 4.0), 3.0);
+        let mut bytes = match which {
+            0 => write_nifti1(&image, false),
+            1 => write_nifti1(&image, true),
+            2 => write_nrrd(&image, Coordinates::Lps, true),
+            _ => write_nrrd(&image, Coordinates::Ras, false),
+        };
+        for (at, value) in edits {
+            let n = bytes.len();
+            bytes[at % n] = value;
+        }
+        bytes.truncate(cut.max(1));
+        if let Ok(image) = parse_label_image(&bytes) {
+            if image.voxel_count() <= 1 << 16 {
+                let _ = extract_surface(&image, &LabelSelection::all(), &ExtractOptions::default());
+            }
+        }
+    }
 }

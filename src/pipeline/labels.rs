@@ -38,11 +38,20 @@ pub fn surfaces_from_labels(
             field: "labels",
             message,
         })?;
+    let started = std::time::Instant::now();
     let extraction = extract_surface(image, organ, options)?;
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: organ surface made"
+    );
     let mut warnings = extraction.warnings;
     let surface = validate(extraction.surface).map_err(|e| {
         PipelineError::InvalidSurface(format!("the surface of {}: {e}", organ.describe()))
     })?;
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "labels: organ surface validated"
+    );
     let mut report = LabelImageReport::new(image, options, extraction.report);
     let mut roi_surfaces = Vec::with_capacity(rois.len());
     for (index, selection) in rois {

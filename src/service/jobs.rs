@@ -860,22 +860,22 @@ pub fn check_mesh(
             ),
         ));
     }
-    let label_rois: Vec<(usize, LabelSelection)> = submission
-        .rois
-        .iter()
-        .enumerate()
-        .filter_map(|(i, roi)| match roi {
-            RawRoi::Label(labels) => Some((i, labels.clone())),
-            _ => None,
-        })
-        .collect();
-    let (surface, mut label_surfaces, _, _) = read_mesh_surface(
+    let label_rois = label_rois(&submission.rois, |roi| match roi {
+        RawRoi::Label(labels) => Some(labels),
+        _ => None,
+    });
+    let MeshSurface {
+        surface,
+        label_rois: mut label_surfaces,
+        ..
+    } = read_mesh_surface(
         executor,
         &submission.surface.load()?,
         &submission.surface.format,
         (&submission.labels, &submission.label_options),
         &label_rois,
-    )?;
+    )
+    .map_err(input_error)?;
     let domain = Bounds::of_points(&surface.surface().vertices)
         .ok_or_else(|| ApiError::unprocessable("invalid_surface", "the surface has no vertices"))?;
     let mut rois = Vec::with_capacity(submission.rois.len());
@@ -921,49 +921,64 @@ pub fn is_label_format(format: &str) -> bool {
     crate::pipeline::labels::LABEL_EXTENSIONS.contains(&format)
 }
 
+/// A meshing job's organ surface and what a label image adds to it.
+pub struct MeshSurface {
+    pub surface: ValidSurface,
+    /// The label RoIs' surfaces, in the order of the RoIs.
+    pub label_rois: std::vec::IntoIter<crate::surface::TriangleSurface>,
+    pub label_image: Option<crate::pipeline::labels::LabelImageReport>,
+    pub warnings: Vec<String>,
+}
+
 /// The organ's surface, from a surface file or a label image, and (for a
-/// label image) the label RoIs' surfaces in order. Label RoIs or `labels`
-/// with a surface file are refused, naming the field.
+/// label image) the label RoIs' surfaces in order; what the submission
+/// check and the worker both read. Label RoIs or `labels` with a surface
+/// file are refused, naming the field.
 pub fn read_mesh_surface(
     executor: &dyn JobExecutor,
     bytes: &[u8],
     format: &str,
     (labels, label_options): (&LabelSelection, &ExtractOptions),
     label_rois: &[(usize, LabelSelection)],
-) -> Result<
-    (
-        ValidSurface,
-        std::vec::IntoIter<crate::surface::TriangleSurface>,
-        Option<crate::pipeline::labels::LabelImageReport>,
-        Vec<String>,
-    ),
-    ApiError,
-> {
+) -> Result<MeshSurface, InputError> {
     if is_label_format(format) {
-        let made = executor
-            .read_labels(bytes, labels, label_rois, label_options)
-            .map_err(input_error)?;
-        return Ok((
-            made.surface,
-            made.rois.into_iter(),
-            Some(made.report),
-            made.warnings,
-        ));
+        let made = executor.read_labels(bytes, labels, label_rois, label_options)?;
+        return Ok(MeshSurface {
+            surface: made.surface,
+            label_rois: made.rois.into_iter(),
+            label_image: Some(made.report),
+            warnings: made.warnings,
+        });
     }
     if let Some((index, _)) = label_rois.first() {
-        return Err(ApiError::unprocessable(
+        return Err(InputError::new(
             "invalid_roi",
             format!("region of interest {index}: a label RoI needs a label image (.nii, .nii.gz, .nrrd, .seg.nrrd) as the surface"),
         ));
     }
     if !labels.0.is_empty() || *label_options != ExtractOptions::default() {
-        return Err(ApiError::unprocessable(
+        return Err(InputError::new(
             "invalid_labels",
             "`labels` and `label_options` apply to a label image (.nii, .nii.gz, .nrrd, .seg.nrrd) as the surface",
         ));
     }
-    let surface = executor.read_surface(bytes, format).map_err(input_error)?;
-    Ok((surface, Vec::new().into_iter(), None, Vec::new()))
+    Ok(MeshSurface {
+        surface: executor.read_surface(bytes, format)?,
+        label_rois: Vec::new().into_iter(),
+        label_image: None,
+        warnings: Vec::new(),
+    })
+}
+
+/// The label RoIs of a job: (the RoI's index, its labels).
+pub fn label_rois<'a, T: 'a>(
+    rois: impl IntoIterator<Item = &'a T>,
+    labels_of: impl Fn(&T) -> Option<&LabelSelection>,
+) -> Vec<(usize, LabelSelection)> {
+    rois.into_iter()
+        .enumerate()
+        .filter_map(|(i, roi)| labels_of(roi).map(|l| (i, l.clone())))
+        .collect()
 }
 
 /// Peak memory of a meshing run per node of its budget: the peak

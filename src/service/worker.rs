@@ -10,7 +10,10 @@
 use super::config::ServiceConfig;
 use super::executor::{InputError, JobExecutor};
 use super::files::{write_atomically, DataDir};
-use super::jobs::{is_label_format, mesh_summary, now_ms, JobSpec, ProgressView, StoredRoi};
+use super::jobs::{
+    label_rois, mesh_summary, now_ms, read_mesh_surface, JobSpec, MeshSurface, ProgressView,
+    StoredRoi,
+};
 use super::metrics::Metrics;
 use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore, Lease};
 use super::uploads::MemoryBudget;
@@ -1047,34 +1050,23 @@ fn execute(
     let outcome = match spec {
         JobSpec::Mesh(spec) => {
             progress.report("reading", 0.0)?;
-            let label_rois: Vec<(usize, crate::pipeline::labels::LabelSelection)> = spec
-                .rois
-                .iter()
-                .enumerate()
-                .filter_map(|(i, roi)| match roi {
-                    StoredRoi::Label { labels } => Some((i, labels.clone())),
-                    _ => None,
-                })
-                .collect();
+            let label_rois = label_rois(&spec.rois, |roi| match roi {
+                StoredRoi::Label { labels } => Some(labels),
+                _ => None,
+            });
             let surface_bytes = read(&spec.surface.file)?;
-            let (surface, mut label_surfaces, label_image, label_warnings) =
-                if is_label_format(&spec.surface.format) {
-                    let made = executor.read_labels(
-                        &surface_bytes,
-                        &spec.labels,
-                        &label_rois,
-                        &spec.label_options,
-                    )?;
-                    (
-                        made.surface,
-                        made.rois.into_iter(),
-                        Some(made.report),
-                        made.warnings,
-                    )
-                } else {
-                    let surface = executor.read_surface(&surface_bytes, &spec.surface.format)?;
-                    (surface, Vec::new().into_iter(), None, Vec::new())
-                };
+            let MeshSurface {
+                surface,
+                label_rois: mut label_surfaces,
+                label_image,
+                warnings: label_warnings,
+            } = read_mesh_surface(
+                executor.as_ref(),
+                &surface_bytes,
+                &spec.surface.format,
+                (&spec.labels, &spec.label_options),
+                &label_rois,
+            )?;
             drop(surface_bytes);
             let mut rois = Vec::with_capacity(spec.rois.len());
             for roi in &spec.rois {
