@@ -43,7 +43,10 @@ paths:
                 surface:
                   type: string
                   contentMediaType: application/octet-stream
-                  description: The closed organ surface (a file; its extension names its format).
+                  description: >-
+                    The closed organ surface (a file; its extension names its format: off, stl,
+                    obj, ply), or a label image (nii, nii.gz, nrrd, seg.nrrd) whose labels are
+                    the organ: its surface is made from them (see `labels`, `label_options`).
                 surface_format:
                   type: string
                   description: The surface format when the file name has no extension.
@@ -61,6 +64,14 @@ paths:
                 options:
                   type: string
                   description: JSON of MeshOptions.
+                labels:
+                  type: string
+                  description: >-
+                    With a label image: the labels that are the organ, `3,42` or a JSON array of
+                    values and segment names (default every non-zero label).
+                label_options:
+                  type: string
+                  description: JSON of LabelOptions.
             encoding:
               roi:
                 style: form
@@ -604,7 +615,7 @@ components:
           properties:
             format:
               type: string
-              examples: [off, stl, obj]
+              examples: [off, stl, obj, nii.gz, nrrd]
             content:
               type: string
             content_base64:
@@ -643,6 +654,23 @@ components:
             radius:
               type: number
               exclusiveMinimum: 0
+        - type: object
+          description: >-
+            Labels of the label image given as the surface (a tumour segmented with the
+            brain): their own surface is the RoI. With a triangle surface: 422 invalid_roi.
+          required: [type]
+          additionalProperties: false
+          properties:
+            type:
+              const: label
+            value:
+              description: A label value or a .seg.nrrd segment name.
+              type: [integer, string]
+            values:
+              type: array
+              minItems: 1
+              items:
+                type: [integer, string]
         - description: A closed surface RoI, inline.
           allOf:
             - type: object
@@ -804,6 +832,43 @@ components:
           description: The hard maximum of mesh nodes (at most --max-node-budget).
         options:
           $ref: '#/components/schemas/MeshOptions'
+        labels:
+          description: >-
+            With a label image as `surface` (`{"format": "nii.gz", "content_base64": ...}`):
+            the labels that are the organ, values or .seg.nrrd segment names (default every
+            non-zero label). With a triangle surface: 422 invalid_labels.
+          type: array
+          items:
+            type: [integer, string]
+        label_options:
+          $ref: '#/components/schemas/LabelOptions'
+    LabelOptions:
+      type: object
+      additionalProperties: false
+      description: >-
+        How the surface is made from a label image: marching tetrahedra on the voxel centres,
+        then constrained smoothing (each vertex stays between the inside and outside voxel
+        centres it separates) and the labelled voxels' volume restored.
+      properties:
+        smoothing_steps:
+          type: integer
+          minimum: 0
+          maximum: 500
+          default: 40
+          description: Taubin smoothing steps (0 leaves the voxel-edge midpoints, a staircase).
+        min_component_share:
+          type: number
+          minimum: 0
+          exclusiveMaximum: 1
+          default: 0.001
+          description: Components enclosing less than this share of the largest are dropped (with a warning).
+        coordinates:
+          type: string
+          enum: [RAS, LPS]
+          default: RAS
+          description: >-
+            The world convention of the mesh (NIfTI's RAS or DICOM's LPS); RoI shapes and files
+            are taken in it. NRRD images in LPS are converted.
     RepairOptions:
       type: object
       additionalProperties: false

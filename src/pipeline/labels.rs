@@ -6,6 +6,7 @@ use super::PipelineError;
 use crate::labels::extract_surface;
 use crate::surface::{validate, TriangleSurface, ValidSurface};
 
+pub use crate::labels::extract::MAX_SMOOTHING_STEPS;
 pub use crate::labels::{
     label_extension, looks_like_label_image, parse_label_image, read_label_image, Coordinates,
     ExtractOptions, LabelError, LabelImage, LabelImageReport, LabelRef, LabelSelection,

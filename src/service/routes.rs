@@ -1563,6 +1563,16 @@ mod tests {
                 &options["background_level"]["maximum"],
                 crate::pipeline::MAX_BACKGROUND_LEVEL as usize,
             ),
+            (
+                "LabelOptions.smoothing_steps maximum",
+                &schemas["LabelOptions"]["properties"]["smoothing_steps"]["maximum"],
+                crate::pipeline::labels::MAX_SMOOTHING_STEPS,
+            ),
+            (
+                "LabelOptions.smoothing_steps default",
+                &schemas["LabelOptions"]["properties"]["smoothing_steps"]["default"],
+                crate::pipeline::labels::ExtractOptions::default().smoothing_steps,
+            ),
             ("list limit maximum", &list["maximum"], MAX_PAGE),
             ("list limit default", &list["default"], DEFAULT_PAGE),
         ];
