@@ -940,6 +940,8 @@ components:
             - unknown_format
             - invalid_options
             - invalid_surface
+            - invalid_label_image
+            - invalid_labels
             - invalid_roi
             - roi_outside_domain
             - invalid_mesh

@@ -142,10 +142,13 @@ fn phantom(
     LabelImage::sampled(dims, linear, offset, label)
 }
 
+/// Distance of a point from an analytic surface.
+type Distance<'a> = Box<dyn Fn(&Vector3<f64>) -> f64 + 'a>;
+
 struct Analytic<'a> {
     name: &'a str,
     /// Distance of a point from the analytic surface.
-    distance: &'a dyn Fn(&Vector3<f64>) -> f64,
+    distance: Distance<'a>,
     /// Points on it, dense enough that the mesh's distance from them is
     /// the surface's.
     samples: Vec<Point>,
@@ -240,8 +243,15 @@ fn check(analytic: &Analytic, report: &MeshReport, mesh: &VolumeMesh) {
     );
 }
 
-fn sphere_samples(centre: Vector3<f64>, radius: f64) -> Vec<Point> {
-    roimesh::shapes::icosphere(Point::from(centre), radius, 5).vertices
+/// A ball as the analytic surface.
+fn ball(name: &str, centre: Vector3<f64>, radius: f64, half_voxel: f64) -> Analytic<'_> {
+    Analytic {
+        name,
+        distance: Box::new(move |p| ((p - centre).norm() - radius).abs()),
+        samples: roimesh::shapes::icosphere(Point::from(centre), radius, 5).vertices,
+        volume: 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3),
+        half_voxel,
+    }
 }
 
 #[test]
@@ -260,17 +270,7 @@ fn a_ball_phantom_is_meshed_within_half_a_voxel() {
         &[],
         20_000,
     );
-    check(
-        &Analytic {
-            name: "ball",
-            distance: &|p| ((p - centre).norm() - radius).abs(),
-            samples: sphere_samples(centre, radius),
-            volume: 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3),
-            half_voxel: 0.5,
-        },
-        &report,
-        &mesh,
-    );
+    check(&ball("ball", centre, radius, 0.5), &report, &mesh);
 }
 
 #[test]
@@ -312,7 +312,7 @@ fn a_torus_phantom_is_meshed_within_half_a_voxel() {
     check(
         &Analytic {
             name: "torus",
-            distance: &distance,
+            distance: Box::new(distance),
             samples,
             volume: 2.0 * std::f64::consts::PI.powi(2) * major * minor * minor,
             half_voxel: 0.5,
@@ -356,17 +356,7 @@ fn two_touching_labels_mesh_as_one_body_and_a_label_is_a_roi() {
         1,
         "one body, no interface between the labels"
     );
-    check(
-        &Analytic {
-            name: "two labels",
-            distance: &|p| ((p - centre).norm() - radius).abs(),
-            samples: sphere_samples(centre, radius),
-            volume: 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3),
-            half_voxel: 0.5,
-        },
-        &report,
-        &mesh,
-    );
+    check(&ball("two labels", centre, radius, 0.5), &report, &mesh);
     // The tumour's RoI took its share: the nodes within it are refined.
     let in_tumour = mesh
         .points
@@ -407,13 +397,7 @@ fn an_oblique_anisotropic_phantom_is_the_same_mesh_from_nifti_and_from_nrrd() {
     // The two-sided bound is half the voxel's longest edge; the figures
     // printed show it in the finest edge too.
     check(
-        &Analytic {
-            name: "oblique 0.5 × 0.5 × 2 mm",
-            distance: &|p| ((p - centre).norm() - radius).abs(),
-            samples: sphere_samples(centre, radius),
-            volume: 4.0 / 3.0 * std::f64::consts::PI * radius.powi(3),
-            half_voxel: 1.0,
-        },
+        &ball("oblique 0.5 × 0.5 × 2 mm", centre, radius, 1.0),
         &report,
         &mesh,
     );
