@@ -152,8 +152,10 @@ pub fn extract_surface(
 ) -> Result<Extraction, LabelError> {
     let started = std::time::Instant::now();
     let pairs = selection.resolve(image)?;
-    let indicator = indicator(image, &pairs).ok_or_else(|| LabelError::EmptySelection {
-        what: selection.describe(),
+    let indicator = indicator(image, &pairs, selection.0.is_empty()).ok_or_else(|| {
+        LabelError::EmptySelection {
+            what: selection.describe(),
+        }
     })?;
     let voxels = indicator.inside.par_iter().filter(|&&b| b).count();
     tracing::debug!(
@@ -299,13 +301,25 @@ pub fn extract_surface(
 
 /// The selected voxels on their bounding box grown by one voxel of
 /// background; `None` when no voxel is selected.
-fn indicator(image: &LabelImage, pairs: &[(usize, i32)]) -> Option<Indicator> {
+fn indicator(image: &LabelImage, pairs: &[(usize, i32)], every_label: bool) -> Option<Indicator> {
     let [nx, ny, nz] = image.dims;
     let slice = nx * ny;
+    // Per layer, the values selected (sorted, as `resolve` gives them); a
+    // selection of every label is tested as non-zero, so an image of many
+    // labels costs no more than one of a few.
+    let mut per_layer: Vec<Vec<i32>> = vec![Vec::new(); image.layers.len()];
+    for &(layer, value) in pairs {
+        per_layer[layer].push(value);
+    }
     let selected = |v: usize| {
-        pairs
-            .iter()
-            .any(|&(layer, value)| image.layers[layer][v] == value)
+        image.layers.iter().zip(&per_layer).any(|(labels, values)| {
+            let label = labels[v];
+            if every_label {
+                label != 0
+            } else {
+                values.binary_search(&label).is_ok()
+            }
+        })
     };
     let per_slice: Vec<Option<([usize; 3], [usize; 3])>> = (0..nz)
         .into_par_iter()
@@ -657,7 +671,8 @@ fn drop_small_components(
         .fold(0.0f64, |m, &r| m.max(volume[r as usize].abs()));
     let keep = |root: u32| volume[root as usize].abs() >= share * largest;
     let dropped: Vec<u32> = components.iter().copied().filter(|&r| !keep(r)).collect();
-    let dropped_volume: f64 = dropped.iter().map(|&r| volume[r as usize].abs()).sum();
+    // Signed: dropping a cavity adds its volume to the body around it.
+    let dropped_volume: f64 = dropped.iter().map(|&r| volume[r as usize]).sum();
     if !dropped.is_empty() {
         triangles.retain(|t| keep(roots[t[0] as usize]));
     }

@@ -30,15 +30,3 @@ pub(crate) fn read_exactly(
     }
     Ok(out)
 }
-
-/// Decompresses a whole gzip stream (NRRD's `encoding: gzip`) into exactly
-/// `needed` bytes.
-pub(crate) fn inflate(
-    compressed: &[u8],
-    needed: u64,
-    format: &'static str,
-    what: &'static str,
-) -> Result<Vec<u8>, LabelError> {
-    let mut decoder = flate2::read::MultiGzDecoder::new(compressed);
-    read_exactly(&mut decoder, needed, format, what)
-}

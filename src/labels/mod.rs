@@ -165,12 +165,29 @@ impl LabelImage {
     }
 }
 
-/// One entry of a label selection: a value, or a segment's name.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// One entry of a label selection: a value, or a segment's name. In JSON
+/// a number or a string; a string that reads as a whole number (`"17"`) is
+/// the value, as on the command line.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 #[serde(untagged)]
 pub enum LabelRef {
     Value(i32),
     Name(String),
+}
+
+impl<'de> Deserialize<'de> for LabelRef {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Value(i32),
+            Text(String),
+        }
+        Ok(match Raw::deserialize(deserializer)? {
+            Raw::Value(v) => LabelRef::Value(v),
+            Raw::Text(text) => LabelRef::parse(&text),
+        })
+    }
 }
 
 impl std::fmt::Display for LabelRef {
@@ -243,10 +260,15 @@ impl LabelSelection {
             return Ok(all);
         }
         let available = || {
-            let values: Vec<String> = present
+            let all: Vec<String> = present
                 .iter()
                 .flat_map(|(_, v)| v.iter().map(ToString::to_string))
                 .collect();
+            // An image of a million labels is named by its first few.
+            let mut values: Vec<String> = all.iter().take(20).cloned().collect();
+            if all.len() > 20 {
+                values.push(format!("… ({} labels in all)", all.len()));
+            }
             let mut text = format!(
                 "it holds {}",
                 if values.is_empty() {

@@ -347,6 +347,14 @@ fn parse_header(bytes: &[u8]) -> Result<Header, LabelError> {
     } else if code(layout.qform_code) > 0 {
         let [b, c, d] = [0, 1, 2].map(|n| real(layout.quatern + n * step));
         let offset = Vector3::from_fn(|n, _| real(layout.quatern + (3 + n) * step));
+        // nifti1_io: a quaternion past unit length is renormalised with a = 0.
+        let norm = b * b + c * c + d * d;
+        let (b, c, d) = if norm > 1.0 {
+            let n = norm.sqrt();
+            (b / n, c / n, d / n)
+        } else {
+            (b, c, d)
+        };
         let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
         let rotation = Matrix3::new(
             a * a + b * b - c * c - d * d,

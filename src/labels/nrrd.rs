@@ -15,6 +15,8 @@ use nalgebra::{Matrix3, Vector3};
 use std::collections::HashMap;
 
 const FORMAT: &str = "NRRD";
+/// The most bytes `byte skip` may skip (as NIfTI's extensions).
+const MAX_SKIP_BYTES: i64 = 64 << 20;
 /// A header longer than this is not an image's.
 const MAX_HEADER_BYTES: usize = 1 << 20;
 
@@ -308,11 +310,19 @@ pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
             .map_err(|_| error("byte skip", "not a whole number"))?,
         None => 0,
     };
-    if byte_skip < -1 {
+    if !(-1..=MAX_SKIP_BYTES).contains(&byte_skip) {
         return Err(error(
             "byte skip",
-            format!("{byte_skip}; -1 or a count of bytes"),
+            format!("{byte_skip}; -1 or a count of bytes up to {MAX_SKIP_BYTES}"),
         ));
+    }
+    if let Some(lines) = get("line skip").or(get("lineskip")) {
+        if lines.trim() != "0" {
+            return Err(error(
+                "line skip",
+                format!("{lines}: lines before the data are not read; save without them"),
+            ));
+        }
     }
     let payload = &bytes[header.data_start..];
     let encoding = get("encoding")
@@ -340,11 +350,39 @@ pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
             if byte_skip == -1 {
                 return Err(error("byte skip", "-1 is only meaningful for raw data"));
             }
-            let mut all = gz::inflate(payload, needed + byte_skip as u64, FORMAT, "the voxels")?;
-            all.drain(..byte_skip as usize);
-            std::borrow::Cow::Owned(all)
+            // The skipped bytes are inflated and dropped, never kept.
+            let mut decoder = flate2::read::MultiGzDecoder::new(payload);
+            let skip = byte_skip as u64;
+            let skipped = std::io::copy(
+                &mut std::io::Read::take(&mut decoder, skip),
+                &mut std::io::sink(),
+            )
+            .map_err(|e| LabelError::Decompress {
+                format: FORMAT,
+                message: e.to_string(),
+            })?;
+            if skipped < skip {
+                return Err(LabelError::Truncated {
+                    format: FORMAT,
+                    what: "the skipped bytes",
+                    needed: skip,
+                    got: skipped,
+                });
+            }
+            std::borrow::Cow::Owned(gz::read_exactly(
+                &mut decoder,
+                needed,
+                FORMAT,
+                "the voxels",
+            )?)
         }
         "ascii" | "text" | "txt" => {
+            if byte_skip != 0 {
+                return Err(error(
+                    "byte skip",
+                    "ascii data is read from the blank line on; save without a byte skip",
+                ));
+            }
             std::borrow::Cow::Owned(ascii_to_f64_bytes(payload, needed / kind.bytes() as u64)?)
         }
         other => {
@@ -384,13 +422,14 @@ pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
         offset,
         transform_source,
         source_space,
-        segments: segments(&header.pairs, dimension == 4)?,
+        segments: segments(&header.pairs, layers)?,
     })
 }
 
 /// 3D Slicer's `SegmentN_Name`, `SegmentN_LabelValue` and `SegmentN_Layer`;
 /// files from before Slicer 4.11 have one layer per segment and value 1.
-fn segments(pairs: &HashMap<String, String>, layered: bool) -> Result<Vec<Segment>, LabelError> {
+fn segments(pairs: &HashMap<String, String>, layers: usize) -> Result<Vec<Segment>, LabelError> {
+    let layered = layers > 1;
     let mut out = Vec::new();
     for n in 0.. {
         let Some(name) = pairs.get(&format!("Segment{n}_Name")) else {
@@ -409,8 +448,17 @@ fn segments(pairs: &HashMap<String, String>, layered: bool) -> Result<Vec<Segmen
         };
         let layer = number("Layer", if layered { n } else { 0 })?;
         let label_value = number("LabelValue", if layered { 1 } else { n + 1 })?;
-        if layer < 0 || label_value < i32::MIN as i64 || label_value > i32::MAX as i64 {
-            return Err(error(&format!("Segment{n}_Layer"), "out of range"));
+        if !(0..layers as i64).contains(&layer) {
+            return Err(error(
+                &format!("Segment{n}_Layer"),
+                format!("{layer}, but the image has {layers} layer(s)"),
+            ));
+        }
+        if label_value < i32::MIN as i64 || label_value > i32::MAX as i64 {
+            return Err(error(
+                &format!("Segment{n}_LabelValue"),
+                format!("{label_value} is beyond a 32-bit label"),
+            ));
         }
         out.push(Segment {
             name: name.clone(),

@@ -181,6 +181,16 @@ fn labels_are_selected_by_value_and_by_segment_name() {
     let small = extract_surface(&image, &tumour, &ExtractOptions::default()).unwrap();
     let all = extract_surface(&image, &LabelSelection::all(), &ExtractOptions::default()).unwrap();
     assert!(small.report.volume_mm3 < 0.2 * all.report.volume_mm3);
+    // In JSON a number-like string is a value, as on the command line.
+    let from_json: Vec<LabelRef> = serde_json::from_str(r#"[17, "18", "Tumor"]"#).unwrap();
+    assert_eq!(
+        from_json,
+        vec![
+            LabelRef::Value(17),
+            LabelRef::Value(18),
+            LabelRef::Name("Tumor".into())
+        ]
+    );
     assert!(matches!(
         LabelRef::parse_list("3,,4"),
         Err(LabelError::InvalidLabelList { .. })
@@ -421,6 +431,17 @@ fn bad_nrrd_headers_are_typed_errors_naming_the_field() {
     ];
     for (fields, expected) in cases {
         let err = parse_label_image(&header(fields)).unwrap_err();
+        assert!(err.to_string().contains(expected), "{fields:?}: {err}");
+    }
+    // A segment in a layer the image lacks; a skip beyond the bound; lines to skip.
+    for (fields, expected) in [
+        ("type: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\nSegment0_Name:=Brain\nSegment0_Layer:=1\n", "1 layer(s)"),
+        ("type: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: gzip\nbyte skip: 9000000000000\n", "byte skip"),
+        ("type: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\nline skip: 2\n", "line skip"),
+    ] {
+        let mut bytes = header(fields);
+        bytes.extend_from_slice(&[1u8; 8]);
+        let err = parse_label_image(&bytes).unwrap_err();
         assert!(err.to_string().contains(expected), "{fields:?}: {err}");
     }
     let mut short =

@@ -716,12 +716,19 @@ impl MeshSubmission {
             add(serde_json::to_string(&self.options)
                 .unwrap_or_default()
                 .as_bytes());
-            add(serde_json::to_string(&self.labels)
-                .unwrap_or_default()
-                .as_bytes());
-            add(serde_json::to_string(&self.label_options)
-                .unwrap_or_default()
-                .as_bytes());
+            // Only when given, so a key stored before label images keeps
+            // its fingerprint (a retried request is still a replay).
+            if self.labels != LabelSelection::all()
+                || self.label_options != ExtractOptions::default()
+            {
+                add(b"labels");
+                add(serde_json::to_string(&self.labels)
+                    .unwrap_or_default()
+                    .as_bytes());
+                add(serde_json::to_string(&self.label_options)
+                    .unwrap_or_default()
+                    .as_bytes());
+            }
         })
     }
 }
@@ -882,9 +889,12 @@ pub fn check_mesh(
     for (index, roi) in submission.rois.iter().enumerate() {
         let spec = match roi {
             RawRoi::Shape(shape) => shape.clone(),
-            RawRoi::Label(_) => {
-                RoiSpec::Surface(label_surfaces.next().expect("one surface per label RoI"))
-            }
+            RawRoi::Label(_) => RoiSpec::Surface(label_surfaces.next().ok_or_else(|| {
+                ApiError::unprocessable(
+                    "invalid_roi",
+                    format!("region of interest {index}: the label image gave no surface for it"),
+                )
+            })?),
             RawRoi::File(file) => RoiSpec::Surface(
                 executor
                     .read_surface(&file.load()?, &file.format)
