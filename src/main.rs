@@ -300,19 +300,11 @@ fn parse_coordinates(text: &str) -> Result<roimesh::labels::Coordinates, String>
 }
 
 /// The organ's surface and the label RoIs' surfaces from a label image, the
-/// surface written when asked; the report of the image for the mesh's report.
+/// surface written when asked.
 fn label_input(
     path: &std::path::Path,
     args: &MeshArgs,
-) -> Result<
-    (
-        roimesh::surface::ValidSurface,
-        Vec<roimesh::surface::TriangleSurface>,
-        roimesh::labels::LabelImageReport,
-        Vec<String>,
-    ),
-    String,
-> {
+) -> Result<roimesh::pipeline::labels::LabelSurfaces, String> {
     use roimesh::labels::{LabelRef, LabelSelection};
     let started = std::time::Instant::now();
     let image = roimesh::pipeline::labels::read_label_image(path)
@@ -360,7 +352,7 @@ fn label_input(
         };
         std::fs::write(out, bytes).map_err(|e| format!("{}: {e}", out.display()))?;
     }
-    Ok((made.surface, made.rois, made.report, made.warnings))
+    Ok(made)
 }
 
 fn mesh(mut args: MeshArgs) -> Result<(), String> {
@@ -384,11 +376,16 @@ fn mesh(mut args: MeshArgs) -> Result<(), String> {
         );
     }
     let (surface, mut label_rois, label_report, label_warnings) = if is_label_image {
-        let (surface, rois, report, warnings) = label_input(&args.surface.clone(), &args)?;
+        let made = label_input(&args.surface, &args)?;
         if args.options.units.is_none() {
             args.options.units = Some("mm".into());
         }
-        (surface, rois.into_iter(), Some(report), warnings)
+        (
+            made.surface,
+            made.rois.into_iter(),
+            Some(made.report),
+            made.warnings,
+        )
     } else {
         let surface = read_surface(&args.surface, None).map_err(|e| e.to_string())?;
         let surface = roimesh::surface::validate(surface)

@@ -67,11 +67,6 @@ pub fn label_extension(file_name: &str) -> Option<&'static str> {
         .find(|ext| lower.ends_with(&format!(".{ext}")) || lower == *ext)
 }
 
-/// Whether the bytes start like a label image (gzip, NIfTI-1/2 or NRRD magic).
-pub fn looks_like_label_image(bytes: &[u8]) -> bool {
-    bytes.starts_with(&[0x1f, 0x8b]) || bytes.starts_with(b"NRRD") || nifti::sniff(bytes).is_some()
-}
-
 /// The world convention of the output coordinates.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "UPPERCASE")]

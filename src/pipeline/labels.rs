@@ -8,9 +8,8 @@ use crate::surface::{validate, TriangleSurface, ValidSurface};
 
 pub use crate::labels::extract::MAX_SMOOTHING_STEPS;
 pub use crate::labels::{
-    label_extension, looks_like_label_image, parse_label_image, read_label_image, Coordinates,
-    ExtractOptions, LabelError, LabelImage, LabelImageReport, LabelRef, LabelSelection,
-    LABEL_EXTENSIONS, MAX_LABEL_VOXELS,
+    label_extension, parse_label_image, read_label_image, Coordinates, ExtractOptions, LabelError,
+    LabelImage, LabelImageReport, LabelRef, LabelSelection, LABEL_EXTENSIONS, MAX_LABEL_VOXELS,
 };
 
 /// The surfaces a label image gives.
@@ -24,9 +23,9 @@ pub struct LabelSurfaces {
 }
 
 /// Makes the organ's surface from the `organ` labels and one RoI surface per
-/// entry of `rois` (a label, or labels, of the same image). A RoI label the
-/// image lacks is [`PipelineError::InvalidRoi`] with `roi_index(i)` as its
-/// index, so the error names the RoI as the request numbered it.
+/// entry of `rois` (the RoI's index in the request, and its labels in the
+/// same image). A RoI label the image lacks is [`PipelineError::InvalidRoi`]
+/// with that index, so the error names the RoI as the request numbered it.
 pub fn surfaces_from_labels(
     image: &LabelImage,
     organ: &LabelSelection,
