@@ -333,6 +333,7 @@ fn label_input(
         &organ,
         &label_rois,
         &args.labels.extract,
+        &roimesh::pipeline::labels::Limits::default(),
     )
     .map_err(|e| format!("{}: {e}", path.display()))?;
     if let Some(out) = &args.labels.write_surface {

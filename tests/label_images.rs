@@ -11,7 +11,7 @@ use roimesh::labels::{
     write_nifti1, write_nrrd, Coordinates, ExtractOptions, LabelImage, LabelRef, LabelSelection,
 };
 use roimesh::mesh::{Point, VolumeMesh};
-use roimesh::pipeline::labels::{parse_label_image, surfaces_from_labels};
+use roimesh::pipeline::labels::{parse_label_image, surfaces_from_labels, Limits};
 use roimesh::pipeline::mesh::{run_mesh, MeshReport};
 use roimesh::pipeline::{MeshOptions, MeshRequest, Progress, RoiSpec};
 use roimesh::quality::jacobian::corner_determinants;
@@ -164,7 +164,14 @@ fn mesh_labels(
     label_rois: &[(usize, LabelSelection)],
     budget: usize,
 ) -> (MeshReport, VolumeMesh) {
-    let made = surfaces_from_labels(image, &organ, label_rois, &ExtractOptions::default()).unwrap();
+    let made = surfaces_from_labels(
+        image,
+        &organ,
+        label_rois,
+        &ExtractOptions::default(),
+        &Limits::default(),
+    )
+    .unwrap();
     let mut rois = vec![roi];
     rois.extend(made.rois.into_iter().map(RoiSpec::Surface));
     let request = MeshRequest {

@@ -86,6 +86,62 @@ async fn a_nifti_upload_with_a_label_roi_runs_to_success() {
     app.stop().await;
 }
 
+/// A checkerboard of `n`³ 1 mm voxels: every voxel a speck of its own, the
+/// most triangles a label image can make, in a file of a few hundred bytes.
+fn checkerboard(n: usize) -> LabelImage {
+    LabelImage::sampled([n; 3], Matrix3::identity(), Vector3::zeros(), |p| {
+        ((p.x + p.y + p.z).round() as i32 + 1) % 2
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_label_image_past_the_job_memory_is_refused_before_it_is_made() {
+    use roimesh::service::jobs::{estimated_job_memory, BYTES_PER_TRIANGLE};
+    // Room for 20k surface triangles beside a budget of 2000 nodes (and so
+    // for 197k voxels: half of it at 13 bytes each).
+    let limit = estimated_job_memory(2000, 0) + 20_000 * BYTES_PER_TRIANGLE;
+    let app = spawn_app(|c| c.max_job_memory = Some(limit)).await;
+    let send = |name: &'static str, image: LabelImage| {
+        let bytes = write_nifti1(&image, true);
+        let app = &app;
+        async move {
+            submit(
+                app,
+                &[
+                    ("surface", file(name, bytes)),
+                    (
+                        "roi",
+                        text(r#"{"type": "sphere", "centre": [14, 14, 14], "radius": 3}"#),
+                    ),
+                    ("node_budget", text("2000")),
+                ],
+            )
+            .await
+        }
+    };
+    // 216k voxels: refused on the header.
+    let detail = problem(
+        send("big.nii.gz", checkerboard(60)).await,
+        "exceeds_memory_limit",
+    )
+    .await;
+    assert!(
+        detail.contains("216000 voxels") && detail.contains("--max-job-memory"),
+        "{detail}"
+    );
+    // 64k voxels, but hundreds of thousands of triangles: stopped while made.
+    let detail = problem(
+        send("noise.nii.gz", checkerboard(40)).await,
+        "exceeds_memory_limit",
+    )
+    .await;
+    assert!(detail.contains("more than 20000 triangles"), "{detail}");
+    // The same server takes a real organ of this size.
+    let r = send("brain.nii.gz", brain_phantom()).await;
+    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
+    app.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn label_images_inline_in_json_and_bad_ones_get_a_422() {
     let app = spawn_app(|_| {}).await;

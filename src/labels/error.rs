@@ -39,6 +39,12 @@ pub enum LabelError {
         dims: Vec<u64>,
         max: u64,
     },
+    #[error("the surface of {what} has more than {max} triangles, the most a job may make here (it stopped at {made}); select fewer labels, or resample the image to coarser voxels")]
+    TooManyTriangles {
+        what: String,
+        made: usize,
+        max: usize,
+    },
     #[error("{format}: the voxel-to-world transform ({source_name}) is singular (determinant {determinant:e}); the image has no geometry")]
     SingularTransform {
         format: &'static str,

@@ -33,12 +33,13 @@
 //!    and then to the requested [`Coordinates`]; a map that reverses
 //!    orientation (negative determinant) reverses the triangles.
 
-use super::{Coordinates, LabelError, LabelImage, LabelSelection};
+use super::{Coordinates, LabelError, LabelImage, LabelSelection, Limits};
 use crate::mesh::Point;
-use crate::surface::TriangleSurface;
+use crate::surface::{Guarantees, TriangleSurface};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// No vertex comes nearer a voxel centre than this fraction of its edge,
 /// so no triangle degenerates to a point.
@@ -48,6 +49,31 @@ const TAUBIN_LAMBDA: f64 = 0.6307;
 const TAUBIN_MU: f64 = -0.6732;
 /// The most smoothing steps accepted.
 pub const MAX_SMOOTHING_STEPS: usize = 500;
+
+/// What [`extract_surface`]'s construction proves, so that validation need
+/// not test it on a million triangles again (0.4 s of 0.65 s on the cortex
+/// at 256³):
+///
+/// - **Distinct vertices.** Each vertex lies on its own edge of the Kuhn
+///   subdivision, at least [`MIN_EDGE_FRACTION`] of the edge from either end,
+///   and two edges of a simplicial complex meet only at a grid point.
+/// - **Embedded.** Each triangle's corners lie on edges of one tetrahedron,
+///   so the triangle lies in that (convex) tetrahedron. Two tetrahedra meet
+///   in a common face, edge, grid point or nothing; a triangle meets a face
+///   of its tetrahedron in the hull of its corners on that face's edges, and
+///   a face whose corners differ has exactly two crossing edges, whose
+///   vertices both tetrahedra share. So triangles of different tetrahedra
+///   meet only on that shared segment, as edge neighbours, or at a shared
+///   vertex; the two triangles of a quad meet along their diagonal. Where a
+///   vertex sits on its edge does not matter, so smoothing and the volume
+///   correction keep this, and so does the affine voxel-to-world map.
+///
+/// Everything else (closed, manifold, oriented, not degenerate) is still
+/// checked, and the tests run the full validation on extracted surfaces.
+pub const GUARANTEES: Guarantees = Guarantees {
+    distinct_vertices: true,
+    embedded: true,
+};
 
 /// How the surface is made from the labels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,7 +149,8 @@ pub struct Extraction {
 struct Indicator {
     lo: [i64; 3],
     n: [usize; 3],
-    inside: Vec<bool>,
+    /// 1 inside, 0 outside (bytes, so that eight are compared at once).
+    inside: Vec<u8>,
 }
 
 impl Indicator {
@@ -150,6 +177,18 @@ pub fn extract_surface(
     selection: &LabelSelection,
     options: &ExtractOptions,
 ) -> Result<Extraction, LabelError> {
+    extract_surface_within(image, selection, options, &Limits::default())
+}
+
+/// [`extract_surface`], stopping as soon as the surface has more triangles
+/// than `limits` allow (a checkerboard of 2^28 voxels compresses to a few
+/// kilobytes and would make billions).
+pub fn extract_surface_within(
+    image: &LabelImage,
+    selection: &LabelSelection,
+    options: &ExtractOptions,
+    limits: &Limits,
+) -> Result<Extraction, LabelError> {
     let started = std::time::Instant::now();
     let pairs = selection.resolve(image)?;
     let indicator = indicator(image, &pairs, selection.0.is_empty()).ok_or_else(|| {
@@ -157,12 +196,17 @@ pub fn extract_surface(
             what: selection.describe(),
         }
     })?;
-    let voxels = indicator.inside.par_iter().filter(|&&b| b).count();
+    let voxels = indicator.inside.par_iter().filter(|&&b| b != 0).count();
     tracing::debug!(
         seconds = started.elapsed().as_secs_f64(),
         "labels: indicator"
     );
-    let (edges, mut triangles) = march(&indicator);
+    let (edges, mut triangles) =
+        march(&indicator, limits.max_triangles).map_err(|made| LabelError::TooManyTriangles {
+            what: selection.describe(),
+            made,
+            max: limits.max_triangles,
+        })?;
     tracing::debug!(seconds = started.elapsed().as_secs_f64(), "labels: marched");
     let from_ras = options.coordinates.matrix_from_ras();
     let linear = from_ras * image.linear;
@@ -357,7 +401,7 @@ fn indicator(image: &LabelImage, pairs: &[(usize, i32)], every_label: bool) -> O
     let box_lo = lo.map(|l| l as i64 - 1);
     let n = [0, 1, 2].map(|a| (hi[a] as i64 + 1 - box_lo[a] + 1) as usize);
     let plane = n[0] * n[1];
-    let mut inside = vec![false; plane * n[2]];
+    let mut inside = vec![0u8; plane * n[2]];
     inside
         .par_chunks_mut(plane)
         .enumerate()
@@ -375,7 +419,7 @@ fn indicator(image: &LabelImage, pairs: &[(usize, i32)], every_label: bool) -> O
                     let i = x as i64 + box_lo[0];
                     if (0..nx as i64).contains(&i) {
                         out[x + n[0] * y] =
-                            selected(i as usize + nx * j as usize + slice * k as usize);
+                            u8::from(selected(i as usize + nx * j as usize + slice * k as usize));
                     }
                 }
             }
@@ -408,82 +452,107 @@ const KUHN: [[u8; 4]; 6] = [
 ];
 
 /// Marching tetrahedra over every cube of the grid: the edges that carry a
-/// vertex (sorted keys) and the outward triangles on them. An edge of the
+/// vertex (in key order) and the outward triangles on them. An edge of the
 /// subdivision joins a grid point to one of its seven forward neighbours,
-/// so `point · 8 + direction` names it, and its vertex, once.
-fn march(indicator: &Indicator) -> (Vec<u64>, Vec<[u32; 3]>) {
+/// so `point · 8 + direction` names it, and its vertex, once. More than
+/// `max_triangles` stops every slab and is `Err` with the count made.
+fn march(indicator: &Indicator, max_triangles: usize) -> Result<(Vec<u64>, Vec<[u32; 3]>), usize> {
     let [nx, ny, nz] = indicator.n;
-    let slabs: Vec<Vec<[u64; 3]>> = (0..nz - 1)
+    let made = AtomicUsize::new(0);
+    let plane = nx * ny;
+    // Per slab between planes z and z + 1: its triangles (as edge keys), and
+    // the vertices on the edges starting in plane z. Every edge (p, p + d)
+    // is an edge of the cube whose corner 0 is p (any d is a step 0 ⊂ d of
+    // some chain), and the box's last planes are background, so each vertex
+    // is listed by exactly one cube, and the loop's order is the keys'.
+    let slabs: Vec<(Vec<[u64; 3]>, Vec<u64>)> = (0..nz - 1)
         .into_par_iter()
         .map(|z| {
-            let mut out = Vec::new();
+            let mut triangles = Vec::new();
+            let mut keys = Vec::new();
             for y in 0..ny - 1 {
-                for x in 0..nx - 1 {
-                    let at = |c: u8| {
-                        let o = corner(c);
-                        indicator.index(x + o[0], y + o[1], z + o[2])
-                    };
-                    let inside: [bool; 8] = std::array::from_fn(|c| indicator.inside[at(c as u8)]);
+                if made.load(Ordering::Relaxed) > max_triangles {
+                    break;
+                }
+                let before = triangles.len();
+                // The cube's corner c is in row (c >> 1) & 3 at column x + (c & 1).
+                let row = |dy: usize, dz: usize| {
+                    let start = indicator.index(0, y + dy, z + dz);
+                    &indicator.inside[start..start + nx]
+                };
+                let rows = [row(0, 0), row(1, 0), row(0, 1), row(1, 1)];
+                let eight = |r: &[u8], at: usize| -> u64 {
+                    u64::from_ne_bytes(std::array::from_fn(|i| r[at + i]))
+                };
+                let mut x = 0;
+                while x + 1 < nx {
+                    // Most cubes are wholly in or out: eight at a time when
+                    // the four rows agree over the nine columns they span.
+                    if x + 9 <= nx {
+                        let w = eight(rows[0], x);
+                        if (w == 0 || w == 0x0101_0101_0101_0101)
+                            && rows
+                                .iter()
+                                .all(|r| eight(r, x) == w && eight(r, x + 1) == w)
+                        {
+                            x += 8;
+                            continue;
+                        }
+                    }
+                    let inside: [bool; 8] =
+                        std::array::from_fn(|c| rows[(c >> 1) & 3][x + (c & 1)] != 0);
+                    x += 1;
                     if inside.iter().all(|&b| b) || inside.iter().all(|&b| !b) {
                         continue;
                     }
-                    for tet in KUHN {
-                        march_tet(&tet, &inside, &at, &mut out);
-                    }
-                }
-            }
-            out
-        })
-        .collect();
-    let keyed: Vec<[u64; 3]> = slabs.into_iter().flatten().collect();
-    // Every edge of the subdivision is (p, p + d) for a grid point p and one
-    // of the seven forward directions d (any d is a subset step 0 ⊂ d of
-    // some chain), so the vertices are the edges whose ends differ, listed
-    // plane by plane in key order without a sort.
-    let plane = nx * ny;
-    let per_plane: Vec<Vec<u64>> = (0..nz)
-        .into_par_iter()
-        .map(|z| {
-            let mut keys = Vec::new();
-            for y in 0..ny {
-                for x in 0..nx {
-                    let point = indicator.index(x, y, z);
-                    let here = indicator.inside[point];
+                    let cube = x - 1;
+                    let at = |c: u8| {
+                        let o = corner(c);
+                        indicator.index(cube + o[0], y + o[1], z + o[2])
+                    };
+                    let origin = at(0) as u64;
                     for d in 1u8..8 {
-                        let o = corner(d);
-                        let (a, b, c) = (x + o[0], y + o[1], z + o[2]);
-                        if a < nx
-                            && b < ny
-                            && c < nz
-                            && indicator.inside[indicator.index(a, b, c)] != here
-                        {
-                            keys.push(((point as u64) << 3) | d as u64);
+                        if inside[d as usize] != inside[0] {
+                            keys.push((origin << 3) | d as u64);
                         }
                     }
+                    for tet in KUHN {
+                        march_tet(&tet, &inside, &at, &mut triangles);
+                    }
                 }
+                made.fetch_add(triangles.len() - before, Ordering::Relaxed);
             }
-            keys
+            (triangles, keys)
         })
         .collect();
-    let mut offsets = Vec::with_capacity(nz + 1);
+    let made = made.into_inner();
+    if made > max_triangles {
+        return Err(made);
+    }
+    let mut offsets = Vec::with_capacity(nz);
     offsets.push(0usize);
-    for keys in &per_plane {
+    for (_, keys) in &slabs {
         offsets.push(offsets.last().copied().unwrap_or(0) + keys.len());
     }
-    let triangles: Vec<[u32; 3]> = keyed
+    let triangles: Vec<[u32; 3]> = slabs
         .par_iter()
-        .with_min_len(1 << 12)
-        .map(|t| {
-            t.map(|k| {
-                let z = (k >> 3) as usize / plane;
-                let rank = per_plane[z]
-                    .binary_search(&k)
-                    .expect("every triangle's edge crosses");
-                (offsets[z] + rank) as u32
+        .flat_map_iter(|(triangles, _)| {
+            triangles.iter().map(|t| {
+                t.map(|k| {
+                    let z = (k >> 3) as usize / plane;
+                    let rank = slabs[z]
+                        .1
+                        .binary_search(&k)
+                        .expect("every triangle's edge crosses");
+                    (offsets[z] + rank) as u32
+                })
             })
         })
         .collect();
-    (per_plane.into_iter().flatten().collect(), triangles)
+    Ok((
+        slabs.into_iter().flat_map(|(_, keys)| keys).collect(),
+        triangles,
+    ))
 }
 
 /// The triangles of one tetrahedron, oriented from its inside corners to its
@@ -496,8 +565,18 @@ fn march_tet(
     at: &impl Fn(u8) -> usize,
     out: &mut Vec<[u64; 3]>,
 ) {
-    let ins: Vec<usize> = (0..4).filter(|&v| inside[tet[v] as usize]).collect();
-    if ins.is_empty() || ins.len() == 4 {
+    let (mut ins, mut outs) = ([0usize; 4], [0usize; 4]);
+    let (mut n_in, mut n_out) = (0, 0);
+    for v in 0..4 {
+        if inside[tet[v] as usize] {
+            ins[n_in] = v;
+            n_in += 1;
+        } else {
+            outs[n_out] = v;
+            n_out += 1;
+        }
+    }
+    if n_in == 0 || n_out == 0 {
         return;
     }
     // The chain order makes the earlier vertex of any pair the edge's origin.
@@ -510,11 +589,10 @@ fn march_tet(
         Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64)
     };
     let midpoint = |u: usize, w: usize| (local(tet[u]) + local(tet[w])) * 0.5;
-    let outs: Vec<usize> = (0..4).filter(|v| !ins.contains(v)).collect();
     let centroid = |vs: &[usize]| -> Vector3<f64> {
         vs.iter().map(|&v| local(tet[v])).sum::<Vector3<f64>>() / vs.len() as f64
     };
-    let outward = centroid(&outs) - centroid(&ins);
+    let outward = centroid(&outs[..n_out]) - centroid(&ins[..n_in]);
     let mut emit = |edges: [(usize, usize); 3]| {
         let [p, q, r] = edges.map(|(u, w)| midpoint(u, w));
         let mut keys = edges.map(|(u, w)| key(u, w));
@@ -523,7 +601,7 @@ fn march_tet(
         }
         out.push(keys);
     };
-    match (ins.len(), outs.len()) {
+    match (n_in, n_out) {
         (1, 3) => emit([(ins[0], outs[0]), (ins[0], outs[1]), (ins[0], outs[2])]),
         (3, 1) => emit([(outs[0], ins[0]), (outs[0], ins[1]), (outs[0], ins[2])]),
         _ => {

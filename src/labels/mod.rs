@@ -23,7 +23,7 @@ mod nifti;
 mod nrrd;
 
 pub use error::LabelError;
-pub use extract::{extract_surface, ExtractOptions, Extraction};
+pub use extract::{extract_surface, extract_surface_within, ExtractOptions, Extraction};
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -312,15 +312,51 @@ impl LabelSelection {
     }
 }
 
+/// How large an image, and the surface made from it, may be: what a
+/// server's per-job memory allows. Both are checked before the memory is
+/// taken (the voxels on the header, the triangles while they are made), so
+/// a small file that claims or makes too much costs nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Limits {
+    /// At most [`MAX_LABEL_VOXELS`], whatever is set here.
+    pub max_voxels: u64,
+    /// Triangles of one extracted surface.
+    pub max_triangles: usize,
+}
+
+impl Default for Limits {
+    /// The format's limits: [`MAX_LABEL_VOXELS`], and the most triangles
+    /// validation accepts (their corners must fit 32-bit indices).
+    fn default() -> Self {
+        Limits {
+            max_voxels: MAX_LABEL_VOXELS,
+            max_triangles: (u32::MAX / 3) as usize,
+        }
+    }
+}
+
+impl Limits {
+    /// Peak bytes per voxel while an image is decoded and its indicator
+    /// made, at worst: the file's voxels (up to 8 bytes, float64), the
+    /// 32-bit labels kept and the indicator's byte.
+    pub const BYTES_PER_VOXEL: u64 = 13;
+}
+
 /// Decodes a label image held in memory; the format comes from its magic
 /// bytes (a gzip stream is a gzipped NIfTI file).
 pub fn parse_label_image(bytes: &[u8]) -> Result<LabelImage, LabelError> {
+    parse_label_image_within(bytes, &Limits::default())
+}
+
+/// [`parse_label_image`], refusing an image with more voxels than `limits` allow.
+pub fn parse_label_image_within(bytes: &[u8], limits: &Limits) -> Result<LabelImage, LabelError> {
+    let max_voxels = limits.max_voxels.min(MAX_LABEL_VOXELS);
     if bytes.starts_with(b"NRRD") {
-        nrrd::parse(bytes)
+        nrrd::parse(bytes, max_voxels)
     } else if bytes.starts_with(&[0x1f, 0x8b]) {
-        nifti::parse_gzipped(bytes)
+        nifti::parse_gzipped(bytes, max_voxels)
     } else if nifti::sniff(bytes).is_some() {
-        nifti::parse(bytes)
+        nifti::parse(bytes, max_voxels)
     } else {
         let head: String = bytes
             .iter()
@@ -343,17 +379,17 @@ pub fn read_label_image(path: &Path) -> Result<LabelImage, LabelError> {
     parse_label_image(&bytes)
 }
 
-/// Checks a grid's size against [`MAX_LABEL_VOXELS`] and returns its voxel count.
-pub(crate) fn checked_voxels(dims: &[u64]) -> Result<u64, LabelError> {
+/// Checks a grid's size against `max` (at most [`MAX_LABEL_VOXELS`]) and returns its voxel count.
+pub(crate) fn checked_voxels(dims: &[u64], max: u64) -> Result<u64, LabelError> {
     let mut voxels: u64 = 1;
     for &d in dims {
         voxels = voxels.saturating_mul(d);
     }
-    if voxels > MAX_LABEL_VOXELS {
+    if voxels > max {
         return Err(LabelError::TooLarge {
             voxels,
             dims: dims.to_vec(),
-            max: MAX_LABEL_VOXELS,
+            max,
         });
     }
     Ok(voxels)

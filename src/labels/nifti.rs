@@ -170,7 +170,7 @@ const LAYOUT_2: Layout = Layout {
     units_is_i32: true,
 };
 
-fn parse_header(bytes: &[u8]) -> Result<Header, LabelError> {
+fn parse_header(bytes: &[u8], max_voxels: u64) -> Result<Header, LabelError> {
     let (version, big_endian) = sniff(bytes).ok_or_else(|| {
         LabelError::UnknownFormat("sizeof_hdr is neither 348 (NIfTI-1) nor 540 (NIfTI-2)".into())
     })?;
@@ -261,7 +261,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header, LabelError> {
             ));
         }
     }
-    checked_voxels(&dims)?;
+    checked_voxels(&dims, max_voxels)?;
 
     let datatype = f.i16(layout.datatype);
     let kind = match datatype {
@@ -408,8 +408,8 @@ fn image(header: &Header, data: &[u8]) -> Result<LabelImage, LabelError> {
 }
 
 /// An uncompressed `.nii`.
-pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
-    let header = parse_header(bytes)?;
+pub(super) fn parse(bytes: &[u8], max_voxels: u64) -> Result<LabelImage, LabelError> {
+    let header = parse_header(bytes, max_voxels)?;
     let needed = header.data_bytes();
     let start = header.vox_offset as usize;
     let available = bytes.len().saturating_sub(start) as u64;
@@ -426,7 +426,7 @@ pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
 
 /// A gzipped `.nii.gz`: the header is decompressed first, and then exactly
 /// the voxels it declares.
-pub(super) fn parse_gzipped(bytes: &[u8]) -> Result<LabelImage, LabelError> {
+pub(super) fn parse_gzipped(bytes: &[u8], max_voxels: u64) -> Result<LabelImage, LabelError> {
     let mut decoder = flate2::read::MultiGzDecoder::new(bytes);
     let mut head = gz::read_exactly(&mut decoder, NIFTI1_HEADER as u64, "NIfTI", "the header")?;
     if let Some((2, _)) = sniff(&head) {
@@ -437,7 +437,7 @@ pub(super) fn parse_gzipped(bytes: &[u8]) -> Result<LabelImage, LabelError> {
             "the header",
         )?);
     }
-    let header = parse_header(&head)?;
+    let header = parse_header(&head, max_voxels)?;
     let gap = header.vox_offset - head.len() as u64;
     let skipped =
         std::io::copy(&mut (&mut decoder).take(gap), &mut std::io::sink()).map_err(|e| {

@@ -203,7 +203,7 @@ fn units_to_mm(text: Option<&String>) -> Result<f64, LabelError> {
     }
 }
 
-pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
+pub(super) fn parse(bytes: &[u8], max_voxels: u64) -> Result<LabelImage, LabelError> {
     let header = read_header(bytes)?;
     let get = |f: &str| header.fields.get(f);
     if get("data file").or(get("datafile")).is_some() {
@@ -232,7 +232,7 @@ pub(super) fn parse(bytes: &[u8]) -> Result<LabelImage, LabelError> {
             format!("{sizes:?}: {dimension} positive sizes expected"),
         ));
     }
-    checked_voxels(&sizes)?;
+    checked_voxels(&sizes, max_voxels)?;
     let kinds: Vec<String> = get("kinds")
         .map(|k| k.split_whitespace().map(str::to_ascii_lowercase).collect())
         .unwrap_or_default();

@@ -1,5 +1,5 @@
 use super::*;
-use crate::surface::validate;
+use crate::surface::{validate, validate_with};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
 fn ball_image(
@@ -410,6 +410,83 @@ fn a_gzip_bomb_is_refused_on_its_header_and_a_short_stream_on_its_length() {
     assert!(parse_label_image(&corrupt).is_err());
 }
 
+/// A checkerboard of `n`³ voxels: every voxel its own speck, the most
+/// triangles per voxel a label image can make (and a file of a few bytes).
+fn checkerboard(n: usize) -> LabelImage {
+    let mut image = LabelImage::sampled([n; 3], Matrix3::identity(), Vector3::zeros(), |_| 0);
+    image.layers = vec![(0..n * n * n)
+        .map(|v| i32::from((v % n + (v / n) % n + v / (n * n)).is_multiple_of(2)))
+        .collect()];
+    image
+}
+
+#[test]
+fn limits_refuse_an_image_on_its_header_and_a_surface_while_it_is_made() {
+    let image = checkerboard(24);
+    let bytes = write_nifti1(&image, true);
+    assert!(bytes.len() < 4096, "{} bytes", bytes.len());
+    // On the header: one voxel past the limit, in either format.
+    let voxels = 24u64 * 24 * 24;
+    let tight = Limits {
+        max_voxels: voxels - 1,
+        ..Limits::default()
+    };
+    for file in [bytes.clone(), write_nrrd(&image, Coordinates::Ras, true)] {
+        match parse_label_image_within(&file, &tight).unwrap_err() {
+            LabelError::TooLarge { voxels: v, max, .. } => {
+                assert_eq!((v, max), (voxels, voxels - 1))
+            }
+            other => panic!("{other}"),
+        }
+        let exact = Limits {
+            max_voxels: voxels,
+            ..Limits::default()
+        };
+        assert!(parse_label_image_within(&file, &exact).is_ok());
+    }
+    // While the triangles are made: the limit is exact, and the march stops
+    // early (the count it reached is near the limit, not the whole surface).
+    let options = ExtractOptions {
+        min_component_share: 0.0,
+        ..ExtractOptions::default()
+    };
+    let all = LabelSelection::all();
+    let whole = extract_surface(&image, &all, &options)
+        .unwrap()
+        .report
+        .triangles;
+    assert!(whole > 50_000, "{whole}");
+    let exact = Limits {
+        max_triangles: whole,
+        ..Limits::default()
+    };
+    assert_eq!(
+        extract_surface_within(&image, &all, &options, &exact)
+            .unwrap()
+            .report
+            .triangles,
+        whole
+    );
+    let short = Limits {
+        max_triangles: whole - 1,
+        ..Limits::default()
+    };
+    assert!(matches!(
+        extract_surface_within(&image, &all, &options, &short),
+        Err(LabelError::TooManyTriangles { made, max, .. }) if made == whole && max == whole - 1
+    ));
+    let small = Limits {
+        max_triangles: 1000,
+        ..Limits::default()
+    };
+    match extract_surface_within(&image, &all, &options, &small) {
+        Err(LabelError::TooManyTriangles { made, .. }) => {
+            assert!(made < whole / 4, "{made} of {whole}")
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
 fn write_gz(bytes: &[u8]) -> Vec<u8> {
     use std::io::Write;
     let mut encoder = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
@@ -485,6 +562,43 @@ fn a_layered_segmentation_keeps_its_segments_apart() {
     );
     let b = LabelSelection(vec![LabelRef::parse("B")]);
     assert_eq!(b.resolve(&image).unwrap(), vec![(1, 1)]);
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+    /// What [`extract::GUARANTEES`] claims, tested where it is hardest: voxel
+    /// noise (every configuration of the Kuhn tetrahedra, many components and
+    /// cavities, vertices pushed to the ends of their edges by the smoothing)
+    /// on oblique, anisotropic, possibly reversing grids. The full validation
+    /// (merge, self-intersection) finds nothing and gives what the trusting
+    /// one gives.
+    #[test]
+    fn extracted_surfaces_are_what_the_guarantees_say(
+        voxels in proptest::collection::vec(proptest::bool::weighted(0.45), 7 * 6 * 5),
+        spacing in proptest::array::uniform3(0.4f64..2.5),
+        angles in proptest::array::uniform3(-3.1f64..3.1),
+        mirror in proptest::bool::ANY,
+        smoothing_steps in 0usize..80,
+    ) {
+        let rotation = Rotation3::from_euler_angles(angles[0], angles[1], angles[2]);
+        let mut linear = rotation.matrix() * Matrix3::from_diagonal(&Vector3::from(spacing));
+        if mirror {
+            linear.set_column(0, &-linear.column(0));
+        }
+        let mut image = LabelImage::sampled([7, 6, 5], linear, Vector3::new(3.0, -2.0, 1.0), |_| 0);
+        image.layers = vec![voxels.iter().map(|&b| i32::from(b)).collect()];
+        let options = ExtractOptions { smoothing_steps, min_component_share: 0.0, ..ExtractOptions::default() };
+        let Ok(made) = extract_surface(&image, &LabelSelection::all(), &options) else {
+            return Ok(());
+        };
+        let checked = validate(made.surface.clone());
+        proptest::prop_assert!(checked.is_ok(), "{:?}", checked.err());
+        let checked = checked.unwrap();
+        proptest::prop_assert_eq!(checked.report().merged_vertices, 0);
+        let trusted = validate_with(made.surface, extract::GUARANTEES).unwrap();
+        proptest::prop_assert!(checked == trusted);
+    }
 }
 
 proptest::proptest! {

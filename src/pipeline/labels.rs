@@ -3,13 +3,14 @@
 //! surface read from a file.
 
 use super::PipelineError;
-use crate::labels::extract_surface;
-use crate::surface::{validate, TriangleSurface, ValidSurface};
+use crate::labels::{extract, extract_surface_within};
+use crate::surface::{validate_with, TriangleSurface, ValidSurface};
 
 pub use crate::labels::extract::MAX_SMOOTHING_STEPS;
 pub use crate::labels::{
-    label_extension, parse_label_image, read_label_image, Coordinates, ExtractOptions, LabelError,
-    LabelImage, LabelImageReport, LabelRef, LabelSelection, LABEL_EXTENSIONS, MAX_LABEL_VOXELS,
+    label_extension, parse_label_image, parse_label_image_within, read_label_image, Coordinates,
+    ExtractOptions, LabelError, LabelImage, LabelImageReport, LabelRef, LabelSelection, Limits,
+    LABEL_EXTENSIONS, MAX_LABEL_VOXELS,
 };
 
 /// The surfaces a label image gives.
@@ -26,11 +27,13 @@ pub struct LabelSurfaces {
 /// entry of `rois` (the RoI's index in the request, and its labels in the
 /// same image). A RoI label the image lacks is [`PipelineError::InvalidRoi`]
 /// with that index, so the error names the RoI as the request numbered it.
+/// Each surface may have at most `limits.max_triangles` triangles.
 pub fn surfaces_from_labels(
     image: &LabelImage,
     organ: &LabelSelection,
     rois: &[(usize, LabelSelection)],
     options: &ExtractOptions,
+    limits: &Limits,
 ) -> Result<LabelSurfaces, PipelineError> {
     options
         .check()
@@ -39,13 +42,13 @@ pub fn surfaces_from_labels(
             message,
         })?;
     let started = std::time::Instant::now();
-    let extraction = extract_surface(image, organ, options)?;
+    let extraction = extract_surface_within(image, organ, options, limits)?;
     tracing::debug!(
         seconds = started.elapsed().as_secs_f64(),
         "labels: organ surface made"
     );
     let mut warnings = extraction.warnings;
-    let surface = validate(extraction.surface).map_err(|e| {
+    let surface = validate_with(extraction.surface, extract::GUARANTEES).map_err(|e| {
         PipelineError::InvalidSurface(format!("the surface of {}: {e}", organ.describe()))
     })?;
     tracing::debug!(
@@ -55,11 +58,12 @@ pub fn surfaces_from_labels(
     let mut report = LabelImageReport::new(image, options, extraction.report);
     let mut roi_surfaces = Vec::with_capacity(rois.len());
     for (index, selection) in rois {
-        let roi =
-            extract_surface(image, selection, options).map_err(|e| PipelineError::InvalidRoi {
+        let roi = extract_surface_within(image, selection, options, limits).map_err(|e| {
+            PipelineError::InvalidRoi {
                 index: *index,
                 message: e.to_string(),
-            })?;
+            }
+        })?;
         warnings.extend(roi.warnings);
         report.rois.push(roi.report);
         roi_surfaces.push(roi.surface);

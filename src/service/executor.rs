@@ -6,8 +6,10 @@
 
 use crate::io::VolumeFormat;
 use crate::mesh::VolumeMesh;
-use crate::pipeline::labels::LabelSurfaces;
-use crate::pipeline::labels::{ExtractOptions, LabelSelection};
+use crate::pipeline::labels::{
+    parse_label_image_within, surfaces_from_labels, ExtractOptions, LabelError, LabelSelection,
+    LabelSurfaces, Limits, MAX_LABEL_VOXELS,
+};
 use crate::pipeline::{MeshRequest, PipelineError, Progress, RepairRequest};
 use crate::surface::{parse_surface, validate, SurfaceFormat, TriangleSurface, ValidSurface};
 use std::io::Write;
@@ -59,6 +61,7 @@ pub trait JobExecutor: Send + Sync + 'static {
         organ: &LabelSelection,
         rois: &[(usize, LabelSelection)],
         options: &ExtractOptions,
+        limits: &Limits,
     ) -> Result<LabelSurfaces, InputError>;
     /// Validates a surface given as arrays.
     fn validate_surface(&self, surface: TriangleSurface) -> Result<ValidSurface, InputError>;
@@ -103,15 +106,30 @@ impl JobExecutor for PipelineExecutor {
         organ: &LabelSelection,
         rois: &[(usize, LabelSelection)],
         options: &ExtractOptions,
+        limits: &Limits,
     ) -> Result<LabelSurfaces, InputError> {
-        let image = crate::pipeline::labels::parse_label_image(bytes)
-            .map_err(|e| InputError::new("invalid_label_image", e.to_string()))?;
-        crate::pipeline::labels::surfaces_from_labels(&image, organ, rois, options).map_err(|e| {
+        // Past the job's memory rather than the format's limits: the code
+        // says so, as a surface with too many triangles does.
+        let code = |e: &LabelError| match e {
+            LabelError::TooManyTriangles { .. } => "exceeds_memory_limit",
+            LabelError::TooLarge { max, .. } if *max < MAX_LABEL_VOXELS => "exceeds_memory_limit",
+            _ => "invalid_label_image",
+        };
+        let refusal = |code: &'static str, message: String| {
+            if code == "exceeds_memory_limit" {
+                InputError::new(code, format!("{message} (the limit follows from this server's per-job memory, --max-job-memory, less the node budget's share)"))
+            } else {
+                InputError::new(code, message)
+            }
+        };
+        let image = parse_label_image_within(bytes, limits)
+            .map_err(|e| refusal(code(&e), e.to_string()))?;
+        surfaces_from_labels(&image, organ, rois, options, limits).map_err(|e| {
             let code = match &e {
-                PipelineError::LabelImage(_) => "invalid_label_image",
+                PipelineError::LabelImage(e) => code(e),
                 other => other.code(),
             };
-            InputError::new(code, e.to_string())
+            refusal(code, e.to_string())
         })
     }
 

@@ -14,7 +14,7 @@ use super::store::{JobKind, JobRecord, JobStatus};
 use super::uploads::{self, multipart_error, Content, MemoryBudget};
 use crate::io::VolumeFormat;
 use crate::mesh::{Point, VolumeMesh};
-use crate::pipeline::labels::{label_extension, ExtractOptions, LabelRef, LabelSelection};
+use crate::pipeline::labels::{label_extension, ExtractOptions, LabelRef, LabelSelection, Limits};
 use crate::pipeline::{MeshOptions, RepairOptions, RoiSpec};
 use crate::surface::ValidSurface;
 use axum::body::Bytes;
@@ -857,6 +857,7 @@ pub fn shape_bounds(index: usize, shape: &RoiSpec) -> Result<Bounds, ApiError> {
 pub fn check_mesh(
     executor: &dyn JobExecutor,
     submission: &MeshSubmission,
+    memory_limit: usize,
 ) -> Result<(ValidSurface, Vec<RoiSpec>), ApiError> {
     if submission.rois.len() > MAX_ROIS {
         return Err(ApiError::unprocessable(
@@ -881,6 +882,7 @@ pub fn check_mesh(
         &submission.surface.format,
         (&submission.labels, &submission.label_options),
         &label_rois,
+        &label_limits(submission.node_budget, memory_limit),
     )
     .map_err(input_error)?;
     let domain = Bounds::of_points(&surface.surface().vertices)
@@ -950,9 +952,10 @@ pub fn read_mesh_surface(
     format: &str,
     (labels, label_options): (&LabelSelection, &ExtractOptions),
     label_rois: &[(usize, LabelSelection)],
+    limits: &Limits,
 ) -> Result<MeshSurface, InputError> {
     if is_label_format(format) {
-        let made = executor.read_labels(bytes, labels, label_rois, label_options)?;
+        let made = executor.read_labels(bytes, labels, label_rois, label_options, limits)?;
         return Ok(MeshSurface {
             surface: made.surface,
             label_rois: made.rois.into_iter(),
@@ -1008,6 +1011,19 @@ pub fn estimated_job_memory(node_budget: usize, triangles: usize) -> usize {
         .saturating_mul(BYTES_PER_NODE)
         .saturating_add(triangles.saturating_mul(BYTES_PER_TRIANGLE))
         .saturating_add(BYTES_PER_JOB)
+}
+
+/// What a label image may take of a job's memory, with `node_budget` nodes
+/// to mesh after it: half the rest for the image ([`Limits::BYTES_PER_VOXEL`]
+/// each), and a surface no larger than [`check_memory`] would accept, so
+/// that a label image that would make one is refused while it is made.
+pub fn label_limits(node_budget: usize, memory_limit: usize) -> Limits {
+    let available = memory_limit.saturating_sub(estimated_job_memory(node_budget, 0));
+    let format = Limits::default();
+    Limits {
+        max_voxels: (available as u64 / (2 * Limits::BYTES_PER_VOXEL)).min(format.max_voxels),
+        max_triangles: (available / BYTES_PER_TRIANGLE).min(format.max_triangles),
+    }
 }
 
 /// Refuses a run whose estimated memory exceeds the server's per-job limit,

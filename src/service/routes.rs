@@ -628,7 +628,7 @@ async fn submit_mesh_inner(
         &tenant,
         (submission, spooled),
         move |executor, submission| {
-            let (surface, _) = jobs::check_mesh(executor, submission)?;
+            let (surface, _) = jobs::check_mesh(executor, submission, memory_limit)?;
             jobs::check_memory(
                 submission.node_budget,
                 surface.surface().triangles.len(),

@@ -11,8 +11,8 @@ use super::config::ServiceConfig;
 use super::executor::{InputError, JobExecutor};
 use super::files::{write_atomically, DataDir};
 use super::jobs::{
-    label_rois, mesh_summary, now_ms, read_mesh_surface, JobSpec, MeshSurface, ProgressView,
-    StoredRoi,
+    label_limits, label_rois, mesh_summary, now_ms, read_mesh_surface, JobSpec, MeshSurface,
+    ProgressView, StoredRoi,
 };
 use super::metrics::Metrics;
 use super::store::{Finish, JobKind, JobRecord, JobStatus, JobStore, Lease};
@@ -1066,6 +1066,7 @@ fn execute(
                 &spec.surface.format,
                 (&spec.labels, &spec.label_options),
                 &label_rois,
+                &label_limits(spec.node_budget, shared.config.job_memory_limit()),
             )?;
             drop(surface_bytes);
             let mut rois = Vec::with_capacity(spec.rois.len());

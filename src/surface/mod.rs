@@ -17,7 +17,9 @@ pub use error::{EdgeWitness, SurfaceError};
 pub use off::to_off;
 pub use ply::to_binary_ply;
 pub use stl::to_binary_stl;
-pub use validate::{validate, SurfaceReport, ValidSurface, MERGE_TOLERANCE};
+pub use validate::{
+    validate, validate_with, Guarantees, SurfaceReport, ValidSurface, MERGE_TOLERANCE,
+};
 
 use crate::mesh::Point;
 use std::path::Path;

@@ -122,6 +122,29 @@ impl ValidSurface {
 /// enclosed volume must be positive, at odd depth (a cavity) negative; a
 /// component with the wrong sign is flipped and the report says so.
 pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> {
+    validate_with(surface, Guarantees::default())
+}
+
+/// What the code that made a surface already proves about it, so that
+/// [`validate_with`] need not test it again. A file proves nothing
+/// ([`Guarantees::default`]); a surface made by marching tetrahedra proves
+/// both (see `labels::extract`). Every other check still runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Guarantees {
+    /// No two vertices are within the merge distance of each other, so the
+    /// merge is skipped (vertices are only compacted).
+    pub distinct_vertices: bool,
+    /// No two triangles meet other than along their shared edge or at their
+    /// shared vertex, so the self-intersection check (at 1.3M triangles
+    /// half the validation's time) is skipped; the BVH is still built.
+    pub embedded: bool,
+}
+
+/// [`validate`], trusting what `guarantees` states and checking the rest.
+pub fn validate_with(
+    surface: TriangleSurface,
+    guarantees: Guarantees,
+) -> Result<ValidSurface, SurfaceError> {
     let TriangleSurface {
         vertices,
         triangles,
@@ -144,7 +167,11 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
     let (bbox_min, bbox_max) = bounding_box(&vertices);
     let diagonal = (bbox_max - bbox_min).norm();
     let merge_distance = MERGE_TOLERANCE * diagonal;
-    let representative = merge_vertices(&vertices, merge_distance, (bbox_min, bbox_max));
+    let representative = if guarantees.distinct_vertices {
+        (0..vertices.len() as u32).collect()
+    } else {
+        merge_vertices(&vertices, merge_distance, (bbox_min, bbox_max))
+    };
 
     // Compact: keep the representatives some triangle uses, in index order.
     let used = used_vertices(&triangles, &representative, vertices.len());
@@ -219,7 +246,9 @@ pub fn validate(surface: TriangleSurface) -> Result<ValidSurface, SurfaceError> 
     let surface = TriangleSurface::new(vertices, triangles);
     // Last: the costliest check, after the cheaper ones that name more specific problems.
     let index = Arc::new(Bvh::build(&surface));
-    check_self_intersection(&surface, &index, diagonal)?;
+    if !guarantees.embedded {
+        check_self_intersection(&surface, &index, diagonal)?;
+    }
     let report = SurfaceReport {
         vertices: surface.vertices.len(),
         triangles: surface.triangles.len(),
