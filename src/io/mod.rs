@@ -11,6 +11,7 @@ mod feb;
 mod inp;
 mod legacy;
 mod msh;
+pub mod preview;
 pub mod samples;
 mod text;
 mod vtu;

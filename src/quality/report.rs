@@ -104,6 +104,10 @@ pub struct ScaledJacobianStats {
     pub mean: f64,
     #[serde(with = "extended_f64")]
     pub max: f64,
+    /// This type's cells in the bins of [`Histograms::scaled_jacobian`]
+    /// (what the job page draws).
+    #[serde(default)]
+    pub histogram: Vec<Bin>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -412,6 +416,7 @@ impl KindAccumulator {
                 min: self.scaled_jacobian_min,
                 mean: self.scaled_jacobian_sum / self.count as f64,
                 max: self.scaled_jacobian_max,
+                histogram: scaled_jacobian_bins(&self.scaled_jacobian_histogram),
             },
             jacobian_ratio: RangeStats {
                 min: self.jacobian_ratio_min,
