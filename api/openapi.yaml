@@ -12,6 +12,9 @@ info:
     Errors are RFC 9457 problem details (`application/problem+json`) with a stable `code`.
     When the server runs with bearer tokens, every `/v1` request needs
     `Authorization: Bearer <token>`; a tenant sees only its own jobs (another tenant's job is 404).
+    A job's `links.view` is a signed link to its page in a browser: its `access` query
+    parameter opens that job's page, events, report, preview and mesh (GET only) until it
+    expires (`--view-link-ttl`), and nothing else.
   license:
     name: MIT OR Apache-2.0
 servers:
@@ -19,7 +22,113 @@ servers:
 security:
   - {}
   - bearer: []
+  - access: []
 paths:
+  /:
+    get:
+      operationId: frontPage
+      summary: The front page (HTML)
+      description: |
+        The tenant's recent jobs and a form to submit one. The page holds no data: its
+        script asks for a token when the API answers 401 and keeps it in the tab's
+        session storage.
+      security: []
+      tags: [pages]
+      responses:
+        '200':
+          description: The page.
+          content:
+            text/html:
+              schema:
+                type: string
+  /assets/{file}:
+    get:
+      operationId: asset
+      summary: A script or style sheet of the pages, served from the binary
+      security: []
+      tags: [pages]
+      parameters:
+        - name: file
+          in: path
+          required: true
+          schema:
+            type: string
+            enum: [app.css, index.js, job.js, viewer.js]
+      responses:
+        '200':
+          description: The file.
+          content:
+            text/javascript:
+              schema:
+                type: string
+            text/css:
+              schema:
+                type: string
+        '404':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/view:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: jobPage
+      summary: The job's page (HTML)
+      description: |
+        Live status and progress (from the event stream), and once the job has succeeded
+        its summary, the scaled Jacobian's histogram per cell type, warnings, downloads and a
+        3D view drawn from `/preview`. Open it by `links.view` (a signed link); another
+        tenant's job is 404, an expired link 401 `link_expired`.
+      tags: [pages]
+      responses:
+        '200':
+          description: The page.
+          content:
+            text/html:
+              schema:
+                type: string
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+  /v1/jobs/{id}/preview:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    get:
+      operationId: jobPreview
+      summary: A compact binary preview of the mesh for a browser to draw
+      description: |
+        The boundary faces, the faces of the 100 worst cells by scaled Jacobian and, with
+        `clip`, the cells a plane cuts (whole cells: a crinkle clip), as triangles with their
+        cell's scaled Jacobian and region. Little-endian: `RMPV`, u32 version 1, u32 header
+        length, a JSON header (`points`, `boundary_triangles`, `worst_triangles`,
+        `clip_triangles`, `bounds`, `cells`, `worst_cells`, `min_scaled_jacobian`, `clip`)
+        zero-padded to 4 bytes, then positions f32 × 3·points, triangles u32 × 3·T,
+        quality f32 × T, region u8 × T (1 in a RoI) padded to 4 bytes, T the three triangle
+        counts together (docs/formats.md, "Preview").
+      tags: [results]
+      parameters:
+        - name: clip
+          in: query
+          required: false
+          description: '`axis:fraction`, the axis x, y or z and the plane at that fraction of the bounding box (`x:0.5`).'
+          schema:
+            type: string
+            pattern: '^[xyz]:[0-9.]+$'
+      responses:
+        '200':
+          description: The preview.
+          content:
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+        '400':
+          $ref: '#/components/responses/Problem'
+        '401':
+          $ref: '#/components/responses/Problem'
+        '404':
+          $ref: '#/components/responses/Problem'
+        '409':
+          $ref: '#/components/responses/Problem'
   /v1/jobs:
     post:
       operationId: submitMeshJob
@@ -441,6 +550,11 @@ components:
     bearer:
       type: http
       scheme: bearer
+    access:
+      type: apiKey
+      in: query
+      name: access
+      description: A job link's capability (`links.view`), for that job's GET routes only.
   parameters:
     IdempotencyKey:
       name: Idempotency-Key
@@ -584,6 +698,11 @@ components:
             mesh:
               type: string
             report:
+              type: string
+            preview:
+              type: string
+            view:
+              description: The job's page, signed for this job (`?access=`); it expires after `--view-link-ttl`.
               type: string
     InlineSurface:
       description: A surface as arrays, or a file's content with its format.
@@ -961,6 +1080,7 @@ components:
             - invalid_idempotency_key
             - idempotency_key_reused
             - exceeds_memory_limit
+            - link_expired
             - queue_full
             - tenant_queue_full
             - job_finished

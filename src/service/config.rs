@@ -19,6 +19,7 @@ pub const DEFAULT_IDLE_TIMEOUT: &str = "3m";
 pub const DEFAULT_RETENTION: &str = "7d";
 pub const DEFAULT_MIN_FREE_SPACE: &str = "256MiB";
 pub const DEFAULT_LEASE: &str = "30s";
+pub const DEFAULT_VIEW_LINK_TTL: &str = "1h";
 pub const DEFAULT_DATABASE_CONNECTIONS: u32 = 16;
 
 /// How the service runs. Build it from the command line (it is a `clap::Args`)
@@ -118,6 +119,15 @@ pub struct ServiceConfig {
     /// (ROIMESH_TOKENS) so that they never show in a process list.
     #[arg(skip = std::env::var("ROIMESH_TOKENS").ok())]
     pub tokens: Option<String>,
+    /// How long a job page's signed link (`links.view` in the job's JSON)
+    /// opens the job's page, events, report, preview and downloads.
+    #[arg(long, env = "ROIMESH_VIEW_LINK_TTL", default_value = DEFAULT_VIEW_LINK_TTL, value_parser = parse_duration)]
+    pub view_link_ttl: Duration,
+    /// The key job links are signed with, only from the environment
+    /// (ROIMESH_VIEW_SECRET); replicas that share it accept each other's
+    /// links. Without it each process signs with a random key of its own.
+    #[arg(skip = std::env::var("ROIMESH_VIEW_SECRET").ok())]
+    pub view_secret: Option<String>,
 }
 
 impl ServiceConfig {
@@ -148,6 +158,8 @@ impl ServiceConfig {
             lease: parse_duration(DEFAULT_LEASE).expect("valid default"),
             database_connections: DEFAULT_DATABASE_CONNECTIONS,
             tokens: None,
+            view_link_ttl: parse_duration(DEFAULT_VIEW_LINK_TTL).expect("valid default"),
+            view_secret: None,
         }
     }
 

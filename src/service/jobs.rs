@@ -1208,6 +1208,7 @@ pub fn job_view(record: &JobRecord, live: Option<ProgressView>) -> Value {
             "events": format!("/v1/jobs/{id}/events"),
             "mesh": format!("/v1/jobs/{id}/mesh"),
             "report": format!("/v1/jobs/{id}/report"),
+            "preview": format!("/v1/jobs/{id}/preview"),
         },
     })
 }

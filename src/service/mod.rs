@@ -27,6 +27,8 @@ pub mod routes;
 pub mod server;
 pub mod store;
 pub mod uploads;
+pub mod view;
+pub mod web;
 pub mod worker;
 
 pub use cached::CachedStore;

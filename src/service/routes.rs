@@ -11,6 +11,8 @@ use super::store::{
     Admitted, Idempotency, Inserted, JobRecord, JobStatus, ListQuery, NewJob, QueueLimits,
     IDEMPOTENCY_WINDOW_MS,
 };
+use super::view;
+use super::web;
 use super::worker::{blocking, CancelReason, EventKind, JobEvent, Shared};
 use crate::io::VolumeFormat;
 use axum::body::{Body, Bytes};
@@ -65,6 +67,10 @@ pub fn route_table() -> Vec<Route> {
         },
         r(Method::GET, "/v1/jobs/{id}/mesh", get(download_mesh)),
         r(Method::GET, "/v1/jobs/{id}/report", get(download_report)),
+        r(Method::GET, "/v1/jobs/{id}/preview", get(web::job_preview)),
+        r(Method::GET, "/v1/jobs/{id}/view", get(web::job_page)),
+        r(Method::GET, "/", get(web::index)),
+        r(Method::GET, "/assets/{file}", get(web::asset)),
         r(Method::GET, "/v1/openapi.yaml", get(openapi)),
         r(Method::GET, "/healthz", get(healthz)),
         r(Method::GET, "/readyz", get(readyz)),
@@ -82,12 +88,59 @@ pub fn route_list() -> Vec<(Method, &'static str)> {
 
 // ---------------------------------------------------------------- middleware
 
-/// Resolves the tenant of a `/v1` request, or answers 401.
+/// Resolves the tenant of a `/v1` request, or answers 401. A request
+/// without `Authorization` may instead carry a job link's capability
+/// (`?access=`, see [`super::view`]) for that job's read-only routes; the
+/// parameter is taken out of the query before the route sees it.
 pub async fn authenticate(
     State(state): State<AppState>,
     mut request: Request,
     next: Next,
 ) -> Response {
+    let access = match request.uri().query().map(view::strip_access) {
+        Some((Some(access), rest)) => {
+            let mut parts = request.uri().clone().into_parts();
+            let path = request.uri().path();
+            let path_and_query = if rest.is_empty() {
+                path.to_string()
+            } else {
+                format!("{path}?{rest}")
+            };
+            parts.path_and_query = path_and_query.parse().ok();
+            if let Ok(uri) = axum::http::Uri::from_parts(parts) {
+                *request.uri_mut() = uri;
+            }
+            Some(access)
+        }
+        _ => None,
+    };
+    if let (Some(access), false) = (
+        access,
+        request.headers().contains_key(header::AUTHORIZATION),
+    ) {
+        let Some(id) = view::opens(request.method(), request.uri().path()) else {
+            return ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "a job link opens only its job's page, events, report, preview and mesh; other requests need `Authorization: Bearer <token>`",
+            )
+            .into_response();
+        };
+        return match state.view_keys.verify(&access, id, now_ms()) {
+            Ok(tenant) => {
+                request.extensions_mut().insert(tenant);
+                next.run(request).await
+            }
+            // As a job that does not exist: a guessed link learns nothing.
+            Err(view::AccessError::Invalid) => ApiError::not_found("job").into_response(),
+            Err(view::AccessError::Expired) => ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "link_expired",
+                "this job link has expired; the job's JSON (`links.view`) gives a fresh one",
+            )
+            .into_response(),
+        };
+    }
     match state.tokens.authenticate(request.headers()) {
         Ok(tenant) => {
             request.extensions_mut().insert(tenant);
@@ -171,7 +224,7 @@ pub async fn request_timeout() -> ApiError {
 
 // ---------------------------------------------------------------- helpers
 
-async fn run_blocking<T: Send + 'static>(
+pub(super) async fn run_blocking<T: Send + 'static>(
     f: impl FnOnce() -> T + Send + 'static,
 ) -> Result<T, ApiError> {
     blocking(f)
@@ -179,13 +232,17 @@ async fn run_blocking<T: Send + 'static>(
         .map_err(|panic| ApiError::internal(format_args!("a blocking task panicked: {panic}")))
 }
 
-fn parse_id(text: &str) -> Result<Uuid, ApiError> {
+pub(super) fn parse_id(text: &str) -> Result<Uuid, ApiError> {
     // Not a UUID cannot name a job: the same 404 as an unknown id.
     Uuid::parse_str(text).map_err(|_| ApiError::not_found("job"))
 }
 
 /// The job, if it exists and belongs to the tenant (another tenant's job is a 404, not a 403).
-async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobRecord, ApiError> {
+pub(super) async fn load_job(
+    state: &AppState,
+    tenant: &Tenant,
+    id: Uuid,
+) -> Result<JobRecord, ApiError> {
     // The hot path (status polls) is a memory lookup on this thread; only a
     // job not in memory costs a blocking read.
     let record = match state.store.peek(id) {
@@ -204,7 +261,14 @@ async fn load_job(state: &AppState, tenant: &Tenant, id: Uuid) -> Result<JobReco
 }
 
 fn view(state: &AppState, record: &JobRecord) -> Value {
-    job_view(record, progress_of(state, record))
+    let mut json = job_view(record, progress_of(state, record));
+    let link = state.view_keys.sign(record.id, &record.tenant, now_ms());
+    json["links"]["view"] = Value::String(format!(
+        "/v1/jobs/{}/view?{}={link}",
+        record.id,
+        view::ACCESS_PARAM
+    ));
+    json
 }
 
 /// A running job's progress: from memory when this process runs it, else
@@ -392,7 +456,7 @@ async fn accept(
     }
     state.wake_worker();
     tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
-    accepted(&record)
+    accepted(state, &record)
 }
 
 /// [`accept`] with a store shared by several replicas: the store checks the
@@ -455,14 +519,14 @@ async fn accept_shared(
     }
     state.wake_worker();
     tracing::info!(job = %id, tenant = %tenant.0, kind = record.kind.as_str(), "job accepted");
-    accepted(&record)
+    accepted(state, &record)
 }
 
 /// The 202 of an accepted job, with its `Location`.
-fn accepted(record: &JobRecord) -> Result<Response, ApiError> {
+fn accepted(state: &AppState, record: &JobRecord) -> Result<Response, ApiError> {
     let location =
         HeaderValue::from_str(&format!("/v1/jobs/{}", record.id)).map_err(ApiError::internal)?;
-    let mut response = (StatusCode::ACCEPTED, Json(job_view(record, None))).into_response();
+    let mut response = (StatusCode::ACCEPTED, Json(view(state, record))).into_response();
     response.headers_mut().insert(header::LOCATION, location);
     Ok(response)
 }
@@ -1207,7 +1271,7 @@ pub fn negotiate(format: Option<&str>, accept: Option<&str>) -> Result<VolumeFor
     })
 }
 
-fn not_succeeded(record: &JobRecord, what: &str) -> ApiError {
+pub(super) fn not_succeeded(record: &JobRecord, what: &str) -> ApiError {
     let mut detail = format!(
         "job {} is {}; its {what} exists once it has succeeded",
         record.id,
@@ -1462,8 +1526,19 @@ mod tests {
             .filter_map(|v| v.as_str().map(str::to_string))
             .collect();
         let mut given = BTreeSet::new();
-        for entry in std::fs::read_dir(root.join("src/service")).unwrap() {
-            let path = entry.unwrap().path();
+        let mut files = Vec::new();
+        let mut dirs = vec![root.join("src/service")];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.extension().is_some_and(|e| e == "rs") {
+                    files.push(path);
+                }
+            }
+        }
+        for path in files {
             let source = std::fs::read_to_string(&path).unwrap();
             // Only the code, not its tests (which build errors of their own).
             let source = source.split("#[cfg(test)]").next().unwrap();

@@ -104,6 +104,10 @@ pub struct Shared {
     pub data: DataDir,
     pub metrics: Metrics,
     pub tokens: super::auth::Tokens,
+    /// Signs and checks job-page links.
+    pub view_keys: super::view::ViewKeys,
+    /// The mesh the last preview was cut from.
+    pub previews: super::web::PreviewCache,
     pub events: broadcast::Sender<JobEvent>,
     live: Mutex<HashMap<Uuid, Arc<Mutex<LiveJob>>>>,
     queued: AtomicUsize,
@@ -139,7 +143,11 @@ impl Shared {
     ) -> Shared {
         let permits = config.worker_count() * 2;
         let upload_memory = MemoryBudget::new(config.upload_memory);
+        let view_keys =
+            super::view::ViewKeys::new(config.view_secret.as_deref(), config.view_link_ttl);
         Shared {
+            view_keys,
+            previews: Default::default(),
             config,
             store,
             executor,
