@@ -73,42 +73,87 @@ fn cell_faces(cell: &Cell) -> impl Iterator<Item = Vec<u32>> + '_ {
         .map(move |local| local.iter().map(|&l| cell.nodes()[l]).collect())
 }
 
+/// Triangles, and the cell each belongs to.
+type Part = (Vec<[u32; 3]>, Vec<u32>);
+
+/// What every preview of one mesh shares: its bounding box, its boundary and
+/// its worst cells (on a 1M-cell mesh the boundary alone is most of a
+/// preview's time; a clip plane that moves needs it once).
+pub struct PreviewBase {
+    min: [f64; 3],
+    max: [f64; 3],
+    boundary: Part,
+    worst: Part,
+    worst_count: usize,
+}
+
+impl PreviewBase {
+    /// `quality` from [`cell_quality`].
+    pub fn new(mesh: &VolumeMesh, quality: &[f32]) -> PreviewBase {
+        let mut min = [f64::INFINITY; 3];
+        let mut max = [f64::NEG_INFINITY; 3];
+        for p in &mesh.points {
+            for a in 0..3 {
+                min[a] = min[a].min(p[a]);
+                max[a] = max[a].max(p[a]);
+            }
+        }
+        // Each part: triangles and the cell each belongs to.
+        let mut boundary = (Vec::new(), Vec::new());
+        for (cell, face) in mesh.boundary_faces_and_cells() {
+            let before = boundary.0.len();
+            push_face(&face, &mut boundary.0);
+            boundary.1.resize(boundary.0.len(), cell);
+            debug_assert!(boundary.0.len() > before);
+        }
+        let mut order: Vec<u32> = (0..mesh.cells.len() as u32).collect();
+        let worst_count = WORST_CELLS.min(order.len());
+        if worst_count > 0 && worst_count < order.len() {
+            order.select_nth_unstable_by(worst_count - 1, |&a, &b| {
+                quality[a as usize].total_cmp(&quality[b as usize])
+            });
+        }
+        let mut worst_cells = order[..worst_count].to_vec();
+        worst_cells.sort_by(|&a, &b| quality[a as usize].total_cmp(&quality[b as usize]));
+        let mut worst = (Vec::new(), Vec::new());
+        for &c in &worst_cells {
+            for face in cell_faces(&mesh.cells[c as usize]) {
+                push_face(&face, &mut worst.0);
+            }
+            worst.1.resize(worst.0.len(), c);
+        }
+        PreviewBase {
+            min,
+            max,
+            boundary,
+            worst,
+            worst_count,
+        }
+    }
+}
+
 /// The preview of `mesh` (`quality` from [`cell_quality`]); with `clip`,
 /// also the faces of the cells the plane cuts that no other cut cell shares.
 pub fn preview(mesh: &VolumeMesh, quality: &[f32], clip: Option<Clip>) -> Vec<u8> {
-    let mut min = [f64::INFINITY; 3];
-    let mut max = [f64::NEG_INFINITY; 3];
-    for p in &mesh.points {
-        for a in 0..3 {
-            min[a] = min[a].min(p[a]);
-            max[a] = max[a].max(p[a]);
-        }
-    }
-    // Each part: triangles and the cell each belongs to.
-    let mut boundary = (Vec::new(), Vec::new());
-    for (cell, face) in mesh.boundary_faces_and_cells() {
-        let before = boundary.0.len();
-        push_face(&face, &mut boundary.0);
-        boundary.1.resize(boundary.0.len(), cell);
-        debug_assert!(boundary.0.len() > before);
-    }
-    let mut order: Vec<u32> = (0..mesh.cells.len() as u32).collect();
-    let worst_count = WORST_CELLS.min(order.len());
-    if worst_count > 0 && worst_count < order.len() {
-        order.select_nth_unstable_by(worst_count - 1, |&a, &b| {
-            quality[a as usize].total_cmp(&quality[b as usize])
-        });
-    }
-    let mut worst_cells = order[..worst_count].to_vec();
-    worst_cells.sort_by(|&a, &b| quality[a as usize].total_cmp(&quality[b as usize]));
-    let mut worst = (Vec::new(), Vec::new());
-    for &c in &worst_cells {
-        for face in cell_faces(&mesh.cells[c as usize]) {
-            push_face(&face, &mut worst.0);
-        }
-        worst.1.resize(worst.0.len(), c);
-    }
-    let mut clipped = (Vec::new(), Vec::new());
+    preview_from(&PreviewBase::new(mesh, quality), mesh, quality, clip)
+}
+
+/// [`preview`] on the parts `base` made of the same mesh.
+pub fn preview_from(
+    base: &PreviewBase,
+    mesh: &VolumeMesh,
+    quality: &[f32],
+    clip: Option<Clip>,
+) -> Vec<u8> {
+    let PreviewBase {
+        min,
+        max,
+        boundary,
+        worst,
+        worst_count,
+    } = base;
+    let (min, max, worst_count) = (*min, *max, *worst_count);
+    let mut clipped: Part = (Vec::new(), Vec::new());
     let clip_at = clip.map(|c| min[c.axis] + c.fraction * (max[c.axis] - min[c.axis]));
     if let (Some(clip), Some(at)) = (clip, clip_at) {
         let cut: Vec<u32> = (0..mesh.cells.len() as u32)
@@ -146,7 +191,7 @@ pub fn preview(mesh: &VolumeMesh, quality: &[f32], clip: Option<Clip>) -> Vec<u8
     let mut positions: Vec<f32> = Vec::new();
     let mut triangles: Vec<u32> = Vec::new();
     let mut cells: Vec<u32> = Vec::new();
-    for part in [&boundary, &worst, &clipped] {
+    for part in [boundary, worst, &clipped] {
         for (tri, &cell) in part.0.iter().zip(&part.1) {
             for &n in tri {
                 if new_index[n as usize] == u32::MAX {

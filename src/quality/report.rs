@@ -348,10 +348,17 @@ impl KindAccumulator {
         }
         self.aspect_ratio_max = self.aspect_ratio_max.max(q.aspect_ratio);
         self.warping_max = self.warping_max.max(q.worst_warping_factor);
-        // (from, to] bins: the first upper edge ≥ the value.
+        // (from, to] bins: the first upper edge ≥ the value. A perfect cell's
+        // scaled Jacobian comes out as 1 + 2e-16: round-off, not the (1, ∞)
+        // bin that holds Verdict's sentinel for a cell with a zero-length edge.
+        let sj = if (q.scaled_jacobian - 1.0).abs() <= 1e-9 {
+            1.0
+        } else {
+            q.scaled_jacobian
+        };
         let sj_bin = SCALED_JACOBIAN_EDGES
             .iter()
-            .position(|&edge| q.scaled_jacobian <= edge)
+            .position(|&edge| sj <= edge)
             .unwrap_or(SCALED_JACOBIAN_EDGES.len());
         self.scaled_jacobian_histogram[sj_bin] += 1;
         // [from, to) bins: bin 0 holds the negative (invalid) ratios.
@@ -624,6 +631,46 @@ mod tests {
         // The right prisms (every corner det J = 2·area·height), the cube and the pyramid
         // are perfect elements: ratio 1.
         assert_eq!(report.histogram.jacobian_ratio[1].count, 4);
+        // Per type, the same bins: the inverted tetrahedron in (−∞, 0], the cube in (0.9, 1].
+        assert_eq!(tet.scaled_jacobian.histogram[0].count, 1);
+        assert_eq!(hex.scaled_jacobian.histogram[10].count, 1);
+        assert_eq!(hex.scaled_jacobian.histogram[10].to, 1.0);
+    }
+
+    #[test]
+    fn a_perfect_cell_off_by_round_off_stays_in_the_top_bin() {
+        // Rotated and shifted unit cubes: their scaled Jacobian is 1 up to
+        // round-off, above 1 for some (1 + 2e-16).
+        let corners = [
+            (0., 0., 0.),
+            (1., 0., 0.),
+            (1., 1., 0.),
+            (0., 1., 0.),
+            (0., 0., 1.),
+            (1., 0., 1.),
+            (1., 1., 1.),
+            (0., 1., 1.),
+        ];
+        let mut above_one = 0;
+        for k in 0..64 {
+            let k = k as f64;
+            let rotation = nalgebra::Rotation3::from_euler_angles(0.1 * k, 0.17 * k, 0.23 * k);
+            let points = corners
+                .iter()
+                .map(|&(x, y, z)| rotation * Point::new(x + 0.37 * k, y, z))
+                .collect();
+            let mesh = VolumeMesh::new(points, vec![Cell::hex([0, 1, 2, 3, 4, 5, 6, 7])]);
+            let report = QualityReport::evaluate(&mesh, DEFAULT_POOR_THRESHOLD);
+            let sj = report.min_scaled_jacobian;
+            assert!((sj - 1.0).abs() < 1e-12, "{sj}");
+            above_one += usize::from(sj > 1.0);
+            assert_eq!(report.histogram.scaled_jacobian[10].count, 1, "{sj:e}");
+            assert_eq!(report.histogram.scaled_jacobian[11].count, 0, "{sj:e}");
+        }
+        assert!(
+            above_one > 0,
+            "no cube came out above 1: the case is not tested"
+        );
     }
 
     #[test]

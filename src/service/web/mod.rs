@@ -14,7 +14,7 @@ use super::auth::Tenant;
 use super::error::ApiError;
 use super::routes::{load_job, not_succeeded, parse_id, run_blocking, AppState};
 use super::store::JobStatus;
-use crate::io::preview::{cell_quality, preview, Clip};
+use crate::io::preview::{cell_quality, preview_from, Clip, PreviewBase};
 use crate::io::VolumeFormat;
 use crate::mesh::VolumeMesh;
 use axum::extract::{Path, Query, State};
@@ -125,12 +125,14 @@ pub struct PreviewParams {
     clip: Option<String>,
 }
 
-/// A stored mesh as the preview cuts it: the cells and their scaled Jacobians.
-type PreviewMesh = Arc<(VolumeMesh, Vec<f32>)>;
+/// A stored mesh as the preview cuts it: the cells, their scaled Jacobians
+/// and what every preview of it shares.
+type PreviewMesh = Arc<(VolumeMesh, Vec<f32>, PreviewBase)>;
 
-/// The last mesh a preview was made from, with its cells' quality: moving
-/// the clip plane asks for the same mesh again and again, and reading a
-/// 1M-cell VTU costs far more than cutting it.
+/// The last mesh a preview was made from, with its cells' quality and
+/// boundary: moving the clip plane asks for the same mesh again and again,
+/// and reading a 1M-cell VTU and finding its boundary cost far more than
+/// cutting it.
 #[derive(Default)]
 pub struct PreviewCache {
     last: Mutex<Option<(Uuid, PreviewMesh)>>,
@@ -188,12 +190,13 @@ pub async fn job_preview(
                     ))
                 })?;
                 let quality = cell_quality(&mesh);
-                let mesh = Arc::new((mesh, quality));
+                let base = PreviewBase::new(&mesh, &quality);
+                let mesh = Arc::new((mesh, quality, base));
                 shared.previews.put(id, mesh.clone());
                 mesh
             }
         };
-        Ok(preview(&mesh.0, &mesh.1, clip))
+        Ok(preview_from(&mesh.2, &mesh.0, &mesh.1, clip))
     })
     .await??;
     Ok((
