@@ -34,8 +34,13 @@ struct Driver {
 }
 
 impl Drop for Driver {
+    /// The whole process group: chromedriver and the browsers it started,
+    /// even when the test failed before closing its session.
     fn drop(&mut self) {
-        let _ = self.child.kill();
+        // SAFETY: kill(2) on the group this test created; no memory is involved.
+        unsafe {
+            libc::kill(-(self.child.id() as i32), libc::SIGKILL);
+        }
         let _ = self.child.wait();
     }
 }
@@ -46,8 +51,10 @@ async fn start_driver(program: &std::path::Path) -> Driver {
         .local_addr()
         .unwrap()
         .port();
+    use std::os::unix::process::CommandExt;
     let child = std::process::Command::new(program)
         .arg(format!("--port={port}"))
+        .process_group(0)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -140,19 +147,15 @@ async fn the_pages_submit_follow_and_draw_a_job_in_chromium() {
         .await
         .expect("the page asks for a token");
     token.send_keys("token-radiology").await.unwrap();
-    client
-        .find(Locator::Id("token-save"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click(&client, "token-save").await;
     until(
         &client,
-        "the job list",
-        "return document.getElementById('jobs-state').textContent",
+        "the job list with the token",
+        "return document.getElementById('token-form').hidden
+            && !document.getElementById('token-state').hidden
+            && !document.getElementById('jobs-state').textContent.includes('Loading')",
         Duration::from_secs(20),
-        |v| v.as_str().is_some_and(|s| !s.contains("Loading")),
+        |v| v == true,
     )
     .await;
 
@@ -169,13 +172,7 @@ async fn the_pages_submit_follow_and_draw_a_job_in_chromium() {
         )
         .await
         .unwrap();
-    client
-        .find(Locator::Id("submit"))
-        .await
-        .unwrap()
-        .click()
-        .await
-        .unwrap();
+    click(&client, "submit").await;
     until(
         &client,
         "the job page",
@@ -307,7 +304,7 @@ async fn the_pages_submit_follow_and_draw_a_job_in_chromium() {
         .text()
         .await
         .unwrap();
-    assert!(!body.contains("succeeded"), "{body}");
+    assert!(body.contains("not_found"), "{body}");
     assert_ne!(id, other);
 
     client.close().await.unwrap();
@@ -316,21 +313,20 @@ async fn the_pages_submit_follow_and_draw_a_job_in_chromium() {
 
 /// A job of the other tenant (its id for the 404 checks).
 async fn submit_other_tenant(app: &TestApp) -> String {
-    let (content_type, body) = curl_form(&[
+    let parts = [
         ("surface", file("sphere.off", sphere_off())),
         ("roi", text(ROI_SPHERE)),
         ("node_budget", text("1000")),
-    ]);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .bearer_auth("token-surgery-1")
-        .header("content-type", content_type)
-        .body(body)
-        .send()
+    ];
+    submit_as(app, "token-surgery-1", &parts).await
+}
+
+async fn click(client: &Client, id: &str) {
+    client
+        .find(Locator::Id(id))
+        .await
+        .unwrap_or_else(|e| panic!("#{id}: {e}"))
+        .click()
         .await
         .unwrap();
-    assert_eq!(r.status(), 202);
-    let job: Value = r.json().await.unwrap();
-    job["id"].as_str().unwrap().to_string()
 }

@@ -15,44 +15,18 @@ const TOKENS: &str = "token-radiology:radiology,token-surgery-1:surgery";
 /// A RoI that reaches the sphere's surface (radius 10), so that some boundary faces are in it.
 const ROI_AT_SURFACE: &str = r#"{"type":"sphere","centre":[8,0,0],"radius":4}"#;
 
-async fn submit_as(app: &TestApp, token: &str) -> String {
-    let (content_type, body) = curl_form(&[
+/// A small meshing job of the tenant of `token`; its id.
+async fn submit_sphere(app: &TestApp, token: &str) -> String {
+    let parts = [
         ("surface", file("sphere.off", sphere_off())),
         ("roi", text(ROI_SPHERE)),
         ("node_budget", text("1500")),
-    ]);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .bearer_auth(token)
-        .header("content-type", content_type)
-        .body(body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
-    let job: Value = r.json().await.unwrap();
-    job["id"].as_str().unwrap().to_string()
+    ];
+    submit_as(app, token, &parts).await
 }
 
 async fn job_as(app: &TestApp, token: &str, id: &str) -> Value {
-    for _ in 0..3000 {
-        let job: Value = app
-            .client
-            .get(app.url(&format!("/v1/jobs/{id}")))
-            .bearer_auth(token)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap()) {
-            return job;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    panic!("job {id} did not end");
+    wait_until_done_as(app, token, id, Duration::from_secs(60)).await
 }
 
 /// A GET without `Authorization`.
@@ -63,8 +37,8 @@ async fn plain_get(app: &TestApp, path: &str) -> reqwest::Response {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_link_opens_its_job_and_nothing_else() {
     let app = spawn_app(|c| c.tokens = Some(TOKENS.into())).await;
-    let ours = submit_as(&app, "token-radiology").await;
-    let theirs = submit_as(&app, "token-surgery-1").await;
+    let ours = submit_sphere(&app, "token-radiology").await;
+    let theirs = submit_sphere(&app, "token-surgery-1").await;
     let job = job_as(&app, "token-radiology", &ours).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     let view = job["links"]["view"].as_str().unwrap().to_string();
@@ -103,6 +77,21 @@ async fn a_job_link_opens_its_job_and_nothing_else() {
         let r = plain_get(&app, &path).await;
         assert_eq!(r.status(), 200, "{path}: {}", r.text().await.unwrap());
     }
+    // A link does not renew itself: the job's JSON by link gives the same link back.
+    let (_, by_link) = {
+        let r = plain_get(&app, &format!("/v1/jobs/{ours}?access={access}")).await;
+        (r.status(), r.json::<Value>().await.unwrap())
+    };
+    assert_eq!(by_link["links"]["view"], view.as_str());
+    // With a token as well as the link, the token decides (and the link is taken out of the query).
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{ours}/report?access={access}")))
+        .bearer_auth("token-surgery-1")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
     // Nothing else: not a write, not the list, not another job.
     let r = app
         .client
@@ -160,7 +149,7 @@ async fn an_expired_link_is_refused_and_says_where_a_fresh_one_is() {
         c.view_link_ttl = Duration::from_millis(1);
     })
     .await;
-    let id = submit_as(&app, "token-radiology").await;
+    let id = submit_sphere(&app, "token-radiology").await;
     let job = job_as(&app, "token-radiology", &id).await;
     tokio::time::sleep(Duration::from_millis(20)).await;
     let r = plain_get(&app, job["links"]["view"].as_str().unwrap()).await;

@@ -58,6 +58,17 @@ pub fn cell_quality(mesh: &VolumeMesh) -> Vec<f32> {
         .collect()
 }
 
+/// The order of the worst cells: by scaled Jacobian, except that Verdict's
+/// sentinel for a cell with a zero-length edge (10³⁰) and NaN come first:
+/// such a cell is degenerate, not perfect.
+fn badness(quality: f32) -> f32 {
+    if quality.is_nan() || quality > 1.0 + 1e-6 {
+        f32::NEG_INFINITY
+    } else {
+        quality
+    }
+}
+
 /// Triangles of one cell face (a quadrilateral as two), outward as the face.
 fn push_face(face: &[u32], out: &mut Vec<[u32; 3]>) {
     out.push([face[0], face[1], face[2]]);
@@ -108,13 +119,12 @@ impl PreviewBase {
         }
         let mut order: Vec<u32> = (0..mesh.cells.len() as u32).collect();
         let worst_count = WORST_CELLS.min(order.len());
+        let rank = |c: u32| badness(quality[c as usize]);
         if worst_count > 0 && worst_count < order.len() {
-            order.select_nth_unstable_by(worst_count - 1, |&a, &b| {
-                quality[a as usize].total_cmp(&quality[b as usize])
-            });
+            order.select_nth_unstable_by(worst_count - 1, |&a, &b| rank(a).total_cmp(&rank(b)));
         }
         let mut worst_cells = order[..worst_count].to_vec();
-        worst_cells.sort_by(|&a, &b| quality[a as usize].total_cmp(&quality[b as usize]));
+        worst_cells.sort_by(|&a, &b| rank(a).total_cmp(&rank(b)));
         let mut worst = (Vec::new(), Vec::new());
         for &c in &worst_cells {
             for face in cell_faces(&mesh.cells[c as usize]) {
@@ -204,7 +214,11 @@ pub fn preview_from(
             cells.push(cell);
         }
     }
-    let min_quality = quality.iter().copied().fold(f32::INFINITY, f32::min);
+    let min_quality = quality
+        .iter()
+        .copied()
+        .map(badness)
+        .fold(f32::INFINITY, f32::min);
     let header = json!({
         "points": positions.len() / 3,
         "boundary_triangles": boundary.0.len(),
@@ -373,6 +387,12 @@ mod tests {
             assert!(n[0] * out[0] + n[1] * out[1] + n[2] * out[2] > 0.0);
         }
         assert_eq!(bytes.len() % 4, 0);
+        // A degenerate cell (Verdict's 1e30 for a zero-length edge) is the worst, not the best.
+        let mut degenerate = quality.clone();
+        degenerate[1] = 1e30;
+        let p = read_preview(&preview(&mesh, &degenerate, None)).unwrap();
+        assert_eq!(p.quality[36], 1e30);
+        assert_eq!(p.header["min_scaled_jacobian"], serde_json::Value::Null);
     }
 
     #[test]

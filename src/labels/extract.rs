@@ -75,6 +75,30 @@ pub const GUARANTEES: Guarantees = Guarantees {
     embedded: true,
 };
 
+/// [`GUARANTEES`] where they survive floating point, else none. The proof is
+/// exact; the checks it skips use tolerances (vertices within 1e-10 of the
+/// diagonal merge, triangles overlapping by about 1e-9 of it intersect). Two
+/// vertices come no nearer than about 1% of the grid's shortest world step
+/// (each at least [`MIN_EDGE_FRACTION`] along edges at least 35° apart in
+/// voxel space), so the guarantees are used when that is a thousand times
+/// those tolerances; a nearly singular or extremely anisotropic map gets the
+/// full validation.
+pub fn guarantees_for(image: &LabelImage) -> Guarantees {
+    let singular = image.linear.svd(false, false).singular_values;
+    let extent: f64 = image
+        .dims
+        .iter()
+        .map(|&n| (n as f64 + 2.0).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let diagonal = singular.max() * extent;
+    if singular.min() * 0.01 > 1e-6 * diagonal {
+        GUARANTEES
+    } else {
+        Guarantees::default()
+    }
+}
+
 /// How the surface is made from the labels.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -451,6 +475,9 @@ const KUHN: [[u8; 4]; 6] = [
     [0, 4, 6, 7],
 ];
 
+/// How many triangles a slab makes between two looks at the shared count.
+const COUNT_EVERY: usize = 4096;
+
 /// Marching tetrahedra over every cube of the grid: the edges that carry a
 /// vertex (in key order) and the outward triangles on them. An edge of the
 /// subdivision joins a grid point to one of its seven forward neighbours,
@@ -470,11 +497,11 @@ fn march(indicator: &Indicator, max_triangles: usize) -> Result<(Vec<u64>, Vec<[
         .map(|z| {
             let mut triangles = Vec::new();
             let mut keys = Vec::new();
-            for y in 0..ny - 1 {
-                if made.load(Ordering::Relaxed) > max_triangles {
-                    break;
-                }
-                let before = triangles.len();
+            // Triangles of this slab not yet counted in `made`: added every
+            // few thousand, so that no slab (nor one long row of an image of
+            // N × 1 × 1 voxels) runs far past the limit.
+            let mut counted = 0;
+            'rows: for y in 0..ny - 1 {
                 // The cube's corner c is in row (c >> 1) & 3 at column x + (c & 1).
                 let row = |dy: usize, dz: usize| {
                     let start = indicator.index(0, y + dy, z + dz);
@@ -519,9 +546,20 @@ fn march(indicator: &Indicator, max_triangles: usize) -> Result<(Vec<u64>, Vec<[
                     for tet in KUHN {
                         march_tet(&tet, &inside, &at, &mut triangles);
                     }
+                    if triangles.len() - counted >= COUNT_EVERY {
+                        let total = made.fetch_add(triangles.len() - counted, Ordering::Relaxed)
+                            + (triangles.len() - counted);
+                        counted = triangles.len();
+                        if total > max_triangles {
+                            break 'rows;
+                        }
+                    }
                 }
-                made.fetch_add(triangles.len() - before, Ordering::Relaxed);
+                if made.load(Ordering::Relaxed) + (triangles.len() - counted) > max_triangles {
+                    break;
+                }
             }
+            made.fetch_add(triangles.len() - counted, Ordering::Relaxed);
             (triangles, keys)
         })
         .collect();

@@ -410,6 +410,30 @@ fn a_gzip_bomb_is_refused_on_its_header_and_a_short_stream_on_its_length() {
     assert!(parse_label_image(&corrupt).is_err());
 }
 
+#[test]
+fn the_guarantees_are_trusted_only_on_a_well_conditioned_grid() {
+    let grid =
+        |linear: Matrix3<f64>| LabelImage::sampled([256; 3], linear, Vector3::zeros(), |_| 0);
+    let trusted = extract::GUARANTEES;
+    assert_eq!(
+        extract::guarantees_for(&grid(Matrix3::identity() * 0.7)),
+        trusted
+    );
+    assert_eq!(
+        extract::guarantees_for(&grid(oblique([0.5, 0.5, 2.0]))),
+        trusted
+    );
+    // 1 µm slices of a 1 mm grid, or a shear to nearly flat: the full validation.
+    let untrusted = crate::surface::Guarantees::default();
+    let thin = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 1e-3));
+    assert_eq!(extract::guarantees_for(&grid(thin)), untrusted);
+    let mut sheared = Matrix3::identity();
+    sheared[(0, 2)] = 1.0;
+    sheared[(1, 2)] = 1.0;
+    sheared[(2, 2)] = 1e-4;
+    assert_eq!(extract::guarantees_for(&grid(sheared)), untrusted);
+}
+
 /// A checkerboard of `n`³ voxels: every voxel its own speck, the most
 /// triangles per voxel a label image can make (and a file of a few bytes).
 fn checkerboard(n: usize) -> LabelImage {
@@ -482,6 +506,22 @@ fn limits_refuse_an_image_on_its_header_and_a_surface_while_it_is_made() {
     match extract_surface_within(&image, &all, &options, &small) {
         Err(LabelError::TooManyTriangles { made, .. }) => {
             assert!(made < whole / 4, "{made} of {whole}")
+        }
+        other => panic!("{other:?}"),
+    }
+    // One long row (N × 1 × 1 voxels): the count is looked at within the row,
+    // so the march stops a few thousand triangles past the limit, not at the row's end.
+    let n = 200_000;
+    let mut row = LabelImage::sampled([n, 1, 1], Matrix3::identity(), Vector3::zeros(), |_| 0);
+    row.layers = vec![(0..n).map(|i| i32::from(i.is_multiple_of(2))).collect()];
+    let whole = extract_surface(&row, &all, &options)
+        .unwrap()
+        .report
+        .triangles;
+    assert!(whole > 1_000_000, "{whole}");
+    match extract_surface_within(&row, &all, &options, &small) {
+        Err(LabelError::TooManyTriangles { made, .. }) => {
+            assert!(made < 1000 + 4 * 4200, "{made} of {whole}")
         }
         other => panic!("{other:?}"),
     }
@@ -596,6 +636,7 @@ proptest::proptest! {
         proptest::prop_assert!(checked.is_ok(), "{:?}", checked.err());
         let checked = checked.unwrap();
         proptest::prop_assert_eq!(checked.report().merged_vertices, 0);
+        proptest::prop_assert_eq!(extract::guarantees_for(&image), extract::GUARANTEES);
         let trusted = validate_with(made.surface, extract::GUARANTEES).unwrap();
         proptest::prop_assert!(checked == trusted);
     }

@@ -48,9 +48,10 @@ pub fn surfaces_from_labels(
         "labels: organ surface made"
     );
     let mut warnings = extraction.warnings;
-    let surface = validate_with(extraction.surface, extract::GUARANTEES).map_err(|e| {
-        PipelineError::InvalidSurface(format!("the surface of {}: {e}", organ.describe()))
-    })?;
+    let surface =
+        validate_with(extraction.surface, extract::guarantees_for(image)).map_err(|e| {
+            PipelineError::InvalidSurface(format!("the surface of {}: {e}", organ.describe()))
+        })?;
     tracing::debug!(
         seconds = started.elapsed().as_secs_f64(),
         "labels: organ surface validated"

@@ -218,6 +218,9 @@ fn open_data_and_store(
                 replica = store.replica(),
                 "job store: PostgreSQL, shared by the replicas"
             );
+            if config.view_secret.is_none() {
+                tracing::warn!("ROIMESH_VIEW_SECRET is not set: each replica signs job links with a key of its own, so a link opens on the replica that made it only (404 on the others); give the replicas one secret");
+            }
             // Other replicas read and write the same rows: no memory mirror.
             (Arc::new(store), Some(SHARED_FILES_GRACE))
         }
@@ -320,7 +323,18 @@ pub fn router(shared: Arc<Shared>) -> Router {
             routes::count_responses,
         ))
         .layer(CompressionLayer::new())
-        .layer(TraceLayer::new_for_http())
+        // The path only: a query may carry a job link's capability (`?access=`),
+        // which no log should hold.
+        .layer(TraceLayer::new_for_http().make_span_with(
+            |request: &axum::http::Request<axum::body::Body>| {
+                tracing::debug_span!(
+                    "request",
+                    method = %request.method(),
+                    path = %request.uri().path(),
+                    version = ?request.version(),
+                )
+            },
+        ))
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         .layer(CatchPanicLayer::custom(error::panic_response))

@@ -129,6 +129,7 @@ pub async fn authenticate(
         return match state.view_keys.verify(&access, id, now_ms()) {
             Ok(tenant) => {
                 request.extensions_mut().insert(tenant);
+                request.extensions_mut().insert(view::ViaLink(access));
                 next.run(request).await
             }
             // As a job that does not exist: a guessed link learns nothing.
@@ -261,8 +262,16 @@ pub(super) async fn load_job(
 }
 
 fn view(state: &AppState, record: &JobRecord) -> Value {
+    view_as(state, record, None)
+}
+
+/// The job's JSON; `via` is the link the request came in by, if it did.
+fn view_as(state: &AppState, record: &JobRecord, via: Option<&view::ViaLink>) -> Value {
     let mut json = job_view(record, progress_of(state, record));
-    let link = state.view_keys.sign(record.id, &record.tenant, now_ms());
+    let link = match via {
+        Some(view::ViaLink(presented)) => presented.clone(),
+        None => state.view_keys.sign(record.id, &record.tenant, now_ms()),
+    };
     json["links"]["view"] = Value::String(format!(
         "/v1/jobs/{}/view?{}={link}",
         record.id,
@@ -791,10 +800,15 @@ async fn check_and_accept<S: Send + 'static>(
 async fn get_job(
     State(state): State<AppState>,
     Extension(tenant): Extension<Tenant>,
+    via: Option<Extension<view::ViaLink>>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
     let record = load_job(&state, &tenant, parse_id(&id)?).await?;
-    Ok(Json(view(&state, &record)))
+    Ok(Json(view_as(
+        &state,
+        &record,
+        via.as_ref().map(|Extension(v)| v),
+    )))
 }
 
 #[derive(Deserialize)]
@@ -942,6 +956,7 @@ async fn delete_job(
     if !deleted {
         return Err(ApiError::not_found("job"));
     }
+    state.previews.forget(id);
     let data = state.data.clone();
     run_blocking(move || data.remove_job(id))
         .await?

@@ -19,6 +19,12 @@ use uuid::Uuid;
 /// The query parameter that carries a job link's capability.
 pub const ACCESS_PARAM: &str = "access";
 
+/// Marks a request that came in by a job link (a request extension), with
+/// the capability it presented: what it answers links to is that same
+/// capability, never a fresh one, so a link cannot renew itself.
+#[derive(Clone, Debug)]
+pub struct ViaLink(pub String);
+
 /// Why a capability does not open a job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AccessError {

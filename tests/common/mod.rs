@@ -374,3 +374,47 @@ pub async fn wait_for(
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
+
+/// Submits a multipart meshing job as the tenant of `token`; returns its id.
+pub async fn submit_as(app: &TestApp, token: &str, parts: &[(&str, Part)]) -> String {
+    let (content_type, body) = curl_form(parts);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .bearer_auth(token)
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap_or_default());
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Polls a job as the tenant of `token` until it has ended (or panics after `within`).
+pub async fn wait_until_done_as(app: &TestApp, token: &str, id: &str, within: Duration) -> Value {
+    let start = Instant::now();
+    loop {
+        let job: Value = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}")))
+            .bearer_auth(token)
+            .send()
+            .await
+            .expect("request")
+            .json()
+            .await
+            .unwrap_or(Value::Null);
+        if ["succeeded", "failed", "cancelled"].contains(&job["status"].as_str().unwrap_or("")) {
+            return job;
+        }
+        assert!(
+            start.elapsed() < within,
+            "job {id} did not end within {within:?}: {job}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}

@@ -29,7 +29,12 @@ function headers() {
 }
 async function getJson(url) {
   const res = await fetch(url, { headers: headers(), cache: 'no-store' });
-  if (!res.ok) throw new Error(await failure(res));
+  if (!res.ok) {
+    const error = new Error(await failure(res));
+    // Retrying cannot help: a new link comes from the job's JSON (links.view).
+    error.final = res.status === 401 || res.status === 403 || res.status === 404;
+    throw error;
+  }
   return res.json();
 }
 /** A readable reason for an error response; the signed link expires, so say so on 401/403. */
@@ -157,7 +162,10 @@ function poll() {
       const job = await getJson(api(base));
       renderJob(job);
       if (TERMINAL.has(job.status)) return finish(job);
-    } catch (e) { $('stage').textContent = `cannot reach the server (${e.message}); retrying`; }
+    } catch (e) {
+      if (e.final) { $('stage').textContent = e.message; return; }
+      $('stage').textContent = `cannot reach the server (${e.message}); retrying`;
+    }
     setTimeout(tick, 2000);
   };
   setTimeout(tick, 2000);

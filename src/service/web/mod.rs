@@ -133,12 +133,25 @@ type PreviewMesh = Arc<(VolumeMesh, Vec<f32>, PreviewBase)>;
 /// boundary: moving the clip plane asks for the same mesh again and again,
 /// and reading a 1M-cell VTU and finding its boundary cost far more than
 /// cutting it.
+///
+/// One preview is built at a time (`building`): a second request for the
+/// same mesh waits and finds it cached, and requests for many meshes at once
+/// cost one mesh's memory at a time, not one each.
 #[derive(Default)]
 pub struct PreviewCache {
     last: Mutex<Option<(Uuid, PreviewMesh)>>,
+    building: tokio::sync::Mutex<()>,
 }
 
 impl PreviewCache {
+    /// Lets a deleted job's mesh go.
+    pub fn forget(&self, id: Uuid) {
+        let mut last = self.last.lock().unwrap_or_else(|e| e.into_inner());
+        if last.as_ref().is_some_and(|(cached, _)| *cached == id) {
+            *last = None;
+        }
+    }
+
     fn get(&self, id: Uuid) -> Option<PreviewMesh> {
         let last = self.last.lock().unwrap_or_else(|e| e.into_inner());
         last.as_ref()
@@ -175,6 +188,10 @@ pub async fn job_preview(
         .data
         .result_of(&record)
         .join(format!("mesh.{}", VolumeFormat::Vtu.extension()));
+    let _one_at_a_time = match state.previews.get(id) {
+        Some(_) => None,
+        None => Some(state.previews.building.lock().await),
+    };
     let shared = state.clone();
     let bytes = run_blocking(move || -> Result<Vec<u8>, ApiError> {
         let mesh = match shared.previews.get(id) {
