@@ -1278,21 +1278,35 @@ async fn json_bodies_hold_the_upload_budget_without_deadlock_and_unsized_ones_ar
     .expect("answered, not stuck on the budget")
     .unwrap();
     assert_eq!(r.status(), 202);
-    // Without Content-Length a JSON body may be at most 16 MiB.
-    let chunk = axum::body::Bytes::from(vec![b' '; 1 << 20]);
-    let chunks = std::iter::once(axum::body::Bytes::from_static(b"{"))
-        .chain(std::iter::repeat_n(chunk, 17))
-        .map(Ok::<_, std::io::Error>);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("content-type", "application/json")
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
-            chunks,
-        )))
-        .send()
-        .await
-        .unwrap();
+    // Without Content-Length a JSON body may be at most 16 MiB. The server
+    // answers 413 and closes while the client may still be writing the rest:
+    // then the client sees a broken pipe instead of the answer (a race of
+    // the client, not of the server), and the request is made again.
+    let mut answered = None;
+    for _ in 0..5 {
+        let chunk = axum::body::Bytes::from(vec![b' '; 1 << 20]);
+        let chunks = std::iter::once(axum::body::Bytes::from_static(b"{"))
+            .chain(std::iter::repeat_n(chunk, 17))
+            .map(Ok::<_, std::io::Error>);
+        match app
+            .client
+            .post(app.url("/v1/jobs"))
+            .header("content-type", "application/json")
+            .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+                chunks,
+            )))
+            .send()
+            .await
+        {
+            Ok(r) => {
+                answered = Some(r);
+                break;
+            }
+            Err(e) if e.is_request() => continue,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    let r = answered.expect("an answer within five tries");
     let detail = problem(r, 413, "payload_too_large").await;
     assert!(detail.contains("Content-Length"), "{detail}");
     healthy(&app.client, &app.base).await;
