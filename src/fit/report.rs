@@ -99,7 +99,8 @@ pub struct FitReport {
     pub surface_diagonal: f64,
     /// Mesh boundary nodes → Ω_s.
     pub boundary_to_surface: SurfaceDistance,
-    /// Ω_s (its vertices and triangle centroids) → the mesh boundary faces:
+    /// Ω_s (its vertices, and points on its triangles at most a fifth of a
+    /// boundary edge apart: [`surface_samples`]) → the mesh boundary faces:
     /// the largest over every sample, the mean over at most [`MEAN_SAMPLES`]
     /// of them, evenly strided.
     pub surface_to_boundary: SurfaceDistance,
@@ -300,11 +301,7 @@ pub fn surface_distances(
         .collect();
     let boundary = boundary_surface(mesh);
     let index = Bvh::build(&boundary);
-    let mut samples: Vec<Point> = surface.vertices.clone();
-    samples.extend((0..surface.triangles.len()).map(|t| {
-        let [a, b, c] = surface.triangle(t);
-        Point::from((a.coords + b.coords + c.coords) / 3.0)
-    }));
+    let samples = surface_samples(surface, &boundary, &|_| true);
     // The largest distance over every sample; the mean over at most about
     // MEAN_SAMPLES of them, evenly strided, so a finely tessellated input
     // does not cost more than a coarse one (the mean of a smooth distance
@@ -317,14 +314,107 @@ pub fn surface_distances(
     (distance_stats(&to_surface, diag), to_boundary)
 }
 
-/// The most input samples (vertices and centroids) the mean distance from
-/// Ω_s to the mesh boundary is taken over; the largest takes them all.
-pub const MEAN_SAMPLES: usize = 1 << 16;
+/// The most input samples the mean distance from Ω_s to the mesh boundary
+/// is taken over (a statistic; the largest takes them all).
+pub const MEAN_SAMPLES: usize = 1 << 13;
+
+/// Samples of Ω_s are at most this share of the mesh's mean boundary edge
+/// apart (see [`surface_samples`]).
+pub const SAMPLE_SPACING: f64 = 0.2;
+
+/// At most this many samples of Ω_s: past it the spacing grows.
+const MAX_SURFACE_SAMPLES: usize = 1 << 22;
+
+/// Points of Ω_s within `region` from which its distance to the mesh
+/// boundary is measured: its vertices, each triangle's centroid, and on
+/// every triangle longer than the spacing a barycentric grid of points
+/// (edges included) at most [`SAMPLE_SPACING`] of the boundary's mean edge
+/// apart. The vertices and centroids alone miss what a coarse input has
+/// between them: a cube of 12 triangles whose edges the boundary cuts
+/// across measured 0% from its vertices and centroids, 1.7% of the
+/// diagonal from a grid (20k nodes, 2026-12-18). The distance to a set is
+/// 1-Lipschitz, so the largest over the samples is within about half a
+/// spacing of the true largest. A finely tessellated input (triangles
+/// shorter than the spacing) gets no grid points and costs what it did.
+pub fn surface_samples(
+    surface: &TriangleSurface,
+    boundary: &TriangleSurface,
+    region: &(dyn Fn(&Point) -> bool + Sync),
+) -> Vec<Point> {
+    let edges: (f64, usize) = boundary
+        .triangles
+        .par_iter()
+        .map(|t| {
+            let p = |k: usize| boundary.vertices[t[k] as usize];
+            (
+                (p(0) - p(1)).norm() + (p(1) - p(2)).norm() + (p(2) - p(0)).norm(),
+                3,
+            )
+        })
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let mean_edge = edges.0 / edges.1.max(1) as f64;
+    let divisions = |spacing: f64, t: usize| -> usize {
+        let [a, b, c] = surface.triangle(t);
+        let longest = (a - b).norm().max((b - c).norm()).max((c - a).norm());
+        if spacing > 0.0 && spacing.is_finite() {
+            ((longest / spacing).ceil() as usize).clamp(1, 1 << 12)
+        } else {
+            1
+        }
+    };
+    let count = |spacing: f64| -> usize {
+        (0..surface.triangles.len())
+            .into_par_iter()
+            .map(|t| {
+                let n = divisions(spacing, t);
+                (n + 1) * (n + 2) / 2
+            })
+            .sum()
+    };
+    let mut spacing = SAMPLE_SPACING * mean_edge;
+    let mut total = count(spacing);
+    while total > MAX_SURFACE_SAMPLES {
+        spacing *= (total as f64 / MAX_SURFACE_SAMPLES as f64).sqrt() * 1.05;
+        total = count(spacing);
+    }
+    let mut samples: Vec<Point> = surface
+        .vertices
+        .par_iter()
+        .filter(|p| region(p))
+        .copied()
+        .collect();
+    samples.par_extend(
+        (0..surface.triangles.len())
+            .into_par_iter()
+            .flat_map_iter(|t| {
+                let [a, b, c] = surface.triangle(t);
+                let n = divisions(spacing, t);
+                let mut points = vec![Point::from((a.coords + b.coords + c.coords) / 3.0)];
+                if n > 1 {
+                    let step = 1.0 / n as f64;
+                    for i in 0..=n {
+                        for j in 0..=n - i {
+                            let k = n - i - j;
+                            // The corners are the vertices, taken above.
+                            if i == n || j == n || k == n {
+                                continue;
+                            }
+                            let (u, v, w) = (i as f64 * step, j as f64 * step, k as f64 * step);
+                            points.push(Point::from(a.coords * u + b.coords * v + c.coords * w));
+                        }
+                    }
+                }
+                points
+            })
+            .filter(|p| region(p)),
+    );
+    samples
+}
 
 /// The two-sided distance between the mesh boundary and Ω_s within a region,
 /// over Ω_s's diagonal: from the mesh's boundary nodes in the region to Ω_s,
-/// and from Ω_s's vertices in the region to the mesh boundary (0 when the
-/// region holds neither).
+/// and from Ω_s's samples in the region ([`surface_samples`]) to the mesh
+/// boundary (0 when the region holds neither).
 pub fn hausdorff_within(
     mesh: &VolumeMesh,
     surface: &TriangleSurface,
@@ -343,13 +433,9 @@ pub fn hausdorff_within(
                 .map_or(f64::INFINITY, |c| c.distance)
         })
         .reduce(|| 0.0, f64::max);
-    let index = Bvh::build(&boundary_surface(mesh));
-    let inside: Vec<Point> = surface
-        .vertices
-        .par_iter()
-        .filter(|p| region(p))
-        .copied()
-        .collect();
+    let boundary = boundary_surface(mesh);
+    let index = Bvh::build(&boundary);
+    let inside = surface_samples(surface, &boundary, region);
     let (to_boundary, _) = index.max_and_strided_distances(&inside, usize::MAX);
     to_surface.max(to_boundary) / diag
 }
@@ -470,5 +556,65 @@ impl FlipCounts {
         self.peeled += other.peeled;
         self.edge_splits += other.edge_splits;
         self.passes += other.passes;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_coarse_triangle_is_sampled_at_a_fifth_of_the_boundary_edge_and_a_fine_one_is_not() {
+        let big = TriangleSurface::new(
+            vec![
+                Point::new(0.0, 0.0, 0.0),
+                Point::new(1.0, 0.0, 0.0),
+                Point::new(0.0, 1.0, 0.0),
+            ],
+            vec![[0, 1, 2]],
+        );
+        // A boundary of one triangle with edges 0.5, 0.5 and 0.707.
+        let boundary = TriangleSurface::new(
+            vec![
+                Point::new(0.0, 0.0, 0.1),
+                Point::new(0.5, 0.0, 0.1),
+                Point::new(0.0, 0.5, 0.1),
+            ],
+            vec![[0, 1, 2]],
+        );
+        let mean_edge = (0.5 + 0.5 + 0.5f64.sqrt()) / 3.0;
+        let samples = surface_samples(&big, &boundary, &|_| true);
+        // Every point of the triangle is within a spacing of a sample.
+        let spacing = SAMPLE_SPACING * mean_edge;
+        let n = 60;
+        for i in 0..=n {
+            for j in 0..=n - i {
+                let p = Point::new(i as f64 / n as f64, j as f64 / n as f64, 0.0);
+                let nearest = samples
+                    .iter()
+                    .map(|s| (s - p).norm())
+                    .fold(f64::INFINITY, f64::min);
+                assert!(nearest <= spacing, "{p:?} is {nearest} from every sample");
+            }
+        }
+        // All on the triangle, and the corners among them.
+        assert!(samples
+            .iter()
+            .all(|s| s.z == 0.0 && s.x + s.y <= 1.0 + 1e-12));
+        assert!(big.vertices.iter().all(|v| samples.contains(v)));
+        // Triangles shorter than the spacing: their vertices and centroids only.
+        let tiny = TriangleSurface::new(
+            vec![
+                Point::new(0.0, 0.0, 0.0),
+                Point::new(0.01, 0.0, 0.0),
+                Point::new(0.0, 0.01, 0.0),
+            ],
+            vec![[0, 1, 2]],
+        );
+        assert_eq!(surface_samples(&tiny, &boundary, &|_| true).len(), 4);
+        // The region keeps its own.
+        let left = surface_samples(&big, &boundary, &|p| p.x < 0.5);
+        assert!(!left.is_empty() && left.len() < samples.len());
+        assert!(left.iter().all(|p| p.x < 0.5));
     }
 }

@@ -14,8 +14,9 @@
 //!    addition): leaves where Ω_s departs most from a plane are split first,
 //!    within a share of the budget;
 //! 3. the RoI octants (table 3.1: meeting a RoI and Ω) are split coarsest
-//!    level first, and within a level nearest to a RoI's core first; a whole
-//!    level is taken when it fits, otherwise the longest prefix of that
+//!    level first, and within a level nearest to a RoI's core first (for a
+//!    fitted mesh, the surface leaves in a RoI ahead of the rest: see
+//!    [`RoiOrder`]); a whole level is taken when it fits, otherwise the longest prefix of that
 //!    level's list that fits, found by a safeguarded interpolation/bisection
 //!    search where every trial balances and counts the final nodes exactly.
 
@@ -41,6 +42,43 @@ pub const FINEST_LEAF_LEVEL: u8 = MAX_LEVEL - 1;
 /// Fewest new nodes one RoI split brings (an octant's 19 new lattice points,
 /// each shared by at most four split octants of the same level ⇒ ≥ 19/4).
 const MIN_NEW_NODES_PER_SPLIT: usize = 4;
+
+/// The order of the RoI stage's splits beyond the thesis' (coarsest level
+/// first, then nearest to a RoI's core).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RoiOrder {
+    /// Levels by which the RoI leaves that straddle a RoI's boundary trail
+    /// the leaves inside it (0: the thesis, every leaf meeting a RoI refined
+    /// alike). With 1 the rim is one level coarser than the RoI's inside,
+    /// so the 1-irregular grading down to the background starts on the rim
+    /// and its shell of finest cells around the RoI, most of the nodes
+    /// outside it, is not built: on the cortex at 17k nodes 85% of the nodes
+    /// lie inside the RoI instead of 62% (the peer C++ implementation: 58%).
+    pub rim_lag: u8,
+    /// The surface leaves first. A fitted boundary follows Ω_s by facets
+    /// between the nodes of the surface leaves, so in a RoI the distance to
+    /// Ω_s is set by their size, not by the inside's: a rim leaf holding Ω_s
+    /// is not lagged, and in a level taken in part the surface leaves whose
+    /// centre lies in a RoI are split before the others. Cortex, fitted, at
+    /// the peer's 3.6k / 17k / 103k nodes (2026-12-18, `cargo bench --bench
+    /// versus_peer`): the boundary's distance to Ω_s inside the RoI 0.73% /
+    /// 0.16% / 0.06% of the diagonal → 0.28% / 0.13% / 0.07%, the RoI's
+    /// share of the nodes 0.456 / 0.716 / 0.779 → 0.441 / 0.698 / 0.766.
+    pub surface_first: bool,
+}
+
+impl RoiOrder {
+    /// The round in which a RoI leaf is split: its level, later by the rim
+    /// lag when it straddles the boundary of every RoI it meets.
+    fn round(&self, o: &Octant, i: &LeafInfo) -> u8 {
+        let rim = i.roi_contains & i.roi == 0;
+        if rim && !(self.surface_first && i.class == Class::Surface) {
+            o.level + self.rim_lag
+        } else {
+            o.level
+        }
+    }
+}
 
 /// Decides which transition patterns need a centre node (from the templates).
 pub type CentreRule<'a> = &'a (dyn Fn(u32) -> bool + Sync);
@@ -161,14 +199,7 @@ pub fn refine(
     progress: &Progress,
 ) -> Result<Refined, OctreeError> {
     let staged = refine_before_rois(domain, budget, background, surface, centre, progress)?;
-    refine_rois(
-        domain,
-        staged,
-        budget,
-        surface.roi_rim_lag,
-        centre,
-        progress,
-    )
+    refine_rois(domain, staged, budget, surface.roi_order, centre, progress)
 }
 
 /// The tree after the background and the surface stages: everything the
@@ -294,12 +325,12 @@ pub fn refine_before_rois(
 }
 
 /// The RoI stage (thesis 3.3.4, see the module doc) on a [`Staged`] tree,
-/// up to `budget` final nodes; `lag` is [`RefinePlan::roi_rim_lag`].
+/// up to `budget` final nodes, in `order`.
 pub fn refine_rois(
     domain: &Domain,
     staged: Staged,
     budget: usize,
-    lag: u8,
+    order: RoiOrder,
     centre: CentreRule,
     progress: &Progress,
 ) -> Result<Refined, OctreeError> {
@@ -319,15 +350,7 @@ pub fn refine_rois(
     let start = Instant::now();
     let mut finest_level = background_level;
     let mut partial_level = false;
-    // The round in which a RoI leaf is split: its level, later by the rim
-    // lag when it straddles the boundary of every RoI it meets.
-    let round_of = |o: &Octant, i: &LeafInfo| -> u8 {
-        if i.roi_contains & i.roi == 0 {
-            o.level + lag
-        } else {
-            o.level
-        }
-    };
+    let round_of = |o: &Octant, i: &LeafInfo| order.round(o, i);
     loop {
         let leaves = state.tree.leaves();
         let Some(level) = leaves
@@ -342,33 +365,43 @@ pub fn refine_rois(
             "refinement",
             (state.count as f64 / budget as f64).clamp(0.0, 1.0),
         )?;
-        let mut candidates: Vec<(f64, Octant, LeafInfo)> = leaves
+        let mut candidates: Vec<(bool, f64, Octant, LeafInfo)> = leaves
             .par_iter()
             .filter(|(o, i)| {
                 i.is_roi_candidate() && round_of(o, i) == level && o.level < FINEST_LEAF_LEVEL
             })
             .map(|(o, i)| {
                 let c = domain.lattice.bounds(o).centre();
-                let d = domain
-                    .rois
-                    .iter()
-                    .enumerate()
-                    .filter(|(r, _)| i.roi & (1 << r) != 0)
+                let met = || {
+                    domain
+                        .rois
+                        .iter()
+                        .enumerate()
+                        .filter(|(r, _)| i.roi & (1 << r) != 0)
+                };
+                let d = met()
                     .map(|(_, roi)| roi.core_distance(&c))
                     .fold(f64::INFINITY, f64::min);
-                (d, *o, *i)
+                let ahead = order.surface_first
+                    && i.class == Class::Surface
+                    && met().any(|(_, roi)| roi.contains(&c));
+                (!ahead, d, *o, *i)
             })
             .collect();
-        candidates.par_sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.key().cmp(&b.1.key())));
+        candidates.par_sort_unstable_by(|a, b| {
+            a.0.cmp(&b.0)
+                .then(a.1.total_cmp(&b.1))
+                .then(a.2.key().cmp(&b.2.key()))
+        });
         let children: Vec<[LeafInfo; 8]> = candidates
             .par_iter()
-            .map(|(_, o, i)| domain.classify_children(i, o))
+            .map(|(_, _, o, i)| domain.classify_children(i, o))
             .collect();
         // The tree with the first `p` candidates split, grown from the accepted `base` (prefix `from`).
         let grow = |base: &Tree, from: usize, p: usize| -> Result<State, OctreeError> {
             let mut tree = base.clone();
             let mut created = Vec::new();
-            for (k, (_, o, _)) in candidates.iter().enumerate().take(p).skip(from) {
+            for (k, (_, _, o, _)) in candidates.iter().enumerate().take(p).skip(from) {
                 if tree.leaf(o).is_some() {
                     tree.split(o, children[k]);
                     created.extend(o.children());
@@ -442,4 +475,45 @@ pub fn refine_rois(
         stages,
         surface,
     })
+}
+
+#[cfg(test)]
+mod order_tests {
+    use super::*;
+
+    fn leaf(class: Class, roi_contains: u32) -> LeafInfo {
+        LeafInfo {
+            class,
+            roi: 1,
+            roi_contains,
+        }
+    }
+
+    #[test]
+    fn a_rim_leaf_holding_the_surface_is_not_lagged_when_the_surface_goes_first() {
+        let o = Octant {
+            origin: [0, 0, 0],
+            level: 4,
+        };
+        let thesis = RoiOrder::default();
+        let lagged = RoiOrder {
+            rim_lag: 1,
+            surface_first: false,
+        };
+        let fitted = RoiOrder {
+            rim_lag: 1,
+            surface_first: true,
+        };
+        // The thesis: every leaf meeting a RoI in the round of its level.
+        assert_eq!(thesis.round(&o, &leaf(Class::Inside, 0)), 4);
+        assert_eq!(thesis.round(&o, &leaf(Class::Surface, 0)), 4);
+        // The rim one round later, inside leaves in theirs.
+        assert_eq!(lagged.round(&o, &leaf(Class::Inside, 0)), 5);
+        assert_eq!(lagged.round(&o, &leaf(Class::Surface, 0)), 5);
+        assert_eq!(lagged.round(&o, &leaf(Class::Inside, 1)), 4);
+        // Surface first: a rim leaf holding Ω_s keeps its level's round.
+        assert_eq!(fitted.round(&o, &leaf(Class::Surface, 0)), 4);
+        assert_eq!(fitted.round(&o, &leaf(Class::Inside, 0)), 5);
+        assert_eq!(fitted.round(&o, &leaf(Class::Surface, 1)), 4);
+    }
 }

@@ -266,7 +266,7 @@ fn inside_box(tri: &[V3; 3], bx: &Aabb) -> bool {
 }
 
 /// What the refinement aims at besides the budget: the surface stages (see
-/// the module doc) and how the RoI's rim is refined ([`RefinePlan::roi_rim_lag`]).
+/// the module doc) and the order of the RoI stage ([`RefinePlan::roi_order`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct RefinePlan {
     /// Split surface leaves until each is at most [`THICKNESS_PER_CELL`] of
@@ -280,14 +280,9 @@ pub struct RefinePlan {
     /// see [`leaf_tolerance`]) and uses less than its share when it can.
     /// `None`: no tolerance, the stage uses its whole share.
     pub tolerance: Option<f64>,
-    /// Levels by which the RoI leaves that straddle a RoI's boundary trail
-    /// the leaves inside it (0: the thesis, every leaf meeting a RoI refined
-    /// alike). With 1 the rim is one level coarser than the RoI's inside,
-    /// so the 1-irregular grading down to the background starts on the rim
-    /// and its shell of finest cells around the RoI, most of the nodes
-    /// outside it, is not built: on the cortex at 17k nodes 85% of the nodes
-    /// lie inside the RoI instead of 62% (the peer C++ implementation: 58%).
-    pub roi_rim_lag: u8,
+    /// The RoI stage's order: the rim's lag and the surface leaves first
+    /// (the thesis' order by default).
+    pub roi_order: super::refine::RoiOrder,
     /// Points of Ω_s a mesh of an earlier plan missed, each with the leaf
     /// side it needs there: the thin-part stage splits the surface leaves
     /// holding them until they are that small (the pipeline's layered
@@ -301,7 +296,10 @@ impl RefinePlan {
         thin_parts: false,
         share: 0.0,
         tolerance: None,
-        roi_rim_lag: 0,
+        roi_order: super::refine::RoiOrder {
+            rim_lag: 0,
+            surface_first: false,
+        },
         resolve: None,
     };
 

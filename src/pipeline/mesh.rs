@@ -680,7 +680,7 @@ fn layer_budget(
             domain,
             staged.clone(),
             octree_budget.max(staged.nodes()),
-            plan.roi_rim_lag,
+            plan.roi_order,
             &uses_centre,
             &stages,
         )?;

@@ -190,7 +190,10 @@ impl MeshOptions {
                     self.surface_tolerance
                         .unwrap_or(DEFAULT_SURFACE_TOLERANCE * diagonal),
                 ),
-                roi_rim_lag: 1,
+                roi_order: crate::octree::refine::RoiOrder {
+                    rim_lag: 1,
+                    surface_first: true,
+                },
                 resolve: None,
             },
             _ => RefinePlan::share(self.effective_surface_share()),
