@@ -53,23 +53,20 @@ const CAPTURE_SAMPLES: usize = 25_000;
 const ROUNDS: usize = 3;
 
 /// Moves boundary nodes onto the input vertices farther than `tolerance`
-/// (of the vertex's position) from the boundary (module comment), each
-/// only if no cell around it falls below `floor` (or below what it was, if
-/// lower; the options' quality target for a final capture, less for a
-/// tentative one that relocation is to mend). `captured` marks the nodes
-/// already on a vertex (and is updated); `mesh.boundary_nodes` must be
-/// current.
+/// (of the vertex's position) from the boundary (module comment).
+/// `captured` marks the nodes already on a vertex (and is updated);
+/// `mesh.boundary_nodes` must be current.
 pub fn capture_vertices(
     mesh: &mut VolumeMesh,
     surface: &TriangleSurface,
     options: &FitOptions,
-    floor: f64,
     tolerance: &(dyn Fn(&Point) -> f64 + Sync),
     captured: &mut Vec<bool>,
 ) -> CaptureCounts {
     captured.resize(mesh.points.len(), false);
     let node_cells = mesh.node_cells();
     let on_boundary = mesh.boundary_mask();
+    let floor = options.min_scaled_jacobian;
     let local_min =
         |mesh: &VolumeMesh, v: usize| local_min_quality(mesh, &node_cells, v as u32, options);
     let mut counts = CaptureCounts::default();
@@ -124,8 +121,7 @@ pub fn capture_vertices(
                 let before = mesh.points[n];
                 let quality_before = local_min(mesh, n);
                 mesh.points[n] = target;
-                let quality_after = local_min(mesh, n);
-                if quality_after > 0.0 && quality_after >= floor.min(quality_before) {
+                if local_min(mesh, n) >= floor.min(quality_before) {
                     captured[n] = true;
                     moved_this_round += 1;
                     break;
@@ -175,15 +171,7 @@ mod tests {
         };
         let quality_before = worst(&mesh);
         let mut captured = Vec::new();
-        let floor = options.min_scaled_jacobian;
-        let counts = capture_vertices(
-            &mut mesh,
-            &bumped,
-            &options,
-            floor,
-            &|_| 0.01,
-            &mut captured,
-        );
+        let counts = capture_vertices(&mut mesh, &bumped, &options, &|_| 0.01, &mut captured);
         assert!(
             counts.vertices_off >= 1 && counts.captured >= 1,
             "{counts:?}"

@@ -668,7 +668,7 @@ fn layer_budget(
         None => refine_before_rois(domain, budget, background, plan, &uses_centre, progress)?,
     };
     let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
-    let mut octree_budget = budget;
+    let mut octree_budget = (budget as f64 / FIRST_LAYER_RATIO).round() as usize;
     // Octree budgets known to give a layered mesh within / above the budget.
     let mut fits: Option<usize> = None;
     let mut overshoots: Option<usize> = None;
@@ -873,6 +873,15 @@ fn attempt_progress(
     progress.report("budget search", attempt as f64 / most as f64)?;
     Ok(progress.unreported())
 }
+
+/// [`layer_budget`]'s first octree is built for the budget over this: the
+/// layer drops the nodes near Ω_s and adds fewer, so a layered mesh has
+/// fewer nodes than its octree (the cortex: 0.73 / 0.87 / 0.93 of them at
+/// 3.6k / 17k / 103k nodes), and an octree at the budget itself was built
+/// again whenever the layered count fell below 90% of it. Cortex at 17k
+/// (2026-12-18, `ROIMESH_LOG=debug roimesh mesh … --node-budget 17060`,
+/// the "layered octree attempt" events): two octrees at 1.0, one at 0.95.
+const FIRST_LAYER_RATIO: f64 = 0.95;
 
 /// [`layer_budget`] aims the next octree this share of the way to the
 /// layered count's shortfall or excess.

@@ -358,12 +358,41 @@ fn build_table() -> Table {
             covered[dense_index(s.pattern(pattern))] = true;
         }
     }
-    // Sequential on purpose: this runs inside `OnceLock::get_or_init`, often
-    // on a rayon worker (the octree decomposes leaves in parallel); a
+    // Not on rayon: this runs inside `OnceLock::get_or_init`, often on a
+    // rayon worker (the octree decomposes leaves in parallel), and a
     // parallel iterator here would wait for workers that are themselves
-    // blocked on this initialisation (a deadlock a test once hit).
-    let templates: Vec<(build::Candidate, TemplateQuality)> =
-        representatives.iter().map(|&p| best_template(p)).collect();
+    // blocked on this initialisation (a deadlock a test once hit). Plain
+    // scoped threads share the work instead: every meshing run builds the
+    // table once, 20 ms on one core (2026-12-18), a tenth of a whole run
+    // at a few thousand nodes.
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .clamp(1, 8);
+    // Interleaved, since the orbits' costs grow along the list.
+    let mut slots: Vec<Option<(build::Candidate, TemplateQuality)>> =
+        vec![None; representatives.len()];
+    std::thread::scope(|scope| {
+        let representatives = &representatives;
+        let parts: Vec<_> = (0..threads)
+            .map(|t| {
+                scope.spawn(move || {
+                    (t..representatives.len())
+                        .step_by(threads)
+                        .map(|i| (i, best_template(representatives[i])))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for part in parts {
+            for (i, template) in part.join().expect("a template thread panicked") {
+                slots[i] = Some(template);
+            }
+        }
+    });
+    let templates: Vec<(build::Candidate, TemplateQuality)> = slots
+        .into_iter()
+        .map(|t| t.expect("every orbit built"))
+        .collect();
     let mut entries = vec![NO_ENTRY; 1 << HANGABLE.len()];
     let mut info = HashMap::with_capacity(HangingPattern::VALID_COUNT);
     let mut cells = Vec::new();
