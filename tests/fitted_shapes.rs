@@ -286,10 +286,9 @@ fn a_folded_sphere_is_fitted() {
 // The tube (radius 0.15 around a 1.0 ring) is three to four cells across at the
 // thin-part stage's leaves, which layer into cross-sections of eight
 // boundary nodes (6.9% short); the volume shortfall's refinement halves the
-// leaves along most of it. Measured over a grid on Ω_s's triangles (not
-// only its vertices and centroids, which said 0.96%) the boundary misses
-// the tube by 1.07% of the diagonal at 20k nodes (2026-12-18): above issue
-// 15's 1% for smooth shapes, hence the bound of 1.2%.
+// leaves along most of it. Measured over a grid on Ω_s's triangles (see
+// `fit::report::surface_samples`) the boundary misses the tube by 0.92% of
+// the diagonal at 20k nodes (2026-12-18).
 #[test]
 fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
     let req = request(
@@ -301,7 +300,7 @@ fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
         "torus",
         &req,
         Bounds {
-            hausdorff: 0.012,
+            hausdorff: 0.01,
             volume: 0.03,
         },
     );

@@ -330,9 +330,9 @@ const MAX_SURFACE_SAMPLES: usize = 1 << 22;
 /// every triangle longer than the spacing a barycentric grid of points
 /// (edges included) at most [`SAMPLE_SPACING`] of the boundary's mean edge
 /// apart. The vertices and centroids alone miss what a coarse input has
-/// between them: a cube of 12 triangles whose edges the boundary cuts
-/// across measured 0% from its vertices and centroids, 1.7% of the
-/// diagonal from a grid (20k nodes, 2026-12-18). The distance to a set is
+/// between them: a cube of 12 triangles with its corners on boundary
+/// nodes and its edges cut across measured 0% from its vertices and
+/// centroids, 1.7% of the diagonal from a grid (20k nodes, 2026-12-18). The distance to a set is
 /// 1-Lipschitz, so the largest over the samples is within about half a
 /// spacing of the true largest. A finely tessellated input (triangles
 /// shorter than the spacing) gets no grid points and costs what it did.
