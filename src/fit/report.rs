@@ -332,9 +332,9 @@ const MAX_SURFACE_SAMPLES: usize = 1 << 22;
 /// apart. The vertices and centroids alone miss what a coarse input has
 /// between them: a cube of 12 triangles with its corners on boundary
 /// nodes and its edges cut across measured 0% from its vertices and
-/// centroids, 1.7% of the diagonal from a grid (20k nodes, 2026-12-18). The distance to a set is
-/// 1-Lipschitz, so the largest over the samples is within about half a
-/// spacing of the true largest. A finely tessellated input (triangles
+/// centroids, 1.7% of the diagonal from a grid (20k nodes, 2026-12-18).
+/// The distance to a set is 1-Lipschitz, so the largest over the samples
+/// is within about half a spacing of the true largest. A finely tessellated input (triangles
 /// shorter than the spacing) gets no grid points and costs what it did.
 pub fn surface_samples(
     surface: &TriangleSurface,
@@ -563,25 +563,23 @@ impl FlipCounts {
 mod tests {
     use super::*;
 
+    /// The right triangle with legs `side` along x and y, at height `z`.
+    fn right_triangle(side: f64, z: f64) -> TriangleSurface {
+        TriangleSurface::new(
+            vec![
+                Point::new(0.0, 0.0, z),
+                Point::new(side, 0.0, z),
+                Point::new(0.0, side, z),
+            ],
+            vec![[0, 1, 2]],
+        )
+    }
+
     #[test]
     fn a_coarse_triangle_is_sampled_at_a_fifth_of_the_boundary_edge_and_a_fine_one_is_not() {
-        let big = TriangleSurface::new(
-            vec![
-                Point::new(0.0, 0.0, 0.0),
-                Point::new(1.0, 0.0, 0.0),
-                Point::new(0.0, 1.0, 0.0),
-            ],
-            vec![[0, 1, 2]],
-        );
+        let big = right_triangle(1.0, 0.0);
         // A boundary of one triangle with edges 0.5, 0.5 and 0.707.
-        let boundary = TriangleSurface::new(
-            vec![
-                Point::new(0.0, 0.0, 0.1),
-                Point::new(0.5, 0.0, 0.1),
-                Point::new(0.0, 0.5, 0.1),
-            ],
-            vec![[0, 1, 2]],
-        );
+        let boundary = right_triangle(0.5, 0.1);
         let mean_edge = (0.5 + 0.5 + 0.5f64.sqrt()) / 3.0;
         let samples = surface_samples(&big, &boundary, &|_| true);
         // Every point of the triangle is within a spacing of a sample.
@@ -603,14 +601,7 @@ mod tests {
             .all(|s| s.z == 0.0 && s.x + s.y <= 1.0 + 1e-12));
         assert!(big.vertices.iter().all(|v| samples.contains(v)));
         // Triangles shorter than the spacing: their vertices and centroids only.
-        let tiny = TriangleSurface::new(
-            vec![
-                Point::new(0.0, 0.0, 0.0),
-                Point::new(0.01, 0.0, 0.0),
-                Point::new(0.0, 0.01, 0.0),
-            ],
-            vec![[0, 1, 2]],
-        );
+        let tiny = right_triangle(0.01, 0.0);
         assert_eq!(surface_samples(&tiny, &boundary, &|_| true).len(), 4);
         // The region keeps its own.
         let left = surface_samples(&big, &boundary, &|p| p.x < 0.5);

@@ -16,8 +16,8 @@
 //! 3. the RoI octants (table 3.1: meeting a RoI and Ω) are split coarsest
 //!    level first, and within a level nearest to a RoI's core first (for a
 //!    fitted mesh, the surface leaves in a RoI ahead of the rest: see
-//!    [`RoiOrder`]); a whole level is taken when it fits, otherwise the longest prefix of that
-//!    level's list that fits, found by a safeguarded interpolation/bisection
+//!    [`RoiOrder`]); a whole level is taken when it fits, otherwise the
+//!    longest prefix of that level's list that fits, found by a safeguarded interpolation/bisection
 //!    search where every trial balances and counts the final nodes exactly.
 
 use super::balance::balance;
@@ -61,9 +61,10 @@ pub struct RoiOrder {
     /// is not lagged, and in a level taken in part the surface leaves whose
     /// centre lies in a RoI are split before the others. Cortex, fitted, at
     /// the peer's 3.6k / 17k / 103k nodes (2026-12-18, `cargo bench --bench
-    /// versus_peer`): the boundary's distance to Ω_s inside the RoI 0.73% /
-    /// 0.16% / 0.06% of the diagonal → 0.28% / 0.13% / 0.07%, the RoI's
-    /// share of the nodes 0.456 / 0.716 / 0.779 → 0.441 / 0.698 / 0.766.
+    /// versus_peer`, distances from Ω_s's vertices): the boundary's distance
+    /// to Ω_s inside the RoI 0.73% / 0.16% / 0.06% of the diagonal → 0.28% /
+    /// 0.13% / 0.07%, the RoI's share of the nodes 0.456 / 0.716 / 0.779 →
+    /// 0.441 / 0.698 / 0.766 (docs/algorithms.md, "The RoI's rim").
     pub surface_first: bool,
 }
 
