@@ -87,10 +87,13 @@ fn cell_faces(cell: &Cell) -> impl Iterator<Item = Vec<u32>> + '_ {
 /// Triangles, and the cell each belongs to.
 type Part = (Vec<[u32; 3]>, Vec<u32>);
 
-/// What every preview of one mesh shares: its bounding box, its boundary and
-/// its worst cells (on a 1M-cell mesh the boundary alone is most of a
-/// preview's time; a clip plane that moves needs it once).
+/// What every preview of one mesh shares: its cells' quality, its bounding
+/// box, its boundary and its worst cells (on a 1M-cell mesh the boundary
+/// alone is most of a preview's time; a clip plane that moves needs it once).
 pub struct PreviewBase {
+    quality: Vec<f32>,
+    /// The lowest quality, degenerate cells ranked lowest ([`badness`]).
+    min_quality: f32,
     min: [f64; 3],
     max: [f64; 3],
     boundary: Part,
@@ -99,8 +102,8 @@ pub struct PreviewBase {
 }
 
 impl PreviewBase {
-    /// `quality` from [`cell_quality`].
-    pub fn new(mesh: &VolumeMesh, quality: &[f32]) -> PreviewBase {
+    /// `quality` from [`cell_quality`], one per cell of `mesh`.
+    pub fn new(mesh: &VolumeMesh, quality: Vec<f32>) -> PreviewBase {
         let mut min = [f64::INFINITY; 3];
         let mut max = [f64::NEG_INFINITY; 3];
         for p in &mesh.points {
@@ -120,6 +123,11 @@ impl PreviewBase {
         let mut order: Vec<u32> = (0..mesh.cells.len() as u32).collect();
         let worst_count = WORST_CELLS.min(order.len());
         let rank = |c: u32| badness(quality[c as usize]);
+        let min_quality = quality
+            .iter()
+            .copied()
+            .map(badness)
+            .fold(f32::INFINITY, f32::min);
         if worst_count > 0 && worst_count < order.len() {
             order.select_nth_unstable_by(worst_count - 1, |&a, &b| rank(a).total_cmp(&rank(b)));
         }
@@ -133,6 +141,8 @@ impl PreviewBase {
             worst.1.resize(worst.0.len(), c);
         }
         PreviewBase {
+            quality,
+            min_quality,
             min,
             max,
             boundary,
@@ -145,24 +155,21 @@ impl PreviewBase {
 /// The preview of `mesh` (`quality` from [`cell_quality`]); with `clip`,
 /// also the faces of the cells the plane cuts that no other cut cell shares.
 pub fn preview(mesh: &VolumeMesh, quality: &[f32], clip: Option<Clip>) -> Vec<u8> {
-    preview_from(&PreviewBase::new(mesh, quality), mesh, quality, clip)
+    preview_from(&PreviewBase::new(mesh, quality.to_vec()), mesh, clip)
 }
 
 /// [`preview`] on the parts `base` made of the same mesh.
-pub fn preview_from(
-    base: &PreviewBase,
-    mesh: &VolumeMesh,
-    quality: &[f32],
-    clip: Option<Clip>,
-) -> Vec<u8> {
+pub fn preview_from(base: &PreviewBase, mesh: &VolumeMesh, clip: Option<Clip>) -> Vec<u8> {
     let PreviewBase {
+        quality,
+        min_quality,
         min,
         max,
         boundary,
         worst,
         worst_count,
     } = base;
-    let (min, max, worst_count) = (*min, *max, *worst_count);
+    let (min, max, worst_count, min_quality) = (*min, *max, *worst_count, *min_quality);
     let mut clipped: Part = (Vec::new(), Vec::new());
     let clip_at = clip.map(|c| min[c.axis] + c.fraction * (max[c.axis] - min[c.axis]));
     if let (Some(clip), Some(at)) = (clip, clip_at) {
@@ -214,11 +221,6 @@ pub fn preview_from(
             cells.push(cell);
         }
     }
-    let min_quality = quality
-        .iter()
-        .copied()
-        .map(badness)
-        .fold(f32::INFINITY, f32::min);
     let header = json!({
         "points": positions.len() / 3,
         "boundary_triangles": boundary.0.len(),

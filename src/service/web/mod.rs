@@ -125,9 +125,8 @@ pub struct PreviewParams {
     clip: Option<String>,
 }
 
-/// A stored mesh as the preview cuts it: the cells, their scaled Jacobians
-/// and what every preview of it shares.
-type PreviewMesh = Arc<(VolumeMesh, Vec<f32>, PreviewBase)>;
+/// A stored mesh as the preview cuts it, and what every preview of it shares.
+type PreviewMesh = Arc<(VolumeMesh, PreviewBase)>;
 
 /// The last mesh a preview was made from, with its cells' quality and
 /// boundary: moving the clip plane asks for the same mesh again and again,
@@ -206,14 +205,13 @@ pub async fn job_preview(
                         path.display()
                     ))
                 })?;
-                let quality = cell_quality(&mesh);
-                let base = PreviewBase::new(&mesh, &quality);
-                let mesh = Arc::new((mesh, quality, base));
+                let base = PreviewBase::new(&mesh, cell_quality(&mesh));
+                let mesh = Arc::new((mesh, base));
                 shared.previews.put(id, mesh.clone());
                 mesh
             }
         };
-        Ok(preview_from(&mesh.2, &mesh.0, &mesh.1, clip))
+        Ok(preview_from(&mesh.1, &mesh.0, clip))
     })
     .await??;
     Ok((
