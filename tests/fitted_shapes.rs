@@ -211,6 +211,33 @@ fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
     );
 }
 
+// At 5,000 nodes the cells away from the RoI are an eighth of the cube:
+// the layer rounds its edges off unless nodes are captured on them (the
+// crease points, and the tentative round on sharp edges): 2.57% of the
+// diagonal, volume −0.06% (2026-12-18; 6.19% and −8.4% before).
+#[test]
+fn a_coarse_cube_keeps_its_edges() {
+    let req = request(
+        shapes::box_surface(Point::new(-0.5, -0.5, -0.5), Point::new(0.5, 0.5, 0.5)),
+        ball([0.5, 0.5, 0.5], 0.3),
+        5_000,
+    );
+    let (r, _) = fitted(
+        "cube at 5k",
+        &req,
+        Bounds {
+            hausdorff: 0.03,
+            volume: 0.01,
+        },
+    );
+    let captured = r
+        .fit
+        .as_ref()
+        .and_then(|f| f.captured)
+        .expect("capture ran");
+    assert!(captured.captured > 0, "{captured:?}");
+}
+
 // Thin (the plate is 0.16 thick in a 2 × 2 square): refined to three cells
 // across it (figures at 20k nodes in docs/benchmarks.md).
 #[test]

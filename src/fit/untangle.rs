@@ -127,6 +127,116 @@ pub fn improve_without_laplacian(
     relocate_nodes(mesh, surface, query, options, progress, mode)
 }
 
+/// Single-node moves made good by relocating the nodes around them, one
+/// move at a time: the capture's tentative round (see
+/// `crate::fit::passes::capture`), where a node put on a crease takes a
+/// cell a little below the target and relocating that cell's other nodes
+/// lifts it. Built once per round (the node-cell incidence and the
+/// neighbours are the cost of a relocation's set-up), local afterwards:
+/// a move costs a few relocations of a few nodes, not a sweep of the mesh.
+pub struct LocalRelocation<'a> {
+    ctx: Context<'a>,
+    /// The nodes no relocation moves (captured ones), updated as moves are kept.
+    fixed: Vec<bool>,
+}
+
+/// Rounds of relocation over a tentative move's poor cells.
+const LOCAL_SWEEPS: usize = 3;
+
+impl<'a> LocalRelocation<'a> {
+    /// For `mesh` (its topology, which the moves keep), boundary nodes
+    /// sliding on Ω_s, the nodes marked in `fixed` never moving.
+    pub fn new(
+        mesh: &mut VolumeMesh,
+        surface: &'a TriangleSurface,
+        query: &'a dyn SurfaceQuery,
+        options: &'a FitOptions,
+        fixed: &[bool],
+    ) -> LocalRelocation<'a> {
+        let faces = FaceIndex::new(mesh);
+        mesh.mark_boundary_with(&faces);
+        let boundary_neighbours = mesh.boundary_neighbours_with(&faces);
+        let mut fixed = fixed.to_vec();
+        fixed.resize(mesh.points.len(), false);
+        LocalRelocation {
+            ctx: Context {
+                node_cells: mesh.node_cells(),
+                neighbours: node_neighbours(mesh),
+                boundary_neighbours,
+                on_boundary: mesh.boundary_mask(),
+                released: &[],
+                leash: 0.0,
+                // Checked here instead, since it changes as moves are kept.
+                fixed: &[],
+                query,
+                surface,
+                options,
+            },
+            fixed,
+        }
+    }
+
+    /// Moves node `v` to `target` if its cells stay at or above `floor`,
+    /// then relocates the other nodes of the cells left below the target
+    /// (a few rounds); keeps it all, and fixes `v`, if every cell around
+    /// `v` and those nodes is then at least the target or what it had
+    /// before, whichever is lower. Otherwise every node goes back and the
+    /// answer is `false`.
+    pub fn settle(&mut self, mesh: &mut VolumeMesh, v: u32, target: Point, floor: f64) -> bool {
+        let ctx = &self.ctx;
+        let goal = ctx.options.min_scaled_jacobian;
+        let quality = |mesh: &VolumeMesh, c: u32| {
+            let cell = &mesh.cells[c as usize];
+            cell_quality(cell.kind, mesh.cell_points(cell).points(), ctx.options)
+        };
+        let around = |mesh: &VolumeMesh, nodes: &[u32]| -> f64 {
+            nodes
+                .iter()
+                .flat_map(|&n| ctx.node_cells.of(n).iter())
+                .map(|&c| quality(mesh, c))
+                .fold(f64::INFINITY, f64::min)
+        };
+        // The nodes that may move: v's neighbours, none of them fixed.
+        let free: Vec<u32> = ctx.neighbours[v as usize]
+            .iter()
+            .copied()
+            .filter(|&w| !self.fixed[w as usize])
+            .collect();
+        let mut region = free.clone();
+        region.push(v);
+        let before = around(mesh, &region);
+        let saved: Vec<Point> = region.iter().map(|&n| mesh.points[n as usize]).collect();
+        mesh.points[v as usize] = target;
+        if around(mesh, &[v]) < floor.min(before) {
+            mesh.points[v as usize] = saved[saved.len() - 1];
+            return false;
+        }
+        for _ in 0..LOCAL_SWEEPS {
+            let poor: Vec<u32> = free
+                .iter()
+                .copied()
+                .filter(|&w| around(mesh, &[w]) < goal)
+                .collect();
+            if poor.is_empty() {
+                break;
+            }
+            for w in poor {
+                if let Some(p) = relocation(mesh, ctx, w) {
+                    mesh.points[w as usize] = p;
+                }
+            }
+        }
+        if around(mesh, &region) >= goal.min(before) {
+            self.fixed[v as usize] = true;
+            return true;
+        }
+        for (&n, &p) in region.iter().zip(&saved) {
+            mesh.points[n as usize] = p;
+        }
+        false
+    }
+}
+
 /// Which boundary nodes move freely (and how far), and whether the
 /// Laplacian passes come first.
 struct RelocationMode<'a> {
@@ -669,6 +779,35 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
 mod tests {
     use super::*;
     use crate::shapes::lattice_block;
+
+    #[test]
+    fn a_local_move_is_kept_when_its_cells_stay_good_and_otherwise_undone() {
+        // A 3×3×3 block of unit cubes; its centre's inner nodes are free.
+        let mut mesh = lattice_block(3, 3, 3);
+        let surface = crate::shapes::box_surface(Point::origin(), Point::new(3.0, 3.0, 3.0));
+        let bvh = crate::surface::bvh::Bvh::build(&surface);
+        let options = FitOptions::default();
+        let node = |mesh: &VolumeMesh, p: [f64; 3]| {
+            mesh.points
+                .iter()
+                .position(|q| *q == Point::from(p))
+                .unwrap() as u32
+        };
+        let v = node(&mesh, [1.0, 1.0, 1.0]);
+        let mut local = LocalRelocation::new(&mut mesh, &surface, &bvh, &options, &[]);
+        let before = mesh.points.clone();
+        // A small move keeps every cube good: kept, and the node fixed.
+        assert!(local.settle(&mut mesh, v, Point::new(1.1, 1.05, 1.0), 0.15));
+        assert_eq!(mesh.points[v as usize], Point::new(1.1, 1.05, 1.0));
+        assert!(local.fixed[v as usize]);
+        // Onto the opposite corner of a cube: inverted, refused, nothing moved.
+        let w = node(&mesh, [2.0, 2.0, 2.0]);
+        let at = mesh.points.clone();
+        assert!(!local.settle(&mut mesh, w, Point::new(1.05, 1.05, 1.05), 0.15));
+        assert_eq!(mesh.points, at);
+        assert!(!local.fixed[w as usize]);
+        assert_ne!(mesh.points, before);
+    }
 
     #[test]
     fn a_star_drops_a_position_below_its_floor_and_otherwise_gives_its_soft_minimum() {
