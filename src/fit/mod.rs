@@ -440,6 +440,7 @@ pub fn fit_prepared(
             seconds: started.elapsed().as_secs_f64(),
             timings,
             options,
+            focus,
         },
     );
     fit_report.schedule = steps;
@@ -597,7 +598,7 @@ pub fn spread_targets(
                 let reach = ring.iter().map(|&w| (targets[w].1 - p).norm()).sum::<f64>()
                     / ring.len() as f64;
                 let halfway = crate::mesh::Point::from((p.coords + centroid) * 0.5);
-                match query.closest_point(&halfway) {
+                match query.closest_point_near(&halfway, &p) {
                     Some(c) if (c.point - p).norm() <= reach => c.point,
                     _ => p,
                 }

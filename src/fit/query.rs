@@ -29,6 +29,20 @@ pub trait SurfaceQuery: Sync {
     fn closest_point_within(&self, p: &Point, radius: f64) -> Option<ClosestPoint> {
         self.closest_point(p).filter(|c| c.distance <= radius)
     }
+    /// [`SurfaceQuery::closest_point`] of `p` given a point `near` on the
+    /// surface: the closest point is at most `|p − near|` away, so the
+    /// search starts pruned to that radius (a node sliding on Ω_s asks for
+    /// the closest point of a candidate a step from where it is; unpruned,
+    /// such a query from a node off a fine surface visits boxes in
+    /// proportion to its distance over the triangles' size). The answer is
+    /// exactly the unpruned one: were `near` a rounding off the surface and
+    /// nothing within the radius, the unpruned query runs.
+    fn closest_point_near(&self, p: &Point, near: &Point) -> Option<ClosestPoint> {
+        // Margins for the rounding of `near` onto the surface and of the norm.
+        let radius = (p - near).norm() * (1.0 + 1e-9) + 16.0 * f64::EPSILON * near.coords.norm();
+        self.closest_point_within(p, radius)
+            .or_else(|| self.closest_point(p))
+    }
     /// Whether `p` lies inside the closed surface.
     fn contains(&self, p: &Point) -> bool;
     /// Whether the surface meets the convex cell with corners `pts`.

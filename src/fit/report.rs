@@ -106,7 +106,7 @@ pub struct FitReport {
     pub surface_to_boundary: SurfaceDistance,
     /// The two-sided (Hausdorff) distance, over the diagonal.
     pub hausdorff_relative: f64,
-    /// The same within the RoIs (see [`hausdorff_within`]); set by the pipeline.
+    /// The same within the RoIs (see [`hausdorff_within`]); absent without one.
     #[serde(default)]
     pub hausdorff_in_roi_relative: Option<f64>,
     pub mesh_volume: f64,
@@ -169,6 +169,8 @@ pub(crate) struct Inputs<'a> {
     pub seconds: f64,
     pub timings: FitTimings,
     pub options: &'a FitOptions,
+    /// The RoIs, for the distance within them.
+    pub focus: Option<&'a (dyn Fn(&Point) -> bool + Sync)>,
 }
 
 /// The per-type table of a mesh; kinds it does not have are left out.
@@ -289,6 +291,20 @@ pub fn surface_distances(
     surface: &TriangleSurface,
     query: &dyn SurfaceQuery,
 ) -> (SurfaceDistance, SurfaceDistance) {
+    let (to_surface, to_boundary, _) = surface_distances_within(mesh, surface, query, None);
+    (to_surface, to_boundary)
+}
+
+/// [`surface_distances`], and with a `region` also what
+/// [`hausdorff_within`] gives for it, from the same boundary, index,
+/// samples and node distances (measured twice, they were a tenth of a
+/// run at a few thousand nodes).
+pub fn surface_distances_within(
+    mesh: &VolumeMesh,
+    surface: &TriangleSurface,
+    query: &dyn SurfaceQuery,
+    region: Option<&(dyn Fn(&Point) -> bool + Sync)>,
+) -> (SurfaceDistance, SurfaceDistance, Option<f64>) {
     let diag = diagonal(&surface.vertices);
     let to_surface: Vec<f64> = mesh
         .boundary_nodes
@@ -311,7 +327,19 @@ pub fn surface_distances(
     let mut to_boundary = distance_stats(&strided, diag);
     to_boundary.max = largest;
     to_boundary.max_relative = largest / diag;
-    (distance_stats(&to_surface, diag), to_boundary)
+    let within = region.map(|region| {
+        let nodes = mesh
+            .boundary_nodes
+            .iter()
+            .zip(&to_surface)
+            .filter(|(&n, _)| region(&mesh.points[n as usize]))
+            .map(|(_, &d)| d)
+            .fold(0.0, f64::max);
+        let inside: Vec<Point> = samples.par_iter().filter(|p| region(p)).copied().collect();
+        let (samples_largest, _) = index.max_and_strided_distances(&inside, usize::MAX);
+        nodes.max(samples_largest) / diag
+    });
+    (distance_stats(&to_surface, diag), to_boundary, within)
 }
 
 /// The most input samples the mean distance from Ω_s to the mesh boundary
@@ -446,7 +474,8 @@ pub(crate) fn build(
     query: &dyn SurfaceQuery,
     inputs: Inputs,
 ) -> FitReport {
-    let (boundary_to_surface, surface_to_boundary) = surface_distances(mesh, surface, query);
+    let (boundary_to_surface, surface_to_boundary, hausdorff_in_roi_relative) =
+        surface_distances_within(mesh, surface, query, inputs.focus);
     let after = kind_stats(mesh);
     let mesh_volume: f64 = mesh
         .cells
@@ -471,7 +500,7 @@ pub(crate) fn build(
         hausdorff_relative: boundary_to_surface
             .max_relative
             .max(surface_to_boundary.max_relative),
-        hausdorff_in_roi_relative: None,
+        hausdorff_in_roi_relative,
         mesh_volume,
         enclosed_volume: enclosed,
         volume_error: (mesh_volume - enclosed) / enclosed,

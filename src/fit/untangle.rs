@@ -682,7 +682,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
         if !sliding {
             return Some(p);
         }
-        let c = ctx.query.closest_point(&p)?;
+        let c = ctx.query.closest_point_near(&p, &start)?;
         ((c.point - start).norm() <= 2.0 * scale).then_some(c.point)
     };
     let mut current = start;
@@ -715,7 +715,7 @@ fn relocation(mesh: &VolumeMesh, ctx: &Context, v: u32) -> Option<Point> {
             gradient[axis] = (stepped.map_or(f64::NAN, |q| q.soft) - current_q.soft) / eps;
         }
         if sliding {
-            if let Some(c) = ctx.query.closest_point(&current) {
+            if let Some(c) = ctx.query.closest_point_near(&current, &current) {
                 let n = triangle_normal(&ctx.surface.triangle(c.triangle));
                 gradient -= n * n.dot(&gradient);
             }

@@ -343,12 +343,7 @@ pub fn run_mesh(
     } = octree;
     stages.insert(0, surface_stage);
     let (mesh, fit_report) = match fitted {
-        Some((mut fitted, mut report)) => {
-            if !rois.is_empty() {
-                report.hausdorff_in_roi_relative = Some(crate::fit::report::hausdorff_within(
-                    &fitted, surface, bvh, &in_roi,
-                ));
-            }
+        Some((mut fitted, report)) => {
             fitted.mark_boundary();
             stages.push(StageReport {
                 name: "fit".into(),
