@@ -527,6 +527,13 @@ fn the_precomputed_search_table_is_what_the_search_gives() {
 }
 
 #[test]
+fn the_precomputed_templates_are_what_the_code_chooses() {
+    // `chosen.rs` is the table a run uses; it must be what the rules and
+    // `searched.rs` give today (regenerate it when either changes).
+    assert_eq!(super::chosen_source(), include_str!("chosen.rs"));
+}
+
+#[test]
 fn the_validation_masks_are_the_faces_points() {
     for (face, (centre, midpoints)) in Face::ALL.into_iter().zip(FACE_MASKS) {
         assert_eq!(centre, 1 << face.centre());
