@@ -24,7 +24,7 @@
 //! tentative round of `crate::fit::passes::capture`).
 
 use super::measure::local_min_quality;
-use super::report::boundary_surface;
+use super::report::{boundary_surface, mean_edge_length};
 use super::FitOptions;
 use crate::mesh::{Point, VolumeMesh};
 use crate::surface::bvh::Bvh;
@@ -227,22 +227,6 @@ pub const LONG_CREASE_SHARE: f64 = 0.1;
 /// a plate's rim: 90°), not an organic fold (22 of the cortex's 9,450
 /// edges turn by more than 60°, 450 by more than 30°).
 pub const SHARP_ANGLE_DEGREES: f64 = 60.0;
-
-/// The mean edge length of a boundary surface (each edge once per triangle side).
-fn mean_edge_length(boundary: &TriangleSurface) -> f64 {
-    let (sum, count) = boundary
-        .triangles
-        .par_iter()
-        .map(|t| {
-            let p = t.map(|v| boundary.vertices[v as usize]);
-            (
-                (p[1] - p[0]).norm() + (p[2] - p[1]).norm() + (p[0] - p[2]).norm(),
-                3usize,
-            )
-        })
-        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-    sum / count.max(1) as f64
-}
 
 /// The angle between the normals of two triangles beyond which their
 /// common edge is a crease: 30°, VTK's default feature angle

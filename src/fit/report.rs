@@ -285,6 +285,22 @@ fn distance_stats(distances: &[f64], diagonal: f64) -> SurfaceDistance {
     }
 }
 
+/// The mean edge length of a surface (each edge once per triangle side).
+pub(crate) fn mean_edge_length(surface: &TriangleSurface) -> f64 {
+    let (sum, count) = surface
+        .triangles
+        .par_iter()
+        .map(|t| {
+            let p = |k: usize| surface.vertices[t[k] as usize];
+            (
+                (p(0) - p(1)).norm() + (p(1) - p(2)).norm() + (p(2) - p(0)).norm(),
+                3usize,
+            )
+        })
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    sum / count.max(1) as f64
+}
+
 /// The two-sided distance between the mesh boundary and Ω_s.
 pub fn surface_distances(
     mesh: &VolumeMesh,
@@ -369,18 +385,7 @@ pub fn surface_samples(
     boundary: &TriangleSurface,
     region: &(dyn Fn(&Point) -> bool + Sync),
 ) -> Vec<Point> {
-    let edges: (f64, usize) = boundary
-        .triangles
-        .par_iter()
-        .map(|t| {
-            let p = |k: usize| boundary.vertices[t[k] as usize];
-            (
-                (p(0) - p(1)).norm() + (p(1) - p(2)).norm() + (p(2) - p(0)).norm(),
-                3,
-            )
-        })
-        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-    let mean_edge = edges.0 / edges.1.max(1) as f64;
+    let mean_edge = mean_edge_length(boundary);
     let divisions = |spacing: f64, t: usize| -> usize {
         let [a, b, c] = surface.triangle(t);
         let longest = (a - b).norm().max((b - c).norm()).max((c - a).norm());

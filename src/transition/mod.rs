@@ -30,8 +30,10 @@
 //!   1382 of the 6210 patterns (44 orbits), typically several refined faces.
 //!
 //! Every template is proved by [`verify()`] (exact tiling, positive corner
-//! Jacobians, the face contract) when the table is built and in the tests;
-//! the worst cell over all templates has a scaled Jacobian of 0.258.
+//! Jacobians, the face contract) in the tests, which also keep `chosen.rs`
+//! (each orbit's template, from which a run builds the table without
+//! verifying) equal to what the rules and the search choose; the worst
+//! cell over all templates has a scaled Jacobian of 0.258.
 //!
 //! **Octree's side of the contract.** Nodes may exist only on the 27-point
 //! lattice: a coarse octant's face may carry its centre but nothing finer,
@@ -245,7 +247,8 @@ pub struct Decomposition {
 /// May use the cell centre (13) as an extra node where no template without it exists.
 ///
 /// O(1) (about 20 ns) after the first call, which builds the table of all
-/// 6210 valid patterns (tens of milliseconds); thread-safe and deterministic.
+/// 6210 valid patterns from the orbits' templates in `chosen.rs` (7 ms on
+/// 2 cores, 2026-12-18); thread-safe and deterministic.
 pub fn decompose(pattern: HangingPattern) -> Result<Decomposition, TransitionError> {
     pattern.validate()?;
     let table = table();
