@@ -476,16 +476,22 @@ pub fn chosen_source() -> String {
             quality.kind_counts
         )
         .unwrap();
-        for (i, c) in candidate.cells.iter().enumerate() {
-            if i > 0 {
-                out.push_str(", ");
-            }
-            write!(out, "({:?}, {:?})", c.kind, c.nodes).unwrap();
-        }
+        write_cells(&mut out, &candidate.cells);
         out.push_str("]),\n");
     }
     out.push_str("];\n");
     out
+}
+
+/// A template's cells as the generated tables write them: `(Kind, [nodes])`, comma-separated.
+fn write_cells(out: &mut String, cells: &[LocalCell]) {
+    use std::fmt::Write;
+    for (i, c) in cells.iter().enumerate() {
+        if i > 0 {
+            out.push_str(", ");
+        }
+        write!(out, "({:?}, {:?})", c.kind, c.nodes).unwrap();
+    }
 }
 
 fn build_table() -> Table {

@@ -584,12 +584,7 @@ pub fn table_source() -> String {
         }
         if let Some(cells) = search(pattern) {
             write!(out, "    ({:#09x}, &[", pattern.0).unwrap();
-            for (i, c) in cells.iter().enumerate() {
-                if i > 0 {
-                    out.push_str(", ");
-                }
-                write!(out, "({:?}, {:?})", c.kind, c.nodes).unwrap();
-            }
+            super::write_cells(&mut out, &cells);
             out.push_str("]),\n");
         }
     }
