@@ -292,7 +292,9 @@ fn a_plate_too_thin_for_the_budget_is_refused_with_its_minimum() {
 }
 
 // The figures at 20k nodes (this test prints them with --nocapture) are in
-// docs/benchmarks.md, dated.
+// docs/benchmarks.md, dated: 1.11% of the diagonal (2026-12-18), above the
+// 1% issue 15 asks of a smooth shape (the worst points are the crests near
+// the poles, where the folds converge); the bound keeps what is reached.
 #[test]
 fn a_folded_sphere_is_fitted() {
     let req = request(
@@ -304,7 +306,7 @@ fn a_folded_sphere_is_fitted() {
         "folded sphere",
         &req,
         Bounds {
-            hausdorff: 0.02,
+            hausdorff: 0.015,
             volume: 0.03,
         },
     );
