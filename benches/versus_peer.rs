@@ -22,7 +22,7 @@
 //! 16,124 / 61,963 nodes those gave).
 
 use roimesh::fit::measure::aspect_ratio;
-use roimesh::fit::report::{hausdorff_within, surface_distances};
+use roimesh::fit::report::surface_distances_within;
 use roimesh::mesh::{CellKind, Point, VolumeMesh};
 use roimesh::quality::jacobian::is_inverted;
 use roimesh::quality::scaled_jacobian::scaled_jacobian;
@@ -89,8 +89,9 @@ fn figures(mesh: &VolumeMesh, surface: &TriangleSurface, bvh: &Bvh, roi: &Roi) -
     let mut mesh = mesh.clone();
     mesh.remove_orphan_nodes();
     mesh.mark_boundary();
-    let (to_surface, to_boundary) = surface_distances(&mesh, surface, bvh);
     let in_roi = |p: &roimesh::mesh::Point| roi.contains(&p.coords);
+    let (to_surface, to_boundary, within) =
+        surface_distances_within(&mesh, surface, bvh, Some(&in_roi));
     let inside = mesh.points.iter().filter(|p| in_roi(p)).count();
     let mut inverted = 0;
     let mut min_sj = f64::INFINITY;
@@ -114,7 +115,7 @@ fn figures(mesh: &VolumeMesh, surface: &TriangleSurface, bvh: &Bvh, roi: &Roi) -
         cells: mesh.cells.len(),
         roi_share: inside as f64 / mesh.points.len() as f64,
         hausdorff: to_surface.max_relative.max(to_boundary.max_relative),
-        hausdorff_in_roi: hausdorff_within(&mesh, surface, bvh, &in_roi),
+        hausdorff_in_roi: within.unwrap_or(0.0),
         volume_error: (volume - enclosed) / enclosed,
         inverted,
         min_scaled_jacobian: min_sj,

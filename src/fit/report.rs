@@ -106,7 +106,7 @@ pub struct FitReport {
     pub surface_to_boundary: SurfaceDistance,
     /// The two-sided (Hausdorff) distance, over the diagonal.
     pub hausdorff_relative: f64,
-    /// The same within the RoIs (see [`hausdorff_within`]); absent without one.
+    /// The same within the RoIs (see [`surface_distances_within`]); absent without one.
     #[serde(default)]
     pub hausdorff_in_roi_relative: Option<f64>,
     pub mesh_volume: f64,
@@ -301,20 +301,13 @@ pub(crate) fn mean_edge_length(surface: &TriangleSurface) -> f64 {
     sum / count.max(1) as f64
 }
 
-/// The two-sided distance between the mesh boundary and Ω_s.
-pub fn surface_distances(
-    mesh: &VolumeMesh,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-) -> (SurfaceDistance, SurfaceDistance) {
-    let (to_surface, to_boundary, _) = surface_distances_within(mesh, surface, query, None);
-    (to_surface, to_boundary)
-}
-
-/// [`surface_distances`], and with a `region` also what
-/// [`hausdorff_within`] gives for it, from the same boundary, index,
-/// samples and node distances (measured twice, they were a tenth of a
-/// run at a few thousand nodes).
+/// The two-sided distance between the mesh boundary and Ω_s (each way),
+/// and with a `region` also the two-sided distance
+/// within it, over Ω_s's diagonal: from the boundary nodes in the region to
+/// Ω_s and from Ω_s's samples in it ([`surface_samples`]) to the boundary
+/// (0 when the region holds neither). Both from the same boundary, index,
+/// samples and node distances (measured apart, they were a tenth of a run
+/// at a few thousand nodes).
 pub fn surface_distances_within(
     mesh: &VolumeMesh,
     surface: &TriangleSurface,
@@ -442,35 +435,6 @@ pub fn surface_samples(
             .filter(|p| region(p)),
     );
     samples
-}
-
-/// The two-sided distance between the mesh boundary and Ω_s within a region,
-/// over Ω_s's diagonal: from the mesh's boundary nodes in the region to Ω_s,
-/// and from Ω_s's samples in the region ([`surface_samples`]) to the mesh
-/// boundary (0 when the region holds neither).
-pub fn hausdorff_within(
-    mesh: &VolumeMesh,
-    surface: &TriangleSurface,
-    query: &dyn SurfaceQuery,
-    region: &(dyn Fn(&Point) -> bool + Sync),
-) -> f64 {
-    let diag = diagonal(&surface.vertices);
-    let to_surface = mesh
-        .boundary_nodes
-        .par_iter()
-        .map(|&n| mesh.points[n as usize])
-        .filter(|p| region(p))
-        .map(|p| {
-            query
-                .closest_point(&p)
-                .map_or(f64::INFINITY, |c| c.distance)
-        })
-        .reduce(|| 0.0, f64::max);
-    let boundary = boundary_surface(mesh);
-    let index = Bvh::build(&boundary);
-    let inside = surface_samples(surface, &boundary, region);
-    let (to_boundary, _) = index.max_and_strided_distances(&inside, usize::MAX);
-    to_surface.max(to_boundary) / diag
 }
 
 pub(crate) fn build(
