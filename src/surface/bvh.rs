@@ -57,19 +57,16 @@ impl Aabb {
     }
     /// Squared distance from `p` to the box (0 inside).
     #[inline]
+    #[inline]
     pub fn distance_squared(&self, p: &V3) -> f64 {
-        let mut d = 0.0;
-        for a in 0..3 {
-            let v = if p[a] < self.min[a] {
-                self.min[a] - p[a]
-            } else if p[a] > self.max[a] {
-                p[a] - self.max[a]
-            } else {
-                0.0
-            };
-            d += v * v;
-        }
-        d
+        // Per axis the larger of (min − p), (p − max) and 0: at most one of
+        // the first two is positive. Without branches: the closest-point
+        // descent asks this of every node it meets, and which way a point
+        // lies from a box is a coin toss to the branch predictor.
+        let below = self.min - p;
+        let above = p - self.max;
+        let gap = below.sup(&above).sup(&V3::zeros());
+        gap.x * gap.x + gap.y * gap.y + gap.z * gap.z
     }
     /// Parametric entry/exit of the ray `o + t d` (t ≥ 0); `None` when it misses.
     #[inline]
@@ -118,6 +115,9 @@ pub struct Bvh {
     corners: Vec<[V3; 3]>,
     /// The input index of each stored triangle.
     original: Vec<u32>,
+    /// The stored triangles under each node, (first slot, count): a
+    /// subtree's triangles are contiguous in leaf order.
+    spans: Vec<(u32, u32)>,
     bounds: Aabb,
 }
 
@@ -156,6 +156,7 @@ impl Bvh {
                 }],
                 corners: Vec::new(),
                 original: Vec::new(),
+                spans: vec![(0, 0)],
                 bounds: Aabb::empty(),
             };
         }
@@ -197,10 +198,12 @@ impl Bvh {
             .collect();
         let nodes = build_nodes(&keys, &corners);
         let bounds = nodes[0].bounds;
+        let spans = subtree_spans(&nodes);
         Bvh {
             nodes,
             corners,
             original,
+            spans,
             bounds,
         }
     }
@@ -312,27 +315,29 @@ impl Bvh {
             if !node.bounds.overlaps(bx) {
                 continue;
             }
-            let small = (node.bounds.max - node.bounds.min).max() <= detail;
-            if node.count > 0 || small {
-                // The subtree's triangles are contiguous in storage from its
-                // leftmost leaf on: take the first that overlaps the box.
-                let (first, count) = self.subtree_slots(index);
-                let limit = if small { 1 } else { count };
-                // A node inside the box holds only triangles inside it: no test.
-                // (Not quite what the test says at the box's faces: it works
-                // about the box centre, and a triangle lying exactly in a face
-                // can round to just outside; such a triangle is in the closed
-                // box, so taking it is the right answer.)
-                let inside = (0..3)
-                    .all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k]);
-                let mut taken = 0;
-                for slot in first..first + count {
-                    if taken == limit {
-                        break;
-                    }
+            // A node inside the box holds only triangles inside it: no test.
+            // (Not quite what the test says at the box's faces: it works
+            // about the box centre, and a triangle lying exactly in a face
+            // can round to just outside; such a triangle is in the closed
+            // box, so taking it is the right answer.)
+            let inside =
+                (0..3).all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k]);
+            if (node.bounds.max - node.bounds.min).max() <= detail {
+                // A small subtree gives its first triangle (in storage
+                // order) that overlaps the box.
+                let first = if inside {
+                    Some(self.spans[index as usize].0 as usize)
+                } else {
+                    self.first_overlapping(index, bx, &centre, &half)
+                };
+                if let Some(slot) = first {
+                    visit(&self.corners[slot]);
+                }
+            } else if node.count > 0 {
+                let first = node.first_or_right as usize;
+                for slot in first..first + node.count as usize {
                     if inside || triangle_box_overlap(&self.corners[slot], &centre, &half) {
                         visit(&self.corners[slot]);
-                        taken += 1;
                     }
                 }
             } else {
@@ -343,21 +348,38 @@ impl Bvh {
         }
     }
 
-    /// The stored triangle slots under node `index`: (first, count).
-    fn subtree_slots(&self, index: u32) -> (usize, usize) {
-        // The leftmost leaf starts the range, the rightmost ends it.
-        let mut left = index;
-        while self.nodes[left as usize].count == 0 {
-            left += 1;
+    /// The first stored slot under node `index` whose triangle overlaps `bx`
+    /// (of `centre` and `half` extents): a depth-first descent, left child
+    /// first, that drops the children whose boxes miss it. (Testing the
+    /// subtree's triangles in slot order, as this once did, tested dozens of
+    /// triangles per subtree at 400k input triangles; the node boxes prune
+    /// most of them.)
+    fn first_overlapping(&self, index: u32, bx: &Aabb, centre: &V3, half: &V3) -> Option<usize> {
+        let mut stack = [0u32; 66];
+        stack[0] = index;
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let at = stack[top];
+            let node = &self.nodes[at as usize];
+            if !node.bounds.overlaps(bx) {
+                continue;
+            }
+            if node.count > 0 {
+                let first = node.first_or_right as usize;
+                let found = (first..first + node.count as usize)
+                    .find(|&slot| triangle_box_overlap(&self.corners[slot], centre, half));
+                if found.is_some() {
+                    return found;
+                }
+            } else {
+                // Right below left on the stack: the left subtree is searched first.
+                stack[top] = node.first_or_right;
+                stack[top + 1] = at + 1;
+                top += 2;
+            }
         }
-        let mut right = index;
-        while self.nodes[right as usize].count == 0 {
-            right = self.nodes[right as usize].first_or_right;
-        }
-        let first = self.nodes[left as usize].first_or_right as usize;
-        let r = &self.nodes[right as usize];
-        let end = r.first_or_right as usize + r.count as usize;
-        (first, end - first)
+        None
     }
 
     /// The input indices of the triangles overlapping the closed box, ascending.
@@ -420,19 +442,7 @@ impl Bvh {
                 .map(|&t| triangles[t as usize])
                 .collect(),
             // Children come after their parent: one backward sweep.
-            spans: {
-                let mut spans = vec![(0u32, 0u32); self.nodes.len()];
-                for n in (0..self.nodes.len()).rev() {
-                    let node = &self.nodes[n];
-                    spans[n] = if node.count > 0 {
-                        (node.first_or_right, node.count)
-                    } else {
-                        let (l, r) = (spans[n + 1], spans[node.first_or_right as usize]);
-                        (l.0, l.1 + r.1)
-                    };
-                }
-                spans
-            },
+            spans: &self.spans,
             margin,
             visit: &visit,
         };
@@ -797,7 +807,7 @@ struct PairWalk<'a, F> {
     /// The vertex ids of each stored triangle, in slot order.
     ids: Vec<[u32; 3]>,
     /// The stored triangles under each node: (first slot, count).
-    spans: Vec<(u32, u32)>,
+    spans: &'a [(u32, u32)],
     margin: f64,
     visit: &'a F,
 }
@@ -910,6 +920,22 @@ where
         let c = &self.bvh.corners;
         (self.visit)(self.bvh.original[i], self.bvh.original[j], &c[i], &c[j]);
     }
+}
+
+/// The stored triangles under each node, (first slot, count): children
+/// come after their parent, so one backward sweep.
+fn subtree_spans(nodes: &[Node]) -> Vec<(u32, u32)> {
+    let mut spans = vec![(0u32, 0u32); nodes.len()];
+    for n in (0..nodes.len()).rev() {
+        let node = &nodes[n];
+        spans[n] = if node.count > 0 {
+            (node.first_or_right, node.count)
+        } else {
+            let (l, r) = (spans[n + 1], spans[node.first_or_right as usize]);
+            (l.0, l.1 + r.1)
+        };
+    }
+    spans
 }
 
 /// Interleaves the low 21 bits of x, y, z into a 63-bit Morton code.
