@@ -144,6 +144,10 @@ fn a_sphere_is_fitted_within_a_percent() {
     assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
     // Within the volume at the first build.
     assert_eq!(r.fit.as_ref().unwrap().volume_rebuild, None);
+    // One octree: the layer's loss (978 nodes), estimated on the staged
+    // tree (1,344), aims the first one within the budget; a fixed 5% over
+    // it overshot (20,068 layered nodes) and built a second.
+    assert_eq!(r.octree_attempts, 1);
 }
 
 // The figures at 20k nodes (this test prints them with --nocapture) are in
@@ -201,7 +205,7 @@ fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
         ball([0.5, 0.5, 0.5], 0.3),
         20_000,
     );
-    fitted(
+    let (r, _) = fitted(
         "cube",
         &req,
         Bounds {
@@ -209,6 +213,9 @@ fn a_cube_with_sharp_edges_is_fitted_within_three_percent() {
             volume: 0.03,
         },
     );
+    // One octree (see the sphere's test): the estimated loss is 615 nodes,
+    // the layer's 942.
+    assert_eq!(r.octree_attempts, 1);
 }
 
 // At 5,000 nodes the cells away from the RoI are an eighth of the cube:

@@ -221,6 +221,75 @@ impl Staged {
     pub fn nodes(&self) -> usize {
         self.state.count
     }
+
+    /// An estimate, from the leaves alone (no mesh), of the nodes a core
+    /// of this tree keeps and of those on its boundary: the core is the
+    /// leaves inside Ω whose corners are all at least `clearance` × the
+    /// side of their smallest leaf from Ω_s, the rule of the buffer layer's
+    /// core (`fit::layer::core_nodes`) on the lattice. Corners of leaves
+    /// inside Ω only are taken as clear (Ω_s is at least a leaf away);
+    /// those of a leaf meeting Ω_s get the distance and inside tests. The
+    /// transitions' nodes are left out, so it is a count to aim a budget
+    /// search by, not a mesh's.
+    pub fn core_estimate(&self, domain: &Domain, clearance: f64) -> CoreEstimate {
+        use super::lattice::{node_key, node_of_key, KeyMap, KeySet, LATTICE};
+        let leaves = self.state.tree.leaves();
+        // Per corner: the side of its smallest leaf (lattice units), and
+        // whether a leaf meeting Ω_s has it.
+        let mut corners: KeyMap<(u32, bool)> = KeyMap::default();
+        for (o, info) in &leaves {
+            let on_surface = match info.class {
+                Class::Surface => true,
+                Class::Inside => false,
+                Class::Outside => continue,
+            };
+            for c in o.corners() {
+                let e = corners.entry(node_key(c)).or_insert((u32::MAX, false));
+                e.0 = e.0.min(o.size());
+                e.1 |= on_surface;
+            }
+        }
+        let unit = domain.lattice.extent.sum() / 3.0 / f64::from(LATTICE);
+        let tested: Vec<(u64, u32)> = corners
+            .iter()
+            .filter(|(_, (_, on_surface))| *on_surface)
+            .map(|(&k, &(size, _))| (k, size))
+            .collect();
+        let unclear: KeySet = tested
+            .par_iter()
+            .filter(|&&(k, size)| {
+                let p = domain.lattice.point(node_of_key(k));
+                let reach = clearance * f64::from(size) * unit;
+                domain.surface.closest_point_within(&p, reach).is_some()
+                    || !domain.surface.contains(&p)
+            })
+            .map(|&(k, _)| k)
+            .collect();
+        let mut core = KeySet::default();
+        let mut rest = KeySet::default();
+        for (o, info) in &leaves {
+            if info.class == Class::Outside {
+                continue;
+            }
+            let cs = o.corners().map(node_key);
+            let kept = info.class == Class::Inside && cs.iter().all(|k| !unclear.contains(k));
+            let into = if kept { &mut core } else { &mut rest };
+            into.extend(cs);
+        }
+        CoreEstimate {
+            core_nodes: core.len(),
+            boundary_nodes: core.iter().filter(|k| rest.contains(k)).count(),
+        }
+    }
+}
+
+/// What [`Staged::core_estimate`] counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CoreEstimate {
+    /// Corners of the core's leaves.
+    pub core_nodes: usize,
+    /// Of them, those that are also corners of a leaf outside the core.
+    pub boundary_nodes: usize,
 }
 
 /// The stages before the RoI refinement (see [`refine`]): the background,

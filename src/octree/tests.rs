@@ -130,3 +130,50 @@ fn same_tree_whatever_the_thread_count() {
     assert_eq!(a.finalized.patterns, b.finalized.patterns);
     assert_eq!(a.node_count, b.node_count);
 }
+
+/// The layer core's estimate on a staged tree: the core inside the tree,
+/// its boundary inside the core, and a finer tree's core larger, about as
+/// much as its volume over the leaf volume says.
+#[test]
+fn the_core_estimate_counts_the_clear_inside_corners() {
+    use super::refine::refine_before_rois;
+    let s = shapes::icosphere(crate::mesh::Point::origin(), 1.0, 4);
+    let bvh = Bvh::build(&s);
+    let b = bvh.bounds();
+    let domain = Domain {
+        lattice: Lattice::new(b.min, b.max, true),
+        surface: &bvh,
+        rois: &[],
+    };
+    let at = |level: u8| {
+        let staged = refine_before_rois(
+            &domain,
+            1 << 20,
+            Some(level),
+            &crate::octree::surface_refine::RefinePlan::OFF,
+            &no_centres,
+            &Progress::silent(),
+        )
+        .unwrap();
+        (staged.nodes(), staged.core_estimate(&domain, 0.3))
+    };
+    for level in [3u8, 4] {
+        let (nodes, e) = at(level);
+        assert!(
+            e.boundary_nodes > 0 && e.boundary_nodes < e.core_nodes,
+            "{e:?}"
+        );
+        assert!(e.core_nodes < nodes, "{e:?} of {nodes}");
+        // Every core node lies within the unit ball, so at most the lattice
+        // points in it (side h = 2.002 / 2^level: the root is the ball's cube
+        // with a margin of 1e-3 each way).
+        let h = 2.0 * 1.002 / f64::from(1u32 << level);
+        let in_ball = 4.0 / 3.0 * std::f64::consts::PI / h.powi(3);
+        assert!((e.core_nodes as f64) < 1.2 * in_ball, "{e:?}, {in_ball}");
+    }
+    let (_, coarse) = at(3);
+    let (_, fine) = at(4);
+    // Eight times the leaves per volume; the clearance band is thinner.
+    let ratio = fine.core_nodes as f64 / coarse.core_nodes as f64;
+    assert!((6.0..16.0).contains(&ratio), "{ratio}: {coarse:?} {fine:?}");
+}

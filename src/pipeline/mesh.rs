@@ -663,7 +663,7 @@ fn layer_budget(
         None => refine_before_rois(domain, budget, background, plan, &uses_centre, progress)?,
     };
     let mut best: Option<(OctreeMesh, crate::fit::Prepared, std::time::Duration)> = None;
-    let mut octree_budget = (budget as f64 / FIRST_LAYER_RATIO).round() as usize;
+    let mut octree_budget = first_layer_budget(domain, &staged, budget);
     // Octree budgets known to give a layered mesh within / above the budget.
     let mut fits: Option<usize> = None;
     let mut overshoots: Option<usize> = None;
@@ -869,14 +869,54 @@ fn attempt_progress(
     Ok(progress.unreported())
 }
 
-/// [`layer_budget`]'s first octree is built for the budget over this: the
+/// [`layer_budget`]'s first octree is built for the budget over this when
+/// the layer's loss cannot be estimated ([`first_layer_budget`]): the
 /// layer drops the nodes near Ω_s and adds fewer, so a layered mesh has
-/// fewer nodes than its octree (the cortex: 0.73 / 0.87 / 0.93 of them at
-/// 3.6k / 17k / 103k nodes), and an octree at the budget itself was built
-/// again whenever the layered count fell below 90% of it. Cortex at 17k
-/// (2026-12-18, `ROIMESH_LOG=debug roimesh mesh … --node-budget 17060`,
-/// the "layered octree attempt" events): two octrees at 1.0, one at 0.95.
+/// fewer nodes than its octree, and an octree at the budget itself was
+/// built again whenever the layered count fell below 90% of it.
 const FIRST_LAYER_RATIO: f64 = 0.95;
+
+/// [`layer_budget`]'s first octree budget: the layer's net loss of nodes,
+/// estimated on the staged tree ([`crate::octree::refine::Staged::core_estimate`]:
+/// its nodes less the core's and the core boundary's, which the layer
+/// keeps), added to [`FIRST_LAYER_AIM`] of the budget. The loss depends on
+/// the band along Ω_s, which the RoI stage changes little, so it is about
+/// the same at the octree's budget. Where the estimate says the layer
+/// would take more than [`MOST_TRUSTED_LOSS`] of the budget (thin parts
+/// whose leaves are nearly all cut by Ω_s: the estimate, blind to the
+/// transitions' nodes, gave 5x the loss on a plate 5 leaves thick) the
+/// first octree is built at the budget over [`FIRST_LAYER_RATIO`] instead.
+///
+/// Measured (2026-12-18, 12th session, the estimated loss / the loss at
+/// the first octree): cortex 987 / 967 at 3.6k nodes, 2,066 / 2,119 at
+/// 17k, 7,785 / 7,495 at 103k; sphere 498 / 276 at 5k, 1,344 / 978 at
+/// 20k; cube 242 / 330 at 5k, 615 / 942 at 20k; folded sphere 1,917 /
+/// 1,549 at 10k; torus 2,772 / 3,479 at 10k. The fixed ratio assumed a loss
+/// of 5% of the budget: the cortex at 3.6k loses 27% of it, so its first
+/// layered mesh used 78% of the budget and the octree was built twice;
+/// the sphere and the cube at 20k lose less than 5% and overshot it.
+fn first_layer_budget(
+    domain: &Domain,
+    staged: &crate::octree::refine::Staged,
+    budget: usize,
+) -> usize {
+    let estimate = staged.core_estimate(domain, crate::fit::layer::DEFAULT_CLEARANCE);
+    let kept = estimate.core_nodes + estimate.boundary_nodes;
+    let loss = staged.nodes().saturating_sub(kept) as f64;
+    if loss > MOST_TRUSTED_LOSS * budget as f64 {
+        return (budget as f64 / FIRST_LAYER_RATIO).round() as usize;
+    }
+    (FIRST_LAYER_AIM * budget as f64 + loss).round() as usize
+}
+
+/// [`first_layer_budget`] aims the first layered mesh at this share of the
+/// budget: the estimate's errors (within a third on the shapes above) then
+/// mostly land between [`GOOD_LAYER_BUDGET_USE`] and the budget.
+const FIRST_LAYER_AIM: f64 = 0.95;
+
+/// [`first_layer_budget`] trusts an estimated loss of at most this share of
+/// the budget.
+const MOST_TRUSTED_LOSS: f64 = 0.3;
 
 /// [`layer_budget`] aims the next octree this share of the way to the
 /// layered count's shortfall or excess.

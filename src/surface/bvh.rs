@@ -57,7 +57,6 @@ impl Aabb {
     }
     /// Squared distance from `p` to the box (0 inside).
     #[inline]
-    #[inline]
     pub fn distance_squared(&self, p: &V3) -> f64 {
         // Per axis the larger of (min − p), (p − max) and 0: at most one of
         // the first two is positive. Without branches: the closest-point
