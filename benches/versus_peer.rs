@@ -14,6 +14,9 @@
 //! surface's vertices and the mesh's boundary nodes inside it), volume
 //! error, inverted cells (any corner Jacobian ≤ 0, VTK's node order),
 //! minimum scaled Jacobian (Verdict's), worst tetrahedron aspect ratio.
+//! With the peer, a last table times it and ours in alternation at each
+//! node count (the machine's drift then falls on both alike) and gives the
+//! median ratio of the pairs.
 //! `ROIMESH_SIZES=1` adds the input-size series: the cortex subdivided from
 //! 6.3k to 403k triangles, fitted at the 17k budget, whole processes.
 //! `ROIMESH_SHAPE=torus` runs the same comparison on a thin torus built in
@@ -225,23 +228,42 @@ fn main() {
     println!("| run | s | peak MB | nodes | cells | budget used | RoI share | Hausdorff | in RoI | volume | inverted | min SJ | worst tet ARC |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut budgets = peer_counts;
+    let mdl = work.path().join("roi.mdl");
+    let peer_out = |level: u32| work.path().join(format!("peer{level}"));
+    let peer_command = |peer: &Path, level: u32| {
+        let mut c = Command::new(peer);
+        c.arg("-o")
+            .arg(&surface_path)
+            .arg("-r")
+            .arg(&mdl)
+            .arg(level.to_string())
+            .args(["-a", "3", "-v", "-u"])
+            .arg(peer_out(level));
+        c
+    };
+    let ours_out = |budget: usize| work.path().join(format!("ours{budget}.vtu"));
+    let ours_command = |budget: usize, extra: Option<&str>| {
+        let mut c = Command::new(&ours);
+        c.arg("mesh")
+            .arg("--surface")
+            .arg(&surface_path)
+            .arg("--roi")
+            .arg(&roi_path)
+            .arg("--node-budget")
+            .arg(budget.to_string())
+            .arg("--output")
+            .arg(ours_out(budget))
+            .arg("--report")
+            .arg(work.path().join("report.json"));
+        c.args(extra);
+        c
+    };
     if let Some(peer) = &peer {
-        let mdl = work.path().join("roi.mdl");
         write_mdl(&roi_surface, &mdl);
         budgets.clear();
         for level in levels {
-            let out = work.path().join(format!("peer{level}"));
-            let run = median_run(repeats, || {
-                let mut c = Command::new(peer);
-                c.arg("-o")
-                    .arg(&surface_path)
-                    .arg("-r")
-                    .arg(&mdl)
-                    .arg(level.to_string())
-                    .args(["-a", "3", "-v", "-u"])
-                    .arg(&out);
-                c
-            });
+            let out = peer_out(level);
+            let run = median_run(repeats, || peer_command(peer, level));
             let Some((seconds, memory)) = run else {
                 println!("| peer L{level} | failed |");
                 continue;
@@ -267,23 +289,8 @@ fn main() {
             ("roimesh (fitted, defaults)", None),
             ("roimesh --no-fit", Some("--no-fit")),
         ] {
-            let out = work.path().join(format!("ours{budget}.vtu"));
-            let run = median_run(repeats, || {
-                let mut c = Command::new(&ours);
-                c.arg("mesh")
-                    .arg("--surface")
-                    .arg(&surface_path)
-                    .arg("--roi")
-                    .arg(&roi_path)
-                    .arg("--node-budget")
-                    .arg(budget.to_string())
-                    .arg("--output")
-                    .arg(&out)
-                    .arg("--report")
-                    .arg(work.path().join("report.json"));
-                c.args(extra);
-                c
-            });
+            let out = ours_out(budget);
+            let run = median_run(repeats, || ours_command(budget, extra));
             let Some((seconds, memory)) = run else {
                 println!("| {name} at {budget} | failed |");
                 continue;
@@ -293,6 +300,44 @@ fn main() {
             println!(
                 "{}",
                 row(&format!("{name} at {budget}"), seconds, memory, budget, &f)
+            );
+        }
+    }
+    // On a shared machine the speed drifts by tens of percent within
+    // minutes, more than the gap between the two programs at 3.6k nodes:
+    // the runs above (all of the peer's, then all of ours) can differ by
+    // the drift alone. Here each of our runs follows one of the peer's at
+    // the same node count, and each pair gives a ratio.
+    if let Some(peer) = &peer {
+        println!(
+            "\ninterleaved: the peer's run, then ours (fitted) at its node count, {repeats} pairs"
+        );
+        println!("| level | nodes | peer s (median) | roimesh s (median) | roimesh / peer (median of the pairs) |");
+        println!("|---|---|---|---|---|");
+        for (&level, &budget) in levels.iter().zip(&budgets) {
+            let mut pairs = Vec::new();
+            for _ in 0..repeats {
+                let (Some((p, _)), Some((o, _))) = (
+                    timed(&mut peer_command(peer, level)),
+                    timed(&mut ours_command(budget, None)),
+                ) else {
+                    break;
+                };
+                pairs.push((p, o));
+            }
+            if pairs.is_empty() {
+                println!("| {level} | {budget} | failed |");
+                continue;
+            }
+            let median = |mut v: Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            println!(
+                "| {level} | {budget} | {:.3} | {:.3} | {:.2} |",
+                median(pairs.iter().map(|p| p.0).collect()),
+                median(pairs.iter().map(|p| p.1).collect()),
+                median(pairs.iter().map(|p| p.1 / p.0).collect()),
             );
         }
     }
