@@ -883,8 +883,8 @@ const FIRST_LAYER_RATIO: f64 = 0.95;
 /// the band along Ω_s, which the RoI stage changes little, so it is about
 /// the same at the octree's budget. Where the estimate says the layer
 /// would take more than [`MOST_TRUSTED_LOSS`] of the budget (thin parts
-/// whose leaves are nearly all cut by Ω_s: the estimate, blind to the
-/// transitions' nodes, gave 5x the loss on a plate 5 leaves thick) the
+/// whose leaves are nearly all cut by Ω_s: on the plate of
+/// `tests/fitted_shapes.rs` it gave 13,362 nodes, 5x the 2,636 lost) the
 /// first octree is built at the budget over [`FIRST_LAYER_RATIO`] instead.
 ///
 /// Measured (2026-12-18, 12th session, the estimated loss / the loss at
@@ -910,8 +910,12 @@ fn first_layer_budget(
 }
 
 /// [`first_layer_budget`] aims the first layered mesh at this share of the
-/// budget: the estimate's errors (within a third on the shapes above) then
-/// mostly land between [`GOOD_LAYER_BUDGET_USE`] and the budget.
+/// budget, so that the estimate's errors (the cortex's within 4%, the
+/// shapes' from −35% to +80%: within 5% of the budget but on the torus,
+/// 6–7%, which is then built again) mostly land between
+/// [`GOOD_LAYER_BUDGET_USE`] and the budget: at 0.96 the sphere at 5k,
+/// whose loss is overestimated most, would be about 22 nodes over it
+/// (an octree of 5,298 nodes less the 276 its layer loses).
 const FIRST_LAYER_AIM: f64 = 0.95;
 
 /// [`first_layer_budget`] trusts an estimated loss of at most this share of

@@ -440,7 +440,6 @@ impl Bvh {
                 .par_iter()
                 .map(|&t| triangles[t as usize])
                 .collect(),
-            // Children come after their parent: one backward sweep.
             spans: &self.spans,
             margin,
             visit: &visit,
