@@ -219,12 +219,25 @@ impl Bvh {
     /// Walks the nodes whose box passes `enter`, calling `leaf` with each
     /// stored triangle slot; stops as soon as `leaf` returns true.
     #[inline]
-    fn walk(&self, enter: impl Fn(&Aabb) -> bool, mut leaf: impl FnMut(usize) -> bool) -> bool {
+    fn walk(&self, enter: impl Fn(&Aabb) -> bool, leaf: impl FnMut(usize) -> bool) -> bool {
+        self.walk_from(0, enter, leaf)
+    }
+
+    /// [`Bvh::walk`] over the subtree of node `start`, depth first, the left
+    /// child first (so slots are met in storage order).
+    #[inline]
+    fn walk_from(
+        &self,
+        start: u32,
+        enter: impl Fn(&Aabb) -> bool,
+        mut leaf: impl FnMut(usize) -> bool,
+    ) -> bool {
         if self.corners.is_empty() {
             return false;
         }
         // Every level of the tree consumes a bit of the 64-bit keys.
         let mut stack = [0u32; 66];
+        stack[0] = start;
         let mut top = 1;
         while top > 0 {
             top -= 1;
@@ -348,37 +361,25 @@ impl Bvh {
     }
 
     /// The first stored slot under node `index` whose triangle overlaps `bx`
-    /// (of `centre` and `half` extents): a depth-first descent, left child
-    /// first, that drops the children whose boxes miss it. (Testing the
-    /// subtree's triangles in slot order, as this once did, tested dozens of
-    /// triangles per subtree at 400k input triangles; the node boxes prune
-    /// most of them.)
+    /// (of `centre` and `half` extents): a depth-first descent
+    /// ([`Bvh::walk_from`]) that drops the children whose boxes miss it.
+    /// (Testing the subtree's triangles in slot order, as this once did,
+    /// tested dozens of triangles per subtree at 400k input triangles; the
+    /// node boxes prune most of them.)
     fn first_overlapping(&self, index: u32, bx: &Aabb, centre: &V3, half: &V3) -> Option<usize> {
-        let mut stack = [0u32; 66];
-        stack[0] = index;
-        let mut top = 1;
-        while top > 0 {
-            top -= 1;
-            let at = stack[top];
-            let node = &self.nodes[at as usize];
-            if !node.bounds.overlaps(bx) {
-                continue;
-            }
-            if node.count > 0 {
-                let first = node.first_or_right as usize;
-                let found = (first..first + node.count as usize)
-                    .find(|&slot| triangle_box_overlap(&self.corners[slot], centre, half));
-                if found.is_some() {
-                    return found;
+        let mut found = None;
+        self.walk_from(
+            index,
+            |b| b.overlaps(bx),
+            |slot| {
+                let hit = triangle_box_overlap(&self.corners[slot], centre, half);
+                if hit {
+                    found = Some(slot);
                 }
-            } else {
-                // Right below left on the stack: the left subtree is searched first.
-                stack[top] = node.first_or_right;
-                stack[top + 1] = at + 1;
-                top += 2;
-            }
-        }
-        None
+                hit
+            },
+        );
+        found
     }
 
     /// The input indices of the triangles overlapping the closed box, ascending.
