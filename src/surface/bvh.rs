@@ -331,13 +331,15 @@ impl Bvh {
             // (Not quite what the test says at the box's faces: it works
             // about the box centre, and a triangle lying exactly in a face
             // can round to just outside; such a triangle is in the closed
-            // box, so taking it is the right answer.)
-            let inside =
-                (0..3).all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k]);
+            // box, so taking it is the right answer.) Asked only of the
+            // nodes that give triangles, not of those passed through.
+            let inside = || {
+                (0..3).all(|k| node.bounds.min[k] >= bx.min[k] && node.bounds.max[k] <= bx.max[k])
+            };
             if (node.bounds.max - node.bounds.min).max() <= detail {
                 // A small subtree gives its first triangle (in storage
                 // order) that overlaps the box.
-                let first = if inside {
+                let first = if inside() {
                     Some(self.spans[index as usize].0 as usize)
                 } else {
                     self.first_overlapping(index, bx, &centre, &half)
@@ -346,6 +348,7 @@ impl Bvh {
                     visit(&self.corners[slot]);
                 }
             } else if node.count > 0 {
+                let inside = inside();
                 let first = node.first_or_right as usize;
                 for slot in first..first + node.count as usize {
                     if inside || triangle_box_overlap(&self.corners[slot], &centre, &half) {
