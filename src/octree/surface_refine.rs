@@ -21,7 +21,11 @@
 //! (see [`with_surface_neighbours`] for why), and τ is the smallest value whose
 //! balanced tree keeps the stage's share of the budget, found by a search
 //! where every trial balances and counts the final nodes exactly (as the RoI
-//! stage's prefix search does), so the budget stays a hard maximum. A leaf is
+//! stage's prefix search does), so the budget stays a hard maximum. The
+//! search interpolates between its bracket's counts rather than bisecting,
+//! never cuts through a group of equal errors, and does not build the
+//! every-leaf-due tree when its first splits alone would pass the cap (see
+//! [`refine_surface`]). A leaf is
 //! never split below [`FINEST_LEAF_LEVEL`], nor once its error is below
 //! [`RELATIVE_TOLERANCE`] of its side or [`ABSOLUTE_TOLERANCE`] of the
 //! domain's diagonal, so a smooth surface (a sphere over a fine enough
@@ -52,6 +56,14 @@ pub const ABSOLUTE_TOLERANCE: f64 = 1e-3;
 
 /// The most trials the threshold search makes (each one balances and counts).
 const MAX_TRIALS: usize = 8;
+
+/// A split base leaf's nodes, with its recursion and balance, before a trial
+/// measures them (cortex at 3.6k nodes: 12–16).
+const NODES_PER_SURFACE_SPLIT: f64 = 12.0;
+
+/// What one split adds at the least (its centre, and face centres and edge
+/// midpoints shared with at most a few neighbours), as in the RoI stage.
+const MIN_NEW_NODES_PER_SPLIT: usize = 4;
 
 /// What the surface stage did.
 #[derive(Clone, Debug, PartialEq)]
@@ -421,7 +433,7 @@ impl<'d, 'a> Errors<'d, 'a> {
     }
 
     /// The threshold that splits every leaf due for it, and the lowest the
-    /// search bisects towards.
+    /// search goes towards.
     fn floor(&self) -> (f64, f64) {
         match self.tolerance {
             None => (0.0, 0.5 * self.absolute),
@@ -688,7 +700,16 @@ fn split_recursively(
 }
 
 /// Runs the stage from the balanced background `base`: the smallest
-/// threshold whose tree has at most `cap` final nodes (see the module doc).
+/// threshold whose tree has at most `cap` final nodes (see the module doc),
+/// to within a twentieth of the stage's share.
+///
+/// Every trial clones, splits, balances and counts a whole tree, so the
+/// search is made of few: regula falsi on the bracket's node counts
+/// ([`interpolated_threshold`]) instead of a bisection, the threshold kept
+/// off groups of equal errors ([`untied`]), and the every-leaf-due trial
+/// (the largest tree) skipped when its base splits alone would pass the
+/// cap. Cortex, 2026-12-18: 3.6k nodes 7 trials → 4 (0.047 → 0.016 s),
+/// 17k 7 → 6 (0.10 → 0.056 s), 103k 8 → 5 (0.32 → 0.17 s).
 pub(super) fn refine_surface(
     domain: &Domain,
     base: State,
@@ -709,31 +730,65 @@ pub(super) fn refine_surface(
         thin_splits: 0,
     };
     let base_leaves = base.tree.leaves();
-    let largest_excess = base_leaves
+    // The base leaves' excesses, largest first: a threshold t splits the
+    // `above(t)` first ones (and whatever their children need).
+    let mut excesses: Vec<f64> = base_leaves
         .iter()
         .map(|(o, i)| errors.excess(o, i))
-        .fold(0.0, f64::max);
+        .filter(|&e| e > 0.0)
+        .collect();
+    excesses.sort_unstable_by(|a, b| b.total_cmp(a));
+    let above = |t: f64| excesses.partition_point(|&e| e > t);
+    let largest_excess = excesses.first().copied().unwrap_or(0.0);
     if largest_excess <= all_due || cap <= base.count {
         return Ok((base, figures));
     }
     let base_count = base.count;
-    let leaf_limit = 2 * cap;
-    // The accepted tree (threshold `hi`; the base until a trial fits) and a
-    // threshold known to overshoot (`lo`). Every trial grows from the base, so
-    // a threshold always gives the same tree.
-    let mut hi = largest_excess;
-    let mut lo: Option<f64> = None;
-    let mut accepted: Option<(State, usize)> = None;
+    // Kept leaves before balancing at most the cap: a node is a corner of at
+    // most eight kept leaves and a leaf has eight, so a tree with more kept
+    // leaves than the cap has more nodes than it (the largest trial, every
+    // leaf down to its tolerance, stops there instead of growing on).
+    let leaf_limit = cap;
     // Within a twentieth of the stage's own share of the cap is close
     // enough: every trial balances and counts a whole tree.
     let close_enough = ((cap - base_count) / 20).max(8);
+    let wanted = (cap - base_count).saturating_sub(close_enough / 2);
+    // The accepted tree and its threshold (`fit`; at first the largest
+    // excess, which splits nothing: the base), and a threshold known to
+    // overshoot (`over`), each with the nodes its tree adds to the base
+    // (unknown for a trial stopped at the leaf limit, or never built).
+    // Every trial grows from the base, so a threshold always gives the
+    // same tree.
+    let mut fit = (largest_excess, 0usize);
+    let mut over: Option<(f64, Option<usize>)> = None;
+    let mut accepted: Option<(State, usize)> = None;
+    // First the whole stage, every leaf down to its tolerance, unless its
+    // base splits alone would pass the cap (each adds at least
+    // MIN_NEW_NODES_PER_SPLIT nodes): that trial grows the largest tree,
+    // and is then known to overshoot without building it.
+    if base_count + MIN_NEW_NODES_PER_SPLIT * above(all_due) > cap {
+        over = Some((all_due, None));
+    }
     while figures.trials < MAX_TRIALS {
-        let threshold = match lo {
-            // First the whole stage: every leaf down to its tolerance.
+        let threshold = match over {
             None => all_due,
-            // Then bisection in log scale (errors span orders of magnitude),
-            // with 0 standing for the tolerance floor.
-            Some(lo) => (lo.max(lowest) * hi).sqrt(),
+            Some((low, low_added)) => {
+                let low = low.max(lowest);
+                let t = interpolated_threshold((low, low_added), fit, wanted, || {
+                    let per_split = match above(fit.0) {
+                        0 => NODES_PER_SURFACE_SPLIT,
+                        k => (fit.1 as f64 / k as f64).max(NODES_PER_SURFACE_SPLIT),
+                    };
+                    excesses.get((wanted as f64 / per_split) as usize).copied()
+                });
+                let inside = |t: f64| t > low * 1.02 && t < fit.0 / 1.02;
+                match untied(&excesses, t, inside) {
+                    Some(t) => t,
+                    // The bracket holds no threshold but through one group
+                    // of equal excesses: converged.
+                    None => break,
+                }
+            }
         };
         progress.report(
             "surface refinement",
@@ -743,17 +798,22 @@ pub(super) fn refine_surface(
         figures.trials += 1;
         match trial {
             Some((state, splits)) if state.count <= cap => {
-                hi = threshold;
+                fit = (threshold, state.count.saturating_sub(base_count));
                 let done = threshold == all_due || cap - state.count <= close_enough;
                 accepted = Some((state, splits));
                 if done {
                     break;
                 }
             }
-            _ => lo = Some(threshold),
+            trial => {
+                over = Some((
+                    threshold,
+                    trial.map(|(state, _)| state.count.saturating_sub(base_count)),
+                ))
+            }
         }
-        if let Some(lo) = lo {
-            if hi <= lo.max(lowest) * 1.02 {
+        if let Some((low, _)) = over {
+            if fit.0 <= low.max(lowest) * 1.02 {
                 break;
             }
         }
@@ -765,6 +825,61 @@ pub(super) fn refine_surface(
     figures.nodes_added = state.count.saturating_sub(base_count);
     figures.error_after = errors.largest(&state.tree);
     Ok((state, figures))
+}
+
+/// A threshold strictly inside the bracket of [`refine_surface`]'s search
+/// (`over` overshoots, `fit` fits; each with the nodes its tree adds to
+/// the base where known), aiming at `wanted` added nodes. With both known
+/// and `fit`'s above 0: regula falsi on log(nodes added) against
+/// log(threshold) (the count falls about as a power of the threshold),
+/// kept a tenth of the bracket from either end so that it shrinks. Else the
+/// `guess` (from the nodes added per base leaf split), if inside; else the
+/// log-scale midpoint (errors span orders of magnitude).
+fn interpolated_threshold(
+    over: (f64, Option<usize>),
+    fit: (f64, usize),
+    wanted: usize,
+    guess: impl FnOnce() -> Option<f64>,
+) -> f64 {
+    let (log_low, log_high) = (over.0.ln(), fit.0.ln());
+    if let Some(over_added) = over.1.filter(|&a| fit.1 > 0 && a > fit.1 && wanted > 0) {
+        let ln = |n: usize| (n as f64).ln();
+        let along = ((ln(over_added) - ln(wanted)) / (ln(over_added) - ln(fit.1))).clamp(0.1, 0.9);
+        return (log_low + along * (log_high - log_low)).exp();
+    }
+    match guess() {
+        Some(t) if t > over.0 * 1.02 && t < fit.0 / 1.02 => t,
+        _ => (0.5 * (log_low + log_high)).exp(),
+    }
+}
+
+/// Excesses within this ratio of each other are one group: a threshold
+/// splits all of it or none.
+const TIED_EXCESS: f64 = 1.005;
+
+/// `t` moved off a group of equal excesses (`excesses` sorted largest
+/// first): the leaves of a symmetric feature (a cube's edge, a torus's
+/// ring) have one excess up to rounding and lattice offsets, and a
+/// threshold through the group splits an arbitrary part of them (cube at
+/// 5k nodes: 29 of its 80 edge leaves split gave a Hausdorff distance of
+/// 3.63%, none of them 2.57%). The group stays whole: first with fewer
+/// splits (`t` raised to its largest member), else with more (lowered to
+/// the largest excess below it); `None` when neither lies `inside` the
+/// bracket.
+fn untied(excesses: &[f64], t: f64, inside: impl Fn(f64) -> bool) -> Option<f64> {
+    // A threshold excesses[k] splits the first k; the cut is inside a group
+    // when the last split and the first kept are within TIED_EXCESS.
+    let tied =
+        |k: usize| k > 0 && k < excesses.len() && excesses[k - 1] <= excesses[k] * TIED_EXCESS;
+    let split = excesses.partition_point(|&e| e > t);
+    if !tied(split) {
+        return Some(t);
+    }
+    let fewer = (0..split).rev().find(|&k| !tied(k)).map(|k| excesses[k]);
+    let more = (split + 1..=excesses.len())
+        .find(|&k| !tied(k))
+        .map(|k| excesses.get(k).copied().unwrap_or(0.0));
+    fewer.filter(|&t| inside(t)).or(more.filter(|&t| inside(t)))
 }
 
 #[cfg(test)]
@@ -832,6 +947,7 @@ mod tests {
 #[cfg(test)]
 mod stage_tests {
     use super::tests_support::*;
+    use super::{interpolated_threshold, untied};
     use crate::octree::balance::is_balanced;
     use crate::shapes;
 
@@ -878,6 +994,42 @@ mod stage_tests {
         let figures = r.surface.as_ref().unwrap();
         eprintln!("sphere: {figures:?}");
         assert!(figures.nodes_added <= 12_000 / 50, "{figures:?}");
+    }
+
+    #[test]
+    fn a_threshold_never_cuts_through_a_group_of_equal_excesses() {
+        // Sorted largest first: 9, a group of three at 7 (within 0.5%), 4, 2.
+        let excesses = [9.0, 7.02, 7.01, 7.0, 4.0, 2.0];
+        let anywhere = |_: f64| true;
+        // Between groups: unchanged.
+        assert_eq!(untied(&excesses, 8.0, anywhere), Some(8.0));
+        assert_eq!(untied(&excesses, 5.0, anywhere), Some(5.0));
+        // Through the group (one or two of the three split): raised to
+        // its largest member, so none of it splits.
+        assert_eq!(untied(&excesses, 7.015, anywhere), Some(7.02));
+        assert_eq!(untied(&excesses, 7.005, anywhere), Some(7.02));
+        // Where that leaves the bracket, lowered below the group (all split).
+        assert_eq!(untied(&excesses, 7.005, |t| t < 7.02), Some(4.0));
+        // Neither inside: the search has converged.
+        assert_eq!(untied(&excesses, 7.005, |t| t > 4.0 && t < 7.02), None);
+    }
+
+    #[test]
+    fn the_threshold_search_interpolates_the_counts_in_log_scale() {
+        let no_guess = || None;
+        // Counts added 1000 at t = 1 and 100 at t = 10: the power law
+        // through them gives 316 at √10, which is where 316 is aimed.
+        let t = interpolated_threshold((1.0, Some(1000)), (10.0, 100), 316, no_guess);
+        assert!((t - 10f64.sqrt()).abs() < 1e-2, "{t}");
+        // Aimed near an end: kept a tenth of the bracket (log scale) inside it.
+        let t = interpolated_threshold((1.0, Some(1000)), (10.0, 100), 990, no_guess);
+        assert!((t - 10f64.powf(0.1)).abs() < 1e-9, "{t}");
+        // Without the overshooting count: the guess if inside, else the
+        // log midpoint.
+        let t = interpolated_threshold((1.0, None), (10.0, 100), 316, || Some(2.0));
+        assert_eq!(t, 2.0);
+        let t = interpolated_threshold((1.0, None), (10.0, 100), 316, || Some(50.0));
+        assert!((t - 10f64.sqrt()).abs() < 1e-12, "{t}");
     }
 
     #[test]
