@@ -327,12 +327,16 @@ pub fn surface_distances_within(
     let boundary = boundary_surface(mesh);
     let index = Bvh::build(&boundary);
     let samples = surface_samples(surface, &boundary, &|_| true);
-    // The largest distance over every sample; the mean over at most about
-    // MEAN_SAMPLES of them, evenly strided, so a finely tessellated input
-    // does not cost more than a coarse one (the mean of a smooth distance
-    // over 65k points is as good as over 600k).
+    // The largest over every sample and over those in the region, in one
+    // pass; the mean over at most about MEAN_SAMPLES of them, evenly
+    // strided, so a finely tessellated input does not cost more than a
+    // coarse one (the mean of a smooth distance over 65k points is as good
+    // as over 600k).
+    let in_region: Option<Vec<bool>> =
+        region.map(|region| samples.par_iter().map(region).collect());
     let stride = samples.len().div_ceil(MEAN_SAMPLES).max(1);
-    let (largest, strided) = index.max_and_strided_distances(&samples, stride);
+    let (largest, samples_largest_within, strided) =
+        index.largest_distances_within(&samples, stride, in_region.as_deref());
     let mut to_boundary = distance_stats(&strided, diag);
     to_boundary.max = largest;
     to_boundary.max_relative = largest / diag;
@@ -344,9 +348,7 @@ pub fn surface_distances_within(
             .filter(|(&n, _)| region(&mesh.points[n as usize]))
             .map(|(_, &d)| d)
             .fold(0.0, f64::max);
-        let inside: Vec<Point> = samples.par_iter().filter(|p| region(p)).copied().collect();
-        let (samples_largest, _) = index.max_and_strided_distances(&inside, usize::MAX);
-        nodes.max(samples_largest) / diag
+        nodes.max(samples_largest_within.unwrap_or(0.0)) / diag
     });
     (distance_stats(&to_surface, diag), to_boundary, within)
 }

@@ -505,9 +505,25 @@ impl Bvh {
     /// point, and it raises the largest. The cost follows the surface's size over the distances'
     /// spread, not the number of points.
     pub fn max_and_strided_distances(&self, points: &[Point], stride: usize) -> (f64, Vec<f64>) {
+        let (largest, _, kept) = self.largest_distances_within(points, stride, None);
+        (largest, kept)
+    }
+
+    /// [`Bvh::max_and_strided_distances`], with also the largest distance of
+    /// the points `within` marks (`None` when it marks none, or is not
+    /// given): one pass instead of a second over those points. A marked
+    /// point is skipped only when its bound is at most the marked points'
+    /// largest so far, the others at most everyone's, so both are exact.
+    pub fn largest_distances_within(
+        &self,
+        points: &[Point],
+        stride: usize,
+        within: Option<&[bool]>,
+    ) -> (f64, Option<f64>, Vec<f64>) {
         const RUN: usize = 256;
         let stride = stride.max(1);
         let spread = points.len().div_ceil(LARGEST_SEEDS).max(1);
+        let marked = |i: usize| within.is_some_and(|w| w[i]);
         let distance = |p: &Point| self.closest_point(p).map_or(f64::INFINITY, |c| c.2);
         let measured: Vec<(usize, f64)> = (0..points.len())
             .into_par_iter()
@@ -515,36 +531,54 @@ impl Bvh {
             .map(|i| (i, distance(&points[i])))
             .collect();
         let lower = measured.iter().map(|m| m.1).fold(0.0, f64::max);
+        // -inf until a marked point is measured (0 would skip marked points
+        // at distance 0 as bounded, which is right, but -inf keeps "none
+        // marked" apart).
+        let lower_within = measured
+            .iter()
+            .filter(|m| marked(m.0))
+            .map(|m| m.1)
+            .fold(f64::NEG_INFINITY, f64::max);
         let kept: Vec<f64> = measured
             .iter()
             .filter(|(i, _)| i % stride == 0)
             .map(|m| m.1)
             .collect();
-        let largest = points
+        let (largest, largest_within) = points
             .par_chunks(RUN)
-            .map(|run| {
-                let mut largest = lower;
+            .enumerate()
+            .map(|(run_index, run)| {
+                let (mut largest, mut largest_within) = (lower, lower_within);
                 // The previous point and an upper bound of its distance.
                 let mut previous: Option<(Point, f64)> = None;
-                for p in run {
+                for (k, p) in run.iter().enumerate() {
+                    let is_marked = marked(run_index * RUN + k);
+                    let needed = if is_marked { largest_within } else { largest };
                     // Rounding margin: the bound must never fall below the true distance.
                     let bound = previous.map(|(q, d)| (d + (p - q).norm()) * (1.0 + 1e-9) + 1e-300);
-                    if let Some(b) = bound.filter(|&b| b <= largest) {
+                    if let Some(b) = bound.filter(|&b| b <= needed) {
                         previous = Some((*p, b));
                         continue;
                     }
-                    if let Some(b) = self.distance_bound_within(p, largest) {
+                    if let Some(b) = self.distance_bound_within(p, needed) {
                         previous = Some((*p, b));
                         continue;
                     }
                     let d = distance(p);
                     largest = largest.max(d);
+                    if is_marked {
+                        largest_within = largest_within.max(d);
+                    }
                     previous = d.is_finite().then_some((*p, d));
                 }
-                largest
+                (largest, largest_within)
             })
-            .reduce(|| lower, f64::max);
-        (largest, kept)
+            .reduce(
+                || (lower, lower_within),
+                |a, b| (a.0.max(b.0), a.1.max(b.1)),
+            );
+        let any_marked = within.is_some_and(|w| w.iter().any(|&m| m));
+        (largest, any_marked.then_some(largest_within.max(0.0)), kept)
     }
 
     /// The distance to some triangle strictly within `radius` of `p` (by a
@@ -1346,6 +1380,26 @@ mod tests {
         let (none, _) =
             Bvh::build(&TriangleSurface::new(vec![], vec![])).max_and_strided_distances(&points, 1);
         assert!(none.is_infinite());
+        // The largest over a marked subset (every third point, and the
+        // jumps past 5,200), found in the same pass.
+        let within: Vec<bool> = (0..points.len()).map(|i| i % 3 == 0 || i > 5200).collect();
+        let wanted = every
+            .iter()
+            .zip(&within)
+            .filter(|(_, &w)| w)
+            .map(|(&d, _)| d)
+            .fold(0.0, f64::max);
+        for stride in [1, 1000, usize::MAX] {
+            let (found, found_within, _) =
+                bvh.largest_distances_within(&points, stride, Some(&within));
+            assert_eq!(found, largest, "stride {stride}");
+            assert_eq!(found_within, Some(wanted), "stride {stride}");
+        }
+        let nothing = vec![false; points.len()];
+        assert_eq!(
+            bvh.largest_distances_within(&points, 1, Some(&nothing)).1,
+            None
+        );
     }
 
     #[test]
