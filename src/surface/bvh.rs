@@ -510,8 +510,8 @@ impl Bvh {
     }
 
     /// [`Bvh::max_and_strided_distances`], with also the largest distance of
-    /// the points `within` marks (`None` when it marks none, or is not
-    /// given): one pass instead of a second over those points. A marked
+    /// the points `within` marks (one flag per point; `None` when it marks
+    /// none, or is not given): one pass instead of a second over those points. A marked
     /// point is skipped only when its bound is at most the marked points'
     /// largest so far, the others at most everyone's, so both are exact.
     pub fn largest_distances_within(
@@ -531,14 +531,11 @@ impl Bvh {
             .map(|i| (i, distance(&points[i])))
             .collect();
         let lower = measured.iter().map(|m| m.1).fold(0.0, f64::max);
-        // -inf until a marked point is measured (0 would skip marked points
-        // at distance 0 as bounded, which is right, but -inf keeps "none
-        // marked" apart).
         let lower_within = measured
             .iter()
             .filter(|m| marked(m.0))
             .map(|m| m.1)
-            .fold(f64::NEG_INFINITY, f64::max);
+            .fold(0.0, f64::max);
         let kept: Vec<f64> = measured
             .iter()
             .filter(|(i, _)| i % stride == 0)
@@ -578,7 +575,7 @@ impl Bvh {
                 |a, b| (a.0.max(b.0), a.1.max(b.1)),
             );
         let any_marked = within.is_some_and(|w| w.iter().any(|&m| m));
-        (largest, any_marked.then_some(largest_within.max(0.0)), kept)
+        (largest, any_marked.then_some(largest_within), kept)
     }
 
     /// The distance to some triangle strictly within `radius` of `p` (by a
