@@ -421,6 +421,7 @@ pub fn refine_rois(
     let mut finest_level = background_level;
     let mut partial_level = false;
     let round_of = |o: &Octant, i: &LeafInfo| order.round(o, i);
+    let mut nodes_per_split = 7.0;
     loop {
         let leaves = state.tree.leaves();
         let Some(level) = leaves
@@ -485,12 +486,17 @@ pub fn refine_rois(
         // edge midpoints are shared with at most a few neighbours), so a level that
         // cannot fit is not built: the whole level is the most expensive trial.
         let lower_bound = state.count + MIN_NEW_NODES_PER_SPLIT * n;
-        // Interior splits bring 7 nodes each (1 centre + 6 face centres / 2 + 12 edge
-        // midpoints / 4): the estimate the search interpolates with until it knows better.
-        let mut hi_count = (state.count + 7 * n).max(budget + 1);
+        // The estimate the search interpolates with until it knows better:
+        // what a split brought at the last level built whole, at first the 7
+        // of an interior split (1 centre + 6 face centres / 2 + 12 edge
+        // midpoints / 4).
+        let mut hi_count = (state.count + (nodes_per_split * n as f64) as usize).max(budget + 1);
         if lower_bound <= budget {
             let full = grow(&state.tree, 0, n)?;
             trials += 1;
+            if n > 0 && full.count > state.count {
+                nodes_per_split = (full.count - state.count) as f64 / n as f64;
+            }
             if full.count <= budget {
                 state = full;
                 finest_level = level + 1;
@@ -501,25 +507,37 @@ pub fn refine_rois(
         // Largest prefix that fits: lo fits, hi does not (or was not built).
         let (mut lo, mut hi) = (0usize, n);
         let tolerance = (budget / 100).max(8);
-        let mut round = 0;
+        // The interpolation aims a quarter into the window a prefix is
+        // accepted in (at most `tolerance` under the budget), not at the
+        // budget, its edge, where it overshot about every other time; an
+        // interpolation that overshoots is followed by a bisection, so the
+        // bracket always shrinks (it alternated with one before). Cortex,
+        // 2026-12-18, the last level's prefix trials: 5 → 4 at 3.6k nodes,
+        // 3 → 3 at 17k, 5 → 3 at 103k (where each costs about 0.07 s).
+        // Aiming at the window's middle took 17k to 4: it landed 18 under.
+        let aim = budget - tolerance / 4;
+        let mut bisect = false;
         while hi - lo > 1 && budget - state.count > tolerance {
             progress.checkpoint()?;
-            let p = if round % 2 == 0 {
-                let frac = (budget - state.count) as f64 / (hi_count - state.count).max(1) as f64;
-                lo + ((hi - lo) as f64 * frac).floor() as usize
-            } else {
+            let p = if bisect {
                 lo + (hi - lo) / 2
+            } else {
+                let frac =
+                    (aim - state.count.min(aim)) as f64 / (hi_count - state.count).max(1) as f64;
+                lo + ((hi - lo) as f64 * frac).round() as usize
             }
             .clamp(lo + 1, hi - 1);
-            round += 1;
             let trial = grow(&state.tree, lo, p)?;
             trials += 1;
+            let interpolated = !bisect;
             if trial.count <= budget {
                 lo = p;
                 state = trial;
+                bisect = false;
             } else {
                 hi = p;
                 hi_count = trial.count;
+                bisect = interpolated;
             }
         }
         if lo > 0 {
