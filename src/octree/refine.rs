@@ -515,7 +515,7 @@ pub fn refine_rois(
         // 2026-12-18, the last level's prefix trials: 5 → 4 at 3.6k nodes,
         // 3 → 3 at 17k, 5 → 3 at 103k (where each costs about 0.07 s).
         // Aiming at the window's middle took 17k to 4: it landed 18 under.
-        let aim = budget - tolerance / 4;
+        let aim = budget.saturating_sub(tolerance / 4);
         let mut bisect = false;
         while hi - lo > 1 && budget - state.count > tolerance {
             progress.checkpoint()?;
