@@ -39,9 +39,10 @@ pub const DEFAULT_MIN_BACKGROUND_LEVEL: u8 = 3;
 /// a whole number of lattice units (the templates' local points).
 pub const FINEST_LEAF_LEVEL: u8 = MAX_LEVEL - 1;
 
-/// Fewest new nodes one RoI split brings (an octant's 19 new lattice points,
-/// each shared by at most four split octants of the same level ⇒ ≥ 19/4).
-const MIN_NEW_NODES_PER_SPLIT: usize = 4;
+/// Fewest new nodes one split brings, in the RoI stage and the surface
+/// stage (an octant's 19 new lattice points, each shared by at most four
+/// split octants of the same level ⇒ ≥ 19/4).
+pub(super) const MIN_NEW_NODES_PER_SPLIT: usize = 4;
 
 /// The order of the RoI stage's splits beyond the thesis' (coarsest level
 /// first, then nearest to a RoI's core).

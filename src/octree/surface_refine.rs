@@ -33,7 +33,7 @@
 
 use super::balance::balance;
 use super::lattice::{KeyMap, Octant};
-use super::refine::{evaluate, CentreRule, State, FINEST_LEAF_LEVEL};
+use super::refine::{evaluate, CentreRule, State, FINEST_LEAF_LEVEL, MIN_NEW_NODES_PER_SPLIT};
 use super::tree::{Class, Domain, LeafInfo, Tree};
 use crate::octree::OctreeError;
 use crate::run::Progress;
@@ -61,9 +61,9 @@ const MAX_TRIALS: usize = 8;
 /// measures them (cortex at 3.6k nodes: 12–16).
 const NODES_PER_SURFACE_SPLIT: f64 = 12.0;
 
-/// What one split adds at the least (its centre, and face centres and edge
-/// midpoints shared with at most a few neighbours), as in the RoI stage.
-const MIN_NEW_NODES_PER_SPLIT: usize = 4;
+/// Two thresholds within this ratio are one for the search: it stops when
+/// its bracket is that narrow, and tries nothing nearer either end.
+const BRACKET_RATIO: f64 = 1.02;
 
 /// What the surface stage did.
 #[derive(Clone, Debug, PartialEq)]
@@ -781,7 +781,7 @@ pub(super) fn refine_surface(
                     };
                     excesses.get((wanted as f64 / per_split) as usize).copied()
                 });
-                let inside = |t: f64| t > low * 1.02 && t < fit.0 / 1.02;
+                let inside = |t: f64| t > low * BRACKET_RATIO && t < fit.0 / BRACKET_RATIO;
                 match untied(&excesses, t, inside) {
                     Some(t) => t,
                     // The bracket holds no threshold but through one group
@@ -813,7 +813,7 @@ pub(super) fn refine_surface(
             }
         }
         if let Some((low, _)) = over {
-            if fit.0 <= low.max(lowest) * 1.02 {
+            if fit.0 <= low.max(lowest) * BRACKET_RATIO {
                 break;
             }
         }
@@ -848,7 +848,7 @@ fn interpolated_threshold(
         return (log_low + along * (log_high - log_low)).exp();
     }
     match guess() {
-        Some(t) if t > over.0 * 1.02 && t < fit.0 / 1.02 => t,
+        Some(t) if t > over.0 * BRACKET_RATIO && t < fit.0 / BRACKET_RATIO => t,
         _ => (0.5 * (log_low + log_high)).exp(),
     }
 }
