@@ -54,7 +54,6 @@ pub use face::{face_split, Face, FacePattern};
 pub use verify::{verify, TemplateDefect, TemplateQuality};
 
 use crate::mesh::CellKind;
-use std::collections::HashMap;
 use std::sync::OnceLock;
 use symmetry::Symmetry;
 
@@ -298,7 +297,10 @@ struct Table {
     /// Dense pattern index → first cell << 8 | cell count << 1 | uses the centre.
     entries: Vec<u32>,
     cells: Vec<LocalCell>,
-    info: HashMap<u32, TemplateInfo>,
+    /// The orbit representatives in increasing order, and each one's
+    /// template's rule and quality (shared by its orbit).
+    representatives: Vec<HangingPattern>,
+    orbit_info: Vec<TemplateInfo>,
 }
 
 fn table() -> &'static Table {
@@ -309,7 +311,17 @@ fn table() -> &'static Table {
 /// Which rule produced the template for `pattern` and how good it is.
 pub fn template_info(pattern: HangingPattern) -> Result<TemplateInfo, TransitionError> {
     pattern.validate()?;
-    Ok(table().info[&pattern.0])
+    // The orbit's representative is its smallest pattern (see [`representatives`]).
+    let representative = Symmetry::all()
+        .map(|s| s.pattern(pattern))
+        .min()
+        .expect("48 symmetries");
+    let table = table();
+    let orbit = table
+        .representatives
+        .binary_search(&representative)
+        .expect("every valid pattern's orbit has a representative");
+    Ok(table.orbit_info[orbit])
 }
 
 /// The best verified template of the general rules alone (no search).
@@ -500,9 +512,8 @@ fn build_table() -> Table {
     let templates = precomputed_templates(&representatives)
         .unwrap_or_else(|| computed_templates(&representatives));
     let mut entries = vec![NO_ENTRY; 1 << HANGABLE.len()];
-    let mut info = HashMap::with_capacity(HangingPattern::VALID_COUNT);
     let mut cells = Vec::new();
-    for (&pattern, (candidate, quality)) in representatives.iter().zip(&templates) {
+    for (&pattern, (candidate, _)) in representatives.iter().zip(&templates) {
         for s in &symmetries {
             let image = s.pattern(pattern);
             let slot = &mut entries[dense_index(image)];
@@ -512,18 +523,19 @@ fn build_table() -> Table {
             let start = cells.len() as u32;
             cells.extend(candidate.cells.iter().map(|c| s.cell(c)));
             *slot = start << 8 | (candidate.cells.len() as u32) << 1 | candidate.uses_centre as u32;
-            info.insert(
-                image.0,
-                TemplateInfo {
-                    rule: candidate.rule,
-                    quality: *quality,
-                },
-            );
         }
     }
+    let orbit_info = templates
+        .iter()
+        .map(|(candidate, quality)| TemplateInfo {
+            rule: candidate.rule,
+            quality: *quality,
+        })
+        .collect();
     Table {
         entries,
         cells,
-        info,
+        representatives,
+        orbit_info,
     }
 }

@@ -6,10 +6,15 @@ use crate::mesh::CellKind;
 
 /// An axis permutation followed by reflections: image coordinate `d` is
 /// source coordinate `perm[d]`, mirrored (c ↦ 2 − c) where `flip[d]`.
+///
+/// Held as its image of each of the 27 lattice points: a run builds the
+/// transition table once as it starts, mapping every valid pattern's
+/// template cells through these (about 10⁶ point images), and the
+/// coordinate arithmetic per point was most of that table's 7 ms.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Symmetry {
-    perm: [usize; 3],
-    flip: [bool; 3],
+    map: [LocalPoint; 27],
+    reverses: bool,
 }
 
 const PERMUTATIONS: [[usize; 3]; 6] = [
@@ -22,41 +27,52 @@ const PERMUTATIONS: [[usize; 3]; 6] = [
 ];
 
 impl Symmetry {
+    fn new(perm: [usize; 3], flip: [bool; 3]) -> Symmetry {
+        let mut map = [0; 27];
+        for (p, image) in map.iter_mut().enumerate() {
+            let c = local_coords(p as LocalPoint);
+            let mut out = [0u8; 3];
+            for d in 0..3 {
+                let v = c[perm[d]];
+                out[d] = if flip[d] { 2 - v } else { v };
+            }
+            *image = local_point(out);
+        }
+        // Orientation reverses with an odd permutation xor an odd number
+        // of mirrors; the three cyclic permutations (with the identity)
+        // are the even ones.
+        let even_perm = matches!(perm, [0, 1, 2] | [1, 2, 0] | [2, 0, 1]);
+        let flips = flip.iter().filter(|f| **f).count();
+        Symmetry {
+            map,
+            reverses: (!even_perm) ^ (flips % 2 == 1),
+        }
+    }
+
     /// All 48, the identity first.
     pub fn all() -> impl Iterator<Item = Symmetry> {
         PERMUTATIONS.into_iter().flat_map(|perm| {
-            (0..8u8).map(move |f| Symmetry {
-                perm,
-                flip: [f & 1 != 0, f & 2 != 0, f & 4 != 0],
-            })
+            (0..8u8).map(move |f| Symmetry::new(perm, [f & 1 != 0, f & 2 != 0, f & 4 != 0]))
         })
     }
 
-    /// Whether the map reverses orientation (odd permutation xor odd number of mirrors).
+    /// Whether the map reverses orientation.
     pub fn reverses_orientation(&self) -> bool {
-        // The three cyclic permutations (including the identity) are the even ones.
-        let even_perm = matches!(self.perm, [0, 1, 2] | [1, 2, 0] | [2, 0, 1]);
-        let flips = self.flip.iter().filter(|f| **f).count();
-        (!even_perm) ^ (flips % 2 == 1)
+        self.reverses
     }
 
     #[inline]
     pub fn point(&self, p: LocalPoint) -> LocalPoint {
-        let c = local_coords(p);
-        let mut out = [0u8; 3];
-        for d in 0..3 {
-            let v = c[self.perm[d]];
-            out[d] = if self.flip[d] { 2 - v } else { v };
-        }
-        local_point(out)
+        self.map[p as usize]
     }
 
     pub fn pattern(&self, pattern: HangingPattern) -> HangingPattern {
         let mut bits = 0u32;
-        for p in 0..27u8 {
-            if pattern.0 & (1 << p) != 0 {
-                bits |= 1 << self.point(p);
-            }
+        let mut rest = pattern.0 & ((1 << 27) - 1);
+        while rest != 0 {
+            let p = rest.trailing_zeros();
+            rest &= rest - 1;
+            bits |= 1 << self.map[p as usize];
         }
         HangingPattern(bits)
     }
@@ -65,13 +81,13 @@ impl Symmetry {
     pub fn cell(&self, cell: &LocalCell) -> LocalCell {
         let mut nodes = cell.nodes;
         for n in nodes.iter_mut().take(cell.kind.node_count()) {
-            *n = self.point(*n);
+            *n = self.map[*n as usize];
         }
         let cell = LocalCell {
             kind: cell.kind,
             nodes,
         };
-        if self.reverses_orientation() {
+        if self.reverses {
             reversed(&cell)
         } else {
             cell
