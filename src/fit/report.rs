@@ -411,13 +411,20 @@ pub fn surface_samples(
         .filter(|p| region(p))
         .copied()
         .collect();
+    // One buffer per task, not one per triangle (a fine input has hundreds
+    // of thousands), in the triangles' order.
     samples.par_extend(
         (0..surface.triangles.len())
             .into_par_iter()
-            .flat_map_iter(|t| {
+            .fold(Vec::new, |mut points, t| {
                 let [a, b, c] = surface.triangle(t);
+                let mut keep = |p: Point| {
+                    if region(&p) {
+                        points.push(p);
+                    }
+                };
+                keep(Point::from((a.coords + b.coords + c.coords) / 3.0));
                 let n = divisions(spacing, t);
-                let mut points = vec![Point::from((a.coords + b.coords + c.coords) / 3.0)];
                 if n > 1 {
                     let step = 1.0 / n as f64;
                     for i in 0..=n {
@@ -428,13 +435,13 @@ pub fn surface_samples(
                                 continue;
                             }
                             let (u, v, w) = (i as f64 * step, j as f64 * step, k as f64 * step);
-                            points.push(Point::from(a.coords * u + b.coords * v + c.coords * w));
+                            keep(Point::from(a.coords * u + b.coords * v + c.coords * w));
                         }
                     }
                 }
                 points
             })
-            .filter(|p| region(p)),
+            .flatten_iter(),
     );
     samples
 }
