@@ -150,6 +150,27 @@ fn a_sphere_is_fitted_within_a_percent() {
     assert_eq!(r.octree_attempts, 1);
 }
 
+// Half the budget: 0.36% of the diagonal, volume −0.76% (2026-12-18). At
+// 5k nodes the surface stage's quarter of the budget leaves 1.07%
+// (docs/benchmarks.md), above the 1% asked of a smooth shape.
+#[test]
+fn a_sphere_at_ten_thousand_nodes_is_fitted_within_a_percent() {
+    let req = request(
+        shapes::icosphere(Point::origin(), 1.0, 4),
+        ball([0.3, 0.2, 0.1], 0.35),
+        10_000,
+    );
+    let (r, _) = fitted(
+        "sphere at 10k",
+        &req,
+        Bounds {
+            hausdorff: 0.01,
+            volume: 0.015,
+        },
+    );
+    assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
+}
+
 // The figures at 20k nodes (this test prints them with --nocapture) are in
 // docs/benchmarks.md, dated.
 #[test]
