@@ -116,18 +116,22 @@ fn ball(centre: [f64; 3], radius: f64) -> RoiSpec {
     RoiSpec::Sphere { centre, radius }
 }
 
+/// The unit sphere with a ball RoI inside it (4% of its volume).
+fn sphere(budget: usize) -> MeshRequest {
+    request(
+        shapes::icosphere(Point::origin(), 1.0, 4),
+        ball([0.3, 0.2, 0.1], 0.35),
+        budget,
+    )
+}
+
 // The figures at 20k nodes (this test prints them with --nocapture) are in
 // docs/benchmarks.md, dated.
 #[test]
 fn a_sphere_is_fitted_within_a_percent() {
-    let req = request(
-        shapes::icosphere(Point::origin(), 1.0, 4),
-        ball([0.3, 0.2, 0.1], 0.35),
-        20_000,
-    );
     let (r, mesh) = fitted(
         "sphere",
-        &req,
+        &sphere(20_000),
         Bounds {
             hausdorff: 0.01,
             volume: 0.015,
@@ -155,14 +159,9 @@ fn a_sphere_is_fitted_within_a_percent() {
 // (docs/benchmarks.md), above the 1% asked of a smooth shape.
 #[test]
 fn a_sphere_at_ten_thousand_nodes_is_fitted_within_a_percent() {
-    let req = request(
-        shapes::icosphere(Point::origin(), 1.0, 4),
-        ball([0.3, 0.2, 0.1], 0.35),
-        10_000,
-    );
     let (r, _) = fitted(
         "sphere at 10k",
-        &req,
+        &sphere(10_000),
         Bounds {
             hausdorff: 0.01,
             volume: 0.015,
