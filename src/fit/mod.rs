@@ -196,8 +196,6 @@ pub struct Prepared {
     /// The buffer layer, when the mesh was prepared by [`prepare_layer`]
     /// (its boundary is then on Ω_s already).
     layer: Option<LayerPreparation>,
-    /// Run the trial schedule ([`schedule::LAYER_TRIAL`]) instead of the full one.
-    trial: bool,
 }
 
 /// What [`prepare_layer`] keeps for the fitting: the octree mesh the layer
@@ -222,14 +220,6 @@ impl Prepared {
     /// The most nodes the fitted mesh may have (a node budget; none by default).
     pub fn with_node_limit(mut self, limit: usize) -> Prepared {
         self.node_limit = limit;
-        self
-    }
-
-    /// A layered mesh built as an alternative to one already fitted: its
-    /// quality stage runs [`schedule::LAYER_TRIAL`], and a cell left
-    /// inverted fails it rather than being rescued.
-    pub fn as_trial(mut self) -> Prepared {
-        self.trial = true;
         self
     }
 
@@ -260,7 +250,6 @@ pub fn prepare(mut mesh: VolumeMesh) -> Result<Prepared, FitError> {
         node_limit: usize::MAX,
         boundary_neighbours,
         layer: None,
-        trial: false,
     })
 }
 
@@ -286,7 +275,6 @@ pub fn prepare_layer(
             counts: layered.counts,
             origin: layered.origin,
         }),
-        trial: false,
     })
 }
 
@@ -309,7 +297,6 @@ pub fn fit_prepared(
         node_limit,
         boundary_neighbours,
         layer: layer_preparation,
-        trial,
     } = prepared;
     if surface.triangles.is_empty() {
         return Err(FitError::EmptySurface);
@@ -403,10 +390,10 @@ pub fn fit_prepared(
     };
     let steps = schedule::run(
         &mut run,
-        match (layered, trial) {
-            (true, true) => schedule::LAYER_TRIAL,
-            (true, false) => schedule::LAYER,
-            (false, _) => schedule::SPLIT,
+        if layered {
+            schedule::LAYER
+        } else {
+            schedule::SPLIT
         },
     )?;
     let quality = run.quality();

@@ -121,20 +121,6 @@ pub const LAYER: &[Step] = &[
     step(Pass::Release, When::Inverted, 1),
 ];
 
-/// The buffer layer's schedule for a mesh built only as an alternative to
-/// one already fitted (the volume rebuild of [`crate::pipeline`]): the
-/// relocation and capture alone. A cell they leave inverted fails the fit
-/// and the first mesh stands, rather than paying for the rebuilds and the
-/// release to rescue a mesh that was only an alternative (and whose
-/// boundary the release would take off Ω_s). The torus of
-/// `tests/fitted_shapes.rs` at 14k nodes: its second mesh came out of the
-/// relocation with 7 inverted cells, the three rebuilds took them to 27,
-/// and with the release it failed still after 0.55 s (2026-12-18).
-pub const LAYER_TRIAL: &[Step] = &[
-    step(Pass::Relocate, When::Always, 1),
-    step(Pass::Capture, When::NotInverted, 1),
-];
-
 /// The split-and-move strategies' schedule (issue 4's quality stage): a few
 /// sweeps of relocation, flips and collapses (cheap, they untangle most
 /// meshes), the full relocation then flips (a plate thinner than the cells),

@@ -581,7 +581,7 @@ fn octree_and_fit(
         &quiet,
     )
     .and_then(|(again, prepared, more)| match prepared {
-        Some((prepared, prepared_at)) => fit(prepared.as_trial(), prepared_at, &quiet)
+        Some((prepared, prepared_at)) => fit(prepared, prepared_at, &quiet)
             .map(|refitted| Some((again, refitted, more)))
             .map_err(PipelineError::from),
         None => Ok(None),
