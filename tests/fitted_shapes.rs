@@ -285,7 +285,11 @@ fn a_plate_with_a_drilled_hole_is_fitted_within_three_percent() {
             volume: 0.03,
         },
     );
-    // The hole stays open: no cell has its centroid within the hole.
+    assert_hole_open(&mesh);
+}
+
+/// The plate's hole (radius 0.3) stays open: no cell has its centroid within it.
+fn assert_hole_open(mesh: &VolumeMesh) {
     for c in &mesh.cells {
         let cp = mesh.cell_points(c);
         let centre = cp
@@ -300,22 +304,56 @@ fn a_plate_with_a_drilled_hole_is_fitted_within_three_percent() {
     }
 }
 
+// The plate is 0.16 thick on a root of side 2: three leaves through it
+// are leaves of 1/64 of the root on the unit root (17,156 octree nodes
+// before the RoIs), of 1/64 of a root 1.68 times as large on that one (7,300).
 #[test]
 fn a_plate_too_thin_for_the_budget_is_refused_with_its_minimum() {
+    let plate = |budget| {
+        request(
+            shapes::plate_with_hole(1.0, 0.16, 0.3, 64),
+            RoiSpec::Box {
+                min: [-0.5, -0.5, -0.1],
+                max: [0.0, 0.0, 0.1],
+            },
+            budget,
+        )
+    };
+    let err = run_mesh(&plate(5_000), &Progress::silent()).unwrap_err();
+    let PipelineError::BudgetTooSmall { budget, minimum } = err else {
+        panic!("{err:?}")
+    };
+    assert_eq!(budget, 5_000);
+    // The least over the roots tried, below the unit root's.
+    assert!(minimum > 5_000 && minimum < 10_000, "{minimum}");
+    // And a mesh at that minimum.
+    let out = run_mesh(&plate(minimum), &Progress::silent()).unwrap_or_else(|e| panic!("{e}"));
+    assert!(out.report.nodes <= minimum);
+    assert!(out.report.root_scale > 1.0);
+}
+
+// Below the unit root's minimum the plate is meshed on a larger root
+// (`MeshReport::root_scale`), with the same bounds as at 20k nodes.
+#[test]
+fn a_plate_below_the_unit_roots_minimum_is_fitted_on_a_larger_root() {
     let req = request(
         shapes::plate_with_hole(1.0, 0.16, 0.3, 64),
         RoiSpec::Box {
             min: [-0.5, -0.5, -0.1],
             max: [0.0, 0.0, 0.1],
         },
-        5_000,
+        10_000,
     );
-    let err = run_mesh(&req, &Progress::silent()).unwrap_err();
-    let PipelineError::BudgetTooSmall { budget, minimum } = err else {
-        panic!("{err:?}")
-    };
-    assert_eq!(budget, 5_000);
-    assert!(minimum > 5_000 && minimum < 20_000, "{minimum}");
+    let (r, mesh) = fitted(
+        "plate with a hole at 10k nodes",
+        &req,
+        Bounds {
+            hausdorff: 0.03,
+            volume: 0.03,
+        },
+    );
+    assert!(r.root_scale > 1.5 && r.root_scale < 2.0, "{}", r.root_scale);
+    assert_hole_open(&mesh);
 }
 
 // The figures at 20k nodes (this test prints them with --nocapture) are in

@@ -205,6 +205,20 @@ impl Lattice {
         }
     }
 
+    /// The same root grown `factor` times about its centre: its leaves at
+    /// a level are `factor` times as large, so that a part `w` thick can be
+    /// given leaves of a side just under `w / 3` (see
+    /// [`super::surface_refine::THICKNESS_PER_CELL`]) rather than one up to
+    /// half of that, the next power of two down from the root's side.
+    pub fn scaled(&self, factor: f64) -> Lattice {
+        let extent = self.extent * factor;
+        let centre = self.origin + self.extent * 0.5;
+        Lattice {
+            origin: centre - extent * 0.5,
+            extent,
+        }
+    }
+
     #[inline]
     pub fn point(&self, p: LatticePoint) -> Point {
         let s = 1.0 / f64::from(LATTICE);
@@ -274,5 +288,23 @@ mod tests {
         assert_eq!(c[6], [2 * h, 2 * h, 2 * h]);
         assert_eq!(Octant::containing([h / 2, h, 3], 1), o);
         assert_eq!(Octant::containing([3 * h, h, 0], 1).origin, [2 * h, 0, 0]);
+    }
+
+    #[test]
+    fn a_scaled_root_keeps_its_centre_and_grows_its_leaves() {
+        let root = Lattice::new(
+            Vector3::new(-1.0, -1.0, -0.08),
+            Vector3::new(1.0, 1.0, 0.08),
+            true,
+        );
+        let grown = root.scaled(1.5);
+        let centre = |l: &Lattice| l.origin + l.extent * 0.5;
+        assert!((centre(&grown) - centre(&root)).norm() < 1e-12);
+        assert!((grown.extent - root.extent * 1.5).norm() < 1e-12);
+        let leaf = |l: &Lattice| l.octant_extent(6).max();
+        assert!((leaf(&grown) / leaf(&root) - 1.5).abs() < 1e-12);
+        // The surface's box stays inside it.
+        let b = grown.bounds(&Octant::ROOT);
+        assert!(b.min.x < -1.0 && b.max.z > 0.08);
     }
 }

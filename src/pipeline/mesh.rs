@@ -52,6 +52,12 @@ pub struct MeshReport {
     pub finest_level: u32,
     /// Whether the finest level covers only part of the RoI (the budget ran out within it).
     pub partial_level: bool,
+    /// The octree root's side over the enclosing cube's (or box's): 1, or
+    /// more when the domain's thin parts needed more nodes than the budget
+    /// on that root and fewer on a larger one (see
+    /// [`crate::octree::lattice::Lattice::scaled`]).
+    #[serde(default = "unscaled_root")]
+    pub root_scale: f64,
     /// Balanced trees evaluated while fitting the budget (in the octree mesh kept).
     pub budget_trials: usize,
     /// Octree meshes built to keep the budget once fitting adds its nodes.
@@ -296,38 +302,75 @@ pub fn run_mesh(
     let in_roi = |p: &crate::mesh::Point| rois.iter().any(|r| r.contains(&p.coords));
     let focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)> =
         (!rois.is_empty()).then_some(&in_roi as _);
-    let run = |options: &MeshOptions, progress: &Progress| {
-        octree_and_fit(&domain, surface, budget, options, diagonal, focus, progress)
+    let run = |domain: &Domain, options: &MeshOptions, progress: &Progress| {
+        octree_and_fit(domain, surface, budget, options, diagonal, focus, progress)
     };
-    let mut fallback_warning = None;
-    let (octree, fitted, attempts) = match run(&request.options, progress) {
-        // A buffer layer that cannot be untangled is the rare case of a
-        // shape the cells are too coarse for; the split-and-project fitting
-        // always ends valid (its last line holds nodes back), so it takes over.
-        Err(why)
-            if why.is_meshing_failure()
-                && request
-                    .options
-                    .fit
-                    .as_ref()
-                    .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer) =>
-        {
-            let mut options = request.options.clone();
-            if let Some(fit) = options.fit.as_mut() {
-                fit.strategy = crate::fit::FitStrategy::Projection;
-            }
-            tracing::warn!(%why, "fit: the buffer layer failed, fitting by projection");
-            fallback_warning = Some(format!(
+    let attempt = |domain: &Domain, progress: &Progress| {
+        let mut fallback_warning = None;
+        let built = match run(domain, &request.options, progress) {
+            // A buffer layer that cannot be untangled is the rare case of a
+            // shape the cells are too coarse for; the split-and-project fitting
+            // always ends valid (its last line holds nodes back), so it takes over.
+            Err(why)
+                if why.is_meshing_failure()
+                    && request
+                        .options
+                        .fit
+                        .as_ref()
+                        .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer) =>
+            {
+                let mut options = request.options.clone();
+                if let Some(fit) = options.fit.as_mut() {
+                    fit.strategy = crate::fit::FitStrategy::Projection;
+                }
+                tracing::warn!(%why, "fit: the buffer layer failed, fitting by projection");
+                fallback_warning = Some(format!(
                 "the buffer layer could not be fitted ({why}); the mesh was fitted by projection instead"
             ));
-            // Its stages were reported already: the second run reports as one.
-            progress.report("fit by projection", 0.0)?;
-            let again = run(&options, &progress.unreported())?;
-            progress.report("fit by projection", 1.0)?;
-            again
-        }
-        other => other?,
+                // Its stages were reported already: the second run reports as one.
+                progress.report("fit by projection", 0.0)?;
+                let again = run(domain, &options, &progress.unreported())?;
+                progress.report("fit by projection", 1.0)?;
+                again
+            }
+            other => other?,
+        };
+        Ok::<_, PipelineError>((built, fallback_warning))
     };
+    let ((octree, fitted, attempts), fallback_warning, root_scale) =
+        match attempt(&domain, progress) {
+            // Thin parts whose leaves must be a power of two below the root's
+            // side can need several times the nodes a root a little larger
+            // would: the refused request is tried once more on that root.
+            Err(PipelineError::BudgetTooSmall { minimum, .. }) => {
+                let Some(scale) = thin_parts_root(&domain, &request.options, diagonal, progress)?
+                else {
+                    return Err(PipelineError::BudgetTooSmall { budget, minimum });
+                };
+                let scaled = Domain {
+                    lattice: domain.lattice.scaled(scale),
+                    ..domain
+                };
+                progress.report("root fitted to the thin parts", 0.0)?;
+                match attempt(&scaled, &progress.unreported()) {
+                    Ok((built, warning)) => {
+                        progress.report("root fitted to the thin parts", 1.0)?;
+                        (built, warning, scale)
+                    }
+                    Err(PipelineError::BudgetTooSmall { minimum: least, .. }) => {
+                        return Err(PipelineError::BudgetTooSmall {
+                            budget,
+                            minimum: minimum.min(least),
+                        })
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+            other => {
+                let (built, warning) = other?;
+                (built, warning, 1.0)
+            }
+        };
     let OctreeMesh {
         mesh,
         hints: _,
@@ -430,6 +473,7 @@ pub fn run_mesh(
         background_level: u32::from(background_level),
         finest_level: u32::from(finest_level),
         partial_level,
+        root_scale,
         budget_trials: trials,
         octree_attempts: attempts,
         restored_leaves,
@@ -493,17 +537,7 @@ fn octree_and_fit(
         .fit
         .as_ref()
         .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer);
-    let user_background = options
-        .background_level
-        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
-    // The buffer layer's octree: the background for the domain's shape (the
-    // coarsest level, refined wherever Ω is thinner than three cells), the
-    // surface refined to a tolerance, the rest of the budget in the RoI.
-    let background = if layered {
-        user_background.or(Some(crate::octree::refine::DEFAULT_MIN_BACKGROUND_LEVEL))
-    } else {
-        user_background
-    };
+    let background = octree_background(options);
     let plan = options.surface_plan(diagonal);
     let Some(fit_options) = &options.fit else {
         let octree = octree_mesh(
@@ -619,6 +653,91 @@ fn octree_and_fit(
         fitted.1.volume_rebuild = rebuild;
         Ok((octree, Some(fitted), attempts + more))
     }
+}
+
+/// The octree's background level for `options`: the user's, else for the
+/// buffer layer the domain's shape (the coarsest level, refined wherever Ω
+/// is thinner than three cells; the surface is then refined to a tolerance
+/// and the rest of the budget goes to the RoI), else chosen from the budget
+/// (`None`).
+fn octree_background(options: &MeshOptions) -> Option<u8> {
+    let user = options
+        .background_level
+        .map(|l| l.min(u32::from(crate::octree::refine::FINEST_LEAF_LEVEL)) as u8);
+    let layered = options
+        .fit
+        .as_ref()
+        .is_some_and(|f| f.strategy == crate::fit::FitStrategy::Layer);
+    if layered {
+        user.or(Some(crate::octree::refine::DEFAULT_MIN_BACKGROUND_LEVEL))
+    } else {
+        user
+    }
+}
+
+fn unscaled_root() -> f64 {
+    1.0
+}
+
+/// The roots [`thin_parts_root`] tries, as multiples of the enclosing
+/// cube's side: a quarter of an octave apart, so that a wall gets leaves
+/// within a fifth of the largest side it allows (the side at a level
+/// jumps by 2 from one level to the next).
+const THIN_ROOT_SCALES: [f64; 3] = [1.189_207_115, std::f64::consts::SQRT_2, 1.681_792_831];
+
+/// The root, as a multiple of `domain`'s, on which the stages before the
+/// RoIs (the background and the thin parts, the flatness stage left out)
+/// give the fewest nodes, if that is not `domain`'s own; `None` when the
+/// run has no thin-part stage or a background chosen from the budget.
+///
+/// A plate 0.16 thick on a root of side 1 (the plate of
+/// `tests/fitted_shapes.rs`) needs leaves of at most 0.053, so of 1/32:
+/// 17,156 octree nodes; on a root 1.68 times as large, leaves of 0.053
+/// themselves.
+fn thin_parts_root(
+    domain: &Domain,
+    options: &MeshOptions,
+    diagonal: f64,
+    progress: &Progress,
+) -> Result<Option<f64>, PipelineError> {
+    let mut plan = options.surface_plan(diagonal);
+    let Some(background) = octree_background(options) else {
+        return Ok(None);
+    };
+    if !plan.thin_parts {
+        return Ok(None);
+    }
+    plan.share = 0.0;
+    let nodes = |scale: f64| -> Result<usize, PipelineError> {
+        let scaled = Domain {
+            lattice: domain.lattice.scaled(scale),
+            ..*domain
+        };
+        match crate::octree::refine::refine_before_rois(
+            &scaled,
+            usize::MAX,
+            Some(background),
+            &plan,
+            &uses_centre,
+            &progress.unreported(),
+        ) {
+            Ok(staged) => Ok(staged.nodes()),
+            Err(e) => Err(e.into()),
+        }
+    };
+    let mut best = (1.0, nodes(1.0)?);
+    for scale in THIN_ROOT_SCALES {
+        let n = nodes(scale)?;
+        if n < best.1 {
+            best = (scale, n);
+        }
+    }
+    tracing::debug!(
+        scale = best.0,
+        nodes = best.1,
+        "octree: the root that gives the thin parts the fewest nodes"
+    );
+    Ok((best.0 > 1.0).then_some(best.0))
 }
 
 /// The bounding-box diagonal of the surface, the unit of relative tolerances.
