@@ -410,6 +410,36 @@ fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
     );
 }
 
+// At 14k nodes finer leaves where the first mesh fell short (10.9%) do
+// not fit the budget; the thin-part leaves on a root 1.41 times as large
+// are 0.051 across the tube instead of 0.072: 2.7% short, Hausdorff 0.52%,
+// RoI share 0.55 (2026-12-18).
+#[test]
+fn a_thin_torus_too_coarse_for_finer_leaves_is_built_again_on_a_larger_root() {
+    let req = request(
+        shapes::torus(1.0, 0.15, 96, 24),
+        ball([1.0, 0.0, 0.0], 0.3),
+        14_000,
+    );
+    let (r, _) = fitted(
+        "torus at 14k nodes",
+        &req,
+        Bounds {
+            hausdorff: 0.01,
+            volume: 0.03,
+        },
+    );
+    let rebuild = r.fit.as_ref().and_then(|f| f.volume_rebuild);
+    let rebuild = rebuild.expect("the torus is built again for its volume");
+    assert!(
+        rebuild.kept && rebuild.first_volume_error < -0.03 && rebuild.root_scale > 1.0,
+        "{rebuild:?}"
+    );
+    assert!(r.root_scale > 1.0, "{}", r.root_scale);
+    // The peer C++ implementation: 0.40 at 16k nodes.
+    assert!(r.roi_node_share > 0.45, "{}", r.roi_node_share);
+}
+
 #[test]
 fn the_layered_mesh_is_the_same_whatever_the_thread_count() {
     let req = request(

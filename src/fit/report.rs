@@ -73,6 +73,15 @@ pub struct VolumeRebuild {
     /// Whether the second mesh is the one returned (less short, and
     /// meeting the quality targets if the first did).
     pub kept: bool,
+    /// The second mesh's octree root over the first's: 1 when it was built
+    /// with finer leaves at `points`, more when on a larger root whose
+    /// thin-part leaves are finer where the first fell short.
+    #[serde(default = "unscaled")]
+    pub root_scale: f64,
+}
+
+fn unscaled() -> f64 {
+    1.0
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

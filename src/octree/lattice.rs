@@ -219,6 +219,19 @@ impl Lattice {
         }
     }
 
+    /// The lattice cell (finest level) holding `p`; `None` outside the root.
+    pub fn cell_of(&self, p: &Point) -> Option<[u32; 3]> {
+        let mut q = [0u32; 3];
+        for a in 0..3 {
+            let t = (p[a] - self.origin[a]) / self.extent[a];
+            if !(0.0..1.0).contains(&t) {
+                return None;
+            }
+            q[a] = ((t * f64::from(LATTICE)) as u32).min(LATTICE - 1);
+        }
+        Some(q)
+    }
+
     #[inline]
     pub fn point(&self, p: LatticePoint) -> Point {
         let s = 1.0 / f64::from(LATTICE);
@@ -306,5 +319,11 @@ mod tests {
         // The surface's box stays inside it.
         let b = grown.bounds(&Octant::ROOT);
         assert!(b.min.x < -1.0 && b.max.z > 0.08);
+        // Its finest cells hold the points they should.
+        let corner = grown.point([0, 0, 0]);
+        assert_eq!(grown.cell_of(&corner), Some([0, 0, 0]));
+        let inside = grown.point([LATTICE / 2, 7, LATTICE - 1]) + Vector3::repeat(1e-9);
+        assert_eq!(grown.cell_of(&inside), Some([LATTICE / 2, 7, LATTICE - 1]));
+        assert_eq!(grown.cell_of(&Point::new(0.0, 0.0, 5.0)), None);
     }
 }

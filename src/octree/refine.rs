@@ -223,6 +223,13 @@ impl Staged {
         self.state.count
     }
 
+    /// The longest side of the leaf holding `p`; `None` outside the root.
+    pub fn leaf_side_at(&self, domain: &Domain, p: &crate::mesh::Point) -> Option<f64> {
+        let q = domain.lattice.cell_of(p)?;
+        let (o, _) = self.state.tree.leaf_containing(q, 0)?;
+        Some(domain.lattice.octant_extent(o.level).max())
+    }
+
     /// An estimate, from the leaves alone (no mesh), of the nodes a core
     /// of this tree keeps and of those on its boundary: the core is the
     /// leaves inside Ω whose corners are all at least `clearance` × the

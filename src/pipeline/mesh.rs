@@ -143,6 +143,9 @@ struct OctreeMesh {
     /// RoIs (by index) that meet the domain in no volume.
     rois_missing: Vec<usize>,
     surface_refinement: Option<SurfaceRefinementReport>,
+    /// Its root over the one of the domain it was asked for (see
+    /// [`thin_parts_root`], [`finer_root`]).
+    root_scale: f64,
 }
 
 fn octree_mesh(
@@ -249,6 +252,7 @@ fn octree_mesh_of(
         removed_cells,
         rois_missing,
         surface_refinement,
+        root_scale: 1.0,
     })
 }
 
@@ -302,12 +306,22 @@ pub fn run_mesh(
     let in_roi = |p: &crate::mesh::Point| rois.iter().any(|r| r.contains(&p.coords));
     let focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)> =
         (!rois.is_empty()).then_some(&in_roi as _);
-    let run = |domain: &Domain, options: &MeshOptions, progress: &Progress| {
-        octree_and_fit(domain, surface, budget, options, diagonal, focus, progress)
+    // `rescale`: whether a mesh short of Ω's volume may be built again on
+    // another root (once a root was chosen for the thin parts, not).
+    let run = |domain: &Domain, options: &MeshOptions, rescale: bool, progress: &Progress| {
+        let place = Place {
+            domain,
+            surface,
+            budget,
+            diagonal,
+            focus,
+            rescale,
+        };
+        octree_and_fit(&place, options, progress)
     };
-    let attempt = |domain: &Domain, progress: &Progress| {
+    let attempt = |domain: &Domain, rescale: bool, progress: &Progress| {
         let mut fallback_warning = None;
-        let built = match run(domain, &request.options, progress) {
+        let built = match run(domain, &request.options, rescale, progress) {
             // A buffer layer that cannot be untangled is the rare case of a
             // shape the cells are too coarse for; the split-and-project fitting
             // always ends valid (its last line holds nodes back), so it takes over.
@@ -329,7 +343,7 @@ pub fn run_mesh(
             ));
                 // Its stages were reported already: the second run reports as one.
                 progress.report("fit by projection", 0.0)?;
-                let again = run(domain, &options, &progress.unreported())?;
+                let again = run(domain, &options, rescale, &progress.unreported())?;
                 progress.report("fit by projection", 1.0)?;
                 again
             }
@@ -338,7 +352,7 @@ pub fn run_mesh(
         Ok::<_, PipelineError>((built, fallback_warning))
     };
     let ((octree, fitted, attempts), fallback_warning, root_scale) =
-        match attempt(&domain, progress) {
+        match attempt(&domain, true, progress) {
             // Thin parts whose leaves must be a power of two below the root's
             // side can need several times the nodes a root a little larger
             // would: the refused request is tried once more on that root.
@@ -352,7 +366,7 @@ pub fn run_mesh(
                     ..domain
                 };
                 progress.report("root fitted to the thin parts", 0.0)?;
-                match attempt(&scaled, &progress.unreported()) {
+                match attempt(&scaled, false, &progress.unreported()) {
                     Ok((built, warning)) => {
                         progress.report("root fitted to the thin parts", 1.0)?;
                         (built, warning, scale)
@@ -383,7 +397,9 @@ pub fn run_mesh(
         removed_cells,
         rois_missing,
         surface_refinement,
+        root_scale: octree_root_scale,
     } = octree;
+    let root_scale = root_scale * octree_root_scale;
     stages.insert(0, surface_stage);
     let (mesh, fit_report) = match fitted {
         Some((mut fitted, report)) => {
@@ -524,15 +540,31 @@ type Built = (
 
 /// The octree stages under the budget and, when `options` ask for it, the
 /// fitting: the budget search of the fitting's strategy, then the fit.
-fn octree_and_fit(
-    domain: &Domain,
-    surface: &crate::surface::TriangleSurface,
+/// What [`octree_and_fit`] meshes: the domain, the surface, the budget,
+/// the unit of relative tolerances, the RoIs' test, and whether a mesh
+/// short of Ω's volume may be built again on another root.
+struct Place<'p, 'd> {
+    domain: &'p Domain<'d>,
+    surface: &'p crate::surface::TriangleSurface,
     budget: usize,
-    options: &MeshOptions,
     diagonal: f64,
-    focus: Option<&(dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
+    focus: Option<&'p (dyn Fn(&crate::mesh::Point) -> bool + Sync)>,
+    rescale: bool,
+}
+
+fn octree_and_fit(
+    place: &Place,
+    options: &MeshOptions,
     progress: &Progress,
 ) -> Result<Built, PipelineError> {
+    let Place {
+        domain,
+        surface,
+        budget,
+        diagonal,
+        focus,
+        ..
+    } = *place;
     let layered = options
         .fit
         .as_ref()
@@ -587,72 +619,124 @@ fn octree_and_fit(
         return Ok((octree, Some(fitted), attempts));
     }
     let first = fitted.1.volume_error;
-    let unbuilt = |mut fitted: (crate::mesh::VolumeMesh, crate::fit::FitReport)| {
-        fitted.1.volume_rebuild = Some(crate::fit::report::VolumeRebuild {
-            first_volume_error: first,
-            second_volume_error: None,
-            points: 0,
-            kept: false,
-        });
-        fitted
-    };
     progress.report("volume rebuild", 0.0)?;
-    let Some((mut resolved_plan, staged)) =
-        resolve_shortfall(domain, budget, background, &plan, &short, progress)?
-    else {
-        return Ok((octree, Some(unbuilt(fitted)), attempts));
-    };
-    let resolved_points = resolved_plan.resolve.as_ref().map_or(0, |r| r.len());
-    // The first mesh stands whatever befalls the second, but a cancel.
-    let quiet = progress.unreported();
-    let second = layer_budget(
-        domain,
-        surface,
-        budget,
-        background,
-        &mut resolved_plan,
-        Some(staged),
-        &quiet,
-    )
-    .and_then(|(again, prepared, more)| match prepared {
-        Some((prepared, prepared_at)) => fit(prepared, prepared_at, &quiet)
-            .map(|refitted| Some((again, refitted, more)))
-            .map_err(PipelineError::from),
-        None => Ok(None),
-    });
-    let (again, refitted, more) = match second {
-        Ok(Some(second)) => second,
-        Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
-        Ok(None) | Err(_) => return Ok((octree, Some(unbuilt(fitted)), attempts)),
-    };
-    progress.report("volume rebuild", 1.0)?;
-    let second = refitted.1.volume_error;
-    tracing::debug!(
-        points = short.len(),
-        first,
-        second,
-        "fit: layered mesh short of the volume; built again finer there"
-    );
-    // Less short, no worse in quality, and no farther from Ω_s than a
-    // tenth more (the flatness stage may have had less of the budget).
-    let kept = second.abs() < first.abs()
-        && (refitted.1.targets_met || !fitted.1.targets_met)
-        && refitted.1.hausdorff_relative <= SHORTFALL_HAUSDORFF_SLACK * fitted.1.hausdorff_relative;
-    let rebuild = Some(crate::fit::report::VolumeRebuild {
+    let mut fitted = fitted;
+    fitted.1.volume_rebuild = Some(crate::fit::report::VolumeRebuild {
         first_volume_error: first,
-        second_volume_error: Some(second),
-        points: resolved_points,
-        kept,
+        second_volume_error: None,
+        points: 0,
+        kept: false,
+        root_scale: 1.0,
     });
-    if kept {
-        let mut refitted = refitted;
-        refitted.1.volume_rebuild = rebuild;
-        Ok((again, Some(refitted), attempts + more))
-    } else {
-        let mut fitted = fitted;
-        fitted.1.volume_rebuild = rebuild;
-        Ok((octree, Some(fitted), attempts + more))
+    // The mesh returned so far; the first stands whatever befalls a
+    // second, but a cancel.
+    let mut best = (octree, fitted, attempts);
+    let quiet = progress.unreported();
+    // Finer leaves where it falls short, on this root.
+    if let Some((mut resolved_plan, staged)) =
+        resolve_shortfall(domain, budget, background, &plan, &short, progress)?
+    {
+        let resolved_points = resolved_plan.resolve.as_ref().map_or(0, |r| r.len());
+        let second = layer_budget(
+            domain,
+            surface,
+            budget,
+            background,
+            &mut resolved_plan,
+            Some(staged),
+            &quiet,
+        )
+        .and_then(|(again, prepared, more)| match prepared {
+            Some((prepared, prepared_at)) => fit(prepared, prepared_at, &quiet)
+                .map(|refitted| Some((again, refitted, more)))
+                .map_err(PipelineError::from),
+            None => Ok(None),
+        });
+        match second {
+            Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
+            Ok(Some((again, mut refitted, more))) => {
+                let second = refitted.1.volume_error;
+                tracing::debug!(
+                    points = short.len(),
+                    first,
+                    second,
+                    "fit: layered mesh short of the volume; built again finer there"
+                );
+                let kept = better_for_volume(&best.1 .1, &refitted.1);
+                let rebuild = Some(crate::fit::report::VolumeRebuild {
+                    first_volume_error: first,
+                    second_volume_error: Some(second),
+                    points: resolved_points,
+                    kept,
+                    root_scale: 1.0,
+                });
+                best.2 += more;
+                if kept {
+                    refitted.1.volume_rebuild = rebuild;
+                    best = (again, refitted, best.2);
+                } else {
+                    best.1 .1.volume_rebuild = rebuild;
+                }
+            }
+            Ok(None) | Err(_) => {}
+        }
     }
+    // Still short: a root on which the thin parts' own leaves are finer
+    // where the first mesh fell short costs less than finer leaves on this
+    // one (a level finer is 8 times the leaves; a root half an octave
+    // larger, about 2.8 times fewer than that).
+    let still_short = -best.1 .1.volume_error > crate::fit::layer::SHORTFALL_TRIGGER;
+    let scale = if still_short && place.rescale {
+        finer_root(domain, budget, background, &plan, &short, progress)?
+    } else {
+        None
+    };
+    if let Some(scale) = scale {
+        let scaled = Domain {
+            lattice: domain.lattice.scaled(scale),
+            ..*domain
+        };
+        let again = Place {
+            domain: &scaled,
+            rescale: false,
+            ..*place
+        };
+        match octree_and_fit(&again, options, &quiet) {
+            Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
+            Ok((mut rebuilt, Some(mut refitted), more)) => {
+                let kept = better_for_volume(&best.1 .1, &refitted.1);
+                tracing::debug!(
+                    scale,
+                    first,
+                    second = refitted.1.volume_error,
+                    kept,
+                    "fit: layered mesh short of the volume; built again on a larger root"
+                );
+                // Its own rebuild's points, if it kept one.
+                let inner = refitted.1.volume_rebuild.filter(|r| r.kept);
+                let rebuild = Some(crate::fit::report::VolumeRebuild {
+                    first_volume_error: first,
+                    second_volume_error: Some(refitted.1.volume_error),
+                    points: inner.map_or(0, |r| r.points),
+                    kept,
+                    root_scale: scale,
+                });
+                best.2 += more;
+                if kept {
+                    rebuilt.root_scale = scale;
+                    refitted.1.volume_rebuild = rebuild;
+                    best = (rebuilt, refitted, best.2);
+                } else if best.1 .1.volume_rebuild.is_some_and(|r| !r.kept) {
+                    best.1 .1.volume_rebuild = rebuild;
+                }
+            }
+            // That root could not be meshed within the budget.
+            Ok((_, None, _)) | Err(_) => {}
+        }
+    }
+    progress.report("volume rebuild", 1.0)?;
+    let (octree, fitted, attempts) = best;
+    Ok((octree, Some(fitted), attempts))
 }
 
 /// The octree's background level for `options`: the user's, else for the
@@ -892,6 +976,90 @@ fn layer_budget(
         }),
     }
 }
+
+/// Whether a mesh built again for its volume is kept: less short, no
+/// worse in quality, and no farther from Ω_s than a tenth more (the
+/// flatness stage may have had less of the budget).
+fn better_for_volume(first: &crate::fit::FitReport, second: &crate::fit::FitReport) -> bool {
+    second.volume_error.abs() < first.volume_error.abs()
+        && (second.targets_met || !first.targets_met)
+        && second.hausdorff_relative <= SHORTFALL_HAUSDORFF_SLACK * first.hausdorff_relative
+}
+
+/// The root, as a multiple of `domain`'s among [`THIN_ROOT_SCALES`], on
+/// which the stages before the RoIs without the flatness stage (the
+/// background and the thin parts, with the parts `plan` resolves) give
+/// the finest leaves where a layered mesh fell short (`short`, the mean
+/// side over its points), finer than on `domain`'s root by a tenth at
+/// least, within [`SHORTFALL_MAX_SHARE`] of the budget; `None` if none does.
+///
+/// The thin-part stage gives a tube leaves a power of two below the root's
+/// side: the torus of `tests/fitted_shapes.rs` (tube 0.3 across, root
+/// side 2.3) gets 0.072 on its root and 0.051 on one 1.41 times as large.
+/// At 10k nodes the second was 3.4% short, Hausdorff 0.50%, RoI share
+/// 0.45; the first 12.3% short after finer leaves where it fell short,
+/// 1.50%, 0.73 (2026-12-18).
+fn finer_root(
+    domain: &Domain,
+    budget: usize,
+    background: Option<u8>,
+    plan: &RefinePlan,
+    short: &[(crate::mesh::Point, f64)],
+    progress: &Progress,
+) -> Result<Option<f64>, PipelineError> {
+    let Some(background) = background else {
+        return Ok(None);
+    };
+    let mut plan = plan.clone();
+    plan.share = 0.0;
+    let most = SHORTFALL_MAX_SHARE * budget as f64;
+    // The stages' nodes and the mean leaf side at the points.
+    let side = |scale: f64| -> Result<Option<(usize, f64)>, PipelineError> {
+        let scaled = Domain {
+            lattice: domain.lattice.scaled(scale),
+            ..*domain
+        };
+        let staged = match crate::octree::refine::refine_before_rois(
+            &scaled,
+            usize::MAX,
+            Some(background),
+            &plan,
+            &uses_centre,
+            &progress.unreported(),
+        ) {
+            Ok(staged) => staged,
+            Err(OctreeError::Cancelled) => return Err(PipelineError::Cancelled),
+            Err(_) => return Ok(None),
+        };
+        let sides: Vec<f64> = short
+            .iter()
+            .filter_map(|(p, _)| staged.leaf_side_at(&scaled, p))
+            .collect();
+        Ok((!sides.is_empty()).then(|| {
+            (
+                staged.nodes(),
+                sides.iter().sum::<f64>() / sides.len() as f64,
+            )
+        }))
+    };
+    let Some((_, own)) = side(1.0)? else {
+        return Ok(None);
+    };
+    let mut best: Option<(f64, f64)> = None;
+    for scale in THIN_ROOT_SCALES {
+        if let Some((nodes, s)) = side(scale)? {
+            let fits = nodes as f64 <= most;
+            if fits && s < FINER_ROOT_GAIN * own && best.is_none_or(|(_, b)| s < b) {
+                best = Some((scale, s));
+            }
+        }
+    }
+    Ok(best.map(|(scale, _)| scale))
+}
+
+/// [`finer_root`] takes a root whose leaves are at most this share of the
+/// side they have on the domain's root.
+const FINER_ROOT_GAIN: f64 = 0.9;
 
 /// A mesh built again for its volume is kept only if its Hausdorff
 /// distance is at most this multiple of the first one's.
