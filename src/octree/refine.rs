@@ -22,7 +22,7 @@
 
 use super::balance::balance;
 use super::finalize::{finalize, Finalized};
-use super::lattice::{Octant, MAX_LEVEL};
+use super::lattice::{Lattice, Octant, MAX_LEVEL};
 use super::surface_refine::{refine_surface, refine_thin_parts, RefinePlan, SurfaceFigures};
 use super::tree::{Class, Domain, LeafInfo, Tree};
 use crate::octree::OctreeError;
@@ -223,11 +223,12 @@ impl Staged {
         self.state.count
     }
 
-    /// The longest side of the leaf holding `p`; `None` outside the root.
-    pub fn leaf_side_at(&self, domain: &Domain, p: &crate::mesh::Point) -> Option<f64> {
-        let q = domain.lattice.cell_of(p)?;
+    /// The longest side of the leaf holding `p`, on `lattice` (the root the
+    /// tree was built on); `None` outside the root.
+    pub fn leaf_side_at(&self, lattice: &Lattice, p: &crate::mesh::Point) -> Option<f64> {
+        let q = lattice.cell_of(p)?;
         let (o, _) = self.state.tree.leaf_containing(q, 0)?;
-        Some(domain.lattice.octant_extent(o.level).max())
+        Some(lattice.octant_extent(o.level).max())
     }
 
     /// An estimate, from the leaves alone (no mesh), of the nodes a core

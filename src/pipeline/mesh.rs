@@ -538,8 +538,6 @@ type Built = (
     usize,
 );
 
-/// The octree stages under the budget and, when `options` ask for it, the
-/// fitting: the budget search of the fitting's strategy, then the fit.
 /// What [`octree_and_fit`] meshes: the domain, the surface, the budget,
 /// the unit of relative tolerances, the RoIs' test, and whether a mesh
 /// short of Ω's volume may be built again on another root.
@@ -552,6 +550,8 @@ struct Place<'p, 'd> {
     rescale: bool,
 }
 
+/// The octree stages under the budget and, when `options` ask for it, the
+/// fitting: the budget search of the fitting's strategy, then the fit.
 fn octree_and_fit(
     place: &Place,
     options: &MeshOptions,
@@ -630,7 +630,7 @@ fn octree_and_fit(
     });
     // The mesh returned so far; the first stands whatever befalls a
     // second, but a cancel.
-    let mut best = (octree, fitted, attempts);
+    let (mut best_octree, mut best, mut attempts) = (octree, fitted, attempts);
     let quiet = progress.unreported();
     // Finer leaves where it falls short, on this root.
     if let Some((mut resolved_plan, staged)) =
@@ -662,7 +662,7 @@ fn octree_and_fit(
                     second,
                     "fit: layered mesh short of the volume; built again finer there"
                 );
-                let kept = better_for_volume(&best.1 .1, &refitted.1);
+                let kept = better_for_volume(&best.1, &refitted.1);
                 let rebuild = Some(crate::fit::report::VolumeRebuild {
                     first_volume_error: first,
                     second_volume_error: Some(second),
@@ -670,12 +670,12 @@ fn octree_and_fit(
                     kept,
                     root_scale: 1.0,
                 });
-                best.2 += more;
+                attempts += more;
                 if kept {
                     refitted.1.volume_rebuild = rebuild;
-                    best = (again, refitted, best.2);
+                    (best_octree, best) = (again, refitted);
                 } else {
-                    best.1 .1.volume_rebuild = rebuild;
+                    best.1.volume_rebuild = rebuild;
                 }
             }
             Ok(None) | Err(_) => {}
@@ -685,7 +685,7 @@ fn octree_and_fit(
     // where the first mesh fell short costs less than finer leaves on this
     // one (a level finer is 8 times the leaves; a root half an octave
     // larger, about 2.8 times fewer than that).
-    let still_short = -best.1 .1.volume_error > crate::fit::layer::SHORTFALL_TRIGGER;
+    let still_short = -best.1.volume_error > crate::fit::layer::SHORTFALL_TRIGGER;
     let scale = if still_short && place.rescale {
         finer_root(domain, budget, background, &plan, &short, progress)?
     } else {
@@ -704,7 +704,7 @@ fn octree_and_fit(
         match octree_and_fit(&again, options, &quiet) {
             Err(PipelineError::Cancelled) => return Err(PipelineError::Cancelled),
             Ok((mut rebuilt, Some(mut refitted), more)) => {
-                let kept = better_for_volume(&best.1 .1, &refitted.1);
+                let kept = better_for_volume(&best.1, &refitted.1);
                 tracing::debug!(
                     scale,
                     first,
@@ -721,13 +721,13 @@ fn octree_and_fit(
                     kept,
                     root_scale: scale,
                 });
-                best.2 += more;
+                attempts += more;
                 if kept {
                     rebuilt.root_scale = scale;
                     refitted.1.volume_rebuild = rebuild;
-                    best = (rebuilt, refitted, best.2);
-                } else if best.1 .1.volume_rebuild.is_some_and(|r| !r.kept) {
-                    best.1 .1.volume_rebuild = rebuild;
+                    (best_octree, best) = (rebuilt, refitted);
+                } else if best.1.volume_rebuild.is_some_and(|r| !r.kept) {
+                    best.1.volume_rebuild = rebuild;
                 }
             }
             // That root could not be meshed within the budget.
@@ -735,8 +735,7 @@ fn octree_and_fit(
         }
     }
     progress.report("volume rebuild", 1.0)?;
-    let (octree, fitted, attempts) = best;
-    Ok((octree, Some(fitted), attempts))
+    Ok((best_octree, Some(best), attempts))
 }
 
 /// The octree's background level for `options`: the user's, else for the
@@ -784,36 +783,25 @@ fn thin_parts_root(
     diagonal: f64,
     progress: &Progress,
 ) -> Result<Option<f64>, PipelineError> {
-    let mut plan = options.surface_plan(diagonal);
+    let plan = options.surface_plan(diagonal);
     let Some(background) = octree_background(options) else {
         return Ok(None);
     };
     if !plan.thin_parts {
         return Ok(None);
     }
-    plan.share = 0.0;
-    let nodes = |scale: f64| -> Result<usize, PipelineError> {
-        let scaled = Domain {
-            lattice: domain.lattice.scaled(scale),
-            ..*domain
-        };
-        match crate::octree::refine::refine_before_rois(
-            &scaled,
-            usize::MAX,
-            Some(background),
-            &plan,
-            &uses_centre,
-            &progress.unreported(),
-        ) {
-            Ok(staged) => Ok(staged.nodes()),
-            Err(e) => Err(e.into()),
-        }
+    let nodes = |scale: f64| -> Result<Option<usize>, PipelineError> {
+        Ok(thin_stages(domain, scale, background, &plan, progress)?.map(|(_, s)| s.nodes()))
     };
-    let mut best = (1.0, nodes(1.0)?);
+    let Some(own) = nodes(1.0)? else {
+        return Ok(None);
+    };
+    let mut best = (1.0, own);
     for scale in THIN_ROOT_SCALES {
-        let n = nodes(scale)?;
-        if n < best.1 {
-            best = (scale, n);
+        if let Some(n) = nodes(scale)? {
+            if n < best.1 {
+                best = (scale, n);
+            }
         }
     }
     tracing::debug!(
@@ -822,6 +810,37 @@ fn thin_parts_root(
         "octree: the root that gives the thin parts the fewest nodes"
     );
     Ok((best.0 > 1.0).then_some(best.0))
+}
+
+/// The stages before the RoIs without the flatness stage (the background
+/// and the thin parts, with the parts `plan` resolves) on `domain`'s root
+/// grown `scale` times, and that root; `None` if they could not be built.
+fn thin_stages(
+    domain: &Domain,
+    scale: f64,
+    background: u8,
+    plan: &RefinePlan,
+    progress: &Progress,
+) -> Result<Option<(Lattice, crate::octree::refine::Staged)>, PipelineError> {
+    let scaled = Domain {
+        lattice: domain.lattice.scaled(scale),
+        ..*domain
+    };
+    let mut plan = plan.clone();
+    plan.share = 0.0;
+    // The budget is what the caller compares the count with.
+    match crate::octree::refine::refine_before_rois(
+        &scaled,
+        usize::MAX,
+        Some(background),
+        &plan,
+        &uses_centre,
+        &progress.unreported(),
+    ) {
+        Ok(staged) => Ok(Some((scaled.lattice, staged))),
+        Err(OctreeError::Cancelled) => Err(PipelineError::Cancelled),
+        Err(_) => Ok(None),
+    }
 }
 
 /// The bounding-box diagonal of the surface, the unit of relative tolerances.
@@ -1010,30 +1029,16 @@ fn finer_root(
     let Some(background) = background else {
         return Ok(None);
     };
-    let mut plan = plan.clone();
-    plan.share = 0.0;
     let most = SHORTFALL_MAX_SHARE * budget as f64;
     // The stages' nodes and the mean leaf side at the points.
     let side = |scale: f64| -> Result<Option<(usize, f64)>, PipelineError> {
-        let scaled = Domain {
-            lattice: domain.lattice.scaled(scale),
-            ..*domain
-        };
-        let staged = match crate::octree::refine::refine_before_rois(
-            &scaled,
-            usize::MAX,
-            Some(background),
-            &plan,
-            &uses_centre,
-            &progress.unreported(),
-        ) {
-            Ok(staged) => staged,
-            Err(OctreeError::Cancelled) => return Err(PipelineError::Cancelled),
-            Err(_) => return Ok(None),
+        let Some((lattice, staged)) = thin_stages(domain, scale, background, plan, progress)?
+        else {
+            return Ok(None);
         };
         let sides: Vec<f64> = short
             .iter()
-            .filter_map(|(p, _)| staged.leaf_side_at(&scaled, p))
+            .filter_map(|(p, _)| staged.leaf_side_at(&lattice, p))
             .collect();
         Ok((!sides.is_empty()).then(|| {
             (
