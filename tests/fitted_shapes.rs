@@ -383,27 +383,34 @@ fn a_folded_sphere_is_fitted() {
 // leaves along most of it. Measured over a grid on Ω_s's triangles (see
 // `fit::report::surface_samples`) the boundary misses the tube by 0.92% of
 // the diagonal at 20k nodes (2026-12-18).
-#[test]
-fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
+/// The thin torus at `budget` nodes, fitted within 1% of the diagonal and
+/// 3% of its volume once built again for it; the report and the rebuild.
+fn rebuilt_torus(budget: usize) -> (MeshReport, roimesh::fit::report::VolumeRebuild) {
     let req = request(
         shapes::torus(1.0, 0.15, 96, 24),
         ball([1.0, 0.0, 0.0], 0.3),
-        20_000,
+        budget,
     );
     let (r, _) = fitted(
-        "torus",
+        &format!("torus at {budget} nodes"),
         &req,
         Bounds {
             hausdorff: 0.01,
             volume: 0.03,
         },
     );
+    let rebuild = r.fit.as_ref().and_then(|f| f.volume_rebuild);
+    let rebuild = rebuild.expect("the torus is built again for its volume");
+    (r, rebuild)
+}
+
+#[test]
+fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
+    let (r, rebuild) = rebuilt_torus(20_000);
     // The refinement for the volume leaves the RoI most of the nodes (the
     // peer C++ implementation: 0.40 at 16k nodes, 0.79 at 62k).
     assert!(r.roi_node_share > 0.5, "{}", r.roi_node_share);
     // Built twice: the first mesh was 6.9% short.
-    let rebuild = r.fit.as_ref().and_then(|f| f.volume_rebuild);
-    let rebuild = rebuild.expect("the torus is built again for its volume");
     assert!(
         rebuild.kept && rebuild.first_volume_error < -0.03 && rebuild.points > 0,
         "{rebuild:?}"
@@ -416,21 +423,7 @@ fn a_thin_torus_is_fitted_within_a_percent_and_its_volume() {
 // RoI share 0.55 (2026-12-18).
 #[test]
 fn a_thin_torus_too_coarse_for_finer_leaves_is_built_again_on_a_larger_root() {
-    let req = request(
-        shapes::torus(1.0, 0.15, 96, 24),
-        ball([1.0, 0.0, 0.0], 0.3),
-        14_000,
-    );
-    let (r, _) = fitted(
-        "torus at 14k nodes",
-        &req,
-        Bounds {
-            hausdorff: 0.01,
-            volume: 0.03,
-        },
-    );
-    let rebuild = r.fit.as_ref().and_then(|f| f.volume_rebuild);
-    let rebuild = rebuild.expect("the torus is built again for its volume");
+    let (r, rebuild) = rebuilt_torus(14_000);
     assert!(
         rebuild.kept && rebuild.first_volume_error < -0.03 && rebuild.root_scale > 1.0,
         "{rebuild:?}"

@@ -631,11 +631,16 @@ fn octree_and_fit(
     // The mesh returned so far; the first stands whatever befalls a
     // second, but a cancel.
     let (mut best_octree, mut best, mut attempts) = (octree, fitted, attempts);
+    let shortfall = Shortfall {
+        domain,
+        budget,
+        background,
+        plan: &plan,
+        short: &short,
+    };
     let quiet = progress.unreported();
     // Finer leaves where it falls short, on this root.
-    if let Some((mut resolved_plan, staged)) =
-        resolve_shortfall(domain, budget, background, &plan, &short, progress)?
-    {
+    if let Some((mut resolved_plan, staged)) = resolve_shortfall(&shortfall, progress)? {
         let resolved_points = resolved_plan.resolve.as_ref().map_or(0, |r| r.len());
         let second = layer_budget(
             domain,
@@ -687,7 +692,7 @@ fn octree_and_fit(
     // larger, about 2.8 times fewer than that).
     let still_short = -best.1.volume_error > crate::fit::layer::SHORTFALL_TRIGGER;
     let scale = if still_short && place.rescale {
-        finer_root(domain, budget, background, &plan, &short, progress)?
+        finer_root(&shortfall, progress)?
     } else {
         None
     };
@@ -996,6 +1001,19 @@ fn layer_budget(
     }
 }
 
+/// A layered mesh short of Ω's volume, for a second build: where it was
+/// meshed (the domain, the budget, the background level and the plan of
+/// the stages before the RoIs) and the points where it falls short, first
+/// things first (see [`crate::fit::layer::volume_shortfall`]).
+#[derive(Clone, Copy)]
+struct Shortfall<'s, 'd> {
+    domain: &'s Domain<'d>,
+    budget: usize,
+    background: Option<u8>,
+    plan: &'s RefinePlan,
+    short: &'s [(crate::mesh::Point, f64)],
+}
+
 /// Whether a mesh built again for its volume is kept: less short, no
 /// worse in quality, and no farther from Ω_s than a tenth more (the
 /// flatness stage may have had less of the budget).
@@ -1018,25 +1036,25 @@ fn better_for_volume(first: &crate::fit::FitReport, second: &crate::fit::FitRepo
 /// At 10k nodes the second was 3.4% short, Hausdorff 0.50%, RoI share
 /// 0.45; the first 12.3% short after finer leaves where it fell short,
 /// 1.50%, 0.73 (2026-12-18).
-fn finer_root(
-    domain: &Domain,
-    budget: usize,
-    background: Option<u8>,
-    plan: &RefinePlan,
-    short: &[(crate::mesh::Point, f64)],
-    progress: &Progress,
-) -> Result<Option<f64>, PipelineError> {
-    let Some(background) = background else {
+fn finer_root(shortfall: &Shortfall, progress: &Progress) -> Result<Option<f64>, PipelineError> {
+    let Some(background) = shortfall.background else {
         return Ok(None);
     };
-    let most = SHORTFALL_MAX_SHARE * budget as f64;
+    let most = SHORTFALL_MAX_SHARE * shortfall.budget as f64;
     // The stages' nodes and the mean leaf side at the points.
     let side = |scale: f64| -> Result<Option<(usize, f64)>, PipelineError> {
-        let Some((lattice, staged)) = thin_stages(domain, scale, background, plan, progress)?
-        else {
+        let built = thin_stages(
+            shortfall.domain,
+            scale,
+            background,
+            shortfall.plan,
+            progress,
+        )?;
+        let Some((lattice, staged)) = built else {
             return Ok(None);
         };
-        let sides: Vec<f64> = short
+        let sides: Vec<f64> = shortfall
+            .short
             .iter()
             .filter_map(|(p, _)| staged.leaf_side_at(&lattice, p))
             .collect();
@@ -1082,13 +1100,16 @@ const SHORTFALL_MAX_SHARE: f64 = 0.7;
 /// budget; `None` when not even the first eighth of them fits, and the
 /// mesh stays as it was.
 fn resolve_shortfall(
-    domain: &Domain,
-    budget: usize,
-    background: Option<u8>,
-    plan: &RefinePlan,
-    short: &[(crate::mesh::Point, f64)],
+    shortfall: &Shortfall,
     progress: &Progress,
 ) -> Result<Option<(RefinePlan, crate::octree::refine::Staged)>, PipelineError> {
+    let Shortfall {
+        domain,
+        budget,
+        background,
+        plan,
+        short,
+    } = *shortfall;
     let most = SHORTFALL_MAX_SHARE * budget as f64;
     // Without the flatness stage, to see what a prefix of the points costs;
     // the flatness stage then gets what is left of its share.
